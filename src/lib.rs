@@ -1,0 +1,6 @@
+//! Frictional Q-learning over MuJoCo and ROS 2.
+//!
+//! Layers, each using only those before it: [`mujoco`] (FFI) → [`envs`] (Gymnasium v4 tasks).
+
+pub mod envs;
+pub mod mujoco;
