@@ -39,6 +39,7 @@ fn main() {
         .allowlist_type("mjtObj_?")
         .allowlist_type("mjtWarning_?")
         .allowlist_type("mjtGeom_?")
+        .allowlist_type("mjtJoint_?")
         .layout_tests(true)
         .derive_default(false)
         .generate_comments(false)

@@ -2,5 +2,6 @@
 //!
 //! Layers, each using only those before it: [`mujoco`] (FFI) → [`envs`] (Gymnasium v4 tasks).
 
+pub mod bench;
 pub mod envs;
 pub mod mujoco;

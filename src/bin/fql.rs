@@ -1,1 +1,151 @@
-fn main() {}
+//! `fql`: replay, rollouts and benchmarks from the command line.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use fql::envs::replay::{replay, Case};
+use fql::bench::RandomPolicy;
+use fql::envs::{GymTask, Task, TaskId, TaskOptions};
+
+#[derive(Parser)]
+#[command(name = "fql", version, about = "Frictional Q-learning on MuJoCo")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Re-simulate an initial state and action sequence; one JSON line per environment step.
+    Replay {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        case: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Run episodes of a uniformly random policy and print their returns.
+    Rollout {
+        #[arg(long, default_value = "Hopper-v4")]
+        env: String,
+        #[arg(long, default_value_t = 3)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: Bench,
+    },
+}
+
+#[derive(Subcommand)]
+enum Bench {
+    /// Environment steps per second per task, beside Gymnasium's in the same run.
+    Env {
+        /// Tasks to measure (default: all five).
+        #[arg(long = "env")]
+        envs: Vec<String>,
+        #[arg(long, default_value_t = 20_000)]
+        steps: usize,
+        /// Python interpreter with gymnasium installed (default: $FQL_PYTHON, else .venv/bin/python).
+        #[arg(long)]
+        python: Option<PathBuf>,
+    },
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("fql: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Replay { env, case, out } => {
+            let id: TaskId = env.parse()?;
+            let case = Case::load(&case)?;
+            let file = std::fs::File::create(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            let mut w = std::io::BufWriter::new(file);
+            let steps = replay(id, &case, |step| -> Result<()> {
+                serde_json::to_writer(&mut w, step)?;
+                w.write_all(b"\n")?;
+                Ok(())
+            })?;
+            w.flush().with_context(|| format!("cannot write {}", out.display()))?;
+            tracing::debug!("replayed {steps} steps of {id}");
+            Ok(())
+        }
+        Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
+        Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
+    }
+}
+
+fn rollout(id: TaskId, episodes: usize, seed: u64) -> Result<()> {
+    let mut task = GymTask::new(id, TaskOptions::default())?;
+    let mut policy = RandomPolicy::new(&task, seed);
+    let start = std::time::Instant::now();
+    let mut total_steps = 0;
+    for episode in 0..episodes {
+        task.reset(seed.wrapping_add(episode as u64))?;
+        let (mut ret, mut len) = (0.0, 0);
+        loop {
+            let s = task.step(&policy.act())?;
+            ret += s.reward;
+            len += 1;
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+        total_steps += len;
+        println!("episode {episode}: return {ret:.3} length {len}");
+    }
+    println!("{total_steps} steps at {:.0} steps/s", total_steps as f64 / start.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn bench_env(envs: Vec<String>, steps: usize, python: Option<PathBuf>) -> Result<()> {
+    let tasks: Vec<TaskId> = if envs.is_empty() {
+        TaskId::ALL.to_vec()
+    } else {
+        envs.iter().map(|e| e.parse()).collect::<Result<_, _>>()?
+    };
+    let python = python.unwrap_or_else(fql::bench::reference_python);
+    // The engine columns time mj_step alone on each side: Debian's libmujoco against the PyPI wheel's.
+    println!(
+        "{:<16} {:>12} {:>12} {:>7}   {:>14} {:>14} {:>7}",
+        "task", "fql env/s", "gym env/s", "ratio", "fql mj_step/s", "gym mj_step/s", "ratio"
+    );
+    for row in fql::bench::env_speed(&tasks, steps, &python)? {
+        let f = row.fql;
+        match row.gymnasium {
+            Ok(g) => println!(
+                "{:<16} {:>12.0} {:>12.0} {:>6.2}x   {:>14.0} {:>14.0} {:>6.2}x",
+                row.task,
+                f.steps_per_s,
+                g.steps_per_s,
+                f.steps_per_s / g.steps_per_s,
+                f.mj_steps_per_s,
+                g.mj_steps_per_s,
+                f.mj_steps_per_s / g.mj_steps_per_s
+            ),
+            Err(e) => println!(
+                "{:<16} {:>12.0} {:>12} {:>7}   {:>14.0} {:>14} {:>7}   (Gymnasium not measured: {e:#})",
+                row.task, f.steps_per_s, "n/a", "n/a", f.mj_steps_per_s, "n/a", "n/a"
+            ),
+        }
+    }
+    Ok(())
+}

@@ -177,7 +177,11 @@ impl Model {
     pub fn actuator_joint(&self) -> Vec<usize> {
         unsafe { view(self.raw().actuator_trnid, 2 * self.nu()) }.chunks_exact(2).map(|c| c[0] as usize).collect()
     }
-    pub fn jnt_type(&self) -> &[c_int] { unsafe { view(self.raw().jnt_type, self.njnt()) } }
+    /// Whether joint `j` moves one degree of freedom (hinge or slide), as ROS `JointState` entries do.
+    pub fn joint_is_scalar(&self, j: usize) -> bool {
+        let t = unsafe { view(self.raw().jnt_type, self.njnt()) }[j] as u32;
+        t == ffi::mjJNT_HINGE || t == ffi::mjJNT_SLIDE
+    }
     pub fn jnt_qposadr(&self) -> &[c_int] { unsafe { view(self.raw().jnt_qposadr, self.njnt()) } }
     pub fn jnt_dofadr(&self) -> &[c_int] { unsafe { view(self.raw().jnt_dofadr, self.njnt()) } }
     pub fn geom_type(&self) -> &[c_int] { unsafe { view(self.raw().geom_type, self.ngeom()) } }

@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# Installs what fql needs on a Debian machine, then builds it. Safe to run again: it only does what is missing.
+#   launch_scripts/setup.sh          system packages, Gymnasium's model files, release build
+#   launch_scripts/setup.sh --test   the same, plus the Python venv (.venv) the reference tests compare against
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+want_test=0
+for arg in "$@"; do
+  case "$arg" in
+    --test) want_test=1 ;;
+    *) echo "setup.sh: unknown option $arg" >&2; exit 2 ;;
+  esac
+done
+
+say() { echo "setup: $*" >&2; }
+as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
+
+# 1. System packages: MuJoCo 2.2.2, libclang for bindgen, iproute2 for the tests' private network namespaces.
+packages=(libmujoco-dev libclang-dev iproute2 pkg-config)
+missing=()
+for p in "${packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  say "installing ${missing[*]}"
+  as_root apt-get update -qq
+  as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+# 2. Gymnasium's MJCF files, from the pinned wheel, checked against models/SHA256SUMS.
+models="${FQL_MODELS:-${XDG_CACHE_HOME:-$HOME/.cache}/fql/models}"
+if ! (cd "$models" 2>/dev/null && sha256sum --status -c "$OLDPWD/models/SHA256SUMS"); then
+  requirement="$(tr -d '[:space:]' < models/SOURCE)"
+  say "installing model files from $requirement into $models"
+  tmp="$(mktemp -d)"
+  trap 'rm -rf "$tmp"' EXIT
+  python3 -m pip download --quiet --no-deps --only-binary=:all: -d "$tmp" "$requirement"
+  python3 - "$tmp" models/SHA256SUMS <<'PY'
+import glob, sys, zipfile
+tmp, sums = sys.argv[1], sys.argv[2]
+wheel = glob.glob(f"{tmp}/gymnasium-*.whl")[0]
+names = [line.split()[1] for line in open(sums) if line.strip()]
+with zipfile.ZipFile(wheel) as z:
+    for n in names:
+        with open(f"{tmp}/{n}", "wb") as out:
+            out.write(z.read(f"gymnasium/envs/mujoco/assets/{n}"))
+PY
+  (cd "$tmp" && sha256sum --quiet -c "$OLDPWD/models/SHA256SUMS")
+  mkdir -p "$models"
+  (cd "$tmp" && cp $(awk '{print $2}' "$OLDPWD/models/SHA256SUMS") "$models/")
+fi
+
+# 3. The reference venv: Gymnasium on MuJoCo 2.3.2, which simulates these models bit-identically to 2.2.2.
+if [ $want_test = 1 ] && ! .venv/bin/python -c "import gymnasium, mujoco" 2>/dev/null; then
+  say "creating .venv with $(tr '\n' ' ' < tests/reference/requirements.txt)"
+  python3 -m venv .venv
+  .venv/bin/pip install --quiet --disable-pip-version-check -r tests/reference/requirements.txt
+fi
+
+# 4. The build: one release profile serves binaries, tests and benchmarks.
+say "building (release)"
+cargo build --release --bins

@@ -1,0 +1,98 @@
+//! Benchmarks that `fql bench` prints: figures are measured side by side in one run, never asserted.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::envs::{GymTask, Task, TaskId, TaskOptions};
+
+const GYM_SPEED_PY: &str = include_str!("../benches/gym_speed.py");
+
+/// Uniform random actions within a task's bounds.
+pub struct RandomPolicy {
+    rng: ChaCha8Rng,
+    low: Vec<f64>,
+    high: Vec<f64>,
+}
+
+impl RandomPolicy {
+    pub fn new(task: &dyn Task, seed: u64) -> RandomPolicy {
+        let spec = task.spec();
+        RandomPolicy { rng: ChaCha8Rng::seed_from_u64(seed), low: spec.action_low.clone(), high: spec.action_high.clone() }
+    }
+
+    pub fn act(&mut self) -> Vec<f64> {
+        self.low.iter().zip(&self.high).map(|(&l, &h)| self.rng.random_range(l..h)).collect()
+    }
+}
+
+/// Speeds of one side: environment steps/s, and MuJoCo steps/s with nothing else in the loop.
+#[derive(Debug, Clone, Copy)]
+pub struct Speed {
+    pub steps_per_s: f64,
+    pub mj_steps_per_s: f64,
+}
+
+/// Steps/s of our task under random actions, resetting at episode ends.
+pub fn fql_speed(id: TaskId, steps: usize, seed: u64) -> Result<Speed> {
+    let mut task = GymTask::new(id, TaskOptions::default())?;
+    let mut policy = RandomPolicy::new(&task, seed);
+    let actions: Vec<Vec<f64>> = (0..steps).map(|_| policy.act()).collect();
+    let mut episode = 0;
+    task.reset(seed)?;
+    let start = Instant::now();
+    for a in &actions {
+        let s = task.step(a)?;
+        if s.terminated || s.truncated {
+            episode += 1;
+            task.reset(seed + episode)?;
+        }
+    }
+    let steps_per_s = steps as f64 / start.elapsed().as_secs_f64();
+    task.reset(seed)?;
+    let frames = steps * id.frame_skip();
+    let start = Instant::now();
+    task.step_physics(frames)?;
+    Ok(Speed { steps_per_s, mj_steps_per_s: frames as f64 / start.elapsed().as_secs_f64() })
+}
+
+/// The Python interpreter with Gymnasium: `$FQL_PYTHON`, else `.venv/bin/python` of the working directory.
+pub fn reference_python() -> PathBuf {
+    std::env::var_os("FQL_PYTHON").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(".venv/bin/python"))
+}
+
+/// Steps/s of Gymnasium's own `gym.make(task)` under random actions, in a child Python process.
+pub fn gymnasium_speed(python: &Path, id: TaskId, steps: usize, seed: u64) -> Result<Speed> {
+    let out = Command::new(python)
+        .args(["-c", GYM_SPEED_PY, id.gym_id(), &steps.to_string(), &seed.to_string()])
+        .output()
+        .with_context(|| format!("cannot run {} (create it with `launch_scripts/setup.sh --test`)", python.display()))?;
+    if !out.status.success() {
+        bail!("Gymnasium benchmark failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("Gymnasium benchmark printed no JSON")?;
+    let field = |k: &str| v[k].as_f64().with_context(|| format!("Gymnasium benchmark printed no {k}"));
+    Ok(Speed { steps_per_s: field("steps_per_s")?, mj_steps_per_s: field("mj_steps_per_s")? })
+}
+
+/// One row of `fql bench env`.
+pub struct EnvSpeed {
+    pub task: TaskId,
+    pub fql: Speed,
+    pub gymnasium: Result<Speed>,
+}
+
+/// Measures each task with fql, then with Gymnasium, alternating so both see the same machine load.
+pub fn env_speed(tasks: &[TaskId], steps: usize, python: &Path) -> Result<Vec<EnvSpeed>> {
+    tasks
+        .iter()
+        .map(|&task| {
+            let fql = fql_speed(task, steps, 0)?;
+            Ok(EnvSpeed { task, fql, gymnasium: gymnasium_speed(python, task, steps, 0) })
+        })
+        .collect()
+}

@@ -1,0 +1,425 @@
+//! Gymnasium's v4 MuJoCo locomotion tasks, step for step.
+//!
+//! Each task follows `gymnasium/envs/mujoco/<task>_v4.py` (gymnasium 1.4.0) and `mujoco_env.py`: the same
+//! model file, frame skip, observation, reward terms in the same order, health checks and reset noise. Only
+//! the random numbers of the reset noise differ (ChaCha8 instead of NumPy's PCG64): the distributions are
+//! Gymnasium's, the draws are not.
+
+use std::str::FromStr;
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use super::{check_vector, models, EnvError, Step, Task, TaskSpec, TaskState};
+use crate::mujoco::{Data, Model, ObjKind};
+
+/// Gymnasium's `max_episode_steps` for all five tasks.
+pub const MAX_EPISODE_STEPS: usize = 1000;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum TaskId {
+    Hopper,
+    HalfCheetah,
+    Walker2d,
+    Ant,
+    Humanoid,
+}
+
+impl TaskId {
+    pub const ALL: [TaskId; 5] = [TaskId::Hopper, TaskId::HalfCheetah, TaskId::Walker2d, TaskId::Ant, TaskId::Humanoid];
+
+    pub fn gym_id(self) -> &'static str {
+        match self {
+            TaskId::Hopper => "Hopper-v4",
+            TaskId::HalfCheetah => "HalfCheetah-v4",
+            TaskId::Walker2d => "Walker2d-v4",
+            TaskId::Ant => "Ant-v4",
+            TaskId::Humanoid => "Humanoid-v4",
+        }
+    }
+
+    pub fn model_file(self) -> &'static str {
+        match self {
+            TaskId::Hopper => "hopper.xml",
+            TaskId::HalfCheetah => "half_cheetah.xml",
+            TaskId::Walker2d => "walker2d.xml",
+            TaskId::Ant => "ant.xml",
+            TaskId::Humanoid => "humanoid.xml",
+        }
+    }
+
+    /// MuJoCo steps per environment step.
+    pub fn frame_skip(self) -> usize {
+        match self {
+            TaskId::Hopper | TaskId::Walker2d => 4,
+            TaskId::HalfCheetah | TaskId::Ant | TaskId::Humanoid => 5,
+        }
+    }
+
+    fn ctrl_cost_weight(self) -> f64 {
+        match self {
+            TaskId::Hopper | TaskId::Walker2d => 1e-3,
+            TaskId::HalfCheetah | TaskId::Humanoid => 0.1,
+            TaskId::Ant => 0.5,
+        }
+    }
+
+    fn forward_reward_weight(self) -> f64 {
+        match self {
+            TaskId::Humanoid => 1.25,
+            _ => 1.0,
+        }
+    }
+
+    fn healthy_reward(self) -> f64 {
+        match self {
+            TaskId::Humanoid => 5.0,
+            _ => 1.0,
+        }
+    }
+
+    fn reset_noise(self) -> ResetNoise {
+        match self {
+            TaskId::Hopper | TaskId::Walker2d => ResetNoise::Uniform(5e-3),
+            TaskId::Humanoid => ResetNoise::Uniform(1e-2),
+            TaskId::HalfCheetah | TaskId::Ant => ResetNoise::UniformPosNormalVel(0.1),
+        }
+    }
+}
+
+impl FromStr for TaskId {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        TaskId::ALL.into_iter().find(|t| t.gym_id() == s).ok_or_else(|| EnvError::UnknownTask(s.to_string()))
+    }
+}
+
+impl std::fmt::Display for TaskId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.gym_id())
+    }
+}
+
+/// Reset noise as Gymnasium draws it: `qpos0 + U(±s)` and `0 + U(±s)`, or `qpos0 + U(±s)` and `s·N(0, 1)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ResetNoise {
+    Uniform(f64),
+    UniformPosNormalVel(f64),
+}
+
+/// Gymnasium's constructor arguments that change the task's semantics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskOptions {
+    pub terminate_when_unhealthy: bool,
+    /// Ant only: adds the clipped external contact forces to the observation and their cost to the reward.
+    pub use_contact_forces: bool,
+    pub max_episode_steps: usize,
+}
+
+impl Default for TaskOptions {
+    fn default() -> Self {
+        TaskOptions { terminate_when_unhealthy: true, use_contact_forces: false, max_episode_steps: MAX_EPISODE_STEPS }
+    }
+}
+
+/// How a task measures forward progress.
+#[derive(Debug, Clone, Copy)]
+enum Progress {
+    /// `qpos[0]`, the root slide joint (planar robots).
+    RootX,
+    /// `xpos` of a body (Ant's torso).
+    BodyXy(usize),
+    /// Mass-weighted centre of the bodies' `xipos` (Humanoid).
+    MassCenter,
+}
+
+/// One of the five Gymnasium v4 tasks on its own simulation.
+pub struct GymTask {
+    id: TaskId,
+    options: TaskOptions,
+    spec: TaskSpec,
+    data: Data,
+    init_qpos: Vec<f64>,
+    init_qvel: Vec<f64>,
+    progress: Progress,
+    /// Whether observation or reward read `cfrc_ext`, which only `mj_rnePostConstraint` fills.
+    needs_contact_forces: bool,
+    x_before: [f64; 2],
+    obs: Vec<f64>,
+    elapsed_steps: usize,
+}
+
+impl GymTask {
+    /// Builds a task on the verified model file from the model folder.
+    pub fn new(id: TaskId, options: TaskOptions) -> Result<GymTask, EnvError> {
+        let path = models::verified_path(id.model_file())?;
+        GymTask::with_model(id, options, Model::load_xml(&path)?)
+    }
+
+    /// Builds a task on an already loaded model (several tasks may share one).
+    pub fn with_model(id: TaskId, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
+        if options.use_contact_forces && id != TaskId::Ant {
+            return Err(EnvError::Unsupported(format!("use_contact_forces is an Ant-v4 option, not one of {id}")));
+        }
+        let data = Data::new(&model)?;
+        let progress = match id {
+            TaskId::Ant => Progress::BodyXy(model.id(ObjKind::Body, "torso")?),
+            TaskId::Humanoid => Progress::MassCenter,
+            _ => Progress::RootX,
+        };
+        let needs_contact_forces = id == TaskId::Humanoid || options.use_contact_forces;
+        let dt = model.timestep() * id.frame_skip() as f64;
+        let (action_low, action_high) = model.actuator_ctrlrange().into_iter().unzip();
+        let joint_names = (0..model.njnt())
+            .filter(|&j| model.joint_is_scalar(j))
+            .map(|j| model.name(ObjKind::Joint, j))
+            .collect();
+        let mut task = GymTask {
+            id,
+            spec: TaskSpec {
+                name: id.gym_id().to_string(),
+                obs_dim: 0,
+                action_dim: model.nu(),
+                action_low,
+                action_high,
+                control_rate_hz: 1.0 / dt,
+                dt,
+                max_episode_steps: options.max_episode_steps,
+                joint_names,
+                actuator_names: model.names(ObjKind::Actuator),
+            },
+            options,
+            init_qpos: data.qpos().to_vec(),
+            init_qvel: data.qvel().to_vec(),
+            data,
+            progress,
+            needs_contact_forces,
+            x_before: [0.0; 2],
+            obs: Vec::new(),
+            elapsed_steps: 0,
+        };
+        let (qpos, qvel) = (task.init_qpos.clone(), task.init_qvel.clone());
+        task.set_state(&qpos, &qvel)?;
+        task.spec.obs_dim = task.obs.len();
+        Ok(task)
+    }
+
+    pub fn id(&self) -> TaskId {
+        self.id
+    }
+
+    pub fn options(&self) -> &TaskOptions {
+        &self.options
+    }
+
+    /// The simulation, read-only (body poses for telemetry, joint states for ROS).
+    pub fn data(&self) -> &Data {
+        &self.data
+    }
+
+    /// Runs MuJoCo alone for `frames` steps with the current controls (for benchmarks).
+    pub fn step_physics(&mut self, frames: usize) -> Result<(), EnvError> {
+        Ok(self.data.step(frames)?)
+    }
+
+    pub fn reset_noise(&self) -> ResetNoise {
+        self.id.reset_noise()
+    }
+
+    fn position(&self) -> [f64; 2] {
+        let d = &self.data;
+        match self.progress {
+            Progress::RootX => [d.qpos()[0], 0.0],
+            Progress::BodyXy(b) => [d.xpos()[3 * b], d.xpos()[3 * b + 1]],
+            Progress::MassCenter => {
+                let mass = d.model().body_mass();
+                let mut num = [0.0; 2];
+                for (m, x) in mass.iter().zip(d.xipos().chunks_exact(3)) {
+                    num[0] += m * x[0];
+                    num[1] += m * x[1];
+                }
+                let denom: f64 = mass.iter().sum();
+                [num[0] / denom, num[1] / denom]
+            }
+        }
+    }
+
+    fn is_healthy(&self) -> bool {
+        let (qpos, qvel) = (self.data.qpos(), self.data.qvel());
+        match self.id {
+            TaskId::Hopper => {
+                let (z, angle) = (qpos[1], qpos[2]);
+                let state_ok = qpos[2..].iter().chain(qvel).all(|&v| -100.0 < v && v < 100.0);
+                state_ok && 0.7 < z && z < f64::INFINITY && -0.2 < angle && angle < 0.2
+            }
+            TaskId::Walker2d => {
+                let (z, angle) = (qpos[1], qpos[2]);
+                0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0
+            }
+            TaskId::Ant => {
+                qpos.iter().chain(qvel).all(|v| v.is_finite()) && 0.2 <= qpos[2] && qpos[2] <= 1.0
+            }
+            TaskId::Humanoid => 1.0 < qpos[2] && qpos[2] < 2.0,
+            TaskId::HalfCheetah => true,
+        }
+    }
+
+    /// Gymnasium v4 pays the healthy reward when healthy *or* when unhealthy states terminate (so the
+    /// terminating step is paid too).
+    fn healthy_reward(&self) -> f64 {
+        if self.is_healthy() || self.options.terminate_when_unhealthy { self.id.healthy_reward() } else { 0.0 }
+    }
+
+    fn terminated(&self) -> bool {
+        self.id != TaskId::HalfCheetah && self.options.terminate_when_unhealthy && !self.is_healthy()
+    }
+
+    fn observe(&mut self) {
+        let d = &self.data;
+        let obs = &mut self.obs;
+        obs.clear();
+        match self.id {
+            TaskId::Hopper | TaskId::Walker2d => {
+                obs.extend_from_slice(&d.qpos()[1..]);
+                obs.extend(d.qvel().iter().map(|v| v.clamp(-10.0, 10.0)));
+            }
+            TaskId::HalfCheetah => {
+                obs.extend_from_slice(&d.qpos()[1..]);
+                obs.extend_from_slice(d.qvel());
+            }
+            TaskId::Ant => {
+                obs.extend_from_slice(&d.qpos()[2..]);
+                obs.extend_from_slice(d.qvel());
+                if self.options.use_contact_forces {
+                    obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-1.0, 1.0)));
+                }
+            }
+            TaskId::Humanoid => {
+                obs.extend_from_slice(&d.qpos()[2..]);
+                obs.extend_from_slice(d.qvel());
+                obs.extend_from_slice(d.cinert());
+                obs.extend_from_slice(d.cvel());
+                obs.extend_from_slice(d.qfrc_actuator());
+                obs.extend_from_slice(d.cfrc_ext());
+            }
+        }
+    }
+
+    fn draw_reset_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (s, normal_vel) = match self.id.reset_noise() {
+            ResetNoise::Uniform(s) => (s, false),
+            ResetNoise::UniformPosNormalVel(s) => (s, true),
+        };
+        // NumPy's uniform(low, high) is low + (high - low) * U[0, 1).
+        let uniform = |rng: &mut ChaCha8Rng| -s + (s - -s) * rng.random::<f64>();
+        let qpos = self.init_qpos.iter().map(|q| q + uniform(&mut rng)).collect();
+        let qvel = self
+            .init_qvel
+            .iter()
+            .map(|v| if normal_vel { v + s * rng.sample::<f64, _>(StandardNormal) } else { v + uniform(&mut rng) })
+            .collect();
+        (qpos, qvel)
+    }
+}
+
+impl Task for GymTask {
+    fn spec(&self) -> &TaskSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64) -> Result<Vec<f64>, EnvError> {
+        let (qpos, qvel) = self.draw_reset_state(seed);
+        self.set_state(&qpos, &qvel)
+    }
+
+    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        check_vector("action", action, self.spec.action_dim)?;
+        // Gymnasium does not clip: MuJoCo clamps ctrl to ctrlrange inside mj_step, and the cost is paid on
+        // the action as given.
+        self.data.ctrl_mut().copy_from_slice(action);
+        self.data.step(self.id.frame_skip())?;
+        if self.needs_contact_forces {
+            self.data.rne_post_constraint()?;
+        }
+        let x_after = self.position();
+        let velocity = (x_after[0] - self.x_before[0]) / self.spec.dt;
+        self.x_before = x_after;
+
+        let ctrl_cost = self.id.ctrl_cost_weight() * action.iter().map(|a| a * a).sum::<f64>();
+        let forward_reward = self.id.forward_reward_weight() * velocity;
+        let reward = match self.id {
+            TaskId::HalfCheetah => forward_reward - ctrl_cost,
+            TaskId::Ant if self.options.use_contact_forces => {
+                let contact: f64 = self.data.cfrc_ext().iter().map(|f| f.clamp(-1.0, 1.0).powi(2)).sum();
+                (forward_reward + self.healthy_reward()) - (ctrl_cost + 5e-4 * contact)
+            }
+            _ => (forward_reward + self.healthy_reward()) - ctrl_cost,
+        };
+        self.observe();
+        self.elapsed_steps += 1;
+        Ok(Step {
+            obs: self.obs.clone(),
+            reward,
+            terminated: self.terminated(),
+            truncated: self.elapsed_steps >= self.options.max_episode_steps,
+        })
+    }
+
+    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>, EnvError> {
+        check_vector("qpos", qpos, self.init_qpos.len())?;
+        check_vector("qvel", qvel, self.init_qvel.len())?;
+        // Exactly one mj_forward after mj_resetData: it writes the solver warm-start the next step starts from.
+        self.data.reset()?;
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.forward()?;
+        self.x_before = self.position();
+        self.elapsed_steps = 0;
+        self.observe();
+        Ok(self.obs.clone())
+    }
+
+    fn save_state(&self) -> TaskState {
+        let d = &self.data;
+        TaskState {
+            qpos: d.qpos().to_vec(),
+            qvel: d.qvel().to_vec(),
+            act: d.act().to_vec(),
+            time: d.time(),
+            qacc_warmstart: d.qacc_warmstart().to_vec(),
+            obs: self.obs.clone(),
+            x_before: self.x_before,
+            elapsed_steps: self.elapsed_steps,
+        }
+    }
+
+    fn restore_state(&mut self, s: &TaskState) -> Result<(), EnvError> {
+        check_vector("qpos", &s.qpos, self.init_qpos.len())?;
+        check_vector("qvel", &s.qvel, self.init_qvel.len())?;
+        check_vector("act", &s.act, self.data.act().len())?;
+        check_vector("qacc_warmstart", &s.qacc_warmstart, self.init_qvel.len())?;
+        check_vector("obs", &s.obs, self.spec.obs_dim)?;
+        self.data.reset()?;
+        self.data.qpos_mut().copy_from_slice(&s.qpos);
+        self.data.qvel_mut().copy_from_slice(&s.qvel);
+        self.data.act_mut().copy_from_slice(&s.act);
+        self.data.set_time(s.time);
+        self.data.forward()?;
+        self.data.qacc_warmstart_mut().copy_from_slice(&s.qacc_warmstart);
+        self.obs.clone_from(&s.obs);
+        self.x_before = s.x_before;
+        self.elapsed_steps = s.elapsed_steps;
+        Ok(())
+    }
+
+    fn qpos(&self) -> &[f64] {
+        self.data.qpos()
+    }
+
+    fn qvel(&self) -> &[f64] {
+        self.data.qvel()
+    }
+}

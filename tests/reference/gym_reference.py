@@ -1,0 +1,73 @@
+"""Writes replay cases and Gymnasium's own trajectories for them, for tests/gymnasium_reference.rs.
+
+Usage: python gym_reference.py OUT_DIR SEED STEPS
+For each task it writes OUT_DIR/<task>-<k>.case.json (the `fql replay` input) and OUT_DIR/<task>-<k>.expected.jsonl
+(what Gymnasium gives, one line per step, in `fql replay`'s output format).
+
+Initial states are Gymnasium's seeded reset states pushed further by random noise; actions are uniform within the
+action space, with one action in ten scaled by 1.5 so that out-of-range controls are covered (Gymnasium does not
+clip them; MuJoCo clamps ctrl internally). The state is set as a fresh reset does: mj_resetData, then set_state
+(one mj_forward), so the solver warm-start is the same on both sides.
+"""
+import json
+import os
+import sys
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+TASKS = ["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4"]
+
+
+def run_case(task, qpos, qvel, actions, terminate_when_unhealthy):
+    env = gym.make(task, terminate_when_unhealthy=terminate_when_unhealthy) if task != "HalfCheetah-v4" else gym.make(task)
+    env.reset(seed=0)
+    u = env.unwrapped
+    mujoco.mj_resetData(u.model, u.data)
+    u.set_state(qpos, qvel)
+    lines = []
+    for a in actions:
+        obs, reward, terminated, _, _ = u.step(np.asarray(a, dtype=np.float64))
+        lines.append({
+            "qpos": u.data.qpos.tolist(),
+            "qvel": u.data.qvel.tolist(),
+            "obs": obs.tolist(),
+            "reward": float(reward),
+            "terminated": bool(terminated),
+        })
+        if terminated:
+            break
+    env.close()
+    return lines
+
+
+def main():
+    out, seed, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    os.makedirs(out, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for t, task in enumerate(TASKS):
+        env = gym.make(task)
+        env.reset(seed=seed + t)
+        u = env.unwrapped
+        low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+        for k, terminate in enumerate([False, True]):
+            env.reset(seed=seed + 100 * t + k)
+            qpos = u.data.qpos.copy() + rng.uniform(-0.05, 0.05, u.model.nq)
+            qvel = u.data.qvel.copy() + rng.normal(0.0, 0.5, u.model.nv)
+            actions = rng.uniform(low, high, size=(steps, low.shape[0]))
+            wild = rng.random(steps) < 0.1
+            actions[wild] *= 1.5
+            case = {"qpos": qpos.tolist(), "qvel": qvel.tolist(), "actions": actions.tolist(),
+                    "terminate_when_unhealthy": terminate}
+            name = f"{task}-{k}"
+            with open(os.path.join(out, name + ".case.json"), "w") as f:
+                json.dump(case, f)
+            with open(os.path.join(out, name + ".expected.jsonl"), "w") as f:
+                for line in run_case(task, qpos, qvel, actions, terminate):
+                    f.write(json.dumps(line) + "\n")
+        env.close()
+
+
+if __name__ == "__main__":
+    main()
