@@ -2,6 +2,7 @@
 //!
 //! Layers, each using only those before it: [`mujoco`] (FFI) → [`envs`] (Gymnasium v4 tasks).
 
+pub mod atomic_file;
 pub mod bench;
 pub mod envs;
 pub mod mujoco;

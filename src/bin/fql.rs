@@ -1,12 +1,12 @@
 //! `fql`: replay, rollouts and benchmarks from the command line.
 
-use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use fql::envs::replay::{replay, Case};
+use fql::atomic_file::write_atomically;
 use fql::bench::RandomPolicy;
 use fql::envs::{GymTask, Task, TaskId, TaskOptions};
 
@@ -77,14 +77,14 @@ fn run(cli: Cli) -> Result<()> {
         Command::Replay { env, case, out } => {
             let id: TaskId = env.parse()?;
             let case = Case::load(&case)?;
-            let file = std::fs::File::create(&out).with_context(|| format!("cannot create {}", out.display()))?;
-            let mut w = std::io::BufWriter::new(file);
+            // Buffered and renamed into place at the end, so a failed replay never leaves a partial OUT.
+            let mut lines = Vec::new();
             let steps = replay(id, &case, |step| -> Result<()> {
-                serde_json::to_writer(&mut w, step)?;
-                w.write_all(b"\n")?;
+                serde_json::to_writer(&mut lines, step)?;
+                lines.push(b'\n');
                 Ok(())
             })?;
-            w.flush().with_context(|| format!("cannot write {}", out.display()))?;
+            write_atomically(&out, &lines).with_context(|| format!("cannot write {}", out.display()))?;
             tracing::debug!("replayed {steps} steps of {id}");
             Ok(())
         }

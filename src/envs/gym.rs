@@ -423,3 +423,158 @@ impl Task for GymTask {
         self.data.qvel()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn task(id: TaskId) -> GymTask {
+        GymTask::new(id, TaskOptions::default()).expect("model files installed by launch_scripts/setup.sh")
+    }
+
+    #[test]
+    fn sizes_match_gymnasium_v4() {
+        let expected = [(TaskId::Hopper, 11, 3), (TaskId::HalfCheetah, 17, 6), (TaskId::Walker2d, 17, 6),
+                        (TaskId::Ant, 27, 8), (TaskId::Humanoid, 376, 17)];
+        for (id, obs, act) in expected {
+            let t = task(id);
+            assert_eq!((t.spec().obs_dim, t.spec().action_dim), (obs, act), "{id}");
+            let bound = if id == TaskId::Humanoid { 0.4 } else { 1.0 };
+            assert!(t.spec().action_low.iter().all(|&l| l == -bound), "{id}");
+            assert!(t.spec().action_high.iter().all(|&h| h == bound), "{id}");
+            assert_eq!(t.spec().max_episode_steps, 1000);
+        }
+        let ant = GymTask::new(TaskId::Ant, TaskOptions { use_contact_forces: true, ..TaskOptions::default() }).unwrap();
+        assert_eq!(ant.spec().obs_dim, 27 + 84);
+        assert!(GymTask::new(TaskId::Hopper, TaskOptions { use_contact_forces: true, ..TaskOptions::default() }).is_err());
+        assert_eq!(task(TaskId::Hopper).spec().joint_names, ["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"]);
+        assert!((task(TaskId::Hopper).spec().control_rate_hz - 125.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn same_seed_same_state_other_seed_other_state() {
+        for id in TaskId::ALL {
+            let mut t = task(id);
+            let a = t.reset(42).unwrap();
+            let qa = (t.qpos().to_vec(), t.qvel().to_vec());
+            let b = t.reset(42).unwrap();
+            assert_eq!(a, b, "{id}");
+            assert_eq!(qa, (t.qpos().to_vec(), t.qvel().to_vec()), "{id}");
+            let c = t.reset(43).unwrap();
+            assert_ne!(a, c, "{id}");
+        }
+    }
+
+    /// Mean and variance of the reset offsets from the model's default state, over many seeds.
+    fn reset_offsets(t: &mut GymTask, seeds: u64) -> (Vec<f64>, Vec<f64>) {
+        let (q0, v0) = (t.init_qpos.clone(), t.init_qvel.clone());
+        // mj_forward normalises a free joint's quaternion (qpos[3..7]) in place, in Gymnasium as here.
+        let quaternion = if matches!(t.id, TaskId::Ant | TaskId::Humanoid) { 3..7 } else { 0..0 };
+        let (mut dq, mut dv) = (Vec::new(), Vec::new());
+        for seed in 0..seeds {
+            t.reset(seed).unwrap();
+            let free = t.qpos().iter().zip(&q0).enumerate().filter(|(i, _)| !quaternion.contains(i));
+            dq.extend(free.map(|(_, (q, q0))| q - q0));
+            dv.extend(t.qvel().iter().zip(&v0).map(|(v, v0)| v - v0));
+        }
+        (dq, dv)
+    }
+
+    fn moments(x: &[f64]) -> (f64, f64) {
+        let mean = x.iter().sum::<f64>() / x.len() as f64;
+        (mean, x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / x.len() as f64)
+    }
+
+    #[test]
+    fn reset_noise_has_gymnasium_distribution() {
+        for id in TaskId::ALL {
+            let mut t = task(id);
+            let (dq, dv) = reset_offsets(&mut t, 400);
+            let (uniform_scale, normal_vel) = match id.reset_noise() {
+                ResetNoise::Uniform(s) => (s, false),
+                ResetNoise::UniformPosNormalVel(s) => (s, true),
+            };
+            let check_uniform = |x: &[f64], what: &str| {
+                let worst = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                assert!(worst <= uniform_scale + 1e-12, "{id} {what} outside ±{uniform_scale}: {worst}");
+                let (m, var) = moments(x);
+                let expected = uniform_scale * uniform_scale / 3.0;
+                assert!(m.abs() < 0.05 * uniform_scale, "{id} {what} mean {m}");
+                assert!((var / expected - 1.0).abs() < 0.05, "{id} {what} var {var} vs {expected}");
+            };
+            check_uniform(&dq, "qpos");
+            if normal_vel {
+                let (m, var) = moments(&dv);
+                assert!(m.abs() < 0.01, "{id} qvel mean {m}");
+                assert!((var / (uniform_scale * uniform_scale) - 1.0).abs() < 0.05, "{id} qvel var {var}");
+                assert!(dv.iter().any(|v| v.abs() > uniform_scale), "{id}: normal noise has tails");
+            } else {
+                check_uniform(&dv, "qvel");
+            }
+        }
+    }
+
+    #[test]
+    fn restored_state_resimulates_exactly() {
+        for id in TaskId::ALL {
+            let mut t = GymTask::new(id, TaskOptions { terminate_when_unhealthy: false, ..TaskOptions::default() }).unwrap();
+            t.reset(7).unwrap();
+            let mut policy = crate::bench::RandomPolicy::new(&t, 1);
+            for _ in 0..40 {
+                t.step(&policy.act()).unwrap();
+            }
+            let saved = t.save_state();
+            let actions: Vec<Vec<f64>> = (0..60).map(|_| policy.act()).collect();
+            let first: Vec<Step> = actions.iter().map(|a| t.step(a).unwrap()).collect();
+            let end = t.save_state();
+            // Disturb the simulation completely before restoring.
+            t.reset(99).unwrap();
+            t.step(&policy.act()).unwrap();
+            t.restore_state(&saved).unwrap();
+            assert_eq!(t.save_state(), saved, "{id}");
+            let second: Vec<Step> = actions.iter().map(|a| t.step(a).unwrap()).collect();
+            assert_eq!(first, second, "{id}: bit-identical steps after restore");
+            assert_eq!(t.save_state(), end, "{id}");
+        }
+    }
+
+    #[test]
+    fn bad_actions_are_refused_without_stepping() {
+        let mut t = task(TaskId::Hopper);
+        t.reset(0).unwrap();
+        let before = t.save_state();
+        let err = t.step(&[0.0, 0.0]).unwrap_err();
+        assert!(matches!(err, EnvError::WrongSize { expected: 3, got: 2, .. }), "{err}");
+        let err = t.step(&[0.0, f64::NAN, 0.0]).unwrap_err();
+        assert!(matches!(err, EnvError::NonFinite { index: 1, .. }), "{err}");
+        assert!(t.step(&[f64::INFINITY, 0.0, 0.0]).is_err());
+        assert_eq!(t.save_state(), before);
+    }
+
+    #[test]
+    fn time_limit_truncates_without_terminating() {
+        let mut t = GymTask::new(TaskId::HalfCheetah, TaskOptions { max_episode_steps: 5, ..TaskOptions::default() }).unwrap();
+        t.reset(0).unwrap();
+        let steps: Vec<Step> = (0..5).map(|_| t.step(&[0.0; 6]).unwrap()).collect();
+        assert!(steps[..4].iter().all(|s| !s.truncated && !s.terminated));
+        assert!(steps[4].truncated && !steps[4].terminated);
+    }
+
+    #[test]
+    fn unhealthy_hopper_terminates_and_is_still_paid() {
+        let mut t = task(TaskId::Hopper);
+        let mut qpos = t.init_qpos.clone();
+        qpos[1] = 0.5; // rootz below the healthy 0.7
+        t.set_state(&qpos, &t.init_qvel.clone()).unwrap();
+        let s = t.step(&[0.0; 3]).unwrap();
+        assert!(s.terminated);
+        // Gymnasium v4: the healthy reward is paid whenever terminate_when_unhealthy is on.
+        let velocity_part = s.reward - 1.0;
+        assert!(velocity_part.abs() < 5.0, "{}", s.reward);
+        let mut lenient = GymTask::new(TaskId::Hopper, TaskOptions { terminate_when_unhealthy: false, ..TaskOptions::default() }).unwrap();
+        lenient.set_state(&qpos, &lenient.init_qvel.clone()).unwrap();
+        let l = lenient.step(&[0.0; 3]).unwrap();
+        assert!(!l.terminated);
+        assert!((s.reward - l.reward - 1.0).abs() < 1e-12, "unhealthy and lenient: no healthy reward");
+    }
+}

@@ -6,7 +6,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{check_vector, EnvError, GymTask, Task, TaskId, TaskOptions};
 
-/// A replay case: `{"qpos": [..], "qvel": [..], "actions": [[..], ..], "terminate_when_unhealthy": bool}`.
+/// A replay case: `{"qpos": [..], "qvel": [..], "actions": [[..], ..], "terminate_when_unhealthy": bool}`,
+/// the last field optional (default true); Ant-v4 also takes an optional `"use_contact_forces": bool`.
 #[derive(Debug, Clone, Deserialize)]
 pub struct Case {
     pub qpos: Vec<f64>,
@@ -14,6 +15,8 @@ pub struct Case {
     pub actions: Vec<Vec<f64>>,
     #[serde(default = "default_true")]
     pub terminate_when_unhealthy: bool,
+    #[serde(default)]
+    pub use_contact_forces: bool,
 }
 
 fn default_true() -> bool {
@@ -70,6 +73,7 @@ where
 {
     let options = TaskOptions {
         terminate_when_unhealthy: case.terminate_when_unhealthy,
+        use_contact_forces: case.use_contact_forces,
         // Replay is physics, not episodes: the time limit does not cut a case short.
         max_episode_steps: usize::MAX,
         ..TaskOptions::default()

@@ -20,8 +20,11 @@ import numpy as np
 TASKS = ["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4"]
 
 
-def run_case(task, qpos, qvel, actions, terminate_when_unhealthy):
-    env = gym.make(task, terminate_when_unhealthy=terminate_when_unhealthy) if task != "HalfCheetah-v4" else gym.make(task)
+def run_case(task, qpos, qvel, actions, terminate_when_unhealthy, use_contact_forces=False):
+    kwargs = {} if task == "HalfCheetah-v4" else {"terminate_when_unhealthy": terminate_when_unhealthy}
+    if use_contact_forces:
+        kwargs["use_contact_forces"] = True
+    env = gym.make(task, **kwargs)
     env.reset(seed=0)
     u = env.unwrapped
     mujoco.mj_resetData(u.model, u.data)
@@ -51,7 +54,8 @@ def main():
         env.reset(seed=seed + t)
         u = env.unwrapped
         low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
-        for k, terminate in enumerate([False, True]):
+        variants = [(False, False), (True, False)] + ([(False, True)] if task == "Ant-v4" else [])
+        for k, (terminate, contact) in enumerate(variants):
             env.reset(seed=seed + 100 * t + k)
             qpos = u.data.qpos.copy() + rng.uniform(-0.05, 0.05, u.model.nq)
             qvel = u.data.qvel.copy() + rng.normal(0.0, 0.5, u.model.nv)
@@ -61,10 +65,13 @@ def main():
             case = {"qpos": qpos.tolist(), "qvel": qvel.tolist(), "actions": actions.tolist(),
                     "terminate_when_unhealthy": terminate}
             name = f"{task}-{k}"
+            if contact:
+                case["use_contact_forces"] = True
+                name = f"{task}-contact-{k}"
             with open(os.path.join(out, name + ".case.json"), "w") as f:
                 json.dump(case, f)
             with open(os.path.join(out, name + ".expected.jsonl"), "w") as f:
-                for line in run_case(task, qpos, qvel, actions, terminate):
+                for line in run_case(task, qpos, qvel, actions, terminate, contact):
                     f.write(json.dumps(line) + "\n")
         env.close()
 
