@@ -1,0 +1,294 @@
+//! Hyperparameters: one typed struct per learner, loaded from `config/<task>.toml` (embedded in the binary as
+//! the defaults), with single values overridable as `section.key=value`.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::envs::TaskId;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("config {origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("config key `{key}`: {message}")]
+    Invalid { key: String, message: String },
+    #[error("override {0:?} is not of the form section.key=value")]
+    BadOverride(String),
+}
+
+fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid { key: key.to_string(), message: message.into() }
+}
+
+/// What the cVAE's background data is (spec §5 step 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Background {
+    /// The orthonormal vector the current critic values least.
+    Critic,
+    /// All `D - 1` orthonormal vectors.
+    Augmentation,
+    /// The zero action (the paper's ablation).
+    Zero,
+}
+
+/// How the total-correlation term enters the cVAE loss (spec §5 step 2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TcMode {
+    /// TC's gradient reaches the encoders through frozen discriminator weights.
+    Grad,
+    /// TC is computed without gradient (the authors' paper-era code): logged, no effect on learning.
+    Detached,
+    /// No TC term and no discriminator.
+    Off,
+}
+
+/// Settings every learner shares: replay, exploration, evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommonConfig {
+    pub gamma: f64,
+    pub buffer_size: usize,
+    pub batch_size: usize,
+    /// Standard deviation of the Gaussian exploration noise, in normalised action units.
+    pub exploration_noise: f64,
+    /// Environment steps of uniformly random actions before the policy acts and training starts.
+    pub learning_starts: usize,
+    pub eval_every: usize,
+    pub eval_episodes: usize,
+}
+
+/// FQL's own hyperparameters (spec §3–§6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FqlConfig {
+    pub critic_lr: f64,
+    pub actor_lr: f64,
+    pub cvae_lr: f64,
+    pub discriminator_lr: f64,
+    pub beta: f64,
+    pub tau: f64,
+    pub policy_delay: usize,
+    /// cVAE samples refined and ranked per action (`m`).
+    pub candidates: usize,
+    /// cVAE samples per next state in the critic target (`c`).
+    pub target_candidates: usize,
+    pub background: Background,
+    pub tc: TcMode,
+    pub hidden: usize,
+    pub cvae_hidden: usize,
+    pub latent_per_action_dim: usize,
+}
+
+/// A whole config file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// The Gymnasium id the file was written for.
+    pub task: String,
+    pub common: CommonConfig,
+    pub fql: FqlConfig,
+}
+
+/// The shipped `config/<task>.toml` text for a task.
+pub fn default_text(task: TaskId) -> &'static str {
+    match task {
+        TaskId::Hopper => include_str!("../../config/hopper.toml"),
+        TaskId::HalfCheetah => include_str!("../../config/half_cheetah.toml"),
+        TaskId::Walker2d => include_str!("../../config/walker2d.toml"),
+        TaskId::Ant => include_str!("../../config/ant.toml"),
+        TaskId::Humanoid => include_str!("../../config/humanoid.toml"),
+    }
+}
+
+impl Config {
+    /// The spec's defaults for a task.
+    pub fn for_task(task: TaskId) -> Config {
+        Config::parse(default_text(task), &format!("built-in {task}"), &[]).expect("shipped config files are valid")
+    }
+
+    /// Reads a config file and applies overrides.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        Config::parse(&text, &path.display().to_string(), overrides)
+    }
+
+    /// Parses TOML text, applies `section.key=value` overrides, and checks every value.
+    pub fn parse(text: &str, origin: &str, overrides: &[String]) -> Result<Config, ConfigError> {
+        let parse_err = |e: toml::de::Error| ConfigError::Parse { origin: origin.to_string(), message: e.to_string() };
+        let mut table: toml::Table = text.parse().map_err(parse_err)?;
+        for o in overrides {
+            apply_override(&mut table, o)?;
+        }
+        let config: Config = toml::Value::Table(table).try_into().map_err(parse_err)?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Range checks that do not depend on the task.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let c = &self.common;
+        let f = &self.fql;
+        if self.task.trim().is_empty() {
+            return Err(invalid("task", "empty"));
+        }
+        in_range("common.gamma", c.gamma, 0.0, 1.0, false)?;
+        at_least("common.batch_size", c.batch_size, 2)?;
+        at_least("common.buffer_size", c.buffer_size, c.batch_size)?;
+        in_range("common.exploration_noise", c.exploration_noise, 0.0, 10.0, true)?;
+        at_least("common.eval_every", c.eval_every, 1)?;
+        at_least("common.eval_episodes", c.eval_episodes, 1)?;
+        for (key, lr) in [("fql.critic_lr", f.critic_lr), ("fql.actor_lr", f.actor_lr), ("fql.cvae_lr", f.cvae_lr),
+                          ("fql.discriminator_lr", f.discriminator_lr)] {
+            in_range(key, lr, 0.0, 1.0, false)?;
+        }
+        in_range("fql.beta", f.beta, 0.0, 1e6, true)?;
+        in_range("fql.tau", f.tau, 0.0, 1.0, false)?;
+        at_least("fql.policy_delay", f.policy_delay, 1)?;
+        at_least("fql.candidates", f.candidates, 1)?;
+        at_least("fql.target_candidates", f.target_candidates, 1)?;
+        at_least("fql.hidden", f.hidden, 1)?;
+        at_least("fql.cvae_hidden", f.cvae_hidden, 1)?;
+        at_least("fql.latent_per_action_dim", f.latent_per_action_dim, 1)?;
+        Ok(())
+    }
+
+    /// Checks that fit a task's sizes: FQL's orthonormal background needs at least two action dimensions.
+    pub fn validate_for(&self, task: &str, action_dim: usize) -> Result<(), ConfigError> {
+        if self.task != task {
+            return Err(invalid("task", format!("this config is for {}, not {task}", self.task)));
+        }
+        if action_dim < 2 && self.fql.background != Background::Zero {
+            return Err(invalid(
+                "fql.background",
+                format!("{:?} needs orthonormal actions, which a 1-D action space does not have; use \"zero\"",
+                        self.fql.background).to_lowercase(),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a config always serialises")
+    }
+}
+
+fn in_range(key: &str, v: f64, lo: f64, hi: f64, lo_inclusive: bool) -> Result<(), ConfigError> {
+    let ok = v.is_finite() && (if lo_inclusive { v >= lo } else { v > lo }) && v <= hi;
+    if ok {
+        Ok(())
+    } else {
+        let open = if lo_inclusive { '[' } else { '(' };
+        Err(invalid(key, format!("{v} is outside {open}{lo}, {hi}]")))
+    }
+}
+
+fn at_least(key: &str, v: usize, min: usize) -> Result<(), ConfigError> {
+    if v >= min { Ok(()) } else { Err(invalid(key, format!("{v} is below the minimum {min}"))) }
+}
+
+/// Sets `section.key` (or a top-level `key`) to `value`, read as a TOML value (a bare word is a string).
+fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
+    let (path, raw) = o.split_once('=').ok_or_else(|| ConfigError::BadOverride(o.to_string()))?;
+    let path = path.trim();
+    let value = format!("v = {}", raw.trim())
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
+    let mut parts: Vec<&str> = path.split('.').collect();
+    let last = parts.pop().filter(|k| !k.is_empty()).ok_or_else(|| ConfigError::BadOverride(o.to_string()))?;
+    let mut t = table;
+    for p in parts {
+        t = t
+            .get_mut(p)
+            .and_then(toml::Value::as_table_mut)
+            .ok_or_else(|| invalid(path, format!("there is no section `{p}`")))?;
+    }
+    if !t.contains_key(last) {
+        return Err(invalid(path, "unknown key"));
+    }
+    t.insert(last.to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_configs_carry_the_spec_defaults() {
+        let table = [
+            (TaskId::Hopper, 3e-4, 5.0, 0.003, 5_000),
+            (TaskId::HalfCheetah, 1e-3, 2.0, 0.005, 25_000),
+            (TaskId::Walker2d, 1e-3, 2.0, 0.005, 10_000),
+            (TaskId::Ant, 1e-3, 0.0, 0.005, 25_000),
+            (TaskId::Humanoid, 3e-4, 0.0, 0.003, 25_000),
+        ];
+        for (task, lr, beta, tau, starts) in table {
+            let c = Config::for_task(task);
+            assert_eq!(c.task, task.gym_id());
+            assert_eq!((c.fql.critic_lr, c.fql.beta, c.fql.tau, c.common.learning_starts), (lr, beta, tau, starts));
+            assert_eq!((c.common.gamma, c.common.buffer_size, c.common.batch_size), (0.99, 1_000_000, 256));
+            assert_eq!((c.common.exploration_noise, c.fql.policy_delay, c.fql.latent_per_action_dim), (0.1, 2, 2));
+            assert_eq!((c.fql.candidates, c.fql.target_candidates), (128, 16));
+            assert_eq!((c.fql.actor_lr, c.fql.cvae_lr), (3e-4, 1e-3));
+            assert_eq!((c.fql.background, c.fql.tc), (Background::Critic, TcMode::Grad));
+        }
+    }
+
+    #[test]
+    fn overrides_replace_single_values() {
+        let o = ["fql.beta=0.5".to_string(), "fql.background=zero".into(), "common.batch_size = 64".into()];
+        let c = Config::parse(default_text(TaskId::Hopper), "t", &o).unwrap();
+        assert_eq!((c.fql.beta, c.fql.background, c.common.batch_size), (0.5, Background::Zero, 64));
+    }
+
+    fn error_of(text: &str, overrides: &[&str]) -> String {
+        let o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+        Config::parse(text, "t", &o).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let hopper = default_text(TaskId::Hopper);
+        assert!(error_of(hopper, &["fql.betta=1"]).contains("fql.betta"));
+        assert!(error_of(hopper, &["fql.tau=0"]).contains("fql.tau"));
+        assert!(error_of(hopper, &["fql.tau=1.5"]).contains("fql.tau"));
+        assert!(error_of(hopper, &["common.gamma=-1"]).contains("common.gamma"));
+        assert!(error_of(hopper, &["fql.critic_lr=nan"]).contains("fql.critic_lr"));
+        assert!(error_of(hopper, &["common.batch_size=1"]).contains("common.batch_size"));
+        assert!(error_of(hopper, &["fql.background=sideways"]).contains("sideways"));
+        assert!(error_of(hopper, &["nosection.x=1"]).contains("nosection"));
+        assert!(error_of(hopper, &["beta"]).contains("section.key=value"));
+        let unknown = hopper.replace("[fql]", "[fql]\nwarp = 9");
+        assert!(error_of(&unknown, &[]).contains("warp"), "{}", error_of(&unknown, &[]));
+        let missing = hopper.replace("beta = 5.0", "");
+        assert!(error_of(&missing, &[]).contains("beta"));
+        assert!(error_of("task = [", &[]).contains("config t"));
+        assert!(error_of(&hopper.replace("\"Hopper-v4\"", "\"\""), &[]).contains("task"));
+    }
+
+    #[test]
+    fn one_dimensional_actions_need_zero_background() {
+        let c = Config::for_task(TaskId::Hopper);
+        let e = c.validate_for("Hopper-v4", 1).unwrap_err().to_string();
+        assert!(e.contains("fql.background"), "{e}");
+        let mut z = c.clone();
+        z.fql.background = Background::Zero;
+        z.validate_for("Hopper-v4", 1).unwrap();
+        assert!(c.validate_for("Walker2d-v4", 6).unwrap_err().to_string().contains("Walker2d-v4"));
+        assert!(Config::load(Path::new("/nonexistent.toml"), &[]).unwrap_err().to_string().contains("/nonexistent.toml"));
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let c = Config::for_task(TaskId::Ant);
+        assert_eq!(Config::parse(&c.to_toml(), "t", &[]).unwrap(), c);
+    }
+}

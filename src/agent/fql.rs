@@ -1,0 +1,368 @@
+//! Frictional Q-learning (spec §3–§5): BCQ's batch-constrained acting over a contrastive VAE whose background
+//! data are the orthonormal counterparts of buffer actions.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Result, Tensor, Var, D};
+use candle_nn::VarMap;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use super::config::{Background, CommonConfig, FqlConfig, TcMode};
+use super::cvae::{clipped_normal, kl_to_standard_normal, normal, tc_pairs, ContrastiveVae, Discriminator};
+use super::nets::{copy_into, soft_update, Adam, Mlp, OutputActivation, ParamInit};
+use super::orthonormal;
+use super::replay_buffer::{Batch, ReplayBuffer};
+use super::{ActOutput, Learner, Losses};
+
+/// Twin critics `Q1, Q2` on `[s, a]`.
+pub struct TwinCritic {
+    pub q1: Mlp,
+    pub q2: Mlp,
+}
+
+impl TwinCritic {
+    fn new<R: Rng>(init: &mut ParamInit<'_, R>, name: &str, inputs: usize, hidden: usize) -> Result<TwinCritic> {
+        let sizes = [inputs, hidden, hidden, 1];
+        Ok(TwinCritic {
+            q1: Mlp::new(init, &format!("{name}.q1"), &sizes, true, OutputActivation::Identity)?,
+            q2: Mlp::new(init, &format!("{name}.q2"), &sizes, true, OutputActivation::Identity)?,
+        })
+    }
+
+    fn vars(&self) -> Vec<Var> {
+        let mut v = self.q1.vars();
+        v.extend(self.q2.vars());
+        v
+    }
+}
+
+pub struct Fql {
+    pub cfg: FqlConfig,
+    pub common: CommonConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    device: Device,
+    params: VarMap,
+    pub critic: TwinCritic,
+    critic_target: TwinCritic,
+    pub actor: Mlp,
+    actor_target: Mlp,
+    pub cvae: ContrastiveVae,
+    pub discriminator: Discriminator,
+    opt_critic: Adam,
+    opt_actor: Adam,
+    opt_cvae: Adam,
+    opt_discriminator: Adam,
+    rng: ChaCha8Rng,
+    train_steps: u64,
+    batch: Batch,
+}
+
+fn cat(parts: &[&Tensor]) -> Result<Tensor> {
+    Tensor::cat(parts, 1)
+}
+
+/// Each row of `x` repeated `k` times in a row: `(n, f) → (n·k, f)`.
+fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (n, f) = x.dims2()?;
+    x.unsqueeze(1)?.broadcast_as((n, k, f))?.contiguous()?.reshape((n * k, f))
+}
+
+impl Fql {
+    pub fn new(common: CommonConfig, cfg: FqlConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Result<Fql> {
+        if act_dim < 2 && cfg.background != Background::Zero {
+            candle_core::bail!("FQL's orthonormal background needs at least two action dimensions");
+        }
+        let device = Device::Cpu;
+        let params = VarMap::new();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let latent = cfg.latent_per_action_dim * act_dim;
+        let mut init = ParamInit { map: &params, rng: &mut rng, device: &device };
+        let sa = obs_dim + act_dim;
+        let critic = TwinCritic::new(&mut init, "critic", sa, cfg.hidden)?;
+        let critic_target = TwinCritic::new(&mut init, "critic_target", sa, cfg.hidden)?;
+        let actor_sizes = [sa, cfg.hidden, cfg.hidden, act_dim];
+        let actor = Mlp::new(&mut init, "actor", &actor_sizes, true, OutputActivation::Tanh)?;
+        let actor_target = Mlp::new(&mut init, "actor_target", &actor_sizes, true, OutputActivation::Tanh)?;
+        let cvae = ContrastiveVae::new(&mut init, obs_dim, act_dim, cfg.cvae_hidden, latent)?;
+        let discriminator = Discriminator::new(&mut init, latent)?;
+        copy_into(&critic_target.vars(), &critic.vars())?;
+        copy_into(&actor_target.vars(), &actor.vars())?;
+        Ok(Fql {
+            opt_critic: Adam::new(critic.vars(), cfg.critic_lr)?,
+            opt_actor: Adam::new(actor.vars(), cfg.actor_lr)?,
+            opt_cvae: Adam::new(cvae.vars(), cfg.cvae_lr)?,
+            opt_discriminator: Adam::new(discriminator.vars(), cfg.discriminator_lr)?,
+            cfg,
+            common,
+            obs_dim,
+            act_dim,
+            device,
+            params,
+            critic,
+            critic_target,
+            actor,
+            actor_target,
+            cvae,
+            discriminator,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_F0C1),
+            train_steps: 0,
+            batch: Batch::default(),
+        })
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    pub fn train_steps(&self) -> u64 {
+        self.train_steps
+    }
+
+    /// `μ(s, ã)` for decoder samples `ã`, rows of `s` each with one sample; no gradient anywhere.
+    fn refined_samples(&mut self, s: &Tensor, actor: &Mlp) -> Result<Tensor> {
+        let n = s.dims()[0];
+        let latent = self.cvae.latent;
+        let z = clipped_normal(&mut self.rng, n, latent, &self.device)?;
+        let salient = clipped_normal(&mut self.rng, n, latent, &self.device)?;
+        let tilde = self.cvae.decoder.forward_frozen(&cat(&[s, &z, &salient])?)?;
+        actor.forward_frozen(&cat(&[s, &tilde])?)
+    }
+
+    /// The `m` refined candidates for one state with their `Q1` values (spec §4).
+    pub fn candidates(&mut self, obs: &[f32]) -> Result<(Tensor, Vec<f32>)> {
+        let s = Tensor::from_slice(obs, (1, self.obs_dim), &self.device)?;
+        let s = s.broadcast_as((self.cfg.candidates, self.obs_dim))?.contiguous()?;
+        let actor = self.actor.clone();
+        let a = self.refined_samples(&s, &actor)?;
+        let q = self.critic.q1.forward_frozen(&cat(&[&s, &a])?)?.flatten_all()?.to_vec1::<f32>()?;
+        Ok((a, q))
+    }
+
+    /// Step 1: background actions (and the states they pair with) for a batch.
+    fn background(&self, s: &Tensor, batch: &Batch) -> Result<(Tensor, Tensor)> {
+        let (n, d) = (batch.n, self.act_dim);
+        match self.cfg.background {
+            Background::Zero => Ok((s.clone(), Tensor::zeros((n, d), DType::F32, &self.device)?)),
+            Background::Critic | Background::Augmentation => {
+                let k = d - 1;
+                let mut basis = vec![0.0f32; n * k * d];
+                for (row, out) in batch.action.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
+                    orthonormal::complement(row, out);
+                }
+                let vs = Tensor::from_vec(basis.clone(), (n * k, d), &self.device)?;
+                let s_rep = repeat_rows(s, k)?;
+                if self.cfg.background == Background::Augmentation {
+                    return Ok((s_rep, vs));
+                }
+                let q = self.critic.q1.forward_frozen(&cat(&[&s_rep, &vs])?)?.flatten_all()?.to_vec1::<f32>()?;
+                let mut chosen = Vec::with_capacity(n * d);
+                for i in 0..n {
+                    let j = argmin(&q[i * k..(i + 1) * k]);
+                    chosen.extend_from_slice(&basis[(i * k + j) * d..(i * k + j + 1) * d]);
+                }
+                Ok((s.clone(), Tensor::from_vec(chosen, (n, d), &self.device)?))
+            }
+        }
+    }
+
+    /// Step 2: one cVAE update (and one discriminator update); returns the named loss terms.
+    fn update_cvae(&mut self, s: &Tensor, a: &Tensor, s_b: &Tensor, v: &Tensor, losses: &mut Losses) -> Result<()> {
+        let (n, nb, latent) = (s.dims()[0], s_b.dims()[0], self.cvae.latent);
+        let target = cat(&[s, a])?;
+        let salient = self.cvae.salient.encode(&target, &normal(&mut self.rng, n, latent, &self.device)?)?;
+        let z_t = self.cvae.irrelevant.encode(&target, &normal(&mut self.rng, n, latent, &self.device)?)?;
+        let z_b = self.cvae.irrelevant.encode(&cat(&[s_b, v])?, &normal(&mut self.rng, nb, latent, &self.device)?)?;
+        let d = self.act_dim as f64;
+        let recon_t = self.cvae.decode(s, &z_t.sample, &salient.sample)?;
+        let recon_b = self.cvae.decode(s_b, &z_b.sample, &Tensor::zeros((nb, latent), DType::F32, &self.device)?)?;
+        let rec_t = (candle_nn::loss::mse(&recon_t, a)? * d)?;
+        let rec_b = (candle_nn::loss::mse(&recon_b, v)? * d)?;
+        let kl_s = kl_to_standard_normal(&salient)?;
+        let kl_zt = kl_to_standard_normal(&z_t)?;
+        let kl_zb = kl_to_standard_normal(&z_b)?;
+        let mut total = ((&rec_t + &rec_b)? + ((&kl_s + &kl_zt)? + &kl_zb)?.affine(self.cfg.beta, 0.0)?)?;
+        if self.cfg.tc != TcMode::Off {
+            let (pos, neg) = tc_pairs(&z_t.sample, &salient.sample)?;
+            let disc = self.discriminator.loss(&pos, &neg)?;
+            self.opt_discriminator.step(&disc.backward()?)?;
+            let tc = self.discriminator.total_correlation(&pos, self.cfg.tc)?;
+            losses.push(("discriminator", scalar(&disc)?));
+            losses.push(("tc", scalar(&tc)?));
+            total = (total + tc)?;
+        }
+        self.opt_cvae.step(&total.backward()?)?;
+        for (name, t) in [("cvae", &total), ("recon_target", &rec_t), ("recon_background", &rec_b),
+                          ("kl_salient", &kl_s), ("kl_irrelevant_target", &kl_zt), ("kl_irrelevant_background", &kl_zb)] {
+            losses.push((name, scalar(t)?));
+        }
+        Ok(())
+    }
+
+    /// The critic target of step 3: `r + γ(1 - done)·max_c min(Q1', Q2')(s', μ'(s', decode(s')))`.
+    pub fn critic_target(&mut self, next_obs: &Tensor, reward: &Tensor, done: &Tensor) -> Result<Tensor> {
+        let (n, c) = (next_obs.dims()[0], self.cfg.target_candidates);
+        let s2 = repeat_rows(next_obs, c)?;
+        let actor_target = self.actor_target.clone();
+        let a2 = self.refined_samples(&s2, &actor_target)?;
+        let x = cat(&[&s2, &a2])?;
+        let q = self.critic_target.q1.forward_frozen(&x)?.minimum(&self.critic_target.q2.forward_frozen(&x)?)?;
+        let best = q.reshape((n, c))?.max_keepdim(D::Minus1)?;
+        let not_done = (1.0 - done)?;
+        (reward + (not_done * best)?.affine(self.common.gamma, 0.0)?)?.detach().contiguous()
+    }
+
+    fn update_critic(&mut self, s: &Tensor, a: &Tensor, y: &Tensor, losses: &mut Losses) -> Result<()> {
+        let x = cat(&[s, a])?;
+        let (q1, q2) = (self.critic.q1.forward(&x)?, self.critic.q2.forward(&x)?);
+        let loss = (candle_nn::loss::mse(&q1, y)? + candle_nn::loss::mse(&q2, y)?)?;
+        self.opt_critic.step(&loss.backward()?)?;
+        losses.push(("critic", scalar(&loss)?));
+        losses.push(("q1_mean", scalar(&q1.mean_all()?)?));
+        losses.push(("q2_mean", scalar(&q2.mean_all()?)?));
+        Ok(())
+    }
+
+    /// Step 4: `-mean Q1(s, μ(s, ã))`; only the actor's weights get gradients.
+    fn update_actor(&mut self, s: &Tensor, losses: &mut Losses) -> Result<()> {
+        let n = s.dims()[0];
+        let latent = self.cvae.latent;
+        let z = clipped_normal(&mut self.rng, n, latent, &self.device)?;
+        let salient = clipped_normal(&mut self.rng, n, latent, &self.device)?;
+        let tilde = self.cvae.decoder.forward_frozen(&cat(&[s, &z, &salient])?)?;
+        let a = self.actor.forward(&cat(&[s, &tilde])?)?;
+        let loss = self.critic.q1.forward_frozen(&cat(&[s, &a])?)?.mean_all()?.neg()?;
+        self.opt_actor.step(&loss.backward()?)?;
+        losses.push(("actor", scalar(&loss)?));
+        soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
+        soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
+        Ok(())
+    }
+
+    /// The critic-chosen orthonormal counterparts of a set of `(obs, action)` rows (the paper's Figure 5).
+    pub fn background_of(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
+        let n = actions.len() / self.act_dim;
+        let batch = Batch { n, obs: obs.to_vec(), action: actions.to_vec(), ..Batch::default() };
+        let s = Tensor::from_slice(obs, (n, self.obs_dim), &self.device)?;
+        let (_, v) = self.background(&s, &batch)?;
+        v.flatten_all()?.to_vec1()
+    }
+
+    fn named_params(&self) -> Vec<(String, Tensor)> {
+        let data = self.params.data().lock().expect("var map lock");
+        let mut v: Vec<(String, Tensor)> = data.iter().map(|(k, var)| (k.clone(), var.as_tensor().clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    fn optimisers(&mut self) -> [(&'static str, &mut Adam); 4] {
+        [("adam.critic", &mut self.opt_critic), ("adam.actor", &mut self.opt_actor),
+         ("adam.cvae", &mut self.opt_cvae), ("adam.discriminator", &mut self.opt_discriminator)]
+    }
+}
+
+fn scalar(t: &Tensor) -> Result<f32> {
+    t.to_scalar::<f32>()
+}
+
+/// Index of the smallest value (the first on ties).
+fn argmin(v: &[f32]) -> usize {
+    v.iter().enumerate().fold(0, |best, (i, &x)| if x < v[best] { i } else { best })
+}
+
+/// Index of the largest value (the first on ties).
+pub fn argmax(v: &[f32]) -> usize {
+    v.iter().enumerate().fold(0, |best, (i, &x)| if x > v[best] { i } else { best })
+}
+
+impl Learner for Fql {
+    fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
+        let (candidates, q) = self.candidates(obs)?;
+        let best = argmax(&q);
+        let mut action = candidates.get(best)?.to_vec1::<f32>()?;
+        if explore {
+            let sigma = self.common.exploration_noise as f32;
+            for a in &mut action {
+                *a = (*a + sigma * self.rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
+            }
+        }
+        Ok(ActOutput { action, q: q[best] })
+    }
+
+    fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
+        let mut batch = std::mem::take(&mut self.batch);
+        buffer.sample_into(self.common.batch_size, &mut self.rng, &mut batch);
+        let (n, sd, ad) = (batch.n, self.obs_dim, self.act_dim);
+        let dev = &self.device;
+        let s = Tensor::from_slice(&batch.obs, (n, sd), dev)?;
+        let a = Tensor::from_slice(&batch.action, (n, ad), dev)?;
+        let r = Tensor::from_slice(&batch.reward, (n, 1), dev)?;
+        let s2 = Tensor::from_slice(&batch.next_obs, (n, sd), dev)?;
+        let done = Tensor::from_slice(&batch.done, (n, 1), dev)?;
+        let mut losses = Losses::new();
+
+        // 1. Background actions.
+        let (s_b, v) = self.background(&s, &batch)?;
+        // 2. cVAE (and discriminator) update.
+        self.update_cvae(&s, &a, &s_b, &v, &mut losses)?;
+        // 3. Critic update towards the batch-constrained target.
+        let y = self.critic_target(&s2, &r, &done)?;
+        self.update_critic(&s, &a, &y, &mut losses)?;
+        // 4. Delayed actor update and soft target updates.
+        if self.train_steps % self.cfg.policy_delay as u64 == 0 {
+            self.update_actor(&s, &mut losses)?;
+        }
+        self.train_steps += 1;
+        self.batch = batch;
+        Ok(losses)
+    }
+
+    fn tensors(&mut self) -> Vec<(String, Tensor)> {
+        let mut out = self.named_params();
+        for (prefix, opt) in self.optimisers() {
+            out.extend(opt.state(prefix));
+        }
+        out
+    }
+
+    fn counters(&mut self) -> Vec<(String, u64)> {
+        let mut out = vec![("train_steps".to_string(), self.train_steps)];
+        for (prefix, opt) in self.optimisers() {
+            out.push((format!("{prefix}.steps"), opt.steps));
+        }
+        out
+    }
+
+    fn rng_state(&self) -> super::RngState {
+        super::RngState::of(&self.rng)
+    }
+
+    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &super::RngState) -> Result<()> {
+        for (name, current) in self.named_params() {
+            let t = tensors.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("missing parameter {name}")))?;
+            if t.shape() != current.shape() {
+                candle_core::bail!("parameter {name} has shape {:?}, expected {:?}", t.dims(), current.dims());
+            }
+        }
+        {
+            let data = self.params.data().lock().expect("var map lock");
+            for (name, var) in data.iter() {
+                var.set(&tensors[name].to_dtype(DType::F32)?)?;
+            }
+        }
+        let count = |k: &str| counters.get(k).copied().ok_or_else(|| candle_core::Error::Msg(format!("missing counter {k}")));
+        self.train_steps = count("train_steps")?;
+        for (prefix, opt) in self.optimisers() {
+            let steps = count(&format!("{prefix}.steps"))?;
+            opt.load_state(prefix, tensors, steps)?;
+        }
+        self.rng = rng.restore();
+        Ok(())
+    }
+}

@@ -1,0 +1,64 @@
+//! Learning: pure computation, no I/O. The trainer and the ROS agent node both drive a [`Learner`].
+
+pub mod action_scale;
+pub mod config;
+pub mod cvae;
+pub mod fql;
+pub mod nets;
+pub mod orthonormal;
+pub mod replay_buffer;
+
+use std::collections::HashMap;
+
+use candle_core::{Result, Tensor};
+use rand_chacha::ChaCha8Rng;
+
+use replay_buffer::ReplayBuffer;
+
+/// Named scalar losses of one training step, in a fixed order.
+pub type Losses = Vec<(&'static str, f32)>;
+
+/// An action in normalised units with the critic's value of it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActOutput {
+    pub action: Vec<f32>,
+    pub q: f32,
+}
+
+/// Where a ChaCha8 generator stands, so that a restored learner draws the same numbers.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    pub word_pos: u128,
+}
+
+impl RngState {
+    pub fn of(rng: &ChaCha8Rng) -> RngState {
+        RngState { seed: rng.get_seed(), stream: rng.get_stream(), word_pos: rng.get_word_pos() }
+    }
+
+    pub fn restore(&self) -> ChaCha8Rng {
+        use rand::SeedableRng;
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos);
+        rng
+    }
+}
+
+/// A continuous-control learner in normalised action units.
+pub trait Learner: Send {
+    /// The action for one observation; `explore` adds the learner's exploration.
+    fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput>;
+    /// One gradient step from a batch of the buffer.
+    fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses>;
+    /// Every parameter and optimiser tensor, by name (for checkpoints).
+    fn tensors(&mut self) -> Vec<(String, Tensor)>;
+    /// Step counters (training steps, optimiser steps), by name.
+    fn counters(&mut self) -> Vec<(String, u64)>;
+    fn rng_state(&self) -> RngState;
+    /// Restores what [`Learner::tensors`], [`Learner::counters`] and [`Learner::rng_state`] gave, checking
+    /// every name and shape first.
+    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()>;
+}

@@ -1,0 +1,257 @@
+//! Small network building blocks over candle: linear layers with `(in, out)` weights, MLPs, Adam.
+
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_nn::VarMap;
+use rand::Rng;
+
+/// Creates named, seeded parameters in a [`VarMap`] (candle's own initialisers draw from an unseeded RNG).
+pub struct ParamInit<'a, R: Rng> {
+    pub map: &'a VarMap,
+    pub rng: &'a mut R,
+    pub device: &'a Device,
+}
+
+impl<R: Rng> ParamInit<'_, R> {
+    /// A parameter drawn from `U(-bound, bound)`, PyTorch's `nn.Linear` default with `bound = 1/sqrt(in)`.
+    pub fn uniform(&mut self, name: &str, shape: &[usize], bound: f64) -> Result<Var> {
+        let n: usize = shape.iter().product();
+        let values: Vec<f32> = (0..n).map(|_| self.rng.random_range(-bound..bound) as f32).collect();
+        let var = Var::from_tensor(&Tensor::from_vec(values, shape, self.device)?)?;
+        let mut data = self.map.data().lock().expect("var map lock");
+        if data.insert(name.to_string(), var.clone()).is_some() {
+            candle_core::bail!("parameter {name} defined twice");
+        }
+        Ok(var)
+    }
+}
+
+/// `y = x·W + b` with `W` stored as `(in, out)`, so neither direction of the product needs a transpose copy.
+#[derive(Clone)]
+pub struct Linear {
+    pub weight: Var,
+    pub bias: Option<Var>,
+}
+
+impl Linear {
+    pub fn new<R: Rng>(init: &mut ParamInit<'_, R>, name: &str, inputs: usize, outputs: usize, bias: bool) -> Result<Linear> {
+        let bound = 1.0 / (inputs as f64).sqrt();
+        let weight = init.uniform(&format!("{name}.weight"), &[inputs, outputs], bound)?;
+        let bias = if bias { Some(init.uniform(&format!("{name}.bias"), &[outputs], bound)?) } else { None };
+        Ok(Linear { weight, bias })
+    }
+
+    pub fn inputs(&self) -> usize {
+        self.weight.dims()[0]
+    }
+
+    pub fn outputs(&self) -> usize {
+        self.weight.dims()[1]
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, false)
+    }
+
+    /// Forward through constant copies of the weights: gradients reach `x` but no parameter.
+    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, true)
+    }
+
+    fn apply(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
+        let w = if frozen { self.weight.as_tensor().detach() } else { self.weight.as_tensor().clone() };
+        let y = x.matmul(&w)?;
+        match &self.bias {
+            None => Ok(y),
+            Some(b) => {
+                let b = if frozen { b.as_tensor().detach() } else { b.as_tensor().clone() };
+                y.broadcast_add(&b)
+            }
+        }
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        std::iter::once(self.weight.clone()).chain(self.bias.clone()).collect()
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OutputActivation {
+    Identity,
+    Tanh,
+}
+
+/// Linear layers with ReLU between them and an optional `tanh` on the output.
+#[derive(Clone)]
+pub struct Mlp {
+    pub layers: Vec<Linear>,
+    pub output: OutputActivation,
+}
+
+impl Mlp {
+    /// Layers `sizes[0] → sizes[1] → … → sizes[last]`, named `name.l0`, `name.l1`, ….
+    pub fn new<R: Rng>(init: &mut ParamInit<'_, R>, name: &str, sizes: &[usize], bias: bool, output: OutputActivation) -> Result<Mlp> {
+        let layers = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| Linear::new(init, &format!("{name}.l{i}"), w[0], w[1], bias))
+            .collect::<Result<_>>()?;
+        Ok(Mlp { layers, output })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, false)
+    }
+
+    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, true)
+    }
+
+    fn apply(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.apply(&h, frozen)?;
+            if i + 1 < self.layers.len() {
+                h = h.relu()?;
+            }
+        }
+        match self.output {
+            OutputActivation::Identity => Ok(h),
+            OutputActivation::Tanh => h.tanh(),
+        }
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        self.layers.iter().flat_map(Linear::vars).collect()
+    }
+}
+
+/// `θ' ← τθ + (1 - τ)θ'` for matching parameter lists.
+pub fn soft_update(target: &[Var], source: &[Var], tau: f64) -> Result<()> {
+    for (t, s) in target.iter().zip(source) {
+        t.set(&((s.as_tensor() * tau)? + (t.as_tensor() * (1.0 - tau))?)?)?;
+    }
+    Ok(())
+}
+
+/// Copies parameter values (targets start equal to their networks).
+pub fn copy_into(target: &[Var], source: &[Var]) -> Result<()> {
+    for (t, s) in target.iter().zip(source) {
+        t.set(s.as_tensor())?;
+    }
+    Ok(())
+}
+
+/// Adam as PyTorch implements it (`torch.optim.Adam`, no weight decay, no amsgrad), with its state exposed
+/// so that it can be checkpointed.
+pub struct Adam {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub steps: u64,
+    params: Vec<Var>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+}
+
+impl Adam {
+    pub fn new(params: Vec<Var>, lr: f64) -> Result<Adam> {
+        let zeros = |p: &Var| Tensor::zeros(p.shape(), DType::F32, p.device());
+        let m = params.iter().map(zeros).collect::<Result<_>>()?;
+        let v = params.iter().map(zeros).collect::<Result<_>>()?;
+        Ok(Adam { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, steps: 0, params, m, v })
+    }
+
+    pub fn params(&self) -> &[Var] {
+        &self.params
+    }
+
+    /// One update from the gradients in `grads`; parameters without a gradient are left alone.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.steps += 1;
+        let bc1 = 1.0 - self.beta1.powi(self.steps as i32);
+        let bc2 = 1.0 - self.beta2.powi(self.steps as i32);
+        for ((p, m), v) in self.params.iter().zip(&mut self.m).zip(&mut self.v) {
+            let Some(g) = grads.get(p.as_tensor()) else { continue };
+            *m = ((&*m * self.beta1)? + (g * (1.0 - self.beta1))?)?;
+            *v = ((&*v * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            let denom = ((v.sqrt()? / bc2.sqrt())? + self.eps)?;
+            let update = ((&*m / denom)? * (self.lr / bc1))?;
+            p.set(&(p.as_tensor() - update)?)?;
+        }
+        Ok(())
+    }
+
+    /// The moment estimates, named `prefix.{i}.m` / `prefix.{i}.v`, for checkpoints.
+    pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
+            out.push((format!("{prefix}.{i}.m"), m.clone()));
+            out.push((format!("{prefix}.{i}.v"), v.clone()));
+        }
+        out
+    }
+
+    /// Restores moment estimates saved by [`Adam::state`], checking every shape.
+    pub fn load_state(&mut self, prefix: &str, tensors: &std::collections::HashMap<String, Tensor>, steps: u64) -> Result<()> {
+        for i in 0..self.params.len() {
+            for (which, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                let key = format!("{prefix}.{i}.{which}");
+                let t = tensors.get(&key).ok_or_else(|| candle_core::Error::Msg(format!("missing optimiser state {key}")))?;
+                if t.shape() != self.params[i].shape() {
+                    candle_core::bail!("optimiser state {key} has shape {:?}, expected {:?}", t.dims(), self.params[i].dims());
+                }
+                *slot = t.to_dtype(DType::F32)?;
+            }
+        }
+        self.steps = steps;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn adam_matches_pytorch_first_steps() {
+        // torch: p = tensor([1.0, -2.0]); Adam(lr=0.1); loss = (p**2).sum(); two steps ->
+        // step 1: p - 0.1 * sign(g) = [0.9, -1.9]; step 2 computed by hand below.
+        let p = Var::new(&[1.0f32, -2.0], &Device::Cpu).unwrap();
+        let mut adam = Adam::new(vec![p.clone()], 0.1).unwrap();
+        let mut expected = [1.0f64, -2.0];
+        let (mut m, mut v) = ([0.0f64; 2], [0.0f64; 2]);
+        for t in 1..=3 {
+            let loss = p.as_tensor().sqr().unwrap().sum_all().unwrap();
+            adam.step(&loss.backward().unwrap()).unwrap();
+            for i in 0..2 {
+                let g = 2.0 * expected[i];
+                m[i] = 0.9 * m[i] + 0.1 * g;
+                v[i] = 0.999 * v[i] + 0.001 * g * g;
+                let (bc1, bc2) = (1.0 - 0.9f64.powi(t), 1.0 - 0.999f64.powi(t));
+                expected[i] -= 0.1 / bc1 * m[i] / ((v[i].sqrt() / bc2.sqrt()) + 1e-8);
+            }
+            let got = p.as_tensor().to_vec1::<f32>().unwrap();
+            for i in 0..2 {
+                assert!((got[i] as f64 - expected[i]).abs() < 1e-5, "step {t}: {got:?} vs {expected:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn frozen_forward_gives_no_parameter_gradient() {
+        let map = VarMap::new();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu };
+        let mlp = Mlp::new(&mut init, "m", &[3, 4, 1], true, OutputActivation::Identity).unwrap();
+        let x = Var::new(&[[0.1f32, 0.2, 0.3]], &Device::Cpu).unwrap();
+        let grads = mlp.forward_frozen(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(grads.get(x.as_tensor()).is_some());
+        assert!(mlp.vars().iter().all(|v| grads.get(v.as_tensor()).is_none()));
+        let grads = mlp.forward(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(mlp.vars().iter().all(|v| grads.get(v.as_tensor()).is_some()));
+        assert_eq!(mlp.layers[0].weight.dims(), [3, 4], "weights stored (in, out)");
+    }
+}
