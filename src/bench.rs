@@ -96,3 +96,99 @@ pub fn env_speed(tasks: &[TaskId], steps: usize, python: &Path) -> Result<Vec<En
         })
         .collect()
 }
+
+/// What `fql bench train-step` measured.
+pub struct TrainStepBench {
+    pub steps: usize,
+    pub threads: usize,
+    pub ms_per_step: f64,
+    pub peak_gflops: f64,
+    pub flops_per_step: f64,
+    /// (part, ms per step, GFLOP per step)
+    pub parts: Vec<(&'static str, f64, f64)>,
+}
+
+impl TrainStepBench {
+    pub fn achieved_gflops(&self) -> f64 {
+        self.flops_per_step / (self.ms_per_step * 1e6)
+    }
+
+    pub fn peak_share(&self) -> f64 {
+        self.achieved_gflops() / self.peak_gflops
+    }
+}
+
+/// The machine's f32 matrix-multiply rate through candle (the same gemm kernels the learner uses), on the
+/// step's dominant shape: 4096 × 512 by 512 × 512.
+pub fn matmul_peak_gflops(reps: usize) -> Result<f64> {
+    use candle_core::{Device, Tensor};
+    let (m, k, n) = (4096, 512, 512);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let a = Tensor::from_vec((0..m * k).map(|_| rng.random::<f32>()).collect::<Vec<_>>(), (m, k), &Device::Cpu)?;
+    let b = Tensor::from_vec((0..k * n).map(|_| rng.random::<f32>()).collect::<Vec<_>>(), (k, n), &Device::Cpu)?;
+    a.matmul(&b)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..reps {
+        let t = Instant::now();
+        let c = a.matmul(&b)?;
+        best = best.min(t.elapsed().as_secs_f64());
+        drop(c);
+    }
+    Ok(2.0 * (m * k * n) as f64 / best / 1e9)
+}
+
+/// Times FQL's act + train step at a task's sizes, on a buffer of random transitions, part by part.
+pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepBench> {
+    use crate::agent::config::Config;
+    use crate::agent::fql::{step_flops, Fql, PartTimes};
+    use crate::agent::replay_buffer::{ReplayBuffer, Transition};
+    use crate::agent::Learner;
+    use rand_distr::StandardNormal;
+
+    let cfg = Config::for_task(id);
+    let task = GymTask::new(id, TaskOptions::default())?;
+    let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut buffer = ReplayBuffer::new(s, d, 20_000);
+    for _ in 0..20_000 {
+        let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
+        buffer.push(&Transition {
+            next_obs: obs.iter().map(|o| o + 0.01).collect(),
+            obs,
+            action: (0..d).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            reward: rng.random(),
+            terminated: rng.random::<f32>() < 0.01,
+            truncated: false,
+        });
+    }
+    let mut fql = Fql::new(cfg.common.clone(), cfg.fql.clone(), s, d, 0)?;
+    let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
+    for _ in 0..3 {
+        fql.act(&obs, true)?;
+        fql.train_step(&buffer)?;
+    }
+    let peak_gflops = matmul_peak_gflops(10)?;
+    fql.profile = Some(PartTimes::default());
+    let start = Instant::now();
+    for _ in 0..steps {
+        fql.act(&obs, true)?;
+        fql.train_step(&buffer)?;
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    let profile = fql.profile.take().unwrap_or_default();
+    let flops = step_flops(s, d, cfg.common.batch_size, &cfg.fql);
+    let parts = profile
+        .parts()
+        .iter()
+        .zip(flops)
+        .map(|((name, t), f)| (*name, t.as_secs_f64() * 1e3 / steps as f64, f / 1e9))
+        .collect();
+    Ok(TrainStepBench {
+        steps,
+        threads,
+        ms_per_step: elapsed * 1e3 / steps as f64,
+        peak_gflops,
+        flops_per_step: flops.iter().sum(),
+        parts,
+    })
+}

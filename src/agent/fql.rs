@@ -38,6 +38,87 @@ impl TwinCritic {
     }
 }
 
+/// Wall time spent in each part of acting and training, summed over steps (for `fql bench train-step`).
+#[derive(Debug, Clone, Default)]
+pub struct PartTimes {
+    pub act: std::time::Duration,
+    pub background: std::time::Duration,
+    pub cvae: std::time::Duration,
+    pub target: std::time::Duration,
+    pub critic: std::time::Duration,
+    pub actor: std::time::Duration,
+}
+
+impl PartTimes {
+    pub fn parts(&self) -> [(&'static str, std::time::Duration); 6] {
+        [("act (128 candidates)", self.act), ("1 background", self.background), ("2 cVAE + discriminator", self.cvae),
+         ("3a critic target", self.target), ("3b critic update", self.critic), ("4 actor + soft updates", self.actor)]
+    }
+}
+
+/// How a network's matrix multiplies are counted.
+#[derive(Clone, Copy)]
+enum Pass {
+    /// Forward only.
+    Forward,
+    /// Forward and backward to the weights (and to every layer's input but the first).
+    Train,
+    /// Forward and backward to the inputs only (frozen weights, as the critic in the actor loss).
+    InputGrad,
+}
+
+/// Multiply-add FLOPs (2 per MAC) of an MLP over `rows` inputs.
+fn mlp_flops(rows: usize, sizes: &[usize], pass: Pass) -> f64 {
+    sizes
+        .windows(2)
+        .enumerate()
+        .map(|(i, w)| {
+            let fwd = 2.0 * rows as f64 * w[0] as f64 * w[1] as f64;
+            fwd * match pass {
+                Pass::Forward => 1.0,
+                Pass::Train if i == 0 => 2.0,
+                Pass::Train => 3.0,
+                Pass::InputGrad => 2.0,
+            }
+        })
+        .sum()
+}
+
+/// Matrix-multiply FLOPs of one environment step (one act and one training step), per part of
+/// [`PartTimes::parts`]; elementwise work is not counted.
+pub fn step_flops(obs: usize, act: usize, batch: usize, cfg: &FqlConfig) -> [f64; 6] {
+    let (s, d, n, h, hc) = (obs, act, batch, cfg.hidden, cfg.cvae_hidden);
+    let l = cfg.latent_per_action_dim * d;
+    let decoder = [s + 2 * l, hc, hc, d];
+    let actor = [s + d, h, h, d];
+    let critic = [s + d, h, h, 1];
+    let encoder = [s + d, hc, hc];
+    let (m, c) = (cfg.candidates, cfg.target_candidates);
+    let k = d.saturating_sub(1);
+    let nb = match cfg.background {
+        Background::Augmentation => n * k,
+        _ => n,
+    };
+    let act_part = mlp_flops(m, &decoder, Pass::Forward) + mlp_flops(m, &actor, Pass::Forward) + mlp_flops(m, &critic, Pass::Forward);
+    let background = if cfg.background == Background::Critic { mlp_flops(n * k, &critic, Pass::Forward) } else { 0.0 };
+    let heads = |rows: usize| 2.0 * 2.0 * 3.0 * rows as f64 * hc as f64 * l as f64;
+    let cvae = mlp_flops(n, &encoder, Pass::Train) + heads(n)
+        + mlp_flops(n + nb, &encoder, Pass::Train) + heads(n + nb)
+        + mlp_flops(n + nb, &decoder, Pass::Train);
+    let target = mlp_flops(n * c, &decoder, Pass::Forward) + mlp_flops(n * c, &actor, Pass::Forward)
+        + 2.0 * mlp_flops(n * c, &critic, Pass::Forward);
+    let critic_update = 2.0 * mlp_flops(n, &critic, Pass::Train);
+    let actor_update = (mlp_flops(n, &decoder, Pass::Forward) + mlp_flops(n, &actor, Pass::Train)
+        + mlp_flops(n, &critic, Pass::InputGrad)) / cfg.policy_delay as f64;
+    [act_part, background, cvae, target, critic_update, actor_update]
+}
+
+fn add_elapsed(profile: &mut Option<PartTimes>, part: fn(&mut PartTimes) -> &mut std::time::Duration, since: std::time::Instant) {
+    if let Some(p) = profile {
+        *part(p) += since.elapsed();
+    }
+}
+
 pub struct Fql {
     pub cfg: FqlConfig,
     pub common: CommonConfig,
@@ -58,6 +139,8 @@ pub struct Fql {
     rng: ChaCha8Rng,
     train_steps: u64,
     batch: Batch,
+    /// When set, each part of acting and training adds its wall time here.
+    pub profile: Option<PartTimes>,
 }
 
 fn cat(parts: &[&Tensor]) -> Result<Tensor> {
@@ -110,6 +193,7 @@ impl Fql {
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_F0C1),
             train_steps: 0,
             batch: Batch::default(),
+            profile: None,
         })
     }
 
@@ -283,6 +367,7 @@ pub fn argmax(v: &[f32]) -> usize {
 
 impl Learner for Fql {
     fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
+        let t = std::time::Instant::now();
         let (candidates, q) = self.candidates(obs)?;
         let best = argmax(&q);
         let mut action = candidates.get(best)?.to_vec1::<f32>()?;
@@ -292,6 +377,7 @@ impl Learner for Fql {
                 *a = (*a + sigma * self.rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
             }
         }
+        add_elapsed(&mut self.profile, |p| &mut p.act, t);
         Ok(ActOutput { action, q: q[best] })
     }
 
@@ -308,15 +394,25 @@ impl Learner for Fql {
         let mut losses = Losses::new();
 
         // 1. Background actions.
+        let t = std::time::Instant::now();
         let (s_b, v) = self.background(&s, &batch)?;
+        add_elapsed(&mut self.profile, |p| &mut p.background, t);
         // 2. cVAE (and discriminator) update.
+        let t = std::time::Instant::now();
         self.update_cvae(&s, &a, &s_b, &v, &mut losses)?;
+        add_elapsed(&mut self.profile, |p| &mut p.cvae, t);
         // 3. Critic update towards the batch-constrained target.
+        let t = std::time::Instant::now();
         let y = self.critic_target(&s2, &r, &done)?;
+        add_elapsed(&mut self.profile, |p| &mut p.target, t);
+        let t = std::time::Instant::now();
         self.update_critic(&s, &a, &y, &mut losses)?;
+        add_elapsed(&mut self.profile, |p| &mut p.critic, t);
         // 4. Delayed actor update and soft target updates.
         if self.train_steps % self.cfg.policy_delay as u64 == 0 {
+            let t = std::time::Instant::now();
             self.update_actor(&s, &mut losses)?;
+            add_elapsed(&mut self.profile, |p| &mut p.actor, t);
         }
         self.train_steps += 1;
         self.batch = batch;

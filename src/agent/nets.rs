@@ -174,8 +174,11 @@ impl Adam {
         let bc2 = 1.0 - self.beta2.powi(self.steps as i32);
         for ((p, m), v) in self.params.iter().zip(&mut self.m).zip(&mut self.v) {
             let Some(g) = grads.get(p.as_tensor()) else { continue };
-            *m = ((&*m * self.beta1)? + (g * (1.0 - self.beta1))?)?;
-            *v = ((&*v * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            // Detached: gradients carry their op graph, and moments built from them would keep every past
+            // step's graph alive.
+            let g = g.detach();
+            *m = ((&*m * self.beta1)? + (&g * (1.0 - self.beta1))?)?.detach();
+            *v = ((&*v * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?.detach();
             let denom = ((v.sqrt()? / bc2.sqrt())? + self.eps)?;
             let update = ((&*m / denom)? * (self.lr / bc1))?;
             p.set(&(p.as_tensor() - update)?)?;
@@ -241,6 +244,19 @@ mod tests {
     }
 
     #[test]
+    fn adam_state_keeps_no_graph() {
+        // Moments built from gradients must not hold on to the graphs those came from (a leak that grew by
+        // every step's whole graph).
+        let p = Var::new(&[[1.0f32, -2.0]], &Device::Cpu).unwrap();
+        let mut adam = Adam::new(vec![p.clone()], 0.1).unwrap();
+        for _ in 0..2 {
+            let loss = p.as_tensor().sqr().unwrap().sum_all().unwrap();
+            adam.step(&loss.backward().unwrap()).unwrap();
+        }
+        assert!(adam.state("a").iter().all(|(_, t)| !t.track_op()));
+    }
+
+    #[test]
     fn frozen_forward_gives_no_parameter_gradient() {
         let map = VarMap::new();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -253,5 +269,36 @@ mod tests {
         let grads = mlp.forward(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(mlp.vars().iter().all(|v| grads.get(v.as_tensor()).is_some()));
         assert_eq!(mlp.layers[0].weight.dims(), [3, 4], "weights stored (in, out)");
+    }
+}
+#[cfg(test)]
+mod micro {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn micro_timings() {
+        let dev = Device::Cpu;
+        let w = Var::from_tensor(&Tensor::ones((512, 512), DType::F32, &dev).unwrap()).unwrap();
+        let x = Tensor::ones((256, 512), DType::F32, &dev).unwrap();
+        let mut adam = Adam::new(vec![w.clone()], 1e-3).unwrap();
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            let y = x.matmul(w.as_tensor()).unwrap();
+            let t1 = t.elapsed();
+            let l = y.sum_all().unwrap();
+            let t = std::time::Instant::now();
+            let g = l.backward().unwrap();
+            let t2 = t.elapsed();
+            let t = std::time::Instant::now();
+            adam.step(&g).unwrap();
+            let t3 = t.elapsed();
+            let t = std::time::Instant::now();
+            let z = (w.as_tensor() * 0.5).unwrap();
+            let t4 = t.elapsed();
+            let t = std::time::Instant::now();
+            let _z2 = (&z + &z).unwrap();
+            let t5 = t.elapsed();
+            eprintln!("fwd {t1:?} bwd {t2:?} adam {t3:?} affine {t4:?} add {t5:?}");
+        }
     }
 }

@@ -57,9 +57,25 @@ enum Bench {
         #[arg(long)]
         python: Option<PathBuf>,
     },
+    /// Milliseconds per FQL environment step (act + one training step) and the share of the measured
+    /// matrix-multiply peak it reaches.
+    TrainStep {
+        #[arg(long, default_value = "Hopper-v4")]
+        env: String,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 30)]
+        steps: usize,
+    },
 }
 
 fn main() {
+    fql::tune_allocator();
+    // The thread count must be fixed before rayon or candle start their pools.
+    if let Some(t) = threads_flag() {
+        std::env::set_var("RAYON_NUM_THREADS", &t);
+        std::env::set_var("CANDLE_NUM_THREADS", &t);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -70,6 +86,14 @@ fn main() {
         eprintln!("fql: error: {e:#}");
         std::process::exit(1);
     }
+}
+
+/// The value of a `--threads N` / `--threads=N` flag, read before clap so it can set the pools' size.
+fn threads_flag() -> Option<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter().enumerate().find_map(|(i, a)| {
+        a.strip_prefix("--threads=").map(str::to_string).or_else(|| (a == "--threads").then(|| args.get(i + 1).cloned()).flatten())
+    })
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -90,6 +114,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
+        Command::Bench { what: Bench::TrainStep { env, threads, steps } } => bench_train_step(env.parse()?, threads, steps),
     }
 }
 
@@ -113,6 +138,22 @@ fn rollout(id: TaskId, episodes: usize, seed: u64) -> Result<()> {
         println!("episode {episode}: return {ret:.3} length {len}");
     }
     println!("{total_steps} steps at {:.0} steps/s", total_steps as f64 / start.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn bench_train_step(id: TaskId, threads: usize, steps: usize) -> Result<()> {
+    let b = fql::bench::train_step(id, steps, threads)?;
+    println!("FQL act + train step, {id}, {} thread(s), {} steps", b.threads, b.steps);
+    println!("{:<26} {:>10} {:>10} {:>12} {:>10}", "part", "ms/step", "GFLOP", "floor ms", "share");
+    for (name, ms, gflop) in &b.parts {
+        let floor = gflop / b.peak_gflops * 1e3;
+        let share = if *ms > 0.0 { floor / ms } else { 0.0 };
+        println!("{name:<26} {ms:>10.2} {gflop:>10.3} {floor:>12.2} {:>9.0}%", share * 100.0);
+    }
+    let floor = b.flops_per_step / 1e9 / b.peak_gflops * 1e3;
+    println!("{:<26} {:>10.2} {:>10.3} {:>12.2} {:>9.0}%", "total", b.ms_per_step, b.flops_per_step / 1e9, floor, b.peak_share() * 100.0);
+    println!("matmul peak (4096x512 @ 512x512, same kernels): {:.1} GFLOP/s; achieved {:.1} GFLOP/s", b.peak_gflops, b.achieved_gflops());
+    println!("ms_per_step={:.2} peak_share={:.3}", b.ms_per_step, b.peak_share());
     Ok(())
 }
 
