@@ -1,12 +1,13 @@
 //! Frictional Q-learning over MuJoCo and ROS 2.
 //!
 //! Layers, each using only those before it: [`mujoco`] (FFI) → [`envs`] (Gymnasium v4 tasks) → [`agent`]
-//! (learning, no I/O).
+//! (learning, no I/O) → [`train`] (driving a learner over a task).
 
 pub mod agent;
 pub mod atomic_file;
 pub mod bench;
 pub mod envs;
+pub mod train;
 pub mod mujoco;
 
 /// Keeps freed memory in the process instead of returning it to the kernel at once.

@@ -62,3 +62,41 @@ pub trait Learner: Send {
     /// every name and shape first.
     fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()>;
 }
+
+/// The learners fql can train.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    Fql,
+}
+
+impl Algo {
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Fql => "fql",
+        }
+    }
+}
+
+impl std::str::FromStr for Algo {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Algo, String> {
+        match s {
+            "fql" => Ok(Algo::Fql),
+            other => Err(format!("unknown algorithm {other:?}; known: fql")),
+        }
+    }
+}
+
+impl std::fmt::Display for Algo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.name())
+    }
+}
+
+/// Builds a freshly initialised learner for a config and task sizes.
+pub fn build_learner(algo: Algo, config: &config::Config, obs_dim: usize, act_dim: usize, seed: u64) -> Result<Box<dyn Learner>> {
+    match algo {
+        Algo::Fql => Ok(Box::new(fql::Fql::new(config.common.clone(), config.fql.clone(), obs_dim, act_dim, seed)?)),
+    }
+}

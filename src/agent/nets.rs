@@ -271,34 +271,3 @@ mod tests {
         assert_eq!(mlp.layers[0].weight.dims(), [3, 4], "weights stored (in, out)");
     }
 }
-#[cfg(test)]
-mod micro {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn micro_timings() {
-        let dev = Device::Cpu;
-        let w = Var::from_tensor(&Tensor::ones((512, 512), DType::F32, &dev).unwrap()).unwrap();
-        let x = Tensor::ones((256, 512), DType::F32, &dev).unwrap();
-        let mut adam = Adam::new(vec![w.clone()], 1e-3).unwrap();
-        for _ in 0..3 {
-            let t = std::time::Instant::now();
-            let y = x.matmul(w.as_tensor()).unwrap();
-            let t1 = t.elapsed();
-            let l = y.sum_all().unwrap();
-            let t = std::time::Instant::now();
-            let g = l.backward().unwrap();
-            let t2 = t.elapsed();
-            let t = std::time::Instant::now();
-            adam.step(&g).unwrap();
-            let t3 = t.elapsed();
-            let t = std::time::Instant::now();
-            let z = (w.as_tensor() * 0.5).unwrap();
-            let t4 = t.elapsed();
-            let t = std::time::Instant::now();
-            let _z2 = (&z + &z).unwrap();
-            let t5 = t.elapsed();
-            eprintln!("fwd {t1:?} bwd {t2:?} adam {t3:?} affine {t4:?} add {t5:?}");
-        }
-    }
-}

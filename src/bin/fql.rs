@@ -8,7 +8,9 @@ use clap::{Parser, Subcommand};
 use fql::envs::replay::{replay, Case};
 use fql::atomic_file::write_atomically;
 use fql::bench::RandomPolicy;
+use fql::agent::config::Config;
 use fql::envs::{GymTask, Task, TaskId, TaskOptions};
+use fql::train::run::RunInfo;
 
 #[derive(Parser)]
 #[command(name = "fql", version, about = "Frictional Q-learning on MuJoCo")]
@@ -27,6 +29,39 @@ enum Command {
         case: PathBuf,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Train a learner in-process: act, step, train and evaluate (spec §7), writing everything to --out.
+    Train {
+        #[arg(long)]
+        env: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 100_000)]
+        steps: u64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "fql")]
+        algo: String,
+        /// A config file (default: the shipped config/<task>.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override one config value, e.g. --set fql.beta=2.0 (repeatable).
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        overrides: Vec<String>,
+        /// Threads for the matrix multiplies (results are deterministic for a given seed and thread count).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
+    /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds.
+    Eval {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        env: String,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
     },
     /// Run episodes of a uniformly random policy and print their returns.
     Rollout {
@@ -71,10 +106,16 @@ enum Bench {
 
 fn main() {
     fql::tune_allocator();
-    // The thread count must be fixed before rayon or candle start their pools.
-    if let Some(t) = threads_flag() {
-        std::env::set_var("RAYON_NUM_THREADS", &t);
-        std::env::set_var("CANDLE_NUM_THREADS", &t);
+    let cli = Cli::parse();
+    // Fixed before rayon or candle start their pools: results are deterministic per thread count.
+    let threads = match &cli.command {
+        Command::Train { threads, .. } | Command::Eval { threads, .. } => Some(*threads),
+        Command::Bench { what: Bench::TrainStep { threads, .. } } => Some(*threads),
+        _ => None,
+    };
+    if let Some(t) = threads {
+        std::env::set_var("RAYON_NUM_THREADS", t.to_string());
+        std::env::set_var("CANDLE_NUM_THREADS", t.to_string());
     }
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -82,18 +123,10 @@ fn main() {
         )
         .with_writer(std::io::stderr)
         .init();
-    if let Err(e) = run(Cli::parse()) {
+    if let Err(e) = run(cli) {
         eprintln!("fql: error: {e:#}");
         std::process::exit(1);
     }
-}
-
-/// The value of a `--threads N` / `--threads=N` flag, read before clap so it can set the pools' size.
-fn threads_flag() -> Option<String> {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter().enumerate().find_map(|(i, a)| {
-        a.strip_prefix("--threads=").map(str::to_string).or_else(|| (a == "--threads").then(|| args.get(i + 1).cloned()).flatten())
-    })
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -112,10 +145,58 @@ fn run(cli: Cli) -> Result<()> {
             tracing::debug!("replayed {steps} steps of {id}");
             Ok(())
         }
+        Command::Train { env, seed, steps, out, algo, config, overrides, threads } => {
+            train(&env, seed, steps, &out, &algo, config, &overrides, threads)
+        }
+        Command::Eval { checkpoint, env, episodes, .. } => eval(&checkpoint, &env, episodes),
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps } } => bench_train_step(env.parse()?, threads, steps),
     }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train(env: &str, seed: u64, steps: u64, out: &std::path::Path, algo: &str, config: Option<PathBuf>,
+         overrides: &[String], threads: usize) -> Result<()> {
+    let id: TaskId = env.parse()?;
+    let algo: fql::agent::Algo = algo.parse().map_err(anyhow::Error::msg)?;
+    let config = match config {
+        Some(path) => Config::load(&path, overrides)?,
+        None => Config::parse(fql::agent::config::default_text(id), &format!("config for {id}"), overrides)?,
+    };
+    let mut task = GymTask::new(id, TaskOptions::default())?;
+    let mut eval_task = GymTask::new(id, TaskOptions::default())?;
+    let info = RunInfo { algo, task: id.to_string(), seed, steps, threads, fql_version: env!("CARGO_PKG_VERSION").into() };
+    let bar = indicatif::ProgressBar::new(steps);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("progress template"),
+    );
+    let summary = fql::train::run::train(&info, &config, &mut task, &mut eval_task, out, &mut |p| {
+        if p.step % 100 == 0 || p.step == p.total {
+            bar.set_position(p.step);
+            let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
+            bar.set_message(format!("{:.0} steps/s | episode return {} | eval {}", p.steps_per_s, fmt(p.last_return), fmt(p.last_eval)));
+        }
+    })?;
+    bar.finish();
+    for e in &summary.evaluations {
+        println!("step {:>8}: evaluation mean return {:.2}", e.step, e.mean);
+    }
+    println!("{} episodes; checkpoint {}", summary.episodes, summary.checkpoint.display());
+    Ok(())
+}
+
+fn eval(checkpoint: &std::path::Path, env: &str, episodes: usize) -> Result<()> {
+    let id: TaskId = env.parse()?;
+    let mut task = GymTask::new(id, TaskOptions::default())?;
+    let (mut agent, _, algo) = fql::train::run::restore_agent(checkpoint, task.spec())?;
+    let returns = fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?;
+    for (i, r) in returns.iter().enumerate() {
+        println!("episode {i}: return {r:.3}");
+    }
+    let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes (after {} training steps)", agent.env_steps);
+    Ok(())
 }
 
 fn rollout(id: TaskId, episodes: usize, seed: u64) -> Result<()> {

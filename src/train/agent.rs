@@ -1,0 +1,83 @@
+//! The online agent both the in-process trainer and the ROS agent node drive: acting in environment units,
+//! turning steps into transitions, and training once per environment step after `learning_starts`.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::agent::action_scale::ActionScale;
+use crate::agent::config::CommonConfig;
+use crate::agent::replay_buffer::{ReplayBuffer, Transition};
+use crate::agent::{Learner, Losses, RngState};
+
+/// An action chosen by the agent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    /// In the environment's units, ready to execute.
+    pub env_action: Vec<f64>,
+    /// The same action normalised to `[-1, 1]^D`, as the buffer stores it.
+    pub action: Vec<f32>,
+    /// The critic's value of the action (none for the random warm-up actions).
+    pub q: Option<f32>,
+}
+
+pub struct OnlineAgent {
+    pub learner: Box<dyn Learner>,
+    pub buffer: ReplayBuffer,
+    pub scale: ActionScale,
+    pub common: CommonConfig,
+    /// Environment steps observed so far.
+    pub env_steps: u64,
+    /// Draws the uniform warm-up actions.
+    rng: ChaCha8Rng,
+}
+
+pub fn to_f32(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
+}
+
+impl OnlineAgent {
+    pub fn new(learner: Box<dyn Learner>, common: CommonConfig, obs_dim: usize, low: &[f64], high: &[f64], seed: u64) -> Self {
+        OnlineAgent {
+            learner,
+            buffer: ReplayBuffer::new(obs_dim, low.len(), common.buffer_size),
+            scale: ActionScale::new(low, high),
+            common,
+            env_steps: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0xA11CE),
+        }
+    }
+
+    /// Whether the next action is still a uniform warm-up action.
+    pub fn warming_up(&self) -> bool {
+        self.env_steps < self.common.learning_starts as u64
+    }
+
+    /// The action for `obs`: uniform random during warm-up when exploring, else the learner's.
+    pub fn act(&mut self, obs: &[f64], explore: bool) -> candle_core::Result<Decision> {
+        if explore && self.warming_up() {
+            let action: Vec<f32> = (0..self.scale.dim()).map(|_| self.rng.random_range(-1.0f32..=1.0)).collect();
+            return Ok(Decision { env_action: self.scale.to_env(&action), action, q: None });
+        }
+        let out = self.learner.act(&to_f32(obs), explore)?;
+        Ok(Decision { env_action: self.scale.to_env(&out.action), action: out.action, q: Some(out.q) })
+    }
+
+    /// Stores one transition and, once past warm-up, trains one step on the buffer.
+    pub fn observe(&mut self, transition: Transition) -> candle_core::Result<Option<Losses>> {
+        self.buffer.push(&transition);
+        let step = self.env_steps;
+        self.env_steps += 1;
+        if step >= self.common.learning_starts as u64 && self.buffer.len() >= 2 {
+            return self.learner.train_step(&self.buffer).map(Some);
+        }
+        Ok(None)
+    }
+
+    pub fn rng_state(&self) -> RngState {
+        RngState::of(&self.rng)
+    }
+
+    pub fn restore_rng(&mut self, state: &RngState) {
+        self.rng = state.restore();
+    }
+}

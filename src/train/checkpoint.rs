@@ -1,0 +1,212 @@
+//! Checkpoints: every parameter, target and optimiser moment in safetensors, with a JSON manifest.
+//!
+//! A checkpoint directory holds generations `step-NNNNNNNNNN/` and a `LATEST` file naming the newest. A
+//! generation is written under a temporary name and renamed into place whole, and `LATEST` is replaced
+//! atomically after it, so a crash at any moment leaves the previous checkpoint loadable. The manifest records
+//! the SHA-256 of the tensor file, so a truncated or altered file is refused on load.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::agent::config::Config;
+use crate::agent::{Learner, RngState};
+use crate::atomic_file::write_atomically;
+
+pub const FORMAT: u32 = 1;
+const MANIFEST: &str = "manifest.json";
+const TENSORS: &str = "model.safetensors";
+const LATEST: &str = "LATEST";
+/// Generations kept besides the newest.
+const KEEP_OLDER: usize = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("no checkpoint at {0} (neither a {MANIFEST} nor a {LATEST} file)")]
+    Missing(PathBuf),
+    #[error("cannot read checkpoint file {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("cannot write checkpoint {path}: {source}")]
+    Write { path: PathBuf, source: std::io::Error },
+    #[error("checkpoint {path} is corrupt: {reason}")]
+    Corrupt { path: PathBuf, reason: String },
+    #[error("checkpoint {path} does not fit: {reason}")]
+    Mismatch { path: PathBuf, reason: String },
+}
+
+/// What a checkpoint says about itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: u32,
+    pub algo: String,
+    pub task: String,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    /// The full config the learner was built from, as TOML.
+    pub config: String,
+    pub env_steps: u64,
+    pub counters: HashMap<String, u64>,
+    pub learner_rng: RngState,
+    pub agent_rng: RngState,
+    pub tensors_sha256: String,
+}
+
+impl Manifest {
+    pub fn config(&self) -> Result<Config, crate::agent::config::ConfigError> {
+        Config::parse(&self.config, "checkpoint manifest", &[])
+    }
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, CheckpointError> {
+    std::fs::read(path).map_err(|source| CheckpointError::Read { path: path.to_path_buf(), source })
+}
+
+fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Write { path: path.to_path_buf(), source }
+}
+
+/// What the caller knows of a checkpoint; the learner supplies its tensors, counters and RNG.
+pub struct Header {
+    pub algo: String,
+    pub task: String,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    pub config: String,
+    pub env_steps: u64,
+    pub agent_rng: RngState,
+}
+
+/// Writes a new generation into `dir` and makes it the latest; returns its path.
+pub fn save(dir: &Path, header: Header, learner: &mut dyn Learner) -> Result<PathBuf, CheckpointError> {
+    std::fs::create_dir_all(dir).map_err(write_err(dir))?;
+    let tensors = learner.tensors();
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None).map_err(|e| {
+        CheckpointError::Write { path: dir.to_path_buf(), source: std::io::Error::other(e.to_string()) }
+    })?;
+    let manifest = Manifest {
+        format: FORMAT,
+        algo: header.algo,
+        task: header.task,
+        obs_dim: header.obs_dim,
+        action_dim: header.action_dim,
+        config: header.config,
+        env_steps: header.env_steps,
+        counters: learner.counters().into_iter().collect(),
+        learner_rng: learner.rng_state(),
+        agent_rng: header.agent_rng,
+        tensors_sha256: sha256_hex(&bytes),
+    };
+    let name = format!("step-{:010}", manifest.env_steps);
+    let tmp = dir.join(format!(".{name}.partial-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir(&tmp).map_err(write_err(&tmp))?;
+    write_atomically(&tmp.join(TENSORS), &bytes).map_err(write_err(&tmp))?;
+    let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
+    write_atomically(&tmp.join(MANIFEST), &json).map_err(write_err(&tmp))?;
+    let target = dir.join(&name);
+    if target.exists() {
+        std::fs::remove_dir_all(&target).map_err(write_err(&target))?;
+    }
+    std::fs::rename(&tmp, &target).map_err(write_err(&target))?;
+    write_atomically(&dir.join(LATEST), name.as_bytes()).map_err(write_err(dir))?;
+    prune(dir, &name);
+    Ok(target)
+}
+
+/// Removes all but the newest generations; failures only cost disk space.
+fn prune(dir: &Path, newest: &str) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let mut gens: Vec<String> = entries
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("step-") && n.as_str() != newest)
+        .collect();
+    gens.sort();
+    let drop = gens.len().saturating_sub(KEEP_OLDER);
+    for g in &gens[..drop] {
+        let _ = std::fs::remove_dir_all(dir.join(g));
+    }
+}
+
+/// The generation a path names: the path itself if it holds a manifest, else the one its `LATEST` names.
+pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
+    if path.join(MANIFEST).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let latest = path.join(LATEST);
+    if !latest.is_file() {
+        return Err(CheckpointError::Missing(path.to_path_buf()));
+    }
+    let name = String::from_utf8(read(&latest)?).unwrap_or_default();
+    let name = name.trim();
+    if name.is_empty() || name.contains('/') || name.contains("..") {
+        return Err(CheckpointError::Corrupt { path: latest, reason: "LATEST does not name a generation".into() });
+    }
+    Ok(path.join(name))
+}
+
+/// A loaded checkpoint, checked for integrity, not yet for fit.
+pub struct Loaded {
+    pub path: PathBuf,
+    pub manifest: Manifest,
+    pub tensors: HashMap<String, Tensor>,
+}
+
+/// Reads and verifies a checkpoint: manifest, format, and the tensor file's SHA-256.
+pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
+    let path = resolve(path)?;
+    let corrupt = |reason: String| CheckpointError::Corrupt { path: path.clone(), reason };
+    let manifest_path = path.join(MANIFEST);
+    if !manifest_path.is_file() {
+        return Err(CheckpointError::Missing(path.clone()));
+    }
+    let manifest: Manifest =
+        serde_json::from_slice(&read(&manifest_path)?).map_err(|e| corrupt(format!("{MANIFEST}: {e}")))?;
+    if manifest.format != FORMAT {
+        return Err(corrupt(format!("format {} is not the supported {FORMAT}", manifest.format)));
+    }
+    let bytes = read(&path.join(TENSORS))?;
+    let found = sha256_hex(&bytes);
+    if found != manifest.tensors_sha256 {
+        return Err(corrupt(format!(
+            "{TENSORS} has SHA-256 {found}, the manifest says {} (truncated or altered)",
+            manifest.tensors_sha256
+        )));
+    }
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| corrupt(format!("{TENSORS}: {e}")))?;
+    Ok(Loaded { path, manifest, tensors })
+}
+
+impl Loaded {
+    /// Refuses a checkpoint made for another task, algorithm or size.
+    pub fn check_fits(&self, algo: &str, task: &str, obs_dim: usize, action_dim: usize) -> Result<(), CheckpointError> {
+        let m = &self.manifest;
+        let mismatch = |reason: String| CheckpointError::Mismatch { path: self.path.clone(), reason };
+        if m.algo != algo {
+            return Err(mismatch(format!("it holds a {} learner, not {algo}", m.algo)));
+        }
+        if m.task != task {
+            return Err(mismatch(format!("it was trained on {}, not {task}", m.task)));
+        }
+        if (m.obs_dim, m.action_dim) != (obs_dim, action_dim) {
+            return Err(mismatch(format!(
+                "it has observation/action sizes {}/{}, the task has {obs_dim}/{action_dim}",
+                m.obs_dim, m.action_dim
+            )));
+        }
+        Ok(())
+    }
+
+    /// Restores the learner's tensors, counters and RNG.
+    pub fn restore(&self, learner: &mut dyn Learner) -> Result<(), CheckpointError> {
+        learner
+            .load(&self.tensors, &self.manifest.counters, &self.manifest.learner_rng)
+            .map_err(|e| CheckpointError::Mismatch { path: self.path.clone(), reason: e.to_string() })
+    }
+}

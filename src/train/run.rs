@@ -1,0 +1,205 @@
+//! `fql train`: acting, stepping, training and evaluating in one process, with everything written to a run
+//! directory.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::agent::config::Config;
+use crate::agent::replay_buffer::Transition;
+use crate::agent::{build_learner, Algo, Losses};
+use crate::envs::Task;
+
+use super::agent::{to_f32, OnlineAgent};
+use super::checkpoint::{self, Header};
+use super::evaluate::{episode_seed, evaluate};
+
+/// What a run is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    pub algo: Algo,
+    pub task: String,
+    pub seed: u64,
+    pub steps: u64,
+    pub threads: usize,
+    pub fql_version: String,
+}
+
+/// One evaluation, as `evaluations.jsonl` holds it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub step: u64,
+    pub mean: f64,
+    pub returns: Vec<f64>,
+}
+
+/// What the progress display is told after each environment step.
+#[derive(Debug, Clone, Default)]
+pub struct Progress {
+    pub step: u64,
+    pub total: u64,
+    pub steps_per_s: f64,
+    pub last_return: Option<f64>,
+    pub last_eval: Option<f64>,
+}
+
+pub struct RunSummary {
+    pub evaluations: Vec<Evaluation>,
+    pub episodes: u64,
+    pub checkpoint: PathBuf,
+}
+
+/// Appends JSON lines to a file, flushing each so a killed run loses at most the line being written.
+struct JsonLines(std::io::BufWriter<std::fs::File>);
+
+impl JsonLines {
+    fn create(path: &Path) -> Result<JsonLines> {
+        let f = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        Ok(JsonLines(std::io::BufWriter::new(f)))
+    }
+
+    fn write(&mut self, value: &impl Serialize) -> Result<()> {
+        serde_json::to_writer(&mut self.0, value)?;
+        self.0.write_all(b"\n")?;
+        self.0.flush()?;
+        Ok(())
+    }
+}
+
+/// Running means of the named losses between two log lines.
+#[derive(Default)]
+struct LossWindow {
+    sums: Vec<(&'static str, f64, u32)>,
+}
+
+impl LossWindow {
+    fn add(&mut self, losses: &Losses) {
+        for &(name, v) in losses {
+            match self.sums.iter_mut().find(|(n, _, _)| *n == name) {
+                Some(e) => {
+                    e.1 += v as f64;
+                    e.2 += 1;
+                }
+                None => self.sums.push((name, v as f64, 1)),
+            }
+        }
+    }
+
+    fn take(&mut self) -> serde_json::Map<String, serde_json::Value> {
+        let means = self.sums.iter().map(|(n, s, c)| (n.to_string(), serde_json::json!(s / *c as f64))).collect();
+        self.sums.clear();
+        means
+    }
+}
+
+const LOSS_LOG_EVERY: u64 = 1000;
+
+/// Checkpoints the agent's learner into `dir` as a new generation.
+pub fn save_checkpoint(dir: &Path, algo: Algo, config: &Config, agent: &mut OnlineAgent) -> Result<PathBuf> {
+    let header = Header {
+        algo: algo.name().to_string(),
+        task: config.task.clone(),
+        obs_dim: agent.buffer.obs_dim(),
+        action_dim: agent.scale.dim(),
+        config: config.to_toml(),
+        env_steps: agent.env_steps,
+        agent_rng: agent.rng_state(),
+    };
+    Ok(checkpoint::save(dir, header, agent.learner.as_mut())?)
+}
+
+/// Trains for `info.steps` environment steps, evaluating every `eval_every` steps, writing into `out`:
+/// `run.json`, `config.toml`, `evaluations.jsonl`, `episodes.jsonl`, `losses.jsonl` and `checkpoint/`.
+pub fn train(
+    info: &RunInfo,
+    config: &Config,
+    env: &mut dyn Task,
+    eval_env: &mut dyn Task,
+    out: &Path,
+    on_progress: &mut dyn FnMut(&Progress),
+) -> Result<RunSummary> {
+    let spec = env.spec().clone();
+    config.validate_for(&spec.name, spec.action_dim)?;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))?;
+    crate::atomic_file::write_atomically(&out.join("run.json"), &serde_json::to_vec_pretty(info)?)?;
+    crate::atomic_file::write_atomically(&out.join("config.toml"), config.to_toml().as_bytes())?;
+    let mut evaluations_log = JsonLines::create(&out.join("evaluations.jsonl"))?;
+    let mut episodes_log = JsonLines::create(&out.join("episodes.jsonl"))?;
+    let mut losses_log = JsonLines::create(&out.join("losses.jsonl"))?;
+
+    let learner = build_learner(info.algo, config, spec.obs_dim, spec.action_dim, info.seed)?;
+    let mut agent = OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, info.seed);
+    let checkpoint_dir = out.join("checkpoint");
+    let mut evaluations = Vec::new();
+    let mut window = LossWindow::default();
+    let mut progress = Progress { total: info.steps, ..Progress::default() };
+    let (mut episode, mut ep_return, mut ep_len) = (0u64, 0.0, 0u64);
+    let mut obs = env.reset(episode_seed(info.seed, episode))?;
+    let start = Instant::now();
+    let mut window_start = (Instant::now(), 0u64);
+
+    for step in 1..=info.steps {
+        let d = agent.act(&obs, true)?;
+        let s = env.step(&d.env_action)?;
+        ep_return += s.reward;
+        ep_len += 1;
+        let t = Transition {
+            obs: to_f32(&obs),
+            action: d.action,
+            reward: s.reward as f32,
+            next_obs: to_f32(&s.obs),
+            terminated: s.terminated,
+            truncated: s.truncated,
+        };
+        if let Some(losses) = agent.observe(t)? {
+            window.add(&losses);
+        }
+        obs = s.obs;
+        if s.terminated || s.truncated {
+            episodes_log.write(&serde_json::json!({"step": step, "episode": episode, "return": ep_return, "length": ep_len}))?;
+            progress.last_return = Some(ep_return);
+            episode += 1;
+            (ep_return, ep_len) = (0.0, 0);
+            obs = env.reset(episode_seed(info.seed, episode))?;
+        }
+        if step % LOSS_LOG_EVERY == 0 {
+            let mut line = window.take();
+            let sps = (step - window_start.1) as f64 / window_start.0.elapsed().as_secs_f64();
+            window_start = (Instant::now(), step);
+            line.insert("step".into(), step.into());
+            line.insert("steps_per_s".into(), serde_json::json!(sps));
+            losses_log.write(&line)?;
+        }
+        if step % config.common.eval_every as u64 == 0 {
+            let returns = evaluate(&mut agent, eval_env, config.common.eval_episodes)?;
+            let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+            let e = Evaluation { step, mean, returns };
+            evaluations_log.write(&e)?;
+            progress.last_eval = Some(mean);
+            evaluations.push(e);
+            save_checkpoint(&checkpoint_dir, info.algo, config, &mut agent)?;
+        }
+        progress.step = step;
+        progress.steps_per_s = step as f64 / start.elapsed().as_secs_f64();
+        on_progress(&progress);
+    }
+    let checkpoint = save_checkpoint(&checkpoint_dir, info.algo, config, &mut agent)?;
+    Ok(RunSummary { evaluations, episodes: episode, checkpoint })
+}
+
+/// A learner restored from a checkpoint for a task, refusing one made for another task, algorithm or size.
+pub fn restore_agent(path: &Path, spec: &crate::envs::TaskSpec) -> Result<(OnlineAgent, Config, Algo)> {
+    let loaded = checkpoint::load(path)?;
+    let algo: Algo = loaded.manifest.algo.parse().map_err(anyhow::Error::msg)?;
+    loaded.check_fits(algo.name(), &spec.name, spec.obs_dim, spec.action_dim)?;
+    let config = loaded.manifest.config().context("checkpoint config")?;
+    let mut learner = build_learner(algo, &config, spec.obs_dim, spec.action_dim, 0)?;
+    loaded.restore(learner.as_mut())?;
+    let mut agent = OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
+    agent.env_steps = loaded.manifest.env_steps;
+    agent.restore_rng(&loaded.manifest.agent_rng);
+    Ok((agent, config, algo))
+}
