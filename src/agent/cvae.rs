@@ -18,10 +18,10 @@ pub const PROB_EPS: f64 = 1e-6;
 
 /// `[s, a] → 512 → 512` (ReLU after both), then mean and log-std heads.
 pub struct Encoder {
-    l0: Linear,
-    l1: Linear,
-    mean: Linear,
-    log_std: Linear,
+    pub l0: Linear,
+    pub l1: Linear,
+    pub mean: Linear,
+    pub log_std: Linear,
 }
 
 /// A reparameterised latent sample with the distribution it came from.
@@ -50,7 +50,7 @@ impl Encoder {
         Ok(Latent { sample, mean, log_std })
     }
 
-    fn vars(&self) -> Vec<candle_core::Var> {
+    pub fn vars(&self) -> Vec<candle_core::Var> {
         [&self.l0, &self.l1, &self.mean, &self.log_std].into_iter().flat_map(Linear::vars).collect()
     }
 }

@@ -462,3 +462,219 @@ impl Learner for Fql {
         Ok(())
     }
 }
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::agent::config::Config;
+    use crate::agent::nets::Linear;
+    use crate::agent::replay_buffer::Transition;
+    use crate::envs::TaskId;
+    use crate::agent::RngState;
+
+    /// Hopper's config shrunk to tiny networks.
+    pub(crate) fn tiny_config(hidden: usize) -> Config {
+        let mut c = Config::for_task(TaskId::Hopper);
+        c.fql.hidden = hidden;
+        c.fql.cvae_hidden = hidden;
+        c.fql.candidates = 8;
+        c.fql.target_candidates = 3;
+        c.common.batch_size = 16;
+        c
+    }
+
+    fn weights(l: &Linear) -> (Vec<Vec<f32>>, Option<Vec<f32>>) {
+        (l.weight.as_tensor().to_vec2().unwrap(), l.bias.as_ref().map(|b| b.as_tensor().to_vec1().unwrap()))
+    }
+
+    /// A hand-written forward pass of an MLP in f64.
+    fn manual_mlp(x: &[f64], mlp: &Mlp) -> Vec<f64> {
+        let mut h = x.to_vec();
+        for (i, l) in mlp.layers.iter().enumerate() {
+            let (w, b) = weights(l);
+            let mut y = vec![0.0; l.outputs()];
+            for (o, yo) in y.iter_mut().enumerate() {
+                *yo = b.as_ref().map_or(0.0, |b| b[o] as f64) + h.iter().enumerate().map(|(k, hk)| hk * w[k][o] as f64).sum::<f64>();
+            }
+            if i + 1 < mlp.layers.len() {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            h = y;
+        }
+        if mlp.output == OutputActivation::Tanh {
+            h.iter_mut().for_each(|v| *v = v.tanh());
+        }
+        h
+    }
+
+    #[test]
+    fn networks_have_the_spec_shapes_and_the_cvae_no_bias() {
+        let c = Config::for_task(TaskId::Hopper);
+        let (s, d) = (11, 3);
+        let f = Fql::new(c.common, c.fql, s, d, 0).unwrap();
+        let shapes = |m: &Mlp| m.layers.iter().map(|l| (l.inputs(), l.outputs(), l.bias.is_some())).collect::<Vec<_>>();
+        assert_eq!(shapes(&f.critic.q1), [(14, 256, true), (256, 256, true), (256, 1, true)]);
+        assert_eq!(shapes(&f.critic.q2), shapes(&f.critic.q1));
+        assert_eq!(shapes(&f.actor), [(14, 256, true), (256, 256, true), (256, 3, true)]);
+        assert_eq!(f.actor.output, OutputActivation::Tanh);
+        assert_eq!(shapes(&f.cvae.decoder), [(11 + 12, 512, false), (512, 512, false), (512, 3, false)]);
+        assert_eq!(f.cvae.decoder.output, OutputActivation::Tanh);
+        for e in [&f.cvae.salient, &f.cvae.irrelevant] {
+            for l in [&e.l0, &e.l1, &e.mean, &e.log_std] {
+                assert!(l.bias.is_none(), "no cVAE bias");
+            }
+            assert_eq!((e.l0.inputs(), e.l0.outputs(), e.l1.outputs(), e.mean.outputs(), e.log_std.outputs()), (14, 512, 512, 6, 6));
+        }
+        assert!(f.cvae.vars().len() == 11, "8 encoder + 3 decoder weight matrices, no bias vector");
+        let names: Vec<String> = f.named_params().into_iter().map(|(n, _)| n).collect();
+        assert!(names.iter().filter(|n| n.starts_with("cvae.")).all(|n| n.ends_with(".weight")), "{names:?}");
+        assert_eq!(shapes(&Mlp { layers: vec![f.discriminator.linear.clone()], output: OutputActivation::Identity }), [(4 * d, 1, true)], "Linear(4D -> 1)");
+    }
+
+    #[test]
+    fn critic_target_equals_a_hand_computed_value() {
+        let c = tiny_config(3);
+        let mut f = Fql::new(c.common.clone(), c.fql, 2, 2, 7).unwrap();
+        let next_obs = [0.3f32, -0.2, -0.5, 0.9];
+        let (reward, done) = ([1.5f32, -0.25], [0.0f32, 1.0]);
+        let s2 = Tensor::from_slice(&next_obs, (2, 2), &f.device).unwrap();
+        let r = Tensor::from_slice(&reward, (2, 1), &f.device).unwrap();
+        let dn = Tensor::from_slice(&done, (2, 1), &f.device).unwrap();
+        let mut rng = RngState::of(&f.rng).restore();
+        let y = f.critic_target(&s2, &r, &dn).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+
+        // By hand: the same latent draws (all z first, then all s̄), then each network in f64.
+        let (c_, latent) = (3, 4);
+        let draw = |rng: &mut ChaCha8Rng| rng.sample::<f32, _>(StandardNormal).clamp(-1.0, 1.0) as f64;
+        let z: Vec<f64> = (0..2 * c_ * latent).map(|_| draw(&mut rng)).collect();
+        let sal: Vec<f64> = (0..2 * c_ * latent).map(|_| draw(&mut rng)).collect();
+        for i in 0..2 {
+            let s: Vec<f64> = next_obs[2 * i..2 * i + 2].iter().map(|&v| v as f64).collect();
+            let mut best = f64::NEG_INFINITY;
+            for j in 0..c_ {
+                let row = i * c_ + j;
+                let x: Vec<f64> = s.iter().copied().chain(z[row * latent..(row + 1) * latent].iter().copied())
+                    .chain(sal[row * latent..(row + 1) * latent].iter().copied()).collect();
+                let tilde = manual_mlp(&x, &f.cvae.decoder);
+                let a = manual_mlp(&[s.clone(), tilde].concat(), &f.actor_target);
+                let sa = [s.clone(), a].concat();
+                let q = manual_mlp(&sa, &f.critic_target.q1)[0].min(manual_mlp(&sa, &f.critic_target.q2)[0]);
+                best = best.max(q);
+            }
+            let expected = reward[i] as f64 + 0.99 * (1.0 - done[i] as f64) * best;
+            assert!((y[i] as f64 - expected).abs() < 1e-5, "row {i}: {} vs {expected}", y[i]);
+        }
+        assert_eq!(y[1], -0.25, "no bootstrap past a termination");
+    }
+
+    #[test]
+    fn background_picks_the_argmin_of_q1_over_orthonormal_vectors() {
+        let c = tiny_config(8);
+        let f = Fql::new(c.common, c.fql, 3, 4, 1).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let obs: Vec<f32> = (0..5 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let actions: Vec<f32> = (0..5 * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let chosen = f.background_of(&obs, &actions).unwrap();
+        for i in 0..5 {
+            let mut basis = vec![0.0f32; 3 * 4];
+            orthonormal::complement(&actions[4 * i..4 * i + 4], &mut basis);
+            let s: Vec<f64> = obs[3 * i..3 * i + 3].iter().map(|&v| v as f64).collect();
+            let q: Vec<f64> = basis.chunks(4)
+                .map(|v| manual_mlp(&[s.clone(), v.iter().map(|&x| x as f64).collect()].concat(), &f.critic.q1)[0])
+                .collect();
+            let j = q.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).unwrap().0;
+            assert_eq!(&chosen[4 * i..4 * i + 4], &basis[4 * j..4 * j + 4], "row {i}: q = {q:?}");
+        }
+    }
+
+    fn latents_and_tc(f: &mut Fql, mode: TcMode) -> (Tensor, Vec<Var>) {
+        let n = 16;
+        let s = normal(&mut f.rng, n, f.obs_dim, &f.device).unwrap();
+        let a = normal(&mut f.rng, n, f.act_dim, &f.device).unwrap().tanh().unwrap();
+        let x = cat(&[&s, &a]).unwrap();
+        let latent = f.cvae.latent;
+        let sal = f.cvae.salient.encode(&x, &normal(&mut f.rng, n, latent, &f.device).unwrap()).unwrap();
+        let z = f.cvae.irrelevant.encode(&x, &normal(&mut f.rng, n, latent, &f.device).unwrap()).unwrap();
+        let (pos, _) = tc_pairs(&z.sample, &sal.sample).unwrap();
+        let mut encoders = f.cvae.salient.vars();
+        encoders.extend(f.cvae.irrelevant.vars());
+        (f.discriminator.total_correlation(&pos, mode).unwrap(), encoders)
+    }
+
+    #[test]
+    fn tc_grad_reaches_the_encoders_and_detached_does_not() {
+        let c = tiny_config(8);
+        let mut f = Fql::new(c.common, c.fql, 3, 2, 2).unwrap();
+        let (tc, encoders) = latents_and_tc(&mut f, TcMode::Grad);
+        let g = tc.backward().unwrap();
+        let norm: f32 = encoders.iter().map(|v| g.get(v.as_tensor()).map_or(0.0, |t| t.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())).sum();
+        assert!(norm > 0.0, "TC alone moves the encoders");
+        assert!(f.discriminator.vars().iter().all(|v| g.get(v.as_tensor()).is_none()), "frozen discriminator");
+        let (tc, encoders) = latents_and_tc(&mut f, TcMode::Detached);
+        let g = tc.backward().unwrap();
+        assert!(encoders.iter().all(|v| g.get(v.as_tensor()).is_none()), "detached TC has no gradient");
+    }
+
+    fn filled_buffer(obs: usize, act: usize, n: usize) -> ReplayBuffer {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut b = ReplayBuffer::new(obs, act, n);
+        for _ in 0..n {
+            b.push(&Transition {
+                obs: (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                action: (0..act).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                reward: rng.random(),
+                next_obs: (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                terminated: rng.random::<f32>() < 0.1,
+                truncated: false,
+            });
+        }
+        b
+    }
+
+    #[test]
+    fn every_background_and_tc_mode_trains() {
+        for background in [Background::Critic, Background::Augmentation, Background::Zero] {
+            for tc in [TcMode::Grad, TcMode::Detached, TcMode::Off] {
+                let mut c = tiny_config(8);
+                c.fql.background = background;
+                c.fql.tc = tc;
+                let mut f = Fql::new(c.common, c.fql, 3, 3, 0).unwrap();
+                let b = filled_buffer(3, 3, 64);
+                let first = f.train_step(&b).unwrap();
+                let second = f.train_step(&b).unwrap();
+                let names = |l: &Losses| l.iter().map(|(n, _)| *n).collect::<Vec<_>>();
+                assert!(names(&first).contains(&"actor") && !names(&second).contains(&"actor"), "policy delay 2");
+                assert_eq!(names(&first).contains(&"tc"), tc != TcMode::Off);
+                assert!(first.iter().all(|(_, v)| v.is_finite()), "{background:?} {tc:?}: {first:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn zero_background_allows_one_dimensional_actions() {
+        let mut c = tiny_config(8);
+        assert!(Fql::new(c.common.clone(), c.fql.clone(), 3, 1, 0).is_err());
+        c.fql.background = Background::Zero;
+        let mut f = Fql::new(c.common, c.fql, 3, 1, 0).unwrap();
+        f.train_step(&filled_buffer(3, 1, 32)).unwrap();
+        assert_eq!(f.act(&[0.0, 0.1, 0.2], false).unwrap().action.len(), 1);
+    }
+
+    #[test]
+    fn acting_picks_the_best_candidate_and_explores_within_bounds() {
+        let c = tiny_config(8);
+        let mut f = Fql::new(c.common, c.fql, 3, 2, 0).unwrap();
+        let obs = [0.1f32, -0.4, 0.7];
+        let state = RngState::of(&f.rng);
+        let (cands, q) = f.candidates(&obs).unwrap();
+        f.rng = state.restore();
+        let out = f.act(&obs, false).unwrap();
+        let best = argmax(&q);
+        assert_eq!(out.q, q[best]);
+        assert_eq!(out.action, cands.get(best).unwrap().to_vec1::<f32>().unwrap());
+        assert!(q.iter().all(|&v| v <= out.q));
+        for _ in 0..50 {
+            assert!(f.act(&obs, true).unwrap().action.iter().all(|a| (-1.0..=1.0).contains(a)));
+        }
+    }
+}

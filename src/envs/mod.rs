@@ -2,6 +2,7 @@
 
 pub mod gym;
 pub mod models;
+pub mod point;
 pub mod replay;
 
 use serde::{Deserialize, Serialize};

@@ -120,13 +120,14 @@ pub fn save(dir: &Path, header: Header, learner: &mut dyn Learner) -> Result<Pat
     Ok(target)
 }
 
-/// Removes all but the newest generations; failures only cost disk space.
+/// Removes all but the newest generations, and what interrupted saves left; failures only cost disk space.
 fn prune(dir: &Path, newest: &str) {
     let Ok(entries) = std::fs::read_dir(dir) else { return };
-    let mut gens: Vec<String> = entries
-        .filter_map(|e| e.ok()?.file_name().into_string().ok())
-        .filter(|n| n.starts_with("step-") && n.as_str() != newest)
-        .collect();
+    let names: Vec<String> = entries.filter_map(|e| e.ok()?.file_name().into_string().ok()).collect();
+    for leftover in names.iter().filter(|n| n.starts_with(".step-") && n.contains(".partial-")) {
+        let _ = std::fs::remove_dir_all(dir.join(leftover));
+    }
+    let mut gens: Vec<&String> = names.iter().filter(|n| n.starts_with("step-") && n.as_str() != newest).collect();
     gens.sort();
     let drop = gens.len().saturating_sub(KEEP_OLDER);
     for g in &gens[..drop] {
@@ -208,5 +209,129 @@ impl Loaded {
         learner
             .load(&self.tensors, &self.manifest.counters, &self.manifest.learner_rng)
             .map_err(|e| CheckpointError::Mismatch { path: self.path.clone(), reason: e.to_string() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::config::Config;
+    use crate::agent::fql::Fql;
+    use crate::envs::point::PointReach;
+    use crate::envs::Task;
+    use crate::train::agent::OnlineAgent;
+    use crate::train::run::{restore_agent, save_checkpoint};
+
+    fn config() -> Config {
+        let mut c = Config::for_task(crate::envs::TaskId::Hopper);
+        c.task = crate::envs::point::NAME.into();
+        c.fql.hidden = 16;
+        c.fql.cvae_hidden = 16;
+        c.common.batch_size = 8;
+        c.common.buffer_size = 100;
+        c.common.learning_starts = 10;
+        c
+    }
+
+    /// An agent that has trained a few steps, checkpointed into `dir`.
+    fn trained(dir: &Path) -> OnlineAgent {
+        let c = config();
+        let mut env = PointReach::new(20);
+        let learner = Box::new(Fql::new(c.common.clone(), c.fql.clone(), 2, 2, 4).unwrap());
+        let spec = env.spec().clone();
+        let mut agent = OnlineAgent::new(learner, c.common.clone(), 2, &spec.action_low, &spec.action_high, 4);
+        let mut obs = env.reset(0).unwrap();
+        for _ in 0..30 {
+            let d = agent.act(&obs, true).unwrap();
+            let s = env.step(&d.env_action).unwrap();
+            agent.observe(crate::agent::replay_buffer::Transition {
+                obs: obs.iter().map(|&v| v as f32).collect(), action: d.action, reward: s.reward as f32,
+                next_obs: s.obs.iter().map(|&v| v as f32).collect(), terminated: false, truncated: s.truncated,
+            }).unwrap();
+            obs = s.obs;
+        }
+        save_checkpoint(dir, crate::agent::Algo::Fql, &c, &mut agent).unwrap();
+        agent
+    }
+
+    fn spec() -> crate::envs::TaskSpec {
+        PointReach::new(20).spec().clone()
+    }
+
+    #[test]
+    fn save_then_load_gives_identical_actions() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut original = trained(dir.path());
+        let (mut restored, config, algo) = restore_agent(dir.path(), &spec()).unwrap();
+        assert_eq!((config, algo), (self::config(), crate::agent::Algo::Fql));
+        assert_eq!(restored.env_steps, 30);
+        for k in 0..5 {
+            let obs = [0.3 * k as f64 - 0.6, 0.1];
+            assert_eq!(original.act(&obs, false).unwrap(), restored.act(&obs, false).unwrap());
+            assert_eq!(original.act(&obs, true).unwrap(), restored.act(&obs, true).unwrap());
+        }
+    }
+
+    fn generation(dir: &Path) -> PathBuf {
+        resolve(dir).unwrap()
+    }
+
+    #[test]
+    fn truncated_or_altered_files_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        trained(dir.path());
+        let model = generation(dir.path()).join(TENSORS);
+        let bytes = std::fs::read(&model).unwrap();
+        std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
+        let e = load(dir.path()).err().unwrap().to_string();
+        assert!(e.contains("corrupt") && e.contains("truncated or altered"), "{e}");
+        let mut flipped = bytes.clone();
+        flipped[bytes.len() - 3] ^= 0x40;
+        std::fs::write(&model, &flipped).unwrap();
+        assert!(matches!(load(dir.path()), Err(CheckpointError::Corrupt { .. })));
+        std::fs::write(&model, &bytes).unwrap();
+        load(dir.path()).unwrap();
+        let manifest = generation(dir.path()).join(MANIFEST);
+        std::fs::write(&manifest, "{ not json").unwrap();
+        let e = load(dir.path()).err().unwrap().to_string();
+        assert!(e.contains("manifest.json"), "{e}");
+        let empty = tempfile::tempdir().unwrap();
+        assert!(matches!(load(empty.path()), Err(CheckpointError::Missing(_))));
+    }
+
+    #[test]
+    fn other_tasks_and_sizes_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        trained(dir.path());
+        let mut other = spec();
+        other.name = "Hopper-v4".into();
+        let e = restore_agent(dir.path(), &other).err().unwrap().to_string();
+        assert!(e.contains("trained on PointReach-v0, not Hopper-v4"), "{e}");
+        let mut bigger = spec();
+        bigger.obs_dim = 3;
+        let e = restore_agent(dir.path(), &bigger).err().unwrap().to_string();
+        assert!(e.contains("sizes 2/2"), "{e}");
+        // A manifest edited to claim other sizes is caught by the tensors' shapes.
+        let m = generation(dir.path()).join(MANIFEST);
+        let text = std::fs::read_to_string(&m).unwrap().replace("\"obs_dim\": 2", "\"obs_dim\": 3");
+        std::fs::write(&m, text).unwrap();
+        let e = restore_agent(dir.path(), &bigger).err().unwrap().to_string();
+        assert!(e.contains("shape"), "{e}");
+    }
+
+    #[test]
+    fn an_interrupted_save_leaves_the_previous_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        trained(dir.path());
+        let before = load(dir.path()).unwrap().manifest;
+        // What a crash mid-write leaves: a partial generation that LATEST does not name.
+        let partial = dir.path().join(".step-0000000099.partial-1");
+        std::fs::create_dir(&partial).unwrap();
+        std::fs::write(partial.join(TENSORS), b"half").unwrap();
+        assert_eq!(load(dir.path()).unwrap().manifest, before);
+        // The next save cleans it up.
+        trained(dir.path());
+        assert!(!partial.exists());
+        load(dir.path()).unwrap();
     }
 }

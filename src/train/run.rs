@@ -203,3 +203,80 @@ pub fn restore_agent(path: &Path, spec: &crate::envs::TaskSpec) -> Result<(Onlin
     agent.restore_rng(&loaded.manifest.agent_rng);
     Ok((agent, config, algo))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bench::RandomPolicy;
+    use crate::envs::point::PointReach;
+    use crate::train::evaluate::EVAL_SEED_BASE;
+
+    const EPISODE: usize = 25;
+
+    fn point_config() -> Config {
+        let mut c = Config::for_task(crate::envs::TaskId::Hopper);
+        c.task = crate::envs::point::NAME.to_string();
+        c.fql.hidden = 64;
+        c.fql.cvae_hidden = 64;
+        c.fql.candidates = 16;
+        c.fql.target_candidates = 4;
+        c.fql.critic_lr = 1e-3;
+        c.fql.tau = 0.005;
+        c.fql.beta = 0.5;
+        c.common.batch_size = 64;
+        c.common.learning_starts = 500;
+        c.common.eval_every = 1000;
+        c.common.eval_episodes = 10;
+        c
+    }
+
+    fn run(seed: u64, steps: u64, out: &Path) -> RunSummary {
+        let info = RunInfo { algo: Algo::Fql, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into() };
+        let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
+        train(&info, &point_config(), &mut env, &mut eval_env, out, &mut |_| {}).unwrap()
+    }
+
+    fn random_policy_return() -> f64 {
+        let mut env = PointReach::new(EPISODE);
+        let mut policy = RandomPolicy::new(&env, 0);
+        let mut total = 0.0;
+        for i in 0..10 {
+            env.reset(EVAL_SEED_BASE + i).unwrap();
+            for _ in 0..EPISODE {
+                total += env.step(&policy.act()).unwrap().reward;
+            }
+        }
+        total / 10.0
+    }
+
+    #[test]
+    fn fql_learns_to_reach() {
+        let dir = tempfile::tempdir().unwrap();
+        let summary = run(3, 3000, dir.path());
+        let random = random_policy_return();
+        let last = summary.evaluations.last().unwrap().mean;
+        // Random pushes wander (≈ -25 per episode); walking straight to the origin scores ≈ -1.5.
+        assert!(random < -12.0, "random policy {random}");
+        assert!(last > -7.0, "FQL after 3000 steps: {last} (random {random}); evaluations {:?}",
+                summary.evaluations.iter().map(|e| e.mean).collect::<Vec<_>>());
+        for f in ["run.json", "config.toml", "evaluations.jsonl", "episodes.jsonl", "losses.jsonl"] {
+            assert!(dir.path().join(f).is_file(), "{f}");
+        }
+        let evals = std::fs::read_to_string(dir.path().join("evaluations.jsonl")).unwrap();
+        assert_eq!(evals.lines().count(), 3);
+        let losses = std::fs::read_to_string(dir.path().join("losses.jsonl")).unwrap();
+        assert!(losses.lines().last().unwrap().contains("\"kl_salient\""));
+    }
+
+    #[test]
+    fn same_seed_same_run() {
+        let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let ra = run(11, 1200, a.path());
+        let rb = run(11, 1200, b.path());
+        let rc = run(12, 1200, c.path());
+        assert_eq!(ra.evaluations, rb.evaluations);
+        let read = |d: &Path| std::fs::read(d.join("checkpoint").join(std::fs::read_to_string(d.join("checkpoint/LATEST")).unwrap()).join("model.safetensors")).unwrap();
+        assert_eq!(read(a.path()), read(b.path()), "bit-identical networks");
+        assert_ne!(ra.evaluations, rc.evaluations);
+    }
+}
