@@ -104,7 +104,7 @@ pub struct TrainStepBench {
     pub ms_per_step: f64,
     pub peak_gflops: f64,
     pub flops_per_step: f64,
-    /// (part, ms per step, GFLOP per step)
+    /// (part, mean ms per step, GFLOP per step)
     pub parts: Vec<(&'static str, f64, f64)>,
 }
 
@@ -167,14 +167,23 @@ pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepB
         fql.act(&obs, true)?;
         fql.train_step(&buffer)?;
     }
-    let peak_gflops = matmul_peak_gflops(10)?;
+    // This machine is shared: the peak is the best of several measurements spread over the run, and the step
+    // time is the median step, so that a neighbour's burst moves neither much.
+    let mut peak_gflops = matmul_peak_gflops(5)?;
     fql.profile = Some(PartTimes::default());
-    let start = Instant::now();
-    for _ in 0..steps {
+    let mut times = Vec::with_capacity(steps);
+    for i in 0..steps {
+        let start = Instant::now();
         fql.act(&obs, true)?;
         fql.train_step(&buffer)?;
+        times.push(start.elapsed().as_secs_f64());
+        if i == steps / 2 {
+            peak_gflops = peak_gflops.max(matmul_peak_gflops(5)?);
+        }
     }
-    let elapsed = start.elapsed().as_secs_f64();
+    peak_gflops = peak_gflops.max(matmul_peak_gflops(5)?);
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
     let profile = fql.profile.take().unwrap_or_default();
     let flops = step_flops(s, d, cfg.common.batch_size, &cfg.fql);
     let parts = profile
@@ -186,7 +195,7 @@ pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepB
     Ok(TrainStepBench {
         steps,
         threads,
-        ms_per_step: elapsed * 1e3 / steps as f64,
+        ms_per_step: median * 1e3,
         peak_gflops,
         flops_per_step: flops.iter().sum(),
         parts,

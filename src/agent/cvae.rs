@@ -9,6 +9,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use super::config::TcMode;
+use super::kernels::Act;
 use super::nets::{Linear, Mlp, OutputActivation, ParamInit};
 
 /// log-std heads are clamped to this range.
@@ -43,7 +44,7 @@ impl Encoder {
 
     /// Encodes `x = [s, a]`; `noise` is standard normal of the latent's shape.
     pub fn encode(&self, x: &Tensor, noise: &Tensor) -> Result<Latent> {
-        let h = self.l1.forward(&self.l0.forward(x)?.relu()?)?.relu()?;
+        let h = self.l1.apply(&self.l0.apply(x, Act::Relu, false)?, Act::Relu, false)?;
         let mean = self.mean.forward(&h)?;
         let log_std = self.log_std.forward(&h)?.clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)?;
         let sample = (&mean + (log_std.exp()? * noise)?)?;

@@ -4,6 +4,7 @@ pub mod action_scale;
 pub mod config;
 pub mod cvae;
 pub mod fql;
+pub mod kernels;
 pub mod nets;
 pub mod orthonormal;
 pub mod replay_buffer;

@@ -5,6 +5,8 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 use rand::Rng;
 
+use super::kernels::{self, Act, AdamUpdate, SoftUpdate};
+
 /// Creates named, seeded parameters in a [`VarMap`] (candle's own initialisers draw from an unseeded RNG).
 pub struct ParamInit<'a, R: Rng> {
     pub map: &'a VarMap,
@@ -50,24 +52,19 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, false)
+        self.apply(x, Act::Identity, false)
     }
 
     /// Forward through constant copies of the weights: gradients reach `x` but no parameter.
     pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, true)
+        self.apply(x, Act::Identity, true)
     }
 
-    fn apply(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
+    /// `act(x·W + b)` as one fused op; `frozen` uses constant copies of the weights.
+    pub fn apply(&self, x: &Tensor, act: Act, frozen: bool) -> Result<Tensor> {
         let w = if frozen { self.weight.as_tensor().detach() } else { self.weight.as_tensor().clone() };
-        let y = x.matmul(&w)?;
-        match &self.bias {
-            None => Ok(y),
-            Some(b) => {
-                let b = if frozen { b.as_tensor().detach() } else { b.as_tensor().clone() };
-                y.broadcast_add(&b)
-            }
-        }
+        let b = self.bias.as_ref().map(|b| if frozen { b.as_tensor().detach() } else { b.as_tensor().clone() });
+        kernels::linear(x, &w, b.as_ref(), act)
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -110,15 +107,14 @@ impl Mlp {
     fn apply(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            h = l.apply(&h, frozen)?;
-            if i + 1 < self.layers.len() {
-                h = h.relu()?;
-            }
+            let act = match (i + 1 < self.layers.len(), self.output) {
+                (true, _) => Act::Relu,
+                (false, OutputActivation::Identity) => Act::Identity,
+                (false, OutputActivation::Tanh) => Act::Tanh,
+            };
+            h = l.apply(&h, act, frozen)?;
         }
-        match self.output {
-            OutputActivation::Identity => Ok(h),
-            OutputActivation::Tanh => h.tanh(),
-        }
+        Ok(h)
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -129,7 +125,7 @@ impl Mlp {
 /// `θ' ← τθ + (1 - τ)θ'` for matching parameter lists.
 pub fn soft_update(target: &[Var], source: &[Var], tau: f64) -> Result<()> {
     for (t, s) in target.iter().zip(source) {
-        t.set(&((s.as_tensor() * tau)? + (t.as_tensor() * (1.0 - tau))?)?)?;
+        t.as_tensor().inplace_op2(s.as_tensor(), &SoftUpdate(tau as f32))?;
     }
     Ok(())
 }
@@ -143,7 +139,7 @@ pub fn copy_into(target: &[Var], source: &[Var]) -> Result<()> {
 }
 
 /// Adam as PyTorch implements it (`torch.optim.Adam`, no weight decay, no amsgrad), with its state exposed
-/// so that it can be checkpointed.
+/// so that it can be checkpointed. Each step is one fused in-place loop per parameter.
 pub struct Adam {
     pub lr: f64,
     pub beta1: f64,
@@ -151,15 +147,14 @@ pub struct Adam {
     pub eps: f64,
     pub steps: u64,
     params: Vec<Var>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
 }
 
 impl Adam {
     pub fn new(params: Vec<Var>, lr: f64) -> Result<Adam> {
-        let zeros = |p: &Var| Tensor::zeros(p.shape(), DType::F32, p.device());
-        let m = params.iter().map(zeros).collect::<Result<_>>()?;
-        let v = params.iter().map(zeros).collect::<Result<_>>()?;
+        let m = params.iter().map(|p| vec![0.0; p.elem_count()]).collect();
+        let v = params.iter().map(|p| vec![0.0; p.elem_count()]).collect();
         Ok(Adam { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, steps: 0, params, m, v })
     }
 
@@ -170,18 +165,21 @@ impl Adam {
     /// One update from the gradients in `grads`; parameters without a gradient are left alone.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.steps += 1;
-        let bc1 = 1.0 - self.beta1.powi(self.steps as i32);
-        let bc2 = 1.0 - self.beta2.powi(self.steps as i32);
+        let bias_correction1 = (1.0 - self.beta1.powi(self.steps as i32)) as f32;
+        let bias_correction2_sqrt = (1.0 - self.beta2.powi(self.steps as i32)).sqrt() as f32;
         for ((p, m), v) in self.params.iter().zip(&mut self.m).zip(&mut self.v) {
             let Some(g) = grads.get(p.as_tensor()) else { continue };
-            // Detached: gradients carry their op graph, and moments built from them would keep every past
-            // step's graph alive.
-            let g = g.detach();
-            *m = ((&*m * self.beta1)? + (&g * (1.0 - self.beta1))?)?.detach();
-            *v = ((&*v * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?.detach();
-            let denom = ((v.sqrt()? / bc2.sqrt())? + self.eps)?;
-            let update = ((&*m / denom)? * (self.lr / bc1))?;
-            p.set(&(p.as_tensor() - update)?)?;
+            let update = AdamUpdate {
+                m: std::cell::RefCell::new(m.as_mut_slice()),
+                v: std::cell::RefCell::new(v.as_mut_slice()),
+                lr: self.lr as f32,
+                beta1: self.beta1 as f32,
+                beta2: self.beta2 as f32,
+                eps: self.eps as f32,
+                bias_correction1,
+                bias_correction2_sqrt,
+            };
+            p.as_tensor().inplace_op2(&g.contiguous()?, &update)?;
         }
         Ok(())
     }
@@ -189,9 +187,11 @@ impl Adam {
     /// The moment estimates, named `prefix.{i}.m` / `prefix.{i}.v`, for checkpoints.
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
         let mut out = Vec::new();
-        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
-            out.push((format!("{prefix}.{i}.m"), m.clone()));
-            out.push((format!("{prefix}.{i}.v"), v.clone()));
+        for (i, p) in self.params.iter().enumerate() {
+            for (which, values) in [("m", &self.m[i]), ("v", &self.v[i])] {
+                let t = Tensor::from_slice(values, p.shape(), p.device()).expect("moments match their parameter");
+                out.push((format!("{prefix}.{i}.{which}"), t));
+            }
         }
         out
     }
@@ -205,7 +205,7 @@ impl Adam {
                 if t.shape() != self.params[i].shape() {
                     candle_core::bail!("optimiser state {key} has shape {:?}, expected {:?}", t.dims(), self.params[i].dims());
                 }
-                *slot = t.to_dtype(DType::F32)?;
+                *slot = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
             }
         }
         self.steps = steps;
@@ -254,6 +254,7 @@ mod tests {
             adam.step(&loss.backward().unwrap()).unwrap();
         }
         assert!(adam.state("a").iter().all(|(_, t)| !t.track_op()));
+        assert!(!p.as_tensor().detach().track_op());
     }
 
     #[test]

@@ -115,7 +115,8 @@ fn main() {
     };
     if let Some(t) = threads {
         std::env::set_var("RAYON_NUM_THREADS", t.to_string());
-        std::env::set_var("CANDLE_NUM_THREADS", t.to_string());
+        // candle's element-wise pool spins while it waits; its passes are memory-bound, so one thread serves.
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -232,8 +233,8 @@ fn bench_train_step(id: TaskId, threads: usize, steps: usize) -> Result<()> {
         println!("{name:<26} {ms:>10.2} {gflop:>10.3} {floor:>12.2} {:>9.0}%", share * 100.0);
     }
     let floor = b.flops_per_step / 1e9 / b.peak_gflops * 1e3;
-    println!("{:<26} {:>10.2} {:>10.3} {:>12.2} {:>9.0}%", "total", b.ms_per_step, b.flops_per_step / 1e9, floor, b.peak_share() * 100.0);
-    println!("matmul peak (4096x512 @ 512x512, same kernels): {:.1} GFLOP/s; achieved {:.1} GFLOP/s", b.peak_gflops, b.achieved_gflops());
+    println!("{:<26} {:>10.2} {:>10.3} {:>12.2} {:>9.0}%", "total (median step)", b.ms_per_step, b.flops_per_step / 1e9, floor, b.peak_share() * 100.0);
+    println!("matmul peak (4096x512 @ 512x512, same kernels, best of 3 spread over the run): {:.1} GFLOP/s; achieved {:.1} GFLOP/s", b.peak_gflops, b.achieved_gflops());
     println!("ms_per_step={:.2} peak_share={:.3}", b.ms_per_step, b.peak_share());
     Ok(())
 }
