@@ -3,14 +3,14 @@
 
 use std::collections::HashMap;
 
-use candle_core::{DType, Device, Result, Tensor, Var, D};
+use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{Background, CommonConfig, FqlConfig, TcMode};
-use super::cvae::{clipped_normal, kl_to_standard_normal, normal, tc_pairs, ContrastiveVae, Discriminator};
+use super::cvae::{kl_to_standard_normal, normal, tc_pairs, ContrastiveVae, Discriminator};
 use super::nets::{copy_into, soft_update, Adam, Mlp, OutputActivation, ParamInit};
 use super::orthonormal;
 use super::replay_buffer::{Batch, ReplayBuffer};
@@ -153,6 +153,21 @@ fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
     x.unsqueeze(1)?.broadcast_as((n, k, f))?.contiguous()?.reshape((n * k, f))
 }
 
+/// Rows `[s_i, parts...]` where row `r` pairs state `r / k` with row `r` of each part (`(values, width)`).
+fn rows_with_state(states: &[f32], obs_dim: usize, k: usize, parts: &[(&[f32], usize)]) -> Vec<f32> {
+    let rows = states.len() / obs_dim * k;
+    let width = obs_dim + parts.iter().map(|p| p.1).sum::<usize>();
+    let mut x = Vec::with_capacity(rows * width);
+    for r in 0..rows {
+        let i = r / k;
+        x.extend_from_slice(&states[i * obs_dim..(i + 1) * obs_dim]);
+        for (values, w) in parts {
+            x.extend_from_slice(&values[r * w..(r + 1) * w]);
+        }
+    }
+    x
+}
+
 impl Fql {
     pub fn new(common: CommonConfig, cfg: FqlConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Result<Fql> {
         if act_dim < 2 && cfg.background != Background::Zero {
@@ -209,23 +224,42 @@ impl Fql {
         self.train_steps
     }
 
-    /// `μ(s, ã)` for decoder samples `ã`, rows of `s` each with one sample; no gradient anywhere.
-    fn refined_samples(&mut self, s: &Tensor, actor: &Mlp) -> Result<Tensor> {
-        let n = s.dims()[0];
+    /// Decoder samples `ã` for `k` rows per state (`states` is `n × S`): `z, s̄ ~ N(0, I)` clipped to
+    /// `[-1, 1]`, all `z` drawn before all `s̄`. No gradient.
+    fn decode_samples(&mut self, states: &[f32], k: usize) -> Result<Vec<f32>> {
+        let rows = states.len() / self.obs_dim * k;
         let latent = self.cvae.latent;
-        let z = clipped_normal(&mut self.rng, n, latent, &self.device)?;
-        let salient = clipped_normal(&mut self.rng, n, latent, &self.device)?;
-        let tilde = self.cvae.decoder.forward_frozen(&cat(&[s, &z, &salient])?)?;
-        actor.forward_frozen(&cat(&[s, &tilde])?)
+        let draw = |rng: &mut ChaCha8Rng| -> Vec<f32> {
+            (0..rows * latent).map(|_| rng.sample::<f32, _>(StandardNormal).clamp(-1.0, 1.0)).collect()
+        };
+        let z = draw(&mut self.rng);
+        let salient = draw(&mut self.rng);
+        let x = rows_with_state(states, self.obs_dim, k, &[(&z, latent), (&salient, latent)]);
+        let mut tilde = Vec::new();
+        self.cvae.decoder.infer(&x, rows, &mut tilde)?;
+        Ok(tilde)
     }
 
-    /// The `m` refined candidates for one state with their `Q1` values (spec §4).
-    pub fn candidates(&mut self, obs: &[f32]) -> Result<(Tensor, Vec<f32>)> {
-        let s = Tensor::from_slice(obs, (1, self.obs_dim), &self.device)?;
-        let s = s.broadcast_as((self.cfg.candidates, self.obs_dim))?.contiguous()?;
-        let actor = self.actor.clone();
-        let a = self.refined_samples(&s, &actor)?;
-        let q = self.critic.q1.forward_frozen(&cat(&[&s, &a])?)?.flatten_all()?.to_vec1::<f32>()?;
+    /// `net([s, a])` for `k` consecutive rows of `actions` per state. No gradient.
+    fn on_state_action(&self, net: &Mlp, states: &[f32], k: usize, actions: &[f32]) -> Result<Vec<f32>> {
+        let rows = actions.len() / self.act_dim;
+        let x = rows_with_state(states, self.obs_dim, k, &[(actions, self.act_dim)]);
+        let mut out = Vec::new();
+        net.infer(&x, rows, &mut out)?;
+        Ok(out)
+    }
+
+    /// `μ(s, ã)` for `k` decoder samples per state, with `actor` (the actor or its target). No gradient.
+    fn refined_samples(&mut self, states: &[f32], k: usize, target: bool) -> Result<Vec<f32>> {
+        let tilde = self.decode_samples(states, k)?;
+        let actor = if target { &self.actor_target } else { &self.actor };
+        self.on_state_action(actor, states, k, &tilde)
+    }
+
+    /// The `m` refined candidates for one state (`m × D`, row-major) with their `Q1` values (spec §4).
+    pub fn candidates(&mut self, obs: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let a = self.refined_samples(obs, self.cfg.candidates, false)?;
+        let q = self.on_state_action(&self.critic.q1, obs, self.cfg.candidates, &a)?;
         Ok((a, q))
     }
 
@@ -240,12 +274,10 @@ impl Fql {
                 for (row, out) in batch.action.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
                     orthonormal::complement(row, out);
                 }
-                let vs = Tensor::from_vec(basis.clone(), (n * k, d), &self.device)?;
-                let s_rep = repeat_rows(s, k)?;
                 if self.cfg.background == Background::Augmentation {
-                    return Ok((s_rep, vs));
+                    return Ok((repeat_rows(s, k)?, Tensor::from_vec(basis, (n * k, d), &self.device)?));
                 }
-                let q = self.critic.q1.forward_frozen(&cat(&[&s_rep, &vs])?)?.flatten_all()?.to_vec1::<f32>()?;
+                let q = self.on_state_action(&self.critic.q1, &batch.obs, k, &basis)?;
                 let mut chosen = Vec::with_capacity(n * d);
                 for i in 0..n {
                     let j = argmin(&q[i * k..(i + 1) * k]);
@@ -290,16 +322,21 @@ impl Fql {
     }
 
     /// The critic target of step 3: `r + γ(1 - done)·max_c min(Q1', Q2')(s', μ'(s', decode(s')))`.
-    pub fn critic_target(&mut self, next_obs: &Tensor, reward: &Tensor, done: &Tensor) -> Result<Tensor> {
-        let (n, c) = (next_obs.dims()[0], self.cfg.target_candidates);
-        let s2 = repeat_rows(next_obs, c)?;
-        let actor_target = self.actor_target.clone();
-        let a2 = self.refined_samples(&s2, &actor_target)?;
-        let x = cat(&[&s2, &a2])?;
-        let q = self.critic_target.q1.forward_frozen(&x)?.minimum(&self.critic_target.q2.forward_frozen(&x)?)?;
-        let best = q.reshape((n, c))?.max_keepdim(D::Minus1)?;
-        let not_done = (1.0 - done)?;
-        (reward + (not_done * best)?.affine(self.common.gamma, 0.0)?)?.detach().contiguous()
+    pub fn critic_target(&mut self, next_obs: &[f32], reward: &[f32], done: &[f32]) -> Result<Vec<f32>> {
+        let c = self.cfg.target_candidates;
+        let a2 = self.refined_samples(next_obs, c, true)?;
+        let q1 = self.on_state_action(&self.critic_target.q1, next_obs, c, &a2)?;
+        let q2 = self.on_state_action(&self.critic_target.q2, next_obs, c, &a2)?;
+        let gamma = self.common.gamma as f32;
+        Ok(reward
+            .iter()
+            .zip(done)
+            .enumerate()
+            .map(|(i, (r, d))| {
+                let best = (i * c..(i + 1) * c).map(|j| q1[j].min(q2[j])).fold(f32::NEG_INFINITY, f32::max);
+                r + gamma * (1.0 - d) * best
+            })
+            .collect())
     }
 
     fn update_critic(&mut self, s: &Tensor, a: &Tensor, y: &Tensor, losses: &mut Losses) -> Result<()> {
@@ -316,10 +353,8 @@ impl Fql {
     /// Step 4: `-mean Q1(s, μ(s, ã))`; only the actor's weights get gradients.
     fn update_actor(&mut self, s: &Tensor, losses: &mut Losses) -> Result<()> {
         let n = s.dims()[0];
-        let latent = self.cvae.latent;
-        let z = clipped_normal(&mut self.rng, n, latent, &self.device)?;
-        let salient = clipped_normal(&mut self.rng, n, latent, &self.device)?;
-        let tilde = self.cvae.decoder.forward_frozen(&cat(&[s, &z, &salient])?)?;
+        let tilde = self.decode_samples(&s.flatten_all()?.to_vec1::<f32>()?, 1)?;
+        let tilde = Tensor::from_vec(tilde, (n, self.act_dim), &self.device)?;
         let a = self.actor.forward(&cat(&[s, &tilde])?)?;
         let loss = self.critic.q1.forward_frozen(&cat(&[s, &a])?)?.mean_all()?.neg()?;
         self.opt_actor.step(&loss.backward()?)?;
@@ -370,7 +405,8 @@ impl Learner for Fql {
         let t = std::time::Instant::now();
         let (candidates, q) = self.candidates(obs)?;
         let best = argmax(&q);
-        let mut action = candidates.get(best)?.to_vec1::<f32>()?;
+        let d = self.act_dim;
+        let mut action = candidates[best * d..(best + 1) * d].to_vec();
         if explore {
             let sigma = self.common.exploration_noise as f32;
             for a in &mut action {
@@ -385,12 +421,9 @@ impl Learner for Fql {
         let mut batch = std::mem::take(&mut self.batch);
         buffer.sample_into(self.common.batch_size, &mut self.rng, &mut batch);
         let (n, sd, ad) = (batch.n, self.obs_dim, self.act_dim);
-        let dev = &self.device;
-        let s = Tensor::from_slice(&batch.obs, (n, sd), dev)?;
-        let a = Tensor::from_slice(&batch.action, (n, ad), dev)?;
-        let r = Tensor::from_slice(&batch.reward, (n, 1), dev)?;
-        let s2 = Tensor::from_slice(&batch.next_obs, (n, sd), dev)?;
-        let done = Tensor::from_slice(&batch.done, (n, 1), dev)?;
+        let dev = self.device.clone();
+        let s = Tensor::from_slice(&batch.obs, (n, sd), &dev)?;
+        let a = Tensor::from_slice(&batch.action, (n, ad), &dev)?;
         let mut losses = Losses::new();
 
         // 1. Background actions.
@@ -403,7 +436,7 @@ impl Learner for Fql {
         add_elapsed(&mut self.profile, |p| &mut p.cvae, t);
         // 3. Critic update towards the batch-constrained target.
         let t = std::time::Instant::now();
-        let y = self.critic_target(&s2, &r, &done)?;
+        let y = Tensor::from_vec(self.critic_target(&batch.next_obs, &batch.reward, &batch.done)?, (n, 1), &dev)?;
         add_elapsed(&mut self.profile, |p| &mut p.target, t);
         let t = std::time::Instant::now();
         self.update_critic(&s, &a, &y, &mut losses)?;
@@ -537,11 +570,8 @@ pub(crate) mod tests {
         let mut f = Fql::new(c.common.clone(), c.fql, 2, 2, 7).unwrap();
         let next_obs = [0.3f32, -0.2, -0.5, 0.9];
         let (reward, done) = ([1.5f32, -0.25], [0.0f32, 1.0]);
-        let s2 = Tensor::from_slice(&next_obs, (2, 2), &f.device).unwrap();
-        let r = Tensor::from_slice(&reward, (2, 1), &f.device).unwrap();
-        let dn = Tensor::from_slice(&done, (2, 1), &f.device).unwrap();
         let mut rng = RngState::of(&f.rng).restore();
-        let y = f.critic_target(&s2, &r, &dn).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let y = f.critic_target(&next_obs, &reward, &done).unwrap();
 
         // By hand: the same latent draws (all z first, then all s̄), then each network in f64.
         let (c_, latent) = (3, 4);
@@ -671,7 +701,7 @@ pub(crate) mod tests {
         let out = f.act(&obs, false).unwrap();
         let best = argmax(&q);
         assert_eq!(out.q, q[best]);
-        assert_eq!(out.action, cands.get(best).unwrap().to_vec1::<f32>().unwrap());
+        assert_eq!(out.action, &cands[2 * best..2 * best + 2]);
         assert!(q.iter().all(|&v| v <= out.q));
         for _ in 0..50 {
             assert!(f.act(&obs, true).unwrap().action.iter().all(|a| (-1.0..=1.0).contains(a)));

@@ -319,3 +319,97 @@ mod tests {
         }
     }
 }
+
+/// A read-only view of one layer's weights, for inference without candle's graph.
+pub struct LayerRef<'a> {
+    pub w: &'a [f32],
+    pub b: Option<&'a [f32]>,
+    pub inputs: usize,
+    pub outputs: usize,
+    pub act: Act,
+}
+
+/// Holds the read locks of a set of parameter tensors for as long as their views are used.
+pub struct Pinned<'t> {
+    guards: Vec<(candle_core::StorageRef<'t>, &'t Layout)>,
+}
+
+impl<'t> Pinned<'t> {
+    pub fn new(tensors: &'t [Tensor]) -> Pinned<'t> {
+        Pinned { guards: tensors.iter().map(|t| t.storage_and_layout()).collect() }
+    }
+
+    pub fn slice(&self, i: usize) -> Result<&[f32]> {
+        let (s, l) = &self.guards[i];
+        storage_f32(s, l, "parameter")
+    }
+}
+
+/// Rows per block of [`infer`]: a block's widest intermediate (256 × 512 f32, 512 KiB) stays in cache.
+const BLOCK: usize = 256;
+
+/// Runs `x (rows×in)` through `layers` block by block, each block through every layer before the next, so
+/// that no intermediate leaves the cache; blocks are spread over the thread pool. `out` receives
+/// `rows × last.outputs`. Each block's arithmetic is the same whatever the thread count.
+pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>) {
+    use rayon::prelude::*;
+    let last = layers.last().expect("at least one layer");
+    let (inputs, outputs) = (layers[0].inputs, last.outputs);
+    out.clear();
+    out.resize(rows * outputs, 0.0);
+    let run_block = |(k, dst): (usize, &mut [f32])| {
+        let start = k * BLOCK;
+        let n = dst.len() / outputs;
+        infer_block(&x[start * inputs..(start + n) * inputs], n, layers, dst);
+    };
+    if candle_core::utils::get_num_threads() > 1 && rows > BLOCK {
+        out.par_chunks_mut(BLOCK * outputs).enumerate().for_each(run_block);
+    } else {
+        out.chunks_mut(BLOCK * outputs).enumerate().for_each(run_block);
+    }
+}
+
+fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], out: &mut [f32]) {
+    let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
+    let mut bufs = [output_buffer(n * widest), output_buffer(n * widest)];
+    for (i, l) in layers.iter().enumerate() {
+        let (left, right) = bufs.split_at_mut(1);
+        let (read, write) = if i % 2 == 0 { (&right[0], &mut left[0]) } else { (&left[0], &mut right[0]) };
+        let src: &[f32] = if i == 0 { x } else { &read[..n * l.inputs] };
+        let y = &mut write[..n * l.outputs];
+        if let Some(bias) = l.b {
+            for row in y.chunks_exact_mut(l.outputs) {
+                row.copy_from_slice(bias);
+            }
+        }
+        gemm_into_serial(y, l.b.is_some(), n, l.outputs, l.inputs, src, l.inputs, 1, l.w, l.outputs, 1);
+        match l.act {
+            Act::Identity => {}
+            Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Act::Tanh => y.iter_mut().for_each(|v| *v = v.tanh()),
+        }
+    }
+    let last = layers.len() - 1;
+    out.copy_from_slice(&bufs[last % 2][..out.len()]);
+}
+
+/// [`gemm_into`] on the calling thread: blocks are small, and the callers split work across threads.
+#[allow(clippy::too_many_arguments)]
+fn gemm_into_serial(dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize) {
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: as in `gemm_into`.
+    unsafe {
+        gemm::gemm(
+            m, n, k,
+            dst.as_mut_ptr(), 1, n as isize, accumulate,
+            a.as_ptr(), a_cs as isize, a_rs as isize,
+            b.as_ptr(), b_cs as isize, b_rs as isize,
+            1.0, 1.0, false, false, false, Parallelism::None,
+        )
+    }
+}

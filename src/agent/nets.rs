@@ -5,7 +5,7 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 use rand::Rng;
 
-use super::kernels::{self, Act, AdamUpdate, SoftUpdate};
+use super::kernels::{self, Act, AdamUpdate, LayerRef, Pinned, SoftUpdate};
 
 /// Creates named, seeded parameters in a [`VarMap`] (candle's own initialisers draw from an unseeded RNG).
 pub struct ParamInit<'a, R: Rng> {
@@ -107,18 +107,45 @@ impl Mlp {
     fn apply(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            let act = match (i + 1 < self.layers.len(), self.output) {
-                (true, _) => Act::Relu,
-                (false, OutputActivation::Identity) => Act::Identity,
-                (false, OutputActivation::Tanh) => Act::Tanh,
-            };
-            h = l.apply(&h, act, frozen)?;
+            h = l.apply(&h, self.act_of(i), frozen)?;
         }
         Ok(h)
     }
 
     pub fn vars(&self) -> Vec<Var> {
         self.layers.iter().flat_map(Linear::vars).collect()
+    }
+
+    fn act_of(&self, i: usize) -> Act {
+        match (i + 1 < self.layers.len(), self.output) {
+            (true, _) => Act::Relu,
+            (false, OutputActivation::Identity) => Act::Identity,
+            (false, OutputActivation::Tanh) => Act::Tanh,
+        }
+    }
+
+    /// Runs `x (rows × in)` through the network outside candle's graph (no gradient), into `out`.
+    pub fn infer(&self, x: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<()> {
+        let tensors: Vec<Tensor> = self.vars().iter().map(|v| v.as_tensor().clone()).collect();
+        let pinned = Pinned::new(&tensors);
+        let mut layers = Vec::with_capacity(self.layers.len());
+        let mut next = 0;
+        for (i, l) in self.layers.iter().enumerate() {
+            let w = pinned.slice(next)?;
+            next += 1;
+            let b = if l.bias.is_some() {
+                next += 1;
+                Some(pinned.slice(next - 1)?)
+            } else {
+                None
+            };
+            layers.push(LayerRef { w, b, inputs: l.inputs(), outputs: l.outputs(), act: self.act_of(i) });
+        }
+        if x.len() != rows * self.layers[0].inputs() {
+            candle_core::bail!("infer: {} values for {rows} rows of {}", x.len(), self.layers[0].inputs());
+        }
+        kernels::infer(x, rows, &layers, out);
+        Ok(())
     }
 }
 
@@ -255,6 +282,24 @@ mod tests {
         }
         assert!(adam.state("a").iter().all(|(_, t)| !t.track_op()));
         assert!(!p.as_tensor().detach().track_op());
+    }
+
+    #[test]
+    fn inference_path_matches_the_graph_path() {
+        let map = VarMap::new();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu };
+        for (bias, out) in [(true, OutputActivation::Tanh), (false, OutputActivation::Identity)] {
+            let mlp = Mlp::new(&mut init, if bias { "a" } else { "b" }, &[7, 33, 20, 3], bias, out).unwrap();
+            // 600 rows: more than two of infer's blocks, the last one short.
+            let x: Vec<f32> = (0..600 * 7).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+            let graph = mlp.forward(&Tensor::from_slice(&x, (600, 7), &Device::Cpu).unwrap()).unwrap();
+            let mut fast = Vec::new();
+            mlp.infer(&x, 600, &mut fast).unwrap();
+            let graph = graph.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(fast.len(), graph.len());
+            assert!(fast.iter().zip(&graph).all(|(a, b)| (a - b).abs() < 1e-5));
+        }
     }
 
     #[test]
