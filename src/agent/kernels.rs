@@ -17,13 +17,6 @@ pub enum Act {
     Tanh,
 }
 
-fn parallelism() -> Parallelism {
-    match candle_core::utils::get_num_threads() {
-        0 | 1 => Parallelism::None,
-        n => Parallelism::Rayon(n),
-    }
-}
-
 /// A contiguous f32 view of a CPU storage.
 fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else { candle_core::bail!("{what}: f32 expected") };
@@ -33,29 +26,62 @@ fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     }
 }
 
+/// Multiply-adds below which a product stays on one thread: waking a second costs more than it saves.
+const PARALLEL_WORK: usize = 16 << 20;
+
 /// `dst (m×n) = [dst +] a (m×k, row stride a_rs, column stride a_cs) · b (k×n, strides b_rs, b_cs)`.
+///
+/// With several threads the product is split into independent blocks of rows (or of columns, when there are
+/// few rows), each a serial gemm: gemm's own threading divides these small products too finely to pay, and
+/// blocks keep every element's arithmetic identical to the serial product.
 #[allow(clippy::too_many_arguments)]
 fn gemm_into(dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize) {
     debug_assert!(dst.len() >= m * n);
-    if m == 0 || n == 0 {
-        return;
+    let threads = candle_core::utils::get_num_threads().max(1);
+    const MIN_SPLIT: usize = 64;
+    if threads == 1 || m * n * k < PARALLEL_WORK || (m < 2 * MIN_SPLIT && n < 2 * MIN_SPLIT) {
+        return gemm_into_serial(dst, accumulate, m, n, k, a, a_rs, a_cs, b, b_rs, b_cs);
     }
-    if k == 0 {
-        if !accumulate {
-            dst[..m * n].fill(0.0);
-        }
-        return;
-    }
-    // SAFETY: every pointer is valid for the extents given by its slice, which the callers size exactly.
-    unsafe {
-        gemm::gemm(
-            m, n, k,
-            dst.as_mut_ptr(), 1, n as isize, accumulate,
-            a.as_ptr(), a_cs as isize, a_rs as isize,
-            b.as_ptr(), b_cs as isize, b_rs as isize,
-            1.0, 1.0, false, false, false, parallelism(),
-        )
-    }
+    /// Raw pointers to the parts of `dst`, `a`, `b` one block reads and writes.
+    #[derive(Clone, Copy)]
+    struct Block(*mut f32, *const f32, *const f32, usize, usize);
+    // SAFETY: blocks write disjoint parts of `dst` and only read `a` and `b`.
+    unsafe impl Send for Block {}
+    unsafe impl Sync for Block {}
+    let by_rows = m >= 2 * MIN_SPLIT;
+    let len = if by_rows { m } else { n };
+    let chunk = len.div_ceil(threads);
+    let blocks: Vec<Block> = (0..len)
+        .step_by(chunk)
+        .map(|start| {
+            let size = chunk.min(len - start);
+            // SAFETY: offsets stay inside the slices: `start < m` (rows) or `start < n` (columns).
+            unsafe {
+                if by_rows {
+                    Block(dst.as_mut_ptr().add(start * n), a.as_ptr().add(start * a_rs), b.as_ptr(), size, n)
+                } else {
+                    Block(dst.as_mut_ptr().add(start), a.as_ptr(), b.as_ptr().add(start * b_cs), m, size)
+                }
+            }
+        })
+        .collect();
+    use rayon::prelude::*;
+    blocks.par_iter().for_each(|&Block(d, pa, pb, bm, bn)| {
+        // SAFETY: as in `gemm_into_serial`; the block's extents lie inside the caller's slices.
+        unsafe { gemm_raw(d, n, accumulate, bm, bn, k, pa, a_rs, a_cs, pb, b_rs, b_cs) }
+    });
+}
+
+/// One serial gemm on raw pointers; `dst_rs` is the destination's row stride.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_raw(dst: *mut f32, dst_rs: usize, accumulate: bool, m: usize, n: usize, k: usize, a: *const f32, a_rs: usize, a_cs: usize, b: *const f32, b_rs: usize, b_cs: usize) {
+    gemm::gemm(
+        m, n, k,
+        dst, 1, dst_rs as isize, accumulate,
+        a, a_cs as isize, a_rs as isize,
+        b, b_cs as isize, b_rs as isize,
+        1.0, 1.0, false, false, false, Parallelism::None,
+    )
 }
 
 /// A buffer gemm will overwrite whole: zeroing it first would be a wasted pass over memory.
@@ -67,23 +93,41 @@ fn output_buffer(len: usize) -> Vec<f32> {
     v
 }
 
-/// `y = act(x·W + b)` for row-major `x (rows×in)`, `W (in×out)`, `b (out)`.
+/// `y = act(x·W + b)` for row-major `x (rows×in)`, `W (in×out)`, `b (out)`; with several threads, blocks of
+/// rows go to different threads whole (bias, product and activation), so no step waits on a serial pass.
 fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, outputs: usize, act: Act) -> Vec<f32> {
     let mut y = output_buffer(rows * outputs);
-    if let Some(b) = b {
-        for row in y.chunks_exact_mut(outputs) {
-            row.copy_from_slice(b);
+    let threads = candle_core::utils::get_num_threads().max(1);
+    let block_rows = if threads > 1 && rows * inputs * outputs >= PARALLEL_WORK { rows.div_ceil(threads) } else { rows.max(1) };
+    let run = |(k, yb): (usize, &mut [f32])| {
+        let start = k * block_rows;
+        let n = yb.len() / outputs.max(1);
+        if let Some(b) = b {
+            for row in yb.chunks_exact_mut(outputs) {
+                row.copy_from_slice(b);
+            }
         }
-    } else if inputs == 0 {
-        y.fill(0.0);
+        gemm_into_serial(yb, b.is_some(), n, outputs, inputs, &x[start * inputs..(start + n) * inputs], inputs, 1, w, outputs, 1);
+        activate(yb, act);
+    };
+    if outputs == 0 || rows == 0 {
+        return y;
     }
-    gemm_into(&mut y, b.is_some(), rows, outputs, inputs, x, inputs, 1, w, outputs, 1);
+    if block_rows < rows {
+        use rayon::prelude::*;
+        y.par_chunks_mut(block_rows * outputs).enumerate().for_each(run);
+    } else {
+        run((0, &mut y));
+    }
+    y
+}
+
+fn activate(y: &mut [f32], act: Act) {
     match act {
         Act::Identity => {}
         Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
         Act::Tanh => y.iter_mut().for_each(|v| *v = v.tanh()),
     }
-    y
 }
 
 /// The gradients of one fused layer, from its output `y` and the gradient `g` reaching it.
@@ -383,33 +427,25 @@ fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], out: &mut [f32]) {
             }
         }
         gemm_into_serial(y, l.b.is_some(), n, l.outputs, l.inputs, src, l.inputs, 1, l.w, l.outputs, 1);
-        match l.act {
-            Act::Identity => {}
-            Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
-            Act::Tanh => y.iter_mut().for_each(|v| *v = v.tanh()),
-        }
+        activate(y, l.act);
     }
     let last = layers.len() - 1;
     out.copy_from_slice(&bufs[last % 2][..out.len()]);
 }
 
-/// [`gemm_into`] on the calling thread: blocks are small, and the callers split work across threads.
+/// [`gemm_into`] on the calling thread.
 #[allow(clippy::too_many_arguments)]
 fn gemm_into_serial(dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize) {
+    debug_assert!(dst.len() >= m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
     if k == 0 {
         if !accumulate {
             dst[..m * n].fill(0.0);
         }
         return;
     }
-    // SAFETY: as in `gemm_into`.
-    unsafe {
-        gemm::gemm(
-            m, n, k,
-            dst.as_mut_ptr(), 1, n as isize, accumulate,
-            a.as_ptr(), a_cs as isize, a_rs as isize,
-            b.as_ptr(), b_cs as isize, b_rs as isize,
-            1.0, 1.0, false, false, false, Parallelism::None,
-        )
-    }
+    // SAFETY: every pointer is valid for the extents given by its slice, which the callers size exactly.
+    unsafe { gemm_raw(dst.as_mut_ptr(), n, accumulate, m, n, k, a.as_ptr(), a_rs, a_cs, b.as_ptr(), b_rs, b_cs) }
 }
