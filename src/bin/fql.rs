@@ -52,16 +52,29 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         threads: usize,
     },
-    /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds.
+    /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds (spec §7).
+    /// With --random instead, a uniformly random policy on the same seeds: the baseline a run must beat.
     Eval {
+        #[arg(long, required_unless_present = "random", conflicts_with = "random")]
+        checkpoint: Option<PathBuf>,
         #[arg(long)]
-        checkpoint: PathBuf,
+        random: bool,
         #[arg(long)]
         env: String,
         #[arg(long, default_value_t = 10)]
         episodes: usize,
         #[arg(long, default_value_t = 1)]
         threads: usize,
+    },
+    /// The paper's Step / Seed / Final (spec §7) per task and algorithm over run directories, as a table,
+    /// and one learning-curve PNG per task (mean ± std over seeds).
+    Report {
+        /// Run directories written by `fql train` (other files, such as earlier plots, are skipped).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// Where the PNGs go (default: the directory holding the first run).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Run episodes of a uniformly random policy and print their returns.
     Rollout {
@@ -149,7 +162,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train { env, seed, steps, out, algo, config, overrides, threads } => {
             train(&env, seed, steps, &out, &algo, config, &overrides, threads)
         }
-        Command::Eval { checkpoint, env, episodes, .. } => eval(&checkpoint, &env, episodes),
+        Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, &env, episodes),
+        Command::Eval { checkpoint: None, env, episodes, .. } => eval_random(&env, episodes),
+        Command::Report { runs, out } => report(&runs, out),
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps } } => bench_train_step(env.parse()?, threads, steps),
@@ -197,6 +212,43 @@ fn eval(checkpoint: &std::path::Path, env: &str, episodes: usize) -> Result<()> 
     }
     let mean = returns.iter().sum::<f64>() / returns.len() as f64;
     println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes (after {} training steps)", agent.env_steps);
+    Ok(())
+}
+
+fn eval_random(env: &str, episodes: usize) -> Result<()> {
+    let id: TaskId = env.parse()?;
+    let mut task = GymTask::new(id, TaskOptions::default())?;
+    let mut policy = RandomPolicy::new(&task, 0);
+    let returns = fql::train::evaluate::evaluate_policy(&mut task, episodes, |_| Ok(policy.act()))?;
+    for (i, r) in returns.iter().enumerate() {
+        println!("episode {i}: return {r:.3}");
+    }
+    let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+    println!("uniform random policy on {id}: mean return {mean:.3} over {episodes} episodes");
+    Ok(())
+}
+
+fn report(paths: &[PathBuf], out: Option<PathBuf>) -> Result<()> {
+    use fql::train::report;
+    let runs: Vec<report::RunData> = paths
+        .iter()
+        .filter(|p| {
+            let dir = p.is_dir();
+            if !dir {
+                tracing::info!("skipping {}: not a directory", p.display());
+            }
+            dir
+        })
+        .map(|p| report::load_run(p))
+        .collect::<Result<_>>()?;
+    anyhow::ensure!(!runs.is_empty(), "no run directories among {paths:?}");
+    let summaries = report::summarize(&runs)?;
+    print!("{}", report::table(&summaries));
+    let out = out.unwrap_or_else(|| runs[0].dir.parent().map(|p| p.to_path_buf()).unwrap_or_default());
+    let out = if out.as_os_str().is_empty() { PathBuf::from(".") } else { out };
+    for png in report::plot(&summaries, &out)? {
+        println!("learning curves: {}", png.display());
+    }
     Ok(())
 }
 

@@ -8,15 +8,24 @@ use super::agent::OnlineAgent;
 /// Reset seeds of the evaluation episodes: fixed, and far from the training episodes' derived seeds.
 pub const EVAL_SEED_BASE: u64 = 0xE7A1_0000;
 
-/// Returns of `episodes` evaluation episodes.
+/// Returns of `episodes` evaluation episodes of the agent.
 pub fn evaluate(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize) -> anyhow::Result<Vec<f64>> {
+    evaluate_policy(env, episodes, |obs| Ok(agent.act(obs, false)?.env_action))
+}
+
+/// Returns of `episodes` evaluation episodes of any policy (observation -> environment action): the same
+/// seeds and scoring for a learner and for the baselines it is compared with.
+pub fn evaluate_policy(
+    env: &mut dyn Task,
+    episodes: usize,
+    mut policy: impl FnMut(&[f64]) -> anyhow::Result<Vec<f64>>,
+) -> anyhow::Result<Vec<f64>> {
     (0..episodes as u64)
         .map(|i| {
             let mut obs = env.reset(EVAL_SEED_BASE + i)?;
             let mut ret = 0.0;
             loop {
-                let d = agent.act(&obs, false)?;
-                let s = env.step(&d.env_action)?;
+                let s = env.step(&policy(&obs)?)?;
                 ret += s.reward;
                 obs = s.obs;
                 if s.terminated || s.truncated {

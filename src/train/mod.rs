@@ -4,4 +4,5 @@
 pub mod agent;
 pub mod checkpoint;
 pub mod evaluate;
+pub mod report;
 pub mod run;

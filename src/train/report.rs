@@ -1,0 +1,231 @@
+//! `fql report`: the paper's Step / Seed / Final metrics (spec §7) over runs, and learning-curve plots.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+
+use super::run::{Evaluation, RunInfo};
+
+/// One run directory as `fql train` left it.
+pub struct RunData {
+    pub dir: PathBuf,
+    pub info: RunInfo,
+    pub evaluations: Vec<Evaluation>,
+}
+
+pub fn load_run(dir: &Path) -> Result<RunData> {
+    let info_path = dir.join("run.json");
+    let info: RunInfo = serde_json::from_slice(&std::fs::read(&info_path).with_context(|| format!("{} is not a run directory", dir.display()))?)
+        .with_context(|| format!("cannot parse {}", info_path.display()))?;
+    let evals_path = dir.join("evaluations.jsonl");
+    let text = std::fs::read_to_string(&evals_path).with_context(|| format!("cannot read {}", evals_path.display()))?;
+    let mut evaluations = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        match serde_json::from_str::<Evaluation>(line) {
+            Ok(e) => evaluations.push(e),
+            // A run killed mid-write leaves at most a partial last line.
+            Err(_) if i + 1 == text.lines().count() => break,
+            Err(e) => bail!("{} line {}: {e}", evals_path.display(), i + 1),
+        }
+    }
+    Ok(RunData { dir: dir.to_path_buf(), info, evaluations })
+}
+
+/// Mean and sample standard deviation (ddof 1; 0 for a single value).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: f64,
+}
+
+impl MeanStd {
+    pub fn of(values: &[f64]) -> MeanStd {
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let std = if values.len() > 1 { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+        MeanStd { mean, std }
+    }
+}
+
+impl std::fmt::Display for MeanStd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:.1} ± {:.1}", self.mean, self.std)
+    }
+}
+
+/// The metrics of one (task, algorithm) over its seeds.
+pub struct Summary {
+    pub task: String,
+    pub algo: String,
+    pub seeds: Vec<u64>,
+    /// Evaluation steps every seed reached.
+    pub steps: Vec<u64>,
+    /// Mean and std over seeds at each of `steps`.
+    pub curve: Vec<MeanStd>,
+    /// At the step where the mean curve peaks.
+    pub step: MeanStd,
+    pub step_at: u64,
+    /// Of each seed's best evaluation.
+    pub seed: MeanStd,
+    /// Of each seed's last evaluation.
+    pub final_: MeanStd,
+}
+
+/// Groups runs by task and algorithm and computes Step / Seed / Final on the evaluation steps all seeds share.
+pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
+    let mut groups: BTreeMap<(String, String), Vec<&RunData>> = BTreeMap::new();
+    for r in runs {
+        groups.entry((r.info.task.clone(), r.info.algo.to_string())).or_default().push(r);
+    }
+    let mut out = Vec::new();
+    for ((task, algo), group) in groups {
+        let mut steps: Vec<u64> = group[0].evaluations.iter().map(|e| e.step).collect();
+        for r in &group[1..] {
+            steps.retain(|s| r.evaluations.iter().any(|e| e.step == *s));
+        }
+        if steps.is_empty() {
+            let dirs: Vec<String> = group.iter().map(|r| r.dir.display().to_string()).collect();
+            bail!("{task} / {algo}: the runs {dirs:?} share no evaluation step");
+        }
+        let at = |r: &RunData, s: u64| r.evaluations.iter().find(|e| e.step == s).map(|e| e.mean).expect("shared step");
+        let curve: Vec<MeanStd> = steps.iter().map(|&s| MeanStd::of(&group.iter().map(|r| at(r, s)).collect::<Vec<_>>())).collect();
+        let peak = (0..curve.len()).max_by(|&a, &b| curve[a].mean.total_cmp(&curve[b].mean)).expect("non-empty");
+        let best: Vec<f64> = group.iter().map(|r| steps.iter().map(|&s| at(r, s)).fold(f64::NEG_INFINITY, f64::max)).collect();
+        let last: Vec<f64> = group.iter().map(|r| at(r, *steps.last().expect("non-empty"))).collect();
+        out.push(Summary {
+            seeds: group.iter().map(|r| r.info.seed).collect(),
+            step: curve[peak],
+            step_at: steps[peak],
+            seed: MeanStd::of(&best),
+            final_: MeanStd::of(&last),
+            steps,
+            curve,
+            task,
+            algo,
+        });
+    }
+    Ok(out)
+}
+
+/// The summaries as a Markdown table in the layout of the paper's Table 3.
+pub fn table(summaries: &[Summary]) -> String {
+    let mut s = String::from("| task | algorithm | seeds | steps | Step | Seed | Final |\n|---|---|---|---|---|---|---|\n");
+    for m in summaries {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} (at {}) | {} | {} |\n",
+            m.task, m.algo, m.seeds.len(), m.steps.last().copied().unwrap_or(0), m.step, m.step_at, m.seed, m.final_
+        ));
+    }
+    s
+}
+
+const COLOURS: [plotters::style::RGBColor; 6] = [
+    plotters::style::RGBColor(31, 119, 180),
+    plotters::style::RGBColor(214, 39, 40),
+    plotters::style::RGBColor(44, 160, 44),
+    plotters::style::RGBColor(255, 127, 14),
+    plotters::style::RGBColor(148, 103, 189),
+    plotters::style::RGBColor(140, 86, 75),
+];
+
+/// One PNG per task in `dir`, `<task>.png`: every algorithm's mean curve with a ± std band.
+pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
+    use plotters::prelude::*;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut tasks: Vec<&str> = summaries.iter().map(|s| s.task.as_str()).collect();
+    tasks.dedup();
+    let mut written = Vec::new();
+    for task in tasks {
+        let path = dir.join(format!("{task}.png"));
+        let group: Vec<&Summary> = summaries.iter().filter(|s| s.task == task).collect();
+        let x_max = group.iter().flat_map(|s| s.steps.last()).copied().max().unwrap_or(1) as f64;
+        let (mut y_min, mut y_max) = (f64::INFINITY, f64::NEG_INFINITY);
+        for s in &group {
+            for c in &s.curve {
+                y_min = y_min.min(c.mean - c.std);
+                y_max = y_max.max(c.mean + c.std);
+            }
+        }
+        let pad = ((y_max - y_min) * 0.05).max(1.0);
+        let root = BitMapBackend::new(&path, (960, 600)).into_drawing_area();
+        let draw = || -> Result<(), Box<dyn std::error::Error>> {
+            root.fill(&WHITE)?;
+            let mut chart = ChartBuilder::on(&root)
+                .caption(format!("{task}: evaluation return (mean ± std over seeds)"), ("sans-serif", 24))
+                .margin(16)
+                .x_label_area_size(44)
+                .y_label_area_size(64)
+                .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
+            chart.configure_mesh().x_desc("environment steps").y_desc("return").draw()?;
+            for (i, s) in group.iter().enumerate() {
+                let colour = COLOURS[i % COLOURS.len()];
+                let xs: Vec<f64> = s.steps.iter().map(|&x| x as f64).collect();
+                let band: Vec<(f64, f64)> = xs.iter().zip(&s.curve).map(|(&x, c)| (x, c.mean + c.std))
+                    .chain(xs.iter().zip(&s.curve).rev().map(|(&x, c)| (x, c.mean - c.std)))
+                    .collect();
+                chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2))))?;
+                chart
+                    .draw_series(LineSeries::new(xs.iter().zip(&s.curve).map(|(&x, c)| (x, c.mean)), colour.stroke_width(2)))?
+                    .label(format!("{} ({} seeds)", s.algo, s.seeds.len()))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            }
+            chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+            root.present()?;
+            Ok(())
+        };
+        let drawn = draw().map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()));
+        drop(root);
+        drawn?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::Algo;
+
+    fn run(dir: &Path, seed: u64, means: &[(u64, f64)]) {
+        std::fs::create_dir_all(dir).unwrap();
+        let info = RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed, steps: 30_000, threads: 1, fql_version: "t".into() };
+        std::fs::write(dir.join("run.json"), serde_json::to_vec(&info).unwrap()).unwrap();
+        let lines: String = means
+            .iter()
+            .map(|&(step, mean)| serde_json::to_string(&Evaluation { step, mean, returns: vec![mean] }).unwrap() + "\n")
+            .collect();
+        std::fs::write(dir.join("evaluations.jsonl"), lines).unwrap();
+    }
+
+    #[test]
+    fn step_seed_final_follow_the_paper() {
+        let d = tempfile::tempdir().unwrap();
+        run(&d.path().join("a"), 0, &[(10_000, 100.0), (20_000, 300.0), (30_000, 200.0)]);
+        run(&d.path().join("b"), 1, &[(10_000, 200.0), (20_000, 100.0), (30_000, 400.0)]);
+        let runs: Vec<RunData> = ["a", "b"].iter().map(|n| load_run(&d.path().join(n)).unwrap()).collect();
+        let s = &summarize(&runs).unwrap()[0];
+        // The mean curve is 150, 200, 300: it peaks at the last step.
+        assert_eq!(s.step_at, 30_000);
+        assert_eq!(s.step.mean, 300.0);
+        assert!((s.step.std - 141.42135623730951).abs() < 1e-9, "ddof 1");
+        // Each seed's best is 300 and 400.
+        assert_eq!(s.seed.mean, 350.0);
+        assert_eq!(s.final_.mean, 300.0);
+        let t = table(&[summarize(&runs).unwrap().remove(0)]);
+        assert!(t.contains("| Hopper-v4 | fql | 2 | 30000 | 300.0 ± 141.4 (at 30000) | 350.0 ± 70.7 | 300.0 ± 141.4 |"), "{t}");
+        let pngs = plot(&summarize(&runs).unwrap(), d.path()).unwrap();
+        let bytes = std::fs::read(&pngs[0]).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    }
+
+    #[test]
+    fn runs_must_share_steps_and_be_runs() {
+        let d = tempfile::tempdir().unwrap();
+        run(&d.path().join("a"), 0, &[(10_000, 1.0)]);
+        run(&d.path().join("b"), 1, &[(20_000, 1.0)]);
+        let runs: Vec<RunData> = ["a", "b"].iter().map(|n| load_run(&d.path().join(n)).unwrap()).collect();
+        assert!(summarize(&runs).err().unwrap().to_string().contains("share no evaluation step"));
+        assert!(load_run(&d.path().join("missing")).err().unwrap().to_string().contains("not a run directory"));
+    }
+}
