@@ -188,6 +188,10 @@ fn train(env: &str, seed: u64, steps: u64, out: &std::path::Path, algo: &str, co
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("progress template"),
     );
     let summary = fql::train::run::train(&info, &config, &mut task, &mut eval_task, out, &mut |p| {
+        if p.evaluated {
+            // Printed above the bar, and the only progress a log file (no terminal) receives.
+            bar.suspend(|| eprintln!("step {:>8}: evaluation mean return {:.2} ({:.1} steps/s)", p.step, p.last_eval.unwrap_or(f64::NAN), p.steps_per_s));
+        }
         if p.step % 100 == 0 || p.step == p.total {
             bar.set_position(p.step);
             let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));

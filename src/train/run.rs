@@ -44,6 +44,8 @@ pub struct Progress {
     pub steps_per_s: f64,
     pub last_return: Option<f64>,
     pub last_eval: Option<f64>,
+    /// True on the step whose evaluation just finished.
+    pub evaluated: bool,
 }
 
 pub struct RunSummary {
@@ -182,6 +184,7 @@ pub fn train(
             evaluations.push(e);
             save_checkpoint(&checkpoint_dir, info.algo, config, &mut agent)?;
         }
+        progress.evaluated = step % config.common.eval_every as u64 == 0;
         progress.step = step;
         progress.steps_per_s = step as f64 / start.elapsed().as_secs_f64();
         on_progress(&progress);

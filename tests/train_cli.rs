@@ -1,0 +1,117 @@
+//! The trainer's command line end to end: `fql train` on Hopper-v4 writes a run that `fql eval` reloads and
+//! `fql report` summarises; bad configs, bad checkpoints and checkpoints of another task are refused with a
+//! reason.
+
+mod common;
+
+use std::path::Path;
+use std::process::Output;
+
+fn fql(args: &[&str]) -> Output {
+    common::fql().args(args).output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// A short Hopper run: 100 warm-up steps, 100 training steps, an evaluation of one episode every 100 steps.
+fn short_run(out: &Path, seed: u64) -> Output {
+    fql(&[
+        "train", "--env", "Hopper-v4", "--seed", &seed.to_string(), "--steps", "200", "--out", out.to_str().unwrap(),
+        "--set", "common.learning_starts=100", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1",
+    ])
+}
+
+#[test]
+fn train_eval_report_round_trip_and_refusals() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = dir.path().join("runs");
+    let (a, b) = (runs.join("s0"), runs.join("s1"));
+    for (run, seed) in [(&a, 0), (&b, 1)] {
+        let o = short_run(run, seed);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(stdout(&o).contains("step      200: evaluation mean return"), "{}", stdout(&o));
+        for f in ["run.json", "config.toml", "evaluations.jsonl", "episodes.jsonl", "losses.jsonl", "checkpoint/LATEST"] {
+            assert!(run.join(f).exists(), "{f} missing");
+        }
+    }
+
+    // The checkpoint reloads and acts; evaluation is deterministic (fixed seeds, no noise).
+    let ckpt = a.join("checkpoint");
+    let eval = |env: &str| fql(&["eval", "--checkpoint", ckpt.to_str().unwrap(), "--env", env, "--episodes", "2"]);
+    let (e1, e2) = (eval("Hopper-v4"), eval("Hopper-v4"));
+    assert!(e1.status.success(), "{}", stderr(&e1));
+    assert!(stdout(&e1).contains("mean return") && stdout(&e1).contains("after 200 training steps"), "{}", stdout(&e1));
+    assert_eq!(stdout(&e1), stdout(&e2));
+
+    // Another task's sizes are refused, naming the mismatch.
+    let other = eval("Walker2d-v4");
+    assert!(!other.status.success());
+    assert!(stderr(&other).contains("Hopper-v4"), "{}", stderr(&other));
+
+    // Step / Seed / Final over both seeds; the plot lands beside the runs, earlier plots are skipped.
+    let r = fql(&["report", a.to_str().unwrap(), b.to_str().unwrap()]);
+    assert!(r.status.success(), "{}", stderr(&r));
+    let table = stdout(&r);
+    assert!(table.contains("| Hopper-v4 | fql | 2 | 200 |"), "{table}");
+    let png = runs.join("Hopper-v4.png");
+    assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+    let mut all: Vec<String> = std::fs::read_dir(&runs).unwrap().map(|e| e.unwrap().path().display().to_string()).collect();
+    all.sort();
+    let again = common::fql().arg("report").args(&all).output().unwrap();
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert_eq!(stdout(&again).lines().take(3).collect::<Vec<_>>(), table.lines().take(3).collect::<Vec<_>>());
+
+    // A corrupted weights file is refused, and the error says which file.
+    let latest = std::fs::read_to_string(ckpt.join("LATEST")).unwrap();
+    let gen = ckpt.join(latest.trim());
+    let weights = std::fs::read_dir(&gen).unwrap().map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|x| x == "safetensors")).expect("a safetensors file");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xFF;
+    std::fs::write(&weights, &bytes).unwrap();
+    let corrupt = eval("Hopper-v4");
+    assert!(!corrupt.status.success());
+    let name = weights.file_name().unwrap().to_str().unwrap();
+    assert!(stderr(&corrupt).contains(name), "{}", stderr(&corrupt));
+
+    // A directory that holds no run is an error, not an empty table.
+    let none = fql(&["report", dir.path().join("nothing").to_str().unwrap()]);
+    assert!(!none.status.success());
+}
+
+#[test]
+fn bad_configs_are_refused_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let train = |extra: &[&str]| {
+        let mut args = vec!["train", "--env", "Hopper-v4", "--steps", "10", "--out", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        fql(&args)
+    };
+    for (extra, needle) in [
+        (&["--set", "fql.beta=-1"][..], "fql.beta"),
+        (&["--set", "fql.no_such_key=1"][..], "no_such_key"),
+        (&["--set", "common.gamma=nan"][..], "common.gamma"),
+        (&["--algo", "bogus"][..], "bogus"),
+    ] {
+        let o = train(extra);
+        assert!(!o.status.success(), "accepted {extra:?}");
+        assert!(stderr(&o).contains(needle), "{extra:?}: {}", stderr(&o));
+    }
+    let missing = train(&["--config", dir.path().join("absent.toml").to_str().unwrap()]);
+    assert!(!missing.status.success());
+    assert!(stderr(&missing).contains("absent.toml"), "{}", stderr(&missing));
+    let broken = dir.path().join("broken.toml");
+    std::fs::write(&broken, "task = \"Hopper-v4\"\n[common\n").unwrap();
+    let o = train(&["--config", broken.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("broken.toml"), "{}", stderr(&o));
+    assert!(!out.join("checkpoint").exists(), "nothing trained on a refused config");
+}
