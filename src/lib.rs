@@ -1,14 +1,15 @@
 //! Frictional Q-learning over MuJoCo and ROS 2.
 //!
 //! Layers, each using only those before it: [`mujoco`] (FFI) → [`envs`] (Gymnasium v4 tasks) → [`agent`]
-//! (learning, no I/O) → [`train`] (driving a learner over a task).
+//! (learning, no I/O) → [`train`] (driving a learner over a task, run files) → [`nodes`] (ROS 2 over DDS).
 
 pub mod agent;
 pub mod atomic_file;
 pub mod bench;
 pub mod envs;
-pub mod train;
 pub mod mujoco;
+pub mod nodes;
+pub mod train;
 
 /// Keeps freed memory in the process instead of returning it to the kernel at once.
 ///
@@ -22,4 +23,20 @@ pub fn tune_allocator() {
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
         libc::mallopt(libc::M_TOP_PAD, 64 * 1024 * 1024);
     }
+}
+
+/// Fixes the matrix-multiply thread count before rayon or candle start their pools, so that results are
+/// deterministic per thread count.
+pub fn set_compute_threads(threads: usize) {
+    std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string());
+    // candle's element-wise pool spins while it waits; its passes are memory-bound, so one thread serves.
+    std::env::set_var("CANDLE_NUM_THREADS", "1");
+}
+
+/// Log lines to stderr, filtered by `RUST_LOG` (default `info`).
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
 }

@@ -120,23 +120,15 @@ enum Bench {
 fn main() {
     fql::tune_allocator();
     let cli = Cli::parse();
-    // Fixed before rayon or candle start their pools: results are deterministic per thread count.
     let threads = match &cli.command {
         Command::Train { threads, .. } | Command::Eval { threads, .. } => Some(*threads),
         Command::Bench { what: Bench::TrainStep { threads, .. } } => Some(*threads),
         _ => None,
     };
     if let Some(t) = threads {
-        std::env::set_var("RAYON_NUM_THREADS", t.to_string());
-        // candle's element-wise pool spins while it waits; its passes are memory-bound, so one thread serves.
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
+        fql::set_compute_threads(t);
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    fql::init_logging();
     if let Err(e) = run(cli) {
         eprintln!("fql: error: {e:#}");
         std::process::exit(1);

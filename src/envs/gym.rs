@@ -136,6 +136,14 @@ enum Progress {
 }
 
 /// One of the five Gymnasium v4 tasks on its own simulation.
+/// Scalar joint readings in the order of [`TaskSpec::joint_names`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct JointReadings {
+    pub position: Vec<f64>,
+    pub velocity: Vec<f64>,
+    pub effort: Vec<f64>,
+}
+
 pub struct GymTask {
     id: TaskId,
     options: TaskOptions,
@@ -217,6 +225,21 @@ impl GymTask {
     /// The simulation, read-only (body poses for telemetry, joint states for ROS).
     pub fn data(&self) -> &Data {
         &self.data
+    }
+
+    /// Position, velocity and actuator force of each joint of `spec().joint_names` (hinge and slide joints;
+    /// free joints have no scalar reading), as a `sensor_msgs/JointState` carries them.
+    pub fn joint_readings(&self) -> JointReadings {
+        let m = self.data.model();
+        let (qpos, qvel, force) = (self.data.qpos(), self.data.qvel(), self.data.qfrc_actuator());
+        let mut r = JointReadings::default();
+        for j in (0..m.njnt()).filter(|&j| m.joint_is_scalar(j)) {
+            let (q, v) = (m.jnt_qposadr()[j] as usize, m.jnt_dofadr()[j] as usize);
+            r.position.push(qpos[q]);
+            r.velocity.push(qvel[v]);
+            r.effort.push(force[v]);
+        }
+        r
     }
 
     /// Runs MuJoCo alone for `frames` steps with the current controls (for benchmarks).
@@ -430,6 +453,24 @@ mod tests {
 
     fn task(id: TaskId) -> GymTask {
         GymTask::new(id, TaskOptions::default()).expect("model files installed by launch_scripts/setup.sh")
+    }
+
+    #[test]
+    fn joint_readings_follow_the_joint_names() {
+        let mut t = task(TaskId::Hopper);
+        t.reset(3).unwrap();
+        t.step(&[0.5, -0.5, 1.0]).unwrap();
+        let r = t.joint_readings();
+        assert_eq!(r.position.len(), t.spec().joint_names.len());
+        // Hopper's joints are all scalar, so positions and velocities are qpos and qvel themselves.
+        assert_eq!(r.position, t.qpos());
+        assert_eq!(r.velocity, t.qvel());
+        // Only the three actuated joints carry actuator force.
+        assert!(r.effort[..3].iter().all(|&e| e == 0.0) && r.effort[3..].iter().all(|&e| e != 0.0), "{:?}", r.effort);
+        // Ant's free root joint has no scalar reading: 8 hinge joints remain.
+        let ant = task(TaskId::Ant);
+        assert_eq!(ant.joint_readings().position.len(), 8);
+        assert_eq!(ant.spec().joint_names.len(), 8);
     }
 
     #[test]

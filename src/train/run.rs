@@ -11,9 +11,9 @@ use serde::{Deserialize, Serialize};
 use crate::agent::config::Config;
 use crate::agent::replay_buffer::Transition;
 use crate::agent::{build_learner, Algo, Losses};
-use crate::envs::Task;
+use crate::envs::{Step, Task};
 
-use super::agent::{to_f32, OnlineAgent};
+use super::agent::{to_f32, Decision, OnlineAgent};
 use super::checkpoint::{self, Header};
 use super::evaluate::{episode_seed, evaluate};
 
@@ -113,6 +113,120 @@ pub fn save_checkpoint(dir: &Path, algo: Algo, config: &Config, agent: &mut Onli
     Ok(checkpoint::save(dir, header, agent.learner.as_mut())?)
 }
 
+/// A run directory being written: the agent, its evaluation environment and its logs. Both the in-process
+/// trainer and the ROS agent node feed it one environment step at a time through [`Run::record`].
+pub struct Run<'e> {
+    pub info: RunInfo,
+    pub config: Config,
+    pub agent: OnlineAgent,
+    eval_env: &'e mut dyn Task,
+    checkpoint_dir: PathBuf,
+    evaluations_log: JsonLines,
+    episodes_log: JsonLines,
+    losses_log: JsonLines,
+    window: LossWindow,
+    window_start: (Instant, u64),
+    start: Instant,
+    ep_return: f64,
+    ep_len: u64,
+    /// Episodes finished.
+    pub episode: u64,
+    pub evaluations: Vec<Evaluation>,
+    pub progress: Progress,
+}
+
+impl<'e> Run<'e> {
+    /// Creates `out` with `run.json`, `config.toml` and empty logs, and a fresh agent for `spec`.
+    pub fn create(info: &RunInfo, config: &Config, spec: &crate::envs::TaskSpec, eval_env: &'e mut dyn Task, out: &Path) -> Result<Run<'e>> {
+        config.validate_for(&spec.name, spec.action_dim)?;
+        std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))?;
+        crate::atomic_file::write_atomically(&out.join("run.json"), &serde_json::to_vec_pretty(info)?)?;
+        crate::atomic_file::write_atomically(&out.join("config.toml"), config.to_toml().as_bytes())?;
+        let learner = build_learner(info.algo, config, spec.obs_dim, spec.action_dim, info.seed)?;
+        let agent = OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, info.seed);
+        Ok(Run {
+            info: info.clone(),
+            config: config.clone(),
+            agent,
+            eval_env,
+            checkpoint_dir: out.join("checkpoint"),
+            evaluations_log: JsonLines::create(&out.join("evaluations.jsonl"))?,
+            episodes_log: JsonLines::create(&out.join("episodes.jsonl"))?,
+            losses_log: JsonLines::create(&out.join("losses.jsonl"))?,
+            window: LossWindow::default(),
+            window_start: (Instant::now(), 0),
+            start: Instant::now(),
+            ep_return: 0.0,
+            ep_len: 0,
+            episode: 0,
+            evaluations: Vec::new(),
+            progress: Progress { total: info.steps, ..Progress::default() },
+        })
+    }
+
+    /// One environment step: `decision` taken at `obs` led to `step`. Stores the transition, trains, logs the
+    /// episode if it ended, and evaluates and checkpoints every `eval_every` steps.
+    pub fn record(&mut self, obs: &[f64], decision: &Decision, step: &Step) -> Result<()> {
+        self.ep_return += step.reward;
+        self.ep_len += 1;
+        let t = Transition {
+            obs: to_f32(obs),
+            action: decision.action.clone(),
+            reward: step.reward as f32,
+            next_obs: to_f32(&step.obs),
+            terminated: step.terminated,
+            truncated: step.truncated,
+        };
+        if let Some(losses) = self.agent.observe(t)? {
+            self.window.add(&losses);
+        }
+        let n = self.agent.env_steps;
+        if step.terminated || step.truncated {
+            self.episodes_log.write(&serde_json::json!({"step": n, "episode": self.episode, "return": self.ep_return, "length": self.ep_len}))?;
+            self.progress.last_return = Some(self.ep_return);
+            self.episode += 1;
+            (self.ep_return, self.ep_len) = (0.0, 0);
+        }
+        if n % LOSS_LOG_EVERY == 0 {
+            let mut line = self.window.take();
+            let sps = (n - self.window_start.1) as f64 / self.window_start.0.elapsed().as_secs_f64();
+            self.window_start = (Instant::now(), n);
+            line.insert("step".into(), n.into());
+            line.insert("steps_per_s".into(), serde_json::json!(sps));
+            self.losses_log.write(&line)?;
+        }
+        self.progress.evaluated = n % self.config.common.eval_every as u64 == 0;
+        if self.progress.evaluated {
+            let returns = evaluate(&mut self.agent, self.eval_env, self.config.common.eval_episodes)?;
+            let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+            let e = Evaluation { step: n, mean, returns };
+            self.evaluations_log.write(&e)?;
+            self.progress.last_eval = Some(mean);
+            self.evaluations.push(e);
+            self.checkpoint()?;
+        }
+        self.progress.step = n;
+        self.progress.steps_per_s = n as f64 / self.start.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Drops the episode under way (its stream broke): the next step starts a new one.
+    pub fn abandon_episode(&mut self) {
+        (self.ep_return, self.ep_len) = (0.0, 0);
+    }
+
+    /// Saves a new checkpoint generation.
+    pub fn checkpoint(&mut self) -> Result<PathBuf> {
+        save_checkpoint(&self.checkpoint_dir, self.info.algo, &self.config, &mut self.agent)
+    }
+
+    /// The last checkpoint, then the summary.
+    pub fn finish(mut self) -> Result<RunSummary> {
+        let checkpoint = self.checkpoint()?;
+        Ok(RunSummary { evaluations: self.evaluations, episodes: self.episode, checkpoint })
+    }
+}
+
 /// Trains for `info.steps` environment steps, evaluating every `eval_every` steps, writing into `out`:
 /// `run.json`, `config.toml`, `evaluations.jsonl`, `episodes.jsonl`, `losses.jsonl` and `checkpoint/`.
 pub fn train(
@@ -124,73 +238,16 @@ pub fn train(
     on_progress: &mut dyn FnMut(&Progress),
 ) -> Result<RunSummary> {
     let spec = env.spec().clone();
-    config.validate_for(&spec.name, spec.action_dim)?;
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))?;
-    crate::atomic_file::write_atomically(&out.join("run.json"), &serde_json::to_vec_pretty(info)?)?;
-    crate::atomic_file::write_atomically(&out.join("config.toml"), config.to_toml().as_bytes())?;
-    let mut evaluations_log = JsonLines::create(&out.join("evaluations.jsonl"))?;
-    let mut episodes_log = JsonLines::create(&out.join("episodes.jsonl"))?;
-    let mut losses_log = JsonLines::create(&out.join("losses.jsonl"))?;
-
-    let learner = build_learner(info.algo, config, spec.obs_dim, spec.action_dim, info.seed)?;
-    let mut agent = OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, info.seed);
-    let checkpoint_dir = out.join("checkpoint");
-    let mut evaluations = Vec::new();
-    let mut window = LossWindow::default();
-    let mut progress = Progress { total: info.steps, ..Progress::default() };
-    let (mut episode, mut ep_return, mut ep_len) = (0u64, 0.0, 0u64);
-    let mut obs = env.reset(episode_seed(info.seed, episode))?;
-    let start = Instant::now();
-    let mut window_start = (Instant::now(), 0u64);
-
-    for step in 1..=info.steps {
-        let d = agent.act(&obs, true)?;
+    let mut run = Run::create(info, config, &spec, eval_env, out)?;
+    let mut obs = env.reset(episode_seed(info.seed, 0))?;
+    for _ in 0..info.steps {
+        let d = run.agent.act(&obs, true)?;
         let s = env.step(&d.env_action)?;
-        ep_return += s.reward;
-        ep_len += 1;
-        let t = Transition {
-            obs: to_f32(&obs),
-            action: d.action,
-            reward: s.reward as f32,
-            next_obs: to_f32(&s.obs),
-            terminated: s.terminated,
-            truncated: s.truncated,
-        };
-        if let Some(losses) = agent.observe(t)? {
-            window.add(&losses);
-        }
-        obs = s.obs;
-        if s.terminated || s.truncated {
-            episodes_log.write(&serde_json::json!({"step": step, "episode": episode, "return": ep_return, "length": ep_len}))?;
-            progress.last_return = Some(ep_return);
-            episode += 1;
-            (ep_return, ep_len) = (0.0, 0);
-            obs = env.reset(episode_seed(info.seed, episode))?;
-        }
-        if step % LOSS_LOG_EVERY == 0 {
-            let mut line = window.take();
-            let sps = (step - window_start.1) as f64 / window_start.0.elapsed().as_secs_f64();
-            window_start = (Instant::now(), step);
-            line.insert("step".into(), step.into());
-            line.insert("steps_per_s".into(), serde_json::json!(sps));
-            losses_log.write(&line)?;
-        }
-        if step % config.common.eval_every as u64 == 0 {
-            let returns = evaluate(&mut agent, eval_env, config.common.eval_episodes)?;
-            let mean = returns.iter().sum::<f64>() / returns.len() as f64;
-            let e = Evaluation { step, mean, returns };
-            evaluations_log.write(&e)?;
-            progress.last_eval = Some(mean);
-            evaluations.push(e);
-            save_checkpoint(&checkpoint_dir, info.algo, config, &mut agent)?;
-        }
-        progress.evaluated = step % config.common.eval_every as u64 == 0;
-        progress.step = step;
-        progress.steps_per_s = step as f64 / start.elapsed().as_secs_f64();
-        on_progress(&progress);
+        run.record(&obs, &d, &s)?;
+        obs = if s.terminated || s.truncated { env.reset(episode_seed(info.seed, run.episode))? } else { s.obs };
+        on_progress(&run.progress);
     }
-    let checkpoint = save_checkpoint(&checkpoint_dir, info.algo, config, &mut agent)?;
-    Ok(RunSummary { evaluations, episodes: episode, checkpoint })
+    run.finish()
 }
 
 /// A learner restored from a checkpoint for a task, refusing one made for another task, algorithm or size.

@@ -1,0 +1,71 @@
+//! `fql_agent`: online training or policy serving as a ROS 2 node (see `fql::nodes::agent`).
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Parser;
+
+use fql::nodes::agent::{AgentMode, AgentOptions};
+
+#[derive(Parser)]
+#[command(name = "fql_agent", version, about = "FQL as a ROS 2 node: learns online from fql_sim, or serves a checkpoint")]
+struct Cli {
+    #[arg(long, default_value = "Hopper-v4")]
+    env: String,
+    #[arg(long, value_enum, default_value_t = AgentMode::Train)]
+    mode: AgentMode,
+    #[arg(long, default_value = "fql")]
+    algo: String,
+    /// serve: the checkpoint directory (a run's checkpoint/ or one step-N/ in it).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// train: the run directory to write (as `fql train --out`).
+    #[arg(long, default_value = "runs/agent")]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override one config value, e.g. --set fql.beta=2.0 (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    overrides: Vec<String>,
+    /// Namespace of the node and its topics, e.g. /sim0.
+    #[arg(long, default_value = "")]
+    namespace: String,
+    /// train: stop (with a checkpoint) after this many environment steps.
+    #[arg(long)]
+    steps: Option<u64>,
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+}
+
+fn main() {
+    fql::tune_allocator();
+    let cli = Cli::parse();
+    fql::set_compute_threads(cli.threads);
+    fql::init_logging();
+    if let Err(e) = run(cli) {
+        eprintln!("fql_agent: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let opts = AgentOptions {
+        task: cli.env.parse()?,
+        mode: cli.mode,
+        algo: cli.algo.parse().map_err(anyhow::Error::msg)?,
+        checkpoint: cli.checkpoint,
+        out: cli.out,
+        seed: cli.seed,
+        config: cli.config,
+        overrides: cli.overrides,
+        namespace: cli.namespace,
+        steps: cli.steps,
+        threads: cli.threads,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let stats = runtime.block_on(fql::nodes::agent::run(opts, fql::nodes::shutdown_signal()))?;
+    println!("{stats:?}");
+    Ok(())
+}

@@ -1,0 +1,57 @@
+//! `fql_sim`: a MuJoCo task as a ROS 2 node (see `fql::nodes::sim`).
+
+use anyhow::Result;
+use clap::Parser;
+
+use fql::nodes::sim::{Mode, SimOptions};
+
+#[derive(Parser)]
+#[command(name = "fql_sim", version, about = "A Gymnasium v4 MuJoCo task as a ROS 2 node")]
+struct Cli {
+    #[arg(long, default_value = "Hopper-v4")]
+    env: String,
+    #[arg(long, value_enum, default_value_t = Mode::Lockstep)]
+    mode: Mode,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Realtime steps per second (default: the task's control rate).
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Realtime: seconds without an action before the zero action is applied.
+    #[arg(long, default_value_t = 0.5)]
+    action_timeout: f64,
+    /// Lockstep: seconds between re-publications of an unanswered observation.
+    #[arg(long, default_value_t = 0.5)]
+    republish: f64,
+    /// Namespace of the node and its topics, e.g. /sim0 (default: none, so topics are /fql/...).
+    #[arg(long, default_value = "")]
+    namespace: String,
+    /// Stop after this many environment steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+}
+
+fn main() {
+    fql::init_logging();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("fql_sim: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let opts = SimOptions {
+        task: cli.env.parse()?,
+        mode: cli.mode,
+        seed: cli.seed,
+        rate_hz: cli.rate,
+        action_timeout: cli.action_timeout,
+        republish: cli.republish,
+        namespace: cli.namespace,
+        max_steps: cli.max_steps,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let stats = runtime.block_on(fql::nodes::sim::run(opts, fql::nodes::shutdown_signal()))?;
+    println!("{}", serde_json::to_string(&stats)?);
+    Ok(())
+}

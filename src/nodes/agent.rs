@@ -1,0 +1,441 @@
+//! `fql_agent`: subscribes to `/fql/observation`, publishes `/fql/action` and `/fql/status`.
+//!
+//! `train` builds transitions from the observation stream and trains online through the same [`Run`] as
+//! `fql train` (same config, same evaluation and checkpoints), so a lockstep run learns exactly like the
+//! in-process trainer with the same seed. `serve` loads a checkpoint and only acts, without noise.
+//!
+//! A transition is made only from two observations of one simulator session and episode whose step indices
+//! follow each other, answered by the action this agent sent; anything else (a restart, a lost or reordered
+//! message) drops that transition, is logged once and counted.
+
+use std::collections::HashSet;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use futures::StreamExt;
+
+use super::dds::{self, Topics};
+use super::msgs::{Action, Header, Observation, Time, TrainingStatus};
+use super::warn_once;
+use crate::agent::config::Config;
+use crate::agent::Algo;
+use crate::envs::{check_vector, GymTask, Step, Task, TaskId, TaskOptions, TaskSpec};
+use crate::train::agent::{Decision, OnlineAgent};
+use crate::train::run::{restore_agent, Run, RunInfo};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AgentMode {
+    Train,
+    Serve,
+}
+
+/// What became of the observations the agent was sent.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct AgentStats {
+    pub observations: u64,
+    pub transitions: u64,
+    /// Observations refused: wrong size, NaN/inf.
+    pub refused: u64,
+    /// Transitions not made because the stream broke (restart, lost or reordered observations).
+    pub dropped: u64,
+    /// Observations seen again (a simulator re-publishing while it waits): answered again, learned once.
+    pub repeats: u64,
+}
+
+/// The observation the agent last answered, and its answer.
+struct Pending {
+    session: u64,
+    episode: u64,
+    step: u32,
+    obs: Vec<f64>,
+    decision: Decision,
+    answer: Action,
+}
+
+enum Learning<'e> {
+    Train(Box<Run<'e>>),
+    Serve(OnlineAgent),
+}
+
+/// The agent's protocol, without DDS.
+pub struct AgentCore<'e> {
+    learning: Learning<'e>,
+    spec: TaskSpec,
+    pending: Option<Pending>,
+    pub stats: AgentStats,
+    warned: HashSet<&'static str>,
+    /// Episode returns finished since the last status.
+    returns: Vec<f64>,
+}
+
+impl<'e> AgentCore<'e> {
+    pub fn training(run: Run<'e>, spec: TaskSpec) -> AgentCore<'e> {
+        Self::with(Learning::Train(Box::new(run)), spec)
+    }
+
+    pub fn serving(agent: OnlineAgent, spec: TaskSpec) -> AgentCore<'e> {
+        Self::with(Learning::Serve(agent), spec)
+    }
+
+    fn with(learning: Learning<'e>, spec: TaskSpec) -> AgentCore<'e> {
+        AgentCore { learning, spec, pending: None, stats: AgentStats::default(), warned: HashSet::new(), returns: Vec::new() }
+    }
+
+    pub fn run(&self) -> Option<&Run<'e>> {
+        match &self.learning {
+            Learning::Train(r) => Some(r),
+            Learning::Serve(_) => None,
+        }
+    }
+
+    pub fn run_mut(&mut self) -> Option<&mut Run<'e>> {
+        match &mut self.learning {
+            Learning::Train(r) => Some(r),
+            Learning::Serve(_) => None,
+        }
+    }
+
+    fn agent(&mut self) -> &mut OnlineAgent {
+        match &mut self.learning {
+            Learning::Train(r) => &mut r.agent,
+            Learning::Serve(a) => a,
+        }
+    }
+
+    /// Takes one observation; returns the action to publish (none after an episode's last observation, or for
+    /// a refused one).
+    pub fn on_observation(&mut self, msg: &Observation) -> Result<Option<Action>> {
+        self.stats.observations += 1;
+        if let Err(e) = check_vector("observation", &msg.observation, self.spec.obs_dim) {
+            self.stats.refused += 1;
+            warn_once(&mut self.warned, "obs", format_args!("refused an observation: {e}"));
+            return Ok(None);
+        }
+        if !msg.reward.is_finite() {
+            self.stats.refused += 1;
+            warn_once(&mut self.warned, "reward", format_args!("refused an observation with reward {}", msg.reward));
+            return Ok(None);
+        }
+        let pending = self.pending.take();
+        if let Some(p) = &pending {
+            if (p.session, p.episode, p.step) == (msg.session, msg.episode, msg.step) {
+                // The simulator is still waiting for this answer (it re-publishes): send the same one again.
+                self.stats.repeats += 1;
+                let answer = p.answer.clone();
+                self.pending = pending;
+                return Ok(Some(answer));
+            }
+        }
+        let follows = pending.as_ref().is_some_and(|p| (p.session, p.episode, p.step.checked_add(1)) == (msg.session, msg.episode, Some(msg.step)));
+        match (&pending, follows) {
+            (Some(p), true) => {
+                let step = Step { obs: msg.observation.clone(), reward: msg.reward, terminated: msg.terminated, truncated: msg.truncated };
+                self.stats.transitions += 1;
+                if let Learning::Train(run) = &mut self.learning {
+                    run.record(&p.obs, &p.decision, &step)?;
+                    if step.terminated || step.truncated {
+                        if let Some(r) = run.progress.last_return {
+                            self.returns.push(r);
+                        }
+                    }
+                }
+            }
+            (Some(p), false) => {
+                self.stats.dropped += 1;
+                warn_once(&mut self.warned, "break", format_args!(
+                    "the observation stream broke: answered session {} episode {} step {}, then got session {} episode {} step {}; dropping that transition",
+                    p.session, p.episode, p.step, msg.session, msg.episode, msg.step));
+                if let Some(run) = self.run_mut() {
+                    run.abandon_episode();
+                }
+            }
+            (None, _) if msg.step != 0 && self.stats.observations > 1 => {
+                // After an episode's end the next observation must be a reset (step 0).
+                self.stats.dropped += 1;
+                warn_once(&mut self.warned, "midway", format_args!("joined an episode midway (step {}): no transition until the next one", msg.step));
+            }
+            (None, _) => {}
+        }
+        if msg.terminated || msg.truncated {
+            return Ok(None);
+        }
+        let explore = matches!(self.learning, Learning::Train(_));
+        let decision = self.agent().act(&msg.observation, explore)?;
+        let answer = Action {
+            header: Header { stamp: msg.header.stamp, frame_id: msg.header.frame_id.clone() },
+            action: decision.env_action.clone(),
+            q: decision.q.map_or(f64::NAN, f64::from),
+        };
+        self.pending = Some(Pending { session: msg.session, episode: msg.episode, step: msg.step, obs: msg.observation.clone(), decision, answer: answer.clone() });
+        Ok(Some(answer))
+    }
+
+    /// The training status now; clears the list of finished episode returns.
+    pub fn status(&mut self, losses: Vec<(String, f64)>) -> TrainingStatus {
+        let stats = self.stats.clone();
+        let returns = std::mem::take(&mut self.returns);
+        let (step, episode, eval, sps) = match self.run() {
+            Some(r) => (r.agent.env_steps, r.episode, r.evaluations.last().cloned(), r.progress.steps_per_s),
+            None => (0, 0, None, 0.0),
+        };
+        TrainingStatus {
+            header: Header { stamp: Time::now(), frame_id: String::new() },
+            step,
+            episode,
+            episode_returns: returns,
+            loss_names: losses.iter().map(|(n, _)| n.clone()).collect(),
+            loss_values: losses.iter().map(|(_, v)| *v).collect(),
+            evaluation_step: eval.as_ref().map_or(0, |e| e.step),
+            evaluation_returns: eval.map_or(Vec::new(), |e| e.returns),
+            steps_per_second: sps,
+            dropped_transitions: stats.dropped + stats.refused,
+        }
+    }
+}
+
+/// `fql_agent`'s settings; each is also a ROS parameter of the node.
+#[derive(Debug, Clone)]
+pub struct AgentOptions {
+    pub task: TaskId,
+    pub mode: AgentMode,
+    pub algo: Algo,
+    /// Serve: the checkpoint to act with.
+    pub checkpoint: Option<PathBuf>,
+    /// Train: the run directory (as `fql train --out` writes it).
+    pub out: PathBuf,
+    pub seed: u64,
+    pub config: Option<PathBuf>,
+    pub overrides: Vec<String>,
+    pub namespace: String,
+    /// Train: stop after this many environment steps (none: until stopped).
+    pub steps: Option<u64>,
+    pub threads: usize,
+}
+
+/// Runs the agent node until `stop` resolves (or `steps` are learned); a training run checkpoints on the way
+/// out.
+pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>) -> Result<AgentStats> {
+    let topics = Topics::new(&opts.namespace)?;
+    let probe = GymTask::new(opts.task, TaskOptions::default())?;
+    let spec = probe.spec().clone();
+    let mut eval_env = GymTask::new(opts.task, TaskOptions::default())?;
+    let mut core = match opts.mode {
+        AgentMode::Train => {
+            let config = match &opts.config {
+                Some(path) => Config::load(path, &opts.overrides)?,
+                None => Config::parse(crate::agent::config::default_text(opts.task), &format!("config for {}", opts.task), &opts.overrides)?,
+            };
+            let info = RunInfo {
+                algo: opts.algo,
+                task: opts.task.to_string(),
+                seed: opts.seed,
+                steps: opts.steps.unwrap_or(0),
+                threads: opts.threads,
+                fql_version: env!("CARGO_PKG_VERSION").into(),
+            };
+            AgentCore::training(Run::create(&info, &config, &spec, &mut eval_env, &opts.out)?, spec.clone())
+        }
+        AgentMode::Serve => {
+            let path = opts.checkpoint.as_ref().context("serve mode needs --checkpoint DIR")?;
+            let (agent, _, algo) = restore_agent(path, &spec)?;
+            tracing::info!(%algo, steps = agent.env_steps, "serving {}", path.display());
+            AgentCore::serving(agent, spec.clone())
+        }
+    };
+
+    let context = dds::context()?;
+    use ros2_client::ParameterValue as P;
+    let options = ros2_client::NodeOptions::new()
+        .declare_parameter("env", P::String(opts.task.to_string()))
+        .declare_parameter("mode", P::String(format!("{:?}", opts.mode).to_lowercase()))
+        .declare_parameter("algo", P::String(opts.algo.to_string()))
+        .declare_parameter("seed", P::Integer(opts.seed as i64))
+        .declare_parameter("checkpoint", P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default()))
+        .parameter_validator(Box::new(|name, _| Err(format!("{name} is fixed at start-up; restart fql_agent to change it"))));
+    let mut node = dds::node(&context, &opts.namespace, "fql_agent", options)?;
+    let action_pub = dds::publisher::<Action>(&mut node, &topics.action)?;
+    let status_pub = dds::publisher::<TrainingStatus>(&mut node, &topics.status)?;
+    let obs_sub = dds::subscription::<Observation>(&mut node, &topics.observation)?;
+    let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
+    tracing::info!(task = %opts.task, mode = ?opts.mode, "fql_agent up: {} -> {}", topics.observation, topics.action);
+    ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_agent up: {} ({:?})", opts.task, opts.mode);
+
+    let mut observations = Box::pin(obs_sub.async_stream());
+    let mut stop = std::pin::pin!(stop);
+    let mut decode_errors = 0u64;
+    let mut last_status = Instant::now();
+    let mut status_every = tokio::time::interval(Duration::from_secs(1));
+    let outcome: Result<()> = loop {
+        let done = opts.steps.is_some_and(|n| core.run().is_some_and(|r| r.agent.env_steps >= n));
+        if done {
+            break Ok(());
+        }
+        tokio::select! {
+            _ = &mut stop => break Ok(()),
+            msg = observations.next() => match msg {
+                Some(Ok((obs, _))) => {
+                    let before = core.run().map(|r| r.evaluations.len());
+                    // Learning runs on this thread: in lockstep the simulator waits for the answer anyway.
+                    match tokio::task::block_in_place(|| core.on_observation(&obs)) {
+                        Ok(Some(answer)) => if let Err(e) = action_pub.publish(answer) {
+                            tracing::warn!("action not sent: {e:?}");
+                        },
+                        Ok(None) => {}
+                        Err(e) => break Err(e),
+                    }
+                    if core.run().map(|r| r.evaluations.len()) != before {
+                        if let Some(e) = core.run().and_then(|r| r.evaluations.last()) {
+                            tracing::info!(step = e.step, mean = e.mean, "evaluation");
+                        }
+                        let _ = status_pub.publish(core.status(Vec::new()));
+                        last_status = Instant::now();
+                    }
+                }
+                Some(Err(e)) => {
+                    decode_errors += 1;
+                    if decode_errors == 1 {
+                        tracing::warn!("an undecodable message on {}: {e:?} (further ones are counted)", topics.observation);
+                    }
+                }
+                None => break Ok(()),
+            },
+            _ = status_every.tick() => if last_status.elapsed() >= Duration::from_secs(1) && core.run().is_some() {
+                let _ = status_pub.publish(core.status(Vec::new()));
+                last_status = Instant::now();
+            },
+        }
+    };
+    drop(observations);
+    let stats = core.stats.clone();
+    tracing::info!(?stats, decode_errors, "fql_agent stopping");
+    if let Some(run) = core.run_mut() {
+        let path = tokio::task::block_in_place(|| run.checkpoint())?;
+        tracing::info!("checkpoint {}", path.display());
+    }
+    drop(obs_sub);
+    drop(action_pub);
+    drop(status_pub);
+    node.stop_spinner();
+    let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
+    outcome.map(|_| stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nodes::sim::SimCore;
+
+    fn spec() -> TaskSpec {
+        GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap().spec().clone()
+    }
+
+    fn run_config() -> Config {
+        let mut c = Config::for_task(TaskId::Hopper);
+        c.common.learning_starts = 50;
+        c.common.eval_every = 1_000_000;
+        c.fql.hidden = 32;
+        c.fql.cvae_hidden = 32;
+        c.fql.candidates = 8;
+        c.fql.target_candidates = 2;
+        c.common.batch_size = 16;
+        c.common.buffer_size = 1000;
+        c
+    }
+
+    fn info() -> RunInfo {
+        RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed: 3, steps: 0, threads: 1, fql_version: "t".into() }
+    }
+
+    #[test]
+    fn a_clean_stream_makes_one_transition_per_step_and_repeats_answer_the_same() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut eval_env = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
+        let run = Run::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
+        let mut agent = AgentCore::training(run, spec());
+        let mut sim = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 1).unwrap();
+        let mut obs = vec![sim.current().clone()];
+        for _ in 0..120 {
+            let mut answer = None;
+            for o in &obs {
+                answer = agent.on_observation(o).unwrap().or(answer);
+            }
+            // A re-published observation gets the same answer and no transition.
+            let last = obs.last().unwrap().clone();
+            let again = agent.on_observation(&last).unwrap().unwrap();
+            let first = answer.as_ref().unwrap();
+            assert_eq!((&again.header, &again.action), (&first.header, &first.action));
+            obs = sim.answer(&answer.unwrap()).unwrap();
+        }
+        for o in &obs {
+            agent.on_observation(o).unwrap();
+        }
+        assert_eq!(agent.stats.transitions, 120);
+        assert_eq!(agent.stats.repeats, 120);
+        assert_eq!((agent.stats.dropped, agent.stats.refused), (0, 0));
+        assert_eq!(agent.run().unwrap().agent.env_steps, 120);
+        assert_eq!(agent.run().unwrap().agent.buffer.len(), 120);
+    }
+
+    #[test]
+    fn breaks_and_bad_observations_make_no_transition() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut eval_env = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
+        let run = Run::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
+        let mut agent = AgentCore::training(run, spec());
+        let mut sim = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 1).unwrap();
+        let a0 = agent.on_observation(&sim.current().clone()).unwrap().unwrap();
+        let o1 = sim.answer(&a0).unwrap().remove(0);
+        // Wrong size and NaN: refused, no answer.
+        let mut short = o1.clone();
+        short.observation.pop();
+        assert_eq!(agent.on_observation(&short).unwrap(), None);
+        let mut nan = o1.clone();
+        nan.observation[3] = f64::NAN;
+        assert_eq!(agent.on_observation(&nan).unwrap(), None);
+        let mut bad_reward = o1.clone();
+        bad_reward.reward = f64::INFINITY;
+        assert_eq!(agent.on_observation(&bad_reward).unwrap(), None);
+        assert_eq!(agent.stats.refused, 3);
+        // The good one still makes its transition.
+        let a1 = agent.on_observation(&o1).unwrap().unwrap();
+        assert_eq!(agent.stats.transitions, 1);
+        // A skipped step (a lost message) and a restarted simulator (new session) drop a transition each.
+        let o2 = sim.answer(&a1).unwrap().remove(0);
+        let a2 = agent.on_observation(&o2).unwrap().unwrap();
+        let o3 = sim.answer(&a2).unwrap().remove(0);
+        let mut o4 = o3.clone();
+        o4.step += 1;
+        assert!(agent.on_observation(&o4).unwrap().is_some());
+        assert_eq!(agent.stats.dropped, 1);
+        let restarted = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 2).unwrap();
+        let mut o5 = restarted.current().clone();
+        o5.step = o4.step + 1;
+        o5.episode = o4.episode;
+        assert!(agent.on_observation(&o5).unwrap().is_some());
+        assert_eq!(agent.stats.dropped, 2);
+        assert_eq!(agent.stats.transitions, 2);
+        assert_eq!(agent.run().unwrap().agent.buffer.len(), 2);
+    }
+
+    #[test]
+    fn serving_acts_without_noise_and_learns_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut eval_env = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
+        let mut run = Run::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
+        let ckpt = run.checkpoint().unwrap();
+        drop(run);
+        let (a, _, _) = restore_agent(&ckpt, &spec()).unwrap();
+        let (b, _, _) = restore_agent(&ckpt, &spec()).unwrap();
+        let (mut a, mut b) = (AgentCore::serving(a, spec()), AgentCore::serving(b, spec()));
+        let sim = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 1).unwrap();
+        let o = sim.current().clone();
+        let x = a.on_observation(&o).unwrap().unwrap();
+        // Same checkpoint, same observation: the same action (no exploration noise, no warm-up randomness).
+        let mut o2 = o.clone();
+        o2.session = 99;
+        assert_eq!(x.action, b.on_observation(&o2).unwrap().unwrap().action);
+        assert!(x.q.is_finite());
+        assert!(a.run().is_none());
+    }
+}

@@ -1,0 +1,148 @@
+//! The DDS side of both nodes: a ROS 2 context that honours the ROS environment variables, ROS 2's default
+//! QoS, and topic names under a namespace.
+
+use std::net::{IpAddr, Ipv4Addr};
+
+use ros2_client::dds::rustdds::DomainParticipantBuilder;
+use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, QosProfile};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use super::msgs::RosType;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RosError {
+    #[error("ROS_DOMAIN_ID={0:?} is not a domain id (0-232)")]
+    DomainId(String),
+    #[error("namespace {0:?} is not a ROS namespace (absolute, like /sim0)")]
+    Namespace(String),
+    #[error("cannot start DDS: {0}")]
+    Dds(String),
+}
+
+/// Where discovery may reach, from `ROS_AUTOMATIC_DISCOVERY_RANGE` (or the older `ROS_LOCALHOST_ONLY`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DiscoveryRange {
+    /// Loopback only: nothing leaves the host.
+    Localhost,
+    /// Every interface (DDS's default).
+    Subnet,
+}
+
+impl DiscoveryRange {
+    pub fn from_env() -> DiscoveryRange {
+        let range = std::env::var("ROS_AUTOMATIC_DISCOVERY_RANGE").unwrap_or_default();
+        let localhost_only = std::env::var("ROS_LOCALHOST_ONLY").is_ok_and(|v| v == "1");
+        match range.as_str() {
+            "LOCALHOST" | "OFF" => DiscoveryRange::Localhost,
+            "SUBNET" => DiscoveryRange::Subnet,
+            _ if localhost_only => DiscoveryRange::Localhost,
+            _ => DiscoveryRange::Subnet,
+        }
+    }
+}
+
+/// `ROS_DOMAIN_ID`, default 0.
+pub fn domain_id_from_env() -> Result<u16, RosError> {
+    match std::env::var("ROS_DOMAIN_ID") {
+        Err(_) => Ok(0),
+        Ok(v) if v.trim().is_empty() => Ok(0),
+        Ok(v) => v.trim().parse::<u16>().ok().filter(|d| *d <= 232).ok_or(RosError::DomainId(v)),
+    }
+}
+
+/// A ROS 2 context on the environment's domain and discovery range.
+pub fn context() -> Result<Context, RosError> {
+    let domain = domain_id_from_env()?;
+    let range = DiscoveryRange::from_env();
+    let mut builder = DomainParticipantBuilder::new(domain);
+    if range == DiscoveryRange::Localhost {
+        builder = builder.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
+    }
+    let participant = builder.build().map_err(|e| RosError::Dds(e.to_string()))?;
+    tracing::info!(domain, ?range, "DDS participant up");
+    Context::from_domain_participant(participant).map_err(|e| RosError::Dds(e.to_string()))
+}
+
+/// ROS 2's default QoS (`rmw_qos_profile_default`): reliable, volatile, keep-last 10.
+pub fn ros_default_qos() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::DEFAULT)
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 10 })
+}
+
+/// `namespace` checked: empty or `/` for none, else absolute without a trailing slash.
+pub fn normalise_namespace(namespace: &str) -> Result<String, RosError> {
+    let ns = namespace.trim_end_matches('/');
+    if ns.is_empty() {
+        return Ok(String::new());
+    }
+    let valid = ns.starts_with('/')
+        && ns[1..].split('/').all(|p| !p.is_empty() && p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') && !p.starts_with(|c: char| c.is_ascii_digit()));
+    if valid { Ok(ns.to_string()) } else { Err(RosError::Namespace(namespace.to_string())) }
+}
+
+/// The topic names of one simulator/agent pair under a namespace (`""` gives `/fql/...`, `/joint_states`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Topics {
+    pub observation: String,
+    pub action: String,
+    pub status: String,
+    pub joint_states: String,
+}
+
+impl Topics {
+    pub fn new(namespace: &str) -> Result<Topics, RosError> {
+        let ns = normalise_namespace(namespace)?;
+        Ok(Topics {
+            observation: format!("{ns}/fql/observation"),
+            action: format!("{ns}/fql/action"),
+            status: format!("{ns}/fql/status"),
+            joint_states: format!("{ns}/joint_states"),
+        })
+    }
+}
+
+/// A node named `name` in `namespace`, with rosout and parameter services.
+pub fn node(context: &Context, namespace: &str, name: &str, options: NodeOptions) -> Result<Node, RosError> {
+    let ns = normalise_namespace(namespace)?;
+    let ns = if ns.is_empty() { "/".to_string() } else { ns };
+    let node_name = NodeName::new(&ns, name).map_err(|e| RosError::Dds(format!("node name {ns}/{name}: {e:?}")))?;
+    context
+        .new_node(node_name, options.enable_rosout(true).start_parameter_services(true))
+        .map_err(|e| RosError::Dds(format!("cannot create node {name}: {e:?}")))
+}
+
+fn topic<T: RosType>(node: &mut Node, name: &str) -> Result<ros2_client::dds::rustdds::Topic, RosError> {
+    let topic_name = Name::parse(name).map_err(|e| RosError::Dds(format!("topic {name}: {e:?}")))?;
+    node.create_topic(&topic_name, MessageTypeName::new(T::PACKAGE, T::NAME), &ros_default_qos())
+        .map_err(|e| RosError::Dds(format!("topic {name}: {e:?}")))
+}
+
+pub fn publisher<T: RosType + Serialize>(node: &mut Node, name: &str) -> Result<ros2_client::Publisher<T>, RosError> {
+    let t = topic::<T>(node, name)?;
+    node.create_publisher(&t, Some(ros_default_qos())).map_err(|e| RosError::Dds(format!("publisher {name}: {e:?}")))
+}
+
+pub fn subscription<T: RosType + DeserializeOwned + 'static>(node: &mut Node, name: &str) -> Result<ros2_client::Subscription<T>, RosError> {
+    let t = topic::<T>(node, name)?;
+    node.create_subscription(&t, Some(ros_default_qos())).map_err(|e| RosError::Dds(format!("subscription {name}: {e:?}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn topics_live_under_the_namespace() {
+        assert_eq!(Topics::new("").unwrap().action, "/fql/action");
+        assert_eq!(Topics::new("/").unwrap().joint_states, "/joint_states");
+        assert_eq!(Topics::new("/sim0").unwrap().observation, "/sim0/fql/observation");
+        assert_eq!(Topics::new("/a/b/").unwrap().status, "/a/b/fql/status");
+        for bad in ["sim0", "/sim 0", "//x", "/0sim", "/a-b"] {
+            assert!(Topics::new(bad).is_err(), "{bad}");
+        }
+    }
+}

@@ -1,0 +1,150 @@
+//! The messages on the wire: serde structs whose fields follow the `.msg` files in order, so that they encode
+//! as the CDR that rclpy, rclcpp and every DDS peer of those types read and write.
+
+use serde::{Deserialize, Serialize};
+
+/// `builtin_interfaces/msg/Time`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Time {
+    pub sec: i32,
+    pub nanosec: u32,
+}
+
+impl Time {
+    pub fn now() -> Time {
+        let d = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+        Time { sec: d.as_secs() as i32, nanosec: d.subsec_nanos() }
+    }
+}
+
+/// `std_msgs/msg/Header`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    pub stamp: Time,
+    pub frame_id: String,
+}
+
+/// `fql_msgs/msg/Observation`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    pub header: Header,
+    pub observation: Vec<f64>,
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub episode: u64,
+    pub step: u32,
+    pub session: u64,
+}
+
+/// `fql_msgs/msg/Action`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Action {
+    pub header: Header,
+    pub action: Vec<f64>,
+    pub q: f64,
+}
+
+/// `fql_msgs/msg/TrainingStatus`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainingStatus {
+    pub header: Header,
+    pub step: u64,
+    pub episode: u64,
+    pub episode_returns: Vec<f64>,
+    pub loss_names: Vec<String>,
+    pub loss_values: Vec<f64>,
+    pub evaluation_step: u64,
+    pub evaluation_returns: Vec<f64>,
+    pub steps_per_second: f64,
+    pub dropped_transitions: u64,
+}
+
+/// `sensor_msgs/msg/JointState`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct JointState {
+    pub header: Header,
+    pub name: Vec<String>,
+    pub position: Vec<f64>,
+    pub velocity: Vec<f64>,
+    pub effort: Vec<f64>,
+}
+
+/// A ROS 2 message type: its package and name (`pkg/msg/Name`).
+pub trait RosType {
+    const PACKAGE: &'static str;
+    const NAME: &'static str;
+}
+
+macro_rules! ros_type {
+    ($t:ty, $pkg:literal, $name:literal) => {
+        impl RosType for $t {
+            const PACKAGE: &'static str = $pkg;
+            const NAME: &'static str = $name;
+        }
+    };
+}
+ros_type!(Observation, "fql_msgs", "Observation");
+ros_type!(Action, "fql_msgs", "Action");
+ros_type!(TrainingStatus, "fql_msgs", "TrainingStatus");
+ros_type!(JointState, "sensor_msgs", "JointState");
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use byteorder::LittleEndian;
+
+    fn msg_fields(name: &str) -> Vec<String> {
+        let text = std::fs::read_to_string(format!("{}/msg/msg/{name}.msg", env!("CARGO_MANIFEST_DIR"))).unwrap();
+        text.lines()
+            .map(|l| l.split('#').next().unwrap().trim())
+            .filter(|l| !l.is_empty())
+            .map(|l| l.to_string())
+            .collect()
+    }
+
+    /// The CDR of an Action, byte by byte as the `.msg` file lays it out (rclpy produces the same body).
+    #[test]
+    fn action_encodes_as_the_msg_file_says() {
+        assert_eq!(msg_fields("Action"), ["std_msgs/Header header", "float64[] action", "float64 q"]);
+        let a = Action { header: Header { stamp: Time { sec: 7, nanosec: 9 }, frame_id: "ab".into() }, action: vec![0.5], q: -2.0 };
+        let bytes = cdr_encoding::to_vec::<_, LittleEndian>(&a).unwrap();
+        let mut want = Vec::new();
+        want.extend(7i32.to_le_bytes());
+        want.extend(9u32.to_le_bytes());
+        want.extend(3u32.to_le_bytes()); // string length with its NUL
+        want.extend(b"ab\0");
+        want.push(0); // pad to 4
+        want.extend(1u32.to_le_bytes()); // sequence length
+        want.extend([0; 4]); // pad to 8 for the float64
+        want.extend(0.5f64.to_le_bytes());
+        want.extend((-2.0f64).to_le_bytes());
+        assert_eq!(bytes, want);
+        let (back, _) = cdr_encoding::from_bytes::<Action, LittleEndian>(&bytes).unwrap();
+        assert_eq!(back, a);
+    }
+
+    #[test]
+    fn observation_and_status_follow_the_msg_files() {
+        assert_eq!(
+            msg_fields("Observation"),
+            ["std_msgs/Header header", "float64[] observation", "float64 reward", "bool terminated", "bool truncated",
+             "uint64 episode", "uint32 step", "uint64 session"]
+        );
+        assert_eq!(
+            msg_fields("TrainingStatus"),
+            ["std_msgs/Header header", "uint64 step", "uint64 episode", "float64[] episode_returns", "string[] loss_names",
+             "float64[] loss_values", "uint64 evaluation_step", "float64[] evaluation_returns", "float64 steps_per_second",
+             "uint64 dropped_transitions"]
+        );
+        let o = Observation { observation: vec![1.0, 2.0], reward: 0.5, terminated: true, episode: 3, step: 4, session: 5, ..Default::default() };
+        let bytes = cdr_encoding::to_vec::<_, LittleEndian>(&o).unwrap();
+        // header (4 + 4 + 4 + "\0" + pad 3) = 16, len 4 + pad 4, 2 f64 = 16, reward 8, 2 bools, pad 6, u64, u32,
+        // pad 4, u64.
+        assert_eq!(bytes.len(), 16 + 8 + 16 + 8 + 2 + 6 + 8 + 4 + 4 + 8);
+        let (back, _) = cdr_encoding::from_bytes::<Observation, LittleEndian>(&bytes).unwrap();
+        assert_eq!(back, o);
+        // A truncated message is an error, not a panic.
+        assert!(cdr_encoding::from_bytes::<Observation, LittleEndian>(&bytes[..bytes.len() - 3]).is_err());
+    }
+}

@@ -1,0 +1,389 @@
+//! `fql_sim`: one MuJoCo task on ROS 2. Publishes `/fql/observation` and `/joint_states`, takes
+//! `/fql/action`.
+//!
+//! Lockstep (training): one environment step per action that answers the current observation (its stamp
+//! echoes the observation's), so no transition is lost or duplicated; the current observation is published
+//! again every `republish` until an agent answers it, so a late or restarted agent picks up where the sim is.
+//! Realtime (serving): steps at the task's control rate, holding the last action, and goes to the zero action
+//! when none has arrived for `action_timeout`.
+
+use std::collections::HashSet;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use futures::StreamExt;
+use serde::Serialize;
+
+use super::dds::{self, Topics};
+use super::msgs::{Action, Header, JointState, Observation, Time};
+use super::warn_once;
+use crate::envs::{GymTask, Step, Task, TaskId, TaskOptions};
+use crate::train::evaluate::episode_seed;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+pub enum Mode {
+    Lockstep,
+    Realtime,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Lockstep => "lockstep",
+            Mode::Realtime => "realtime",
+        }
+    }
+}
+
+/// What happened to the actions the simulator was sent.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct SimStats {
+    pub steps: u64,
+    pub episodes: u64,
+    /// Actions of the wrong length, or with NaN/inf: refused.
+    pub refused: u64,
+    /// Actions outside the bounds: clipped, then applied.
+    pub clipped: u64,
+    /// Lockstep actions that answer no current observation (late, repeated, or from another peer): ignored.
+    pub stale: u64,
+    /// Realtime steps taken with the zero action because no action arrived in time.
+    pub timeout_steps: u64,
+}
+
+/// Why an action was not applied.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refused {
+    #[error("action has {got} values, but {task} takes {expected}")]
+    WrongSize { task: String, expected: usize, got: usize },
+    #[error("action[{index}] is {value}, not a finite number")]
+    NonFinite { index: usize, value: f64 },
+    #[error("action answers an observation stamped {got:?}, not the current one")]
+    Stale { got: Time },
+}
+
+/// The simulator's protocol, without DDS: the task, the episode and step counters, and checks on actions.
+pub struct SimCore {
+    task: GymTask,
+    seed: u64,
+    session: u64,
+    episode: u64,
+    current: Observation,
+    last_stamp: Time,
+    pub stats: SimStats,
+    warned: HashSet<&'static str>,
+}
+
+impl SimCore {
+    /// Starts episode 0, reset from `episode_seed(seed, 0)`; `session` tells this start from any other.
+    pub fn new(task: GymTask, seed: u64, session: u64) -> Result<SimCore> {
+        let mut core = SimCore { task, seed, session, episode: 0, current: Observation::default(), last_stamp: Time::default(), stats: SimStats::default(), warned: HashSet::new() };
+        core.reset()?;
+        Ok(core)
+    }
+
+    pub fn task(&self) -> &GymTask {
+        &self.task
+    }
+
+    /// The observation waiting for an action.
+    pub fn current(&self) -> &Observation {
+        &self.current
+    }
+
+    /// A stamp later than every earlier one, so that each observation is told apart by its stamp alone.
+    fn stamp(&mut self) -> Time {
+        let mut t = Time::now();
+        if (t.sec, t.nanosec) <= (self.last_stamp.sec, self.last_stamp.nanosec) {
+            t = self.last_stamp;
+            t.nanosec += 1;
+            if t.nanosec >= 1_000_000_000 {
+                t = Time { sec: t.sec + 1, nanosec: 0 };
+            }
+        }
+        self.last_stamp = t;
+        t
+    }
+
+    fn observation(&mut self, obs: Vec<f64>, reward: f64, terminated: bool, truncated: bool, step: u32) -> Observation {
+        Observation {
+            header: Header { stamp: self.stamp(), frame_id: String::new() },
+            observation: obs,
+            reward,
+            terminated,
+            truncated,
+            episode: self.episode,
+            step,
+            session: self.session,
+        }
+    }
+
+    fn reset(&mut self) -> Result<()> {
+        let obs = self.task.reset(episode_seed(self.seed, self.episode))?;
+        self.current = self.observation(obs, 0.0, false, false, 0);
+        Ok(())
+    }
+
+    /// Checks an action's size and values, clipping it into the task's bounds.
+    pub fn check(&mut self, action: &[f64]) -> Result<Vec<f64>, Refused> {
+        let spec = self.task.spec();
+        if action.len() != spec.action_dim {
+            let e = Refused::WrongSize { task: spec.name.clone(), expected: spec.action_dim, got: action.len() };
+            self.stats.refused += 1;
+            warn_once(&mut self.warned, "size", format_args!("refused an action: {e}"));
+            return Err(e);
+        }
+        if let Some(index) = action.iter().position(|v| !v.is_finite()) {
+            let e = Refused::NonFinite { index, value: action[index] };
+            self.stats.refused += 1;
+            warn_once(&mut self.warned, "finite", format_args!("refused an action: {e}"));
+            return Err(e);
+        }
+        let clipped: Vec<f64> = action.iter().zip(spec.action_low.iter().zip(&spec.action_high)).map(|(&a, (&l, &h))| a.clamp(l, h)).collect();
+        if clipped != action {
+            self.stats.clipped += 1;
+            warn_once(&mut self.warned, "bounds", format_args!("clipped an action outside the bounds: {action:?}"));
+        }
+        Ok(clipped)
+    }
+
+    /// Lockstep: applies `msg` if it answers the current observation, and returns what to publish.
+    pub fn answer(&mut self, msg: &Action) -> Result<Vec<Observation>, Refused> {
+        if msg.header.stamp != self.current.header.stamp {
+            self.stats.stale += 1;
+            return Err(Refused::Stale { got: msg.header.stamp });
+        }
+        let action = self.check(&msg.action)?;
+        self.step(&action).map_err(|e| {
+            // A simulation error is not the sender's fault, but the step did not happen either.
+            tracing::error!("step failed: {e:#}");
+            Refused::Stale { got: msg.header.stamp }
+        })
+    }
+
+    /// One environment step with a checked action. Returns the observation it led to and, when the episode
+    /// ended, the first observation of the next episode after it.
+    pub fn step(&mut self, action: &[f64]) -> Result<Vec<Observation>> {
+        let Step { obs, reward, terminated, truncated } = self.task.step(action)?;
+        self.stats.steps += 1;
+        let next_step = self.current.step + 1;
+        let reached = self.observation(obs, reward, terminated, truncated, next_step);
+        if !(terminated || truncated) {
+            self.current = reached.clone();
+            return Ok(vec![reached]);
+        }
+        self.stats.episodes += 1;
+        self.episode += 1;
+        self.reset()?;
+        Ok(vec![reached, self.current.clone()])
+    }
+
+    /// The simulator's joints, stamped like the observation of the same state.
+    pub fn joint_state(&self, stamp: Time) -> JointState {
+        let r = self.task.joint_readings();
+        JointState {
+            header: Header { stamp, frame_id: String::new() },
+            name: self.task.spec().joint_names.clone(),
+            position: r.position,
+            velocity: r.velocity,
+            effort: r.effort,
+        }
+    }
+}
+
+/// `fql_sim`'s settings; each is also a ROS parameter of the node.
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    pub task: TaskId,
+    pub mode: Mode,
+    pub seed: u64,
+    /// Realtime steps per second (default: the task's control rate).
+    pub rate_hz: Option<f64>,
+    /// Realtime: seconds without an action before the zero action is applied.
+    pub action_timeout: f64,
+    /// Lockstep: seconds between re-publications of an unanswered observation.
+    pub republish: f64,
+    pub namespace: String,
+    /// Stop after this many environment steps (none: run until stopped).
+    pub max_steps: Option<u64>,
+}
+
+/// Runs the simulator node until `stop` resolves (or `max_steps`), then returns what happened.
+pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) -> Result<SimStats> {
+    let topics = Topics::new(&opts.namespace)?;
+    let task = GymTask::new(opts.task, TaskOptions::default())?;
+    let control_rate = task.spec().control_rate_hz;
+    let rate = opts.rate_hz.unwrap_or(control_rate);
+    anyhow::ensure!(rate.is_finite() && rate > 0.0, "rate_hz must be a positive number, not {rate}");
+    anyhow::ensure!(opts.action_timeout.is_finite() && opts.action_timeout > 0.0, "action_timeout must be positive");
+    anyhow::ensure!(opts.republish.is_finite() && opts.republish > 0.0, "republish must be positive");
+    let session = rand::random::<u64>();
+    let mut core = SimCore::new(task, opts.seed, session)?;
+
+    let context = dds::context()?;
+    let options = ros2_client::NodeOptions::new()
+        .declare_parameter("env", ros2_client::ParameterValue::String(opts.task.to_string()))
+        .declare_parameter("mode", ros2_client::ParameterValue::String(opts.mode.name().into()))
+        .declare_parameter("seed", ros2_client::ParameterValue::Integer(opts.seed as i64))
+        .declare_parameter("rate_hz", ros2_client::ParameterValue::Double(rate))
+        .declare_parameter("action_timeout", ros2_client::ParameterValue::Double(opts.action_timeout))
+        .parameter_validator(Box::new(|name, _| Err(format!("{name} is fixed at start-up; restart fql_sim to change it"))));
+    let mut node = dds::node(&context, &opts.namespace, "fql_sim", options)?;
+    let obs_pub = dds::publisher::<Observation>(&mut node, &topics.observation)?;
+    let joints_pub = dds::publisher::<JointState>(&mut node, &topics.joint_states)?;
+    let action_sub = dds::subscription::<Action>(&mut node, &topics.action)?;
+    let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
+    tracing::info!(task = %opts.task, mode = opts.mode.name(), seed = opts.seed, session, rate, "fql_sim up: {} <- {}", topics.observation, topics.action);
+    ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_sim up: {} in {} mode", opts.task, opts.mode.name());
+
+    let publish = |core: &SimCore, obs: &Observation| {
+        if let Err(e) = joints_pub.publish(core.joint_state(obs.header.stamp)) {
+            tracing::debug!("joint_states not sent: {e:?}");
+        }
+        if let Err(e) = obs_pub.publish(obs.clone()) {
+            tracing::warn!("observation not sent: {e:?}");
+        }
+    };
+    publish(&core, &core.current().clone());
+
+    let period = match opts.mode {
+        Mode::Lockstep => Duration::from_secs_f64(opts.republish),
+        Mode::Realtime => Duration::from_secs_f64(1.0 / rate),
+    };
+    let mut ticker = tokio::time::interval(period);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut stop = std::pin::pin!(stop);
+    let mut held: Option<(Vec<f64>, Instant)> = None;
+    let mut timed_out = false;
+    let mut decode_errors = 0u64;
+    let timeout = Duration::from_secs_f64(opts.action_timeout);
+    let mut last_answer = Instant::now();
+    let mut actions = Box::pin(action_sub.async_stream());
+    while opts.max_steps.is_none_or(|m| core.stats.steps < m) {
+        tokio::select! {
+            _ = &mut stop => break,
+            msg = actions.next() => match msg {
+                Some(Ok((action, _))) => match opts.mode {
+                    Mode::Lockstep => if let Ok(out) = core.answer(&action) {
+                        last_answer = Instant::now();
+                        for o in &out {
+                            publish(&core, o);
+                        }
+                    },
+                    Mode::Realtime => if let Ok(a) = core.check(&action.action) {
+                        held = Some((a, Instant::now()));
+                    },
+                },
+                Some(Err(e)) => {
+                    decode_errors += 1;
+                    if decode_errors == 1 {
+                        tracing::warn!("an undecodable message on {}: {e:?} (further ones are counted)", topics.action);
+                    }
+                }
+                None => break,
+            },
+            _ = ticker.tick() => match opts.mode {
+                Mode::Lockstep => if last_answer.elapsed() >= period {
+                    publish(&core, &core.current().clone());
+                },
+                Mode::Realtime => {
+                    let fresh = held.as_ref().filter(|(_, at)| at.elapsed() < timeout).map(|(a, _)| a.clone());
+                    let action = match fresh {
+                        Some(a) => {
+                            if timed_out {
+                                tracing::info!("actions are arriving again");
+                                timed_out = false;
+                            }
+                            a
+                        }
+                        None => {
+                            if !timed_out {
+                                tracing::warn!("no action for {:.3} s: applying the zero action", opts.action_timeout);
+                                ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Warn, "no action for {} s: zero action", opts.action_timeout);
+                                timed_out = true;
+                            }
+                            core.stats.timeout_steps += 1;
+                            vec![0.0; core.task().spec().action_dim]
+                        }
+                    };
+                    for o in &core.step(&action)? {
+                        publish(&core, o);
+                    }
+                }
+            },
+        }
+    }
+    tracing::info!(stats = ?core.stats, decode_errors, "fql_sim stopping");
+    drop(actions);
+    drop(action_sub);
+    drop(obs_pub);
+    drop(joints_pub);
+    node.stop_spinner();
+    let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
+    Ok(core.stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn core() -> SimCore {
+        SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 7, 42).unwrap()
+    }
+
+    fn answer_to(core: &SimCore, action: Vec<f64>) -> Action {
+        Action { header: core.current().header.clone(), action, q: 0.0 }
+    }
+
+    #[test]
+    fn lockstep_steps_once_per_answer_and_ignores_the_rest() {
+        let mut c = core();
+        let first = c.current().clone();
+        assert_eq!((first.episode, first.step, first.session), (0, 0, 42));
+        let out = c.answer(&answer_to(&c, vec![0.1, 0.2, 0.3])).unwrap();
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].step, 1);
+        assert!(out[0].header.stamp != first.header.stamp);
+        // The same answer again, or an answer to an old observation, steps nothing.
+        let again = Action { header: first.header.clone(), action: vec![0.0; 3], q: 0.0 };
+        assert!(matches!(c.answer(&again), Err(Refused::Stale { .. })));
+        assert_eq!((c.stats.steps, c.stats.stale), (1, 1));
+    }
+
+    #[test]
+    fn bad_actions_are_refused_or_clipped_and_counted() {
+        let mut c = core();
+        assert!(matches!(c.answer(&answer_to(&c, vec![0.0; 2])), Err(Refused::WrongSize { expected: 3, got: 2, .. })));
+        assert!(matches!(c.answer(&answer_to(&c, vec![0.0, f64::NAN, 0.0])), Err(Refused::NonFinite { index: 1, .. })));
+        assert!(matches!(c.answer(&answer_to(&c, vec![0.0, 0.0, f64::INFINITY])), Err(Refused::NonFinite { index: 2, .. })));
+        assert_eq!((c.stats.refused, c.stats.steps), (3, 0));
+        // The observation still waits for a good answer.
+        assert_eq!(c.current().step, 0);
+        let mut twin = core();
+        let out = c.answer(&answer_to(&c, vec![5.0, -5.0, 0.5])).unwrap();
+        let clipped = twin.answer(&answer_to(&twin, vec![1.0, -1.0, 0.5])).unwrap();
+        assert_eq!(out[0].observation, clipped[0].observation);
+        assert_eq!(c.stats.clipped, 1);
+    }
+
+    #[test]
+    fn an_episode_end_is_followed_by_the_next_reset() {
+        let mut c = core();
+        let mut ended = None;
+        for _ in 0..1000 {
+            // Hopper falls within a few dozen steps of full torque on one joint.
+            let out = c.answer(&answer_to(&c, vec![1.0, -1.0, 1.0])).unwrap();
+            if out.len() == 2 {
+                ended = Some(out);
+                break;
+            }
+        }
+        let out = ended.expect("an episode ended");
+        assert!(out[0].terminated || out[0].truncated);
+        assert_eq!((out[1].episode, out[1].step, out[1].reward), (1, 0, 0.0));
+        assert!(!out[1].terminated && !out[1].truncated);
+        // The next episode's reset is the one the in-process trainer makes for episode 1 of seed 7.
+        let mut t = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
+        assert_eq!(out[1].observation, t.reset(episode_seed(7, 1)).unwrap());
+        assert_eq!(c.joint_state(out[1].header.stamp).position, t.qpos());
+    }
+}
