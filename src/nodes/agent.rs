@@ -246,13 +246,14 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
 
     let context = dds::context()?;
     use ros2_client::ParameterValue as P;
-    let options = ros2_client::NodeOptions::new()
-        .declare_parameter("env", P::String(opts.task.to_string()))
-        .declare_parameter("mode", P::String(format!("{:?}", opts.mode).to_lowercase()))
-        .declare_parameter("algo", P::String(opts.algo.to_string()))
-        .declare_parameter("seed", P::Integer(opts.seed as i64))
-        .declare_parameter("checkpoint", P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default()))
-        .parameter_validator(Box::new(|name, _| Err(format!("{name} is fixed at start-up; restart fql_agent to change it"))));
+    let options = dds::fixed_parameters("fql_agent", vec![
+        ("env", P::String(opts.task.to_string())),
+        ("mode", P::String(format!("{:?}", opts.mode).to_lowercase())),
+        ("algo", P::String(opts.algo.to_string())),
+        ("seed", P::Integer(opts.seed as i64)),
+        ("checkpoint", P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default())),
+        ("out", P::String(opts.out.display().to_string())),
+    ]);
     let mut node = dds::node(&context, &opts.namespace, "fql_agent", options)?;
     let action_pub = dds::publisher::<Action>(&mut node, &topics.action)?;
     let status_pub = dds::publisher::<TrainingStatus>(&mut node, &topics.status)?;

@@ -5,7 +5,7 @@ use std::net::{IpAddr, Ipv4Addr};
 
 use ros2_client::dds::rustdds::DomainParticipantBuilder;
 use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, QosProfile};
+use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, QosProfile};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
@@ -113,6 +113,20 @@ pub fn node(context: &Context, namespace: &str, name: &str, options: NodeOptions
     context
         .new_node(node_name, options.enable_rosout(true).start_parameter_services(true))
         .map_err(|e| RosError::Dds(format!("cannot create node {name}: {e:?}")))
+}
+
+/// Node options declaring `parameters` as read-only: `ros2 param list/get` show them, and `ros2 param set`
+/// of a different value is refused with the reason (they are fixed at start-up, from the command line).
+pub fn fixed_parameters(node: &'static str, parameters: Vec<(&'static str, ParameterValue)>) -> NodeOptions {
+    let mut options = NodeOptions::new();
+    for (name, value) in &parameters {
+        options = options.declare_parameter(name, value.clone());
+    }
+    options.parameter_validator(Box::new(move |name, value| match parameters.iter().find(|(n, _)| *n == name) {
+        Some((_, v)) if v == value => Ok(()),
+        Some(_) => Err(format!("{name} is fixed at start-up; restart {node} with another value")),
+        None => Err(format!("{node} has no parameter {name}")),
+    }))
 }
 
 fn topic<T: RosType>(node: &mut Node, name: &str) -> Result<ros2_client::dds::rustdds::Topic, RosError> {

@@ -220,13 +220,15 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     let mut core = SimCore::new(task, opts.seed, session)?;
 
     let context = dds::context()?;
-    let options = ros2_client::NodeOptions::new()
-        .declare_parameter("env", ros2_client::ParameterValue::String(opts.task.to_string()))
-        .declare_parameter("mode", ros2_client::ParameterValue::String(opts.mode.name().into()))
-        .declare_parameter("seed", ros2_client::ParameterValue::Integer(opts.seed as i64))
-        .declare_parameter("rate_hz", ros2_client::ParameterValue::Double(rate))
-        .declare_parameter("action_timeout", ros2_client::ParameterValue::Double(opts.action_timeout))
-        .parameter_validator(Box::new(|name, _| Err(format!("{name} is fixed at start-up; restart fql_sim to change it"))));
+    use ros2_client::ParameterValue as P;
+    let options = dds::fixed_parameters("fql_sim", vec![
+        ("env", P::String(opts.task.to_string())),
+        ("mode", P::String(opts.mode.name().into())),
+        ("seed", P::Integer(opts.seed as i64)),
+        ("rate_hz", P::Double(rate)),
+        ("action_timeout", P::Double(opts.action_timeout)),
+        ("republish", P::Double(opts.republish)),
+    ]);
     let mut node = dds::node(&context, &opts.namespace, "fql_sim", options)?;
     let obs_pub = dds::publisher::<Observation>(&mut node, &topics.observation)?;
     let joints_pub = dds::publisher::<JointState>(&mut node, &topics.joint_states)?;

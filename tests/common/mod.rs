@@ -37,3 +37,118 @@ pub fn run_ok(cmd: &mut Command) -> Output {
     assert!(out.status.success(), "{cmd:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
     out
 }
+
+/// A private network namespace holding only `lo` (up, multicast on), removed on drop. Every test that starts
+/// DDS runs inside one: discovery multicasts on every interface, and no packet may leave the machine.
+pub struct Netns {
+    pub name: String,
+}
+
+impl Netns {
+    pub fn new(tag: &str) -> Netns {
+        static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let name = format!("fql-{tag}-{}-{}", std::process::id(), N.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
+        run_ok(Command::new("ip").args(["netns", "add", &name]));
+        let ns = Netns { name };
+        run_ok(Command::new("ip").args(["-n", &ns.name, "link", "set", "lo", "up"]));
+        run_ok(Command::new("ip").args(["-n", &ns.name, "link", "set", "lo", "multicast", "on"]));
+        ns
+    }
+
+    /// `program` run inside the namespace.
+    pub fn command(&self, program: impl AsRef<std::ffi::OsStr>) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", &self.name]).arg(program);
+        c.env("RUST_LOG", "info,rustdds=warn,ros2_client=warn");
+        c
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = Command::new("ip").args(["netns", "del", &self.name]).output();
+    }
+}
+
+pub const NETNS_ENV: &str = "FQL_TEST_NETNS";
+
+/// Runs the calling test's body inside a fresh network namespace: outside one, re-runs this very test
+/// (`name`, the test's path in its binary) inside a new namespace and returns `false` once it has passed there;
+/// inside, returns `true`, and the caller runs its body (which may then start DDS in-process).
+pub fn enter_netns(name: &str) -> bool {
+    if std::env::var_os(NETNS_ENV).is_some() {
+        return true;
+    }
+    let ns = Netns::new("t");
+    let exe = std::env::current_exe().unwrap();
+    let out = ns
+        .command(&exe)
+        .args([name, "--exact", "--nocapture", "--test-threads", "1"])
+        .env(NETNS_ENV, &ns.name)
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{name} failed inside {}:\n{text}", ns.name);
+    assert!(text.contains("1 passed"), "{name} did not run inside the namespace:\n{text}");
+    false
+}
+
+/// A child process stopped with SIGINT (then killed) when dropped, so a failing test leaves nothing behind.
+pub struct Child(pub Option<std::process::Child>);
+
+impl Child {
+    pub fn spawn(cmd: &mut Command) -> Child {
+        Child(Some(cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap()))
+    }
+
+    /// Sends SIGINT and waits up to `secs` for a clean exit; returns its output.
+    pub fn interrupt(&mut self, secs: u64) -> Output {
+        let mut child = self.0.take().expect("running");
+        unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(secs);
+        while std::time::Instant::now() < deadline {
+            if child.try_wait().unwrap().is_some() {
+                return child.wait_with_output().unwrap();
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let _ = child.kill();
+        let out = child.wait_with_output().unwrap();
+        panic!("did not stop within {secs} s of SIGINT:\n{}", String::from_utf8_lossy(&out.stderr));
+    }
+
+    pub fn wait(&mut self, secs: u64) -> Output {
+        let mut child = self.0.take().expect("running");
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(secs);
+        while std::time::Instant::now() < deadline {
+            if child.try_wait().unwrap().is_some() {
+                return child.wait_with_output().unwrap();
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let _ = child.kill();
+        let out = child.wait_with_output().unwrap();
+        panic!("did not finish within {secs} s:\n{}", String::from_utf8_lossy(&out.stderr));
+    }
+
+    pub fn is_running(&mut self) -> bool {
+        self.0.as_mut().is_some_and(|c| c.try_wait().unwrap().is_none())
+    }
+}
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+pub fn bin(name: &str) -> PathBuf {
+    match name {
+        "fql_sim" => PathBuf::from(env!("CARGO_BIN_EXE_fql_sim")),
+        "fql_agent" => PathBuf::from(env!("CARGO_BIN_EXE_fql_agent")),
+        _ => PathBuf::from(env!("CARGO_BIN_EXE_fql")),
+    }
+}

@@ -1,0 +1,176 @@
+//! The ROS 2 nodes end to end over real DDS, each test inside its own network namespace holding only `lo`:
+//! lockstep training learns bit-identically to `fql train`; the simulator refuses, clips and counts bad
+//! actions from a foreign peer and keeps going; a served policy drives the real-time simulator, which falls
+//! back to the zero action when the agent vanishes.
+
+mod common;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use common::{bin, enter_netns, Child, Netns};
+use fql::nodes::dds;
+use fql::nodes::msgs::{Action, Observation, RosType};
+
+const TRAIN_ARGS: [&str; 6] = ["--set", "common.learning_starts=200", "--set", "common.eval_every=300", "--set", "common.eval_episodes=1"];
+
+fn stats_json(out: &std::process::Output) -> serde_json::Value {
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(text.lines().last().unwrap_or("")).unwrap_or_else(|e| panic!("{e}: stdout {text:?}, stderr {}", String::from_utf8_lossy(&out.stderr)))
+}
+
+fn same_files(a: &Path, b: &Path, names: &[&str]) {
+    for n in names {
+        let (x, y) = (std::fs::read(a.join(n)).unwrap(), std::fs::read(b.join(n)).unwrap());
+        assert!(x == y, "{n} differs between {} and {}", a.display(), b.display());
+    }
+}
+
+#[test]
+fn lockstep_training_over_dds_equals_the_in_process_trainer() {
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Netns::new("lock");
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", "5"]));
+    let agent_dir = dir.path().join("agent");
+    let mut agent = Child::spawn(
+        ns.command(bin("fql_agent"))
+            .args(["--env", "Hopper-v4", "--seed", "5", "--steps", "300", "--out", agent_dir.to_str().unwrap()])
+            .args(TRAIN_ARGS),
+    );
+    let out = agent.wait(300);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("transitions: 300") && text.contains("dropped: 0") && text.contains("refused: 0"), "{text}");
+    // The simulator waits in lockstep for another agent; SIGINT stops it cleanly with its counts.
+    assert!(sim.is_running());
+    let sim_out = sim.interrupt(10);
+    assert!(sim_out.status.success(), "{}", String::from_utf8_lossy(&sim_out.stderr));
+    let stats = stats_json(&sim_out);
+    assert!(stats["steps"].as_u64().unwrap() >= 300, "{stats}");
+    assert_eq!(stats["refused"], 0);
+
+    let inproc = dir.path().join("inproc");
+    let o = common::fql()
+        .args(["train", "--env", "Hopper-v4", "--seed", "5", "--steps", "300", "--out", inproc.to_str().unwrap()])
+        .args(TRAIN_ARGS)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Same transitions, same learning: the episodes, the evaluation and the weights are bit-identical.
+    same_files(&inproc, &agent_dir, &["episodes.jsonl", "evaluations.jsonl"]);
+    same_files(&inproc.join("checkpoint/step-0000000300"), &agent_dir.join("checkpoint/step-0000000300"), &["model.safetensors"]);
+}
+
+/// A message that is not an Action, published as one: it must not decode, and must not stop the simulator.
+#[derive(Debug, serde::Serialize)]
+struct Garbage {
+    bytes: u8,
+}
+
+impl RosType for Garbage {
+    const PACKAGE: &'static str = Action::PACKAGE;
+    const NAME: &'static str = Action::NAME;
+}
+
+fn wait_for<T: serde::de::DeserializeOwned + 'static>(sub: &ros2_client::Subscription<T>, secs: u64, mut pick: impl FnMut(&T) -> bool) -> T {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while Instant::now() < deadline {
+        match sub.take() {
+            Ok(Some((m, _))) if pick(&m) => return m,
+            Ok(_) => std::thread::sleep(Duration::from_millis(5)),
+            Err(e) => panic!("take: {e:?}"),
+        }
+    }
+    panic!("no matching message within {secs} s");
+}
+
+#[test]
+fn the_simulator_survives_bad_actions_from_a_foreign_peer() {
+    if !enter_netns("the_simulator_survives_bad_actions_from_a_foreign_peer") {
+        return;
+    }
+    let mut sim = Child::spawn(
+        std::process::Command::new(bin("fql_sim"))
+            .args(["--env", "Hopper-v4", "--seed", "1", "--republish", "0.2"])
+            .env("RUST_LOG", "info,rustdds=warn,ros2_client=warn"),
+    );
+    let context = dds::context().unwrap();
+    let mut node = dds::node(&context, "", "foreign_peer", ros2_client::NodeOptions::new()).unwrap();
+    let topics = dds::Topics::new("").unwrap();
+    let obs_sub = dds::subscription::<Observation>(&mut node, &topics.observation).unwrap();
+    let act_pub = dds::publisher::<Action>(&mut node, &topics.action).unwrap();
+    let garbage_pub = dds::publisher::<Garbage>(&mut node, &topics.action).unwrap();
+
+    // The simulator re-publishes its first observation until someone answers.
+    let first = wait_for(&obs_sub, 30, |o| o.step == 0);
+    assert_eq!(first.observation.len(), 11);
+    let answer = |o: &Observation, action: Vec<f64>| Action { header: o.header.clone(), action, q: 0.0 };
+    // Wrong length, NaN, infinity, an answer to no observation, undecodable bytes: none steps the simulator.
+    act_pub.publish(answer(&first, vec![0.0; 2])).unwrap();
+    act_pub.publish(answer(&first, vec![0.0, f64::NAN, 0.0])).unwrap();
+    act_pub.publish(answer(&first, vec![f64::INFINITY, 0.0, 0.0])).unwrap();
+    let mut stale = first.header.clone();
+    stale.stamp.nanosec = stale.stamp.nanosec.wrapping_add(1);
+    act_pub.publish(Action { header: stale, action: vec![0.0; 3], q: 0.0 }).unwrap();
+    garbage_pub.publish(Garbage { bytes: 7 }).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let still = wait_for(&obs_sub, 10, |_| true);
+    assert_eq!((still.episode, still.step), (0, 0), "a bad action stepped the simulator");
+    // An out-of-bounds action is clipped and applied.
+    act_pub.publish(answer(&first, vec![3.0, -3.0, 0.5])).unwrap();
+    let next = wait_for(&obs_sub, 10, |o| o.step == 1);
+    assert_eq!(next.session, first.session);
+    // A good action after all that steps it again.
+    act_pub.publish(answer(&next, vec![0.1, 0.1, 0.1])).unwrap();
+    wait_for(&obs_sub, 10, |o| o.step == 2);
+    assert!(sim.is_running());
+    drop(act_pub);
+    drop(garbage_pub);
+    drop(obs_sub);
+    let out = sim.interrupt(10);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stats = stats_json(&out);
+    assert_eq!(stats["steps"], 2, "{stats}");
+    assert_eq!(stats["refused"], 3, "{stats}");
+    assert_eq!(stats["clipped"], 1, "{stats}");
+    assert!(stats["stale"].as_u64().unwrap() >= 1, "{stats}");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("undecodable"), "{log}");
+}
+
+#[test]
+fn a_served_policy_drives_the_realtime_simulator_and_its_loss_is_survived() {
+    let dir = tempfile::tempdir().unwrap();
+    // A small trained checkpoint to serve.
+    let run = dir.path().join("run");
+    let o = common::fql()
+        .args(["train", "--env", "Hopper-v4", "--steps", "300", "--out", run.to_str().unwrap()])
+        .args(TRAIN_ARGS)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let ns = Netns::new("serve");
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "realtime", "--action-timeout", "0.3"]));
+    let mut agent = Child::spawn(
+        ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--mode", "serve", "--checkpoint", run.join("checkpoint").to_str().unwrap()]),
+    );
+    std::thread::sleep(Duration::from_secs(6));
+    assert!(agent.is_running() && sim.is_running());
+    let agent_out = agent.interrupt(10);
+    assert!(agent_out.status.success(), "{}", String::from_utf8_lossy(&agent_out.stderr));
+    let served = String::from_utf8_lossy(&agent_out.stdout).to_string();
+    // The agent answered observations and learned nothing.
+    assert!(!served.contains("observations: 0,") && served.contains("transitions: "), "{served}");
+    std::thread::sleep(Duration::from_secs(2));
+    let out = sim.interrupt(10);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stats = stats_json(&out);
+    let steps = stats["steps"].as_u64().unwrap();
+    let timeouts = stats["timeout_steps"].as_u64().unwrap();
+    // 125 steps/s for about 8 s: most driven by the policy, the last two seconds by the zero action.
+    assert!(steps > 300, "{stats}");
+    assert!(timeouts > 100 && timeouts < steps, "{stats}");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("applying the zero action"), "{log}");
+}
