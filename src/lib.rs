@@ -33,10 +33,10 @@ pub fn set_compute_threads(threads: usize) {
     std::env::set_var("CANDLE_NUM_THREADS", "1");
 }
 
-/// Log lines to stderr, filtered by `RUST_LOG` (default `info`).
+/// Log lines to stderr, filtered by `RUST_LOG` (default: `info`, with RustDDS's own chatter at errors only).
 pub fn init_logging() {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,rustdds=error,ros2_client=warn".into()))
         .with_writer(std::io::stderr)
         .init();
 }

@@ -91,8 +91,7 @@ fn the_simulator_survives_bad_actions_from_a_foreign_peer() {
     }
     let mut sim = Child::spawn(
         std::process::Command::new(bin("fql_sim"))
-            .args(["--env", "Hopper-v4", "--seed", "1", "--republish", "0.2"])
-            .env("RUST_LOG", "info,rustdds=warn,ros2_client=warn"),
+            .args(["--env", "Hopper-v4", "--seed", "1", "--republish", "0.2"]),
     );
     let context = dds::context().unwrap();
     let mut node = dds::node(&context, "", "foreign_peer", ros2_client::NodeOptions::new()).unwrap();
@@ -173,4 +172,33 @@ fn a_served_policy_drives_the_realtime_simulator_and_its_loss_is_survived() {
     assert!(timeouts > 100 && timeouts < steps, "{stats}");
     let log = String::from_utf8_lossy(&out.stderr);
     assert!(log.contains("applying the zero action"), "{log}");
+}
+
+#[test]
+fn the_training_launch_script_stops_both_nodes_on_a_signal_with_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("launched");
+    let ns = Netns::new("launch");
+    let script = common::repo().join("launch_scripts/train.sh");
+    // Warm-up only (uniform actions), so steps come fast; the run would last far longer than the test.
+    let mut launched = Child::spawn(
+        ns.command(&script).args(["Hopper-v4", "--steps", "10000000", "--out", out.to_str().unwrap(), "--set", "common.learning_starts=10000000"]),
+    );
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !out.join("episodes.jsonl").metadata().is_ok_and(|m| m.len() > 0) {
+        assert!(Instant::now() < deadline, "no episode finished through the launched nodes");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // SIGTERM (a terminal's Ctrl-C reaches every process of the group; a script run in the background has
+    // SIGINT ignored by the shell that started it, so the test sends what a service manager sends).
+    let pid = launched.0.as_ref().unwrap().id() as i32;
+    unsafe { libc::kill(pid, libc::SIGTERM) };
+    let o = launched.wait(30);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let left = std::process::Command::new("pgrep").arg("-f").arg(out.to_str().unwrap()).output().unwrap();
+    assert!(left.stdout.is_empty(), "nodes left running: {}", String::from_utf8_lossy(&left.stdout));
+    let latest = std::fs::read_to_string(out.join("checkpoint/LATEST")).unwrap();
+    assert!(latest.starts_with("step-") && latest.trim() != "step-0000000000", "{latest}");
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(log.contains("fql_sim stopping") && log.contains("fql_agent stopping"), "{log}");
 }

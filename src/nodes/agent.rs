@@ -317,7 +317,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     drop(obs_sub);
     drop(action_pub);
     drop(status_pub);
-    node.stop_spinner();
+    // Dropping the node stops its spinner.
+    drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
     outcome.map(|_| stats)
 }

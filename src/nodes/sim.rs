@@ -319,7 +319,8 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     drop(action_sub);
     drop(obs_pub);
     drop(joints_pub);
-    node.stop_spinner();
+    // Dropping the node stops its spinner.
+    drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
     Ok(core.stats)
 }

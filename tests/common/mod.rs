@@ -59,7 +59,6 @@ impl Netns {
     pub fn command(&self, program: impl AsRef<std::ffi::OsStr>) -> Command {
         let mut c = Command::new("ip");
         c.args(["netns", "exec", &self.name]).arg(program);
-        c.env("RUST_LOG", "info,rustdds=warn,ros2_client=warn");
         c
     }
 }
