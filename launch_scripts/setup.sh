@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs what fql needs on a Debian machine, then builds it. Safe to run again: it only does what is missing.
 #   launch_scripts/setup.sh          system packages, Gymnasium's model files, release build
-#   launch_scripts/setup.sh --test   the same, plus the Python venv (.venv) the reference tests compare against
+#   launch_scripts/setup.sh --test   the same, plus the Python venvs the reference tests compare against:
+#                                    .venv (Gymnasium) and .venv-ros (rclpy, with fql_msgs built from msg/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -59,6 +60,11 @@ if [ $want_test = 1 ] && ! .venv/bin/python -c "import gymnasium, mujoco" 2>/dev
   .venv/bin/pip install --quiet --disable-pip-version-check -r tests/reference/requirements.txt
 fi
 
-# 4. The build: one release profile serves binaries, tests and benchmarks.
+# 4. The interop tests' independent ROS 2 peer: rclpy from PyPI, and fql_msgs built from msg/ for it.
+if [ $want_test = 1 ]; then
+  tests/reference/ros_setup.sh .venv-ros >/dev/null
+fi
+
+# 5. The build: one release profile serves binaries, tests and benchmarks.
 say "building (release)"
 cargo build --release --bins

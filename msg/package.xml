@@ -4,7 +4,7 @@
   <name>fql_msgs</name>
   <version>0.1.0</version>
   <description>Messages of the fql policy server: observations, actions and training status.</description>
-  <maintainer email="fql@localhost">fql</maintainer>
+  <maintainer email="fql@example.com">fql</maintainer>
   <license>MIT</license>
 
   <buildtool_depend>ament_cmake</buildtool_depend>
