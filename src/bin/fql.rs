@@ -105,6 +105,19 @@ enum Bench {
         #[arg(long)]
         python: Option<PathBuf>,
     },
+    /// What ROS 2 costs: serve-mode observation-to-action latency over DDS (p50/p99), and lockstep training
+    /// throughput over DDS as a ratio to in-process training. Runs inside its own network namespace (root).
+    Ros {
+        #[arg(long, default_value = "Hopper-v4")]
+        env: String,
+        #[arg(long, default_value_t = 2000)]
+        round_trips: usize,
+        /// Lockstep run: uniform warm-up steps, then training steps.
+        #[arg(long, default_value_t = 1000)]
+        warmup: u64,
+        #[arg(long, default_value_t = 500)]
+        train: u64,
+    },
     /// Milliseconds per FQL environment step (act + one training step) and the share of the measured
     /// matrix-multiply peak it reaches.
     TrainStep {
@@ -160,6 +173,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps } } => bench_train_step(env.parse()?, threads, steps),
+        Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
     }
 }
 
@@ -284,6 +298,26 @@ fn bench_train_step(id: TaskId, threads: usize, steps: usize) -> Result<()> {
     println!("{:<26} {:>10.2} {:>10.3} {:>12.2} {:>9.0}%", "total (median step)", b.ms_per_step, b.flops_per_step / 1e9, floor, b.peak_share() * 100.0);
     println!("matmul peak (4096x512 @ 512x512, same kernels, best of 3 spread over the run): {:.1} GFLOP/s; achieved {:.1} GFLOP/s", b.peak_gflops, b.achieved_gflops());
     println!("ms_per_step={:.2} peak_share={:.3}", b.ms_per_step, b.peak_share());
+    Ok(())
+}
+
+fn bench_ros(id: TaskId, round_trips: usize, warmup: u64, train: u64) -> Result<()> {
+    use fql::nodes::bench::{percentile, run, in_private_netns};
+    let exe = std::env::current_exe()?;
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if !in_private_netns(&exe, &args)? {
+        return Ok(());
+    }
+    let b = run(&exe, id, round_trips, warmup, train)?;
+    let (rtt, act) = (&b.round_trips_ms, &b.act_ms);
+    println!("fql bench ros, {id}, inside a private network namespace (lo only)");
+    println!("serve: observation -> action over DDS, {} round trips: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+             rtt.len(), percentile(rtt, 0.5), percentile(rtt, 0.99), rtt.last().copied().unwrap_or(f64::NAN));
+    println!("       of which acting (128 candidates, in-process): p50 {:.3} ms, p99 {:.3} ms", percentile(act, 0.5), percentile(act, 0.99));
+    let (dds, local) = (b.train_steps as f64 / b.dds_seconds, b.train_steps as f64 / b.in_process_seconds);
+    println!("lockstep training, {} steps ({warmup} warm-up + {train} training), wall time from start to final checkpoint:", b.train_steps);
+    println!("       over DDS (fql_sim + fql_agent) {:.1} s = {dds:.1} steps/s; in-process (fql train) {:.1} s = {local:.1} steps/s", b.dds_seconds, b.in_process_seconds);
+    println!("serve_p50_ms={:.3} serve_p99_ms={:.3} lockstep_ratio={:.3}", percentile(rtt, 0.5), percentile(rtt, 0.99), dds / local);
     Ok(())
 }
 

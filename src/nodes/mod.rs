@@ -3,6 +3,7 @@
 //! without DDS), and a thin async loop that moves messages between DDS and the core.
 
 pub mod agent;
+pub mod bench;
 pub mod dds;
 pub mod msgs;
 pub mod sim;

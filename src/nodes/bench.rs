@@ -1,0 +1,195 @@
+//! `fql bench ros`: what ROS 2 costs. (a) Serve-mode latency from publishing an observation to receiving its
+//! action, over DDS, beside the agent's own acting time measured in-process; (b) lockstep training throughput
+//! over DDS as a ratio to `fql train` in-process, same task, seed and config, measured one after the other.
+//!
+//! Both start DDS, so they run inside a private network namespace holding only `lo`: the command creates
+//! one, re-runs itself inside it, and removes it afterwards.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+
+use super::dds;
+use super::msgs::{Action, Header, Observation, Time};
+use crate::agent::config::Config;
+use crate::agent::Algo;
+use crate::envs::{GymTask, Task, TaskId, TaskOptions};
+use crate::train::run::{Run, RunInfo};
+
+const NETNS_ENV: &str = "FQL_BENCH_NETNS";
+
+pub struct RosBench {
+    pub task: TaskId,
+    /// Observation → action over DDS, milliseconds, sorted.
+    pub round_trips_ms: Vec<f64>,
+    /// The agent's acting alone (128 candidates), milliseconds, sorted.
+    pub act_ms: Vec<f64>,
+    pub train_steps: u64,
+    pub dds_seconds: f64,
+    pub in_process_seconds: f64,
+}
+
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Runs the benchmark inside a fresh network namespace (re-running `exe args` there), unless already inside
+/// one; returns `None` when it ran in the namespace's child process, which printed the figures.
+pub fn in_private_netns(exe: &Path, args: &[String]) -> Result<bool> {
+    if std::env::var_os(NETNS_ENV).is_some() {
+        return Ok(true);
+    }
+    let name = format!("fql-bench-{}", std::process::id());
+    let ip = |a: &[&str]| -> Result<()> {
+        let o = Command::new("ip").args(a).output().context("cannot run ip (iproute2) to make a network namespace")?;
+        if !o.status.success() {
+            bail!("ip {}: {}", a.join(" "), String::from_utf8_lossy(&o.stderr).trim());
+        }
+        Ok(())
+    };
+    ip(&["netns", "add", &name])?;
+    let result = (|| -> Result<()> {
+        ip(&["-n", &name, "link", "set", "lo", "up"])?;
+        let status = Command::new("ip").args(["netns", "exec", &name]).arg(exe).args(args).env(NETNS_ENV, &name).status()?;
+        if !status.success() {
+            bail!("the benchmark failed inside network namespace {name}");
+        }
+        Ok(())
+    })();
+    let _ = ip(&["netns", "del", &name]);
+    result.map(|_| false)
+}
+
+fn sibling(exe: &Path, name: &str) -> PathBuf {
+    exe.with_file_name(name)
+}
+
+/// Measures both figures; `exe` is the running `fql`, beside which `fql_sim` and `fql_agent` live.
+pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64) -> Result<RosBench> {
+    let dir = tempfile_dir()?;
+    let spec = GymTask::new(task, TaskOptions::default())?.spec().clone();
+    let config = Config::for_task(task);
+
+    // (a) A checkpoint to serve (fresh weights act exactly as fast as trained ones), and its acting time.
+    let ckpt = {
+        let mut eval_env = GymTask::new(task, TaskOptions::default())?;
+        let info = RunInfo { algo: Algo::Fql, task: task.to_string(), seed: 0, steps: 0, threads: 1, fql_version: env!("CARGO_PKG_VERSION").into() };
+        let mut run = Run::create(&info, &config, &spec, &mut eval_env, &dir.join("serve"))?;
+        let mut env = GymTask::new(task, TaskOptions::default())?;
+        let obs = env.reset(1)?;
+        let mut act_ms = Vec::new();
+        for i in 0..round_trips.min(1000) + 20 {
+            let t = Instant::now();
+            run.agent.act(&obs, false)?;
+            if i >= 20 {
+                act_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        act_ms.sort_by(f64::total_cmp);
+        (run.checkpoint()?, act_ms)
+    };
+    let (ckpt_path, act_ms) = ckpt;
+    let mut agent = Command::new(sibling(exe, "fql_agent"))
+        .args(["--env", &task.to_string(), "--mode", "serve", "--checkpoint"])
+        .arg(&ckpt_path)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .context("cannot start fql_agent")?;
+    let rtt = round_trip_times(task, round_trips);
+    let _ = Command::new("kill").args(["-INT", &agent.id().to_string()]).status();
+    let _ = agent.wait();
+    let mut round_trips_ms = rtt?;
+    round_trips_ms.sort_by(f64::total_cmp);
+
+    // (b) Lockstep over DDS, then in-process, same seed and config; timed from start to the final checkpoint.
+    let total = warmup + train;
+    let sets = ["--set".to_string(), format!("common.learning_starts={warmup}"), "--set".into(), format!("common.eval_every={}", total + 1)];
+    let t = Instant::now();
+    let mut sim = Command::new(sibling(exe, "fql_sim")).args(["--env", &task.to_string(), "--seed", "0"]).stdout(std::process::Stdio::null()).spawn()?;
+    let agent = Command::new(sibling(exe, "fql_agent"))
+        .args(["--env", &task.to_string(), "--seed", "0", "--steps", &total.to_string(), "--out"])
+        .arg(dir.join("dds"))
+        .args(&sets)
+        .stdout(std::process::Stdio::null())
+        .status();
+    let dds_seconds = t.elapsed().as_secs_f64();
+    let _ = Command::new("kill").args(["-INT", &sim.id().to_string()]).status();
+    let _ = sim.wait();
+    if !agent?.success() {
+        bail!("fql_agent failed in the lockstep run");
+    }
+    let t = Instant::now();
+    let inproc = Command::new(exe)
+        .args(["train", "--env", &task.to_string(), "--seed", "0", "--steps", &total.to_string(), "--out"])
+        .arg(dir.join("inproc"))
+        .args(&sets)
+        .stdout(std::process::Stdio::null())
+        .status()?;
+    let in_process_seconds = t.elapsed().as_secs_f64();
+    if !inproc.success() {
+        bail!("fql train failed");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(RosBench { task, round_trips_ms, act_ms, train_steps: total, dds_seconds, in_process_seconds })
+}
+
+fn tempfile_dir() -> Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!("fql-bench-ros-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}
+
+/// Plays the simulator: publishes an observation, waits for the action that answers it, `n` times.
+fn round_trip_times(task: TaskId, n: usize) -> Result<Vec<f64>> {
+    let context = dds::context()?;
+    let mut node = dds::node(&context, "", "fql_bench", ros2_client::NodeOptions::new())?;
+    let topics = dds::Topics::new("")?;
+    let obs_pub = dds::publisher::<Observation>(&mut node, &topics.observation)?;
+    let act_sub = dds::subscription::<Action>(&mut node, &topics.action)?;
+    let mut env = GymTask::new(task, TaskOptions::default())?;
+    let mut obs = env.reset(0)?;
+    let mut times = Vec::with_capacity(n);
+    let session = rand::random::<u64>();
+    let (mut episode, mut step) = (0u64, 0u32);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut i = 0;
+    // The first answers include discovery; they are discarded.
+    let discard = 20;
+    while times.len() < n {
+        if Instant::now() > deadline {
+            bail!("no answer from fql_agent within 60 s ({} round trips done)", times.len());
+        }
+        let stamp = Time { sec: 1, nanosec: i };
+        i += 1;
+        let msg = Observation { header: Header { stamp, frame_id: String::new() }, observation: obs.clone(), episode, step, session, ..Default::default() };
+        let sent = Instant::now();
+        obs_pub.publish(msg).map_err(|e| anyhow::anyhow!("publish: {e:?}"))?;
+        let answer = loop {
+            match act_sub.take() {
+                Ok(Some((a, _))) if a.header.stamp == stamp => break Some(a),
+                Ok(Some(_)) => continue,
+                Ok(None) if sent.elapsed() > Duration::from_millis(500) => break None,
+                Ok(None) => std::thread::sleep(Duration::from_micros(20)),
+                Err(e) => bail!("take: {e:?}"),
+            }
+        };
+        let Some(a) = answer else { continue };
+        if i as usize > discard {
+            times.push(sent.elapsed().as_secs_f64() * 1e3);
+        }
+        let s = env.step(&a.action)?;
+        step += 1;
+        obs = s.obs;
+        if s.terminated || s.truncated {
+            episode += 1;
+            step = 0;
+            obs = env.reset(episode)?;
+        }
+    }
+    Ok(times)
+}
