@@ -11,20 +11,10 @@ if [ $# -lt 1 ]; then
 fi
 checkpoint="$1"
 task="${2:-$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["task"])' "$(dirname "$checkpoint")/run.json" 2>/dev/null || echo Hopper-v4)}"
-export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-bin=./target/release
-[ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins
+. launch_scripts/common.sh
 
 "$bin/fql_agent" --env "$task" --mode serve --checkpoint "$checkpoint" &
 agent=$!
 "$bin/fql_sim" --env "$task" --mode realtime &
 sim=$!
-stop() { kill -INT "$agent" "$sim" 2>/dev/null || true; }
-trap stop INT TERM
-# A signal interrupts `wait`; wait again until the process has really gone, then return its status.
-reap() { while kill -0 "$1" 2>/dev/null; do wait "$1" || true; done; wait "$1"; }
-status=0
-reap "$sim" || status=$?
-kill -INT "$agent" 2>/dev/null || true
-reap "$agent" || true
-exit "$status"
+run_pair "$sim" "$agent"

@@ -17,20 +17,11 @@ for ((i = 0; i < ${#args[@]}; i++)); do
   esac
 done
 [ -n "$out" ] || args+=(--out "runs/ros-$task-s$seed")
-export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-bin=./target/release
-[ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins
+. launch_scripts/common.sh
 
 "$bin/fql_sim" --env "$task" --mode lockstep --seed "$seed" &
 sim=$!
 "$bin/fql_agent" --env "$task" --mode train --seed "$seed" "${args[@]}" &
 agent=$!
-stop() { kill -INT "$agent" "$sim" 2>/dev/null || true; }
-trap stop INT TERM
-# A signal interrupts `wait`; wait again until the process has really gone, then return its status.
-reap() { while kill -0 "$1" 2>/dev/null; do wait "$1" || true; done; wait "$1"; }
-status=0
-reap "$agent" || status=$?
-kill -INT "$sim" 2>/dev/null || true
-reap "$sim" || true
-exit "$status"
+# The agent ends a --steps run by itself; then the simulator is stopped too.
+run_pair "$agent" "$sim"

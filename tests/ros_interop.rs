@@ -47,12 +47,7 @@ fn peer(ns: &Netns, args: &[&str]) -> serde_json::Value {
 fn rclpy_sees_a_served_policy_act_on_the_realtime_simulator() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let o = common::fql()
-        .args(["train", "--env", "Hopper-v4", "--steps", "300", "--out", run.to_str().unwrap()])
-        .args(["--set", "common.learning_starts=200", "--set", "common.eval_every=300", "--set", "common.eval_episodes=1"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    common::small_run(&run, 0);
     ros_env();
 
     let ns = Netns::new("rclpy");

@@ -12,7 +12,7 @@ use common::{bin, enter_netns, Child, Netns};
 use fql::nodes::dds;
 use fql::nodes::msgs::{Action, Observation, RosType};
 
-const TRAIN_ARGS: [&str; 6] = ["--set", "common.learning_starts=200", "--set", "common.eval_every=300", "--set", "common.eval_episodes=1"];
+use common::SMALL_RUN_SETTINGS as TRAIN_ARGS;
 
 fn stats_json(out: &std::process::Output) -> serde_json::Value {
     let text = String::from_utf8_lossy(&out.stdout);
@@ -50,12 +50,7 @@ fn lockstep_training_over_dds_equals_the_in_process_trainer() {
     assert_eq!(stats["refused"], 0);
 
     let inproc = dir.path().join("inproc");
-    let o = common::fql()
-        .args(["train", "--env", "Hopper-v4", "--seed", "5", "--steps", "300", "--out", inproc.to_str().unwrap()])
-        .args(TRAIN_ARGS)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    common::small_run(&inproc, 5);
     // Same transitions, same learning: the episodes, the evaluation and the weights are bit-identical.
     same_files(&inproc, &agent_dir, &["episodes.jsonl", "evaluations.jsonl"]);
     same_files(&inproc.join("checkpoint/step-0000000300"), &agent_dir.join("checkpoint/step-0000000300"), &["model.safetensors"]);
@@ -142,12 +137,7 @@ fn a_served_policy_drives_the_realtime_simulator_and_its_loss_is_survived() {
     let dir = tempfile::tempdir().unwrap();
     // A small trained checkpoint to serve.
     let run = dir.path().join("run");
-    let o = common::fql()
-        .args(["train", "--env", "Hopper-v4", "--steps", "300", "--out", run.to_str().unwrap()])
-        .args(TRAIN_ARGS)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    common::small_run(&run, 0);
 
     let ns = Netns::new("serve");
     let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "realtime", "--action-timeout", "0.3"]));
@@ -201,4 +191,27 @@ fn the_training_launch_script_stops_both_nodes_on_a_signal_with_a_checkpoint() {
     assert!(latest.starts_with("step-") && latest.trim() != "step-0000000000", "{latest}");
     let log = String::from_utf8_lossy(&o.stderr);
     assert!(log.contains("fql_sim stopping") && log.contains("fql_agent stopping"), "{log}");
+}
+
+#[test]
+fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("served");
+    common::small_run(&run, 0);
+    let ns = Netns::new("serve-sh");
+    // The task is read from the run's run.json.
+    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(run.join("checkpoint")));
+    std::thread::sleep(Duration::from_secs(4));
+    assert!(launched.is_running());
+    let pid = launched.0.as_ref().unwrap().id() as i32;
+    unsafe { libc::kill(pid, libc::SIGTERM) };
+    let o = launched.wait(30);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let left = std::process::Command::new("pgrep").arg("-f").arg(run.to_str().unwrap()).output().unwrap();
+    assert!(left.stdout.is_empty(), "nodes left running: {}", String::from_utf8_lossy(&left.stdout));
+    let out = String::from_utf8_lossy(&o.stdout);
+    // The simulator's counts: most of ~4 s at 125 Hz driven by the served policy.
+    let stats: serde_json::Value = serde_json::from_str(out.lines().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("{out}"))).unwrap();
+    let (steps, timeouts) = (stats["steps"].as_u64().unwrap(), stats["timeout_steps"].as_u64().unwrap());
+    assert!(steps > 250 && timeouts * 2 < steps, "{stats}");
 }

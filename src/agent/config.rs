@@ -112,6 +112,15 @@ impl Config {
     }
 
     /// Reads a config file and applies overrides.
+    /// The config a run of `task` uses: `file` if given, else the shipped `config/<task>.toml`, then the
+    /// `section.key=value` overrides.
+    pub fn for_run(task: TaskId, file: Option<&Path>, overrides: &[String]) -> Result<Config, ConfigError> {
+        match file {
+            Some(path) => Config::load(path, overrides),
+            None => Config::parse(default_text(task), &format!("config for {task}"), overrides),
+        }
+    }
+
     pub fn load(path: &Path, overrides: &[String]) -> Result<Config, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;

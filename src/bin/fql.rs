@@ -182,10 +182,7 @@ fn train(env: &str, seed: u64, steps: u64, out: &std::path::Path, algo: &str, co
          overrides: &[String], threads: usize) -> Result<()> {
     let id: TaskId = env.parse()?;
     let algo: fql::agent::Algo = algo.parse().map_err(anyhow::Error::msg)?;
-    let config = match config {
-        Some(path) => Config::load(&path, overrides)?,
-        None => Config::parse(fql::agent::config::default_text(id), &format!("config for {id}"), overrides)?,
-    };
+    let config = Config::for_run(id, config.as_deref(), overrides)?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
     let info = RunInfo { algo, task: id.to_string(), seed, steps, threads, fql_version: env!("CARGO_PKG_VERSION").into() };

@@ -172,7 +172,8 @@ impl<'e> AgentCore<'e> {
     }
 
     /// The training status now; clears the list of finished episode returns.
-    pub fn status(&mut self, losses: Vec<(String, f64)>) -> TrainingStatus {
+    pub fn status(&mut self) -> TrainingStatus {
+        let losses = self.run().map(|r| r.last_losses.clone()).unwrap_or_default();
         let stats = self.stats.clone();
         let returns = std::mem::take(&mut self.returns);
         let (step, episode, eval, sps) = match self.run() {
@@ -222,10 +223,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let mut eval_env = GymTask::new(opts.task, TaskOptions::default())?;
     let mut core = match opts.mode {
         AgentMode::Train => {
-            let config = match &opts.config {
-                Some(path) => Config::load(path, &opts.overrides)?,
-                None => Config::parse(crate::agent::config::default_text(opts.task), &format!("config for {}", opts.task), &opts.overrides)?,
-            };
+            let config = Config::for_run(opts.task, opts.config.as_deref(), &opts.overrides)?;
             let info = RunInfo {
                 algo: opts.algo,
                 task: opts.task.to_string(),
@@ -289,7 +287,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                         if let Some(e) = core.run().and_then(|r| r.evaluations.last()) {
                             tracing::info!(step = e.step, mean = e.mean, "evaluation");
                         }
-                        let _ = status_pub.publish(core.status(Vec::new()));
+                        let _ = status_pub.publish(core.status());
                         last_status = Instant::now();
                     }
                 }
@@ -302,7 +300,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 None => break Ok(()),
             },
             _ = status_every.tick() => if last_status.elapsed() >= Duration::from_secs(1) && core.run().is_some() {
-                let _ = status_pub.publish(core.status(Vec::new()));
+                let _ = status_pub.publish(core.status());
                 last_status = Instant::now();
             },
         }
@@ -377,6 +375,12 @@ mod tests {
         assert_eq!((agent.stats.dropped, agent.stats.refused), (0, 0));
         assert_eq!(agent.run().unwrap().agent.env_steps, 120);
         assert_eq!(agent.run().unwrap().agent.buffer.len(), 120);
+        // The status counts what happened; finished episodes are reported once.
+        let status = agent.status();
+        assert_eq!((status.step, status.dropped_transitions), (120, 0));
+        assert_eq!(status.episode as usize, status.episode_returns.len());
+        assert!(!status.episode_returns.is_empty());
+        assert!(agent.status().episode_returns.is_empty());
     }
 
     #[test]

@@ -133,6 +133,8 @@ pub struct Run<'e> {
     pub episode: u64,
     pub evaluations: Vec<Evaluation>,
     pub progress: Progress,
+    /// The loss means of the last `losses.jsonl` line.
+    pub last_losses: Vec<(String, f64)>,
 }
 
 impl<'e> Run<'e> {
@@ -161,6 +163,7 @@ impl<'e> Run<'e> {
             episode: 0,
             evaluations: Vec::new(),
             progress: Progress { total: info.steps, ..Progress::default() },
+            last_losses: Vec::new(),
         })
     }
 
@@ -189,6 +192,7 @@ impl<'e> Run<'e> {
         }
         if n % LOSS_LOG_EVERY == 0 {
             let mut line = self.window.take();
+            self.last_losses = line.iter().filter_map(|(k, v)| Some((k.clone(), v.as_f64()?))).collect();
             let sps = (n - self.window_start.1) as f64 / self.window_start.0.elapsed().as_secs_f64();
             self.window_start = (Instant::now(), n);
             line.insert("step".into(), n.into());

@@ -102,21 +102,17 @@ impl Child {
 
     /// Sends SIGINT and waits up to `secs` for a clean exit; returns its output.
     pub fn interrupt(&mut self, secs: u64) -> Output {
-        let mut child = self.0.take().expect("running");
-        unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(secs);
-        while std::time::Instant::now() < deadline {
-            if child.try_wait().unwrap().is_some() {
-                return child.wait_with_output().unwrap();
-            }
-            std::thread::sleep(std::time::Duration::from_millis(50));
-        }
-        let _ = child.kill();
-        let out = child.wait_with_output().unwrap();
-        panic!("did not stop within {secs} s of SIGINT:\n{}", String::from_utf8_lossy(&out.stderr));
+        let pid = self.0.as_ref().expect("running").id() as i32;
+        unsafe { libc::kill(pid, libc::SIGINT) };
+        self.finish(secs, "stop within {secs} s of SIGINT")
     }
 
+    /// Waits up to `secs` for the process to end by itself; returns its output.
     pub fn wait(&mut self, secs: u64) -> Output {
+        self.finish(secs, "finish within {secs} s")
+    }
+
+    fn finish(&mut self, secs: u64, what: &str) -> Output {
         let mut child = self.0.take().expect("running");
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(secs);
         while std::time::Instant::now() < deadline {
@@ -127,7 +123,7 @@ impl Child {
         }
         let _ = child.kill();
         let out = child.wait_with_output().unwrap();
-        panic!("did not finish within {secs} s:\n{}", String::from_utf8_lossy(&out.stderr));
+        panic!("did not {}:\n{}", what.replace("{secs}", &secs.to_string()), String::from_utf8_lossy(&out.stderr));
     }
 
     pub fn is_running(&mut self) -> bool {
@@ -151,3 +147,17 @@ pub fn bin(name: &str) -> PathBuf {
         _ => PathBuf::from(env!("CARGO_BIN_EXE_fql")),
     }
 }
+
+/// A short Hopper-v4 run of `fql train` into `out` (200 warm-up steps, an evaluation of one episode at 300).
+pub fn small_run(out: &Path, seed: u64) {
+    let o = fql()
+        .args(["train", "--env", "Hopper-v4", "--seed", &seed.to_string(), "--steps", "300", "--out"])
+        .arg(out)
+        .args(SMALL_RUN_SETTINGS)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// The settings of [`small_run`], for other commands that must match it.
+pub const SMALL_RUN_SETTINGS: [&str; 6] = ["--set", "common.learning_starts=200", "--set", "common.eval_every=300", "--set", "common.eval_episodes=1"];
