@@ -146,5 +146,21 @@ mod tests {
         assert_eq!(back, o);
         // A truncated message is an error, not a panic.
         assert!(cdr_encoding::from_bytes::<Observation, LittleEndian>(&bytes[..bytes.len() - 3]).is_err());
+        // A sequence length claiming 4 billion values is an error at the end of the input, not an allocation
+        // of 32 GB (serde preallocates at most a cautious size hint).
+        let mut lying = bytes.clone();
+        lying[16..20].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(cdr_encoding::from_bytes::<Observation, LittleEndian>(&lying).is_err());
+        // Every truncation and every single-byte corruption decodes or fails; none panics.
+        for cut in 0..bytes.len() {
+            let _ = cdr_encoding::from_bytes::<Observation, LittleEndian>(&bytes[..cut]);
+        }
+        for i in 0..bytes.len() {
+            for v in [0u8, 0x7F, 0xFF] {
+                let mut b = bytes.clone();
+                b[i] = v;
+                let _ = cdr_encoding::from_bytes::<Observation, LittleEndian>(&b);
+            }
+        }
     }
 }
