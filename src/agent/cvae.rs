@@ -32,6 +32,13 @@ pub struct Latent {
     pub log_std: Tensor,
 }
 
+impl Latent {
+    /// Rows `start .. start + len` of the sample and its distribution.
+    pub fn rows(&self, start: usize, len: usize) -> Result<Latent> {
+        Ok(Latent { sample: self.sample.narrow(0, start, len)?, mean: self.mean.narrow(0, start, len)?, log_std: self.log_std.narrow(0, start, len)? })
+    }
+}
+
 impl Encoder {
     fn new<R: Rng>(init: &mut ParamInit<'_, R>, name: &str, inputs: usize, hidden: usize, latent: usize) -> Result<Encoder> {
         Ok(Encoder {

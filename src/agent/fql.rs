@@ -293,11 +293,18 @@ impl Fql {
         let (n, nb, latent) = (s.dims()[0], s_b.dims()[0], self.cvae.latent);
         let target = cat(&[s, a])?;
         let salient = self.cvae.salient.encode(&target, &normal(&mut self.rng, n, latent, &self.device)?)?;
-        let z_t = self.cvae.irrelevant.encode(&target, &normal(&mut self.rng, n, latent, &self.device)?)?;
-        let z_b = self.cvae.irrelevant.encode(&cat(&[s_b, v])?, &normal(&mut self.rng, nb, latent, &self.device)?)?;
+        // The irrelevant encoder and the decoder take the target and background rows in one pass each: one
+        // product over n + nb rows instead of two, and no gradient sums across two calls. The noise is drawn
+        // in the same order as for separate passes (salient, then z_t, then z_b).
+        let noise_t = normal(&mut self.rng, n, latent, &self.device)?;
+        let noise_b = normal(&mut self.rng, nb, latent, &self.device)?;
+        let both = Tensor::cat(&[&target, &cat(&[s_b, v])?], 0)?;
+        let z = self.cvae.irrelevant.encode(&both, &Tensor::cat(&[&noise_t, &noise_b], 0)?)?;
+        let (z_t, z_b) = (z.rows(0, n)?, z.rows(n, nb)?);
         let d = self.act_dim as f64;
-        let recon_t = self.cvae.decode(s, &z_t.sample, &salient.sample)?;
-        let recon_b = self.cvae.decode(s_b, &z_b.sample, &Tensor::zeros((nb, latent), DType::F32, &self.device)?)?;
+        let no_salient = Tensor::zeros((nb, latent), DType::F32, &self.device)?;
+        let recon = self.cvae.decode(&Tensor::cat(&[s, s_b], 0)?, &z.sample, &Tensor::cat(&[&salient.sample, &no_salient], 0)?)?;
+        let (recon_t, recon_b) = (recon.narrow(0, 0, n)?, recon.narrow(0, n, nb)?);
         let rec_t = (candle_nn::loss::mse(&recon_t, a)? * d)?;
         let rec_b = (candle_nn::loss::mse(&recon_b, v)? * d)?;
         let kl_s = kl_to_standard_normal(&salient)?;
