@@ -30,12 +30,19 @@ fn ros_env() -> &'static Vec<(String, String)> {
 }
 
 fn peer(ns: &Netns, args: &[&str]) -> serde_json::Value {
+    peer_on(ns, args, None)
+}
+
+fn peer_on(ns: &Netns, args: &[&str], domain: Option<&str>) -> serde_json::Value {
     let env = ros_env();
     let python = &env.iter().find(|(k, _)| k == "ROS_PYTHON").unwrap().1;
     let mut cmd = ns.command(python);
     cmd.arg(common::repo().join("tests/reference/ros_peer.py")).args(args);
     for (k, v) in env {
         cmd.env(k, v);
+    }
+    if let Some(d) = domain {
+        cmd.env("ROS_DOMAIN_ID", d);
     }
     let out = cmd.output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
@@ -87,4 +94,16 @@ fn rclpy_drives_the_lockstep_simulator() {
     // Each of rclpy's 200 answers stepped the simulator exactly once.
     assert_eq!(stats["steps"], 200, "{stats}");
     assert_eq!(stats["refused"], 0, "{stats}");
+}
+
+#[test]
+fn the_nodes_honour_ros_domain_id() {
+    ros_env();
+    let ns = Netns::new("domain");
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "realtime"]).env("ROS_DOMAIN_ID", "17"));
+    let same = peer_on(&ns, &["echo", "2"], Some("17"));
+    let other = peer_on(&ns, &["echo", "2"], Some("0"));
+    sim.interrupt(10);
+    assert!(same["joint_states"].as_u64().unwrap() > 50, "{same}");
+    assert_eq!(other["joint_states"], 0, "a peer on domain 0 heard domain 17: {other}");
 }

@@ -115,3 +115,52 @@ fn bad_configs_are_refused_naming_the_key() {
     assert!(stderr(&o).contains("broken.toml"), "{}", stderr(&o));
     assert!(!out.join("checkpoint").exists(), "nothing trained on a refused config");
 }
+
+/// Waits until `path` names a checkpoint generation of at least `step`.
+fn wait_for_checkpoint(path: &Path, step: u64, child: &mut std::process::Child) {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    loop {
+        let latest = std::fs::read_to_string(path).unwrap_or_default();
+        if latest.trim().strip_prefix("step-").and_then(|s| s.parse::<u64>().ok()).is_some_and(|s| s >= step) {
+            return;
+        }
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before its checkpoint");
+        assert!(std::time::Instant::now() < deadline, "no checkpoint at step {step}");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn a_run_killed_at_a_random_moment_resumes_to_the_same_networks() {
+    use rand::Rng;
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, killed) = (dir.path().join("whole"), dir.path().join("killed"));
+    let args = |out: &Path| -> Vec<String> {
+        ["train", "--env", "Hopper-v4", "--seed", "4", "--steps", "500", "--out", out.to_str().unwrap(),
+         "--set", "common.learning_starts=150", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1",
+         "--set", "fql.hidden=64", "--set", "fql.cvae_hidden=64"]
+            .map(String::from).to_vec()
+    };
+    let o = common::fql().args(args(&whole)).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let mut child = common::fql().args(args(&killed)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    wait_for_checkpoint(&killed.join("checkpoint/LATEST"), 200, &mut child);
+    // kill -9 somewhere in the next stretch: mid-step, mid-evaluation or mid-checkpoint.
+    std::thread::sleep(std::time::Duration::from_millis(rand::rng().random_range(0..1500)));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let at = std::fs::read_to_string(killed.join("checkpoint/LATEST")).unwrap();
+    let o = common::fql().args(["train", "--resume", killed.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "resume after a kill at {at}: {}", String::from_utf8_lossy(&o.stderr));
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap_or_else(|e| panic!("{}/{f}: {e}", d.display()));
+    assert!(read(&whole, "checkpoint/step-0000000500/model.safetensors") == read(&killed, "checkpoint/step-0000000500/model.safetensors"),
+            "networks differ after a kill at {at} and a resume");
+    assert_eq!(read(&whole, "evaluations.jsonl"), read(&killed, "evaluations.jsonl"));
+    assert_eq!(read(&whole, "episodes.jsonl"), read(&killed, "episodes.jsonl"));
+    // No half-written generation is ever left behind.
+    for e in std::fs::read_dir(killed.join("checkpoint")).unwrap() {
+        let name = e.unwrap().file_name().into_string().unwrap();
+        assert!(name == "LATEST" || name.starts_with("step-"), "leftover {name}");
+    }
+}

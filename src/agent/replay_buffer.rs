@@ -28,6 +28,8 @@ pub struct Batch {
     pub done: Vec<f32>,
 }
 
+const BUFFER_MAGIC: &[u8; 8] = b"FQLRB001";
+
 pub struct ReplayBuffer {
     obs_dim: usize,
     action_dim: usize,
@@ -110,6 +112,66 @@ impl ReplayBuffer {
         }
     }
 
+    /// The held slots as bytes, in slot order with the write position, so that a restored buffer samples
+    /// exactly as this one: `FQLRB001`, then `obs_dim, action_dim, capacity, len, next` (u64 LE), then per
+    /// slot obs, action, reward, next_obs (f32 LE) and a flags byte (1 terminated, 2 truncated).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let (s, d) = (self.obs_dim, self.action_dim);
+        let mut out = Vec::with_capacity(48 + self.len * ((2 * s + d + 1) * 4 + 1));
+        out.extend_from_slice(BUFFER_MAGIC);
+        for v in [s, d, self.capacity, self.len, self.next] {
+            out.extend_from_slice(&(v as u64).to_le_bytes());
+        }
+        for i in 0..self.len {
+            let floats = self.obs[i * s..(i + 1) * s].iter().chain(&self.action[i * d..(i + 1) * d]).chain(std::iter::once(&self.reward[i])).chain(&self.next_obs[i * s..(i + 1) * s]);
+            for f in floats {
+                out.extend_from_slice(&f.to_le_bytes());
+            }
+            out.push(self.terminated[i] as u8 | (self.truncated[i] as u8) << 1);
+        }
+        out
+    }
+
+    /// A buffer from [`ReplayBuffer::to_bytes`], refusing other sizes and malformed input.
+    pub fn from_bytes(bytes: &[u8], obs_dim: usize, action_dim: usize, capacity: usize) -> Result<ReplayBuffer, String> {
+        let header = 8 + 5 * 8;
+        if bytes.len() < header || &bytes[..8] != BUFFER_MAGIC {
+            return Err("not a replay buffer file".into());
+        }
+        let word = |k: usize| u64::from_le_bytes(bytes[8 + 8 * k..16 + 8 * k].try_into().expect("8 bytes"));
+        let (s, d, cap, len, next) = (word(0), word(1), word(2), word(3), word(4));
+        if (s, d, cap) != (obs_dim as u64, action_dim as u64, capacity as u64) {
+            return Err(format!("it holds {s}/{d}-sized transitions in a buffer of {cap}, not {obs_dim}/{action_dim} in {capacity}"));
+        }
+        if len > cap || next >= cap.max(1) || (len < cap && next != len) {
+            return Err(format!("length {len} and write position {next} do not fit a buffer of {cap}"));
+        }
+        let row = (2 * obs_dim + action_dim + 1) * 4 + 1;
+        if (bytes.len() - header) as u64 != len * row as u64 {
+            return Err(format!("{} bytes of transitions, {len} transitions need {}", bytes.len() - header, len * row as u64));
+        }
+        let mut b = ReplayBuffer::new(obs_dim, action_dim, capacity);
+        let (s, d) = (obs_dim, action_dim);
+        for (i, chunk) in bytes[header..].chunks_exact(row).enumerate() {
+            let f = |k: usize| f32::from_le_bytes(chunk[4 * k..4 * k + 4].try_into().expect("4 bytes"));
+            for k in 0..s {
+                b.obs[i * s + k] = f(k);
+                b.next_obs[i * s + k] = f(s + d + 1 + k);
+            }
+            for k in 0..d {
+                b.action[i * d + k] = f(s + k);
+            }
+            b.reward[i] = f(s + d);
+            let flags = chunk[row - 1];
+            if flags > 3 {
+                return Err(format!("transition {i} has flags {flags}"));
+            }
+            (b.terminated[i], b.truncated[i]) = (flags & 1 != 0, flags & 2 != 0);
+        }
+        (b.len, b.next) = (len as usize, next as usize);
+        Ok(b)
+    }
+
     /// Draws `n` transitions uniformly with replacement into `batch` (reusing its allocations).
     pub fn sample_into(&self, n: usize, rng: &mut impl Rng, batch: &mut Batch) {
         assert!(self.len > 0, "sampling an empty buffer");
@@ -153,6 +215,34 @@ mod tests {
         }
         assert_eq!(b.len(), 3);
         assert_eq!((0..3).map(|k| b.get(k).reward).collect::<Vec<_>>(), [2.0, 3.0, 4.0]);
+    }
+
+    #[test]
+    fn bytes_round_trip_samples_identically_and_bad_bytes_are_refused() {
+        for pushes in [2, 3, 5] {
+            let mut b = ReplayBuffer::new(2, 1, 3);
+            for k in 0..pushes {
+                b.push(&t(k, k % 2 == 0, k % 3 == 0));
+            }
+            let bytes = b.to_bytes();
+            let c = ReplayBuffer::from_bytes(&bytes, 2, 1, 3).unwrap();
+            let (mut x, mut y) = (Batch::default(), Batch::default());
+            b.sample_into(50, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1), &mut x);
+            c.sample_into(50, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1), &mut y);
+            assert_eq!((x.obs, x.action, x.reward, x.next_obs, x.done), (y.obs, y.action, y.reward, y.next_obs, y.done));
+            assert_eq!((0..c.len()).map(|k| c.get(k)).collect::<Vec<_>>(), (0..b.len()).map(|k| b.get(k)).collect::<Vec<_>>());
+            // After the next push both overwrite the same slot.
+            let (mut b2, mut c2) = (b, c);
+            b2.push(&t(9, false, false));
+            c2.push(&t(9, false, false));
+            assert_eq!(b2.to_bytes(), c2.to_bytes());
+            assert!(ReplayBuffer::from_bytes(&bytes, 2, 1, 4).err().unwrap().contains("not 2/1 in 4"));
+            assert!(ReplayBuffer::from_bytes(&bytes[..bytes.len() - 1], 2, 1, 3).is_err());
+            assert!(ReplayBuffer::from_bytes(b"garbage!", 2, 1, 3).is_err());
+            let mut lying = bytes.clone();
+            lying[8 + 24..8 + 32].copy_from_slice(&u64::MAX.to_le_bytes());
+            assert!(ReplayBuffer::from_bytes(&lying, 2, 1, 3).is_err());
+        }
     }
 
     #[test]

@@ -32,14 +32,19 @@ enum Command {
     },
     /// Train a learner in-process: act, step, train and evaluate (spec §7), writing everything to --out.
     Train {
-        #[arg(long)]
-        env: String,
+        #[arg(long, required_unless_present = "resume")]
+        env: Option<String>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        #[arg(long, default_value_t = 100_000)]
-        steps: u64,
+        /// Environment steps in all (with --resume: a new length for the run; default its own).
         #[arg(long)]
-        out: PathBuf,
+        steps: Option<u64>,
+        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+        out: Option<PathBuf>,
+        /// Continue the run in DIR from its latest checkpoint, exactly as if it had never stopped (its task,
+        /// seed, config and threads are the run's own).
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["env", "config", "overrides", "algo"])]
+        resume: Option<PathBuf>,
         #[arg(long, default_value = "fql")]
         algo: String,
         /// A config file (default: the shipped config/<task>.toml).
@@ -134,6 +139,10 @@ fn main() {
     fql::tune_allocator();
     let cli = Cli::parse();
     let threads = match &cli.command {
+        // A resumed run keeps its own thread count: results are deterministic per thread count.
+        Command::Train { resume: Some(dir), .. } => Some(
+            std::fs::read(dir.join("run.json")).ok().and_then(|b| serde_json::from_slice::<RunInfo>(&b).ok()).map_or(1, |i| i.threads),
+        ),
         Command::Train { threads, .. } | Command::Eval { threads, .. } => Some(*threads),
         Command::Bench { what: Bench::TrainStep { threads, .. } } => Some(*threads),
         _ => None,
@@ -164,8 +173,10 @@ fn run(cli: Cli) -> Result<()> {
             tracing::debug!("replayed {steps} steps of {id}");
             Ok(())
         }
-        Command::Train { env, seed, steps, out, algo, config, overrides, threads } => {
-            train(&env, seed, steps, &out, &algo, config, &overrides, threads)
+        Command::Train { resume: Some(dir), steps, .. } => resume(&dir, steps),
+        Command::Train { env, seed, steps, out, algo, config, overrides, threads, .. } => {
+            let (env, out) = (env.expect("clap requires --env"), out.expect("clap requires --out"));
+            train(&env, seed, steps.unwrap_or(100_000), &out, &algo, config, &overrides, threads)
         }
         Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, &env, episodes),
         Command::Eval { checkpoint: None, env, episodes, .. } => eval_random(&env, episodes),
@@ -186,11 +197,35 @@ fn train(env: &str, seed: u64, steps: u64, out: &std::path::Path, algo: &str, co
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
     let info = RunInfo { algo, task: id.to_string(), seed, steps, threads, fql_version: env!("CARGO_PKG_VERSION").into() };
-    let bar = indicatif::ProgressBar::new(steps);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("progress template"),
-    );
-    let summary = fql::train::run::train(&info, &config, &mut task, &mut eval_task, out, &mut |p| {
+    let mut progress = TrainProgress::new(steps);
+    let summary = fql::train::run::train(&info, &config, &mut task, &mut eval_task, out, &mut |p| progress.show(p))?;
+    progress.done(&summary);
+    Ok(())
+}
+
+fn resume(dir: &std::path::Path, steps: Option<u64>) -> Result<()> {
+    let info: RunInfo = serde_json::from_slice(&std::fs::read(dir.join("run.json")).with_context(|| format!("{} is not a run directory", dir.display()))?)?;
+    let id: TaskId = info.task.parse()?;
+    let mut task = GymTask::new(id, TaskOptions::default())?;
+    let mut eval_task = GymTask::new(id, TaskOptions::default())?;
+    let mut progress = TrainProgress::new(steps.unwrap_or(info.steps));
+    let summary = fql::train::run::resume(dir, &mut task, &mut eval_task, steps, &mut |p| progress.show(p))?;
+    progress.done(&summary);
+    Ok(())
+}
+
+/// The trainer's progress bar, with each evaluation printed above it as it finishes.
+struct TrainProgress(indicatif::ProgressBar);
+
+impl TrainProgress {
+    fn new(steps: u64) -> TrainProgress {
+        let bar = indicatif::ProgressBar::new(steps);
+        bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("progress template"));
+        TrainProgress(bar)
+    }
+
+    fn show(&mut self, p: &fql::train::run::Progress) {
+        let bar = &self.0;
         if p.evaluated {
             // Printed above the bar, and the only progress a log file (no terminal) receives.
             bar.suspend(|| eprintln!("step {:>8}: evaluation mean return {:.2} ({:.1} steps/s)", p.step, p.last_eval.unwrap_or(f64::NAN), p.steps_per_s));
@@ -200,13 +235,15 @@ fn train(env: &str, seed: u64, steps: u64, out: &std::path::Path, algo: &str, co
             let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
             bar.set_message(format!("{:.0} steps/s | episode return {} | eval {}", p.steps_per_s, fmt(p.last_return), fmt(p.last_eval)));
         }
-    })?;
-    bar.finish();
-    for e in &summary.evaluations {
-        println!("step {:>8}: evaluation mean return {:.2}", e.step, e.mean);
     }
-    println!("{} episodes; checkpoint {}", summary.episodes, summary.checkpoint.display());
-    Ok(())
+
+    fn done(self, summary: &fql::train::run::RunSummary) {
+        self.0.finish();
+        for e in &summary.evaluations {
+            println!("step {:>8}: evaluation mean return {:.2}", e.step, e.mean);
+        }
+        println!("{} episodes; checkpoint {}", summary.episodes, summary.checkpoint.display());
+    }
 }
 
 fn eval(checkpoint: &std::path::Path, env: &str, episodes: usize) -> Result<()> {

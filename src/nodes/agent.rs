@@ -134,6 +134,9 @@ impl<'e> AgentCore<'e> {
                 self.stats.transitions += 1;
                 if let Learning::Train(run) = &mut self.learning {
                     run.record(&p.obs, &p.decision, &step)?;
+                    if run.progress.evaluated {
+                        run.checkpoint(None)?;
+                    }
                     if step.terminated || step.truncated {
                         if let Some(r) = run.progress.last_return {
                             self.returns.push(r);
@@ -309,7 +312,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let stats = core.stats.clone();
     tracing::info!(?stats, decode_errors, "fql_agent stopping");
     if let Some(run) = core.run_mut() {
-        let path = tokio::task::block_in_place(|| run.checkpoint())?;
+        let path = tokio::task::block_in_place(|| run.checkpoint(None))?;
         tracing::info!("checkpoint {}", path.display());
     }
     drop(obs_sub);
@@ -429,7 +432,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut eval_env = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
         let mut run = Run::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
-        let ckpt = run.checkpoint().unwrap();
+        let ckpt = run.checkpoint(None).unwrap();
         drop(run);
         let (a, _, _) = restore_agent(&ckpt, &spec()).unwrap();
         let (b, _, _) = restore_agent(&ckpt, &spec()).unwrap();

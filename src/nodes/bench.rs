@@ -91,7 +91,7 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
             }
         }
         act_ms.sort_by(f64::total_cmp);
-        (run.checkpoint()?, act_ms)
+        (run.checkpoint(None)?, act_ms)
     };
     let (ckpt_path, act_ms) = ckpt;
     let mut agent = Command::new(sibling(exe, "fql_agent"))

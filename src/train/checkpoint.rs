@@ -52,6 +52,9 @@ pub struct Manifest {
     pub learner_rng: RngState,
     pub agent_rng: RngState,
     pub tensors_sha256: String,
+    /// Further files of the generation (replay buffer, trainer state) and their SHA-256.
+    #[serde(default)]
+    pub files: std::collections::BTreeMap<String, String>,
 }
 
 impl Manifest {
@@ -83,8 +86,9 @@ pub struct Header {
     pub agent_rng: RngState,
 }
 
-/// Writes a new generation into `dir` and makes it the latest; returns its path.
-pub fn save(dir: &Path, header: Header, learner: &mut dyn Learner) -> Result<PathBuf, CheckpointError> {
+/// Writes a new generation into `dir` and makes it the latest; returns its path. `extras` are further files
+/// of the generation, checksummed in the manifest like the tensors.
+pub fn save(dir: &Path, header: Header, learner: &mut dyn Learner, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, CheckpointError> {
     std::fs::create_dir_all(dir).map_err(write_err(dir))?;
     let tensors = learner.tensors();
     let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None).map_err(|e| {
@@ -102,12 +106,16 @@ pub fn save(dir: &Path, header: Header, learner: &mut dyn Learner) -> Result<Pat
         learner_rng: learner.rng_state(),
         agent_rng: header.agent_rng,
         tensors_sha256: sha256_hex(&bytes),
+        files: extras.iter().map(|(name, b)| (name.to_string(), sha256_hex(b))).collect(),
     };
     let name = format!("step-{:010}", manifest.env_steps);
     let tmp = dir.join(format!(".{name}.partial-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir(&tmp).map_err(write_err(&tmp))?;
     write_atomically(&tmp.join(TENSORS), &bytes).map_err(write_err(&tmp))?;
+    for (name, b) in extras {
+        write_atomically(&tmp.join(name), b).map_err(write_err(&tmp))?;
+    }
     let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
     write_atomically(&tmp.join(MANIFEST), &json).map_err(write_err(&tmp))?;
     let target = dir.join(&name);
@@ -204,6 +212,17 @@ impl Loaded {
         Ok(())
     }
 
+    /// A further file of the generation, verified against the manifest's checksum; `None` if it has none.
+    pub fn extra(&self, name: &str) -> Result<Option<Vec<u8>>, CheckpointError> {
+        let Some(want) = self.manifest.files.get(name) else { return Ok(None) };
+        let bytes = read(&self.path.join(name))?;
+        let found = sha256_hex(&bytes);
+        if &found != want {
+            return Err(CheckpointError::Corrupt { path: self.path.clone(), reason: format!("{name} has SHA-256 {found}, the manifest says {want} (truncated or altered)") });
+        }
+        Ok(Some(bytes))
+    }
+
     /// Restores the learner's tensors, counters and RNG.
     pub fn restore(&self, learner: &mut dyn Learner) -> Result<(), CheckpointError> {
         learner
@@ -250,7 +269,7 @@ mod tests {
             }).unwrap();
             obs = s.obs;
         }
-        save_checkpoint(dir, crate::agent::Algo::Fql, &c, &mut agent).unwrap();
+        save_checkpoint(dir, crate::agent::Algo::Fql, &c, &mut agent, &[]).unwrap();
         agent
     }
 

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::agent::config::Config;
 use crate::agent::replay_buffer::Transition;
 use crate::agent::{build_learner, Algo, Losses};
-use crate::envs::{Step, Task};
+use crate::envs::{Step, Task, TaskState};
 
 use super::agent::{to_f32, Decision, OnlineAgent};
 use super::checkpoint::{self, Header};
@@ -63,6 +63,20 @@ impl JsonLines {
         Ok(JsonLines(std::io::BufWriter::new(f)))
     }
 
+    /// Reopens a log for appending after dropping the lines of steps past `step` (a resumed run writes them
+    /// again) and any partial last line a killed run left.
+    fn resume(path: &Path, step: u64) -> Result<JsonLines> {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        let kept: String = text
+            .lines()
+            .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v.get("step")?.as_u64()).is_some_and(|s| s <= step))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        crate::atomic_file::write_atomically(path, kept.as_bytes()).with_context(|| format!("cannot rewrite {}", path.display()))?;
+        let f = std::fs::OpenOptions::new().append(true).open(path).with_context(|| format!("cannot open {}", path.display()))?;
+        Ok(JsonLines(std::io::BufWriter::new(f)))
+    }
+
     fn write(&mut self, value: &impl Serialize) -> Result<()> {
         serde_json::to_writer(&mut self.0, value)?;
         self.0.write_all(b"\n")?;
@@ -99,8 +113,8 @@ impl LossWindow {
 
 const LOSS_LOG_EVERY: u64 = 1000;
 
-/// Checkpoints the agent's learner into `dir` as a new generation.
-pub fn save_checkpoint(dir: &Path, algo: Algo, config: &Config, agent: &mut OnlineAgent) -> Result<PathBuf> {
+/// Checkpoints the agent's learner into `dir` as a new generation, with `extras` files beside it.
+pub fn save_checkpoint(dir: &Path, algo: Algo, config: &Config, agent: &mut OnlineAgent, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf> {
     let header = Header {
         algo: algo.name().to_string(),
         task: config.task.clone(),
@@ -110,7 +124,21 @@ pub fn save_checkpoint(dir: &Path, algo: Algo, config: &Config, agent: &mut Onli
         env_steps: agent.env_steps,
         agent_rng: agent.rng_state(),
     };
-    Ok(checkpoint::save(dir, header, agent.learner.as_mut())?)
+    Ok(checkpoint::save(dir, header, agent.learner.as_mut(), extras)?)
+}
+
+const BUFFER_FILE: &str = "replay_buffer.bin";
+const TRAINER_FILE: &str = "trainer.json";
+
+/// Where the trainer stands, beside the learner in a checkpoint, so that `--resume` continues exactly.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainerState {
+    episode: u64,
+    ep_return: f64,
+    ep_len: u64,
+    evaluations: Vec<Evaluation>,
+    /// The training task's state where the loop goes on (none for the ROS agent, whose task is remote).
+    task: Option<TaskState>,
 }
 
 /// A run directory being written: the agent, its evaluation environment and its logs. Both the in-process
@@ -199,6 +227,7 @@ impl<'e> Run<'e> {
             line.insert("steps_per_s".into(), serde_json::json!(sps));
             self.losses_log.write(&line)?;
         }
+        // Evaluations come with a checkpoint, which the caller saves (it knows the training task's state).
         self.progress.evaluated = n % self.config.common.eval_every as u64 == 0;
         if self.progress.evaluated {
             let returns = evaluate(&mut self.agent, self.eval_env, self.config.common.eval_episodes)?;
@@ -207,7 +236,6 @@ impl<'e> Run<'e> {
             self.evaluations_log.write(&e)?;
             self.progress.last_eval = Some(mean);
             self.evaluations.push(e);
-            self.checkpoint()?;
         }
         self.progress.step = n;
         self.progress.steps_per_s = n as f64 / self.start.elapsed().as_secs_f64();
@@ -219,14 +247,62 @@ impl<'e> Run<'e> {
         (self.ep_return, self.ep_len) = (0.0, 0);
     }
 
-    /// Saves a new checkpoint generation.
-    pub fn checkpoint(&mut self) -> Result<PathBuf> {
-        save_checkpoint(&self.checkpoint_dir, self.info.algo, &self.config, &mut self.agent)
+    /// Saves a new checkpoint generation: the learner, the replay buffer and where the trainer stands
+    /// (`task`, the training task's state, when the trainer drives it).
+    pub fn checkpoint(&mut self, task: Option<TaskState>) -> Result<PathBuf> {
+        let state = TrainerState { episode: self.episode, ep_return: self.ep_return, ep_len: self.ep_len, evaluations: self.evaluations.clone(), task };
+        let extras = [(BUFFER_FILE, self.agent.buffer.to_bytes()), (TRAINER_FILE, serde_json::to_vec(&state)?)];
+        save_checkpoint(&self.checkpoint_dir, self.info.algo, &self.config, &mut self.agent, &extras)
+    }
+
+    /// Reopens the run in `out` at its latest checkpoint: learner, buffer, counters, RNGs, logs cut back to
+    /// that step. Returns the run and the training task's saved state. `steps` extends the run's length.
+    pub fn resume(out: &Path, spec: &crate::envs::TaskSpec, eval_env: &'e mut dyn Task, steps: Option<u64>) -> Result<(Run<'e>, Option<TaskState>)> {
+        let info_path = out.join("run.json");
+        let mut info: RunInfo = serde_json::from_slice(&std::fs::read(&info_path).with_context(|| format!("{} is not a run directory", out.display()))?)
+            .with_context(|| format!("cannot parse {}", info_path.display()))?;
+        if let Some(s) = steps {
+            info.steps = s;
+            crate::atomic_file::write_atomically(&info_path, &serde_json::to_vec_pretty(&info)?)?;
+        }
+        let checkpoint_dir = out.join("checkpoint");
+        let loaded = checkpoint::load(&checkpoint_dir)?;
+        let (mut agent, config, _) = restore_loaded(&loaded, spec)?;
+        let corrupt = |what: &str, e: String| anyhow::anyhow!("checkpoint {}: {what}: {e}", loaded.path.display());
+        let buffer = loaded.extra(BUFFER_FILE)?.ok_or_else(|| corrupt(BUFFER_FILE, "missing: this checkpoint cannot resume training".into()))?;
+        agent.buffer = crate::agent::replay_buffer::ReplayBuffer::from_bytes(&buffer, spec.obs_dim, spec.action_dim, config.common.buffer_size)
+            .map_err(|e| corrupt(BUFFER_FILE, e))?;
+        let state = loaded.extra(TRAINER_FILE)?.ok_or_else(|| corrupt(TRAINER_FILE, "missing".into()))?;
+        let state: TrainerState = serde_json::from_slice(&state).map_err(|e| corrupt(TRAINER_FILE, e.to_string()))?;
+        let step = agent.env_steps;
+        tracing::info!("resuming {} at step {step} of {}", out.display(), info.steps);
+        let mut progress = Progress { total: info.steps, step, ..Progress::default() };
+        progress.last_eval = state.evaluations.last().map(|e| e.mean);
+        let run = Run {
+            config,
+            agent,
+            eval_env,
+            checkpoint_dir,
+            evaluations_log: JsonLines::resume(&out.join("evaluations.jsonl"), step)?,
+            episodes_log: JsonLines::resume(&out.join("episodes.jsonl"), step)?,
+            losses_log: JsonLines::resume(&out.join("losses.jsonl"), step)?,
+            window: LossWindow::default(),
+            window_start: (Instant::now(), step),
+            start: Instant::now(),
+            ep_return: state.ep_return,
+            ep_len: state.ep_len,
+            episode: state.episode,
+            evaluations: state.evaluations,
+            progress,
+            last_losses: Vec::new(),
+            info,
+        };
+        Ok((run, state.task))
     }
 
     /// The last checkpoint, then the summary.
-    pub fn finish(mut self) -> Result<RunSummary> {
-        let checkpoint = self.checkpoint()?;
+    pub fn finish(mut self, task: Option<TaskState>) -> Result<RunSummary> {
+        let checkpoint = self.checkpoint(task)?;
         Ok(RunSummary { evaluations: self.evaluations, episodes: self.episode, checkpoint })
     }
 }
@@ -242,21 +318,43 @@ pub fn train(
     on_progress: &mut dyn FnMut(&Progress),
 ) -> Result<RunSummary> {
     let spec = env.spec().clone();
-    let mut run = Run::create(info, config, &spec, eval_env, out)?;
-    let mut obs = env.reset(episode_seed(info.seed, 0))?;
-    for _ in 0..info.steps {
+    let run = Run::create(info, config, &spec, eval_env, out)?;
+    let obs = env.reset(episode_seed(info.seed, 0))?;
+    drive(run, env, obs, on_progress)
+}
+
+/// Continues the run in `out` from its latest checkpoint to its length (or to `steps`), exactly as if it
+/// had never stopped.
+pub fn resume(out: &Path, env: &mut dyn Task, eval_env: &mut dyn Task, steps: Option<u64>, on_progress: &mut dyn FnMut(&Progress)) -> Result<RunSummary> {
+    let spec = env.spec().clone();
+    let (run, task) = Run::resume(out, &spec, eval_env, steps)?;
+    let task = task.context("the checkpoint holds no training task state (made by fql_agent?): it cannot resume fql train")?;
+    env.restore_state(&task)?;
+    drive(run, env, task.obs.clone(), on_progress)
+}
+
+fn drive(mut run: Run<'_>, env: &mut dyn Task, mut obs: Vec<f64>, on_progress: &mut dyn FnMut(&Progress)) -> Result<RunSummary> {
+    anyhow::ensure!(env.spec().name == run.config.task, "the run is of {}, not {}", run.config.task, env.spec().name);
+    while run.agent.env_steps < run.info.steps {
         let d = run.agent.act(&obs, true)?;
         let s = env.step(&d.env_action)?;
         run.record(&obs, &d, &s)?;
-        obs = if s.terminated || s.truncated { env.reset(episode_seed(info.seed, run.episode))? } else { s.obs };
+        obs = if s.terminated || s.truncated { env.reset(episode_seed(run.info.seed, run.episode))? } else { s.obs };
+        if run.progress.evaluated {
+            run.checkpoint(Some(env.save_state()))?;
+        }
         on_progress(&run.progress);
     }
-    run.finish()
+    let state = env.save_state();
+    run.finish(Some(state))
 }
 
 /// A learner restored from a checkpoint for a task, refusing one made for another task, algorithm or size.
 pub fn restore_agent(path: &Path, spec: &crate::envs::TaskSpec) -> Result<(OnlineAgent, Config, Algo)> {
-    let loaded = checkpoint::load(path)?;
+    restore_loaded(&checkpoint::load(path)?, spec)
+}
+
+fn restore_loaded(loaded: &checkpoint::Loaded, spec: &crate::envs::TaskSpec) -> Result<(OnlineAgent, Config, Algo)> {
     let algo: Algo = loaded.manifest.algo.parse().map_err(anyhow::Error::msg)?;
     loaded.check_fits(algo.name(), &spec.name, spec.obs_dim, spec.action_dim)?;
     let config = loaded.manifest.config().context("checkpoint config")?;
@@ -342,5 +440,31 @@ mod tests {
         let read = |d: &Path| std::fs::read(d.join("checkpoint").join(std::fs::read_to_string(d.join("checkpoint/LATEST")).unwrap()).join("model.safetensors")).unwrap();
         assert_eq!(read(a.path()), read(b.path()), "bit-identical networks");
         assert_ne!(ra.evaluations, rc.evaluations);
+    }
+
+    #[test]
+    fn a_resumed_run_ends_bit_identical_to_an_uninterrupted_one() {
+        let (whole, split) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        // 1100 steps: stopped at 700 (mid-episode, between evaluations, losses window half full), resumed.
+        let a = run(21, 1100, whole.path());
+        run(21, 700, split.path());
+        let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
+        let b = resume(split.path(), &mut env, &mut eval_env, Some(1100), &mut |_| {}).unwrap();
+        assert_eq!(a.evaluations, b.evaluations);
+        assert_eq!(a.episodes, b.episodes);
+        let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
+        assert_eq!(read(whole.path(), "checkpoint/step-0000001100/model.safetensors"), read(split.path(), "checkpoint/step-0000001100/model.safetensors"), "bit-identical networks");
+        assert_eq!(read(whole.path(), "checkpoint/step-0000001100/replay_buffer.bin"), read(split.path(), "checkpoint/step-0000001100/replay_buffer.bin"));
+        for log in ["episodes.jsonl", "evaluations.jsonl"] {
+            assert_eq!(read(whole.path(), log), read(split.path(), log), "{log}");
+        }
+        // A corrupted buffer file is refused by name.
+        let gen = split.path().join("checkpoint/step-0000001100/replay_buffer.bin");
+        let mut bytes = std::fs::read(&gen).unwrap();
+        bytes[100] ^= 1;
+        std::fs::write(&gen, bytes).unwrap();
+        let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
+        let err = resume(split.path(), &mut env, &mut eval_env, Some(1200), &mut |_| {}).err().unwrap();
+        assert!(format!("{err:#}").contains("replay_buffer.bin"), "{err:#}");
     }
 }
