@@ -201,3 +201,49 @@ pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepB
         parts,
     })
 }
+
+/// Size and time of a checkpoint holding a full replay buffer.
+pub struct CheckpointBench {
+    pub transitions: usize,
+    pub bytes: u64,
+    pub save_s: f64,
+    pub load_s: f64,
+}
+
+/// Checkpoints an agent of `id` whose buffer holds `transitions` random transitions into `dir`, then loads
+/// it back with every check a resume makes (checksums, sizes).
+pub fn checkpoint(id: TaskId, transitions: usize, dir: &Path) -> Result<CheckpointBench> {
+    use crate::agent::config::Config;
+    use crate::agent::replay_buffer::{ReplayBuffer, Transition};
+    use rand_distr::StandardNormal;
+    let mut config = Config::for_task(id);
+    config.common.buffer_size = config.common.buffer_size.max(transitions);
+    let task = GymTask::new(id, TaskOptions::default())?;
+    let spec = task.spec().clone();
+    let learner = crate::agent::build_learner(crate::agent::Algo::Fql, &config, spec.obs_dim, spec.action_dim, 0)?;
+    let mut agent = crate::train::agent::OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for _ in 0..transitions {
+        let obs: Vec<f32> = (0..spec.obs_dim).map(|_| rng.sample(StandardNormal)).collect();
+        agent.buffer.push(&Transition {
+            next_obs: obs.iter().map(|o| o + 0.01).collect(),
+            obs,
+            action: (0..spec.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            reward: rng.random(),
+            terminated: false,
+            truncated: false,
+        });
+    }
+    let start = Instant::now();
+    let extras = [("replay_buffer.bin", agent.buffer.to_bytes())];
+    let path = crate::train::run::save_checkpoint(dir, crate::agent::Algo::Fql, &config, &mut agent, &extras)?;
+    let save_s = start.elapsed().as_secs_f64();
+    let bytes = std::fs::read_dir(&path)?.filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum();
+    let start = Instant::now();
+    let loaded = crate::train::checkpoint::load(dir)?;
+    let buffer = loaded.extra("replay_buffer.bin")?.context("buffer file")?;
+    let restored = ReplayBuffer::from_bytes(&buffer, spec.obs_dim, spec.action_dim, config.common.buffer_size).map_err(anyhow::Error::msg)?;
+    let load_s = start.elapsed().as_secs_f64();
+    anyhow::ensure!(restored.len() == transitions, "restored {} transitions", restored.len());
+    Ok(CheckpointBench { transitions, bytes, save_s, load_s })
+}

@@ -45,6 +45,9 @@ enum Command {
         /// seed, config and threads are the run's own).
         #[arg(long, value_name = "DIR", conflicts_with_all = ["env", "config", "overrides", "algo"])]
         resume: Option<PathBuf>,
+        /// Checkpoint every N steps besides every evaluation.
+        #[arg(long, value_name = "N")]
+        checkpoint_every: Option<u64>,
         #[arg(long, default_value = "fql")]
         algo: String,
         /// A config file (default: the shipped config/<task>.toml).
@@ -123,6 +126,13 @@ enum Bench {
         #[arg(long, default_value_t = 500)]
         train: u64,
     },
+    /// Size, save time and load time of a checkpoint whose replay buffer is full.
+    Checkpoint {
+        #[arg(long, default_value = "Hopper-v4")]
+        env: String,
+        #[arg(long, default_value_t = 1_000_000)]
+        transitions: usize,
+    },
     /// Milliseconds per FQL environment step (act + one training step) and the share of the measured
     /// matrix-multiply peak it reaches.
     TrainStep {
@@ -174,9 +184,9 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Train { resume: Some(dir), steps, .. } => resume(&dir, steps),
-        Command::Train { env, seed, steps, out, algo, config, overrides, threads, .. } => {
+        Command::Train { env, seed, steps, out, algo, config, overrides, threads, checkpoint_every, .. } => {
             let (env, out) = (env.expect("clap requires --env"), out.expect("clap requires --out"));
-            train(&env, seed, steps.unwrap_or(100_000), &out, &algo, config, &overrides, threads)
+            train(&env, seed, steps.unwrap_or(100_000), &out, &algo, config, &overrides, threads, checkpoint_every)
         }
         Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, &env, episodes),
         Command::Eval { checkpoint: None, env, episodes, .. } => eval_random(&env, episodes),
@@ -184,19 +194,28 @@ fn run(cli: Cli) -> Result<()> {
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps } } => bench_train_step(env.parse()?, threads, steps),
+        Command::Bench { what: Bench::Checkpoint { env, transitions } } => {
+            let dir = std::env::temp_dir().join(format!("fql-bench-checkpoint-{}", std::process::id()));
+            let b = fql::bench::checkpoint(env.parse()?, transitions, &dir);
+            let _ = std::fs::remove_dir_all(&dir);
+            let b = b?;
+            println!("checkpoint of {env} with {} transitions in the buffer: {:.1} MB, saved in {:.2} s, loaded and verified in {:.2} s",
+                     b.transitions, b.bytes as f64 / 1e6, b.save_s, b.load_s);
+            Ok(())
+        }
         Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
     }
 }
 
 #[allow(clippy::too_many_arguments)]
 fn train(env: &str, seed: u64, steps: u64, out: &std::path::Path, algo: &str, config: Option<PathBuf>,
-         overrides: &[String], threads: usize) -> Result<()> {
+         overrides: &[String], threads: usize, checkpoint_every: Option<u64>) -> Result<()> {
     let id: TaskId = env.parse()?;
     let algo: fql::agent::Algo = algo.parse().map_err(anyhow::Error::msg)?;
     let config = Config::for_run(id, config.as_deref(), overrides)?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
-    let info = RunInfo { algo, task: id.to_string(), seed, steps, threads, fql_version: env!("CARGO_PKG_VERSION").into() };
+    let info = RunInfo { algo, task: id.to_string(), seed, steps, threads, fql_version: env!("CARGO_PKG_VERSION").into(), checkpoint_every };
     let mut progress = TrainProgress::new(steps);
     let summary = fql::train::run::train(&info, &config, &mut task, &mut eval_task, out, &mut |p| progress.show(p))?;
     progress.done(&summary);

@@ -37,6 +37,12 @@ struct Cli {
     steps: Option<u64>,
     #[arg(long, default_value_t = 1)]
     threads: usize,
+    /// train: continue the run in DIR (as --out wrote it) from its latest checkpoint.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "overrides"])]
+    resume: Option<PathBuf>,
+    /// train: checkpoint every N steps besides every evaluation (and on SIGINT/SIGTERM).
+    #[arg(long, value_name = "N")]
+    checkpoint_every: Option<u64>,
 }
 
 fn main() {
@@ -63,6 +69,8 @@ fn run(cli: Cli) -> Result<()> {
         namespace: cli.namespace,
         steps: cli.steps,
         threads: cli.threads,
+        resume: cli.resume,
+        checkpoint_every: cli.checkpoint_every,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::agent::run(opts, fql::nodes::shutdown_signal()))?;

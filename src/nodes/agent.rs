@@ -134,7 +134,7 @@ impl<'e> AgentCore<'e> {
                 self.stats.transitions += 1;
                 if let Learning::Train(run) = &mut self.learning {
                     run.record(&p.obs, &p.decision, &step)?;
-                    if run.progress.evaluated {
+                    if run.checkpoint_due() {
                         run.checkpoint(None)?;
                     }
                     if step.terminated || step.truncated {
@@ -215,6 +215,10 @@ pub struct AgentOptions {
     /// Train: stop after this many environment steps (none: until stopped).
     pub steps: Option<u64>,
     pub threads: usize,
+    /// Train: continue the run in this directory from its latest checkpoint.
+    pub resume: Option<PathBuf>,
+    /// Train: checkpoint every this many steps besides every evaluation.
+    pub checkpoint_every: Option<u64>,
 }
 
 /// Runs the agent node until `stop` resolves (or `steps` are learned); a training run checkpoints on the way
@@ -234,8 +238,14 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 steps: opts.steps.unwrap_or(0),
                 threads: opts.threads,
                 fql_version: env!("CARGO_PKG_VERSION").into(),
+                checkpoint_every: opts.checkpoint_every,
             };
-            AgentCore::training(Run::create(&info, &config, &spec, &mut eval_env, &opts.out)?, spec.clone())
+            let run = match &opts.resume {
+                // The simulator's side of the episode is not ours to restore: the agent rejoins the stream.
+                Some(dir) => Run::resume(dir, &spec, &mut eval_env, opts.steps)?.0,
+                None => Run::create(&info, &config, &spec, &mut eval_env, &opts.out)?,
+            };
+            AgentCore::training(run, spec.clone())
         }
         AgentMode::Serve => {
             let path = opts.checkpoint.as_ref().context("serve mode needs --checkpoint DIR")?;
@@ -347,7 +357,7 @@ mod tests {
     }
 
     fn info() -> RunInfo {
-        RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed: 3, steps: 0, threads: 1, fql_version: "t".into() }
+        RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed: 3, steps: 0, threads: 1, fql_version: "t".into(), checkpoint_every: None }
     }
 
     #[test]

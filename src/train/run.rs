@@ -26,6 +26,9 @@ pub struct RunInfo {
     pub steps: u64,
     pub threads: usize,
     pub fql_version: String,
+    /// Checkpoint every this many steps besides every evaluation (none: at evaluations only).
+    #[serde(default)]
+    pub checkpoint_every: Option<u64>,
 }
 
 /// One evaluation, as `evaluations.jsonl` holds it.
@@ -163,6 +166,8 @@ pub struct Run<'e> {
     pub progress: Progress,
     /// The loss means of the last `losses.jsonl` line.
     pub last_losses: Vec<(String, f64)>,
+    /// Checkpoint every this many steps besides every evaluation (none: at evaluations only).
+    pub checkpoint_every: Option<u64>,
 }
 
 impl<'e> Run<'e> {
@@ -192,6 +197,7 @@ impl<'e> Run<'e> {
             evaluations: Vec::new(),
             progress: Progress { total: info.steps, ..Progress::default() },
             last_losses: Vec::new(),
+            checkpoint_every: info.checkpoint_every,
         })
     }
 
@@ -240,6 +246,12 @@ impl<'e> Run<'e> {
         self.progress.step = n;
         self.progress.steps_per_s = n as f64 / self.start.elapsed().as_secs_f64();
         Ok(())
+    }
+
+    /// Whether the step just recorded wants a checkpoint: after every evaluation, and every
+    /// `checkpoint_every` steps.
+    pub fn checkpoint_due(&self) -> bool {
+        self.progress.evaluated || self.checkpoint_every.is_some_and(|k| k > 0 && self.agent.env_steps % k == 0)
     }
 
     /// Drops the episode under way (its stream broke): the next step starts a new one.
@@ -295,6 +307,7 @@ impl<'e> Run<'e> {
             evaluations: state.evaluations,
             progress,
             last_losses: Vec::new(),
+            checkpoint_every: info.checkpoint_every,
             info,
         };
         Ok((run, state.task))
@@ -340,7 +353,7 @@ fn drive(mut run: Run<'_>, env: &mut dyn Task, mut obs: Vec<f64>, on_progress: &
         let s = env.step(&d.env_action)?;
         run.record(&obs, &d, &s)?;
         obs = if s.terminated || s.truncated { env.reset(episode_seed(run.info.seed, run.episode))? } else { s.obs };
-        if run.progress.evaluated {
+        if run.checkpoint_due() {
             run.checkpoint(Some(env.save_state()))?;
         }
         on_progress(&run.progress);
@@ -393,7 +406,7 @@ mod tests {
     }
 
     fn run(seed: u64, steps: u64, out: &Path) -> RunSummary {
-        let info = RunInfo { algo: Algo::Fql, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into() };
+        let info = RunInfo { algo: Algo::Fql, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into(), checkpoint_every: None };
         let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
         train(&info, &point_config(), &mut env, &mut eval_env, out, &mut |_| {}).unwrap()
     }
