@@ -215,3 +215,31 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     let (steps, timeouts) = (stats["steps"].as_u64().unwrap(), stats["timeout_steps"].as_u64().unwrap());
     assert!(steps > 250 && timeouts * 2 < steps, "{stats}");
 }
+
+#[test]
+fn a_restarted_training_agent_resumes_from_its_checkpoint_and_the_waiting_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("agent");
+    let ns = Netns::new("resume");
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", "2"]));
+    let first = Child::spawn(
+        ns.command(bin("fql_agent"))
+            .args(["--env", "Hopper-v4", "--seed", "2", "--steps", "250", "--checkpoint-every", "100", "--out", out.to_str().unwrap()])
+            .args(TRAIN_ARGS),
+    )
+    .wait(120);
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    assert_eq!(std::fs::read_to_string(out.join("checkpoint/LATEST")).unwrap().trim(), "step-0000000250");
+    // A new agent process picks the run up; the simulator has been waiting in lockstep all along.
+    let second = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--resume", out.to_str().unwrap(), "--steps", "450"])).wait(120);
+    assert!(second.status.success(), "{}", String::from_utf8_lossy(&second.stderr));
+    let text = String::from_utf8_lossy(&second.stdout);
+    assert!(text.contains("transitions: 200,") && text.contains("dropped: 0,"), "{text}");
+    assert_eq!(std::fs::read_to_string(out.join("checkpoint/LATEST")).unwrap().trim(), "step-0000000450");
+    // Evaluations of the first part are kept once, the resumed part's appended after them.
+    let evals = std::fs::read_to_string(out.join("evaluations.jsonl")).unwrap();
+    let steps: Vec<u64> = evals.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, [300], "{evals}");
+    let stats = stats_json(&sim.interrupt(10));
+    assert!(stats["steps"].as_u64().unwrap() >= 450, "{stats}");
+}
