@@ -243,3 +243,42 @@ fn a_restarted_training_agent_resumes_from_its_checkpoint_and_the_waiting_simula
     let stats = stats_json(&sim.interrupt(10));
     assert!(stats["steps"].as_u64().unwrap() >= 450, "{stats}");
 }
+
+#[test]
+fn a_simulator_killed_mid_episode_and_restarted_costs_one_transition() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("agent");
+    let ns = Netns::new("simkill");
+    let sim_cmd = |seed: &str| {
+        let mut c = ns.command(bin("fql_sim"));
+        c.args(["--env", "Hopper-v4", "--seed", seed]);
+        c
+    };
+    let mut sim = Child::spawn(&mut sim_cmd("1"));
+    let mut agent = Child::spawn(
+        ns.command(bin("fql_agent"))
+            .args(["--env", "Hopper-v4", "--seed", "1", "--steps", "3000", "--out", out.to_str().unwrap()])
+            .args(["--set", "common.learning_starts=100000", "--set", "common.eval_every=100000"]),
+    );
+    // Let some episodes go by, then kill the simulator hard, mid-episode, and start another.
+    let episodes = out.join("episodes.jsonl");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while std::fs::read_to_string(&episodes).unwrap_or_default().lines().count() < 3 {
+        assert!(Instant::now() < deadline, "no episodes");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    sim.0.as_mut().unwrap().kill().unwrap();
+    let _ = sim.0.take().unwrap().wait();
+    let mut sim = Child::spawn(&mut sim_cmd("2"));
+    let o = agent.wait(120);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    // 3000 transitions learned; the one spanning the restart (old session's step, new session's reset) is
+    // not among them.
+    assert!(text.contains("transitions: 3000,"), "{text}");
+    let dropped: u64 = text.split("dropped: ").nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
+    assert!(dropped <= 1, "{text}");
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(dropped == 0 || log.contains("the observation stream broke"), "{log}");
+    sim.interrupt(10);
+}

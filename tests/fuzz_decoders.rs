@@ -1,0 +1,120 @@
+//! Bounded fuzzing of every decoder of outside data: CDR messages of each topic, config TOML, checkpoints
+//! (manifest, LATEST, tensors, replay buffer, trainer state) and `fql replay` cases. Inputs are valid
+//! encodings mutated at random (bytes flipped, inserted, deleted, truncated, lengths made huge), from a fixed
+//! seed so a failure repeats. Every input must decode or be refused; none may panic or allocate without
+//! bound.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::time::{Duration, Instant};
+
+use byteorder::LittleEndian;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use fql::envs::Task;
+use fql::nodes::msgs::{Action, JointState, Observation, TrainingStatus};
+
+const BUDGET: Duration = Duration::from_millis(1500);
+
+fn mutate(rng: &mut ChaCha8Rng, seed: &[u8]) -> Vec<u8> {
+    let mut b = seed.to_vec();
+    for _ in 0..rng.random_range(1..4) {
+        let at = if b.is_empty() { 0 } else { rng.random_range(0..b.len()) };
+        match rng.random_range(0..6) {
+            0 if !b.is_empty() => b[at] ^= 1 << rng.random_range(0..8),
+            1 if !b.is_empty() => b[at] = rng.random(),
+            2 => b.insert(at, rng.random()),
+            3 if !b.is_empty() => {
+                b.remove(at);
+            }
+            4 => b.truncate(at),
+            // A 4-byte length field (CDR sequences, strings) made huge.
+            _ if b.len() >= at + 4 => b[at..at + 4].copy_from_slice(&(u32::MAX - rng.random_range(0..16)).to_le_bytes()),
+            _ => {}
+        }
+    }
+    b
+}
+
+/// Feeds `decode` mutations of `seeds` for the time budget; returns how many inputs it took.
+fn fuzz(name: &str, seeds: &[Vec<u8>], mut decode: impl FnMut(&[u8])) -> usize {
+    let mut rng = ChaCha8Rng::seed_from_u64(0xF022);
+    let start = Instant::now();
+    let mut n = 0;
+    while start.elapsed() < BUDGET {
+        let input = mutate(&mut rng, &seeds[n % seeds.len()]);
+        if catch_unwind(AssertUnwindSafe(|| decode(&input))).is_err() {
+            panic!("{name}: decoder panicked on input {input:?}");
+        }
+        n += 1;
+    }
+    assert!(n > 100, "{name}: only {n} inputs in the budget");
+    n
+}
+
+fn cdr<T: serde::Serialize>(v: &T) -> Vec<u8> {
+    cdr_encoding::to_vec::<_, LittleEndian>(v).unwrap()
+}
+
+#[test]
+fn cdr_messages_of_every_topic() {
+    let obs = Observation { observation: vec![0.5; 11], reward: 1.0, episode: 2, step: 3, session: 4, ..Default::default() };
+    let act = Action { action: vec![0.1, 0.2, 0.3], q: 1.5, ..Default::default() };
+    let status = TrainingStatus { loss_names: vec!["critic".into(), "actor".into()], loss_values: vec![1.0, 2.0], episode_returns: vec![3.0], ..Default::default() };
+    let joints = JointState { name: vec!["rootx".into(), "thigh_joint".into()], position: vec![0.0; 2], velocity: vec![0.0; 2], effort: vec![0.0; 2], ..Default::default() };
+    fuzz("Observation", &[cdr(&obs)], |b| drop(cdr_encoding::from_bytes::<Observation, LittleEndian>(b)));
+    fuzz("Action", &[cdr(&act)], |b| drop(cdr_encoding::from_bytes::<Action, LittleEndian>(b)));
+    fuzz("TrainingStatus", &[cdr(&status)], |b| drop(cdr_encoding::from_bytes::<TrainingStatus, LittleEndian>(b)));
+    fuzz("JointState", &[cdr(&joints)], |b| drop(cdr_encoding::from_bytes::<JointState, LittleEndian>(b)));
+}
+
+#[test]
+fn config_toml_and_replay_cases() {
+    let config = fql::agent::config::default_text(fql::envs::TaskId::Hopper).as_bytes().to_vec();
+    fuzz("config", &[config], |b| {
+        if let Ok(text) = std::str::from_utf8(b) {
+            drop(fql::agent::config::Config::parse(text, "fuzz", &[]));
+        }
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let case = br#"{"qpos": [0, 1.25, 0, 0, 0, 0], "qvel": [0, 0, 0, 0, 0, 0], "actions": [[0, 0, 0], [1, 1, 1]], "terminate_when_unhealthy": false}"#.to_vec();
+    let path = dir.path().join("case.json");
+    fuzz("replay case", &[case], |b| {
+        std::fs::write(&path, b).unwrap();
+        if let Ok(c) = fql::envs::replay::Case::load(&path) {
+            drop(fql::envs::replay::replay(fql::envs::TaskId::Hopper, &c, |_| Ok::<(), anyhow::Error>(())));
+        }
+    });
+}
+
+/// Every file of a checkpoint generation, one at a time, mutated; loading and resuming refuse or succeed.
+#[test]
+fn checkpoint_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_fql"))
+        .args(["train", "--env", "Hopper-v4", "--steps", "120", "--out", run.to_str().unwrap()])
+        .args(["--set", "common.learning_starts=100", "--set", "common.eval_every=1000", "--set", "fql.hidden=16", "--set", "fql.cvae_hidden=16"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let gen = run.join("checkpoint/step-0000000120");
+    let spec = fql::envs::GymTask::new(fql::envs::TaskId::Hopper, Default::default()).unwrap().spec().clone();
+    for file in ["manifest.json", "model.safetensors", "replay_buffer.bin", "trainer.json", "../LATEST"] {
+        let path = gen.join(file);
+        let original = std::fs::read(&path).unwrap();
+        let n = fuzz(file, &[original.clone()], |b| {
+            std::fs::write(&path, b).unwrap();
+            drop(fql::train::run::restore_agent(&run.join("checkpoint"), &spec));
+            if let Ok(loaded) = fql::train::checkpoint::load(&run.join("checkpoint")) {
+                if let Ok(Some(buffer)) = loaded.extra("replay_buffer.bin") {
+                    drop(fql::agent::replay_buffer::ReplayBuffer::from_bytes(&buffer, spec.obs_dim, spec.action_dim, 1_000_000));
+                }
+            }
+        });
+        std::fs::write(&path, &original).unwrap();
+        assert!(n > 0);
+    }
+    // Untouched again, it loads.
+    fql::train::run::restore_agent(&run.join("checkpoint"), &spec).unwrap();
+}
