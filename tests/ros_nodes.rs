@@ -282,3 +282,113 @@ fn a_simulator_killed_mid_episode_and_restarted_costs_one_transition() {
     assert!(dropped == 0 || log.contains("the observation stream broke"), "{log}");
     sim.interrupt(10);
 }
+
+#[test]
+fn one_agent_learns_from_two_simulators_in_their_namespaces() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("agent");
+    let ns = Netns::new("twosims");
+    let mut sims: Vec<Child> = ["/sim0", "/sim1"]
+        .iter()
+        .enumerate()
+        .map(|(i, n)| Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", &i.to_string(), "--namespace", n])))
+        .collect();
+    let o = Child::spawn(
+        ns.command(bin("fql_agent"))
+            .args(["--env", "Hopper-v4", "--sims", "/sim0,/sim1", "--steps", "1000", "--out", out.to_str().unwrap()])
+            .args(["--set", "common.learning_starts=100000", "--set", "common.eval_every=100000"]),
+    )
+    .wait(120);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("transitions: 1000,") && text.contains("dropped: 0,"), "{text}");
+    let steps: Vec<u64> = sims.iter_mut().map(|s| stats_json(&s.interrupt(10))["steps"].as_u64().unwrap()).collect();
+    // Both simulators contributed, each in its own episodes.
+    assert!(steps.iter().all(|&s| s > 300) && steps.iter().sum::<u64>() >= 1000, "{steps:?}");
+    let episodes = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    for stream in [0, 1] {
+        assert!(episodes.contains(&format!("\"stream\":{stream}")), "{episodes}");
+    }
+}
+
+/// Three hosts, each a network namespace: the agent's, joined to each simulator's by its own veth link
+/// (10.77.N.1 on the agent's side, 10.77.N.2 on the simulator's). Only these namespaces' addresses exist on
+/// the links; nothing reaches the machine's own network.
+struct Hosts {
+    agent: Netns,
+    sims: Vec<Netns>,
+}
+
+impl Hosts {
+    fn new(n: usize) -> Hosts {
+        let agent = Netns::new("hA");
+        let sims: Vec<Netns> = (0..n).map(|_| Netns::new("hS")).collect();
+        for (i, sim) in sims.iter().enumerate() {
+            let (a, b) = (format!("fqa{i}-{}", std::process::id() % 10000), format!("fqs{i}-{}", std::process::id() % 10000));
+            let ip = |args: &[&str]| common::run_ok(std::process::Command::new("ip").args(args));
+            ip(&["link", "add", &a, "netns", &agent.name, "type", "veth", "peer", "name", &b, "netns", &sim.name]);
+            ip(&["-n", &agent.name, "addr", "add", &format!("10.77.{i}.1/24"), "dev", &a]);
+            ip(&["-n", &sim.name, "addr", "add", &format!("10.77.{i}.2/24"), "dev", &b]);
+            ip(&["-n", &agent.name, "link", "set", &a, "up", "multicast", "on"]);
+            ip(&["-n", &sim.name, "link", "set", &b, "up", "multicast", "on"]);
+            // Multicast discovery leaves each simulator host by its only link.
+            ip(&["-n", &sim.name, "route", "add", "224.0.0.0/4", "dev", &b]);
+        }
+        Hosts { agent, sims }
+    }
+
+    fn link(&self, i: usize, up: bool) {
+        let a = format!("fqa{i}-{}", std::process::id() % 10000);
+        common::run_ok(std::process::Command::new("ip").args(["-n", &self.agent.name, "link", "set", &a, if up { "up" } else { "down" }]));
+    }
+}
+
+fn episodes_of(path: &Path, stream: u64) -> usize {
+    std::fs::read_to_string(path).unwrap_or_default().lines().filter(|l| l.contains(&format!("\"stream\":{stream}"))).count()
+}
+
+fn wait_until(secs: u64, what: &str, mut ok: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while !ok() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn the_agent_keeps_learning_when_a_simulator_host_is_cut_off_and_takes_it_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("agent");
+    let hosts = Hosts::new(2);
+    let mut sims: Vec<Child> = hosts
+        .sims
+        .iter()
+        .enumerate()
+        .map(|(i, h)| Child::spawn(h.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", &i.to_string(), "--namespace", &format!("/sim{i}")])))
+        .collect();
+    let mut agent = Child::spawn(
+        hosts.agent.command(bin("fql_agent"))
+            .args(["--env", "Hopper-v4", "--sims", "/sim0,/sim1", "--steps", "100000000", "--out", out.to_str().unwrap()])
+            .args(["--set", "common.learning_starts=100000000", "--set", "common.eval_every=100000000"]),
+    );
+    let log = out.join("episodes.jsonl");
+    wait_until(60, "episodes from both hosts", || episodes_of(&log, 0) >= 3 && episodes_of(&log, 1) >= 3);
+    // Host 0's link goes down: host 1 alone feeds the learner.
+    hosts.link(0, false);
+    std::thread::sleep(Duration::from_millis(500));
+    let (cut0, cut1) = (episodes_of(&log, 0), episodes_of(&log, 1));
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(episodes_of(&log, 1) >= cut1 + 5, "learning stopped with host 0 cut off");
+    assert!(episodes_of(&log, 0) <= cut0 + 1, "host 0 went on while cut off");
+    // The link comes back: the waiting simulator re-publishes, the agent answers, host 0 is back.
+    hosts.link(0, true);
+    wait_until(60, "host 0 back", || episodes_of(&log, 0) >= cut0 + 3);
+    assert!(agent.is_running() && sims.iter_mut().all(|s| s.is_running()));
+    let text = String::from_utf8_lossy(&agent.interrupt(20).stdout).to_string();
+    // At most the transition in flight at each change of the link is lost.
+    let dropped: u64 = text.split("dropped: ").nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
+    assert!(dropped <= 2, "{text}");
+    for s in &mut sims {
+        s.interrupt(10);
+    }
+}

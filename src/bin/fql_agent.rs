@@ -40,6 +40,9 @@ struct Cli {
     /// train: continue the run in DIR (as --out wrote it) from its latest checkpoint.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "overrides"])]
     resume: Option<PathBuf>,
+    /// Namespaces of the simulators to learn from or serve, e.g. --sims /sim0,/sim1 (default: --namespace).
+    #[arg(long, value_delimiter = ',')]
+    sims: Vec<String>,
     /// train: checkpoint every N steps besides every evaluation (and on SIGINT/SIGTERM).
     #[arg(long, value_name = "N")]
     checkpoint_every: Option<u64>,
@@ -71,6 +74,7 @@ fn run(cli: Cli) -> Result<()> {
         threads: cli.threads,
         resume: cli.resume,
         checkpoint_every: cli.checkpoint_every,
+        sims: cli.sims,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::agent::run(opts, fql::nodes::shutdown_signal()))?;

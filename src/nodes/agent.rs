@@ -62,7 +62,10 @@ enum Learning<'e> {
 pub struct AgentCore<'e> {
     learning: Learning<'e>,
     spec: TaskSpec,
-    pending: Option<Pending>,
+    /// The last answered observation of each stream (simulator).
+    pending: std::collections::HashMap<usize, Pending>,
+    /// Streams seen so far: the first observation of one may join an episode midway.
+    joined: HashSet<usize>,
     pub stats: AgentStats,
     warned: HashSet<&'static str>,
     /// Episode returns finished since the last status.
@@ -79,7 +82,7 @@ impl<'e> AgentCore<'e> {
     }
 
     fn with(learning: Learning<'e>, spec: TaskSpec) -> AgentCore<'e> {
-        AgentCore { learning, spec, pending: None, stats: AgentStats::default(), warned: HashSet::new(), returns: Vec::new() }
+        AgentCore { learning, spec, pending: Default::default(), joined: HashSet::new(), stats: AgentStats::default(), warned: HashSet::new(), returns: Vec::new() }
     }
 
     pub fn run(&self) -> Option<&Run<'e>> {
@@ -106,7 +109,13 @@ impl<'e> AgentCore<'e> {
     /// Takes one observation; returns the action to publish (none after an episode's last observation, or for
     /// a refused one).
     pub fn on_observation(&mut self, msg: &Observation) -> Result<Option<Action>> {
+        self.on_observation_from(0, msg)
+    }
+
+    /// [`AgentCore::on_observation`] for one of several simulators (`stream`), each with its own episodes.
+    pub fn on_observation_from(&mut self, stream: usize, msg: &Observation) -> Result<Option<Action>> {
         self.stats.observations += 1;
+        let first_of_stream = self.joined.insert(stream);
         if let Err(e) = check_vector("observation", &msg.observation, self.spec.obs_dim) {
             self.stats.refused += 1;
             warn_once(&mut self.warned, "obs", format_args!("refused an observation: {e}"));
@@ -117,13 +126,13 @@ impl<'e> AgentCore<'e> {
             warn_once(&mut self.warned, "reward", format_args!("refused an observation with reward {}", msg.reward));
             return Ok(None);
         }
-        let pending = self.pending.take();
+        let pending = self.pending.remove(&stream);
         if let Some(p) = &pending {
             if (p.session, p.episode, p.step) == (msg.session, msg.episode, msg.step) {
                 // The simulator is still waiting for this answer (it re-publishes): send the same one again.
                 self.stats.repeats += 1;
                 let answer = p.answer.clone();
-                self.pending = pending;
+                self.pending.extend(pending.map(|p| (stream, p)));
                 return Ok(Some(answer));
             }
         }
@@ -133,7 +142,7 @@ impl<'e> AgentCore<'e> {
                 let step = Step { obs: msg.observation.clone(), reward: msg.reward, terminated: msg.terminated, truncated: msg.truncated };
                 self.stats.transitions += 1;
                 if let Learning::Train(run) = &mut self.learning {
-                    run.record(&p.obs, &p.decision, &step)?;
+                    run.record_from(stream, &p.obs, &p.decision, &step)?;
                     if run.checkpoint_due() {
                         run.checkpoint(None)?;
                     }
@@ -150,10 +159,10 @@ impl<'e> AgentCore<'e> {
                     "the observation stream broke: answered session {} episode {} step {}, then got session {} episode {} step {}; dropping that transition",
                     p.session, p.episode, p.step, msg.session, msg.episode, msg.step));
                 if let Some(run) = self.run_mut() {
-                    run.abandon_episode();
+                    run.abandon_episode(stream);
                 }
             }
-            (None, _) if msg.step != 0 && self.stats.observations > 1 => {
+            (None, _) if msg.step != 0 && !first_of_stream => {
                 // After an episode's end the next observation must be a reset (step 0).
                 self.stats.dropped += 1;
                 warn_once(&mut self.warned, "midway", format_args!("joined an episode midway (step {}): no transition until the next one", msg.step));
@@ -170,7 +179,8 @@ impl<'e> AgentCore<'e> {
             action: decision.env_action.clone(),
             q: decision.q.map_or(f64::NAN, f64::from),
         };
-        self.pending = Some(Pending { session: msg.session, episode: msg.episode, step: msg.step, obs: msg.observation.clone(), decision, answer: answer.clone() });
+        let p = Pending { session: msg.session, episode: msg.episode, step: msg.step, obs: msg.observation.clone(), decision, answer: answer.clone() };
+        self.pending.insert(stream, p);
         Ok(Some(answer))
     }
 
@@ -219,6 +229,8 @@ pub struct AgentOptions {
     pub resume: Option<PathBuf>,
     /// Train: checkpoint every this many steps besides every evaluation.
     pub checkpoint_every: Option<u64>,
+    /// Namespaces of the simulators to learn from or serve (none: the agent's own namespace).
+    pub sims: Vec<String>,
 }
 
 /// Runs the agent node until `stop` resolves (or `steps` are learned); a training run checkpoints on the way
@@ -264,16 +276,25 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         ("seed", P::Integer(opts.seed as i64)),
         ("checkpoint", P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default())),
         ("out", P::String(opts.out.display().to_string())),
+        ("sims", P::StringArray(opts.sims.clone())),
     ]);
     let mut node = dds::node(&context, &opts.namespace, "fql_agent", options)?;
-    let action_pub = dds::publisher::<Action>(&mut node, &topics.action)?;
     let status_pub = dds::publisher::<TrainingStatus>(&mut node, &topics.status)?;
-    let obs_sub = dds::subscription::<Observation>(&mut node, &topics.observation)?;
+    // One observation subscription and one action publisher per simulator.
+    let sims: Vec<Topics> = if opts.sims.is_empty() { vec![topics.clone()] } else { opts.sims.iter().map(|ns| Topics::new(ns)).collect::<Result<_, _>>()? };
+    let mut obs_subs = Vec::new();
+    let mut action_pubs = Vec::new();
+    for t in &sims {
+        obs_subs.push(dds::subscription::<Observation>(&mut node, &t.observation)?);
+        action_pubs.push(dds::publisher::<Action>(&mut node, &t.action)?);
+    }
     let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
-    tracing::info!(task = %opts.task, mode = ?opts.mode, "fql_agent up: {} -> {}", topics.observation, topics.action);
+    for t in &sims {
+        tracing::info!(task = %opts.task, mode = ?opts.mode, "fql_agent up: {} -> {}", t.observation, t.action);
+    }
     ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_agent up: {} ({:?})", opts.task, opts.mode);
 
-    let mut observations = Box::pin(obs_sub.async_stream());
+    let mut observations = futures::stream::select_all(obs_subs.iter().enumerate().map(|(i, sub)| sub.async_stream().map(move |m| (i, m)).boxed()));
     let mut stop = std::pin::pin!(stop);
     let mut decode_errors = 0u64;
     let mut last_status = Instant::now();
@@ -286,11 +307,11 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         tokio::select! {
             _ = &mut stop => break Ok(()),
             msg = observations.next() => match msg {
-                Some(Ok((obs, _))) => {
+                Some((stream, Ok((obs, _)))) => {
                     let before = core.run().map(|r| r.evaluations.len());
                     // Learning runs on this thread: in lockstep the simulator waits for the answer anyway.
-                    match tokio::task::block_in_place(|| core.on_observation(&obs)) {
-                        Ok(Some(answer)) => if let Err(e) = action_pub.publish(answer) {
+                    match tokio::task::block_in_place(|| core.on_observation_from(stream, &obs)) {
+                        Ok(Some(answer)) => if let Err(e) = action_pubs[stream].publish(answer) {
                             tracing::warn!("action not sent: {e:?}");
                         },
                         Ok(None) => {}
@@ -304,10 +325,10 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                         last_status = Instant::now();
                     }
                 }
-                Some(Err(e)) => {
+                Some((stream, Err(e))) => {
                     decode_errors += 1;
                     if decode_errors == 1 {
-                        tracing::warn!("an undecodable message on {}: {e:?} (further ones are counted)", topics.observation);
+                        tracing::warn!("an undecodable message on {}: {e:?} (further ones are counted)", sims[stream].observation);
                     }
                 }
                 None => break Ok(()),
@@ -325,8 +346,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         let path = tokio::task::block_in_place(|| run.checkpoint(None))?;
         tracing::info!("checkpoint {}", path.display());
     }
-    drop(obs_sub);
-    drop(action_pub);
+    drop(obs_subs);
+    drop(action_pubs);
     drop(status_pub);
     // Dropping the node stops its spinner.
     drop(node);

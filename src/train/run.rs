@@ -137,8 +137,8 @@ const TRAINER_FILE: &str = "trainer.json";
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct TrainerState {
     episode: u64,
-    ep_return: f64,
-    ep_len: u64,
+    /// Return and length so far of each stream's episode under way.
+    in_progress: Vec<(usize, f64, u64)>,
     evaluations: Vec<Evaluation>,
     /// The training task's state where the loop goes on (none for the ROS agent, whose task is remote).
     task: Option<TaskState>,
@@ -158,8 +158,9 @@ pub struct Run<'e> {
     window: LossWindow,
     window_start: (Instant, u64),
     start: Instant,
-    ep_return: f64,
-    ep_len: u64,
+    /// Return and length so far of the episode under way on each stream of transitions (one in-process,
+    /// one per simulator for the ROS agent).
+    in_progress: std::collections::BTreeMap<usize, (f64, u64)>,
     /// Episodes finished.
     pub episode: u64,
     pub evaluations: Vec<Evaluation>,
@@ -191,8 +192,7 @@ impl<'e> Run<'e> {
             window: LossWindow::default(),
             window_start: (Instant::now(), 0),
             start: Instant::now(),
-            ep_return: 0.0,
-            ep_len: 0,
+            in_progress: Default::default(),
             episode: 0,
             evaluations: Vec::new(),
             progress: Progress { total: info.steps, ..Progress::default() },
@@ -204,8 +204,15 @@ impl<'e> Run<'e> {
     /// One environment step: `decision` taken at `obs` led to `step`. Stores the transition, trains, logs the
     /// episode if it ended, and evaluates and checkpoints every `eval_every` steps.
     pub fn record(&mut self, obs: &[f64], decision: &Decision, step: &Step) -> Result<()> {
-        self.ep_return += step.reward;
-        self.ep_len += 1;
+        self.record_from(0, obs, decision, step)
+    }
+
+    /// [`Run::record`] for one of several streams of transitions (simulators), each with its own episodes.
+    pub fn record_from(&mut self, stream: usize, obs: &[f64], decision: &Decision, step: &Step) -> Result<()> {
+        let episode = self.in_progress.entry(stream).or_default();
+        episode.0 += step.reward;
+        episode.1 += 1;
+        let (ep_return, ep_len) = *episode;
         let t = Transition {
             obs: to_f32(obs),
             action: decision.action.clone(),
@@ -219,10 +226,10 @@ impl<'e> Run<'e> {
         }
         let n = self.agent.env_steps;
         if step.terminated || step.truncated {
-            self.episodes_log.write(&serde_json::json!({"step": n, "episode": self.episode, "return": self.ep_return, "length": self.ep_len}))?;
-            self.progress.last_return = Some(self.ep_return);
+            self.episodes_log.write(&serde_json::json!({"step": n, "episode": self.episode, "return": ep_return, "length": ep_len, "stream": stream}))?;
+            self.progress.last_return = Some(ep_return);
             self.episode += 1;
-            (self.ep_return, self.ep_len) = (0.0, 0);
+            self.in_progress.remove(&stream);
         }
         if n % LOSS_LOG_EVERY == 0 {
             let mut line = self.window.take();
@@ -255,14 +262,15 @@ impl<'e> Run<'e> {
     }
 
     /// Drops the episode under way (its stream broke): the next step starts a new one.
-    pub fn abandon_episode(&mut self) {
-        (self.ep_return, self.ep_len) = (0.0, 0);
+    pub fn abandon_episode(&mut self, stream: usize) {
+        self.in_progress.remove(&stream);
     }
 
     /// Saves a new checkpoint generation: the learner, the replay buffer and where the trainer stands
     /// (`task`, the training task's state, when the trainer drives it).
     pub fn checkpoint(&mut self, task: Option<TaskState>) -> Result<PathBuf> {
-        let state = TrainerState { episode: self.episode, ep_return: self.ep_return, ep_len: self.ep_len, evaluations: self.evaluations.clone(), task };
+        let in_progress = self.in_progress.iter().map(|(&k, &(r, l))| (k, r, l)).collect();
+        let state = TrainerState { episode: self.episode, in_progress, evaluations: self.evaluations.clone(), task };
         let extras = [(BUFFER_FILE, self.agent.buffer.to_bytes()), (TRAINER_FILE, serde_json::to_vec(&state)?)];
         save_checkpoint(&self.checkpoint_dir, self.info.algo, &self.config, &mut self.agent, &extras)
     }
@@ -301,8 +309,7 @@ impl<'e> Run<'e> {
             window: LossWindow::default(),
             window_start: (Instant::now(), step),
             start: Instant::now(),
-            ep_return: state.ep_return,
-            ep_len: state.ep_len,
+            in_progress: state.in_progress.iter().map(|&(k, r, l)| (k, (r, l))).collect(),
             episode: state.episode,
             evaluations: state.evaluations,
             progress,
