@@ -126,6 +126,16 @@ enum Bench {
         #[arg(long, default_value_t = 500)]
         train: u64,
     },
+    /// Environment steps/s one agent collects from 1, 2, 4 lockstep simulators over DDS (warm-up actions).
+    /// Runs inside its own network namespace (root).
+    Sims {
+        #[arg(long, default_value = "Hopper-v4")]
+        env: String,
+        #[arg(long, value_delimiter = ',', default_values_t = [1, 2, 4])]
+        sims: Vec<usize>,
+        #[arg(long, default_value_t = 20_000)]
+        steps: u64,
+    },
     /// Size, save time and load time of a checkpoint whose replay buffer is full.
     Checkpoint {
         #[arg(long, default_value = "Hopper-v4")]
@@ -194,6 +204,21 @@ fn run(cli: Cli) -> Result<()> {
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps } } => bench_train_step(env.parse()?, threads, steps),
+        Command::Bench { what: Bench::Sims { env, sims, steps } } => {
+            let exe = std::env::current_exe()?;
+            let args: Vec<String> = std::env::args().skip(1).collect();
+            if !fql::nodes::bench::in_private_netns(&exe, &args)? {
+                return Ok(());
+            }
+            let id: TaskId = env.parse()?;
+            println!("fql bench sims, {id}: one fql_agent collecting {steps} lockstep steps (uniform warm-up actions) over DDS");
+            let rows = fql::nodes::bench::sims(&exe, id, &sims, steps)?;
+            let one = rows.first().map(|r| r.1).unwrap_or(f64::NAN);
+            for (n, sps) in &rows {
+                println!("{n} simulator(s): {sps:.0} env steps/s ({:.2}x one)", sps / one);
+            }
+            Ok(())
+        }
         Command::Bench { what: Bench::Checkpoint { env, transitions } } => {
             let dir = std::env::temp_dir().join(format!("fql-bench-checkpoint-{}", std::process::id()));
             let b = fql::bench::checkpoint(env.parse()?, transitions, &dir);

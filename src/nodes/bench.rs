@@ -193,3 +193,42 @@ fn round_trip_times(task: TaskId, n: usize) -> Result<Vec<f64>> {
     }
     Ok(times)
 }
+
+/// Environment steps per second that one agent collects from `n` lockstep simulators over DDS (uniform
+/// warm-up actions, so the figure is the transport's and the simulators', not the learner's), for each `n`.
+pub fn sims(exe: &Path, task: TaskId, counts: &[usize], steps: u64) -> Result<Vec<(usize, f64)>> {
+    let dir = tempfile_dir()?;
+    let mut out = Vec::new();
+    for &n in counts {
+        let names: Vec<String> = (0..n).map(|i| format!("/sim{i}")).collect();
+        let mut children = Vec::new();
+        for (i, ns) in names.iter().enumerate() {
+            children.push(
+                Command::new(sibling(exe, "fql_sim"))
+                    .args(["--env", &task.to_string(), "--seed", &i.to_string(), "--namespace", ns])
+                    .stdout(std::process::Stdio::null())
+                    .spawn()?,
+            );
+        }
+        let run_dir = dir.join(format!("sims-{n}"));
+        let sets = ["--set".to_string(), format!("common.learning_starts={}", steps + 1), "--set".into(), format!("common.eval_every={}", steps + 1)];
+        let t = Instant::now();
+        let status = Command::new(sibling(exe, "fql_agent"))
+            .args(["--env", &task.to_string(), "--sims", &names.join(","), "--steps", &steps.to_string(), "--out"])
+            .arg(&run_dir)
+            .args(&sets)
+            .stdout(std::process::Stdio::null())
+            .status();
+        let seconds = t.elapsed().as_secs_f64();
+        for c in &mut children {
+            let _ = Command::new("kill").args(["-INT", &c.id().to_string()]).status();
+            let _ = c.wait();
+        }
+        if !status?.success() {
+            bail!("fql_agent failed with {n} simulators");
+        }
+        out.push((n, steps as f64 / seconds));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(out)
+}
