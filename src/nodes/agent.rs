@@ -365,14 +365,9 @@ mod tests {
     }
 
     fn run_config() -> Config {
-        let mut c = Config::for_task(TaskId::Hopper);
+        let mut c = crate::agent::fql::tests::tiny_config(32);
         c.common.learning_starts = 50;
         c.common.eval_every = 1_000_000;
-        c.fql.hidden = 32;
-        c.fql.cvae_hidden = 32;
-        c.fql.candidates = 8;
-        c.fql.target_candidates = 2;
-        c.common.batch_size = 16;
         c.common.buffer_size = 1000;
         c
     }
