@@ -27,7 +27,7 @@ fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
 }
 
 /// Multiply-adds below which a product stays on one thread: waking a second costs more than it saves.
-const PARALLEL_WORK: usize = 16 << 20;
+const PARALLEL_WORK: usize = 48 << 20;
 
 /// `dst (m×n) = [dst +] a (m×k, row stride a_rs, column stride a_cs) · b (k×n, strides b_rs, b_cs)`.
 ///
