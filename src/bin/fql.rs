@@ -161,7 +161,7 @@ fn main() {
     let threads = match &cli.command {
         // A resumed run keeps its own thread count: results are deterministic per thread count.
         Command::Train { resume: Some(dir), .. } => Some(
-            std::fs::read(dir.join("run.json")).ok().and_then(|b| serde_json::from_slice::<RunInfo>(&b).ok()).map_or(1, |i| i.threads),
+            RunInfo::load(dir).map_or(1, |i| i.threads),
         ),
         Command::Train { threads, .. } | Command::Eval { threads, .. } => Some(*threads),
         Command::Bench { what: Bench::TrainStep { threads, .. } } => Some(*threads),
@@ -205,11 +205,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps } } => bench_train_step(env.parse()?, threads, steps),
         Command::Bench { what: Bench::Sims { env, sims, steps } } => {
-            let exe = std::env::current_exe()?;
-            let args: Vec<String> = std::env::args().skip(1).collect();
-            if !fql::nodes::bench::in_private_netns(&exe, &args)? {
-                return Ok(());
-            }
+            let Some(exe) = fql::nodes::bench::in_private_netns()? else { return Ok(()) };
             let id: TaskId = env.parse()?;
             println!("fql bench sims, {id}: one fql_agent collecting {steps} lockstep steps (uniform warm-up actions) over DDS");
             let rows = fql::nodes::bench::sims(&exe, id, &sims, steps)?;
@@ -248,7 +244,7 @@ fn train(env: &str, seed: u64, steps: u64, out: &std::path::Path, algo: &str, co
 }
 
 fn resume(dir: &std::path::Path, steps: Option<u64>) -> Result<()> {
-    let info: RunInfo = serde_json::from_slice(&std::fs::read(dir.join("run.json")).with_context(|| format!("{} is not a run directory", dir.display()))?)?;
+    let info = RunInfo::load(dir)?;
     let id: TaskId = info.task.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
@@ -295,12 +291,17 @@ fn eval(checkpoint: &std::path::Path, env: &str, episodes: usize) -> Result<()> 
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let (mut agent, _, algo) = fql::train::run::restore_agent(checkpoint, task.spec())?;
     let returns = fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?;
+    let mean = print_returns(&returns);
+    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes (after {} training steps)", agent.env_steps);
+    Ok(())
+}
+
+/// Prints each evaluation episode's return; returns their mean.
+fn print_returns(returns: &[f64]) -> f64 {
     for (i, r) in returns.iter().enumerate() {
         println!("episode {i}: return {r:.3}");
     }
-    let mean = returns.iter().sum::<f64>() / returns.len() as f64;
-    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes (after {} training steps)", agent.env_steps);
-    Ok(())
+    returns.iter().sum::<f64>() / returns.len() as f64
 }
 
 fn eval_random(env: &str, episodes: usize) -> Result<()> {
@@ -308,10 +309,7 @@ fn eval_random(env: &str, episodes: usize) -> Result<()> {
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut policy = RandomPolicy::new(&task, 0);
     let returns = fql::train::evaluate::evaluate_policy(&mut task, episodes, |_| Ok(policy.act()))?;
-    for (i, r) in returns.iter().enumerate() {
-        println!("episode {i}: return {r:.3}");
-    }
-    let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+    let mean = print_returns(&returns);
     println!("uniform random policy on {id}: mean return {mean:.3} over {episodes} episodes");
     Ok(())
 }
@@ -381,11 +379,7 @@ fn bench_train_step(id: TaskId, threads: usize, steps: usize) -> Result<()> {
 
 fn bench_ros(id: TaskId, round_trips: usize, warmup: u64, train: u64) -> Result<()> {
     use fql::nodes::bench::{percentile, run, in_private_netns};
-    let exe = std::env::current_exe()?;
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if !in_private_netns(&exe, &args)? {
-        return Ok(());
-    }
+    let Some(exe) = in_private_netns()? else { return Ok(()) };
     let b = run(&exe, id, round_trips, warmup, train)?;
     let (rtt, act) = (&b.round_trips_ms, &b.act_ms);
     println!("fql bench ros, {id}, inside a private network namespace (lo only)");

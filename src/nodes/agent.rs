@@ -237,25 +237,27 @@ pub struct AgentOptions {
 /// out.
 pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>) -> Result<AgentStats> {
     let topics = Topics::new(&opts.namespace)?;
-    let probe = GymTask::new(opts.task, TaskOptions::default())?;
-    let spec = probe.spec().clone();
+    // The evaluation task also tells the sizes and bounds; serving never evaluates.
     let mut eval_env = GymTask::new(opts.task, TaskOptions::default())?;
+    let spec = eval_env.spec().clone();
     let mut core = match opts.mode {
         AgentMode::Train => {
-            let config = Config::for_run(opts.task, opts.config.as_deref(), &opts.overrides)?;
-            let info = RunInfo {
-                algo: opts.algo,
-                task: opts.task.to_string(),
-                seed: opts.seed,
-                steps: opts.steps.unwrap_or(0),
-                threads: opts.threads,
-                fql_version: env!("CARGO_PKG_VERSION").into(),
-                checkpoint_every: opts.checkpoint_every,
-            };
             let run = match &opts.resume {
                 // The simulator's side of the episode is not ours to restore: the agent rejoins the stream.
                 Some(dir) => Run::resume(dir, &spec, &mut eval_env, opts.steps)?.0,
-                None => Run::create(&info, &config, &spec, &mut eval_env, &opts.out)?,
+                None => {
+                    let config = Config::for_run(opts.task, opts.config.as_deref(), &opts.overrides)?;
+                    let info = RunInfo {
+                        algo: opts.algo,
+                        task: opts.task.to_string(),
+                        seed: opts.seed,
+                        steps: opts.steps.unwrap_or(0),
+                        threads: opts.threads,
+                        fql_version: env!("CARGO_PKG_VERSION").into(),
+                        checkpoint_every: opts.checkpoint_every,
+                    };
+                    Run::create(&info, &config, &spec, &mut eval_env, &opts.out)?
+                }
             };
             AgentCore::training(run, spec.clone())
         }

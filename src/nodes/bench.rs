@@ -38,12 +38,16 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-/// Runs the benchmark inside a fresh network namespace (re-running `exe args` there), unless already inside
-/// one; returns `None` when it ran in the namespace's child process, which printed the figures.
-pub fn in_private_netns(exe: &Path, args: &[String]) -> Result<bool> {
+/// Puts the running benchmark command inside a private network namespace. Outside one, re-runs this very
+/// command (same executable and arguments) inside a fresh namespace, removes it afterwards and returns
+/// `None`: the child has printed the figures. Inside, returns the executable, beside which `fql_sim` and
+/// `fql_agent` live, and the caller measures.
+pub fn in_private_netns() -> Result<Option<PathBuf>> {
+    let exe = std::env::current_exe().context("cannot find the running executable")?;
     if std::env::var_os(NETNS_ENV).is_some() {
-        return Ok(true);
+        return Ok(Some(exe));
     }
+    let args: Vec<String> = std::env::args().skip(1).collect();
     let name = format!("fql-bench-{}", std::process::id());
     let ip = |a: &[&str]| -> Result<()> {
         let o = Command::new("ip").args(a).output().context("cannot run ip (iproute2) to make a network namespace")?;
@@ -55,18 +59,25 @@ pub fn in_private_netns(exe: &Path, args: &[String]) -> Result<bool> {
     ip(&["netns", "add", &name])?;
     let result = (|| -> Result<()> {
         ip(&["-n", &name, "link", "set", "lo", "up"])?;
-        let status = Command::new("ip").args(["netns", "exec", &name]).arg(exe).args(args).env(NETNS_ENV, &name).status()?;
+        let status = Command::new("ip").args(["netns", "exec", &name]).arg(&exe).args(&args).env(NETNS_ENV, &name).status()?;
         if !status.success() {
             bail!("the benchmark failed inside network namespace {name}");
         }
         Ok(())
     })();
     let _ = ip(&["netns", "del", &name]);
-    result.map(|_| false)
+    result.map(|_| None)
 }
 
 fn sibling(exe: &Path, name: &str) -> PathBuf {
     exe.with_file_name(name)
+}
+
+/// Stops a node as Ctrl-C would, and reaps it.
+fn interrupt(child: &mut std::process::Child) {
+    // SAFETY: kill(2) on our own child's pid; the worst outcome is an error return, ignored.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let _ = child.wait();
 }
 
 /// Measures both figures; `exe` is the running `fql`, beside which `fql_sim` and `fql_agent` live.
@@ -76,7 +87,7 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
     let config = Config::for_task(task);
 
     // (a) A checkpoint to serve (fresh weights act exactly as fast as trained ones), and its acting time.
-    let ckpt = {
+    let (ckpt_path, act_ms) = {
         let mut eval_env = GymTask::new(task, TaskOptions::default())?;
         let info = RunInfo { algo: Algo::Fql, task: task.to_string(), seed: 0, steps: 0, threads: 1, fql_version: env!("CARGO_PKG_VERSION").into(), checkpoint_every: None };
         let mut run = Run::create(&info, &config, &spec, &mut eval_env, &dir.join("serve"))?;
@@ -93,7 +104,6 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
         act_ms.sort_by(f64::total_cmp);
         (run.checkpoint(None)?, act_ms)
     };
-    let (ckpt_path, act_ms) = ckpt;
     let mut agent = Command::new(sibling(exe, "fql_agent"))
         .args(["--env", &task.to_string(), "--mode", "serve", "--checkpoint"])
         .arg(&ckpt_path)
@@ -101,8 +111,7 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
         .spawn()
         .context("cannot start fql_agent")?;
     let rtt = round_trip_times(task, round_trips);
-    let _ = Command::new("kill").args(["-INT", &agent.id().to_string()]).status();
-    let _ = agent.wait();
+    interrupt(&mut agent);
     let mut round_trips_ms = rtt?;
     round_trips_ms.sort_by(f64::total_cmp);
 
@@ -118,8 +127,7 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
         .stdout(std::process::Stdio::null())
         .status();
     let dds_seconds = t.elapsed().as_secs_f64();
-    let _ = Command::new("kill").args(["-INT", &sim.id().to_string()]).status();
-    let _ = sim.wait();
+    interrupt(&mut sim);
     if !agent?.success() {
         bail!("fql_agent failed in the lockstep run");
     }
@@ -221,8 +229,7 @@ pub fn sims(exe: &Path, task: TaskId, counts: &[usize], steps: u64) -> Result<Ve
             .status();
         let seconds = t.elapsed().as_secs_f64();
         for c in &mut children {
-            let _ = Command::new("kill").args(["-INT", &c.id().to_string()]).status();
-            let _ = c.wait();
+            interrupt(c);
         }
         if !status?.success() {
             bail!("fql_agent failed with {n} simulators");

@@ -59,6 +59,9 @@ pub enum Refused {
     NonFinite { index: usize, value: f64 },
     #[error("action answers an observation stamped {got:?}, not the current one")]
     Stale { got: Time },
+    /// Not the sender's fault, but the step did not happen either.
+    #[error("the simulation failed: {0}")]
+    Simulation(String),
 }
 
 /// The simulator's protocol, without DDS: the task, the episode and step counters, and checks on actions.
@@ -154,9 +157,8 @@ impl SimCore {
         }
         let action = self.check(&msg.action)?;
         self.step(&action).map_err(|e| {
-            // A simulation error is not the sender's fault, but the step did not happen either.
             tracing::error!("step failed: {e:#}");
-            Refused::Stale { got: msg.header.stamp }
+            Refused::Simulation(format!("{e:#}"))
         })
     }
 

@@ -15,9 +15,7 @@ pub struct RunData {
 }
 
 pub fn load_run(dir: &Path) -> Result<RunData> {
-    let info_path = dir.join("run.json");
-    let info: RunInfo = serde_json::from_slice(&std::fs::read(&info_path).with_context(|| format!("{} is not a run directory", dir.display()))?)
-        .with_context(|| format!("cannot parse {}", info_path.display()))?;
+    let info = RunInfo::load(dir)?;
     let evals_path = dir.join("evaluations.jsonl");
     let text = std::fs::read_to_string(&evals_path).with_context(|| format!("cannot read {}", evals_path.display()))?;
     let mut evaluations = Vec::new();

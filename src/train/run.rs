@@ -31,6 +31,15 @@ pub struct RunInfo {
     pub checkpoint_every: Option<u64>,
 }
 
+impl RunInfo {
+    /// The `run.json` of the run directory `dir`.
+    pub fn load(dir: &Path) -> Result<RunInfo> {
+        let path = dir.join("run.json");
+        let bytes = std::fs::read(&path).with_context(|| format!("{} is not a run directory", dir.display()))?;
+        serde_json::from_slice(&bytes).with_context(|| format!("cannot parse {}", path.display()))
+    }
+}
+
 /// One evaluation, as `evaluations.jsonl` holds it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Evaluation {
@@ -167,8 +176,6 @@ pub struct Run<'e> {
     pub progress: Progress,
     /// The loss means of the last `losses.jsonl` line.
     pub last_losses: Vec<(String, f64)>,
-    /// Checkpoint every this many steps besides every evaluation (none: at evaluations only).
-    pub checkpoint_every: Option<u64>,
 }
 
 impl<'e> Run<'e> {
@@ -197,12 +204,12 @@ impl<'e> Run<'e> {
             evaluations: Vec::new(),
             progress: Progress { total: info.steps, ..Progress::default() },
             last_losses: Vec::new(),
-            checkpoint_every: info.checkpoint_every,
         })
     }
 
     /// One environment step: `decision` taken at `obs` led to `step`. Stores the transition, trains, logs the
-    /// episode if it ended, and evaluates and checkpoints every `eval_every` steps.
+    /// episode if it ended, and evaluates every `eval_every` steps; the caller then saves the checkpoint that
+    /// [`Run::checkpoint_due`] asks for (only it knows the training task's state).
     pub fn record(&mut self, obs: &[f64], decision: &Decision, step: &Step) -> Result<()> {
         self.record_from(0, obs, decision, step)
     }
@@ -240,7 +247,6 @@ impl<'e> Run<'e> {
             line.insert("steps_per_s".into(), serde_json::json!(sps));
             self.losses_log.write(&line)?;
         }
-        // Evaluations come with a checkpoint, which the caller saves (it knows the training task's state).
         self.progress.evaluated = n % self.config.common.eval_every as u64 == 0;
         if self.progress.evaluated {
             let returns = evaluate(&mut self.agent, self.eval_env, self.config.common.eval_episodes)?;
@@ -258,7 +264,7 @@ impl<'e> Run<'e> {
     /// Whether the step just recorded wants a checkpoint: after every evaluation, and every
     /// `checkpoint_every` steps.
     pub fn checkpoint_due(&self) -> bool {
-        self.progress.evaluated || self.checkpoint_every.is_some_and(|k| k > 0 && self.agent.env_steps % k == 0)
+        self.progress.evaluated || self.info.checkpoint_every.is_some_and(|k| k > 0 && self.agent.env_steps % k == 0)
     }
 
     /// Drops the episode under way (its stream broke): the next step starts a new one.
@@ -278,12 +284,10 @@ impl<'e> Run<'e> {
     /// Reopens the run in `out` at its latest checkpoint: learner, buffer, counters, RNGs, logs cut back to
     /// that step. Returns the run and the training task's saved state. `steps` extends the run's length.
     pub fn resume(out: &Path, spec: &crate::envs::TaskSpec, eval_env: &'e mut dyn Task, steps: Option<u64>) -> Result<(Run<'e>, Option<TaskState>)> {
-        let info_path = out.join("run.json");
-        let mut info: RunInfo = serde_json::from_slice(&std::fs::read(&info_path).with_context(|| format!("{} is not a run directory", out.display()))?)
-            .with_context(|| format!("cannot parse {}", info_path.display()))?;
+        let mut info = RunInfo::load(out)?;
         if let Some(s) = steps {
             info.steps = s;
-            crate::atomic_file::write_atomically(&info_path, &serde_json::to_vec_pretty(&info)?)?;
+            crate::atomic_file::write_atomically(&out.join("run.json"), &serde_json::to_vec_pretty(&info)?)?;
         }
         let checkpoint_dir = out.join("checkpoint");
         let loaded = checkpoint::load(&checkpoint_dir)?;
@@ -314,7 +318,6 @@ impl<'e> Run<'e> {
             evaluations: state.evaluations,
             progress,
             last_losses: Vec::new(),
-            checkpoint_every: info.checkpoint_every,
             info,
         };
         Ok((run, state.task))
