@@ -2,7 +2,8 @@
 # Installs what fql needs on a Debian machine, then builds it. Safe to run again: it only does what is missing.
 #   launch_scripts/setup.sh          system packages, Gymnasium's model files, release build
 #   launch_scripts/setup.sh --test   the same, plus the Python venvs the reference tests compare against:
-#                                    .venv (Gymnasium) and .venv-ros (rclpy, with fql_msgs built from msg/)
+#                                    .venv (Gymnasium), .venv-readers (Rerun SDK, mcap) and .venv-ros
+#                                    (rclpy, with fql_msgs built from msg/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -60,11 +61,18 @@ if [ $want_test = 1 ] && ! .venv/bin/python -c "import gymnasium, mujoco" 2>/dev
   .venv/bin/pip install --quiet --disable-pip-version-check -r tests/reference/requirements.txt
 fi
 
-# 4. The interop tests' independent ROS 2 peer: rclpy from PyPI, and fql_msgs built from msg/ for it.
+# 4. The independent readers of recordings and telemetry: the Rerun SDK, mcap and mcap-ros2-support.
+if [ $want_test = 1 ] && ! .venv-readers/bin/python -c "import rerun, mcap_ros2" 2>/dev/null; then
+  say "creating .venv-readers with $(tr '\n' ' ' < tests/reference/readers-requirements.txt)"
+  python3 -m venv .venv-readers
+  .venv-readers/bin/pip install --quiet --disable-pip-version-check -r tests/reference/readers-requirements.txt
+fi
+
+# 5. The interop tests' independent ROS 2 peer: rclpy from PyPI, and fql_msgs built from msg/ for it.
 if [ $want_test = 1 ]; then
   tests/reference/ros_setup.sh .venv-ros >/dev/null
 fi
 
-# 5. The build: one release profile serves binaries, tests and benchmarks.
+# 6. The build: one release profile serves binaries, tests and benchmarks.
 say "building (release)"
 cargo build --release --bins

@@ -247,3 +247,63 @@ pub fn checkpoint(id: TaskId, transitions: usize, dir: &Path) -> Result<Checkpoi
     anyhow::ensure!(restored.len() == transitions, "restored {} transitions", restored.len());
     Ok(CheckpointBench { transitions, bytes, save_s, load_s })
 }
+
+pub struct OfflineReadBench {
+    pub transitions: usize,
+    pub bytes: u64,
+    pub write_s: f64,
+    pub read_s: f64,
+}
+
+/// Writes a recording of `transitions` random transitions of `id`'s sizes (observations, answering actions
+/// and joint states, in 1000-step episodes, as `fql_sim` records them) to `path`, then times reading it back
+/// into transitions as `fql train --offline` does.
+pub fn offline_read(id: TaskId, transitions: usize, path: &Path) -> Result<OfflineReadBench> {
+    use crate::msgs::{Action, Header, JointState, Observation, Time};
+    use crate::telemetry::recording::{RecordedTopics, Recorder, RecordingInfo};
+    use rand_distr::StandardNormal;
+    let task = GymTask::new(id, TaskOptions::default())?;
+    let spec = task.spec().clone();
+    let info = RecordingInfo { task: spec.name.clone(), obs_dim: spec.obs_dim, action_dim: spec.action_dim, writer: "fql bench".into() };
+    let topics = RecordedTopics::in_namespace("");
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let start = Instant::now();
+    let mut rec = Recorder::create(path, info)?;
+    let mut stamp = Time::default();
+    let (mut episode, mut step) = (0u64, 0u32);
+    let joints = spec.joint_names.len();
+    for _ in 0..=transitions {
+        stamp = Time::now_after(stamp);
+        let header = Header { stamp, frame_id: String::new() };
+        let end = step == 1000;
+        let o = Observation {
+            header: header.clone(),
+            observation: (0..spec.obs_dim).map(|_| rng.sample(StandardNormal)).collect(),
+            reward: rng.random(),
+            truncated: end,
+            episode,
+            step,
+            session: 1,
+            ..Default::default()
+        };
+        rec.write(&topics.observation, &o, stamp.as_nanos())?;
+        let random = |rng: &mut ChaCha8Rng| (0..joints).map(|_| rng.sample(StandardNormal)).collect::<Vec<f64>>();
+        let j = JointState { header: header.clone(), name: spec.joint_names.clone(), position: random(&mut rng), velocity: random(&mut rng), effort: random(&mut rng) };
+        rec.write(&topics.joint_states, &j, stamp.as_nanos())?;
+        if end {
+            (episode, step) = (episode + 1, 0);
+            continue;
+        }
+        let a = Action { header, action: (0..spec.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect(), q: 0.0 };
+        rec.write(&topics.action, &a, stamp.as_nanos())?;
+        step += 1;
+    }
+    rec.finish()?;
+    let write_s = start.elapsed().as_secs_f64();
+    let bytes = std::fs::metadata(path)?.len();
+    let start = Instant::now();
+    let data = crate::train::offline::load(path, &spec)?;
+    let read_s = start.elapsed().as_secs_f64();
+    anyhow::ensure!(data.transitions.len() + (transitions / 1000) >= transitions, "read {} transitions", data.transitions.len());
+    Ok(OfflineReadBench { transitions: data.transitions.len(), bytes, write_s, read_s })
+}

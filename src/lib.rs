@@ -1,14 +1,17 @@
 //! Frictional Q-learning over MuJoCo and ROS 2.
 //!
 //! Layers, each using only those before it: [`mujoco`] (FFI) → [`envs`] (Gymnasium v4 tasks) → [`agent`]
-//! (learning, no I/O) → [`train`] (driving a learner over a task, run files) → [`nodes`] (ROS 2 over DDS).
+//! (learning, no I/O) → [`msgs`] (the ROS 2 message types and their CDR) → [`telemetry`] (Rerun viewer, MCAP
+//! recordings) → [`train`] (driving a learner over a task, run files) → [`nodes`] (ROS 2 over DDS).
 
 pub mod agent;
 pub mod atomic_file;
 pub mod bench;
 pub mod envs;
+pub mod msgs;
 pub mod mujoco;
 pub mod nodes;
+pub mod telemetry;
 pub mod train;
 
 /// Keeps freed memory in the process instead of returning it to the kernel at once.

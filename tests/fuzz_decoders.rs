@@ -12,7 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use fql::envs::Task;
-use fql::nodes::msgs::{Action, JointState, Observation, TrainingStatus};
+use fql::msgs::{Action, JointState, Observation, TrainingStatus};
 
 const BUDGET: Duration = Duration::from_millis(1500);
 

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use common::{bin, enter_netns, Child, Netns};
 use fql::nodes::dds;
-use fql::nodes::msgs::{Action, Observation, RosType};
+use fql::msgs::{Action, Observation, RosType};
 
 use common::SMALL_RUN_SETTINGS as TRAIN_ARGS;
 
@@ -65,6 +65,7 @@ struct Garbage {
 impl RosType for Garbage {
     const PACKAGE: &'static str = Action::PACKAGE;
     const NAME: &'static str = Action::NAME;
+    const DEFINITION: &'static str = Action::DEFINITION;
 }
 
 fn wait_for<T: serde::de::DeserializeOwned + 'static>(sub: &ros2_client::Subscription<T>, secs: u64, mut pick: impl FnMut(&T) -> bool) -> T {

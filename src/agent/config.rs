@@ -84,6 +84,41 @@ pub struct FqlConfig {
     pub latent_per_action_dim: usize,
 }
 
+/// What a run shows beyond its losses and returns: the paper's Figure 5 and the friction-angle diagnostic
+/// (spec §8), both sent to the viewer, the diagnostic also written with each evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TelemetryConfig {
+    /// Environment steps between two snapshots of buffer actions and their background vectors (viewer only).
+    pub action_sample_every: usize,
+    /// Buffer rows in each snapshot.
+    pub action_sample_size: usize,
+    /// Histogram bins over `[-1, 1]` per action dimension.
+    pub histogram_bins: usize,
+    /// States per evaluation at which the diagnostic estimates true returns (`K`; 0 turns it off).
+    pub friction_states: usize,
+    /// Environment steps of each return estimate before bootstrapping with `γ^H Q1` (`H`).
+    pub friction_horizon: usize,
+    /// Runs shorter than this skip the diagnostic: it costs `2·K·H` policy steps per evaluation.
+    pub friction_min_run_steps: u64,
+    /// Evaluation episodes of each evaluation drawn as the moving robot (viewer only).
+    pub robot_episodes: usize,
+}
+
+impl Default for TelemetryConfig {
+    fn default() -> Self {
+        TelemetryConfig {
+            action_sample_every: 5000,
+            action_sample_size: 1000,
+            histogram_bins: 40,
+            friction_states: 10,
+            friction_horizon: 100,
+            friction_min_run_steps: 100_000,
+            robot_episodes: 1,
+        }
+    }
+}
+
 /// A whole config file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -92,6 +127,8 @@ pub struct Config {
     pub task: String,
     pub common: CommonConfig,
     pub fql: FqlConfig,
+    #[serde(default)]
+    pub telemetry: TelemetryConfig,
 }
 
 /// The shipped `config/<task>.toml` text for a task.
@@ -164,6 +201,11 @@ impl Config {
         at_least("fql.hidden", f.hidden, 1)?;
         at_least("fql.cvae_hidden", f.cvae_hidden, 1)?;
         at_least("fql.latent_per_action_dim", f.latent_per_action_dim, 1)?;
+        let t = &self.telemetry;
+        at_least("telemetry.action_sample_every", t.action_sample_every, 1)?;
+        at_least("telemetry.action_sample_size", t.action_sample_size, 1)?;
+        at_least("telemetry.histogram_bins", t.histogram_bins, 1)?;
+        at_least("telemetry.friction_horizon", t.friction_horizon, 1)?;
         Ok(())
     }
 

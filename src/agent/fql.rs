@@ -264,28 +264,45 @@ impl Fql {
     }
 
     /// Step 1: background actions (and the states they pair with) for a batch.
-    fn background(&self, s: &Tensor, batch: &Batch) -> Result<(Tensor, Tensor)> {
+    fn background_step(&self, s: &Tensor, batch: &Batch) -> Result<(Tensor, Tensor)> {
         let (n, d) = (batch.n, self.act_dim);
         match self.cfg.background {
             Background::Zero => Ok((s.clone(), Tensor::zeros((n, d), DType::F32, &self.device)?)),
-            Background::Critic | Background::Augmentation => {
+            Background::Augmentation => {
                 let k = d - 1;
                 let mut basis = vec![0.0f32; n * k * d];
                 for (row, out) in batch.action.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
                     orthonormal::complement(row, out);
                 }
-                if self.cfg.background == Background::Augmentation {
-                    return Ok((repeat_rows(s, k)?, Tensor::from_vec(basis, (n * k, d), &self.device)?));
-                }
-                let q = self.on_state_action(&self.critic.q1, &batch.obs, k, &basis)?;
-                let mut chosen = Vec::with_capacity(n * d);
-                for i in 0..n {
-                    let j = argmin(&q[i * k..(i + 1) * k]);
-                    chosen.extend_from_slice(&basis[(i * k + j) * d..(i * k + j + 1) * d]);
-                }
+                Ok((repeat_rows(s, k)?, Tensor::from_vec(basis, (n * k, d), &self.device)?))
+            }
+            Background::Critic => {
+                let chosen = self.critic_chosen_background(&batch.obs, &batch.action)?;
                 Ok((s.clone(), Tensor::from_vec(chosen, (n, d), &self.device)?))
             }
         }
+    }
+
+    /// For each `(obs, action)` row, the orthonormal counterpart of the action that `Q1` values least
+    /// (`argmin_j Q1(s, v_j)`, current critic, no gradient): step 1's background in mode `critic`, and the
+    /// paper's Figure 5 whatever the training mode.
+    pub fn critic_chosen_background(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
+        let d = self.act_dim;
+        let (n, k) = (actions.len() / d, d.saturating_sub(1));
+        if k == 0 {
+            return Ok(vec![0.0; n * d]);
+        }
+        let mut basis = vec![0.0f32; n * k * d];
+        for (row, out) in actions.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
+            orthonormal::complement(row, out);
+        }
+        let q = self.on_state_action(&self.critic.q1, obs, k, &basis)?;
+        let mut chosen = Vec::with_capacity(n * d);
+        for i in 0..n {
+            let j = argmin(&q[i * k..(i + 1) * k]);
+            chosen.extend_from_slice(&basis[(i * k + j) * d..(i * k + j + 1) * d]);
+        }
+        Ok(chosen)
     }
 
     /// Step 2: one cVAE update (and one discriminator update); returns the named loss terms.
@@ -371,15 +388,6 @@ impl Fql {
         Ok(())
     }
 
-    /// The critic-chosen orthonormal counterparts of a set of `(obs, action)` rows (the paper's Figure 5).
-    pub fn background_of(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        let n = actions.len() / self.act_dim;
-        let batch = Batch { n, obs: obs.to_vec(), action: actions.to_vec(), ..Batch::default() };
-        let s = Tensor::from_slice(obs, (n, self.obs_dim), &self.device)?;
-        let (_, v) = self.background(&s, &batch)?;
-        v.flatten_all()?.to_vec1()
-    }
-
     fn named_params(&self) -> Vec<(String, Tensor)> {
         let data = self.params.data().lock().expect("var map lock");
         let mut v: Vec<(String, Tensor)> = data.iter().map(|(k, var)| (k.clone(), var.as_tensor().clone())).collect();
@@ -424,6 +432,14 @@ impl Learner for Fql {
         Ok(ActOutput { action, q: q[best] })
     }
 
+    fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
+        self.on_state_action(&self.critic.q1, obs, actions.len() / self.act_dim, actions)
+    }
+
+    fn background(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        self.critic_chosen_background(obs, actions).map(Some)
+    }
+
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         let mut batch = std::mem::take(&mut self.batch);
         buffer.sample_into(self.common.batch_size, &mut self.rng, &mut batch);
@@ -435,7 +451,7 @@ impl Learner for Fql {
 
         // 1. Background actions.
         let t = std::time::Instant::now();
-        let (s_b, v) = self.background(&s, &batch)?;
+        let (s_b, v) = self.background_step(&s, &batch)?;
         add_elapsed(&mut self.profile, |p| &mut p.background, t);
         // 2. cVAE (and discriminator) update.
         let t = std::time::Instant::now();
@@ -477,6 +493,10 @@ impl Learner for Fql {
 
     fn rng_state(&self) -> super::RngState {
         super::RngState::of(&self.rng)
+    }
+
+    fn restore_rng(&mut self, rng: &super::RngState) {
+        self.rng = rng.restore();
     }
 
     fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &super::RngState) -> Result<()> {
@@ -611,7 +631,7 @@ pub(crate) mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let obs: Vec<f32> = (0..5 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
         let actions: Vec<f32> = (0..5 * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let chosen = f.background_of(&obs, &actions).unwrap();
+        let chosen = f.critic_chosen_background(&obs, &actions).unwrap();
         for i in 0..5 {
             let mut basis = vec![0.0f32; 3 * 4];
             orthonormal::complement(&actions[4 * i..4 * i + 4], &mut basis);

@@ -52,6 +52,11 @@ impl RngState {
 pub trait Learner: Send {
     /// The action for one observation; `explore` adds the learner's exploration.
     fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput>;
+    /// `Q1(s, a)` of one state for each row of `actions`.
+    fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>>;
+    /// For each row of `obs` and `actions`, the orthonormal counterpart of the action the critic values least
+    /// (FQL's background data, the paper's Figure 5); none for learners without background data.
+    fn background(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>>;
     /// One gradient step from a batch of the buffer.
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses>;
     /// Every parameter and optimiser tensor, by name (for checkpoints).
@@ -59,6 +64,8 @@ pub trait Learner: Send {
     /// Step counters (training steps, optimiser steps), by name.
     fn counters(&mut self) -> Vec<(String, u64)>;
     fn rng_state(&self) -> RngState;
+    /// Puts the learner's random generator back where [`Learner::rng_state`] found it.
+    fn restore_rng(&mut self, rng: &RngState);
     /// Restores what [`Learner::tensors`], [`Learner::counters`] and [`Learner::rng_state`] gave, checking
     /// every name and shape first.
     fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()>;

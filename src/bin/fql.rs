@@ -59,6 +59,18 @@ enum Command {
         /// Threads for the matrix multiplies (results are deterministic for a given seed and thread count).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Telemetry to Rerun: save=PATH.rrd (a file), or connect[=HOST:PORT] (a running viewer, default
+        /// 127.0.0.1:9876). A viewer that is absent or goes away never stops or slows training.
+        #[arg(long, value_name = "save=PATH|connect[=ADDR]")]
+        rerun: Option<fql::telemetry::viewer::RerunTarget>,
+        /// Record the run's observations, actions, joint states and statuses to an MCAP file, as the ROS
+        /// nodes publish them.
+        #[arg(long, value_name = "PATH.mcap", conflicts_with = "offline")]
+        record: Option<PathBuf>,
+        /// Offline (batch) training: fill the replay buffer from a recording's transitions and train --steps
+        /// gradient steps on it without stepping the simulator (evaluation still uses it).
+        #[arg(long, value_name = "PATH.mcap")]
+        offline: Option<PathBuf>,
     },
     /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds (spec §7).
     /// With --random instead, a uniformly random policy on the same seeds: the baseline a run must beat.
@@ -143,6 +155,14 @@ enum Bench {
         #[arg(long, default_value_t = 1_000_000)]
         transitions: usize,
     },
+    /// Seconds to read the transitions of a recording into the replay buffer, for a synthetic recording of
+    /// the task's sizes written first (offline training's start-up).
+    OfflineRead {
+        #[arg(long, default_value = "Hopper-v4")]
+        env: String,
+        #[arg(long, default_value_t = 1_000_000)]
+        transitions: usize,
+    },
     /// Milliseconds per FQL environment step (act + one training step) and the share of the measured
     /// matrix-multiply peak it reaches.
     TrainStep {
@@ -193,10 +213,22 @@ fn run(cli: Cli) -> Result<()> {
             tracing::debug!("replayed {steps} steps of {id}");
             Ok(())
         }
-        Command::Train { resume: Some(dir), steps, .. } => resume(&dir, steps),
-        Command::Train { env, seed, steps, out, algo, config, overrides, threads, checkpoint_every, .. } => {
+        Command::Train { resume: Some(dir), steps, rerun, record, .. } => resume(&dir, steps, outputs(rerun.as_ref(), record.as_deref(), None)?),
+        Command::Train { env, seed, steps, out, algo, config, overrides, threads, checkpoint_every, rerun, record, offline, .. } => {
             let (env, out) = (env.expect("clap requires --env"), out.expect("clap requires --out"));
-            train(&env, seed, steps.unwrap_or(100_000), &out, &algo, config, &overrides, threads, checkpoint_every)
+            let id: TaskId = env.parse()?;
+            let outputs = outputs(rerun.as_ref(), record.as_deref(), Some(id))?;
+            let info = RunInfo {
+                algo: algo.parse().map_err(anyhow::Error::msg)?,
+                task: id.to_string(),
+                seed,
+                steps: steps.unwrap_or(100_000),
+                threads,
+                fql_version: env!("CARGO_PKG_VERSION").into(),
+                checkpoint_every,
+                offline,
+            };
+            train(&info, id, &out, config, &overrides, outputs)
         }
         Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, &env, episodes),
         Command::Eval { checkpoint: None, env, episodes, .. } => eval_random(&env, episodes),
@@ -216,7 +248,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: Bench::Checkpoint { env, transitions } } => {
-            let dir = std::env::temp_dir().join(format!("fql-bench-checkpoint-{}", std::process::id()));
+            let dir = tempfile_dir("fql-bench-checkpoint")?;
             let b = fql::bench::checkpoint(env.parse()?, transitions, &dir);
             let _ = std::fs::remove_dir_all(&dir);
             let b = b?;
@@ -225,33 +257,66 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
+        Command::Bench { what: Bench::OfflineRead { env, transitions } } => {
+            let dir = tempfile_dir("fql-bench-offline")?;
+            let b = fql::bench::offline_read(env.parse()?, transitions, &dir.join("bench.mcap"));
+            let _ = std::fs::remove_dir_all(&dir);
+            let b = b?;
+            println!("recording of {env} with {} transitions: {:.1} MB, written in {:.2} s; read into transitions in {:.2} s ({:.2} M transitions/s)",
+                     b.transitions, b.bytes as f64 / 1e6, b.write_s, b.read_s, b.transitions as f64 / b.read_s / 1e6);
+            Ok(())
+        }
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn train(env: &str, seed: u64, steps: u64, out: &std::path::Path, algo: &str, config: Option<PathBuf>,
-         overrides: &[String], threads: usize, checkpoint_every: Option<u64>) -> Result<()> {
-    let id: TaskId = env.parse()?;
-    let algo: fql::agent::Algo = algo.parse().map_err(anyhow::Error::msg)?;
+/// The viewer and recorder a training run asked for, started before the run so that a bad target fails
+/// at once.
+fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&std::path::Path>, task: Option<TaskId>) -> Result<fql::train::run::Outputs> {
+    use fql::telemetry::recording::{Recorder, RecordingInfo};
+    let viewer = rerun.map(|t| fql::telemetry::viewer::Viewer::start(t, "fql train")).transpose()?;
+    let recorder = match (record, task) {
+        (Some(path), Some(id)) => {
+            let spec = GymTask::new(id, TaskOptions::default())?.spec().clone();
+            let info = RecordingInfo { task: id.to_string(), obs_dim: spec.obs_dim, action_dim: spec.action_dim, writer: "fql train".into() };
+            Some(Recorder::create(path, info)?)
+        }
+        (Some(_), None) => anyhow::bail!("--record with --resume: give --record to the run's first start"),
+        (None, _) => None,
+    };
+    Ok(fql::train::run::Outputs { viewer, recorder })
+}
+
+fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathBuf>, overrides: &[String], outputs: fql::train::run::Outputs) -> Result<()> {
     let config = Config::for_run(id, config.as_deref(), overrides)?;
-    let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
-    let info = RunInfo { algo, task: id.to_string(), seed, steps, threads, fql_version: env!("CARGO_PKG_VERSION").into(), checkpoint_every };
-    let mut progress = TrainProgress::new(steps);
-    let summary = fql::train::run::train(&info, &config, &mut task, &mut eval_task, out, &mut |p| progress.show(p))?;
+    let mut progress = TrainProgress::new(info.steps);
+    let summary = match &info.offline {
+        Some(recording) => fql::train::run::train_offline(info, &config, recording, &mut eval_task, out, outputs.viewer, &mut |p| progress.show(p))?,
+        None => {
+            let mut task = GymTask::new(id, TaskOptions::default())?;
+            fql::train::run::train(info, &config, &mut task, &mut eval_task, out, outputs, &mut |p| progress.show(p))?
+        }
+    };
     progress.done(&summary);
     Ok(())
 }
 
-fn resume(dir: &std::path::Path, steps: Option<u64>) -> Result<()> {
+fn resume(dir: &std::path::Path, steps: Option<u64>, outputs: fql::train::run::Outputs) -> Result<()> {
     let info = RunInfo::load(dir)?;
     let id: TaskId = info.task.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
     let mut progress = TrainProgress::new(steps.unwrap_or(info.steps));
-    let summary = fql::train::run::resume(dir, &mut task, &mut eval_task, steps, &mut |p| progress.show(p))?;
+    let summary = fql::train::run::resume(dir, &mut task, &mut eval_task, steps, outputs, &mut |p| progress.show(p))?;
     progress.done(&summary);
     Ok(())
+}
+
+/// A fresh scratch directory under the system's temporary directory.
+fn tempfile_dir(prefix: &str) -> Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    Ok(dir)
 }
 
 /// The trainer's progress bar, with each evaluation printed above it as it finishes.

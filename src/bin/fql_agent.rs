@@ -46,6 +46,13 @@ struct Cli {
     /// train: checkpoint every N steps besides every evaluation (and on SIGINT/SIGTERM).
     #[arg(long, value_name = "N")]
     checkpoint_every: Option<u64>,
+    /// train: telemetry to Rerun, save=PATH.rrd or connect[=HOST:PORT] (default 127.0.0.1:9876). An absent
+    /// or vanished viewer never stops or slows training.
+    #[arg(long, value_name = "save=PATH|connect[=ADDR]")]
+    rerun: Option<fql::telemetry::viewer::RerunTarget>,
+    /// Record every observation received and every action and status published to an MCAP file.
+    #[arg(long, value_name = "PATH.mcap")]
+    record: Option<PathBuf>,
 }
 
 fn main() {
@@ -75,6 +82,8 @@ fn run(cli: Cli) -> Result<()> {
         resume: cli.resume,
         checkpoint_every: cli.checkpoint_every,
         sims: cli.sims,
+        rerun: cli.rerun,
+        record: cli.record,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::agent::run(opts, fql::nodes::shutdown_signal()))?;

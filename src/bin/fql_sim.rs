@@ -29,6 +29,9 @@ struct Cli {
     /// Stop after this many environment steps.
     #[arg(long)]
     max_steps: Option<u64>,
+    /// Record every joint state and observation published and every action received to an MCAP file.
+    #[arg(long, value_name = "PATH.mcap")]
+    record: Option<std::path::PathBuf>,
 }
 
 fn main() {
@@ -49,6 +52,7 @@ fn run(cli: Cli) -> Result<()> {
         republish: cli.republish,
         namespace: cli.namespace,
         max_steps: cli.max_steps,
+        record: cli.record,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::sim::run(opts, fql::nodes::shutdown_signal()))?;

@@ -12,8 +12,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::{check_vector, models, EnvError, Step, Task, TaskSpec, TaskState};
-use crate::mujoco::{Data, Model, ObjKind};
+use super::{check_vector, models, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
+use crate::mujoco::{ffi, Data, Model, ObjKind};
 
 /// Gymnasium's `max_episode_steps` for all five tasks.
 pub const MAX_EPISODE_STEPS: usize = 1000;
@@ -136,13 +136,6 @@ enum Progress {
 }
 
 /// One of the five Gymnasium v4 tasks on its own simulation.
-/// Scalar joint readings in the order of [`TaskSpec::joint_names`].
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct JointReadings {
-    pub position: Vec<f64>,
-    pub velocity: Vec<f64>,
-    pub effort: Vec<f64>,
-}
 
 pub struct GymTask {
     id: TaskId,
@@ -225,21 +218,6 @@ impl GymTask {
     /// The simulation, read-only (body poses for telemetry, joint states for ROS).
     pub fn data(&self) -> &Data {
         &self.data
-    }
-
-    /// Position, velocity and actuator force of each joint of `spec().joint_names` (hinge and slide joints;
-    /// free joints have no scalar reading), as a `sensor_msgs/JointState` carries them.
-    pub fn joint_readings(&self) -> JointReadings {
-        let m = self.data.model();
-        let (qpos, qvel, force) = (self.data.qpos(), self.data.qvel(), self.data.qfrc_actuator());
-        let mut r = JointReadings::default();
-        for j in (0..m.njnt()).filter(|&j| m.joint_is_scalar(j)) {
-            let (q, v) = (m.jnt_qposadr()[j] as usize, m.jnt_dofadr()[j] as usize);
-            r.position.push(qpos[q]);
-            r.velocity.push(qvel[v]);
-            r.effort.push(force[v]);
-        }
-        r
     }
 
     /// Runs MuJoCo alone for `frames` steps with the current controls (for benchmarks).
@@ -445,6 +423,57 @@ impl Task for GymTask {
     fn qvel(&self) -> &[f64] {
         self.data.qvel()
     }
+
+    /// Position, velocity and actuator force of each joint of `spec().joint_names` (hinge and slide joints;
+    /// free joints have no scalar reading), as a `sensor_msgs/JointState` carries them.
+    fn joint_readings(&self) -> JointReadings {
+        let m = self.data.model();
+        let (qpos, qvel, force) = (self.data.qpos(), self.data.qvel(), self.data.qfrc_actuator());
+        let mut r = JointReadings::default();
+        for j in (0..m.njnt()).filter(|&j| m.joint_is_scalar(j)) {
+            let (q, v) = (m.jnt_qposadr()[j] as usize, m.jnt_dofadr()[j] as usize);
+            r.position.push(qpos[q]);
+            r.velocity.push(qvel[v]);
+            r.effort.push(force[v]);
+        }
+        r
+    }
+
+    fn geoms(&self) -> Vec<Geom> {
+        let m = self.data.model();
+        let rgba = m.geom_rgba();
+        (0..m.ngeom())
+            .filter_map(|g| {
+                let shape = geom_shape(m, g)?;
+                let body = m.name(ObjKind::Body, m.geom_bodyid()[g] as usize);
+                let rgba = [rgba[4 * g], rgba[4 * g + 1], rgba[4 * g + 2], rgba[4 * g + 3]];
+                Some(Geom { name: m.name(ObjKind::Geom, g), body, shape, rgba })
+            })
+            .collect()
+    }
+
+    fn geom_poses(&self) -> Vec<GeomPose> {
+        let m = self.data.model();
+        let (pos, mat) = (self.data.geom_xpos(), self.data.geom_xmat());
+        (0..m.ngeom())
+            .filter(|&g| geom_shape(m, g).is_some())
+            .map(|g| GeomPose { pos: pos[3 * g..3 * g + 3].try_into().unwrap(), mat: mat[9 * g..9 * g + 9].try_into().unwrap() })
+            .collect()
+    }
+}
+
+/// The shape of geom `g` (none for meshes and height fields, which are not drawn).
+fn geom_shape(m: &Model, g: usize) -> Option<GeomShape> {
+    let s = &m.geom_size()[3 * g..3 * g + 3];
+    Some(match m.geom_type()[g] as u32 {
+        ffi::mjGEOM_PLANE => GeomShape::Plane { half: [s[0], s[1]] },
+        ffi::mjGEOM_SPHERE => GeomShape::Sphere { radius: s[0] },
+        ffi::mjGEOM_CAPSULE => GeomShape::Capsule { radius: s[0], half_length: s[1] },
+        ffi::mjGEOM_ELLIPSOID => GeomShape::Ellipsoid { radii: [s[0], s[1], s[2]] },
+        ffi::mjGEOM_CYLINDER => GeomShape::Cylinder { radius: s[0], half_length: s[1] },
+        ffi::mjGEOM_BOX => GeomShape::Box { half: [s[0], s[1], s[2]] },
+        _ => return None,
+    })
 }
 
 #[cfg(test)]

@@ -75,6 +75,42 @@ pub struct TaskState {
     pub elapsed_steps: usize,
 }
 
+/// Scalar joint readings in the order of [`TaskSpec::joint_names`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct JointReadings {
+    pub position: Vec<f64>,
+    pub velocity: Vec<f64>,
+    pub effort: Vec<f64>,
+}
+
+/// A MuJoCo geom to draw: its shape in its own frame, on the body it belongs to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Geom {
+    pub name: String,
+    pub body: String,
+    pub shape: GeomShape,
+    pub rgba: [f32; 4],
+}
+
+/// MuJoCo's geom shapes (meshes and height fields are not drawn), centred on the geom's frame; capsules and
+/// cylinders run along its z axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GeomShape {
+    Plane { half: [f64; 2] },
+    Sphere { radius: f64 },
+    Capsule { radius: f64, half_length: f64 },
+    Ellipsoid { radii: [f64; 3] },
+    Cylinder { radius: f64, half_length: f64 },
+    Box { half: [f64; 3] },
+}
+
+/// Where a geom is in the world: position and row-major rotation matrix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GeomPose {
+    pub pos: [f64; 3],
+    pub mat: [f64; 9],
+}
+
 /// A control task with Gymnasium's step/reset contract.
 pub trait Task: Send {
     fn spec(&self) -> &TaskSpec;
@@ -88,6 +124,18 @@ pub trait Task: Send {
     fn restore_state(&mut self, state: &TaskState) -> Result<(), EnvError>;
     fn qpos(&self) -> &[f64];
     fn qvel(&self) -> &[f64];
+    /// Scalar joint readings in the order of [`TaskSpec::joint_names`] (empty for tasks without joints).
+    fn joint_readings(&self) -> JointReadings {
+        JointReadings::default()
+    }
+    /// The shapes a viewer draws, in the order of [`Task::geom_poses`] (none for tasks without a body).
+    fn geoms(&self) -> Vec<Geom> {
+        Vec::new()
+    }
+    /// Where each of [`Task::geoms`] is now.
+    fn geom_poses(&self) -> Vec<GeomPose> {
+        Vec::new()
+    }
 }
 
 /// Builds a task by its Gymnasium id with default options.

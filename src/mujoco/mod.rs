@@ -187,6 +187,7 @@ impl Model {
     pub fn geom_type(&self) -> &[c_int] { unsafe { view(self.raw().geom_type, self.ngeom()) } }
     pub fn geom_bodyid(&self) -> &[c_int] { unsafe { view(self.raw().geom_bodyid, self.ngeom()) } }
     pub fn geom_size(&self) -> &[f64] { unsafe { view(self.raw().geom_size, 3 * self.ngeom()) } }
+    pub fn geom_rgba(&self) -> &[f32] { unsafe { std::slice::from_raw_parts(self.raw().geom_rgba, 4 * self.ngeom()) } }
 
     /// Name of object `id` of a kind, or "" for an unnamed one.
     pub fn name(&self, kind: ObjKind, id: usize) -> String {

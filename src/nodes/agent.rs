@@ -16,7 +16,7 @@ use anyhow::{Context, Result};
 use futures::StreamExt;
 
 use super::dds::{self, Topics};
-use super::msgs::{Action, Header, Observation, Time, TrainingStatus};
+use crate::msgs::{Action, Header, Observation, Time, TrainingStatus};
 use super::warn_once;
 use crate::agent::config::Config;
 use crate::agent::Algo;
@@ -68,8 +68,6 @@ pub struct AgentCore<'e> {
     joined: HashSet<usize>,
     pub stats: AgentStats,
     warned: HashSet<&'static str>,
-    /// Episode returns finished since the last status.
-    returns: Vec<f64>,
 }
 
 impl<'e> AgentCore<'e> {
@@ -82,7 +80,7 @@ impl<'e> AgentCore<'e> {
     }
 
     fn with(learning: Learning<'e>, spec: TaskSpec) -> AgentCore<'e> {
-        AgentCore { learning, spec, pending: Default::default(), joined: HashSet::new(), stats: AgentStats::default(), warned: HashSet::new(), returns: Vec::new() }
+        AgentCore { learning, spec, pending: Default::default(), joined: HashSet::new(), stats: AgentStats::default(), warned: HashSet::new() }
     }
 
     pub fn run(&self) -> Option<&Run<'e>> {
@@ -146,11 +144,6 @@ impl<'e> AgentCore<'e> {
                     if run.checkpoint_due() {
                         run.checkpoint(None)?;
                     }
-                    if step.terminated || step.truncated {
-                        if let Some(r) = run.progress.last_return {
-                            self.returns.push(r);
-                        }
-                    }
                 }
             }
             (Some(p), false) => {
@@ -186,24 +179,10 @@ impl<'e> AgentCore<'e> {
 
     /// The training status now; clears the list of finished episode returns.
     pub fn status(&mut self) -> TrainingStatus {
-        let losses = self.run().map(|r| r.last_losses.clone()).unwrap_or_default();
-        let stats = self.stats.clone();
-        let returns = std::mem::take(&mut self.returns);
-        let (step, episode, eval, sps) = match self.run() {
-            Some(r) => (r.agent.env_steps, r.episode, r.evaluations.last().cloned(), r.progress.steps_per_s),
-            None => (0, 0, None, 0.0),
-        };
-        TrainingStatus {
-            header: Header { stamp: Time::now(), frame_id: String::new() },
-            step,
-            episode,
-            episode_returns: returns,
-            loss_names: losses.iter().map(|(n, _)| n.clone()).collect(),
-            loss_values: losses.iter().map(|(_, v)| *v).collect(),
-            evaluation_step: eval.as_ref().map_or(0, |e| e.step),
-            evaluation_returns: eval.map_or(Vec::new(), |e| e.returns),
-            steps_per_second: sps,
-            dropped_transitions: stats.dropped + stats.refused,
+        let dropped = self.stats.dropped + self.stats.refused;
+        match self.run_mut() {
+            Some(run) => run.take_status(dropped),
+            None => TrainingStatus { header: Header { stamp: Time::now(), frame_id: String::new() }, dropped_transitions: dropped, ..Default::default() },
         }
     }
 }
@@ -231,6 +210,10 @@ pub struct AgentOptions {
     pub checkpoint_every: Option<u64>,
     /// Namespaces of the simulators to learn from or serve (none: the agent's own namespace).
     pub sims: Vec<String>,
+    /// Train: telemetry to Rerun.
+    pub rerun: Option<crate::telemetry::viewer::RerunTarget>,
+    /// Record the observations received and the actions and statuses published, as MCAP.
+    pub record: Option<PathBuf>,
 }
 
 /// Runs the agent node until `stop` resolves (or `steps` are learned); a training run checkpoints on the way
@@ -255,13 +238,19 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                         threads: opts.threads,
                         fql_version: env!("CARGO_PKG_VERSION").into(),
                         checkpoint_every: opts.checkpoint_every,
+                        offline: None,
                     };
                     Run::create(&info, &config, &spec, &mut eval_env, &opts.out)?
                 }
             };
+            let mut run = run;
+            if let Some(target) = &opts.rerun {
+                run.attach_viewer(crate::telemetry::viewer::Viewer::start(target, "fql_agent")?);
+            }
             AgentCore::training(run, spec.clone())
         }
         AgentMode::Serve => {
+            anyhow::ensure!(opts.rerun.is_none(), "--rerun shows training: a serving agent has nothing to show");
             let path = opts.checkpoint.as_ref().context("serve mode needs --checkpoint DIR")?;
             let (agent, _, algo) = restore_agent(path, &spec)?;
             tracing::info!(%algo, steps = agent.env_steps, "serving {}", path.display());
@@ -269,6 +258,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         }
     };
 
+    let mut recorder = super::NodeRecorder::open(opts.record.as_deref(), &spec, "fql_agent")?;
     let context = dds::context()?;
     use ros2_client::ParameterValue as P;
     let options = dds::fixed_parameters("fql_agent", vec![
@@ -310,12 +300,16 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             _ = &mut stop => break Ok(()),
             msg = observations.next() => match msg {
                 Some((stream, Ok((obs, _)))) => {
+                    recorder.write(&sims[stream].observation, &obs, obs.header.stamp);
                     let before = core.run().map(|r| r.evaluations.len());
                     // Learning runs on this thread: in lockstep the simulator waits for the answer anyway.
                     match tokio::task::block_in_place(|| core.on_observation_from(stream, &obs)) {
-                        Ok(Some(answer)) => if let Err(e) = action_pubs[stream].publish(answer) {
-                            tracing::warn!("action not sent: {e:?}");
-                        },
+                        Ok(Some(answer)) => {
+                            recorder.write(&sims[stream].action, &answer, answer.header.stamp);
+                            if let Err(e) = action_pubs[stream].publish(answer) {
+                                tracing::warn!("action not sent: {e:?}");
+                            }
+                        }
                         Ok(None) => {}
                         Err(e) => break Err(e),
                     }
@@ -323,7 +317,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                         if let Some(e) = core.run().and_then(|r| r.evaluations.last()) {
                             tracing::info!(step = e.step, mean = e.mean, "evaluation");
                         }
-                        let _ = status_pub.publish(core.status());
+                        let status = core.status();
+                        recorder.write(&topics.status, &status, status.header.stamp);
+                        let _ = status_pub.publish(status);
                         last_status = Instant::now();
                     }
                 }
@@ -336,12 +332,15 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 None => break Ok(()),
             },
             _ = status_every.tick() => if last_status.elapsed() >= Duration::from_secs(1) && core.run().is_some() {
-                let _ = status_pub.publish(core.status());
+                let status = core.status();
+                recorder.write(&topics.status, &status, status.header.stamp);
+                let _ = status_pub.publish(status);
                 last_status = Instant::now();
             },
         }
     };
     drop(observations);
+    recorder.finish();
     let stats = core.stats.clone();
     tracing::info!(?stats, decode_errors, "fql_agent stopping");
     if let Some(run) = core.run_mut() {
@@ -375,7 +374,7 @@ mod tests {
     }
 
     fn info() -> RunInfo {
-        RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed: 3, steps: 0, threads: 1, fql_version: "t".into(), checkpoint_every: None }
+        RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed: 3, steps: 0, threads: 1, fql_version: "t".into(), checkpoint_every: None, offline: None }
     }
 
     #[test]

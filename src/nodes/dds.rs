@@ -9,7 +9,7 @@ use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, P
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-use super::msgs::RosType;
+use crate::msgs::RosType;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RosError {

@@ -5,13 +5,41 @@
 pub mod agent;
 pub mod bench;
 pub mod dds;
-pub mod msgs;
 pub mod sim;
 
 /// Logs `message` the first time `key` is seen by `seen`, so that a flood of bad input costs one log line.
 pub(crate) fn warn_once(seen: &mut std::collections::HashSet<&'static str>, key: &'static str, message: std::fmt::Arguments<'_>) {
     if seen.insert(key) {
         tracing::warn!("{message} (further cases are counted, not logged)");
+    }
+}
+
+/// A node's MCAP recording of what it publishes and receives. A write that fails (a full disk) stops the
+/// recording with one warning; the node goes on.
+pub struct NodeRecorder(Option<crate::telemetry::recording::Recorder>);
+
+impl NodeRecorder {
+    pub fn open(path: Option<&std::path::Path>, spec: &crate::envs::TaskSpec, writer: &str) -> anyhow::Result<NodeRecorder> {
+        use crate::telemetry::recording::{Recorder, RecordingInfo};
+        let info = RecordingInfo { task: spec.name.clone(), obs_dim: spec.obs_dim, action_dim: spec.action_dim, writer: writer.into() };
+        Ok(NodeRecorder(path.map(|p| Recorder::create(p, info)).transpose()?))
+    }
+
+    pub fn write<T: crate::msgs::RosType + serde::Serialize>(&mut self, topic: &str, msg: &T, stamp: crate::msgs::Time) {
+        if let Some(r) = &mut self.0 {
+            if let Err(e) = r.write(topic, msg, stamp.as_nanos()) {
+                tracing::warn!("recording stopped: {e}");
+                self.0 = None;
+            }
+        }
+    }
+
+    pub fn finish(self) {
+        if let Some(r) = self.0 {
+            if let Err(e) = r.finish() {
+                tracing::warn!("{e}");
+            }
+        }
     }
 }
 

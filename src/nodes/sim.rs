@@ -15,7 +15,7 @@ use futures::StreamExt;
 use serde::Serialize;
 
 use super::dds::{self, Topics};
-use super::msgs::{Action, Header, JointState, Observation, Time};
+use crate::msgs::{Action, Header, JointState, Observation, Time};
 use super::warn_once;
 use crate::envs::{GymTask, Step, Task, TaskId, TaskOptions};
 use crate::train::evaluate::episode_seed;
@@ -95,16 +95,8 @@ impl SimCore {
 
     /// A stamp later than every earlier one, so that each observation is told apart by its stamp alone.
     fn stamp(&mut self) -> Time {
-        let mut t = Time::now();
-        if (t.sec, t.nanosec) <= (self.last_stamp.sec, self.last_stamp.nanosec) {
-            t = self.last_stamp;
-            t.nanosec += 1;
-            if t.nanosec >= 1_000_000_000 {
-                t = Time { sec: t.sec + 1, nanosec: 0 };
-            }
-        }
-        self.last_stamp = t;
-        t
+        self.last_stamp = Time::now_after(self.last_stamp);
+        self.last_stamp
     }
 
     fn observation(&mut self, obs: Vec<f64>, reward: f64, terminated: bool, truncated: bool, step: u32) -> Observation {
@@ -207,6 +199,8 @@ pub struct SimOptions {
     pub namespace: String,
     /// Stop after this many environment steps (none: run until stopped).
     pub max_steps: Option<u64>,
+    /// Record the joint states and observations published and the actions received, as MCAP.
+    pub record: Option<std::path::PathBuf>,
 }
 
 /// Runs the simulator node until `stop` resolves (or `max_steps`), then returns what happened.
@@ -219,6 +213,7 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     anyhow::ensure!(opts.action_timeout.is_finite() && opts.action_timeout > 0.0, "action_timeout must be positive");
     anyhow::ensure!(opts.republish.is_finite() && opts.republish > 0.0, "republish must be positive");
     let session = rand::random::<u64>();
+    let mut recorder = super::NodeRecorder::open(opts.record.as_deref(), task.spec(), "fql_sim")?;
     let mut core = SimCore::new(task, opts.seed, session)?;
 
     let context = dds::context()?;
@@ -239,15 +234,18 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     tracing::info!(task = %opts.task, mode = opts.mode.name(), seed = opts.seed, session, rate, "fql_sim up: {} <- {}", topics.observation, topics.action);
     ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_sim up: {} in {} mode", opts.task, opts.mode.name());
 
-    let publish = |core: &SimCore, obs: &Observation| {
-        if let Err(e) = joints_pub.publish(core.joint_state(obs.header.stamp)) {
+    let publish = |core: &SimCore, obs: &Observation, recorder: &mut super::NodeRecorder| {
+        let joints = core.joint_state(obs.header.stamp);
+        recorder.write(&topics.joint_states, &joints, obs.header.stamp);
+        if let Err(e) = joints_pub.publish(joints) {
             tracing::debug!("joint_states not sent: {e:?}");
         }
+        recorder.write(&topics.observation, obs, obs.header.stamp);
         if let Err(e) = obs_pub.publish(obs.clone()) {
             tracing::warn!("observation not sent: {e:?}");
         }
     };
-    publish(&core, &core.current().clone());
+    publish(&core, &core.current().clone(), &mut recorder);
 
     let period = match opts.mode {
         Mode::Lockstep => Duration::from_secs_f64(opts.republish),
@@ -266,17 +264,20 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
         tokio::select! {
             _ = &mut stop => break,
             msg = actions.next() => match msg {
-                Some(Ok((action, _))) => match opts.mode {
-                    Mode::Lockstep => if let Ok(out) = core.answer(&action) {
-                        last_answer = Instant::now();
-                        for o in &out {
-                            publish(&core, o);
-                        }
-                    },
-                    Mode::Realtime => if let Ok(a) = core.check(&action.action) {
-                        held = Some((a, Instant::now()));
-                    },
-                },
+                Some(Ok((action, _))) => {
+                    recorder.write(&topics.action, &action, action.header.stamp);
+                    match opts.mode {
+                        Mode::Lockstep => if let Ok(out) = core.answer(&action) {
+                            last_answer = Instant::now();
+                            for o in &out {
+                                publish(&core, o, &mut recorder);
+                            }
+                        },
+                        Mode::Realtime => if let Ok(a) = core.check(&action.action) {
+                            held = Some((a, Instant::now()));
+                        },
+                    }
+                }
                 Some(Err(e)) => {
                     decode_errors += 1;
                     if decode_errors == 1 {
@@ -287,7 +288,7 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
             },
             _ = ticker.tick() => match opts.mode {
                 Mode::Lockstep => if last_answer.elapsed() >= period {
-                    publish(&core, &core.current().clone());
+                    publish(&core, &core.current().clone(), &mut recorder);
                 },
                 Mode::Realtime => {
                     let fresh = held.as_ref().filter(|(_, at)| at.elapsed() < timeout).map(|(a, _)| a.clone());
@@ -310,13 +311,14 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
                         }
                     };
                     for o in &core.step(&action)? {
-                        publish(&core, o);
+                        publish(&core, o, &mut recorder);
                     }
                 }
             },
         }
     }
     tracing::info!(stats = ?core.stats, decode_errors, "fql_sim stopping");
+    recorder.finish();
     drop(actions);
     drop(action_sub);
     drop(obs_pub);

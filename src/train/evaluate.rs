@@ -1,7 +1,11 @@
 //! The evaluation protocol of spec §7: episodes on a separate environment with fixed reset seeds, the policy
 //! acting without noise, scored by undiscounted return to termination or the time limit.
 
-use crate::envs::Task;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::envs::{Task, TaskState};
+use crate::telemetry::Friction;
 
 use super::agent::OnlineAgent;
 
@@ -11,6 +15,109 @@ pub const EVAL_SEED_BASE: u64 = 0xE7A1_0000;
 /// Returns of `episodes` evaluation episodes of the agent.
 pub fn evaluate(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize) -> anyhow::Result<Vec<f64>> {
     evaluate_policy(env, episodes, |obs| Ok(agent.act(obs, false)?.env_action))
+}
+
+/// What an evaluation looks at besides its returns.
+pub struct Watch<'a> {
+    /// Called after each step of the first `draw_episodes` episodes (the viewer draws the robot).
+    pub on_frame: &'a mut dyn FnMut(&dyn Task),
+    pub draw_episodes: usize,
+    /// States to keep, drawn uniformly from all the evaluation's states (for the friction diagnostic).
+    pub keep_states: usize,
+    /// Seeds the draw of the kept states.
+    pub seed: u64,
+}
+
+/// [`evaluate`], also drawing frames and keeping states as `watch` asks. The states are taken before each
+/// action, so each is a state the policy acted in.
+pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize, watch: Watch<'_>) -> anyhow::Result<(Vec<f64>, Vec<TaskState>)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(watch.seed);
+    let (mut kept, mut seen) = (Vec::new(), 0usize);
+    let mut returns = Vec::with_capacity(episodes);
+    for i in 0..episodes {
+        let mut obs = env.reset(EVAL_SEED_BASE + i as u64)?;
+        let mut ret = 0.0;
+        loop {
+            if watch.keep_states > 0 {
+                // Reservoir sampling: every state is kept with the same probability.
+                seen += 1;
+                if kept.len() < watch.keep_states {
+                    kept.push(env.save_state());
+                } else {
+                    let j = rng.random_range(0..seen);
+                    if j < watch.keep_states {
+                        kept[j] = env.save_state();
+                    }
+                }
+            }
+            let s = env.step(&agent.act(&obs, false)?.env_action)?;
+            if i < watch.draw_episodes {
+                (watch.on_frame)(&*env);
+            }
+            ret += s.reward;
+            obs = s.obs;
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+        returns.push(ret);
+    }
+    Ok((returns, kept))
+}
+
+/// The friction-angle diagnostic of spec §8 at `states`: for each, `Q1` of the policy's action and of its
+/// critic-chosen background vector against the true discounted return of executing that action, then
+/// following the policy for the rest of `horizon` steps and bootstrapping with `γ^H Q1(s_H, π(s_H))`
+/// (no bootstrap past a termination). None for a learner without background vectors or without states.
+///
+/// The learner's random state is put back afterwards, so that the diagnostic does not change training.
+pub fn friction(agent: &mut OnlineAgent, env: &mut dyn Task, states: &[TaskState], horizon: usize) -> anyhow::Result<Option<Friction>> {
+    if states.is_empty() {
+        return Ok(None);
+    }
+    let rng = agent.learner.rng_state();
+    let gamma = agent.common.gamma;
+    let (mut gap_b, mut gap_h) = (0.0, 0.0);
+    for st in states {
+        let obs = crate::train::agent::to_f32(&st.obs);
+        let d = agent.act(&st.obs, false)?;
+        let Some(v) = agent.learner.background(&obs, &d.action)? else {
+            agent.learner.restore_rng(&rng);
+            return Ok(None);
+        };
+        let q_v = agent.learner.q1(&obs, &v)?[0] as f64;
+        let q_a = d.q.unwrap_or(f32::NAN) as f64;
+        let v_env = agent.scale.to_env(&v);
+        gap_h += (q_a - discounted_return(agent, env, st, &d.env_action, horizon, gamma)?).abs();
+        gap_b += (q_v - discounted_return(agent, env, st, &v_env, horizon, gamma)?).abs();
+    }
+    agent.learner.restore_rng(&rng);
+    let n = states.len() as f64;
+    let (e_b, e_h) = (gap_b / n, gap_h / n);
+    Ok(Some(Friction { e_b, e_h, theta: e_b.atan2(e_h), states: states.len() }))
+}
+
+/// The return of `first` at `state`, then the policy, over `horizon` steps, bootstrapped with `Q1`.
+fn discounted_return(agent: &mut OnlineAgent, env: &mut dyn Task, state: &TaskState, first: &[f64], horizon: usize, gamma: f64) -> anyhow::Result<f64> {
+    env.restore_state(state)?;
+    let (mut ret, mut discount) = (0.0, 1.0);
+    let mut action = first.to_vec();
+    for _ in 0..horizon {
+        let s = env.step(&action)?;
+        ret += discount * s.reward;
+        discount *= gamma;
+        if s.terminated {
+            return Ok(ret);
+        }
+        let d = agent.act(&s.obs, false)?;
+        if s.truncated {
+            // The time limit is not the task's end: the critic values what lies beyond it.
+            return Ok(ret + discount * d.q.unwrap_or(0.0) as f64);
+        }
+        action = d.env_action;
+    }
+    let d = agent.act(&env.save_state().obs, false)?;
+    Ok(ret + discount * d.q.unwrap_or(0.0) as f64)
 }
 
 /// Returns of `episodes` evaluation episodes of any policy (observation -> environment action): the same

@@ -4,5 +4,6 @@
 pub mod agent;
 pub mod checkpoint;
 pub mod evaluate;
+pub mod offline;
 pub mod report;
 pub mod run;

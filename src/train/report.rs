@@ -187,11 +187,11 @@ mod tests {
 
     fn run(dir: &Path, seed: u64, means: &[(u64, f64)]) {
         std::fs::create_dir_all(dir).unwrap();
-        let info = RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed, steps: 30_000, threads: 1, fql_version: "t".into(), checkpoint_every: None };
+        let info = RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed, steps: 30_000, threads: 1, fql_version: "t".into(), checkpoint_every: None, offline: None };
         std::fs::write(dir.join("run.json"), serde_json::to_vec(&info).unwrap()).unwrap();
         let lines: String = means
             .iter()
-            .map(|&(step, mean)| serde_json::to_string(&Evaluation { step, mean, returns: vec![mean] }).unwrap() + "\n")
+            .map(|&(step, mean)| serde_json::to_string(&Evaluation { step, mean, returns: vec![mean], friction: None }).unwrap() + "\n")
             .collect();
         std::fs::write(dir.join("evaluations.jsonl"), lines).unwrap();
     }

@@ -13,9 +13,14 @@ use crate::agent::replay_buffer::Transition;
 use crate::agent::{build_learner, Algo, Losses};
 use crate::envs::{Step, Task, TaskState};
 
+use crate::msgs::{Header as MsgHeader, Time, TrainingStatus};
+use crate::telemetry::recording::StreamRecorder;
+use crate::telemetry::viewer::Viewer;
+use crate::telemetry::Friction;
+
 use super::agent::{to_f32, Decision, OnlineAgent};
 use super::checkpoint::{self, Header};
-use super::evaluate::{episode_seed, evaluate};
+use super::evaluate::{episode_seed, evaluate_watched, friction, Watch};
 
 /// What a run is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -29,6 +34,9 @@ pub struct RunInfo {
     /// Checkpoint every this many steps besides every evaluation (none: at evaluations only).
     #[serde(default)]
     pub checkpoint_every: Option<u64>,
+    /// The recording an offline run trains from (its steps are then gradient steps, no environment steps).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub offline: Option<PathBuf>,
 }
 
 impl RunInfo {
@@ -46,6 +54,9 @@ pub struct Evaluation {
     pub step: u64,
     pub mean: f64,
     pub returns: Vec<f64>,
+    /// The friction-angle diagnostic (spec §8), where the run measures it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub friction: Option<Friction>,
 }
 
 /// What the progress display is told after each environment step.
@@ -176,6 +187,14 @@ pub struct Run<'e> {
     pub progress: Progress,
     /// The loss means of the last `losses.jsonl` line.
     pub last_losses: Vec<(String, f64)>,
+    /// Returns of the episodes finished since the last [`Run::take_status`].
+    recent_returns: Vec<f64>,
+    viewer: Option<Viewer>,
+    /// The evaluation task's shapes, for the viewer's robot.
+    geoms: Vec<crate::envs::Geom>,
+    /// Draws the buffer rows of the viewer's action snapshots (apart from the agent's generators, so that
+    /// watching a run does not change it).
+    snapshot_rng: rand_chacha::ChaCha8Rng,
 }
 
 impl<'e> Run<'e> {
@@ -204,7 +223,35 @@ impl<'e> Run<'e> {
             evaluations: Vec::new(),
             progress: Progress { total: info.steps, ..Progress::default() },
             last_losses: Vec::new(),
+            recent_returns: Vec::new(),
+            viewer: None,
+            geoms: Vec::new(),
+            snapshot_rng: snapshot_rng(info.seed),
         })
+    }
+
+    /// Sends the run's telemetry to a viewer from now on.
+    pub fn attach_viewer(&mut self, mut viewer: Viewer) {
+        self.geoms = self.eval_env.geoms();
+        viewer.robot(&self.geoms);
+        self.viewer = Some(viewer);
+    }
+
+    /// The training status now (as `/fql/status` carries it), with the episode returns since the last one.
+    pub fn take_status(&mut self, dropped: u64) -> TrainingStatus {
+        let eval = self.evaluations.last();
+        TrainingStatus {
+            header: MsgHeader { stamp: Time::now(), frame_id: String::new() },
+            step: self.agent.env_steps,
+            episode: self.episode,
+            episode_returns: std::mem::take(&mut self.recent_returns),
+            loss_names: self.last_losses.iter().map(|(n, _)| n.clone()).collect(),
+            loss_values: self.last_losses.iter().map(|(_, v)| *v).collect(),
+            evaluation_step: eval.map_or(0, |e| e.step),
+            evaluation_returns: eval.map_or(Vec::new(), |e| e.returns.clone()),
+            steps_per_second: self.progress.steps_per_s,
+            dropped_transitions: dropped,
+        }
     }
 
     /// One environment step: `decision` taken at `obs` led to `step`. Stores the transition, trains, logs the
@@ -228,36 +275,98 @@ impl<'e> Run<'e> {
             terminated: step.terminated,
             truncated: step.truncated,
         };
-        if let Some(losses) = self.agent.observe(t)? {
-            self.window.add(&losses);
-        }
+        let losses = self.agent.observe(t)?;
         let n = self.agent.env_steps;
         if step.terminated || step.truncated {
             self.episodes_log.write(&serde_json::json!({"step": n, "episode": self.episode, "return": ep_return, "length": ep_len, "stream": stream}))?;
             self.progress.last_return = Some(ep_return);
+            self.recent_returns.push(ep_return);
+            if let Some(v) = &mut self.viewer {
+                v.episode(n, ep_return, ep_len);
+            }
             self.episode += 1;
             self.in_progress.remove(&stream);
         }
+        self.after_step(losses)
+    }
+
+    /// One gradient step of an offline run, on the buffer as it was filled from a recording.
+    pub fn train_offline(&mut self) -> Result<()> {
+        let losses = self.agent.learner.train_step(&self.agent.buffer)?;
+        self.agent.env_steps += 1;
+        self.after_step(Some(losses))
+    }
+
+    /// What follows every step: losses logged, action snapshots for the viewer, evaluation when due.
+    fn after_step(&mut self, losses: Option<Losses>) -> Result<()> {
+        if let Some(losses) = losses {
+            self.window.add(&losses);
+        }
+        let n = self.agent.env_steps;
         if n % LOSS_LOG_EVERY == 0 {
             let mut line = self.window.take();
             self.last_losses = line.iter().filter_map(|(k, v)| Some((k.clone(), v.as_f64()?))).collect();
             let sps = (n - self.window_start.1) as f64 / self.window_start.0.elapsed().as_secs_f64();
             self.window_start = (Instant::now(), n);
+            if let Some(v) = &mut self.viewer {
+                v.losses(n, &self.last_losses, sps);
+            }
             line.insert("step".into(), n.into());
             line.insert("steps_per_s".into(), serde_json::json!(sps));
             self.losses_log.write(&line)?;
         }
+        if self.viewer.is_some() && n % self.config.telemetry.action_sample_every as u64 == 0 {
+            self.snapshot_actions()?;
+        }
         self.progress.evaluated = n % self.config.common.eval_every as u64 == 0;
         if self.progress.evaluated {
-            let returns = evaluate(&mut self.agent, self.eval_env, self.config.common.eval_episodes)?;
-            let mean = returns.iter().sum::<f64>() / returns.len() as f64;
-            let e = Evaluation { step: n, mean, returns };
+            let e = self.evaluate()?;
             self.evaluations_log.write(&e)?;
-            self.progress.last_eval = Some(mean);
+            self.progress.last_eval = Some(e.mean);
+            if let Some(v) = &mut self.viewer {
+                v.evaluation(n, &e.returns, e.friction);
+            }
             self.evaluations.push(e);
         }
         self.progress.step = n;
         self.progress.steps_per_s = n as f64 / self.start.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// The evaluation of spec §7 at the current step, with the friction diagnostic where the config asks
+    /// for it, drawing the robot for the viewer.
+    fn evaluate(&mut self) -> Result<Evaluation> {
+        let n = self.agent.env_steps;
+        let t = &self.config.telemetry;
+        let keep_states = if self.info.steps >= t.friction_min_run_steps { t.friction_states } else { 0 };
+        let (geoms, viewer) = (&self.geoms, &mut self.viewer);
+        let draw_episodes = if viewer.is_some() && !geoms.is_empty() { t.robot_episodes } else { 0 };
+        let mut on_frame = |task: &dyn Task| {
+            if let Some(v) = viewer.as_mut() {
+                v.robot_frame(n, geoms, task.geom_poses());
+            }
+        };
+        let watch = Watch { on_frame: &mut on_frame, draw_episodes, keep_states, seed: n };
+        let (returns, states) = evaluate_watched(&mut self.agent, self.eval_env, self.config.common.eval_episodes, watch)?;
+        let friction = friction(&mut self.agent, self.eval_env, &states, t.friction_horizon)?;
+        let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+        Ok(Evaluation { step: n, mean, returns, friction })
+    }
+
+    /// The paper's Figure 5 for the viewer: a fresh sample of buffer actions and their critic-chosen
+    /// background vectors.
+    fn snapshot_actions(&mut self) -> Result<()> {
+        let buffer = &self.agent.buffer;
+        if buffer.is_empty() {
+            return Ok(());
+        }
+        let mut batch = crate::agent::replay_buffer::Batch::default();
+        buffer.sample_into(self.config.telemetry.action_sample_size, &mut self.snapshot_rng, &mut batch);
+        let Some(background) = self.agent.learner.background(&batch.obs, &batch.action)? else { return Ok(()) };
+        let (dim, bins, n) = (buffer.action_dim(), self.config.telemetry.histogram_bins, self.agent.env_steps);
+        if let Some(v) = &mut self.viewer {
+            v.action_distributions(n, dim, batch.action, background, bins);
+        }
         Ok(())
     }
 
@@ -318,16 +427,35 @@ impl<'e> Run<'e> {
             evaluations: state.evaluations,
             progress,
             last_losses: Vec::new(),
+            recent_returns: Vec::new(),
+            viewer: None,
+            geoms: Vec::new(),
+            snapshot_rng: snapshot_rng(info.seed ^ step),
             info,
         };
         Ok((run, state.task))
     }
 
-    /// The last checkpoint, then the summary.
+    /// The last checkpoint, then the summary; the viewer gets what is still queued.
     pub fn finish(mut self, task: Option<TaskState>) -> Result<RunSummary> {
         let checkpoint = self.checkpoint(task)?;
+        if let Some(v) = self.viewer.take() {
+            v.close();
+        }
         Ok(RunSummary { evaluations: self.evaluations, episodes: self.episode, checkpoint })
     }
+}
+
+fn snapshot_rng(seed: u64) -> rand_chacha::ChaCha8Rng {
+    rand::SeedableRng::seed_from_u64(seed ^ 0xF16_5)
+}
+
+/// Where a run's telemetry goes besides its files.
+#[derive(Default)]
+pub struct Outputs {
+    pub viewer: Option<Viewer>,
+    /// Records the run's observations, actions, joint states and statuses as the nodes would publish them.
+    pub recorder: Option<crate::telemetry::recording::Recorder>,
 }
 
 /// Trains for `info.steps` environment steps, evaluating every `eval_every` steps, writing into `out`:
@@ -338,38 +466,134 @@ pub fn train(
     env: &mut dyn Task,
     eval_env: &mut dyn Task,
     out: &Path,
+    outputs: Outputs,
     on_progress: &mut dyn FnMut(&Progress),
 ) -> Result<RunSummary> {
     let spec = env.spec().clone();
-    let run = Run::create(info, config, &spec, eval_env, out)?;
+    let mut run = Run::create(info, config, &spec, eval_env, out)?;
     let obs = env.reset(episode_seed(info.seed, 0))?;
-    drive(run, env, obs, on_progress)
+    let recorder = run.with_outputs(outputs, env);
+    drive(run, env, obs, recorder, on_progress)
 }
 
 /// Continues the run in `out` from its latest checkpoint to its length (or to `steps`), exactly as if it
 /// had never stopped.
-pub fn resume(out: &Path, env: &mut dyn Task, eval_env: &mut dyn Task, steps: Option<u64>, on_progress: &mut dyn FnMut(&Progress)) -> Result<RunSummary> {
+pub fn resume(
+    out: &Path,
+    env: &mut dyn Task,
+    eval_env: &mut dyn Task,
+    steps: Option<u64>,
+    outputs: Outputs,
+    on_progress: &mut dyn FnMut(&Progress),
+) -> Result<RunSummary> {
     let spec = env.spec().clone();
-    let (run, task) = Run::resume(out, &spec, eval_env, steps)?;
+    let (mut run, task) = Run::resume(out, &spec, eval_env, steps)?;
+    let recorder = run.with_outputs(outputs, env);
+    if run.info.offline.is_some() {
+        anyhow::ensure!(recorder.is_none(), "an offline run steps no simulator: there is nothing to record");
+        return train_offline_loop(run, on_progress);
+    }
     let task = task.context("the checkpoint holds no training task state (made by fql_agent?): it cannot resume fql train")?;
     env.restore_state(&task)?;
-    drive(run, env, task.obs.clone(), on_progress)
+    drive(run, env, task.obs.clone(), recorder, on_progress)
 }
 
-fn drive(mut run: Run<'_>, env: &mut dyn Task, mut obs: Vec<f64>, on_progress: &mut dyn FnMut(&Progress)) -> Result<RunSummary> {
+impl Run<'_> {
+    fn with_outputs(&mut self, outputs: Outputs, env: &dyn Task) -> Option<StreamRecorder> {
+        if let Some(v) = outputs.viewer {
+            self.attach_viewer(v);
+        }
+        let session = Time::now().as_nanos() ^ self.info.seed.rotate_left(32);
+        outputs.recorder.map(|r| StreamRecorder::new(r, env.spec().joint_names.clone(), session))
+    }
+
+    /// Environment steps so far of the episode under way on `stream`.
+    fn episode_steps(&self, stream: usize) -> u64 {
+        self.in_progress.get(&stream).map_or(0, |e| e.1)
+    }
+}
+
+fn drive(mut run: Run<'_>, env: &mut dyn Task, mut obs: Vec<f64>, mut recorder: Option<StreamRecorder>, on_progress: &mut dyn FnMut(&Progress)) -> Result<RunSummary> {
     anyhow::ensure!(env.spec().name == run.config.task, "the run is of {}, not {}", run.config.task, env.spec().name);
+    let mut t = run.episode_steps(0) as u32;
+    let mut stamp = match &mut recorder {
+        Some(r) => r.observation(env, &obs, 0.0, false, false, run.episode, t)?,
+        None => Time::default(),
+    };
     while run.agent.env_steps < run.info.steps {
         let d = run.agent.act(&obs, true)?;
+        if let Some(r) = &mut recorder {
+            r.action(stamp, &d.env_action, d.q)?;
+        }
         let s = env.step(&d.env_action)?;
+        let episode = run.episode;
         run.record(&obs, &d, &s)?;
-        obs = if s.terminated || s.truncated { env.reset(episode_seed(run.info.seed, run.episode))? } else { s.obs };
+        t += 1;
+        if let Some(r) = &mut recorder {
+            stamp = r.observation(env, &s.obs, s.reward, s.terminated, s.truncated, episode, t)?;
+        }
+        obs = if s.terminated || s.truncated {
+            let obs = env.reset(episode_seed(run.info.seed, run.episode))?;
+            t = 0;
+            if let Some(r) = &mut recorder {
+                stamp = r.observation(env, &obs, 0.0, false, false, run.episode, 0)?;
+            }
+            obs
+        } else {
+            s.obs
+        };
+        if let Some(r) = &mut recorder {
+            if run.progress.evaluated || run.agent.env_steps % LOSS_LOG_EVERY == 0 {
+                r.status(&run.take_status(0))?;
+            }
+        }
         if run.checkpoint_due() {
             run.checkpoint(Some(env.save_state()))?;
         }
         on_progress(&run.progress);
     }
+    if let Some(r) = recorder {
+        r.finish()?;
+    }
     let state = env.save_state();
     run.finish(Some(state))
+}
+
+/// Offline (batch) training, BCQ's own setting: fills the replay buffer from the transitions of a recording
+/// and trains `info.steps` gradient steps on it without stepping a simulator; evaluation still runs
+/// `eval_env` every `eval_every` gradient steps.
+pub fn train_offline(
+    info: &RunInfo,
+    config: &Config,
+    recording: &Path,
+    eval_env: &mut dyn Task,
+    out: &Path,
+    viewer: Option<Viewer>,
+    on_progress: &mut dyn FnMut(&Progress),
+) -> Result<RunSummary> {
+    let spec = eval_env.spec().clone();
+    let data = super::offline::load(recording, &spec)?;
+    anyhow::ensure!(data.transitions.len() >= config.common.batch_size.min(2), "recording {} holds {} transitions: too few to train on", recording.display(), data.transitions.len());
+    let mut run = Run::create(info, config, &spec, eval_env, out)?;
+    for t in &data.transitions {
+        run.agent.buffer.push(t);
+    }
+    tracing::info!("offline: {} transitions from {} in the replay buffer ({})", data.transitions.len(), recording.display(), data.summary());
+    if let Some(v) = viewer {
+        run.attach_viewer(v);
+    }
+    train_offline_loop(run, on_progress)
+}
+
+fn train_offline_loop(mut run: Run<'_>, on_progress: &mut dyn FnMut(&Progress)) -> Result<RunSummary> {
+    while run.agent.env_steps < run.info.steps {
+        run.train_offline()?;
+        if run.checkpoint_due() {
+            run.checkpoint(None)?;
+        }
+        on_progress(&run.progress);
+    }
+    run.finish(None)
 }
 
 /// A learner restored from a checkpoint for a task, refusing one made for another task, algorithm or size.
@@ -416,9 +640,9 @@ mod tests {
     }
 
     fn run(seed: u64, steps: u64, out: &Path) -> RunSummary {
-        let info = RunInfo { algo: Algo::Fql, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into(), checkpoint_every: None };
+        let info = RunInfo { algo: Algo::Fql, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into(), checkpoint_every: None, offline: None };
         let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
-        train(&info, &point_config(), &mut env, &mut eval_env, out, &mut |_| {}).unwrap()
+        train(&info, &point_config(), &mut env, &mut eval_env, out, Outputs::default(), &mut |_| {}).unwrap()
     }
 
     fn random_policy_return() -> f64 {
@@ -472,7 +696,7 @@ mod tests {
         let a = run(21, 1100, whole.path());
         run(21, 700, split.path());
         let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
-        let b = resume(split.path(), &mut env, &mut eval_env, Some(1100), &mut |_| {}).unwrap();
+        let b = resume(split.path(), &mut env, &mut eval_env, Some(1100), Outputs::default(), &mut |_| {}).unwrap();
         assert_eq!(a.evaluations, b.evaluations);
         assert_eq!(a.episodes, b.episodes);
         let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
@@ -487,7 +711,7 @@ mod tests {
         bytes[100] ^= 1;
         std::fs::write(&gen, bytes).unwrap();
         let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
-        let err = resume(split.path(), &mut env, &mut eval_env, Some(1200), &mut |_| {}).err().unwrap();
+        let err = resume(split.path(), &mut env, &mut eval_env, Some(1200), Outputs::default(), &mut |_| {}).err().unwrap();
         assert!(format!("{err:#}").contains("replay_buffer.bin"), "{err:#}");
     }
 }

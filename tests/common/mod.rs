@@ -17,19 +17,28 @@ pub fn fql() -> Command {
 /// repository's `.venv`, which is created here if it is missing (as `launch_scripts/setup.sh --test` does).
 pub fn reference_python() -> &'static Path {
     static PYTHON: OnceLock<PathBuf> = OnceLock::new();
-    PYTHON.get_or_init(|| {
-        if let Some(p) = std::env::var_os("FQL_PYTHON") {
-            return PathBuf::from(p);
-        }
-        let venv = repo().join(".venv");
-        let python = venv.join("bin/python");
-        let ready = Command::new(&python).args(["-c", "import gymnasium, mujoco"]).output().is_ok_and(|o| o.status.success());
-        if !ready {
-            run_ok(Command::new("python3").arg("-m").arg("venv").arg(&venv));
-            run_ok(Command::new(venv.join("bin/pip")).args(["install", "--quiet", "--disable-pip-version-check", "-r"]).arg(repo().join("tests/reference/requirements.txt")));
-        }
-        python
+    PYTHON.get_or_init(|| match std::env::var_os("FQL_PYTHON") {
+        Some(p) => PathBuf::from(p),
+        None => venv_python(".venv", "requirements.txt", "import gymnasium, mujoco"),
     })
+}
+
+/// Python with the independent readers of `tests/reference/readers-requirements.txt` (the Rerun SDK, mcap and
+/// mcap-ros2-support): the repository's `.venv-readers`, created here if it is missing.
+pub fn readers_python() -> &'static Path {
+    static PYTHON: OnceLock<PathBuf> = OnceLock::new();
+    PYTHON.get_or_init(|| venv_python(".venv-readers", "readers-requirements.txt", "import rerun, mcap_ros2"))
+}
+
+fn venv_python(dir: &str, requirements: &str, probe: &str) -> PathBuf {
+    let venv = repo().join(dir);
+    let python = venv.join("bin/python");
+    let ready = Command::new(&python).args(["-c", probe]).output().is_ok_and(|o| o.status.success());
+    if !ready {
+        run_ok(Command::new("python3").arg("-m").arg("venv").arg(&venv));
+        run_ok(Command::new(venv.join("bin/pip")).args(["install", "--quiet", "--disable-pip-version-check", "-r"]).arg(repo().join("tests/reference").join(requirements)));
+    }
+    python
 }
 
 pub fn run_ok(cmd: &mut Command) -> Output {

@@ -15,6 +15,21 @@ impl Time {
         let d = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
         Time { sec: d.as_secs() as i32, nanosec: d.subsec_nanos() }
     }
+
+    /// Now, or a nanosecond after `last` if the clock has not passed it: stamps that tell each
+    /// observation apart by the stamp alone.
+    pub fn now_after(last: Time) -> Time {
+        let t = Time::now();
+        if (t.sec, t.nanosec) > (last.sec, last.nanosec) {
+            return t;
+        }
+        if last.nanosec + 1 >= 1_000_000_000 { Time { sec: last.sec + 1, nanosec: 0 } } else { Time { nanosec: last.nanosec + 1, ..last } }
+    }
+
+    /// Nanoseconds since the epoch.
+    pub fn as_nanos(self) -> u64 {
+        (self.sec.max(0) as u64) * 1_000_000_000 + self.nanosec as u64
+    }
 }
 
 /// `std_msgs/msg/Header`.
@@ -70,24 +85,80 @@ pub struct JointState {
     pub effort: Vec<f64>,
 }
 
-/// A ROS 2 message type: its package and name (`pkg/msg/Name`).
+/// A ROS 2 message type: its package, name and `.msg` definition.
 pub trait RosType {
     const PACKAGE: &'static str;
     const NAME: &'static str;
+    /// The `.msg` text of the type itself.
+    const DEFINITION: &'static str;
+    /// The types it uses, each once, depth first (`pkg/Name`, definition).
+    const DEPENDENCIES: &'static [(&'static str, &'static str)] = &[HEADER, TIME];
+
+    /// `pkg/msg/Name`, as ROS 2 tools and bag files name it.
+    fn type_name() -> String {
+        format!("{}/msg/{}", Self::PACKAGE, Self::NAME)
+    }
+
+    /// The `ros2msg` schema of MCAP and ros2 bag: the definition, then each dependency under a line of 80
+    /// `=` and `MSG: pkg/Name`.
+    fn ros2msg_schema() -> String {
+        let mut text = Self::DEFINITION.trim_end().to_string();
+        for (name, definition) in Self::DEPENDENCIES {
+            text.push_str(&format!("\n{}\nMSG: {name}\n{}", "=".repeat(80), definition.trim_end()));
+        }
+        text.push('\n');
+        text
+    }
 }
 
+const HEADER: (&str, &str) = ("std_msgs/Header", "builtin_interfaces/Time stamp\nstring frame_id\n");
+const TIME: (&str, &str) = ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n");
+
 macro_rules! ros_type {
-    ($t:ty, $pkg:literal, $name:literal) => {
+    ($t:ty, $pkg:literal, $name:literal, $definition:expr) => {
         impl RosType for $t {
             const PACKAGE: &'static str = $pkg;
             const NAME: &'static str = $name;
+            const DEFINITION: &'static str = $definition;
         }
     };
 }
-ros_type!(Observation, "fql_msgs", "Observation");
-ros_type!(Action, "fql_msgs", "Action");
-ros_type!(TrainingStatus, "fql_msgs", "TrainingStatus");
-ros_type!(JointState, "sensor_msgs", "JointState");
+ros_type!(Observation, "fql_msgs", "Observation", include_str!("../msg/msg/Observation.msg"));
+ros_type!(Action, "fql_msgs", "Action", include_str!("../msg/msg/Action.msg"));
+ros_type!(TrainingStatus, "fql_msgs", "TrainingStatus", include_str!("../msg/msg/TrainingStatus.msg"));
+ros_type!(JointState, "sensor_msgs", "JointState", "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n");
+
+/// The CDR encapsulation header of little-endian plain CDR, which starts every serialized ROS 2 message.
+const CDR_LE: [u8; 4] = [0, 1, 0, 0];
+
+/// A message as ROS 2 serializes it: the encapsulation header, then the little-endian CDR body.
+pub fn to_cdr<T: Serialize>(msg: &T) -> Vec<u8> {
+    let mut bytes = CDR_LE.to_vec();
+    bytes.extend(cdr_encoding::to_vec::<_, byteorder::LittleEndian>(msg).expect("the message types serialize infallibly"));
+    bytes
+}
+
+/// A serialized ROS 2 message (either byte order) that could not be decoded.
+#[derive(Debug, thiserror::Error)]
+#[error("not a valid {type_name} message: {reason}")]
+pub struct DecodeError {
+    pub type_name: String,
+    pub reason: String,
+}
+
+/// Decodes what [`to_cdr`] (or any ROS 2 peer) serialized.
+pub fn from_cdr<T: RosType + serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, DecodeError> {
+    let fail = |reason: String| DecodeError { type_name: T::type_name(), reason };
+    if bytes.len() < 4 {
+        return Err(fail(format!("{} bytes, shorter than the encapsulation header", bytes.len())));
+    }
+    let decoded = match bytes[..2] {
+        [0, 1] => cdr_encoding::from_bytes::<T, byteorder::LittleEndian>(&bytes[4..]),
+        [0, 0] => cdr_encoding::from_bytes::<T, byteorder::BigEndian>(&bytes[4..]),
+        _ => return Err(fail(format!("encapsulation {:02x}{:02x} is not plain CDR", bytes[0], bytes[1]))),
+    };
+    decoded.map(|(m, _)| m).map_err(|e| fail(e.to_string()))
+}
 
 #[cfg(test)]
 mod tests {
@@ -104,6 +175,24 @@ mod tests {
     }
 
     /// The CDR of an Action, byte by byte as the `.msg` file lays it out (rclpy produces the same body).
+    #[test]
+    fn schemas_carry_the_definition_then_each_dependency() {
+        let schema = Observation::ros2msg_schema();
+        assert!(schema.starts_with("# One observation"), "{schema}");
+        let sep = format!("\n{}\n", "=".repeat(80));
+        let parts: Vec<&str> = schema.split(&sep).collect();
+        assert_eq!(parts.len(), 3);
+        assert!(parts[1].starts_with("MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp"));
+        assert_eq!(parts[2], "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n");
+        assert_eq!(JointState::type_name(), "sensor_msgs/msg/JointState");
+        let a = Action { action: vec![1.5, -2.0], q: 3.0, ..Default::default() };
+        let bytes = to_cdr(&a);
+        assert_eq!(bytes[..4], [0, 1, 0, 0]);
+        assert_eq!(from_cdr::<Action>(&bytes).unwrap(), a);
+        assert!(from_cdr::<Action>(&bytes[..2]).is_err());
+        assert!(from_cdr::<Action>(&[7, 7, 0, 0, 1]).unwrap_err().to_string().contains("fql_msgs/msg/Action"));
+    }
+
     #[test]
     fn action_encodes_as_the_msg_file_says() {
         assert_eq!(msg_fields("Action"), ["std_msgs/Header header", "float64[] action", "float64 q"]);

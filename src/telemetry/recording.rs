@@ -1,0 +1,384 @@
+//! Recordings of the FQL topics as MCAP files that the standard tools read (the `mcap` CLI and Python reader
+//! with `mcap-ros2-support`, Foxglove, `ros2 bag` with the MCAP storage plugin): ROS 2 profile, `ros2msg`
+//! schemas, CDR messages under their ROS 2 type names.
+//!
+//! Crash safety: messages go into zstd chunks, and a chunk is closed at least every [`FLUSH_EVERY`], so a
+//! killed process loses at most that much; every complete chunk before the cut is readable. The reading side
+//! here ([`read`]) keeps everything up to the first damaged record and says where the file ended.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use crate::msgs::{to_cdr, Action, Header, JointState, Observation, RosType, Time, TrainingStatus};
+
+/// The longest a message waits in an open chunk.
+pub const FLUSH_EVERY: Duration = Duration::from_secs(1);
+/// Bytes of messages per chunk before it is closed anyway.
+const CHUNK_SIZE: u64 = 512 * 1024;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("cannot create recording {path}: {source}")]
+    Create { path: PathBuf, source: std::io::Error },
+    #[error("recording {path}: {source}")]
+    Mcap { path: PathBuf, source: mcap::McapError },
+    #[error("cannot read recording {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("recording {path} {message}")]
+    Invalid { path: PathBuf, message: String },
+}
+
+/// What a recording is of, kept as metadata of its observation channels and as an MCAP metadata record
+/// `fql`, so that offline training can refuse a recording of another task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordingInfo {
+    pub task: String,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    /// Which program wrote it (`fql train`, `fql_sim`, `fql_agent`).
+    pub writer: String,
+}
+
+impl RecordingInfo {
+    fn to_map(&self) -> BTreeMap<String, String> {
+        BTreeMap::from([
+            ("fql.task".to_string(), self.task.clone()),
+            ("fql.obs_dim".to_string(), self.obs_dim.to_string()),
+            ("fql.action_dim".to_string(), self.action_dim.to_string()),
+            ("fql.writer".to_string(), self.writer.clone()),
+            ("fql.version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        ])
+    }
+
+    fn from_map(m: &BTreeMap<String, String>) -> Option<RecordingInfo> {
+        Some(RecordingInfo {
+            task: m.get("fql.task")?.clone(),
+            obs_dim: m.get("fql.obs_dim")?.parse().ok()?,
+            action_dim: m.get("fql.action_dim")?.parse().ok()?,
+            writer: m.get("fql.writer").cloned().unwrap_or_default(),
+        })
+    }
+}
+
+/// An MCAP file being written.
+pub struct Recorder {
+    path: PathBuf,
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    info: RecordingInfo,
+    channels: HashMap<String, u16>,
+    schemas: HashMap<String, u16>,
+    sequence: u32,
+    last_flush: Instant,
+    messages: u64,
+}
+
+fn now_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos() as u64
+}
+
+impl Recorder {
+    pub fn create(path: &Path, info: RecordingInfo) -> Result<Recorder, RecordingError> {
+        Recorder::create_chunked(path, info, CHUNK_SIZE)
+    }
+
+    fn create_chunked(path: &Path, info: RecordingInfo, chunk_size: u64) -> Result<Recorder, RecordingError> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|source| RecordingError::Create { path: path.into(), source })?;
+        }
+        let file = File::create(path).map_err(|source| RecordingError::Create { path: path.into(), source })?;
+        let mcap_err = |source| RecordingError::Mcap { path: path.into(), source };
+        let mut writer = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(format!("fql {}", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(chunk_size))
+            .create(BufWriter::new(file))
+            .map_err(mcap_err)?;
+        writer.write_metadata(&mcap::records::Metadata { name: "fql".into(), metadata: info.to_map() }).map_err(mcap_err)?;
+        Ok(Recorder {
+            path: path.into(),
+            writer: Some(writer),
+            info,
+            channels: HashMap::new(),
+            schemas: HashMap::new(),
+            sequence: 0,
+            last_flush: Instant::now(),
+            messages: 0,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    fn channel<T: RosType>(&mut self, topic: &str) -> Result<u16, RecordingError> {
+        if let Some(&id) = self.channels.get(topic) {
+            return Ok(id);
+        }
+        let path = self.path.clone();
+        let mcap_err = |source| RecordingError::Mcap { path: path.clone(), source };
+        let writer = self.writer.as_mut().expect("open until finished");
+        let type_name = T::type_name();
+        let schema = match self.schemas.get(&type_name) {
+            Some(&id) => id,
+            None => {
+                let id = writer.add_schema(&type_name, "ros2msg", T::ros2msg_schema().as_bytes()).map_err(mcap_err)?;
+                self.schemas.insert(type_name.clone(), id);
+                id
+            }
+        };
+        let metadata = if T::NAME == Observation::NAME { self.info.to_map() } else { BTreeMap::new() };
+        let id = writer.add_channel(schema, topic, "cdr", &metadata).map_err(mcap_err)?;
+        self.channels.insert(topic.to_string(), id);
+        Ok(id)
+    }
+
+    /// Records `msg` as published or received on `topic` now; `publish_time` is its header stamp.
+    pub fn write<T: RosType + Serialize>(&mut self, topic: &str, msg: &T, publish_time_ns: u64) -> Result<(), RecordingError> {
+        let channel_id = self.channel::<T>(topic)?;
+        self.sequence = self.sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: now_ns(), publish_time: publish_time_ns };
+        let path = self.path.clone();
+        let mcap_err = |source| RecordingError::Mcap { path: path.clone(), source };
+        let writer = self.writer.as_mut().expect("open until finished");
+        writer.write_to_known_channel(&header, &to_cdr(msg)).map_err(mcap_err)?;
+        self.messages += 1;
+        if self.last_flush.elapsed() >= FLUSH_EVERY {
+            writer.flush().map_err(mcap_err)?;
+            self.last_flush = Instant::now();
+        }
+        Ok(())
+    }
+
+    /// Writes the summary and footer: the file is complete and indexed.
+    pub fn finish(mut self) -> Result<(), RecordingError> {
+        self.close()
+    }
+
+    fn close(&mut self) -> Result<(), RecordingError> {
+        if let Some(mut w) = self.writer.take() {
+            w.finish().map_err(|source| RecordingError::Mcap { path: self.path.clone(), source })?;
+            tracing::info!("recorded {} messages to {}", self.messages, self.path.display());
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        if let Err(e) = self.close() {
+            tracing::warn!("{e}");
+        }
+    }
+}
+
+
+/// Records an in-process run as the two nodes would publish it on the default topics: each observation
+/// with its joint states, each action stamped like the observation it answers, each status.
+pub struct StreamRecorder {
+    recorder: Recorder,
+    topics: RecordedTopics,
+    joint_names: Vec<String>,
+    session: u64,
+    last_stamp: Time,
+}
+
+impl StreamRecorder {
+    pub fn new(recorder: Recorder, joint_names: Vec<String>, session: u64) -> StreamRecorder {
+        StreamRecorder { recorder, topics: RecordedTopics::in_namespace(""), joint_names, session, last_stamp: Time::default() }
+    }
+
+    /// Records the observation of `task`'s current state; returns its stamp, for the action that answers it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn observation(&mut self, task: &dyn crate::envs::Task, obs: &[f64], reward: f64, terminated: bool, truncated: bool,
+                       episode: u64, step: u32) -> Result<Time, RecordingError> {
+        self.last_stamp = Time::now_after(self.last_stamp);
+        let header = Header { stamp: self.last_stamp, frame_id: String::new() };
+        let o = Observation { header: header.clone(), observation: obs.to_vec(), reward, terminated, truncated, episode, step, session: self.session };
+        self.recorder.write(&self.topics.observation, &o, header.stamp.as_nanos())?;
+        let r = task.joint_readings();
+        if !r.position.is_empty() {
+            let j = JointState { header, name: self.joint_names.clone(), position: r.position, velocity: r.velocity, effort: r.effort };
+            self.recorder.write(&self.topics.joint_states, &j, self.last_stamp.as_nanos())?;
+        }
+        Ok(self.last_stamp)
+    }
+
+    pub fn action(&mut self, answers: Time, action: &[f64], q: Option<f32>) -> Result<(), RecordingError> {
+        let a = Action { header: Header { stamp: answers, frame_id: String::new() }, action: action.to_vec(), q: q.map_or(f64::NAN, f64::from) };
+        self.recorder.write(&self.topics.action, &a, answers.as_nanos())
+    }
+
+    pub fn status(&mut self, status: &TrainingStatus) -> Result<(), RecordingError> {
+        self.recorder.write(&self.topics.status, status, status.header.stamp.as_nanos())
+    }
+
+    pub fn finish(self) -> Result<(), RecordingError> {
+        self.recorder.finish()
+    }
+}
+
+/// The topics a namespace's nodes use (`""` for the defaults `/joint_states`, `/fql/...`).
+#[derive(Debug, Clone)]
+pub struct RecordedTopics {
+    pub joint_states: String,
+    pub observation: String,
+    pub action: String,
+    pub status: String,
+}
+
+impl RecordedTopics {
+    pub fn in_namespace(ns: &str) -> RecordedTopics {
+        let ns = ns.trim_end_matches('/');
+        RecordedTopics {
+            joint_states: format!("{ns}/joint_states"),
+            observation: format!("{ns}/fql/observation"),
+            action: format!("{ns}/fql/action"),
+            status: format!("{ns}/fql/status"),
+        }
+    }
+}
+
+/// The FQL messages of a recording, in file order, grouped by namespace (a recording of several simulators
+/// holds one stream per namespace).
+#[derive(Debug, Default)]
+pub struct Recorded {
+    pub info: Option<RecordingInfo>,
+    /// Per namespace: observations and actions in the order recorded.
+    pub streams: BTreeMap<String, Vec<Recorded1>>,
+    pub messages: u64,
+    /// Why reading stopped before the end, if it did (a recording cut off by a crash).
+    pub cut_short: Option<String>,
+}
+
+/// One observation or action of a recording.
+#[derive(Debug, Clone)]
+pub enum Recorded1 {
+    Observation(Observation),
+    Action(Action),
+}
+
+/// Reads every FQL observation and action of an MCAP file: complete files through their chunks, files of a
+/// killed writer up to the last complete chunk. Other topics are skipped; a message that does not decode is
+/// an error naming it.
+pub fn read(path: &Path) -> Result<Recorded, RecordingError> {
+    let bytes = std::fs::read(path).map_err(|source| RecordingError::Read { path: path.into(), source })?;
+    read_bytes(&bytes, path)
+}
+
+pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<Recorded, RecordingError> {
+    let invalid = |message: String| RecordingError::Invalid { path: path.into(), message };
+    let stream = mcap::MessageStream::new_with_options(bytes, enumset::enum_set!(mcap::read::Options::IgnoreEndMagic))
+        .map_err(|e| invalid(format!("is not an MCAP file: {e}")))?;
+    let mut out = Recorded::default();
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                out.cut_short = Some(e.to_string());
+                break;
+            }
+        };
+        out.messages += 1;
+        let schema = m.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
+        let topic = &m.channel.topic;
+        let decode_err = |e: crate::msgs::DecodeError| invalid(format!("message {} on {topic}: {e}", m.sequence));
+        let item = if schema == Observation::type_name() {
+            if out.info.is_none() {
+                out.info = RecordingInfo::from_map(&m.channel.metadata);
+            }
+            Recorded1::Observation(crate::msgs::from_cdr(&m.data).map_err(decode_err)?)
+        } else if schema == Action::type_name() {
+            Recorded1::Action(crate::msgs::from_cdr(&m.data).map_err(decode_err)?)
+        } else {
+            continue;
+        };
+        let ns = topic.strip_suffix("/fql/observation").or_else(|| topic.strip_suffix("/fql/action")).unwrap_or(topic);
+        out.streams.entry(ns.to_string()).or_default().push(item);
+    }
+    if out.messages == 0 && out.cut_short.is_some() {
+        return Err(invalid(format!("is not an MCAP file, or holds no complete chunk: {}", out.cut_short.unwrap())));
+    }
+    Ok(out)
+}
+
+/// The types recorded, for the tools that list them.
+pub fn recorded_types() -> [String; 4] {
+    [Observation::type_name(), Action::type_name(), JointState::type_name(), TrainingStatus::type_name()]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info() -> RecordingInfo {
+        RecordingInfo { task: "Hopper-v4".into(), obs_dim: 2, action_dim: 1, writer: "test".into() }
+    }
+
+    fn write_some(path: &Path, n: u32) {
+        let mut r = Recorder::create_chunked(path, info(), 16 * 1024).unwrap();
+        let t = RecordedTopics::in_namespace("");
+        for i in 0..n {
+            let stamp = Time { sec: 1, nanosec: i };
+            let o = Observation { header: Header { stamp, frame_id: String::new() }, observation: vec![i as f64, 0.5], step: i, ..Default::default() };
+            r.write(&t.observation, &o, stamp.as_nanos()).unwrap();
+            r.write(&t.action, &Action { header: o.header.clone(), action: vec![-(i as f64)], q: 1.0 }, stamp.as_nanos()).unwrap();
+            r.write(&t.joint_states, &JointState::default(), stamp.as_nanos()).unwrap();
+        }
+        r.finish().unwrap();
+    }
+
+    #[test]
+    fn a_recording_reads_back_in_order_with_its_info() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.mcap");
+        write_some(&path, 100);
+        let rec = read(&path).unwrap();
+        assert_eq!(rec.info, Some(info()));
+        assert_eq!(rec.messages, 300);
+        assert!(rec.cut_short.is_none(), "{:?}", rec.cut_short);
+        let s = &rec.streams[""];
+        assert_eq!(s.len(), 200);
+        match (&s[10], &s[11]) {
+            (Recorded1::Observation(o), Recorded1::Action(a)) => {
+                assert_eq!(o.step, 5);
+                assert_eq!(a.action, vec![-5.0]);
+                assert_eq!(a.header.stamp, o.header.stamp);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    /// What a killed writer leaves: the complete chunks read back, the cut is reported, nothing panics.
+    #[test]
+    fn a_truncated_recording_reads_up_to_its_last_complete_chunk() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.mcap");
+        write_some(&path, 3000);
+        let whole = std::fs::read(&path).unwrap();
+        let all = read_bytes(&whole, &path).unwrap().messages;
+        let mut last = 0;
+        for cut in (0..whole.len()).step_by(whole.len() / 97 + 1) {
+            match read_bytes(&whole[..cut], &path) {
+                Ok(r) => {
+                    assert!(r.messages <= all);
+                    assert!(r.messages >= last, "a longer prefix reads no fewer messages");
+                    last = r.messages;
+                }
+                Err(e) => assert!(e.to_string().contains("a.mcap"), "{e}"),
+            }
+        }
+        assert!(last > all / 2, "{last} of {all}");
+        // Garbage is refused by name.
+        assert!(read_bytes(b"not an mcap at all", &path).unwrap_err().to_string().contains("not an MCAP"));
+    }
+}

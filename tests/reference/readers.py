@@ -1,0 +1,58 @@
+"""Independent readers of what fql writes: the Rerun SDK for .rrd files, mcap + mcap-ros2-support for .mcap.
+
+  readers.py rrd PATH INDEX     one JSON object: per column of the recording viewed on timeline INDEX, the
+                                number of rows holding a value and the last value
+  readers.py mcap PATH [TOPIC]  one JSON object: the channels (topic, schema name and encoding, message
+                                encoding), every decoded message of TOPIC (all topics if none), and the error
+                                that ended reading early, if any (a file cut off by a crash)
+"""
+import json
+import sys
+
+
+def rrd(path, index):
+    from rerun.experimental import RrdReader
+
+    table = RrdReader(path).stream().collect().reader(index=index).to_arrow_table()
+    out = {}
+    for name in table.column_names:
+        values = [v for v in table.column(name).to_pylist() if v is not None]
+        out[name] = {"rows": len(values), "last": values[-1] if values else None}
+    print(json.dumps(out, default=str))
+
+
+def plain(value):
+    """A decoded ROS 2 message as JSON-able data."""
+    if hasattr(value, "__slots__"):
+        return {k: plain(getattr(value, k)) for k in value.__slots__}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, float) and value != value:
+        return "nan"
+    return value
+
+
+def mcap(path, topic=None):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    channels, messages, error = {}, [], None
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        try:
+            for schema, channel, message, decoded in reader.iter_decoded_messages(topics=[topic] if topic else None):
+                channels[channel.topic] = {
+                    "schema": schema.name, "schema_encoding": schema.encoding, "message_encoding": channel.message_encoding,
+                    "metadata": dict(channel.metadata),
+                }
+                messages.append({"topic": channel.topic, "log_time": message.log_time, "publish_time": message.publish_time,
+                                 "message": plain(decoded)})
+        except Exception as e:  # a truncated file ends with an error after its last complete chunk
+            error = f"{type(e).__name__}: {e}"
+    print(json.dumps({"channels": channels, "messages": messages, "error": error}))
+
+
+if __name__ == "__main__":
+    {"rrd": rrd, "mcap": mcap}[sys.argv[1]](*sys.argv[2:])

@@ -1,0 +1,262 @@
+//! What a run shows and keeps, read back by independent readers: the `.rrd` of `--rerun save=` opened with
+//! the Rerun SDK (every curve, loss, Figure-5 histogram and point cloud, the friction diagnostic and the moving
+//! robot); the `.mcap` of `--record` decoded with Python `mcap` + `mcap-ros2-support` (from `fql train`, and
+//! from both nodes over real DDS, where what the simulator received equals what the agent published); a
+//! recording cut off by `kill -9` read up to its last complete chunk; offline training from a recording; an
+//! absent viewer that never holds training up.
+
+mod common;
+
+use std::path::Path;
+use std::process::Output;
+use std::time::{Duration, Instant};
+
+use common::{bin, Child, Netns};
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A Hopper run small enough for CI that still exercises every telemetry stream: 200 warm-up steps, an
+/// evaluation of two episodes every 600 steps with the friction diagnostic on, action snapshots every 500.
+const TELEMETRY_SETTINGS: &[&str] = &[
+    "--set", "common.learning_starts=200", "--set", "common.eval_every=600", "--set", "common.eval_episodes=2",
+    "--set", "fql.hidden=64", "--set", "fql.cvae_hidden=64", "--set", "fql.candidates=16", "--set", "fql.target_candidates=4",
+    "--set", "common.batch_size=64",
+    "--set", "telemetry.action_sample_every=500", "--set", "telemetry.action_sample_size=300", "--set", "telemetry.histogram_bins=20",
+    "--set", "telemetry.friction_states=3", "--set", "telemetry.friction_horizon=10", "--set", "telemetry.friction_min_run_steps=0",
+];
+
+fn train(out: &Path, steps: u64, extra: &[&str]) -> Output {
+    common::fql()
+        .args(["train", "--env", "Hopper-v4", "--seed", "1", "--steps", &steps.to_string(), "--out"])
+        .arg(out)
+        .args(TELEMETRY_SETTINGS)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn reader(args: &[&str]) -> serde_json::Value {
+    let script = common::repo().join("tests/reference/readers.py");
+    let o = common::run_ok(std::process::Command::new(common::readers_python()).arg(script).args(args));
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stdout)))
+}
+
+fn rows(table: &serde_json::Value, column: &str) -> u64 {
+    table[column]["rows"].as_u64().unwrap_or_else(|| panic!("no column {column}; columns: {:?}", table.as_object().unwrap().keys().collect::<Vec<_>>()))
+}
+
+fn last_len(table: &serde_json::Value, column: &str) -> usize {
+    rows(table, column);
+    table[column]["last"].as_array().map_or(0, |a| a.len())
+}
+
+#[test]
+fn a_saved_rerun_recording_opens_in_the_rerun_sdk_with_every_entity() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, rrd) = (dir.path().join("run"), dir.path().join("run.rrd"));
+    let o = train(&out, 1200, &["--rerun", &format!("save={}", rrd.display())]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let by_step = reader(&["rrd", rrd.to_str().unwrap(), "step"]);
+    assert!(rows(&by_step, "/train/episode_return:Scalars:scalars") >= 1);
+    assert!(rows(&by_step, "/train/episode_length:Scalars:scalars") >= 1);
+    assert_eq!(rows(&by_step, "/eval/return_mean:Scalars:scalars"), 2, "evaluations at 600 and 1200");
+    assert_eq!(last_len(&by_step, "/eval/returns:Scalars:scalars"), 2, "each episode's return");
+    for c in ["/friction/e_b", "/friction/e_h", "/friction/theta"] {
+        assert_eq!(rows(&by_step, &format!("{c}:Scalars:scalars")), 2, "{c}");
+    }
+    let theta = by_step["/friction/theta:Scalars:scalars"]["last"][0].as_f64().unwrap();
+    assert!((0.0..=std::f64::consts::FRAC_PI_2).contains(&theta), "θ = {theta}");
+    assert!(rows(&by_step, "/train/steps_per_s:Scalars:scalars") >= 1);
+    // Every loss of losses.jsonl is a curve (Q means under q/).
+    let losses = std::fs::read_to_string(out.join("losses.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(losses.lines().last().unwrap()).unwrap();
+    let names: Vec<&String> = last.as_object().unwrap().keys().filter(|k| *k != "step" && *k != "steps_per_s").collect();
+    assert!(names.len() >= 10, "{names:?}");
+    for n in names {
+        let section = if n.starts_with("q1") || n.starts_with("q2") { "q" } else { "loss" };
+        assert!(rows(&by_step, &format!("/{section}/{n}:Scalars:scalars")) >= 1, "{n}");
+    }
+    // Figure 5: per dimension a histogram of 20 bins of buffer actions and of their background vectors, and
+    // both as 300-point clouds.
+    for set in ["buffer", "background"] {
+        for d in 0..3 {
+            let c = format!("/actions/{set}/dim_{d}:BarChart:values");
+            assert!(rows(&by_step, &c) >= 2, "{c}");
+            assert_eq!(last_len(&by_step, &c), 20, "{c}");
+        }
+        assert_eq!(last_len(&by_step, &format!("/actions/cloud/{set}:Points3D:positions")), 300);
+    }
+
+    // The robot: Hopper's shapes (static), moving on the eval_frame timeline during the drawn episodes.
+    let by_frame = reader(&["rrd", rrd.to_str().unwrap(), "eval_frame"]);
+    let robot: Vec<&String> = by_frame.as_object().unwrap().keys().filter(|k| k.starts_with("/robot/")).collect();
+    assert!(robot.iter().any(|k| k.contains(":Capsules3D:")), "{robot:?}");
+    assert!(robot.iter().any(|k| k.contains(":Boxes3D:")), "the floor: {robot:?}");
+    let moving: Vec<&&String> = robot.iter().filter(|k| k.ends_with(":Transform3D:translation")).collect();
+    assert!(moving.len() >= 5, "{moving:?}");
+    let torso = moving.iter().find(|k| k.contains("torso")).expect("the torso moves");
+    assert!(rows(&by_frame, torso) >= 20, "frames of two drawn evaluation episodes");
+}
+
+#[test]
+fn an_absent_viewer_never_holds_training_up() {
+    let dir = tempfile::tempdir().unwrap();
+    // A loopback port that nothing listens on.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let start = Instant::now();
+    let o = train(&dir.path().join("run"), 700, &["--rerun", &format!("connect=127.0.0.1:{port}")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(start.elapsed() < Duration::from_secs(240), "{:?}", start.elapsed());
+    assert!(dir.path().join("run/checkpoint/LATEST").is_file());
+    // A bad target is refused before anything starts.
+    let bad = train(&dir.path().join("bad"), 10, &["--rerun", "show"]);
+    assert!(!bad.status.success());
+    assert!(stderr(&bad).contains("save=PATH.rrd"), "{}", stderr(&bad));
+}
+
+fn actions_of(decoded: &serde_json::Value, topic: &str) -> Vec<(u64, Vec<f64>)> {
+    decoded["messages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|m| m["topic"] == topic)
+        .map(|m| {
+            let s = &m["message"]["header"]["stamp"];
+            let stamp = s["sec"].as_u64().unwrap() * 1_000_000_000 + s["nanosec"].as_u64().unwrap();
+            (stamp, m["message"]["action"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect())
+        })
+        .collect()
+}
+
+#[test]
+fn a_recording_of_fql_train_decodes_with_mcap_ros2_and_trains_offline() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("run.mcap");
+    let o = train(&dir.path().join("online"), 1000, &["--record", rec.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let d = reader(&["mcap", rec.to_str().unwrap()]);
+    assert!(d["error"].is_null(), "{}", d["error"]);
+    let ch = &d["channels"];
+    for (topic, schema) in [("/fql/observation", "fql_msgs/msg/Observation"), ("/fql/action", "fql_msgs/msg/Action"),
+                            ("/joint_states", "sensor_msgs/msg/JointState"), ("/fql/status", "fql_msgs/msg/TrainingStatus")] {
+        assert_eq!(ch[topic]["schema"], schema, "{topic}: {}", ch);
+        assert_eq!(ch[topic]["schema_encoding"], "ros2msg");
+        assert_eq!(ch[topic]["message_encoding"], "cdr");
+    }
+    assert_eq!(ch["/fql/observation"]["metadata"]["fql.task"], "Hopper-v4");
+    let actions = actions_of(&d, "/fql/action");
+    assert_eq!(actions.len(), 1000, "one action per environment step");
+    assert!(actions.iter().all(|(_, a)| a.len() == 3 && a.iter().all(|v| (-1.0..=1.0).contains(v))));
+    let messages = d["messages"].as_array().unwrap();
+    let joints = messages.iter().find(|m| m["topic"] == "/joint_states").unwrap();
+    assert_eq!(joints["message"]["name"].as_array().unwrap().len(), 6, "{joints}");
+    // Each action answers an observation: its stamp is one of theirs.
+    let obs_stamps: std::collections::HashSet<u64> = messages.iter().filter(|m| m["topic"] == "/fql/observation")
+        .map(|m| m["publish_time"].as_u64().unwrap()).collect();
+    assert!(actions.iter().all(|(s, _)| obs_stamps.contains(s)));
+
+    // Offline: the recording's 1000 transitions fill the buffer; 300 gradient steps train on them.
+    let off = dir.path().join("offline");
+    let o = common::fql()
+        .args(["train", "--env", "Hopper-v4", "--steps", "600", "--offline", rec.to_str().unwrap(), "--out", off.to_str().unwrap()])
+        .args(TELEMETRY_SETTINGS)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("offline: 1000 transitions"), "{}", stderr(&o));
+    let evals = std::fs::read_to_string(off.join("evaluations.jsonl")).unwrap();
+    assert_eq!(evals.lines().count(), 1, "{evals}");
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(off.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run["offline"], rec.to_str().unwrap());
+
+    // A recording of another task is refused, naming both.
+    let o = common::fql()
+        .args(["train", "--env", "Walker2d-v4", "--steps", "10", "--offline", rec.to_str().unwrap(), "--out"])
+        .arg(dir.path().join("walker"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("is of Hopper-v4") && stderr(&o).contains("Walker2d-v4"), "{}", stderr(&o));
+    // Not a recording at all.
+    std::fs::write(dir.path().join("junk.mcap"), b"junk").unwrap();
+    let o = common::fql()
+        .args(["train", "--env", "Hopper-v4", "--steps", "10", "--offline"])
+        .arg(dir.path().join("junk.mcap"))
+        .arg("--out")
+        .arg(dir.path().join("junk"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not an MCAP file"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_recording_killed_with_sigkill_reads_up_to_its_last_complete_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("killed.mcap");
+    // Random warm-up actions only: thousands of steps per second, chunks closed every second.
+    let mut run = Child::spawn(
+        common::fql()
+            .args(["train", "--env", "Hopper-v4", "--steps", "10000000", "--record", rec.to_str().unwrap(), "--out"])
+            .arg(dir.path().join("run"))
+            .args(["--set", "common.learning_starts=100000000", "--set", "common.eval_every=100000000"]),
+    );
+    let start = Instant::now();
+    while std::fs::metadata(&rec).map_or(0, |m| m.len()) < 400_000 {
+        assert!(start.elapsed() < Duration::from_secs(120), "the recording does not grow");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let pid = run.0.as_ref().unwrap().id() as i32;
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    run.wait(10);
+
+    let d = reader(&["mcap", rec.to_str().unwrap(), "/fql/action"]);
+    let actions = actions_of(&d, "/fql/action");
+    assert!(actions.len() > 1000, "{} actions; {}", actions.len(), d["error"]);
+    assert!(actions.iter().all(|(_, a)| a.len() == 3));
+    // Our own reader keeps the same transitions and trains on them.
+    let o = common::fql()
+        .args(["train", "--env", "Hopper-v4", "--steps", "200", "--offline", rec.to_str().unwrap(), "--out"])
+        .arg(dir.path().join("offline"))
+        .args(TELEMETRY_SETTINGS)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("ends early"), "{}", stderr(&o));
+}
+
+#[test]
+fn both_nodes_record_over_dds_and_the_simulator_received_what_the_agent_published() {
+    let dir = tempfile::tempdir().unwrap();
+    let (sim_rec, agent_rec) = (dir.path().join("sim.mcap"), dir.path().join("agent.mcap"));
+    let ns = Netns::new("rec");
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", "2", "--record", sim_rec.to_str().unwrap()]));
+    let mut agent = Child::spawn(
+        ns.command(bin("fql_agent"))
+            .args(["--env", "Hopper-v4", "--seed", "2", "--steps", "400", "--record", agent_rec.to_str().unwrap(), "--out"])
+            .arg(dir.path().join("agent"))
+            .args(TELEMETRY_SETTINGS),
+    );
+    let out = agent.wait(300);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let out = sim.interrupt(10);
+    assert!(out.status.success(), "{}", stderr(&out));
+
+    let (s, a) = (reader(&["mcap", sim_rec.to_str().unwrap()]), reader(&["mcap", agent_rec.to_str().unwrap()]));
+    assert!(s["error"].is_null() && a["error"].is_null(), "{} {}", s["error"], a["error"]);
+    let published = actions_of(&a, "/fql/action");
+    let received = actions_of(&s, "/fql/action");
+    assert!(published.len() >= 400, "{}", published.len());
+    let sent: std::collections::HashMap<u64, Vec<f64>> = published.iter().cloned().collect();
+    for (stamp, action) in &received {
+        assert_eq!(sent.get(stamp), Some(action), "the simulator received an action the agent did not publish");
+    }
+    assert!(received.len() >= 400, "{}", received.len());
+    assert!(s["channels"]["/joint_states"]["schema"] == "sensor_msgs/msg/JointState");
+    assert!(a["channels"]["/fql/status"]["schema"] == "fql_msgs/msg/TrainingStatus");
+    drop(ns);
+}
