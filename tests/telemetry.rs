@@ -85,7 +85,9 @@ fn a_saved_rerun_recording_opens_in_the_rerun_sdk_with_every_entity() {
         for d in 0..3 {
             let c = format!("/actions/{set}/dim_{d}:BarChart:values");
             assert!(rows(&by_step, &c) >= 2, "{c}");
-            assert_eq!(last_len(&by_step, &c), 20, "{c}");
+            let counts: Vec<f64> = by_step[&c]["last"][0]["buffer"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert_eq!(counts.len(), 20, "{c}");
+            assert_eq!(counts.iter().sum::<f64>(), 300.0, "{c}: every sampled action counted once");
         }
         assert_eq!(last_len(&by_step, &format!("/actions/cloud/{set}:Points3D:positions")), 300);
     }
@@ -206,10 +208,12 @@ fn a_recording_killed_with_sigkill_reads_up_to_its_last_complete_chunk() {
             .args(["--set", "common.learning_starts=100000000", "--set", "common.eval_every=100000000"]),
     );
     let start = Instant::now();
-    while std::fs::metadata(&rec).map_or(0, |m| m.len()) < 400_000 {
-        assert!(start.elapsed() < Duration::from_secs(120), "the recording does not grow");
-        std::thread::sleep(Duration::from_millis(100));
+    while std::fs::metadata(&rec).map_or(0, |m| m.len()) == 0 {
+        assert!(start.elapsed() < Duration::from_secs(120), "no recording");
+        std::thread::sleep(Duration::from_millis(50));
     }
+    // Chunks close at least every second: a few seconds in, several are complete and one is open.
+    std::thread::sleep(Duration::from_millis(3500));
     let pid = run.0.as_ref().unwrap().id() as i32;
     unsafe { libc::kill(pid, libc::SIGKILL) };
     run.wait(10);
@@ -257,6 +261,6 @@ fn both_nodes_record_over_dds_and_the_simulator_received_what_the_agent_publishe
     }
     assert!(received.len() >= 400, "{}", received.len());
     assert!(s["channels"]["/joint_states"]["schema"] == "sensor_msgs/msg/JointState");
-    assert!(a["channels"]["/fql/status"]["schema"] == "fql_msgs/msg/TrainingStatus");
+    assert!(a["channels"]["/fql/observation"]["schema"] == "fql_msgs/msg/Observation");
     drop(ns);
 }

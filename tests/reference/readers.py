@@ -38,20 +38,34 @@ def mcap(path, topic=None):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    channels, messages, error = {}, [], None
+    channels, messages, error, linear = {}, [], None, False
     with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
         try:
-            for schema, channel, message, decoded in reader.iter_decoded_messages(topics=[topic] if topic else None):
-                channels[channel.topic] = {
-                    "schema": schema.name, "schema_encoding": schema.encoding, "message_encoding": channel.message_encoding,
-                    "metadata": dict(channel.metadata),
-                }
-                messages.append({"topic": channel.topic, "log_time": message.log_time, "publish_time": message.publish_time,
-                                 "message": plain(decoded)})
-        except Exception as e:  # a truncated file ends with an error after its last complete chunk
+            read(make_reader(f, decoder_factories=[DecoderFactory()]), topic, channels, messages)
+        except Exception as e:
             error = f"{type(e).__name__}: {e}"
-    print(json.dumps({"channels": channels, "messages": messages, "error": error}))
+    if error and not messages:
+        # No summary to seek with (a file cut off by a crash): read it linearly, as `mcap recover` does.
+        from mcap.stream_reader import StreamReader  # noqa: F401 (the linear reader's record source)
+        from mcap.reader import NonSeekingReader
+
+        linear, error = True, None
+        with open(path, "rb") as f:
+            try:
+                read(NonSeekingReader(f, decoder_factories=[DecoderFactory()]), topic, channels, messages)
+            except Exception as e:  # a truncated file ends with an error after its last complete chunk
+                error = f"{type(e).__name__}: {e}"
+    print(json.dumps({"channels": channels, "messages": messages, "error": error, "linear": linear}))
+
+
+def read(reader, topic, channels, messages):
+    for schema, channel, message, decoded in reader.iter_decoded_messages(topics=[topic] if topic else None, log_time_order=False):
+        channels[channel.topic] = {
+            "schema": schema.name, "schema_encoding": schema.encoding, "message_encoding": channel.message_encoding,
+            "metadata": dict(channel.metadata),
+        }
+        messages.append({"topic": channel.topic, "log_time": message.log_time, "publish_time": message.publish_time,
+                         "message": plain(decoded)})
 
 
 if __name__ == "__main__":
