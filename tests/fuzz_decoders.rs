@@ -2,7 +2,9 @@
 //! (manifest, LATEST, tensors, replay buffer, trainer state) and `fql replay` cases. Inputs are valid
 //! encodings mutated at random (bytes flipped, inserted, deleted, truncated, lengths made huge), from a fixed
 //! seed so a failure repeats. Every input must decode or be refused; none may panic or allocate without
-//! bound.
+//! bound. The MCAP case found that the `mcap` crate's own chunk reader reserves whatever a record inside a
+//! chunk claims; recordings are therefore read record by record with each chunk decompressed within bounds
+//! (`telemetry::recording::read_bytes`).
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::{Duration, Instant};
@@ -14,7 +16,10 @@ use rand_chacha::ChaCha8Rng;
 use fql::envs::Task;
 use fql::msgs::{Action, JointState, Observation, TrainingStatus};
 
-const BUDGET: Duration = Duration::from_millis(1500);
+/// Per decoder; `FQL_FUZZ_SECONDS` sets a longer one for a deeper search by hand.
+fn budget() -> Duration {
+    std::env::var("FQL_FUZZ_SECONDS").ok().and_then(|s| s.parse().ok()).map_or(Duration::from_millis(1500), Duration::from_secs_f64)
+}
 
 fn mutate(rng: &mut ChaCha8Rng, seed: &[u8]) -> Vec<u8> {
     let mut b = seed.to_vec();
@@ -41,7 +46,7 @@ fn fuzz(name: &str, seeds: &[Vec<u8>], mut decode: impl FnMut(&[u8])) -> usize {
     let mut rng = ChaCha8Rng::seed_from_u64(0xF022);
     let start = Instant::now();
     let mut n = 0;
-    while start.elapsed() < BUDGET {
+    while start.elapsed() < budget() {
         let input = mutate(&mut rng, &seeds[n % seeds.len()]);
         if catch_unwind(AssertUnwindSafe(|| decode(&input))).is_err() {
             panic!("{name}: decoder panicked on input {input:?}");
@@ -117,4 +122,34 @@ fn checkpoint_files() {
     }
     // Untouched again, it loads.
     fql::train::run::restore_agent(&run.join("checkpoint"), &spec).unwrap();
+}
+
+/// Recordings for offline training: a small MCAP of every FQL topic, mutated; reading it and pairing its
+/// transitions refuse or succeed.
+#[test]
+fn mcap_recordings() {
+    use fql::msgs::{Header, Time};
+    use fql::telemetry::recording::{read_bytes, RecordedTopics, Recorder, RecordingInfo};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seed.mcap");
+    let spec = fql::envs::GymTask::new(fql::envs::TaskId::Hopper, Default::default()).unwrap().spec().clone();
+    let info = RecordingInfo { task: spec.name.clone(), obs_dim: spec.obs_dim, action_dim: spec.action_dim, writer: "fuzz".into() };
+    let mut rec = Recorder::create(&path, info).unwrap();
+    let t = RecordedTopics::in_namespace("");
+    for step in 0..40u32 {
+        let header = Header { stamp: Time { sec: 1, nanosec: step }, frame_id: String::new() };
+        let obs = Observation { header: header.clone(), observation: vec![0.5; 11], step, session: 3, ..Default::default() };
+        rec.write(&t.observation, &obs, u64::from(step)).unwrap();
+        rec.write(&t.action, &Action { header, action: vec![0.1, -0.2, 0.3], q: 1.0 }, u64::from(step)).unwrap();
+    }
+    rec.write(&t.status, &TrainingStatus::default(), 99).unwrap();
+    rec.finish().unwrap();
+    let seed = std::fs::read(&path).unwrap();
+    let whole = read_bytes(&seed, &path).unwrap();
+    assert_eq!(fql::train::offline::transitions(&whole, &spec).unwrap().transitions.len(), 39);
+    fuzz("mcap", &[seed], |b| {
+        if let Ok(r) = read_bytes(b, &path) {
+            drop(fql::train::offline::transitions(&r, &spec));
+        }
+    });
 }

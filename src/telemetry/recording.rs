@@ -275,40 +275,113 @@ pub fn read(path: &Path) -> Result<Recorded, RecordingError> {
     read_bytes(&bytes, path)
 }
 
+/// The largest chunk this reader decompresses: a bound on memory that a lying size field cannot move (the
+/// writers of ROS 2 recordings use chunks of a few MiB).
+const MAX_CHUNK: u64 = 1 << 30;
+
 pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<Recorded, RecordingError> {
     let invalid = |message: String| RecordingError::Invalid { path: path.into(), message };
-    let stream = mcap::MessageStream::new_with_options(bytes, enumset::enum_set!(mcap::read::Options::IgnoreEndMagic))
+    // Records are read one by one and each chunk is decompressed here, within its declared size and
+    // [`MAX_CHUNK`], so that every length a file states is checked against the bytes really there.
+    let records = mcap::read::LinearReader::new_with_options(bytes, enumset::enum_set!(mcap::read::Options::IgnoreEndMagic))
         .map_err(|e| invalid(format!("is not an MCAP file: {e}")))?;
-    let mut out = Recorded::default();
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                out.cut_short = Some(e.to_string());
-                break;
+    let mut reader = Reader::default();
+    for record in records {
+        let outcome = record.map_err(|e| e.to_string()).and_then(|r| match r {
+            mcap::records::Record::Chunk { header, data } => {
+                let content = decompress(&header, &data)?;
+                mcap::read::LinearReader::sans_magic(&content).try_for_each(|r| reader.take(r.map_err(|e| e.to_string())?))
             }
-        };
-        out.messages += 1;
-        let schema = m.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
-        let topic = &m.channel.topic;
-        let decode_err = |e: crate::msgs::DecodeError| invalid(format!("message {} on {topic}: {e}", m.sequence));
-        let item = if schema == Observation::type_name() {
-            if out.info.is_none() {
-                out.info = RecordingInfo::from_map(&m.channel.metadata);
-            }
-            Recorded1::Observation(crate::msgs::from_cdr(&m.data).map_err(decode_err)?)
-        } else if schema == Action::type_name() {
-            Recorded1::Action(crate::msgs::from_cdr(&m.data).map_err(decode_err)?)
-        } else {
-            continue;
-        };
-        let ns = topic.strip_suffix("/fql/observation").or_else(|| topic.strip_suffix("/fql/action")).unwrap_or(topic);
-        out.streams.entry(ns.to_string()).or_default().push(item);
+            other => reader.take(other),
+        });
+        if let Err(e) = outcome {
+            reader.out.cut_short = Some(e);
+            break;
+        }
     }
+    let mut out = reader.out;
     if out.messages == 0 && out.cut_short.is_some() {
         return Err(invalid(format!("is not an MCAP file, or holds no complete chunk: {}", out.cut_short.unwrap())));
     }
+    let decode_errors = std::mem::take(&mut reader.decode_error);
+    if let Some(e) = decode_errors {
+        return Err(invalid(e));
+    }
+    out.streams.retain(|_, v| !v.is_empty());
     Ok(out)
+}
+
+fn decompress<'a>(header: &mcap::records::ChunkHeader, data: &'a [u8]) -> Result<std::borrow::Cow<'a, [u8]>, String> {
+    if header.uncompressed_size > MAX_CHUNK {
+        return Err(format!("a chunk claims {} bytes, more than this reader's limit of {MAX_CHUNK}", header.uncompressed_size));
+    }
+    match header.compression.as_str() {
+        "" => Ok(std::borrow::Cow::Borrowed(data)),
+        "zstd" => {
+            use std::io::Read;
+            let mut out = Vec::new();
+            let decoder = zstd::stream::read::Decoder::new(data).map_err(|e| format!("zstd chunk: {e}"))?;
+            decoder.take(header.uncompressed_size).read_to_end(&mut out).map_err(|e| format!("zstd chunk: {e}"))?;
+            if out.len() as u64 != header.uncompressed_size {
+                return Err(format!("a chunk holds {} bytes, its header says {}", out.len(), header.uncompressed_size));
+            }
+            Ok(std::borrow::Cow::Owned(out))
+        }
+        other => Err(format!("chunks compressed with {other:?} are not supported (only zstd and none)")),
+    }
+}
+
+/// Links channels to their schemas and keeps the FQL messages, as records arrive.
+#[derive(Default)]
+struct Reader {
+    schemas: HashMap<u16, String>,
+    channels: HashMap<u16, (String, String, BTreeMap<String, String>)>,
+    out: Recorded,
+    /// The first FQL message that did not decode: the file is not what it says.
+    decode_error: Option<String>,
+}
+
+impl Reader {
+    fn take(&mut self, record: mcap::records::Record<'_>) -> Result<(), String> {
+        use mcap::records::Record;
+        match record {
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, header.name);
+            }
+            Record::Channel(c) => {
+                let schema = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                self.channels.insert(c.id, (c.topic, schema, c.metadata));
+            }
+            Record::Message { header, data } => {
+                let Some((topic, schema, metadata)) = self.channels.get(&header.channel_id) else {
+                    return Err(format!("message {} is on channel {}, which was never defined", header.sequence, header.channel_id));
+                };
+                self.out.messages += 1;
+                let item = if *schema == Observation::type_name() {
+                    if self.out.info.is_none() {
+                        self.out.info = RecordingInfo::from_map(metadata);
+                    }
+                    crate::msgs::from_cdr(&data).map(Recorded1::Observation)
+                } else if *schema == Action::type_name() {
+                    crate::msgs::from_cdr(&data).map(Recorded1::Action)
+                } else {
+                    return Ok(());
+                };
+                match item {
+                    Ok(item) => {
+                        let ns = topic.strip_suffix("/fql/observation").or_else(|| topic.strip_suffix("/fql/action")).unwrap_or(topic);
+                        self.out.streams.entry(ns.to_string()).or_default().push(item);
+                    }
+                    Err(e) => {
+                        self.decode_error.get_or_insert_with(|| format!("message {} on {topic}: {e}", header.sequence));
+                        return Err(e.to_string());
+                    }
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
 }
 
 /// The types recorded, for the tools that list them.

@@ -179,7 +179,7 @@ impl Viewer {
                     let counts = histogram(values.iter().skip(d).step_by(dim).copied(), bins);
                     rec.log(
                         format!("actions/{set}/dim_{d}"),
-                        &rerun::BarChart::new(counts).with_abscissa(centres.clone()).with_color(set_color(set)),
+                        &rerun::BarChart::new(counts).with_abscissa(centres.clone()).with_widths(vec![2.0 / bins as f32; bins]).with_color(set_color(set)),
                     )?;
                 }
                 let points: Vec<[f32; 3]> =
@@ -201,8 +201,9 @@ impl Viewer {
                     (g.rgba[0] * 255.0) as u8, (g.rgba[1] * 255.0) as u8, (g.rgba[2] * 255.0) as u8, (g.rgba[3].max(0.3) * 255.0) as u8);
                 match g.shape {
                     GeomShape::Plane { half } => {
-                        // MuJoCo's infinite planes have size 0: draw a floor of 10 m.
-                        let h = |x: f64| if x > 0.0 { x as f32 } else { 5.0 };
+                        // A floor of at most 10 m square (MuJoCo's infinite planes have size 0), so that the
+                        // viewer's camera frames the robot rather than the floor.
+                        let h = |x: f64| if x > 0.0 { (x as f32).min(5.0) } else { 5.0 };
                         rec.log_static(path, &rerun::Boxes3D::from_half_sizes([(h(half[0]), h(half[1]), 0.001)]).with_colors([color]))?
                     }
                     GeomShape::Sphere { radius } => {
