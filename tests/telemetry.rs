@@ -119,6 +119,51 @@ fn an_absent_viewer_never_holds_training_up() {
     assert!(stderr(&bad).contains("save=PATH.rrd"), "{}", stderr(&bad));
 }
 
+/// A real Rerun receiver (`rerun --save`, the viewer's own gRPC server writing what it receives) gets the
+/// stream of `--rerun connect`; killed in the middle of the next run, it costs that run nothing.
+#[test]
+fn a_real_viewer_receives_the_stream_and_vanishing_costs_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let rerun = common::readers_python().with_file_name("rerun");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string();
+    let receive = |file: &Path| {
+        let child = Child::spawn(std::process::Command::new(&rerun).args(["--bind", "127.0.0.1", "--port", &port, "--save"]).arg(file));
+        // Listening once it answers on the port.
+        let start = Instant::now();
+        while std::net::TcpStream::connect(format!("127.0.0.1:{port}")).is_err() {
+            assert!(start.elapsed() < Duration::from_secs(60), "rerun does not listen");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        child
+    };
+    let connect = format!("connect=127.0.0.1:{port}");
+
+    let got = dir.path().join("got.rrd");
+    let mut viewer = receive(&got);
+    let o = train(&dir.path().join("a"), 700, &["--rerun", &connect]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    viewer.interrupt(10);
+    let by_step = reader(&["rrd", got.to_str().unwrap(), "step"]);
+    assert_eq!(rows(&by_step, "/eval/return_mean:Scalars:scalars"), 1);
+    assert!(rows(&by_step, "/train/episode_return:Scalars:scalars") >= 1);
+
+    let mut viewer = receive(&dir.path().join("cut.rrd"));
+    let mut run = Child::spawn(common::fql()
+        .args(["train", "--env", "Hopper-v4", "--seed", "1", "--steps", "2400", "--rerun", &connect, "--out"])
+        .arg(dir.path().join("b"))
+        .args(TELEMETRY_SETTINGS));
+    let start = Instant::now();
+    while !dir.path().join("b/evaluations.jsonl").is_file() || std::fs::read_to_string(dir.path().join("b/evaluations.jsonl")).unwrap().is_empty() {
+        assert!(start.elapsed() < Duration::from_secs(300) && run.is_running(), "no first evaluation");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let pid = viewer.0.as_ref().unwrap().id() as i32;
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let o = run.wait(600);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(dir.path().join("b/evaluations.jsonl")).unwrap().lines().count(), 4);
+}
+
 fn actions_of(decoded: &serde_json::Value, topic: &str) -> Vec<(u64, Vec<f64>)> {
     decoded["messages"]
         .as_array()
