@@ -147,7 +147,7 @@ fn a_real_viewer_receives_the_stream_and_vanishing_costs_nothing() {
     assert_eq!(rows(&by_step, "/eval/return_mean:Scalars:scalars"), 1);
     assert!(rows(&by_step, "/train/episode_return:Scalars:scalars") >= 1);
 
-    let mut viewer = receive(&dir.path().join("cut.rrd"));
+    let viewer = receive(&dir.path().join("cut.rrd"));
     let mut run = Child::spawn(common::fql()
         .args(["train", "--env", "Hopper-v4", "--seed", "1", "--steps", "2400", "--rerun", &connect, "--out"])
         .arg(dir.path().join("b"))

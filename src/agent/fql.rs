@@ -3,40 +3,18 @@
 
 use std::collections::HashMap;
 
-use candle_core::{DType, Device, Result, Tensor, Var};
-use candle_nn::VarMap;
-use rand::{Rng, SeedableRng};
+use candle_core::{DType, Result, Tensor};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{Background, CommonConfig, FqlConfig, TcMode};
 use super::cvae::{kl_to_standard_normal, normal, tc_pairs, ContrastiveVae, Discriminator};
-use super::nets::{copy_into, soft_update, Adam, Mlp, OutputActivation, ParamInit};
+use super::nets::{argmax, argmin, cat, copy_into, repeat_rows, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use super::params::LearnerParams;
 use super::orthonormal;
 use super::replay_buffer::{Batch, ReplayBuffer};
 use super::{ActOutput, Learner, Losses};
-
-/// Twin critics `Q1, Q2` on `[s, a]`.
-pub struct TwinCritic {
-    pub q1: Mlp,
-    pub q2: Mlp,
-}
-
-impl TwinCritic {
-    fn new<R: Rng>(init: &mut ParamInit<'_, R>, name: &str, inputs: usize, hidden: usize) -> Result<TwinCritic> {
-        let sizes = [inputs, hidden, hidden, 1];
-        Ok(TwinCritic {
-            q1: Mlp::new(init, &format!("{name}.q1"), &sizes, true, OutputActivation::Identity)?,
-            q2: Mlp::new(init, &format!("{name}.q2"), &sizes, true, OutputActivation::Identity)?,
-        })
-    }
-
-    fn vars(&self) -> Vec<Var> {
-        let mut v = self.q1.vars();
-        v.extend(self.q2.vars());
-        v
-    }
-}
 
 /// Wall time spent in each part of acting and training, summed over steps (for `fql bench train-step`).
 #[derive(Debug, Clone, Default)]
@@ -124,8 +102,7 @@ pub struct Fql {
     pub common: CommonConfig,
     obs_dim: usize,
     act_dim: usize,
-    device: Device,
-    params: VarMap,
+    p: LearnerParams,
     pub critic: TwinCritic,
     critic_target: TwinCritic,
     pub actor: Mlp,
@@ -136,36 +113,9 @@ pub struct Fql {
     opt_actor: Adam,
     opt_cvae: Adam,
     opt_discriminator: Adam,
-    rng: ChaCha8Rng,
-    train_steps: u64,
     batch: Batch,
     /// When set, each part of acting and training adds its wall time here.
     pub profile: Option<PartTimes>,
-}
-
-fn cat(parts: &[&Tensor]) -> Result<Tensor> {
-    Tensor::cat(parts, 1)
-}
-
-/// Each row of `x` repeated `k` times in a row: `(n, f) → (n·k, f)`.
-fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
-    let (n, f) = x.dims2()?;
-    x.unsqueeze(1)?.broadcast_as((n, k, f))?.contiguous()?.reshape((n * k, f))
-}
-
-/// Rows `[s_i, parts...]` where row `r` pairs state `r / k` with row `r` of each part (`(values, width)`).
-fn rows_with_state(states: &[f32], obs_dim: usize, k: usize, parts: &[(&[f32], usize)]) -> Vec<f32> {
-    let rows = states.len() / obs_dim * k;
-    let width = obs_dim + parts.iter().map(|p| p.1).sum::<usize>();
-    let mut x = Vec::with_capacity(rows * width);
-    for r in 0..rows {
-        let i = r / k;
-        x.extend_from_slice(&states[i * obs_dim..(i + 1) * obs_dim]);
-        for (values, w) in parts {
-            x.extend_from_slice(&values[r * w..(r + 1) * w]);
-        }
-    }
-    x
 }
 
 impl Fql {
@@ -173,14 +123,12 @@ impl Fql {
         if act_dim < 2 && cfg.background != Background::Zero {
             candle_core::bail!("FQL's orthonormal background needs at least two action dimensions");
         }
-        let device = Device::Cpu;
-        let params = VarMap::new();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (p, mut init_rng) = LearnerParams::new(seed);
         let latent = cfg.latent_per_action_dim * act_dim;
-        let mut init = ParamInit { map: &params, rng: &mut rng, device: &device };
+        let mut init = p.init(&mut init_rng);
         let sa = obs_dim + act_dim;
-        let critic = TwinCritic::new(&mut init, "critic", sa, cfg.hidden)?;
-        let critic_target = TwinCritic::new(&mut init, "critic_target", sa, cfg.hidden)?;
+        let critic = TwinCritic::new(&mut init, "critic", sa, &[cfg.hidden, cfg.hidden])?;
+        let critic_target = TwinCritic::new(&mut init, "critic_target", sa, &[cfg.hidden, cfg.hidden])?;
         let actor_sizes = [sa, cfg.hidden, cfg.hidden, act_dim];
         let actor = Mlp::new(&mut init, "actor", &actor_sizes, true, OutputActivation::Tanh)?;
         let actor_target = Mlp::new(&mut init, "actor_target", &actor_sizes, true, OutputActivation::Tanh)?;
@@ -197,16 +145,13 @@ impl Fql {
             common,
             obs_dim,
             act_dim,
-            device,
-            params,
+            p,
             critic,
             critic_target,
             actor,
             actor_target,
             cvae,
             discriminator,
-            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_F0C1),
-            train_steps: 0,
             batch: Batch::default(),
             profile: None,
         })
@@ -221,7 +166,7 @@ impl Fql {
     }
 
     pub fn train_steps(&self) -> u64 {
-        self.train_steps
+        self.p.train_steps
     }
 
     /// Decoder samples `ã` for `k` rows per state (`states` is `n × S`): `z, s̄ ~ N(0, I)` clipped to
@@ -232,8 +177,8 @@ impl Fql {
         let draw = |rng: &mut ChaCha8Rng| -> Vec<f32> {
             (0..rows * latent).map(|_| rng.sample::<f32, _>(StandardNormal).clamp(-1.0, 1.0)).collect()
         };
-        let z = draw(&mut self.rng);
-        let salient = draw(&mut self.rng);
+        let z = draw(&mut self.p.rng);
+        let salient = draw(&mut self.p.rng);
         let x = rows_with_state(states, self.obs_dim, k, &[(&z, latent), (&salient, latent)]);
         let mut tilde = Vec::new();
         self.cvae.decoder.infer(&x, rows, &mut tilde)?;
@@ -267,18 +212,18 @@ impl Fql {
     fn background_step(&self, s: &Tensor, batch: &Batch) -> Result<(Tensor, Tensor)> {
         let (n, d) = (batch.n, self.act_dim);
         match self.cfg.background {
-            Background::Zero => Ok((s.clone(), Tensor::zeros((n, d), DType::F32, &self.device)?)),
+            Background::Zero => Ok((s.clone(), Tensor::zeros((n, d), DType::F32, &self.p.device)?)),
             Background::Augmentation => {
                 let k = d - 1;
                 let mut basis = vec![0.0f32; n * k * d];
                 for (row, out) in batch.action.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
                     orthonormal::complement(row, out);
                 }
-                Ok((repeat_rows(s, k)?, Tensor::from_vec(basis, (n * k, d), &self.device)?))
+                Ok((repeat_rows(s, k)?, Tensor::from_vec(basis, (n * k, d), &self.p.device)?))
             }
             Background::Critic => {
                 let chosen = self.critic_chosen_background(&batch.obs, &batch.action)?;
-                Ok((s.clone(), Tensor::from_vec(chosen, (n, d), &self.device)?))
+                Ok((s.clone(), Tensor::from_vec(chosen, (n, d), &self.p.device)?))
             }
         }
     }
@@ -309,17 +254,17 @@ impl Fql {
     fn update_cvae(&mut self, s: &Tensor, a: &Tensor, s_b: &Tensor, v: &Tensor, losses: &mut Losses) -> Result<()> {
         let (n, nb, latent) = (s.dims()[0], s_b.dims()[0], self.cvae.latent);
         let target = cat(&[s, a])?;
-        let salient = self.cvae.salient.encode(&target, &normal(&mut self.rng, n, latent, &self.device)?)?;
+        let salient = self.cvae.salient.encode(&target, &normal(&mut self.p.rng, n, latent, &self.p.device)?)?;
         // The irrelevant encoder and the decoder take the target and background rows in one pass each: one
         // product over n + nb rows instead of two, and no gradient sums across two calls. The noise is drawn
         // in the same order as for separate passes (salient, then z_t, then z_b).
-        let noise_t = normal(&mut self.rng, n, latent, &self.device)?;
-        let noise_b = normal(&mut self.rng, nb, latent, &self.device)?;
+        let noise_t = normal(&mut self.p.rng, n, latent, &self.p.device)?;
+        let noise_b = normal(&mut self.p.rng, nb, latent, &self.p.device)?;
         let both = Tensor::cat(&[&target, &cat(&[s_b, v])?], 0)?;
         let z = self.cvae.irrelevant.encode(&both, &Tensor::cat(&[&noise_t, &noise_b], 0)?)?;
         let (z_t, z_b) = (z.rows(0, n)?, z.rows(n, nb)?);
         let d = self.act_dim as f64;
-        let no_salient = Tensor::zeros((nb, latent), DType::F32, &self.device)?;
+        let no_salient = Tensor::zeros((nb, latent), DType::F32, &self.p.device)?;
         let recon = self.cvae.decode(&Tensor::cat(&[s, s_b], 0)?, &z.sample, &Tensor::cat(&[&salient.sample, &no_salient], 0)?)?;
         let (recon_t, recon_b) = (recon.narrow(0, 0, n)?, recon.narrow(0, n, nb)?);
         let rec_t = (candle_nn::loss::mse(&recon_t, a)? * d)?;
@@ -378,7 +323,7 @@ impl Fql {
     fn update_actor(&mut self, s: &Tensor, losses: &mut Losses) -> Result<()> {
         let n = s.dims()[0];
         let tilde = self.decode_samples(&s.flatten_all()?.to_vec1::<f32>()?, 1)?;
-        let tilde = Tensor::from_vec(tilde, (n, self.act_dim), &self.device)?;
+        let tilde = Tensor::from_vec(tilde, (n, self.act_dim), &self.p.device)?;
         let a = self.actor.forward(&cat(&[s, &tilde])?)?;
         let loss = self.critic.q1.forward_frozen(&cat(&[s, &a])?)?.mean_all()?.neg()?;
         self.opt_actor.step(&loss.backward()?)?;
@@ -388,31 +333,10 @@ impl Fql {
         Ok(())
     }
 
-    fn named_params(&self) -> Vec<(String, Tensor)> {
-        let data = self.params.data().lock().expect("var map lock");
-        let mut v: Vec<(String, Tensor)> = data.iter().map(|(k, var)| (k.clone(), var.as_tensor().clone())).collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
+    fn optimisers(&self) -> [(&'static str, &Adam); 4] {
+        [("adam.critic", &self.opt_critic), ("adam.actor", &self.opt_actor), ("adam.cvae", &self.opt_cvae),
+         ("adam.discriminator", &self.opt_discriminator)]
     }
-
-    fn optimisers(&mut self) -> [(&'static str, &mut Adam); 4] {
-        [("adam.critic", &mut self.opt_critic), ("adam.actor", &mut self.opt_actor),
-         ("adam.cvae", &mut self.opt_cvae), ("adam.discriminator", &mut self.opt_discriminator)]
-    }
-}
-
-fn scalar(t: &Tensor) -> Result<f32> {
-    t.to_scalar::<f32>()
-}
-
-/// Index of the smallest value (the first on ties).
-fn argmin(v: &[f32]) -> usize {
-    v.iter().enumerate().fold(0, |best, (i, &x)| if x < v[best] { i } else { best })
-}
-
-/// Index of the largest value (the first on ties).
-pub fn argmax(v: &[f32]) -> usize {
-    v.iter().enumerate().fold(0, |best, (i, &x)| if x > v[best] { i } else { best })
 }
 
 impl Learner for Fql {
@@ -425,7 +349,7 @@ impl Learner for Fql {
         if explore {
             let sigma = self.common.exploration_noise as f32;
             for a in &mut action {
-                *a = (*a + sigma * self.rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
+                *a = (*a + sigma * self.p.rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
             }
         }
         add_elapsed(&mut self.profile, |p| &mut p.act, t);
@@ -442,9 +366,9 @@ impl Learner for Fql {
 
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         let mut batch = std::mem::take(&mut self.batch);
-        buffer.sample_into(self.common.batch_size, &mut self.rng, &mut batch);
+        buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
         let (n, sd, ad) = (batch.n, self.obs_dim, self.act_dim);
-        let dev = self.device.clone();
+        let dev = self.p.device.clone();
         let s = Tensor::from_slice(&batch.obs, (n, sd), &dev)?;
         let a = Tensor::from_slice(&batch.action, (n, ad), &dev)?;
         let mut losses = Losses::new();
@@ -465,67 +389,44 @@ impl Learner for Fql {
         self.update_critic(&s, &a, &y, &mut losses)?;
         add_elapsed(&mut self.profile, |p| &mut p.critic, t);
         // 4. Delayed actor update and soft target updates.
-        if self.train_steps % self.cfg.policy_delay as u64 == 0 {
+        if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
             let t = std::time::Instant::now();
             self.update_actor(&s, &mut losses)?;
             add_elapsed(&mut self.profile, |p| &mut p.actor, t);
         }
-        self.train_steps += 1;
+        self.p.train_steps += 1;
         self.batch = batch;
         Ok(losses)
     }
 
     fn tensors(&mut self) -> Vec<(String, Tensor)> {
-        let mut out = self.named_params();
-        for (prefix, opt) in self.optimisers() {
-            out.extend(opt.state(prefix));
-        }
-        out
+        self.p.tensors(&self.optimisers())
     }
 
     fn counters(&mut self) -> Vec<(String, u64)> {
-        let mut out = vec![("train_steps".to_string(), self.train_steps)];
-        for (prefix, opt) in self.optimisers() {
-            out.push((format!("{prefix}.steps"), opt.steps));
-        }
-        out
+        self.p.counters(&self.optimisers())
     }
 
     fn rng_state(&self) -> super::RngState {
-        super::RngState::of(&self.rng)
+        super::RngState::of(&self.p.rng)
     }
 
     fn restore_rng(&mut self, rng: &super::RngState) {
-        self.rng = rng.restore();
+        self.p.rng = rng.restore();
     }
 
     fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &super::RngState) -> Result<()> {
-        for (name, current) in self.named_params() {
-            let t = tensors.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("missing parameter {name}")))?;
-            if t.shape() != current.shape() {
-                candle_core::bail!("parameter {name} has shape {:?}, expected {:?}", t.dims(), current.dims());
-            }
-        }
-        {
-            let data = self.params.data().lock().expect("var map lock");
-            for (name, var) in data.iter() {
-                var.set(&tensors[name].to_dtype(DType::F32)?)?;
-            }
-        }
-        let count = |k: &str| counters.get(k).copied().ok_or_else(|| candle_core::Error::Msg(format!("missing counter {k}")));
-        self.train_steps = count("train_steps")?;
-        for (prefix, opt) in self.optimisers() {
-            let steps = count(&format!("{prefix}.steps"))?;
-            opt.load_state(prefix, tensors, steps)?;
-        }
-        self.rng = rng.restore();
-        Ok(())
+        let mut opts = [("adam.critic", &mut self.opt_critic), ("adam.actor", &mut self.opt_actor),
+                        ("adam.cvae", &mut self.opt_cvae), ("adam.discriminator", &mut self.opt_discriminator)];
+        self.p.load(&mut opts, tensors, counters, rng)
     }
 }
 
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use candle_core::Var;
+    use rand::SeedableRng;
     use crate::agent::config::Config;
     use crate::agent::nets::Linear;
     use crate::agent::replay_buffer::Transition;
@@ -586,7 +487,7 @@ pub(crate) mod tests {
             assert_eq!((e.l0.inputs(), e.l0.outputs(), e.l1.outputs(), e.mean.outputs(), e.log_std.outputs()), (14, 512, 512, 6, 6));
         }
         assert!(f.cvae.vars().len() == 11, "8 encoder + 3 decoder weight matrices, no bias vector");
-        let names: Vec<String> = f.named_params().into_iter().map(|(n, _)| n).collect();
+        let names: Vec<String> = f.p.named().into_iter().map(|(n, _)| n).collect();
         assert!(names.iter().filter(|n| n.starts_with("cvae.")).all(|n| n.ends_with(".weight")), "{names:?}");
         assert_eq!(shapes(&Mlp { layers: vec![f.discriminator.linear.clone()], output: OutputActivation::Identity }), [(4 * d, 1, true)], "Linear(4D -> 1)");
     }
@@ -597,7 +498,7 @@ pub(crate) mod tests {
         let mut f = Fql::new(c.common.clone(), c.fql, 2, 2, 7).unwrap();
         let next_obs = [0.3f32, -0.2, -0.5, 0.9];
         let (reward, done) = ([1.5f32, -0.25], [0.0f32, 1.0]);
-        let mut rng = RngState::of(&f.rng).restore();
+        let mut rng = RngState::of(&f.p.rng).restore();
         let y = f.critic_target(&next_obs, &reward, &done).unwrap();
 
         // By hand: the same latent draws (all z first, then all s̄), then each network in f64.
@@ -646,12 +547,12 @@ pub(crate) mod tests {
 
     fn latents_and_tc(f: &mut Fql, mode: TcMode) -> (Tensor, Vec<Var>) {
         let n = 16;
-        let s = normal(&mut f.rng, n, f.obs_dim, &f.device).unwrap();
-        let a = normal(&mut f.rng, n, f.act_dim, &f.device).unwrap().tanh().unwrap();
+        let s = normal(&mut f.p.rng, n, f.obs_dim, &f.p.device).unwrap();
+        let a = normal(&mut f.p.rng, n, f.act_dim, &f.p.device).unwrap().tanh().unwrap();
         let x = cat(&[&s, &a]).unwrap();
         let latent = f.cvae.latent;
-        let sal = f.cvae.salient.encode(&x, &normal(&mut f.rng, n, latent, &f.device).unwrap()).unwrap();
-        let z = f.cvae.irrelevant.encode(&x, &normal(&mut f.rng, n, latent, &f.device).unwrap()).unwrap();
+        let sal = f.cvae.salient.encode(&x, &normal(&mut f.p.rng, n, latent, &f.p.device).unwrap()).unwrap();
+        let z = f.cvae.irrelevant.encode(&x, &normal(&mut f.p.rng, n, latent, &f.p.device).unwrap()).unwrap();
         let (pos, _) = tc_pairs(&z.sample, &sal.sample).unwrap();
         let mut encoders = f.cvae.salient.vars();
         encoders.extend(f.cvae.irrelevant.vars());
@@ -722,9 +623,9 @@ pub(crate) mod tests {
         let c = tiny_config(8);
         let mut f = Fql::new(c.common, c.fql, 3, 2, 0).unwrap();
         let obs = [0.1f32, -0.4, 0.7];
-        let state = RngState::of(&f.rng);
+        let state = RngState::of(&f.p.rng);
         let (cands, q) = f.candidates(&obs).unwrap();
-        f.rng = state.restore();
+        f.p.rng = state.restore();
         let out = f.act(&obs, false).unwrap();
         let best = argmax(&q);
         assert_eq!(out.q, q[best]);

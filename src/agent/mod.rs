@@ -7,6 +7,7 @@ pub mod fql;
 pub mod kernels;
 pub mod nets;
 pub mod orthonormal;
+pub mod params;
 pub mod replay_buffer;
 
 use std::collections::HashMap;

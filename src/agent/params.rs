@@ -1,0 +1,83 @@
+//! What every learner holds and checkpoints the same way: its parameters by name in one [`VarMap`], its
+//! Adam optimisers' moments and step counts, its training-step counter and its random generator.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::VarMap;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::nets::{Adam, ParamInit};
+use super::RngState;
+
+pub struct LearnerParams {
+    pub map: VarMap,
+    pub device: Device,
+    /// Draws everything random a learner does after initialisation (batches, noise, samples).
+    pub rng: ChaCha8Rng,
+    pub train_steps: u64,
+}
+
+impl LearnerParams {
+    /// Empty parameters, and the seeded generator that initialises them (apart from the one that trains).
+    pub fn new(seed: u64) -> (LearnerParams, ChaCha8Rng) {
+        let p = LearnerParams { map: VarMap::new(), device: Device::Cpu, rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_F0C1), train_steps: 0 };
+        (p, ChaCha8Rng::seed_from_u64(seed))
+    }
+
+    pub fn init<'a>(&'a self, rng: &'a mut ChaCha8Rng) -> ParamInit<'a, ChaCha8Rng> {
+        ParamInit { map: &self.map, rng, device: &self.device }
+    }
+
+    /// Every parameter, sorted by name.
+    pub fn named(&self) -> Vec<(String, Tensor)> {
+        let data = self.map.data().lock().expect("var map lock");
+        let mut v: Vec<(String, Tensor)> = data.iter().map(|(k, var)| (k.clone(), var.as_tensor().clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// Parameters and optimiser moments, for a checkpoint.
+    pub fn tensors(&self, optimisers: &[(&str, &Adam)]) -> Vec<(String, Tensor)> {
+        let mut out = self.named();
+        for (prefix, opt) in optimisers {
+            out.extend(opt.state(prefix));
+        }
+        out
+    }
+
+    /// The training-step counter and each optimiser's step count.
+    pub fn counters(&self, optimisers: &[(&str, &Adam)]) -> Vec<(String, u64)> {
+        let mut out = vec![("train_steps".to_string(), self.train_steps)];
+        for (prefix, opt) in optimisers {
+            out.push((format!("{prefix}.steps"), opt.steps));
+        }
+        out
+    }
+
+    /// Restores what [`LearnerParams::tensors`] and [`LearnerParams::counters`] gave, checking every name and
+    /// shape before changing anything.
+    pub fn load(&mut self, optimisers: &mut [(&str, &mut Adam)], tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()> {
+        for (name, current) in self.named() {
+            let t = tensors.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("missing parameter {name}")))?;
+            if t.shape() != current.shape() {
+                candle_core::bail!("parameter {name} has shape {:?}, expected {:?}", t.dims(), current.dims());
+            }
+        }
+        let count = |k: &str| counters.get(k).copied().ok_or_else(|| candle_core::Error::Msg(format!("missing counter {k}")));
+        let train_steps = count("train_steps")?;
+        for (prefix, opt) in optimisers.iter_mut() {
+            opt.load_state(prefix, tensors, count(&format!("{prefix}.steps"))?)?;
+        }
+        {
+            let data = self.map.data().lock().expect("var map lock");
+            for (name, var) in data.iter() {
+                var.set(&tensors[name].to_dtype(DType::F32)?)?;
+            }
+        }
+        self.train_steps = train_steps;
+        self.rng = rng.restore();
+        Ok(())
+    }
+}
