@@ -84,6 +84,115 @@ pub struct FqlConfig {
     pub latent_per_action_dim: usize,
 }
 
+/// TD3 (Fujimoto's reference implementation) and DDPG (Stable-Baselines3's: TD3 with one critic, no target
+/// noise and no policy delay), one struct for both.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Td3Config {
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub tau: f64,
+    /// Critic updates per actor (and target) update.
+    pub policy_delay: usize,
+    /// Standard deviation of the target policy's smoothing noise, normalised units (0: none).
+    pub target_noise: f64,
+    /// The smoothing noise is clipped to `±noise_clip`.
+    pub noise_clip: f64,
+    /// Standard deviation of the Gaussian exploration noise, normalised units.
+    pub exploration_noise: f64,
+    /// Hidden layer widths of the actor and of each critic.
+    pub hidden: Vec<usize>,
+    /// 2: twin critics and the minimum of their targets (TD3); 1: one critic (DDPG).
+    pub critics: usize,
+    /// Environment steps of uniformly random actions before training starts.
+    pub learning_starts: usize,
+}
+
+impl Td3Config {
+    /// Fujimoto's TD3 (`TD3.py` and `main.py` of sfujim/TD3).
+    pub fn td3() -> Td3Config {
+        Td3Config {
+            actor_lr: 3e-4, critic_lr: 3e-4, tau: 0.005, policy_delay: 2, target_noise: 0.2, noise_clip: 0.5,
+            exploration_noise: 0.1, hidden: vec![256, 256], critics: 2, learning_starts: 25_000,
+        }
+    }
+
+    /// Stable-Baselines3's DDPG with the RL Zoo's MuJoCo hyperparameters.
+    pub fn ddpg() -> Td3Config {
+        Td3Config {
+            actor_lr: 1e-3, critic_lr: 1e-3, tau: 0.005, policy_delay: 1, target_noise: 0.0, noise_clip: 0.0,
+            exploration_noise: 0.1, hidden: vec![400, 300], critics: 1, learning_starts: 10_000,
+        }
+    }
+
+    fn validate(&self, section: &str) -> Result<(), ConfigError> {
+        let key = |k: &str| format!("{section}.{k}");
+        in_range(&key("actor_lr"), self.actor_lr, 0.0, 1.0, false)?;
+        in_range(&key("critic_lr"), self.critic_lr, 0.0, 1.0, false)?;
+        in_range(&key("tau"), self.tau, 0.0, 1.0, false)?;
+        at_least(&key("policy_delay"), self.policy_delay, 1)?;
+        in_range(&key("target_noise"), self.target_noise, 0.0, 10.0, true)?;
+        in_range(&key("noise_clip"), self.noise_clip, 0.0, 10.0, true)?;
+        in_range(&key("exploration_noise"), self.exploration_noise, 0.0, 10.0, true)?;
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return Err(invalid(&key("hidden"), format!("{:?}: at least one layer, none empty", self.hidden)));
+        }
+        if !(1..=2).contains(&self.critics) {
+            return Err(invalid(&key("critics"), format!("{} critics: 1 (DDPG) or 2 (TD3)", self.critics)));
+        }
+        Ok(())
+    }
+}
+
+fn default_ddpg() -> Td3Config {
+    Td3Config::ddpg()
+}
+
+fn default_td3() -> Td3Config {
+    Td3Config::td3()
+}
+
+/// SAC with automatic entropy tuning, Stable-Baselines3's implementation and its RL Zoo MuJoCo settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SacConfig {
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    /// Learning rate of `log α`.
+    pub alpha_lr: f64,
+    pub tau: f64,
+    pub initial_alpha: f64,
+    /// The entropy `-log π` is driven towards; absent: `-D`, SB3's `"auto"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_entropy: Option<f64>,
+    pub hidden: Vec<usize>,
+    pub learning_starts: usize,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig { actor_lr: 3e-4, critic_lr: 3e-4, alpha_lr: 3e-4, tau: 0.005, initial_alpha: 1.0, target_entropy: None,
+                    hidden: vec![256, 256], learning_starts: 10_000 }
+    }
+}
+
+impl SacConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        for (k, lr) in [("sac.actor_lr", self.actor_lr), ("sac.critic_lr", self.critic_lr), ("sac.alpha_lr", self.alpha_lr)] {
+            in_range(k, lr, 0.0, 1.0, false)?;
+        }
+        in_range("sac.tau", self.tau, 0.0, 1.0, false)?;
+        in_range("sac.initial_alpha", self.initial_alpha, 0.0, 1e6, false)?;
+        if let Some(t) = self.target_entropy {
+            in_range("sac.target_entropy", t, -1e6, 1e6, true)?;
+        }
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return Err(invalid("sac.hidden", format!("{:?}: at least one layer, none empty", self.hidden)));
+        }
+        Ok(())
+    }
+}
+
 /// What a run shows beyond its losses and returns: the paper's Figure 5 and the friction-angle diagnostic
 /// (spec §8), both sent to the viewer, the diagnostic also written with each evaluation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -127,6 +236,12 @@ pub struct Config {
     pub task: String,
     pub common: CommonConfig,
     pub fql: FqlConfig,
+    #[serde(default = "default_td3")]
+    pub td3: Td3Config,
+    #[serde(default)]
+    pub sac: SacConfig,
+    #[serde(default = "default_ddpg")]
+    pub ddpg: Td3Config,
     #[serde(default)]
     pub telemetry: TelemetryConfig,
 }
@@ -201,6 +316,9 @@ impl Config {
         at_least("fql.hidden", f.hidden, 1)?;
         at_least("fql.cvae_hidden", f.cvae_hidden, 1)?;
         at_least("fql.latent_per_action_dim", f.latent_per_action_dim, 1)?;
+        self.td3.validate("td3")?;
+        self.ddpg.validate("ddpg")?;
+        self.sac.validate()?;
         let t = &self.telemetry;
         at_least("telemetry.action_sample_every", t.action_sample_every, 1)?;
         at_least("telemetry.action_sample_size", t.action_sample_size, 1)?;
@@ -222,6 +340,18 @@ impl Config {
             ));
         }
         Ok(())
+    }
+
+    /// The shared settings as `algo` uses them: each learner starts training after its own reference's
+    /// number of random steps (FQL: `common.learning_starts`, the spec's per-task value).
+    pub fn common_for(&self, algo: super::Algo) -> CommonConfig {
+        let learning_starts = match algo {
+            super::Algo::Fql => self.common.learning_starts,
+            super::Algo::Td3 => self.td3.learning_starts,
+            super::Algo::Ddpg => self.ddpg.learning_starts,
+            super::Algo::Sac => self.sac.learning_starts,
+        };
+        CommonConfig { learning_starts, ..self.common.clone() }
     }
 
     pub fn to_toml(&self) -> String {

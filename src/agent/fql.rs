@@ -449,7 +449,7 @@ pub(crate) mod tests {
     }
 
     /// A hand-written forward pass of an MLP in f64.
-    fn manual_mlp(x: &[f64], mlp: &Mlp) -> Vec<f64> {
+    pub(crate) fn manual_mlp(x: &[f64], mlp: &Mlp) -> Vec<f64> {
         let mut h = x.to_vec();
         for (i, l) in mlp.layers.iter().enumerate() {
             let (w, b) = weights(l);
@@ -457,7 +457,7 @@ pub(crate) mod tests {
             for (o, yo) in y.iter_mut().enumerate() {
                 *yo = b.as_ref().map_or(0.0, |b| b[o] as f64) + h.iter().enumerate().map(|(k, hk)| hk * w[k][o] as f64).sum::<f64>();
             }
-            if i + 1 < mlp.layers.len() {
+            if i + 1 < mlp.layers.len() || mlp.output == OutputActivation::Relu {
                 y.iter_mut().for_each(|v| *v = v.max(0.0));
             }
             h = y;
@@ -573,7 +573,7 @@ pub(crate) mod tests {
         assert!(encoders.iter().all(|v| g.get(v.as_tensor()).is_none()), "detached TC has no gradient");
     }
 
-    fn filled_buffer(obs: usize, act: usize, n: usize) -> ReplayBuffer {
+    pub(crate) fn filled_buffer(obs: usize, act: usize, n: usize) -> ReplayBuffer {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let mut b = ReplayBuffer::new(obs, act, n);
         for _ in 0..n {

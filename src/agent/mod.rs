@@ -9,6 +9,8 @@ pub mod nets;
 pub mod orthonormal;
 pub mod params;
 pub mod replay_buffer;
+pub mod sac;
+pub mod td3;
 
 use std::collections::HashMap;
 
@@ -72,17 +74,25 @@ pub trait Learner: Send {
     fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()>;
 }
 
-/// The learners fql can train.
+/// The learners fql can train: FQL, and the paper's baselines behind the same interface.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Algo {
     Fql,
+    Td3,
+    Sac,
+    Ddpg,
 }
 
 impl Algo {
+    pub const ALL: [Algo; 4] = [Algo::Fql, Algo::Td3, Algo::Sac, Algo::Ddpg];
+
     pub fn name(self) -> &'static str {
         match self {
             Algo::Fql => "fql",
+            Algo::Td3 => "td3",
+            Algo::Sac => "sac",
+            Algo::Ddpg => "ddpg",
         }
     }
 }
@@ -90,10 +100,7 @@ impl Algo {
 impl std::str::FromStr for Algo {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Algo, String> {
-        match s {
-            "fql" => Ok(Algo::Fql),
-            other => Err(format!("unknown algorithm {other:?}; known: fql")),
-        }
+        Algo::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| format!("unknown algorithm {s:?}; known: fql, td3, sac, ddpg"))
     }
 }
 
@@ -105,7 +112,11 @@ impl std::fmt::Display for Algo {
 
 /// Builds a freshly initialised learner for a config and task sizes.
 pub fn build_learner(algo: Algo, config: &config::Config, obs_dim: usize, act_dim: usize, seed: u64) -> Result<Box<dyn Learner>> {
-    match algo {
-        Algo::Fql => Ok(Box::new(fql::Fql::new(config.common.clone(), config.fql.clone(), obs_dim, act_dim, seed)?)),
-    }
+    let common = config.common_for(algo);
+    Ok(match algo {
+        Algo::Fql => Box::new(fql::Fql::new(common, config.fql.clone(), obs_dim, act_dim, seed)?),
+        Algo::Td3 => Box::new(td3::Td3::new(common, config.td3.clone(), obs_dim, act_dim, seed)?),
+        Algo::Ddpg => Box::new(td3::Td3::new(common, config.ddpg.clone(), obs_dim, act_dim, seed)?),
+        Algo::Sac => Box::new(sac::Sac::new(common, config.sac.clone(), obs_dim, act_dim, seed)?),
+    })
 }

@@ -76,9 +76,11 @@ impl Linear {
 pub enum OutputActivation {
     Identity,
     Tanh,
+    /// A trunk whose output feeds further layers (SAC's Gaussian heads).
+    Relu,
 }
 
-/// Linear layers with ReLU between them and an optional `tanh` on the output.
+/// Linear layers with ReLU between them and an optional `tanh` (or ReLU) on the output.
 #[derive(Clone)]
 pub struct Mlp {
     pub layers: Vec<Linear>,
@@ -121,6 +123,7 @@ impl Mlp {
             (true, _) => Act::Relu,
             (false, OutputActivation::Identity) => Act::Identity,
             (false, OutputActivation::Tanh) => Act::Tanh,
+            (false, OutputActivation::Relu) => Act::Relu,
         }
     }
 

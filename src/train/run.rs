@@ -205,7 +205,7 @@ impl<'e> Run<'e> {
         crate::atomic_file::write_atomically(&out.join("run.json"), &serde_json::to_vec_pretty(info)?)?;
         crate::atomic_file::write_atomically(&out.join("config.toml"), config.to_toml().as_bytes())?;
         let learner = build_learner(info.algo, config, spec.obs_dim, spec.action_dim, info.seed)?;
-        let agent = OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, info.seed);
+        let agent = OnlineAgent::new(learner, config.common_for(info.algo), spec.obs_dim, &spec.action_low, &spec.action_high, info.seed);
         Ok(Run {
             info: info.clone(),
             config: config.clone(),
@@ -607,7 +607,7 @@ fn restore_loaded(loaded: &checkpoint::Loaded, spec: &crate::envs::TaskSpec) -> 
     let config = loaded.manifest.config().context("checkpoint config")?;
     let mut learner = build_learner(algo, &config, spec.obs_dim, spec.action_dim, 0)?;
     loaded.restore(learner.as_mut())?;
-    let mut agent = OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
+    let mut agent = OnlineAgent::new(learner, config.common_for(algo), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
     agent.env_steps = loaded.manifest.env_steps;
     agent.restore_rng(&loaded.manifest.agent_rng);
     Ok((agent, config, algo))
@@ -636,13 +636,46 @@ mod tests {
         c.common.learning_starts = 500;
         c.common.eval_every = 1000;
         c.common.eval_episodes = 10;
+        for t in [&mut c.td3, &mut c.ddpg] {
+            t.hidden = vec![64, 64];
+            t.learning_starts = 500;
+        }
+        c.ddpg.actor_lr = 3e-4;
+        c.sac.hidden = vec![64, 64];
+        c.sac.learning_starts = 500;
         c
     }
 
     fn run(seed: u64, steps: u64, out: &Path) -> RunSummary {
-        let info = RunInfo { algo: Algo::Fql, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into(), checkpoint_every: None, offline: None };
+        run_algo(Algo::Fql, seed, steps, out)
+    }
+
+    fn run_algo(algo: Algo, seed: u64, steps: u64, out: &Path) -> RunSummary {
+        let info = RunInfo { algo, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into(), checkpoint_every: None, offline: None };
         let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
         train(&info, &point_config(), &mut env, &mut eval_env, out, Outputs::default(), &mut |_| {}).unwrap()
+    }
+
+    /// Each baseline learns the task through the same trainer, and its checkpoint reloads to the same acts.
+    #[test]
+    fn the_baselines_learn_to_reach_and_reload_exactly() {
+        let random = random_policy_return();
+        for algo in [Algo::Td3, Algo::Sac, Algo::Ddpg] {
+            let dir = tempfile::tempdir().unwrap();
+            let summary = run_algo(algo, 3, 3000, dir.path());
+            let last = summary.evaluations.last().unwrap().mean;
+            assert!(last > -7.0, "{algo} after 3000 steps: {last} (random {random}); evaluations {:?}",
+                    summary.evaluations.iter().map(|e| e.mean).collect::<Vec<_>>());
+            let spec = PointReach::new(EPISODE).spec().clone();
+            let (mut a, _, restored) = restore_agent(&dir.path().join("checkpoint"), &spec).unwrap();
+            assert_eq!(restored, algo);
+            let (mut b, _, _) = restore_agent(&dir.path().join("checkpoint"), &spec).unwrap();
+            for obs in [[0.3, -0.4], [-1.0, 0.5]] {
+                assert_eq!(a.act(&obs, false).unwrap(), b.act(&obs, false).unwrap());
+            }
+            let losses = std::fs::read_to_string(dir.path().join("losses.jsonl")).unwrap();
+            assert!(losses.lines().last().unwrap().contains("\"critic\""), "{losses}");
+        }
     }
 
     fn random_policy_return() -> f64 {
