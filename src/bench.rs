@@ -137,11 +137,54 @@ pub fn matmul_peak_gflops(reps: usize) -> Result<f64> {
     Ok(2.0 * (m * k * n) as f64 / best / 1e9)
 }
 
+/// `n` random transitions of the given sizes (standard normal observations, uniform actions).
+pub fn random_buffer(obs_dim: usize, act_dim: usize, n: usize, capacity: usize, rng: &mut ChaCha8Rng) -> crate::agent::replay_buffer::ReplayBuffer {
+    use crate::agent::replay_buffer::{ReplayBuffer, Transition};
+    use rand_distr::StandardNormal;
+    let mut buffer = ReplayBuffer::new(obs_dim, act_dim, capacity);
+    for _ in 0..n {
+        let obs: Vec<f32> = (0..obs_dim).map(|_| rng.sample(StandardNormal)).collect();
+        buffer.push(&Transition {
+            next_obs: obs.iter().map(|o| o + 0.01).collect(),
+            obs,
+            action: (0..act_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            reward: rng.random(),
+            terminated: rng.random::<f32>() < 0.01,
+            truncated: false,
+        });
+    }
+    buffer
+}
+
+/// Median milliseconds of one environment step's learning work (act with exploration + one training step)
+/// of `algo` at a task's sizes and shipped config, on a buffer of random transitions.
+pub fn learner_step_ms(id: TaskId, algo: crate::agent::Algo, steps: usize) -> Result<f64> {
+    use crate::agent::config::Config;
+    use rand_distr::StandardNormal;
+    let cfg = Config::for_task(id);
+    let task = GymTask::new(id, TaskOptions::default())?;
+    let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let buffer = random_buffer(s, d, 20_000, 20_000, &mut rng);
+    let mut learner = crate::agent::build_learner(algo, &cfg, s, d, 0)?;
+    let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
+    let mut times = Vec::with_capacity(steps);
+    for i in 0..steps + 3 {
+        let start = Instant::now();
+        learner.act(&obs, true)?;
+        learner.train_step(&buffer)?;
+        if i >= 3 {
+            times.push(start.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
 /// Times FQL's act + train step at a task's sizes, on a buffer of random transitions, part by part.
 pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepBench> {
     use crate::agent::config::Config;
     use crate::agent::fql::{step_flops, Fql, PartTimes};
-    use crate::agent::replay_buffer::{ReplayBuffer, Transition};
     use crate::agent::Learner;
     use rand_distr::StandardNormal;
 
@@ -149,18 +192,7 @@ pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepB
     let task = GymTask::new(id, TaskOptions::default())?;
     let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut buffer = ReplayBuffer::new(s, d, 20_000);
-    for _ in 0..20_000 {
-        let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
-        buffer.push(&Transition {
-            next_obs: obs.iter().map(|o| o + 0.01).collect(),
-            obs,
-            action: (0..d).map(|_| rng.random_range(-1.0..1.0)).collect(),
-            reward: rng.random(),
-            terminated: rng.random::<f32>() < 0.01,
-            truncated: false,
-        });
-    }
+    let buffer = random_buffer(s, d, 20_000, 20_000, &mut rng);
     let mut fql = Fql::new(cfg.common.clone(), cfg.fql.clone(), s, d, 0)?;
     let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
     for _ in 0..3 {
@@ -214,26 +246,14 @@ pub struct CheckpointBench {
 /// it back with every check a resume makes (checksums, sizes).
 pub fn checkpoint(id: TaskId, transitions: usize, dir: &Path) -> Result<CheckpointBench> {
     use crate::agent::config::Config;
-    use crate::agent::replay_buffer::{ReplayBuffer, Transition};
-    use rand_distr::StandardNormal;
+    use crate::agent::replay_buffer::ReplayBuffer;
     let mut config = Config::for_task(id);
     config.common.buffer_size = config.common.buffer_size.max(transitions);
     let task = GymTask::new(id, TaskOptions::default())?;
     let spec = task.spec().clone();
     let learner = crate::agent::build_learner(crate::agent::Algo::Fql, &config, spec.obs_dim, spec.action_dim, 0)?;
     let mut agent = crate::train::agent::OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    for _ in 0..transitions {
-        let obs: Vec<f32> = (0..spec.obs_dim).map(|_| rng.sample(StandardNormal)).collect();
-        agent.buffer.push(&Transition {
-            next_obs: obs.iter().map(|o| o + 0.01).collect(),
-            obs,
-            action: (0..spec.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
-            reward: rng.random(),
-            terminated: false,
-            truncated: false,
-        });
-    }
+    agent.buffer = random_buffer(spec.obs_dim, spec.action_dim, transitions, config.common.buffer_size, &mut ChaCha8Rng::seed_from_u64(3));
     let start = Instant::now();
     let extras = [("replay_buffer.bin", agent.buffer.to_bytes())];
     let path = crate::train::run::save_checkpoint(dir, crate::agent::Algo::Fql, &config, &mut agent, &extras)?;

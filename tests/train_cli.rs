@@ -164,3 +164,45 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_networks() {
         assert!(name == "LATEST" || name.starts_with("step-"), "leftover {name}");
     }
 }
+
+/// `fql bench learn`: a grid of two algorithms × two seeds, one already under way; the grid resumes that one,
+/// starts the others, reports Step / Seed / Final per algorithm with one plot, and a second call trains
+/// nothing more.
+#[test]
+fn a_learning_grid_runs_resumes_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("grid");
+    let settings = ["common.learning_starts=100", "common.eval_every=100", "common.eval_episodes=1", "fql.hidden=16",
+                    "fql.cvae_hidden=16", "fql.candidates=8", "fql.target_candidates=2", "td3.learning_starts=100",
+                    "td3.hidden=[16, 16]"];
+    let grid = dir.path().join("g.toml");
+    let set: Vec<String> = settings.iter().map(|s| format!("{s:?}")).collect();
+    std::fs::write(&grid, format!("tasks = [\"Hopper-v4\"]\nalgos = [\"fql\", \"td3\"]\nseeds = [0, 1]\nsteps = 200\nout = {:?}\nset = [{}]\n",
+                                  out.to_str().unwrap(), set.join(", "))).unwrap();
+    // One run stopped at 100 steps beforehand.
+    let mut first = vec!["train", "--env", "Hopper-v4", "--algo", "td3", "--seed", "1", "--steps", "100", "--out"];
+    let partial = out.join("Hopper-v4-td3-s1");
+    first.push(partial.to_str().unwrap());
+    let sets: Vec<&str> = settings.iter().flat_map(|s| ["--set", s]).collect();
+    let o = common::fql().args(&first).args(&sets).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let o = fql(&["bench", "learn", grid.to_str().unwrap(), "--jobs", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("Hopper-v4-td3-s1: resuming at step 100"), "{}", stderr(&o));
+    let table = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for algo in ["fql", "td3"] {
+        assert!(table.lines().any(|l| l.starts_with(&format!("| Hopper-v4 | {algo} | 2 | 200 |"))), "{table}");
+    }
+    assert!(out.join("Hopper-v4.png").is_file());
+    let resumed = std::fs::read_to_string(partial.join("evaluations.jsonl")).unwrap();
+    assert_eq!(resumed.lines().count(), 2, "{resumed}");
+
+    let again = fql(&["bench", "learn", grid.to_str().unwrap()]);
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert_eq!(stderr(&again).matches(": done").count(), 4, "{}", stderr(&again));
+    // A grid naming an unknown learner is refused before anything runs.
+    std::fs::write(&grid, "tasks = [\"Hopper-v4\"]\nalgos = [\"ppo\"]\nseeds = [0]\nsteps = 10\n").unwrap();
+    let bad = fql(&["bench", "learn", grid.to_str().unwrap()]);
+    assert!(!bad.status.success() && stderr(&bad).contains("ppo"), "{}", stderr(&bad));
+}

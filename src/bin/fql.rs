@@ -155,6 +155,15 @@ enum Bench {
         #[arg(long, default_value_t = 1_000_000)]
         transitions: usize,
     },
+    /// A declared grid of training runs (TOML: tasks, algos, seeds, steps, out, set), one `fql train` per run
+    /// and at most --jobs at once, resumable; ends with `fql report` over the grid (report.md and one
+    /// learning-curve PNG per task with every algorithm, in the grid's directory).
+    Learn {
+        grid: PathBuf,
+        /// Runs at once (default: the machine's cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+    },
     /// Seconds to read the transitions of a recording into the replay buffer, for a synthetic recording of
     /// the task's sizes written first (offline training's start-up).
     OfflineRead {
@@ -163,8 +172,9 @@ enum Bench {
         #[arg(long, default_value_t = 1_000_000)]
         transitions: usize,
     },
-    /// Milliseconds per FQL environment step (act + one training step) and the share of the measured
-    /// matrix-multiply peak it reaches.
+    /// Milliseconds per environment step of learning (act + one training step). FQL (the default) also shows
+    /// each part and the share of the measured matrix-multiply peak it reaches; `--algo all` measures the four
+    /// learners side by side.
     TrainStep {
         #[arg(long, default_value = "Hopper-v4")]
         env: String,
@@ -172,6 +182,9 @@ enum Bench {
         threads: usize,
         #[arg(long, default_value_t = 30)]
         steps: usize,
+        /// fql, td3, sac, ddpg, or all.
+        #[arg(long, default_value = "fql")]
+        algo: String,
     },
 }
 
@@ -232,10 +245,20 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, &env, episodes),
         Command::Eval { checkpoint: None, env, episodes, .. } => eval_random(&env, episodes),
-        Command::Report { runs, out } => report(&runs, out),
+        Command::Report { runs, out } => report(&runs, out).map(drop),
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
-        Command::Bench { what: Bench::TrainStep { env, threads, steps } } => bench_train_step(env.parse()?, threads, steps),
+        Command::Bench { what: Bench::TrainStep { env, threads, steps, algo } } if algo == "fql" => bench_train_step(env.parse()?, threads, steps),
+        Command::Bench { what: Bench::TrainStep { env, threads, steps, algo } } => {
+            let id: TaskId = env.parse()?;
+            let algos: Vec<fql::agent::Algo> = if algo == "all" { fql::agent::Algo::ALL.to_vec() } else { vec![algo.parse().map_err(anyhow::Error::msg)?] };
+            println!("act + one training step, {id}, {threads} thread(s), median of {steps} steps, shipped config");
+            let rows = algos.iter().map(|&a| Ok((a, fql::bench::learner_step_ms(id, a, steps)?))).collect::<Result<Vec<_>>>()?;
+            for (a, ms) in &rows {
+                println!("{a:<5} {ms:>9.2} ms/step");
+            }
+            Ok(())
+        }
         Command::Bench { what: Bench::Sims { env, sims, steps } } => {
             let Some(exe) = fql::nodes::bench::in_private_netns()? else { return Ok(()) };
             let id: TaskId = env.parse()?;
@@ -257,6 +280,18 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
+        Command::Bench { what: Bench::Learn { grid, jobs } } => {
+            use fql::train::grid;
+            let (g, out) = grid::Grid::load(&grid)?;
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let exe = std::env::current_exe().context("the fql executable")?;
+            grid::run(&exe, &g, &out, jobs)?;
+            let dirs: Vec<PathBuf> = g.runs(&out)?.into_iter().map(|r| r.dir).collect();
+            let table = report(&dirs, Some(out.clone()))?;
+            write_atomically(&out.join("report.md"), table.as_bytes())?;
+            println!("table: {}", out.join("report.md").display());
+            Ok(())
+        }
         Command::Bench { what: Bench::OfflineRead { env, transitions } } => {
             let dir = tempfile_dir("fql-bench-offline")?;
             let b = fql::bench::offline_read(env.parse()?, transitions, &dir.join("bench.mcap"));
@@ -379,7 +414,8 @@ fn eval_random(env: &str, episodes: usize) -> Result<()> {
     Ok(())
 }
 
-fn report(paths: &[PathBuf], out: Option<PathBuf>) -> Result<()> {
+/// Prints the table (and returns it) and writes the PNGs.
+fn report(paths: &[PathBuf], out: Option<PathBuf>) -> Result<String> {
     use fql::train::report;
     let runs: Vec<report::RunData> = paths
         .iter()
@@ -394,13 +430,14 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>) -> Result<()> {
         .collect::<Result<_>>()?;
     anyhow::ensure!(!runs.is_empty(), "no run directories among {paths:?}");
     let summaries = report::summarize(&runs)?;
-    print!("{}", report::table(&summaries));
+    let table = report::table(&summaries);
+    print!("{table}");
     let out = out.unwrap_or_else(|| runs[0].dir.parent().map(|p| p.to_path_buf()).unwrap_or_default());
     let out = if out.as_os_str().is_empty() { PathBuf::from(".") } else { out };
     for png in report::plot(&summaries, &out)? {
         println!("learning curves: {}", png.display());
     }
-    Ok(())
+    Ok(table)
 }
 
 fn rollout(id: TaskId, episodes: usize, seed: u64) -> Result<()> {

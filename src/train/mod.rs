@@ -4,6 +4,7 @@
 pub mod agent;
 pub mod checkpoint;
 pub mod evaluate;
+pub mod grid;
 pub mod offline;
 pub mod report;
 pub mod run;

@@ -1,0 +1,176 @@
+//! `fql bench learn`: a declared grid of training runs (tasks × algorithms × seeds × steps, from a TOML file),
+//! one `fql train` process per run and at most `jobs` at once, resumable: a finished run is kept, an
+//! interrupted one continues from its checkpoint, a missing one starts.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+use crate::agent::Algo;
+use crate::envs::TaskId;
+
+/// A grid file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grid {
+    pub tasks: Vec<String>,
+    pub algos: Vec<String>,
+    pub seeds: Vec<u64>,
+    pub steps: u64,
+    /// Where the runs go (relative to the working directory); default `runs/<file stem>`.
+    #[serde(default)]
+    pub out: Option<PathBuf>,
+    /// `section.key=value` overrides given to every run.
+    #[serde(default)]
+    pub set: Vec<String>,
+}
+
+/// One run of a grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GridRun {
+    pub task: TaskId,
+    pub algo: Algo,
+    pub seed: u64,
+    pub dir: PathBuf,
+}
+
+/// Where a run of the grid stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunState {
+    Missing,
+    /// Checkpointed at this many steps, short of the grid's.
+    Partial(u64),
+    Done,
+}
+
+impl Grid {
+    pub fn load(path: &Path) -> Result<(Grid, PathBuf)> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read grid {}", path.display()))?;
+        let grid: Grid = toml::from_str(&text).with_context(|| format!("grid {}", path.display()))?;
+        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "grid".into());
+        let out = grid.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(stem));
+        grid.runs(&out)?;
+        Ok((grid, out))
+    }
+
+    /// Every run, task by task, then algorithm, then seed; refuses unknown tasks and algorithms by name.
+    pub fn runs(&self, out: &Path) -> Result<Vec<GridRun>> {
+        if self.tasks.is_empty() || self.algos.is_empty() || self.seeds.is_empty() || self.steps == 0 {
+            bail!("a grid needs at least one task, algorithm and seed, and steps > 0");
+        }
+        let mut runs = Vec::new();
+        for t in &self.tasks {
+            let task: TaskId = t.parse().with_context(|| format!("grid task {t:?}"))?;
+            for a in &self.algos {
+                let algo: Algo = a.parse().map_err(anyhow::Error::msg)?;
+                for &seed in &self.seeds {
+                    runs.push(GridRun { task, algo, seed, dir: out.join(format!("{task}-{algo}-s{seed}")) });
+                }
+            }
+        }
+        Ok(runs)
+    }
+}
+
+/// The step of a run directory's latest checkpoint, if it has one.
+pub fn checkpointed_step(dir: &Path) -> Option<u64> {
+    let latest = std::fs::read_to_string(dir.join("checkpoint/LATEST")).ok()?;
+    latest.trim().strip_prefix("step-")?.parse().ok()
+}
+
+pub fn state(run: &GridRun, steps: u64) -> RunState {
+    match checkpointed_step(&run.dir) {
+        Some(s) if s >= steps => RunState::Done,
+        Some(s) => RunState::Partial(s),
+        None => RunState::Missing,
+    }
+}
+
+/// Runs what is not done, `jobs` at a time, with `exe` (the `fql` binary); each run's output goes to
+/// `train.log` in its directory. Fails, after the others finish, if any run failed.
+pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut queue: Vec<GridRun> = Vec::new();
+    for r in grid.runs(out)? {
+        match state(&r, grid.steps) {
+            RunState::Done => tracing::info!("{}: done", r.dir.display()),
+            s => {
+                tracing::info!("{}: {}", r.dir.display(), if let RunState::Partial(k) = s { format!("resuming at step {k}") } else { "starting".into() });
+                queue.push(r);
+            }
+        }
+    }
+    queue.reverse();
+    let mut running: Vec<(GridRun, Child)> = Vec::new();
+    let mut failed = Vec::new();
+    while !queue.is_empty() || !running.is_empty() {
+        while running.len() < jobs.max(1) {
+            let Some(r) = queue.pop() else { break };
+            let child = start(exe, grid, &r)?;
+            running.push((r, child));
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        let mut i = 0;
+        while i < running.len() {
+            match running[i].1.try_wait()? {
+                Some(status) => {
+                    let (r, _) = running.remove(i);
+                    if status.success() {
+                        tracing::info!("{}: finished", r.dir.display());
+                    } else {
+                        tracing::warn!("{}: failed ({status}); see {}", r.dir.display(), r.dir.join("train.log").display());
+                        failed.push(r.dir);
+                    }
+                }
+                None => i += 1,
+            }
+        }
+    }
+    if !failed.is_empty() {
+        bail!("{} run(s) failed: {failed:?}", failed.len());
+    }
+    Ok(())
+}
+
+fn start(exe: &Path, grid: &Grid, r: &GridRun) -> Result<Child> {
+    std::fs::create_dir_all(&r.dir)?;
+    let log = std::fs::OpenOptions::new().create(true).append(true).open(r.dir.join("train.log"))?;
+    let mut cmd = Command::new(exe);
+    if checkpointed_step(&r.dir).is_some() {
+        cmd.args(["train", "--resume"]).arg(&r.dir).args(["--steps", &grid.steps.to_string()]);
+    } else {
+        cmd.args(["train", "--env", &r.task.to_string(), "--algo", r.algo.name(), "--seed", &r.seed.to_string()])
+            .args(["--steps", &grid.steps.to_string(), "--out"])
+            .arg(&r.dir);
+        for s in &grid.set {
+            cmd.args(["--set", s]);
+        }
+    }
+    cmd.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null());
+    cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_grid_lists_its_runs_and_refuses_unknown_names() {
+        let g: Grid = toml::from_str(r#"tasks = ["Hopper-v4"]
+algos = ["fql", "td3"]
+seeds = [0, 1]
+steps = 1000"#).unwrap();
+        let runs = g.runs(Path::new("o")).unwrap();
+        assert_eq!(runs.len(), 4);
+        assert_eq!(runs[1].dir, Path::new("o/Hopper-v4-fql-s1"));
+        assert_eq!(state(&runs[0], 1000), RunState::Missing);
+        let bad = Grid { algos: vec!["ppo".into()], ..g.clone() };
+        assert!(bad.runs(Path::new("o")).unwrap_err().to_string().contains("ppo"));
+        let bad = Grid { tasks: vec!["Pong".into()], ..g };
+        assert!(format!("{:#}", bad.runs(Path::new("o")).unwrap_err()).contains("Pong"));
+        assert!(toml::from_str::<Grid>("tasks = []\nalgos = []\nseeds = []\nsteps = 1\nextra = 1").is_err());
+    }
+}
