@@ -157,8 +157,9 @@ pub fn random_buffer(obs_dim: usize, act_dim: usize, n: usize, capacity: usize, 
 }
 
 /// Median milliseconds of one environment step's learning work (act with exploration + one training step)
-/// of `algo` at a task's sizes and shipped config, on a buffer of random transitions.
-pub fn learner_step_ms(id: TaskId, algo: crate::agent::Algo, steps: usize) -> Result<f64> {
+/// of each of `algos` at a task's sizes and shipped config, on one buffer of random transitions. The learners
+/// take their steps in turn, so that a busy moment of this shared machine falls on all of them alike.
+pub fn learner_step_ms(id: TaskId, algos: &[crate::agent::Algo], steps: usize) -> Result<Vec<f64>> {
     use crate::agent::config::Config;
     use rand_distr::StandardNormal;
     let cfg = Config::for_task(id);
@@ -166,19 +167,26 @@ pub fn learner_step_ms(id: TaskId, algo: crate::agent::Algo, steps: usize) -> Re
     let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let buffer = random_buffer(s, d, 20_000, 20_000, &mut rng);
-    let mut learner = crate::agent::build_learner(algo, &cfg, s, d, 0)?;
+    let mut learners = algos.iter().map(|&a| crate::agent::build_learner(a, &cfg, s, d, 0)).collect::<candle_core::Result<Vec<_>>>()?;
     let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
-    let mut times = Vec::with_capacity(steps);
+    let mut times = vec![Vec::with_capacity(steps); algos.len()];
     for i in 0..steps + 3 {
-        let start = Instant::now();
-        learner.act(&obs, true)?;
-        learner.train_step(&buffer)?;
-        if i >= 3 {
-            times.push(start.elapsed().as_secs_f64() * 1e3);
+        for (learner, t) in learners.iter_mut().zip(&mut times) {
+            let start = Instant::now();
+            learner.act(&obs, true)?;
+            learner.train_step(&buffer)?;
+            if i >= 3 {
+                t.push(start.elapsed().as_secs_f64() * 1e3);
+            }
         }
     }
-    times.sort_by(f64::total_cmp);
-    Ok(times[times.len() / 2])
+    Ok(times
+        .into_iter()
+        .map(|mut t| {
+            t.sort_by(f64::total_cmp);
+            t[t.len() / 2]
+        })
+        .collect())
 }
 
 /// Times FQL's act + train step at a task's sizes, on a buffer of random transitions, part by part.

@@ -252,10 +252,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: Bench::TrainStep { env, threads, steps, algo } } => {
             let id: TaskId = env.parse()?;
             let algos: Vec<fql::agent::Algo> = if algo == "all" { fql::agent::Algo::ALL.to_vec() } else { vec![algo.parse().map_err(anyhow::Error::msg)?] };
-            println!("act + one training step, {id}, {threads} thread(s), median of {steps} steps, shipped config");
-            let rows = algos.iter().map(|&a| Ok((a, fql::bench::learner_step_ms(id, a, steps)?))).collect::<Result<Vec<_>>>()?;
-            for (a, ms) in &rows {
-                println!("{a:<5} {ms:>9.2} ms/step");
+            println!("act + one training step, {id}, {threads} thread(s), median of {steps} steps taken in turn, shipped config");
+            let ms = fql::bench::learner_step_ms(id, &algos, steps)?;
+            for (a, m) in algos.iter().zip(&ms) {
+                println!("{a:<5} {m:>9.2} ms/step  {:>6.3}x the first", m / ms[0]);
             }
             Ok(())
         }
