@@ -92,11 +92,10 @@ fn a_saved_rerun_recording_opens_in_the_rerun_sdk_with_every_entity() {
         assert_eq!(last_len(&by_step, &format!("/actions/cloud/{set}:Points3D:positions")), 300);
     }
 
-    // The robot: Hopper's shapes (static), moving on the eval_frame timeline during the drawn episodes.
+    // The robot: Hopper's shapes (static; the floor is the view's grid), moving on the eval_frame timeline during the drawn episodes.
     let by_frame = reader(&["rrd", rrd.to_str().unwrap(), "eval_frame"]);
     let robot: Vec<&String> = by_frame.as_object().unwrap().keys().filter(|k| k.starts_with("/robot/")).collect();
     assert!(robot.iter().any(|k| k.contains(":Capsules3D:")), "{robot:?}");
-    assert!(robot.iter().any(|k| k.contains(":Boxes3D:")), "the floor: {robot:?}");
     let moving: Vec<&&String> = robot.iter().filter(|k| k.ends_with(":Transform3D:translation")).collect();
     assert!(moving.len() >= 5, "{moving:?}");
     let torso = moving.iter().find(|k| k.contains("torso")).expect("the torso moves");

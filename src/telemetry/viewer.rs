@@ -200,12 +200,8 @@ impl Viewer {
                 let color = rerun::Color::from_unmultiplied_rgba(
                     (g.rgba[0] * 255.0) as u8, (g.rgba[1] * 255.0) as u8, (g.rgba[2] * 255.0) as u8, (g.rgba[3].max(0.3) * 255.0) as u8);
                 match g.shape {
-                    GeomShape::Plane { half } => {
-                        // A floor of at most 10 m square (MuJoCo's infinite planes have size 0), so that the
-                        // viewer's camera frames the robot rather than the floor.
-                        let h = |x: f64| if x > 0.0 { (x as f32).min(5.0) } else { 5.0 };
-                        rec.log_static(path, &rerun::Boxes3D::from_half_sizes([(h(half[0]), h(half[1]), 0.001)]).with_colors([color]))?
-                    }
+                    // The floor is the 3-D view's own ground grid: a drawn plane would dwarf the robot.
+                    GeomShape::Plane { .. } => {}
                     GeomShape::Sphere { radius } => {
                         rec.log_static(path, &rerun::Ellipsoids3D::from_radii([radius as f32]).with_colors([color]).with_fill_mode(rerun::FillMode::Solid))?
                     }
@@ -218,7 +214,8 @@ impl Viewer {
                         // Rerun's capsules run from the origin along +z; MuJoCo's are centred.
                         &rerun::Capsules3D::from_lengths_and_radii([2.0 * half_length as f32], [radius as f32])
                             .with_translations([(0.0, 0.0, -half_length as f32)])
-                            .with_colors([color]),
+                            .with_colors([color])
+                            .with_fill_mode(rerun::FillMode::Solid),
                     )?,
                     GeomShape::Cylinder { radius, half_length } => rec.log_static(
                         path,

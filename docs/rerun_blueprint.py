@@ -1,0 +1,58 @@
+"""Writes a Rerun blueprint (.rbl) laying out fql's telemetry: the robot, the paper's Figure 5 (buffer actions
+against their background vectors), and the curves, on the `step` timeline.
+
+    python docs/rerun_blueprint.py fql.rbl ["fql train" | fql_agent]
+    rerun run.rrd fql.rbl            # or: rerun fql.rbl, then --rerun connect
+"""
+import sys
+
+import rerun.blueprint as rrb
+import rerun.datatypes as rrd
+
+# Curves over the whole run, not a window around the time cursor.
+WHOLE_RUN = rrb.TimeAxis(view_range=rrd.TimeRange(start=rrd.TimeRangeBoundary.infinite(), end=rrd.TimeRangeBoundary.infinite()))
+
+
+def curves(origin, name, contents="$origin/**"):
+    return rrb.TimeSeriesView(origin=origin, contents=contents, name=name, axis_x=WHOLE_RUN)
+
+
+def blueprint(dims=3):
+    histograms = [
+        rrb.Vertical(
+            rrb.BarChartView(origin=f"/actions/buffer/dim_{d}", name=f"buffer actions, dim {d}"),
+            rrb.BarChartView(origin=f"/actions/background/dim_{d}", name=f"background vectors, dim {d}"),
+        )
+        for d in range(dims)
+    ]
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                # Recordings of earlier versions drew MuJoCo's floor, which dwarfs the robot: the grid shows it.
+                rrb.Spatial3DView(origin="/robot", contents=["+ /robot/**", "- /robot/floor"], name="robot (evaluation episodes, eval_frame)"),
+                rrb.Spatial3DView(origin="/actions/cloud", name="buffer (blue) vs background (orange)"),
+                *histograms,
+                column_shares=[2, 2] + [1] * dims,
+            ),
+            rrb.Grid(
+                curves("/eval", "evaluation returns"),
+                curves("/train", "training episode return", "/train/episode_return"),
+                curves("/loss", "losses"),
+                curves("/q", "mean Q"),
+                curves("/friction", "friction diagnostic (E_B, E_H, theta)"),
+                curves("/train", "steps/s", "/train/steps_per_s"),
+                grid_columns=3,
+            ),
+            row_shares=[2, 3],
+        ),
+        rrb.TimePanel(timeline="step", play_state="following"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+    )
+
+
+if __name__ == "__main__":
+    path = sys.argv[1] if len(sys.argv) > 1 else "fql.rbl"
+    app = sys.argv[2] if len(sys.argv) > 2 else "fql train"
+    blueprint().save(app, path)
+    print(path)
