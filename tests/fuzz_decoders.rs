@@ -41,19 +41,21 @@ fn mutate(rng: &mut ChaCha8Rng, seed: &[u8]) -> Vec<u8> {
     b
 }
 
-/// Feeds `decode` mutations of `seeds` for the time budget; returns how many inputs it took.
+/// Inputs each decoder gets however slow the machine is: the time budget only adds more.
+const MIN_INPUTS: usize = 200;
+
+/// Feeds `decode` mutations of `seeds` for the time budget, and at least [`MIN_INPUTS`]; returns how many.
 fn fuzz(name: &str, seeds: &[Vec<u8>], mut decode: impl FnMut(&[u8])) -> usize {
     let mut rng = ChaCha8Rng::seed_from_u64(0xF022);
     let start = Instant::now();
     let mut n = 0;
-    while start.elapsed() < budget() {
+    while n < MIN_INPUTS || start.elapsed() < budget() {
         let input = mutate(&mut rng, &seeds[n % seeds.len()]);
         if catch_unwind(AssertUnwindSafe(|| decode(&input))).is_err() {
             panic!("{name}: decoder panicked on input {input:?}");
         }
         n += 1;
     }
-    assert!(n > 100, "{name}: only {n} inputs in the budget");
     n
 }
 
@@ -108,7 +110,7 @@ fn checkpoint_files() {
     for file in ["manifest.json", "model.safetensors", "replay_buffer.bin", "trainer.json", "../LATEST"] {
         let path = gen.join(file);
         let original = std::fs::read(&path).unwrap();
-        let n = fuzz(file, &[original.clone()], |b| {
+        fuzz(file, &[original.clone()], |b| {
             std::fs::write(&path, b).unwrap();
             drop(fql::train::run::restore_agent(&run.join("checkpoint"), &spec));
             if let Ok(loaded) = fql::train::checkpoint::load(&run.join("checkpoint")) {
@@ -118,7 +120,6 @@ fn checkpoint_files() {
             }
         });
         std::fs::write(&path, &original).unwrap();
-        assert!(n > 0);
     }
     // Untouched again, it loads.
     fql::train::run::restore_agent(&run.join("checkpoint"), &spec).unwrap();

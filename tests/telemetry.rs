@@ -3,7 +3,7 @@
 //! robot); the `.mcap` of `--record` decoded with Python `mcap` + `mcap-ros2-support` (from `fql train`, and
 //! from both nodes over real DDS, where what the simulator received equals what the agent published); a
 //! recording cut off by `kill -9` read up to its last complete chunk; offline training from a recording; an
-//! absent viewer that never holds training up.
+//! absent viewer that never holds training up, and a real one that vanishes mid-run.
 
 mod common;
 
@@ -280,12 +280,13 @@ fn a_recording_killed_with_sigkill_reads_up_to_its_last_complete_chunk() {
 #[test]
 fn both_nodes_record_over_dds_and_the_simulator_received_what_the_agent_published() {
     let dir = tempfile::tempdir().unwrap();
-    let (sim_rec, agent_rec) = (dir.path().join("sim.mcap"), dir.path().join("agent.mcap"));
+    let (sim_rec, agent_rec, agent_rrd) = (dir.path().join("sim.mcap"), dir.path().join("agent.mcap"), dir.path().join("agent.rrd"));
     let ns = Netns::new("rec");
     let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", "2", "--record", sim_rec.to_str().unwrap()]));
     let mut agent = Child::spawn(
         ns.command(bin("fql_agent"))
-            .args(["--env", "Hopper-v4", "--seed", "2", "--steps", "400", "--record", agent_rec.to_str().unwrap(), "--out"])
+            .args(["--env", "Hopper-v4", "--seed", "2", "--steps", "400", "--record", agent_rec.to_str().unwrap()])
+            .args(["--rerun", &format!("save={}", agent_rrd.display()), "--out"])
             .arg(dir.path().join("agent"))
             .args(TELEMETRY_SETTINGS),
     );
@@ -306,5 +307,9 @@ fn both_nodes_record_over_dds_and_the_simulator_received_what_the_agent_publishe
     assert!(received.len() >= 400, "{}", received.len());
     assert!(s["channels"]["/joint_states"]["schema"] == "sensor_msgs/msg/JointState");
     assert!(a["channels"]["/fql/observation"]["schema"] == "fql_msgs/msg/Observation");
+    // The training node streams its telemetry like fql train.
+    let by_step = reader(&["rrd", agent_rrd.to_str().unwrap(), "step"]);
+    assert!(rows(&by_step, "/train/episode_return:Scalars:scalars") >= 1);
+    assert!(by_step.as_object().unwrap().keys().any(|k| k.starts_with("/robot/")), "the robot's shapes");
     drop(ns);
 }
