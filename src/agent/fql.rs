@@ -1,8 +1,6 @@
 //! Frictional Q-learning (spec §3–§5): BCQ's batch-constrained acting over a contrastive VAE whose background
 //! data are the orthonormal counterparts of buffer actions.
 
-use std::collections::HashMap;
-
 use candle_core::{DType, Result, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -332,11 +330,6 @@ impl Fql {
         soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
         Ok(())
     }
-
-    fn optimisers(&self) -> [(&'static str, &Adam); 4] {
-        [("adam.critic", &self.opt_critic), ("adam.actor", &self.opt_actor), ("adam.cvae", &self.opt_cvae),
-         ("adam.discriminator", &self.opt_discriminator)]
-    }
 }
 
 impl Learner for Fql {
@@ -399,26 +392,13 @@ impl Learner for Fql {
         Ok(losses)
     }
 
-    fn tensors(&mut self) -> Vec<(String, Tensor)> {
-        self.p.tensors(&self.optimisers())
+    fn params(&self) -> &LearnerParams {
+        &self.p
     }
 
-    fn counters(&mut self) -> Vec<(String, u64)> {
-        self.p.counters(&self.optimisers())
-    }
-
-    fn rng_state(&self) -> super::RngState {
-        super::RngState::of(&self.p.rng)
-    }
-
-    fn restore_rng(&mut self, rng: &super::RngState) {
-        self.p.rng = rng.restore();
-    }
-
-    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &super::RngState) -> Result<()> {
-        let mut opts = [("adam.critic", &mut self.opt_critic), ("adam.actor", &mut self.opt_actor),
-                        ("adam.cvae", &mut self.opt_cvae), ("adam.discriminator", &mut self.opt_discriminator)];
-        self.p.load(&mut opts, tensors, counters, rng)
+    fn state(&mut self) -> (&mut LearnerParams, Vec<(&'static str, &mut Adam)>) {
+        (&mut self.p, vec![("adam.critic", &mut self.opt_critic), ("adam.actor", &mut self.opt_actor), ("adam.cvae", &mut self.opt_cvae),
+                           ("adam.discriminator", &mut self.opt_discriminator)])
     }
 }
 

@@ -62,16 +62,33 @@ pub trait Learner: Send {
     fn background(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>>;
     /// One gradient step from a batch of the buffer.
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses>;
+    /// What the learner checkpoints: its parameters, counters and generator, and its optimisers by name.
+    fn state(&mut self) -> (&mut params::LearnerParams, Vec<(&'static str, &mut nets::Adam)>);
+    fn params(&self) -> &params::LearnerParams;
+
     /// Every parameter and optimiser tensor, by name (for checkpoints).
-    fn tensors(&mut self) -> Vec<(String, Tensor)>;
+    fn tensors(&mut self) -> Vec<(String, Tensor)> {
+        let (p, optimisers) = self.state();
+        p.tensors(&optimisers)
+    }
     /// Step counters (training steps, optimiser steps), by name.
-    fn counters(&mut self) -> Vec<(String, u64)>;
-    fn rng_state(&self) -> RngState;
+    fn counters(&mut self) -> Vec<(String, u64)> {
+        let (p, optimisers) = self.state();
+        p.counters(&optimisers)
+    }
+    fn rng_state(&self) -> RngState {
+        RngState::of(&self.params().rng)
+    }
     /// Puts the learner's random generator back where [`Learner::rng_state`] found it.
-    fn restore_rng(&mut self, rng: &RngState);
+    fn restore_rng(&mut self, rng: &RngState) {
+        self.state().0.rng = rng.restore();
+    }
     /// Restores what [`Learner::tensors`], [`Learner::counters`] and [`Learner::rng_state`] gave, checking
     /// every name and shape first.
-    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()>;
+    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()> {
+        let (p, mut optimisers) = self.state();
+        p.load(&mut optimisers, tensors, counters, rng)
+    }
 }
 
 /// The learners fql can train: FQL, and the paper's baselines behind the same interface.

@@ -39,7 +39,7 @@ impl LearnerParams {
     }
 
     /// Parameters and optimiser moments, for a checkpoint.
-    pub fn tensors(&self, optimisers: &[(&str, &Adam)]) -> Vec<(String, Tensor)> {
+    pub fn tensors(&self, optimisers: &[(&'static str, &mut Adam)]) -> Vec<(String, Tensor)> {
         let mut out = self.named();
         for (prefix, opt) in optimisers {
             out.extend(opt.state(prefix));
@@ -48,7 +48,7 @@ impl LearnerParams {
     }
 
     /// The training-step counter and each optimiser's step count.
-    pub fn counters(&self, optimisers: &[(&str, &Adam)]) -> Vec<(String, u64)> {
+    pub fn counters(&self, optimisers: &[(&'static str, &mut Adam)]) -> Vec<(String, u64)> {
         let mut out = vec![("train_steps".to_string(), self.train_steps)];
         for (prefix, opt) in optimisers {
             out.push((format!("{prefix}.steps"), opt.steps));
@@ -58,7 +58,7 @@ impl LearnerParams {
 
     /// Restores what [`LearnerParams::tensors`] and [`LearnerParams::counters`] gave, checking every name and
     /// shape before changing anything.
-    pub fn load(&mut self, optimisers: &mut [(&str, &mut Adam)], tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()> {
+    pub fn load(&mut self, optimisers: &mut [(&'static str, &mut Adam)], tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()> {
         for (name, current) in self.named() {
             let t = tensors.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("missing parameter {name}")))?;
             if t.shape() != current.shape() {

@@ -2,8 +2,6 @@
 //! Stable-Baselines3's `SAC.train` does it: a tanh-squashed Gaussian actor, twin critics with soft targets,
 //! and a learned temperature `α` driving the policy's entropy towards `-D`.
 
-use std::collections::HashMap;
-
 use candle_core::{Result, Tensor, Var, D};
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -12,7 +10,7 @@ use super::config::{CommonConfig, SacConfig};
 use super::nets::{cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
-use super::{ActOutput, Learner, Losses, RngState};
+use super::{ActOutput, Learner, Losses};
 
 /// SB3's bounds on the actor's log standard deviation.
 const LOG_STD_MIN: f64 = -20.0;
@@ -138,10 +136,6 @@ impl Sac {
         let gamma = self.common.gamma as f32;
         Ok((0..reward.len()).map(|i| reward[i] + gamma * (1.0 - done[i]) * (q1[i].min(q2[i]) - alpha * log_prob[i])).collect())
     }
-
-    fn optimisers(&self) -> [(&'static str, &Adam); 3] {
-        [("adam.actor", &self.opt_actor), ("adam.critic", &self.opt_critic), ("adam.alpha", &self.opt_alpha)]
-    }
 }
 
 impl Learner for Sac {
@@ -208,25 +202,12 @@ impl Learner for Sac {
         Ok(losses)
     }
 
-    fn tensors(&mut self) -> Vec<(String, Tensor)> {
-        self.p.tensors(&self.optimisers())
+    fn params(&self) -> &LearnerParams {
+        &self.p
     }
 
-    fn counters(&mut self) -> Vec<(String, u64)> {
-        self.p.counters(&self.optimisers())
-    }
-
-    fn rng_state(&self) -> RngState {
-        RngState::of(&self.p.rng)
-    }
-
-    fn restore_rng(&mut self, rng: &RngState) {
-        self.p.rng = rng.restore();
-    }
-
-    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()> {
-        let mut opts = [("adam.actor", &mut self.opt_actor), ("adam.critic", &mut self.opt_critic), ("adam.alpha", &mut self.opt_alpha)];
-        self.p.load(&mut opts, tensors, counters, rng)
+    fn state(&mut self) -> (&mut LearnerParams, Vec<(&'static str, &mut Adam)>) {
+        (&mut self.p, vec![("adam.actor", &mut self.opt_actor), ("adam.critic", &mut self.opt_critic), ("adam.alpha", &mut self.opt_alpha)])
     }
 }
 

@@ -2,8 +2,6 @@
 //! with one critic, no target-policy smoothing and no policy delay: a deterministic actor, one or two critics,
 //! and target copies of all of them.
 
-use std::collections::HashMap;
-
 use candle_core::{Result, Tensor};
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -12,7 +10,7 @@ use super::config::{CommonConfig, Td3Config};
 use super::nets::{cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation};
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
-use super::{ActOutput, Learner, Losses, RngState};
+use super::{ActOutput, Learner, Losses};
 
 pub struct Td3 {
     pub cfg: Td3Config,
@@ -99,10 +97,6 @@ impl Td3 {
         let gamma = self.common.gamma as f32;
         Ok((0..n).map(|i| reward[i] + gamma * (1.0 - done[i]) * qs.iter().map(|q| q[i]).fold(f32::INFINITY, f32::min)).collect())
     }
-
-    fn optimisers(&self) -> [(&'static str, &Adam); 2] {
-        [("adam.actor", &self.opt_actor), ("adam.critic", &self.opt_critic)]
-    }
 }
 
 impl Learner for Td3 {
@@ -166,25 +160,12 @@ impl Learner for Td3 {
         Ok(losses)
     }
 
-    fn tensors(&mut self) -> Vec<(String, Tensor)> {
-        self.p.tensors(&self.optimisers())
+    fn params(&self) -> &LearnerParams {
+        &self.p
     }
 
-    fn counters(&mut self) -> Vec<(String, u64)> {
-        self.p.counters(&self.optimisers())
-    }
-
-    fn rng_state(&self) -> RngState {
-        RngState::of(&self.p.rng)
-    }
-
-    fn restore_rng(&mut self, rng: &RngState) {
-        self.p.rng = rng.restore();
-    }
-
-    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()> {
-        let mut opts = [("adam.actor", &mut self.opt_actor), ("adam.critic", &mut self.opt_critic)];
-        self.p.load(&mut opts, tensors, counters, rng)
+    fn state(&mut self) -> (&mut LearnerParams, Vec<(&'static str, &mut Adam)>) {
+        (&mut self.p, vec![("adam.actor", &mut self.opt_actor), ("adam.critic", &mut self.opt_critic)])
     }
 }
 
