@@ -1,5 +1,5 @@
 //! The ROS 2 nodes end to end over real DDS, each test inside its own network namespace holding only `lo`:
-//! lockstep training learns bit-identically to `fql train`; the simulator refuses, clips and counts bad
+//! lockstep training learns bit-identically to `fql train` (FQL and a baseline); the simulator refuses, clips and counts bad
 //! actions from a foreign peer and keeps going; a served policy drives the real-time simulator, which falls
 //! back to the zero action when the agent vanishes.
 
@@ -52,6 +52,28 @@ fn lockstep_training_over_dds_equals_the_in_process_trainer() {
     let inproc = dir.path().join("inproc");
     common::small_run(&inproc, 5);
     // Same transitions, same learning: the episodes, the evaluation and the weights are bit-identical.
+    same_files(&inproc, &agent_dir, &["episodes.jsonl", "evaluations.jsonl"]);
+    same_files(&inproc.join("checkpoint/step-0000000300"), &agent_dir.join("checkpoint/step-0000000300"), &["model.safetensors"]);
+}
+
+/// `--algo` reaches the node: SAC trained over DDS in lockstep learns bit-identically to `fql train --algo sac`.
+#[test]
+fn a_baseline_learns_over_dds_as_in_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Netns::new("algo");
+    let settings = ["--algo", "sac", "--seed", "6", "--steps", "300", "--set", "sac.learning_starts=200", "--set", "sac.hidden=[32, 32]",
+                    "--set", "common.eval_every=300", "--set", "common.eval_episodes=1"];
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", "6"]));
+    let agent_dir = dir.path().join("agent");
+    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--out", agent_dir.to_str().unwrap()]).args(settings));
+    let out = agent.wait(300);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    sim.interrupt(10);
+    let inproc = dir.path().join("inproc");
+    let o = std::process::Command::new(bin("fql")).args(["train", "--env", "Hopper-v4", "--out", inproc.to_str().unwrap()]).args(settings).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(agent_dir.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run["algo"], "sac");
     same_files(&inproc, &agent_dir, &["episodes.jsonl", "evaluations.jsonl"]);
     same_files(&inproc.join("checkpoint/step-0000000300"), &agent_dir.join("checkpoint/step-0000000300"), &["model.safetensors"]);
 }

@@ -198,6 +198,10 @@ fn a_learning_grid_runs_resumes_and_reports() {
     let resumed = std::fs::read_to_string(partial.join("evaluations.jsonl")).unwrap();
     assert_eq!(resumed.lines().count(), 2, "{resumed}");
 
+    // A baseline's checkpoint evaluates by itself: the algorithm comes from the checkpoint.
+    let e = fql(&["eval", "--checkpoint", partial.join("checkpoint").to_str().unwrap(), "--env", "Hopper-v4", "--episodes", "1"]);
+    assert!(e.status.success() && stdout(&e).contains("td3 on Hopper-v4: mean return"), "{} {}", stdout(&e), stderr(&e));
+
     let again = fql(&["bench", "learn", grid.to_str().unwrap()]);
     assert!(again.status.success(), "{}", stderr(&again));
     assert_eq!(stderr(&again).matches(": done").count(), 4, "{}", stderr(&again));
