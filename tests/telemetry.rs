@@ -123,7 +123,8 @@ fn an_absent_viewer_never_holds_training_up() {
 #[test]
 fn a_real_viewer_receives_the_stream_and_vanishing_costs_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let rerun = common::readers_python().with_file_name("rerun");
+    // The viewer binary itself: the venv's `rerun` is a Python launcher whose child would outlive a kill.
+    let rerun = rerun_binary();
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string();
     let receive = |file: &Path| {
         let child = Child::spawn(std::process::Command::new(&rerun).args(["--bind", "127.0.0.1", "--port", &port, "--save"]).arg(file));
@@ -161,6 +162,16 @@ fn a_real_viewer_receives_the_stream_and_vanishing_costs_nothing() {
     let o = run.wait(600);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(std::fs::read_to_string(dir.path().join("b/evaluations.jsonl")).unwrap().lines().count(), 4);
+}
+
+/// `rerun` of the readers' venv: `lib/python3.*/site-packages/rerun_sdk/rerun_cli/rerun`.
+fn rerun_binary() -> std::path::PathBuf {
+    let lib = common::readers_python().parent().unwrap().parent().unwrap().join("lib");
+    std::fs::read_dir(&lib)
+        .unwrap()
+        .filter_map(|e| Some(e.ok()?.path().join("site-packages/rerun_sdk/rerun_cli/rerun")))
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| panic!("no rerun binary under {}", lib.display()))
 }
 
 fn actions_of(decoded: &serde_json::Value, topic: &str) -> Vec<(u64, Vec<f64>)> {
