@@ -43,6 +43,16 @@ fn reader(args: &[&str]) -> serde_json::Value {
     serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stdout)))
 }
 
+/// [`reader`], or none if the file cannot be read (yet).
+fn try_reader(args: &[&str]) -> Option<serde_json::Value> {
+    let script = common::repo().join("tests/reference/readers.py");
+    let o = std::process::Command::new(common::readers_python()).arg(script).args(args).output().ok()?;
+    if !o.status.success() {
+        return None;
+    }
+    serde_json::from_slice(&o.stdout).ok()
+}
+
 fn rows(table: &serde_json::Value, column: &str) -> u64 {
     table[column]["rows"].as_u64().unwrap_or_else(|| panic!("no column {column}; columns: {:?}", table.as_object().unwrap().keys().collect::<Vec<_>>()))
 }
@@ -142,10 +152,20 @@ fn a_real_viewer_receives_the_stream_and_vanishing_costs_nothing() {
     let mut viewer = receive(&got);
     let o = train(&dir.path().join("a"), 700, &["--rerun", &connect]);
     assert!(o.status.success(), "{}", stderr(&o));
-    viewer.interrupt(10);
-    let by_step = reader(&["rrd", got.to_str().unwrap(), "step"]);
-    assert_eq!(rows(&by_step, "/eval/return_mean:Scalars:scalars"), 1);
+    // What the receiver got, read while it still runs (how fast it stops on a signal is its own business).
+    let start = Instant::now();
+    let by_step = loop {
+        let t = try_reader(&["rrd", got.to_str().unwrap(), "step"]);
+        if let Some(t) = t.filter(|t| t["/eval/return_mean:Scalars:scalars"]["rows"] == 1) {
+            break t;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "the receiver's file never held the evaluation");
+        std::thread::sleep(Duration::from_millis(500));
+    };
     assert!(rows(&by_step, "/train/episode_return:Scalars:scalars") >= 1);
+    let pid = viewer.0.as_ref().unwrap().id() as i32;
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    viewer.wait(10);
 
     let viewer = receive(&dir.path().join("cut.rrd"));
     let mut run = Child::spawn(common::fql()
