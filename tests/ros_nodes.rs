@@ -326,8 +326,8 @@ fn one_agent_learns_from_two_simulators_in_their_namespaces() {
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("transitions: 1000,") && text.contains("dropped: 0,"), "{text}");
     let steps: Vec<u64> = sims.iter_mut().map(|s| stats_json(&s.interrupt(10))["steps"].as_u64().unwrap()).collect();
-    // Both simulators contributed, each in its own episodes.
-    assert!(steps.iter().all(|&s| s > 300) && steps.iter().sum::<u64>() >= 1000, "{steps:?}");
+    // Both simulators contributed, each in its own episodes (not equally: one may be discovered later).
+    assert!(steps.iter().all(|&s| s >= 100) && steps.iter().sum::<u64>() >= 1000, "{steps:?}");
     let episodes = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
     for stream in [0, 1] {
         assert!(episodes.contains(&format!("\"stream\":{stream}")), "{episodes}");
