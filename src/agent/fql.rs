@@ -185,11 +185,7 @@ impl Fql {
 
     /// `net([s, a])` for `k` consecutive rows of `actions` per state. No gradient.
     fn on_state_action(&self, net: &Mlp, states: &[f32], k: usize, actions: &[f32]) -> Result<Vec<f32>> {
-        let rows = actions.len() / self.act_dim;
-        let x = rows_with_state(states, self.obs_dim, k, &[(actions, self.act_dim)]);
-        let mut out = Vec::new();
-        net.infer(&x, rows, &mut out)?;
-        Ok(out)
+        net.on_state_action(states, self.obs_dim, k, actions, self.act_dim)
     }
 
     /// `μ(s, ã)` for `k` decoder samples per state, with `actor` (the actor or its target). No gradient.

@@ -59,7 +59,9 @@ pub trait Learner: Send {
     fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>>;
     /// For each row of `obs` and `actions`, the orthonormal counterpart of the action the critic values least
     /// (FQL's background data, the paper's Figure 5); none for learners without background data.
-    fn background(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>>;
+    fn background(&mut self, _obs: &[f32], _actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        Ok(None)
+    }
     /// One gradient step from a batch of the buffer.
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses>;
     /// What the learner checkpoints: its parameters, counters and generator, and its optimisers by name.

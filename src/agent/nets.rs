@@ -152,6 +152,16 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// `net([s, a])` for `k` consecutive rows of `actions` (each `act_dim` wide) per state of `states`
+    /// (each `obs_dim` wide), outside the graph (no gradient).
+    pub fn on_state_action(&self, states: &[f32], obs_dim: usize, k: usize, actions: &[f32], act_dim: usize) -> Result<Vec<f32>> {
+        let mut out = Vec::new();
+        self.infer(&rows_with_state(states, obs_dim, k, &[(actions, act_dim)]), actions.len() / act_dim, &mut out)?;
+        Ok(out)
+    }
+}
+
 /// `θ' ← τθ + (1 - τ)θ'` for matching parameter lists.
 pub fn soft_update(target: &[Var], source: &[Var], tau: f64) -> Result<()> {
     for (t, s) in target.iter().zip(source) {

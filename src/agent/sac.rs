@@ -7,7 +7,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{CommonConfig, SacConfig};
-use super::nets::{cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use super::nets::{cat, copy_into, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
 use super::{ActOutput, Learner, Losses};
@@ -117,12 +117,10 @@ impl Sac {
         Tensor::from_vec(v, (n, self.act_dim), &self.p.device)
     }
 
+    /// `net([s, a])` for each row of `actions`, the states' rows shared evenly among them. No gradient.
     fn on_state_action(&self, net: &Mlp, states: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        let rows = actions.len() / self.act_dim;
-        let k = rows / (states.len() / self.obs_dim).max(1);
-        let mut out = Vec::new();
-        net.infer(&rows_with_state(states, self.obs_dim, k, &[(actions, self.act_dim)]), rows, &mut out)?;
-        Ok(out)
+        let k = actions.len() / self.act_dim / (states.len() / self.obs_dim).max(1);
+        net.on_state_action(states, self.obs_dim, k, actions, self.act_dim)
     }
 
     /// `y = r + γ(1 - done)·(min(Q'_1, Q'_2)(s', a') - α·log π(a'|s'))`, `a' = tanh(μ + σ·eps)` from the
@@ -152,10 +150,6 @@ impl Learner for Sac {
 
     fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
         self.on_state_action(&self.critic.q1, obs, actions)
-    }
-
-    fn background(&mut self, _obs: &[f32], _actions: &[f32]) -> Result<Option<Vec<f32>>> {
-        Ok(None)
     }
 
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {

@@ -7,7 +7,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{CommonConfig, Td3Config};
-use super::nets::{cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation};
+use super::nets::{cat, copy_into, scalar, soft_update, Adam, Mlp, OutputActivation};
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
 use super::{ActOutput, Learner, Losses};
@@ -68,12 +68,10 @@ impl Td3 {
     }
 
     /// `net([s, a])` for one row of `actions` per state. No gradient.
+    /// `net([s, a])` for each row of `actions`, the states' rows shared evenly among them. No gradient.
     fn on_state_action(&self, net: &Mlp, states: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        let rows = actions.len() / self.act_dim;
-        let k = rows / (states.len() / self.obs_dim).max(1);
-        let mut out = Vec::new();
-        net.infer(&rows_with_state(states, self.obs_dim, k, &[(actions, self.act_dim)]), rows, &mut out)?;
-        Ok(out)
+        let k = actions.len() / self.act_dim / (states.len() / self.obs_dim).max(1);
+        net.on_state_action(states, self.obs_dim, k, actions, self.act_dim)
     }
 
     /// The target-policy smoothing noise of a batch: `σ·N(0, 1)` clipped to `±noise_clip` (zero for DDPG).
@@ -115,10 +113,6 @@ impl Learner for Td3 {
 
     fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
         self.on_state_action(&self.critics[0], obs, actions)
-    }
-
-    fn background(&mut self, _obs: &[f32], _actions: &[f32]) -> Result<Option<Vec<f32>>> {
-        Ok(None)
     }
 
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
