@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::agent::matmul::{Precision, PrecisionSetting, Resolved};
 use crate::envs::{GymTask, Task, TaskId, TaskOptions};
 
 const GYM_SPEED_PY: &str = include_str!("../benches/gym_speed.py");
@@ -28,6 +29,15 @@ impl RandomPolicy {
     pub fn act(&mut self) -> Vec<f64> {
         self.low.iter().zip(&self.high).map(|(&l, &h)| self.rng.random_range(l..h)).collect()
     }
+}
+
+/// The CPU's model name from `/proc/cpuinfo`, with `amx` when it lists AMX-BF16 (every figure says which
+/// machine gave it).
+pub fn cpu_model() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let name = info.lines().find_map(|l| l.strip_prefix("model name")?.split_once(':').map(|(_, v)| v.trim().to_string()));
+    let amx = info.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_bf16"));
+    format!("{}{}", name.unwrap_or_else(|| "unknown".into()), if amx { " (amx_bf16)" } else { " (no amx_bf16)" })
 }
 
 /// Speeds of one side: environment steps/s, and MuJoCo steps/s with nothing else in the loop.
@@ -106,6 +116,7 @@ pub struct TrainStepBench {
     pub flops_per_step: f64,
     /// (part, mean ms per step, GFLOP per step)
     pub parts: Vec<(&'static str, f64, f64)>,
+    pub precision: Resolved,
 }
 
 impl TrainStepBench {
@@ -120,21 +131,36 @@ impl TrainStepBench {
 
 /// The machine's f32 matrix-multiply rate through candle (the same gemm kernels the learner uses), on the
 /// step's dominant shape: 4096 × 512 by 512 × 512.
-pub fn matmul_peak_gflops(reps: usize) -> Result<f64> {
-    use candle_core::{Device, Tensor};
-    let (m, k, n) = (4096, 512, 512);
+pub fn matmul_peak_gflops(reps: usize, precision: Precision) -> Result<f64> {
+    Ok(matmul_gflops(4096, 512, 512, false, reps, precision)?.0)
+}
+
+/// GFLOP/s of `(m×k)·(k×n)` (`transposed`: `aᵀ` of a `k×m` matrix, as in a weight gradient) through the
+/// learners' own product path, best of `reps`: the product alone (inputs already rounded to the precision),
+/// and with the rounding of both inputs counted.
+pub fn matmul_gflops(m: usize, k: usize, n: usize, transposed: bool, reps: usize, precision: Precision) -> Result<(f64, f64)> {
+    use crate::agent::matmul::{Operand, Product};
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let a = Tensor::from_vec((0..m * k).map(|_| rng.random::<f32>()).collect::<Vec<_>>(), (m, k), &Device::Cpu)?;
-    let b = Tensor::from_vec((0..k * n).map(|_| rng.random::<f32>()).collect::<Vec<_>>(), (k, n), &Device::Cpu)?;
-    a.matmul(&b)?;
-    let mut best = f64::INFINITY;
+    let a: Vec<f32> = (0..m * k).map(|_| rng.random::<f32>()).collect();
+    let b: Vec<f32> = (0..k * n).map(|_| rng.random::<f32>()).collect();
+    let mut c = vec![0f32; m * n];
+    let (a_rs, a_cs) = if transposed { (1, m) } else { (k, 1) };
+    let bf16 = precision.bf16_for(n, k);
+    let (ao, bo) = (Operand::new(&a, bf16), Operand::new(&b, bf16));
+    let product = Product { a: &ao, a_rs, a_cs, b: &bo, b_rs: n, b_cs: 1 };
+    product.parallel(&mut c, false, m, n, k)?;
+    let (mut best, mut best_with) = (f64::INFINITY, f64::INFINITY);
     for _ in 0..reps {
         let t = Instant::now();
-        let c = a.matmul(&b)?;
+        product.parallel(&mut c, false, m, n, k)?;
         best = best.min(t.elapsed().as_secs_f64());
-        drop(c);
+        let t = Instant::now();
+        let (ao, bo) = (Operand::new(&a, bf16), Operand::new(&b, bf16));
+        Product { a: &ao, a_rs, a_cs, b: &bo, b_rs: n, b_cs: 1 }.parallel(&mut c, false, m, n, k)?;
+        best_with = best_with.min(t.elapsed().as_secs_f64());
     }
-    Ok(2.0 * (m * k * n) as f64 / best / 1e9)
+    let flop = 2.0 * (m * k * n) as f64;
+    Ok((flop / best / 1e9, flop / best_with / 1e9))
 }
 
 /// `n` random transitions of the given sizes (standard normal observations, uniform actions).
@@ -159,10 +185,11 @@ pub fn random_buffer(obs_dim: usize, act_dim: usize, n: usize, capacity: usize, 
 /// Median milliseconds of one environment step's learning work (act with exploration + one training step)
 /// of each of `algos` at a task's sizes and shipped config, on one buffer of random transitions. The learners
 /// take their steps in turn, so that a busy moment of this shared machine falls on all of them alike.
-pub fn learner_step_ms(id: TaskId, algos: &[crate::agent::Algo], steps: usize) -> Result<Vec<f64>> {
+pub fn learner_step_ms(id: TaskId, algos: &[crate::agent::Algo], steps: usize, precision: PrecisionSetting) -> Result<Vec<f64>> {
     use crate::agent::config::Config;
     use rand_distr::StandardNormal;
-    let cfg = Config::for_task(id);
+    let mut cfg = Config::for_task(id);
+    cfg.common.precision = precision;
     let task = GymTask::new(id, TaskOptions::default())?;
     let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -190,18 +217,20 @@ pub fn learner_step_ms(id: TaskId, algos: &[crate::agent::Algo], steps: usize) -
 }
 
 /// Times FQL's act + train step at a task's sizes, on a buffer of random transitions, part by part.
-pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepBench> {
+pub fn train_step(id: TaskId, steps: usize, threads: usize, precision: PrecisionSetting) -> Result<TrainStepBench> {
     use crate::agent::config::Config;
     use crate::agent::fql::{step_flops, Fql, PartTimes};
     use crate::agent::Learner;
     use rand_distr::StandardNormal;
 
-    let cfg = Config::for_task(id);
+    let mut cfg = Config::for_task(id);
+    cfg.common.precision = precision;
     let task = GymTask::new(id, TaskOptions::default())?;
     let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let buffer = random_buffer(s, d, 20_000, 20_000, &mut rng);
     let mut fql = Fql::new(cfg.common.clone(), cfg.fql.clone(), s, d, 0)?;
+    let resolved = fql.params().precision.clone();
     let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
     for _ in 0..3 {
         fql.act(&obs, true)?;
@@ -209,7 +238,7 @@ pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepB
     }
     // This machine is shared: the peak is the best of several measurements spread over the run, and the step
     // time is the median step, so that a neighbour's burst moves neither much.
-    let mut peak_gflops = matmul_peak_gflops(5)?;
+    let mut peak_gflops = matmul_peak_gflops(5, resolved.precision)?;
     fql.profile = Some(PartTimes::default());
     let mut times = Vec::with_capacity(steps);
     for i in 0..steps {
@@ -218,10 +247,10 @@ pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepB
         fql.train_step(&buffer)?;
         times.push(start.elapsed().as_secs_f64());
         if i == steps / 2 {
-            peak_gflops = peak_gflops.max(matmul_peak_gflops(5)?);
+            peak_gflops = peak_gflops.max(matmul_peak_gflops(5, resolved.precision)?);
         }
     }
-    peak_gflops = peak_gflops.max(matmul_peak_gflops(5)?);
+    peak_gflops = peak_gflops.max(matmul_peak_gflops(5, resolved.precision)?);
     times.sort_by(f64::total_cmp);
     let median = times[times.len() / 2];
     let profile = fql.profile.take().unwrap_or_default();
@@ -239,6 +268,7 @@ pub fn train_step(id: TaskId, steps: usize, threads: usize) -> Result<TrainStepB
         peak_gflops,
         flops_per_step: flops.iter().sum(),
         parts,
+        precision: resolved,
     })
 }
 

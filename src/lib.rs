@@ -1,6 +1,6 @@
 //! Frictional Q-learning over MuJoCo and ROS 2.
 //!
-//! Layers, each using only those before it: [`mujoco`] (FFI) → [`envs`] (Gymnasium v4 tasks) → [`agent`]
+//! Layers, each using only those before it: [`mujoco`] and [`onednn`] (FFI) → [`envs`] (Gymnasium v4 tasks) → [`agent`]
 //! (learning, no I/O) → [`msgs`] (the ROS 2 message types and their CDR) → [`telemetry`] (Rerun viewer, MCAP
 //! recordings) → [`train`] (driving a learner over a task, run files) → [`nodes`] (ROS 2 over DDS).
 
@@ -11,6 +11,7 @@ pub mod envs;
 pub mod msgs;
 pub mod mujoco;
 pub mod nodes;
+pub mod onednn;
 pub mod telemetry;
 pub mod train;
 

@@ -210,3 +210,55 @@ fn a_learning_grid_runs_resumes_and_reports() {
     let bad = fql(&["bench", "learn", grid.to_str().unwrap()]);
     assert!(!bad.status.success() && stderr(&bad).contains("ppo"), "{}", stderr(&bad));
 }
+
+/// The precision a run asks for, on this machine and with AMX or oneDNN taken away: `bf16` without them is
+/// refused with the reason, `auto` falls back to f32 and records why in run.json, and `f32` never needs them.
+#[test]
+fn precision_is_resolved_recorded_and_refused_with_reasons() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, precision: &str, env: &[(&str, &str)]| {
+        let out = dir.path().join(name);
+        let mut cmd = common::fql();
+        cmd.args(["train", "--env", "Hopper-v4", "--steps", "60", "--out", out.to_str().unwrap()])
+            .args(["--set", "common.learning_starts=40", "--set", "common.eval_every=60", "--set", "common.eval_episodes=1"])
+            .args(["--set", &format!("common.precision={precision}")]);
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        let o = cmd.output().unwrap();
+        let info: Option<serde_json::Value> = std::fs::read(out.join("run.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+        (o, info)
+    };
+    let amx = std::fs::read_to_string("/proc/cpuinfo").unwrap().split_whitespace().any(|f| f == "amx_bf16");
+    let (o, info) = run("auto", "auto", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let p = &info.unwrap()["precision"];
+    if amx {
+        assert_eq!(p["precision"], "bf16", "{p}");
+        assert!(p["isa"].as_str().unwrap().contains("amx"), "{p}");
+    } else {
+        println!("no AMX on this CPU: auto must fall back to f32 ({p})");
+        assert_eq!(p["precision"], "f32", "{p}");
+    }
+    // Without AMX (oneDNN told to stop below it), and without the library at all.
+    for (name, env, reason) in [
+        ("no-amx", [("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_BF16")], "no usable AMX-BF16"),
+        ("no-lib", [("FQL_DNNL_LIBRARY", "/nonexistent/libdnnl.so.2")], "could not be loaded"),
+    ] {
+        let (o, _) = run(&format!("{name}-bf16"), "bf16", &env);
+        assert!(!o.status.success(), "bf16 {name} must be refused");
+        assert!(stderr(&o).contains("bf16 is not available") && stderr(&o).contains(reason), "{name}: {}", stderr(&o));
+        let (o, info) = run(&format!("{name}-auto"), "auto", &env);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let p = &info.unwrap()["precision"];
+        assert_eq!(p["precision"], "f32", "{name}: {p}");
+        assert!(p["fallback"].as_str().unwrap().contains(reason), "{name}: {p}");
+        assert!(stderr(&o).contains("precision auto: f32"), "the fallback is logged: {}", stderr(&o));
+        let (o, info) = run(&format!("{name}-f32"), "f32", &env);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(info.unwrap()["precision"].get("fallback").is_none());
+    }
+    // A setting that is none of the three is refused naming the key.
+    let (o, _) = run("bad", "fp8", &[]);
+    assert!(!o.status.success() && stderr(&o).contains("precision"), "{}", stderr(&o));
+}

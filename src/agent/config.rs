@@ -60,6 +60,9 @@ pub struct CommonConfig {
     pub learning_starts: usize,
     pub eval_every: usize,
     pub eval_episodes: usize,
+    /// The matrix products' precision: `auto` (bf16 where the CPU has AMX), `f32` or `bf16`.
+    #[serde(default)]
+    pub precision: super::matmul::PrecisionSetting,
 }
 
 /// FQL's own hyperparameters (spec §3–§6).

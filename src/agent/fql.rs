@@ -121,7 +121,7 @@ impl Fql {
         if act_dim < 2 && cfg.background != Background::Zero {
             candle_core::bail!("FQL's orthonormal background needs at least two action dimensions");
         }
-        let (p, mut init_rng) = LearnerParams::new(seed);
+        let (p, mut init_rng) = LearnerParams::new(seed, common.precision)?;
         let latent = cfg.latent_per_action_dim * act_dim;
         let mut init = p.init(&mut init_rng);
         let sa = obs_dim + act_dim;

@@ -7,7 +7,8 @@
 //! gradient when nothing needs it. Adam and the soft target update are single in-place loops.
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, InplaceOp2, Layout, Result, Shape, Tensor};
-use gemm::Parallelism;
+
+use super::matmul::{Operand, Precision, Product, PARALLEL_WORK};
 
 /// The activation fused into a linear layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -26,64 +27,6 @@ fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     }
 }
 
-/// Multiply-adds below which a product stays on one thread: waking a second costs more than it saves.
-const PARALLEL_WORK: usize = 48 << 20;
-
-/// `dst (m×n) = [dst +] a (m×k, row stride a_rs, column stride a_cs) · b (k×n, strides b_rs, b_cs)`.
-///
-/// With several threads the product is split into independent blocks of rows (or of columns, when there are
-/// few rows), each a serial gemm: gemm's own threading divides these small products too finely to pay, and
-/// blocks keep every element's arithmetic identical to the serial product.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into(dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize) {
-    debug_assert!(dst.len() >= m * n);
-    let threads = candle_core::utils::get_num_threads().max(1);
-    const MIN_SPLIT: usize = 64;
-    if threads == 1 || m * n * k < PARALLEL_WORK || (m < 2 * MIN_SPLIT && n < 2 * MIN_SPLIT) {
-        return gemm_into_serial(dst, accumulate, m, n, k, a, a_rs, a_cs, b, b_rs, b_cs);
-    }
-    /// Raw pointers to the parts of `dst`, `a`, `b` one block reads and writes.
-    #[derive(Clone, Copy)]
-    struct Block(*mut f32, *const f32, *const f32, usize, usize);
-    // SAFETY: blocks write disjoint parts of `dst` and only read `a` and `b`.
-    unsafe impl Send for Block {}
-    unsafe impl Sync for Block {}
-    let by_rows = m >= 2 * MIN_SPLIT;
-    let len = if by_rows { m } else { n };
-    let chunk = len.div_ceil(threads);
-    let blocks: Vec<Block> = (0..len)
-        .step_by(chunk)
-        .map(|start| {
-            let size = chunk.min(len - start);
-            // SAFETY: offsets stay inside the slices: `start < m` (rows) or `start < n` (columns).
-            unsafe {
-                if by_rows {
-                    Block(dst.as_mut_ptr().add(start * n), a.as_ptr().add(start * a_rs), b.as_ptr(), size, n)
-                } else {
-                    Block(dst.as_mut_ptr().add(start), a.as_ptr(), b.as_ptr().add(start * b_cs), m, size)
-                }
-            }
-        })
-        .collect();
-    use rayon::prelude::*;
-    blocks.par_iter().for_each(|&Block(d, pa, pb, bm, bn)| {
-        // SAFETY: as in `gemm_into_serial`; the block's extents lie inside the caller's slices.
-        unsafe { gemm_raw(d, n, accumulate, bm, bn, k, pa, a_rs, a_cs, pb, b_rs, b_cs) }
-    });
-}
-
-/// One serial gemm on raw pointers; `dst_rs` is the destination's row stride.
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_raw(dst: *mut f32, dst_rs: usize, accumulate: bool, m: usize, n: usize, k: usize, a: *const f32, a_rs: usize, a_cs: usize, b: *const f32, b_rs: usize, b_cs: usize) {
-    gemm::gemm(
-        m, n, k,
-        dst, 1, dst_rs as isize, accumulate,
-        a, a_cs as isize, a_rs as isize,
-        b, b_cs as isize, b_rs as isize,
-        1.0, 1.0, false, false, false, Parallelism::None,
-    )
-}
-
 /// A buffer gemm will overwrite whole: zeroing it first would be a wasted pass over memory.
 fn output_buffer(len: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(len);
@@ -95,31 +38,35 @@ fn output_buffer(len: usize) -> Vec<f32> {
 
 /// `y = act(x·W + b)` for row-major `x (rows×in)`, `W (in×out)`, `b (out)`; with several threads, blocks of
 /// rows go to different threads whole (bias, product and activation), so no step waits on a serial pass.
-fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, outputs: usize, act: Act) -> Vec<f32> {
+#[allow(clippy::too_many_arguments)]
+fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, outputs: usize, act: Act, p: Precision) -> Result<Vec<f32>> {
     let mut y = output_buffer(rows * outputs);
+    if outputs == 0 || rows == 0 {
+        return Ok(y);
+    }
     let threads = candle_core::utils::get_num_threads().max(1);
     let block_rows = if threads > 1 && rows * inputs * outputs >= PARALLEL_WORK { rows.div_ceil(threads) } else { rows.max(1) };
-    let run = |(k, yb): (usize, &mut [f32])| {
-        let start = k * block_rows;
-        let n = yb.len() / outputs.max(1);
+    let bf16 = p.bf16_for(outputs, inputs);
+    let (xo, wo) = (Operand::new(x, bf16), Operand::new(w, bf16));
+    let product = Product { a: &xo, a_rs: inputs, a_cs: 1, b: &wo, b_rs: outputs, b_cs: 1 };
+    let run = |(k, yb): (usize, &mut [f32])| -> Result<()> {
+        let n = yb.len() / outputs;
         if let Some(b) = b {
             for row in yb.chunks_exact_mut(outputs) {
                 row.copy_from_slice(b);
             }
         }
-        gemm_into_serial(yb, b.is_some(), n, outputs, inputs, &x[start * inputs..(start + n) * inputs], inputs, 1, w, outputs, 1);
+        product.serial_from(k * block_rows, yb, b.is_some(), n, outputs, inputs)?;
         activate(yb, act);
+        Ok(())
     };
-    if outputs == 0 || rows == 0 {
-        return y;
-    }
     if block_rows < rows {
         use rayon::prelude::*;
-        y.par_chunks_mut(block_rows * outputs).enumerate().for_each(run);
+        y.par_chunks_mut(block_rows * outputs).enumerate().try_for_each(run)?;
     } else {
-        run((0, &mut y));
+        run((0, &mut y))?;
     }
-    y
+    Ok(y)
 }
 
 fn activate(y: &mut [f32], act: Act) {
@@ -131,8 +78,9 @@ fn activate(y: &mut [f32], act: Act) {
 }
 
 /// The gradients of one fused layer, from its output `y` and the gradient `g` reaching it.
+#[allow(clippy::too_many_arguments)]
 fn backward(
-    x: &Tensor, w: &Tensor, has_bias: bool, y: &Tensor, g: &Tensor, act: Act,
+    x: &Tensor, w: &Tensor, has_bias: bool, y: &Tensor, g: &Tensor, act: Act, p: Precision,
 ) -> Result<(Option<Tensor>, Tensor, Option<Tensor>)> {
     let (rows, inputs) = x.dims2()?;
     let outputs = w.dims2()?.1;
@@ -155,14 +103,19 @@ fn backward(
     if rows == 0 {
         gw.fill(0.0);
     }
-    gemm_into(&mut gw, false, inputs, outputs, rows, xv, 1, inputs, &gz, outputs, 1);
+    // dW = xᵀ·gz (inner dimension: the rows), dx = gz·Wᵀ (inner dimension: the outputs).
+    let bf16 = p.bf16_for(outputs, rows);
+    let (xo, gzo) = (Operand::new(xv, bf16), Operand::new(&gz, bf16));
+    Product { a: &xo, a_rs: 1, a_cs: inputs, b: &gzo, b_rs: outputs, b_cs: 1 }.parallel(&mut gw, false, inputs, outputs, rows)?;
     let gw = Tensor::from_vec(gw, (inputs, outputs), dev)?;
     let gx = if x.track_op() {
         let mut gx = output_buffer(rows * inputs);
         if outputs == 0 {
             gx.fill(0.0);
         }
-        gemm_into(&mut gx, false, rows, inputs, outputs, &gz, outputs, 1, wv, 1, outputs);
+        let bf16 = p.bf16_for(inputs, outputs);
+        let (gzo, wo) = (Operand::new(&gz, bf16), Operand::new(wv, bf16));
+        Product { a: &gzo, a_rs: outputs, a_cs: 1, b: &wo, b_rs: 1, b_cs: outputs }.parallel(&mut gx, false, rows, inputs, outputs)?;
         Some(Tensor::from_vec(gx, (rows, inputs), dev)?)
     } else {
         None
@@ -186,8 +139,8 @@ fn storage_f32<'a>(s: &'a candle_core::Storage, l: &Layout, what: &str) -> Resul
     }
 }
 
-struct LinearBias(Act);
-struct LinearNoBias(Act);
+struct LinearBias(Act, Precision);
+struct LinearNoBias(Act, Precision);
 
 fn dims(l: &Layout, what: &str) -> Result<(usize, usize)> {
     l.shape().dims2().map_err(|e| candle_core::Error::Msg(format!("{what}: {e}")))
@@ -203,12 +156,12 @@ impl CustomOp3 for LinearBias {
         if win != inputs || bl.shape().elem_count() != outputs {
             candle_core::bail!("fused-linear: x {:?}, W {:?}, b {:?} do not fit", xl.dims(), wl.dims(), bl.dims());
         }
-        let y = forward(f32s(x, xl, "x")?, f32s(w, wl, "W")?, Some(f32s(b, bl, "b")?), rows, inputs, outputs, self.0);
+        let y = forward(f32s(x, xl, "x")?, f32s(w, wl, "W")?, Some(f32s(b, bl, "b")?), rows, inputs, outputs, self.0, self.1)?;
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (gx, gw, gb) = backward(x, w, true, y, g, self.0)?;
+        let (gx, gw, gb) = backward(x, w, true, y, g, self.0, self.1)?;
         Ok((gx, Some(gw), gb))
     }
 }
@@ -223,22 +176,22 @@ impl CustomOp2 for LinearNoBias {
         if win != inputs {
             candle_core::bail!("fused-linear: x {:?} and W {:?} do not fit", xl.dims(), wl.dims());
         }
-        let y = forward(f32s(x, xl, "x")?, f32s(w, wl, "W")?, None, rows, inputs, outputs, self.0);
+        let y = forward(f32s(x, xl, "x")?, f32s(w, wl, "W")?, None, rows, inputs, outputs, self.0, self.1)?;
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (gx, gw, _) = backward(x, w, false, y, g, self.0)?;
+        let (gx, gw, _) = backward(x, w, false, y, g, self.0, self.1)?;
         Ok((gx, Some(gw)))
     }
 }
 
-/// `act(x·W + b)` as one op, with `W` stored `(in, out)`.
-pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Act) -> Result<Tensor> {
+/// `act(x·W + b)` as one op, with `W` stored `(in, out)`, its products in precision `p`.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Act, p: Precision) -> Result<Tensor> {
     let x = x.contiguous()?;
     match b {
-        Some(b) => x.apply_op3(w, b, LinearBias(act)),
-        None => x.apply_op2(w, LinearNoBias(act)),
+        Some(b) => x.apply_op3(w, b, LinearBias(act, p)),
+        None => x.apply_op2(w, LinearNoBias(act, p)),
     }
 }
 
@@ -306,64 +259,6 @@ impl InplaceOp2 for SoftUpdate {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::{Device, Var};
-    use rand::{Rng, SeedableRng};
-
-    fn rand_var(rng: &mut impl Rng, shape: (usize, usize)) -> Var {
-        let v: Vec<f32> = (0..shape.0 * shape.1).map(|_| rng.random_range(-1.0..1.0)).collect();
-        Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
-    }
-
-    /// The fused layer against candle's own ops, values and gradients, for every activation, with and
-    /// without bias, with and without an input that needs a gradient.
-    #[test]
-    fn fused_linear_matches_candle_ops() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        for act in [Act::Identity, Act::Relu, Act::Tanh] {
-            for with_bias in [false, true] {
-                for x_var in [false, true] {
-                    let x = rand_var(&mut rng, (37, 13));
-                    let w = rand_var(&mut rng, (13, 21));
-                    let b = rand_var(&mut rng, (1, 21));
-                    let bt = b.as_tensor().flatten_all().unwrap();
-                    let bv = Var::from_tensor(&bt).unwrap();
-                    let xin = if x_var { x.as_tensor().clone() } else { x.as_tensor().detach() };
-                    let weight = rand_var(&mut rng, (37, 21)).as_tensor().detach();
-                    let ours = linear(&xin, w.as_tensor(), with_bias.then(|| bv.as_tensor()), act).unwrap();
-                    let mut reference = xin.matmul(w.as_tensor()).unwrap();
-                    if with_bias {
-                        reference = reference.broadcast_add(bv.as_tensor()).unwrap();
-                    }
-                    reference = match act {
-                        Act::Identity => reference,
-                        Act::Relu => reference.relu().unwrap(),
-                        Act::Tanh => reference.tanh().unwrap(),
-                    };
-                    assert!(max_diff(&ours, &reference) < 1e-5, "{act:?} forward");
-                    let g1 = (ours * &weight).unwrap().sum_all().unwrap().backward().unwrap();
-                    let g2 = (reference * &weight).unwrap().sum_all().unwrap().backward().unwrap();
-                    assert!(max_diff(g1.get(w.as_tensor()).unwrap(), g2.get(w.as_tensor()).unwrap()) < 1e-4, "{act:?} dW");
-                    if with_bias {
-                        assert!(max_diff(g1.get(bv.as_tensor()).unwrap(), g2.get(bv.as_tensor()).unwrap()) < 1e-4, "{act:?} db");
-                    }
-                    if x_var {
-                        assert!(max_diff(g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap()) < 1e-4, "{act:?} dx");
-                    } else {
-                        assert!(g1.get(x.as_tensor()).is_none());
-                    }
-                }
-            }
-        }
-    }
-}
-
 /// A read-only view of one layer's weights, for inference without candle's graph.
 pub struct LayerRef<'a> {
     pub w: &'a [f32],
@@ -395,25 +290,27 @@ const BLOCK: usize = 256;
 /// Runs `x (rows×in)` through `layers` block by block, each block through every layer before the next, so
 /// that no intermediate leaves the cache; blocks are spread over the thread pool. `out` receives
 /// `rows × last.outputs`. Each block's arithmetic is the same whatever the thread count.
-pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>) {
+pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision) -> Result<()> {
     use rayon::prelude::*;
     let last = layers.last().expect("at least one layer");
     let (inputs, outputs) = (layers[0].inputs, last.outputs);
     out.clear();
     out.resize(rows * outputs, 0.0);
+    // Weights are rounded to bf16 once for all blocks.
+    let weights: Vec<Operand> = layers.iter().map(|l| Operand::new(l.w, p.bf16_for(l.outputs, l.inputs))).collect();
     let run_block = |(k, dst): (usize, &mut [f32])| {
         let start = k * BLOCK;
         let n = dst.len() / outputs;
-        infer_block(&x[start * inputs..(start + n) * inputs], n, layers, dst);
+        infer_block(&x[start * inputs..(start + n) * inputs], n, layers, &weights, dst, p)
     };
     if candle_core::utils::get_num_threads() > 1 && rows > BLOCK {
-        out.par_chunks_mut(BLOCK * outputs).enumerate().for_each(run_block);
+        out.par_chunks_mut(BLOCK * outputs).enumerate().try_for_each(run_block)
     } else {
-        out.chunks_mut(BLOCK * outputs).enumerate().for_each(run_block);
+        out.chunks_mut(BLOCK * outputs).enumerate().try_for_each(run_block)
     }
 }
 
-fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], out: &mut [f32]) {
+fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], weights: &[Operand], out: &mut [f32], p: Precision) -> Result<()> {
     let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
     let mut bufs = [output_buffer(n * widest), output_buffer(n * widest)];
     for (i, l) in layers.iter().enumerate() {
@@ -426,26 +323,134 @@ fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], out: &mut [f32]) {
                 row.copy_from_slice(bias);
             }
         }
-        gemm_into_serial(y, l.b.is_some(), n, l.outputs, l.inputs, src, l.inputs, 1, l.w, l.outputs, 1);
+        let xo = Operand::new(src, p.bf16_for(l.outputs, l.inputs));
+        Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: &weights[i], b_rs: l.outputs, b_cs: 1 }.serial(y, l.b.is_some(), n, l.outputs, l.inputs)?;
         activate(y, l.act);
     }
     let last = layers.len() - 1;
     out.copy_from_slice(&bufs[last % 2][..out.len()]);
+    Ok(())
 }
 
-/// [`gemm_into`] on the calling thread.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into_serial(dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize) {
-    debug_assert!(dst.len() >= m * n);
-    if m == 0 || n == 0 {
-        return;
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use rand::{Rng, SeedableRng};
+
+    fn rand_var(rng: &mut impl Rng, shape: (usize, usize)) -> Var {
+        let v: Vec<f32> = (0..shape.0 * shape.1).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
     }
-    if k == 0 {
-        if !accumulate {
-            dst[..m * n].fill(0.0);
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+    }
+
+    /// A two-layer net's gradients (weights, biases, input) against central finite differences of the same
+    /// net computed in f64, in each precision this machine has. Every product's inner dimension is at least
+    /// the bf16 threshold, so bf16 runs everywhere it can (forward, both gradients); bf16 gradients are allowed
+    /// the error that rounding to bf16 implies (below), f32's a few hundred times less.
+    #[test]
+    fn gradients_match_finite_differences_in_both_precisions() {
+        use crate::agent::matmul::{resolve, PrecisionSetting, BF16_MIN_INNER, BF16_MIN_OUTPUTS};
+        let (rows, inputs, hidden, outputs) = (80, 64, 96, 16);
+        assert!(rows.min(inputs).min(hidden) >= BF16_MIN_INNER && outputs >= BF16_MIN_OUTPUTS);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let x = rand_var(&mut rng, (rows, inputs));
+        let w1 = rand_var(&mut rng, (inputs, hidden));
+        let b1 = Var::from_tensor(&rand_var(&mut rng, (1, hidden)).as_tensor().flatten_all().unwrap()).unwrap();
+        let w2 = rand_var(&mut rng, (hidden, outputs));
+        let mix = rand_var(&mut rng, (rows, outputs)).as_tensor().detach();
+        let v = |t: &Var| -> Vec<f64> { t.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().map(f64::from).collect() };
+        let (xv, w1v, b1v, w2v, mixv) = (v(&x), v(&w1), v(&b1), v(&w2), v(&Var::from_tensor(&mix).unwrap()));
+        // loss = Σ mix ⊙ (relu(x·W1 + b1)·W2), in f64.
+        let loss = |x: &[f64], w1: &[f64], b1: &[f64], w2: &[f64]| -> f64 {
+            let mut total = 0.0;
+            for r in 0..rows {
+                let h: Vec<f64> = (0..hidden).map(|j| (b1[j] + (0..inputs).map(|i| x[r * inputs + i] * w1[i * hidden + j]).sum::<f64>()).max(0.0)).collect();
+                for o in 0..outputs {
+                    total += mixv[r * outputs + o] * (0..hidden).map(|j| h[j] * w2[j * outputs + o]).sum::<f64>();
+                }
+            }
+            total
+        };
+        // Small enough that a perturbation almost never moves a ReLU's input across zero; in f64 the
+        // difference quotient still has ten correct digits.
+        let h = 1e-6;
+        let fd = |which: usize, idx: usize| -> f64 {
+            let mut args = [xv.clone(), w1v.clone(), b1v.clone(), w2v.clone()];
+            args[which][idx] += h;
+            let up = loss(&args[0], &args[1], &args[2], &args[3]);
+            args[which][idx] -= 2.0 * h;
+            let down = loss(&args[0], &args[1], &args[2], &args[3]);
+            (up - down) / (2.0 * h)
+        };
+        let mut precisions = vec![(Precision::F32, 1e-4)];
+        match resolve(PrecisionSetting::Bf16) {
+            // Beyond the products' own rounding (a few 2⁻⁸), bf16's forward moves the ReLU pre-activations
+            // that lie within that rounding of zero across it: those units' gradients switch on or off. About
+            // one unit in 300 here, which costs a few percent of the input gradient's norm.
+            Ok(r) => precisions.push((r.precision, 6e-2)),
+            Err(e) => println!("bf16 gradients not tested on this machine: {e}"),
         }
-        return;
+        for (p, tolerance) in precisions {
+            let y = linear(&linear(x.as_tensor(), w1.as_tensor(), Some(b1.as_tensor()), Act::Relu, p).unwrap(), w2.as_tensor(), None, Act::Identity, p).unwrap();
+            let grads = (y * &mix).unwrap().sum_all().unwrap().backward().unwrap();
+            for (which, var, count) in [(0, &x, 300), (1, &w1, 300), (2, &b1, hidden), (3, &w2, hidden * outputs)] {
+                let got = v(&Var::from_tensor(grads.get(var.as_tensor()).unwrap()).unwrap());
+                let picks: Vec<usize> = (0..count).map(|_| rng.random_range(0..got.len())).collect();
+                let (mut diff, mut norm) = (0.0, 0.0);
+                for &i in &picks {
+                    let want = fd(which, i);
+                    diff += (got[i] - want).powi(2);
+                    norm += want * want;
+                }
+                let rel = (diff / norm).sqrt();
+                assert!(rel < tolerance, "{p}: gradient {which} off by {rel:e} (relative, tolerance {tolerance:e})");
+            }
+        }
     }
-    // SAFETY: every pointer is valid for the extents given by its slice, which the callers size exactly.
-    unsafe { gemm_raw(dst.as_mut_ptr(), n, accumulate, m, n, k, a.as_ptr(), a_rs, a_cs, b.as_ptr(), b_rs, b_cs) }
+
+    /// The fused layer against candle's own ops, values and gradients, for every activation, with and
+    /// without bias, with and without an input that needs a gradient.
+    #[test]
+    fn fused_linear_matches_candle_ops() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        for act in [Act::Identity, Act::Relu, Act::Tanh] {
+            for with_bias in [false, true] {
+                for x_var in [false, true] {
+                    let x = rand_var(&mut rng, (37, 13));
+                    let w = rand_var(&mut rng, (13, 21));
+                    let b = rand_var(&mut rng, (1, 21));
+                    let bt = b.as_tensor().flatten_all().unwrap();
+                    let bv = Var::from_tensor(&bt).unwrap();
+                    let xin = if x_var { x.as_tensor().clone() } else { x.as_tensor().detach() };
+                    let weight = rand_var(&mut rng, (37, 21)).as_tensor().detach();
+                    let ours = linear(&xin, w.as_tensor(), with_bias.then(|| bv.as_tensor()), act, Precision::F32).unwrap();
+                    let mut reference = xin.matmul(w.as_tensor()).unwrap();
+                    if with_bias {
+                        reference = reference.broadcast_add(bv.as_tensor()).unwrap();
+                    }
+                    reference = match act {
+                        Act::Identity => reference,
+                        Act::Relu => reference.relu().unwrap(),
+                        Act::Tanh => reference.tanh().unwrap(),
+                    };
+                    assert!(max_diff(&ours, &reference) < 1e-5, "{act:?} forward");
+                    let g1 = (ours * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+                    let g2 = (reference * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+                    assert!(max_diff(g1.get(w.as_tensor()).unwrap(), g2.get(w.as_tensor()).unwrap()) < 1e-4, "{act:?} dW");
+                    if with_bias {
+                        assert!(max_diff(g1.get(bv.as_tensor()).unwrap(), g2.get(bv.as_tensor()).unwrap()) < 1e-4, "{act:?} db");
+                    }
+                    if x_var {
+                        assert!(max_diff(g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap()) < 1e-4, "{act:?} dx");
+                    } else {
+                        assert!(g1.get(x.as_tensor()).is_none());
+                    }
+                }
+            }
+        }
+    }
 }

@@ -5,6 +5,7 @@ pub mod config;
 pub mod cvae;
 pub mod fql;
 pub mod kernels;
+pub mod matmul;
 pub mod nets;
 pub mod orthonormal;
 pub mod params;

@@ -6,12 +6,15 @@ use candle_nn::VarMap;
 use rand::Rng;
 
 use super::kernels::{self, Act, AdamUpdate, LayerRef, Pinned, SoftUpdate};
+use super::matmul::Precision;
 
 /// Creates named, seeded parameters in a [`VarMap`] (candle's own initialisers draw from an unseeded RNG).
 pub struct ParamInit<'a, R: Rng> {
     pub map: &'a VarMap,
     pub rng: &'a mut R,
     pub device: &'a Device,
+    /// The precision of the products of every layer made here.
+    pub precision: Precision,
 }
 
 impl<R: Rng> ParamInit<'_, R> {
@@ -33,6 +36,7 @@ impl<R: Rng> ParamInit<'_, R> {
 pub struct Linear {
     pub weight: Var,
     pub bias: Option<Var>,
+    pub precision: Precision,
 }
 
 impl Linear {
@@ -40,7 +44,7 @@ impl Linear {
         let bound = 1.0 / (inputs as f64).sqrt();
         let weight = init.uniform(&format!("{name}.weight"), &[inputs, outputs], bound)?;
         let bias = if bias { Some(init.uniform(&format!("{name}.bias"), &[outputs], bound)?) } else { None };
-        Ok(Linear { weight, bias })
+        Ok(Linear { weight, bias, precision: init.precision })
     }
 
     pub fn inputs(&self) -> usize {
@@ -64,7 +68,7 @@ impl Linear {
     pub fn apply(&self, x: &Tensor, act: Act, frozen: bool) -> Result<Tensor> {
         let w = if frozen { self.weight.as_tensor().detach() } else { self.weight.as_tensor().clone() };
         let b = self.bias.as_ref().map(|b| if frozen { b.as_tensor().detach() } else { b.as_tensor().clone() });
-        kernels::linear(x, &w, b.as_ref(), act)
+        kernels::linear(x, &w, b.as_ref(), act, self.precision)
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -147,8 +151,7 @@ impl Mlp {
         if x.len() != rows * self.layers[0].inputs() {
             candle_core::bail!("infer: {} values for {rows} rows of {}", x.len(), self.layers[0].inputs());
         }
-        kernels::infer(x, rows, &layers, out);
-        Ok(())
+        kernels::infer(x, rows, &layers, out, self.layers[0].precision)
     }
 }
 
@@ -301,7 +304,7 @@ mod tests {
     fn inference_path_matches_the_graph_path() {
         let map = VarMap::new();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu };
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
         for (bias, out) in [(true, OutputActivation::Tanh), (false, OutputActivation::Identity)] {
             let mlp = Mlp::new(&mut init, if bias { "a" } else { "b" }, &[7, 33, 20, 3], bias, out).unwrap();
             // 600 rows: more than two of infer's blocks, the last one short.
@@ -319,7 +322,7 @@ mod tests {
     fn frozen_forward_gives_no_parameter_gradient() {
         let map = VarMap::new();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu };
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
         let mlp = Mlp::new(&mut init, "m", &[3, 4, 1], true, OutputActivation::Identity).unwrap();
         let x = Var::new(&[[0.1f32, 0.2, 0.3]], &Device::Cpu).unwrap();
         let grads = mlp.forward_frozen(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();

@@ -8,6 +8,7 @@ use candle_nn::VarMap;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use super::matmul::{self, PrecisionSetting, Resolved};
 use super::nets::{Adam, ParamInit};
 use super::RngState;
 
@@ -17,17 +18,21 @@ pub struct LearnerParams {
     /// Draws everything random a learner does after initialisation (batches, noise, samples).
     pub rng: ChaCha8Rng,
     pub train_steps: u64,
+    /// The precision the products run in, and on which kernels.
+    pub precision: Resolved,
 }
 
 impl LearnerParams {
-    /// Empty parameters, and the seeded generator that initialises them (apart from the one that trains).
-    pub fn new(seed: u64) -> (LearnerParams, ChaCha8Rng) {
-        let p = LearnerParams { map: VarMap::new(), device: Device::Cpu, rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_F0C1), train_steps: 0 };
-        (p, ChaCha8Rng::seed_from_u64(seed))
+    /// Empty parameters, and the seeded generator that initialises them (apart from the one that trains);
+    /// the precision setting is resolved on this machine (`bf16` without AMX is refused).
+    pub fn new(seed: u64, precision: PrecisionSetting) -> Result<(LearnerParams, ChaCha8Rng)> {
+        let precision = matmul::resolve(precision).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let p = LearnerParams { map: VarMap::new(), device: Device::Cpu, rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_F0C1), train_steps: 0, precision };
+        Ok((p, ChaCha8Rng::seed_from_u64(seed)))
     }
 
     pub fn init<'a>(&'a self, rng: &'a mut ChaCha8Rng) -> ParamInit<'a, ChaCha8Rng> {
-        ParamInit { map: &self.map, rng, device: &self.device }
+        ParamInit { map: &self.map, rng, device: &self.device, precision: self.precision.precision }
     }
 
     /// Every parameter, sorted by name.

@@ -76,7 +76,7 @@ pub struct Sac {
 
 impl Sac {
     pub fn new(common: CommonConfig, cfg: SacConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Result<Sac> {
-        let (p, mut init_rng) = LearnerParams::new(seed);
+        let (p, mut init_rng) = LearnerParams::new(seed, common.precision)?;
         let mut init = p.init(&mut init_rng);
         let trunk_sizes: Vec<usize> = std::iter::once(obs_dim).chain(cfg.hidden.iter().copied()).collect();
         let last = *trunk_sizes.last().expect("validated: at least one hidden layer");

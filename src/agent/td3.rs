@@ -29,7 +29,7 @@ pub struct Td3 {
 
 impl Td3 {
     pub fn new(common: CommonConfig, cfg: Td3Config, obs_dim: usize, act_dim: usize, seed: u64) -> Result<Td3> {
-        let (p, mut init_rng) = LearnerParams::new(seed);
+        let (p, mut init_rng) = LearnerParams::new(seed, common.precision)?;
         let mut init = p.init(&mut init_rng);
         let sizes = |inputs: usize, outputs: usize| -> Vec<usize> {
             std::iter::once(inputs).chain(cfg.hidden.iter().copied()).chain([outputs]).collect()

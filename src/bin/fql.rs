@@ -9,6 +9,7 @@ use fql::envs::replay::{replay, Case};
 use fql::atomic_file::write_atomically;
 use fql::bench::RandomPolicy;
 use fql::agent::config::Config;
+use fql::agent::matmul::{resolve, Precision, PrecisionSetting};
 use fql::envs::{GymTask, Task, TaskId, TaskOptions};
 use fql::train::run::RunInfo;
 
@@ -163,6 +164,9 @@ enum Bench {
         /// Runs at once (default: the machine's cores).
         #[arg(long)]
         jobs: Option<usize>,
+        /// Where the grid's runs live (default: the grid's `out`, else ~/.cache/fql/runs/<grid name>).
+        #[arg(long, value_name = "DIR")]
+        runs: Option<PathBuf>,
     },
     /// Seconds to read the transitions of a recording into the replay buffer, for a synthetic recording of
     /// the task's sizes written first (offline training's start-up).
@@ -185,6 +189,17 @@ enum Bench {
         /// fql, td3, sac, ddpg, or all.
         #[arg(long, default_value = "fql")]
         algo: String,
+        /// The matrix products' precision (as `[common] precision`).
+        #[arg(long, value_enum, default_value = "auto")]
+        precision: PrecisionSetting,
+    },
+    /// GFLOP/s of the learners' matrix products per shape, in f32 and bf16 side by side (bf16 with and
+    /// without rounding the inputs), and the inner dimension from which bf16 pays.
+    Matmul {
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 20)]
+        reps: usize,
     },
 }
 
@@ -197,7 +212,7 @@ fn main() {
             RunInfo::load(dir).map_or(1, |i| i.threads),
         ),
         Command::Train { threads, .. } | Command::Eval { threads, .. } => Some(*threads),
-        Command::Bench { what: Bench::TrainStep { threads, .. } } => Some(*threads),
+        Command::Bench { what: Bench::TrainStep { threads, .. } | Bench::Matmul { threads, .. } } => Some(*threads),
         _ => None,
     };
     if let Some(t) = threads {
@@ -240,6 +255,7 @@ fn run(cli: Cli) -> Result<()> {
                 fql_version: env!("CARGO_PKG_VERSION").into(),
                 checkpoint_every,
                 offline,
+                precision: None,
             };
             train(&info, id, &out, config, &overrides, outputs)
         }
@@ -248,17 +264,20 @@ fn run(cli: Cli) -> Result<()> {
         Command::Report { runs, out } => report(&runs, out).map(drop),
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
-        Command::Bench { what: Bench::TrainStep { env, threads, steps, algo } } if algo == "fql" => bench_train_step(env.parse()?, threads, steps),
-        Command::Bench { what: Bench::TrainStep { env, threads, steps, algo } } => {
+        Command::Bench { what: Bench::TrainStep { env, threads, steps, algo, precision } } if algo == "fql" => bench_train_step(env.parse()?, threads, steps, precision),
+        Command::Bench { what: Bench::TrainStep { env, threads, steps, algo, precision } } => {
             let id: TaskId = env.parse()?;
             let algos: Vec<fql::agent::Algo> = if algo == "all" { fql::agent::Algo::ALL.to_vec() } else { vec![algo.parse().map_err(anyhow::Error::msg)?] };
+            let resolved = resolve(precision)?;
             println!("act + one training step, {id}, {threads} thread(s), median of {steps} steps taken in turn, shipped config");
-            let ms = fql::bench::learner_step_ms(id, &algos, steps)?;
+            println!("precision {} ({}), CPU {}", resolved.precision, resolved.isa, fql::bench::cpu_model());
+            let ms = fql::bench::learner_step_ms(id, &algos, steps, precision)?;
             for (a, m) in algos.iter().zip(&ms) {
                 println!("{a:<5} {m:>9.2} ms/step  {:>6.3}x the first", m / ms[0]);
             }
             Ok(())
         }
+        Command::Bench { what: Bench::Matmul { threads, reps } } => bench_matmul(threads, reps),
         Command::Bench { what: Bench::Sims { env, sims, steps } } => {
             let Some(exe) = fql::nodes::bench::in_private_netns()? else { return Ok(()) };
             let id: TaskId = env.parse()?;
@@ -280,9 +299,10 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
-        Command::Bench { what: Bench::Learn { grid, jobs } } => {
+        Command::Bench { what: Bench::Learn { grid, jobs, runs } } => {
             use fql::train::grid;
             let (g, out) = grid::Grid::load(&grid)?;
+            let out = runs.unwrap_or(out);
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let exe = std::env::current_exe().context("the fql executable")?;
             grid::run(&exe, &g, &out, jobs)?;
@@ -463,9 +483,10 @@ fn rollout(id: TaskId, episodes: usize, seed: u64) -> Result<()> {
     Ok(())
 }
 
-fn bench_train_step(id: TaskId, threads: usize, steps: usize) -> Result<()> {
-    let b = fql::bench::train_step(id, steps, threads)?;
+fn bench_train_step(id: TaskId, threads: usize, steps: usize, precision: PrecisionSetting) -> Result<()> {
+    let b = fql::bench::train_step(id, steps, threads, precision)?;
     println!("FQL act + train step, {id}, {} thread(s), {} steps", b.threads, b.steps);
+    println!("precision {} ({}), CPU {}", b.precision.precision, b.precision.isa, fql::bench::cpu_model());
     println!("{:<26} {:>10} {:>10} {:>12} {:>10}", "part", "ms/step", "GFLOP", "floor ms", "share");
     for (name, ms, gflop) in &b.parts {
         let floor = gflop / b.peak_gflops * 1e3;
@@ -474,8 +495,39 @@ fn bench_train_step(id: TaskId, threads: usize, steps: usize) -> Result<()> {
     }
     let floor = b.flops_per_step / 1e9 / b.peak_gflops * 1e3;
     println!("{:<26} {:>10.2} {:>10.3} {:>12.2} {:>9.0}%", "total (median step)", b.ms_per_step, b.flops_per_step / 1e9, floor, b.peak_share() * 100.0);
-    println!("matmul peak (4096x512 @ 512x512, same kernels, best of 3 spread over the run): {:.1} GFLOP/s; achieved {:.1} GFLOP/s", b.peak_gflops, b.achieved_gflops());
-    println!("ms_per_step={:.2} peak_share={:.3}", b.ms_per_step, b.peak_share());
+    println!("matmul peak (4096x512 @ 512x512, same kernels and precision, inputs already rounded, best of 3 spread over the run): {:.1} GFLOP/s; achieved {:.1} GFLOP/s", b.peak_gflops, b.achieved_gflops());
+    println!("ms_per_step={:.2} peak_share={:.3} precision={}", b.ms_per_step, b.peak_share(), b.precision.precision);
+    Ok(())
+}
+
+fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
+    let bf16 = resolve(PrecisionSetting::Bf16);
+    println!("matrix products through the learners' kernels, {threads} thread(s), best of {reps}, CPU {}", fql::bench::cpu_model());
+    match &bf16 {
+        Ok(r) => println!("f32: {}; bf16: {}", fql::agent::matmul::f32_isa(), r.isa),
+        Err(e) => println!("f32: {}; bf16 not measured: {e}", fql::agent::matmul::f32_isa()),
+    }
+    println!("{:>24} {:>10} {:>12} {:>16} {:>8}", "m x k x n", "f32 GF/s", "bf16 GF/s", "bf16+round GF/s", "ratio");
+    // The learners' shapes: batch rows (256), target and background candidates (4096), first layers over a
+    // state and action (k = 14 at Hopper), latent heads, hidden 256 and 750, and weight gradients (Aᵀ·B).
+    let shapes: [(usize, usize, usize, bool); 17] = [
+        (4096, 512, 512, false), (256, 512, 512, false), (4096, 256, 256, false), (256, 256, 256, false),
+        (4096, 750, 750, false), (512, 750, 750, false), (750, 512, 750, true), (256, 4096, 256, true),
+        (256, 512, 3, false), (256, 256, 1, false), (512, 512, 6, false), (512, 512, 6, true), (128, 750, 750, false),
+        (4096, 14, 256, false), (4096, 32, 750, false), (4096, 64, 750, false), (512, 128, 750, false),
+    ];
+    for (m, k, n, t) in shapes {
+        let (f, _) = fql::bench::matmul_gflops(m, k, n, t, reps, Precision::F32)?;
+        let label = format!("{m}x{k}x{n}{}", if t { " (AT B)" } else { "" });
+        match &bf16 {
+            Ok(_) => {
+                let (b, bw) = fql::bench::matmul_gflops(m, k, n, t, reps, Precision::Bf16)?;
+                let note = if !Precision::Bf16.bf16_for(n, k) { "  (below the bf16 thresholds: runs f32)" } else { "" };
+                println!("{label:>24} {f:>10.1} {b:>12.1} {bw:>16.1} {:>7.2}x{note}", bw / f);
+            }
+            Err(_) => println!("{label:>24} {f:>10.1} {:>12} {:>16} {:>8}", "-", "-", "-"),
+        }
+    }
     Ok(())
 }
 

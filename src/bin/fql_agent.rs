@@ -29,6 +29,10 @@ struct Cli {
     /// Override one config value, e.g. --set fql.beta=2.0 (repeatable).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     overrides: Vec<String>,
+    /// The matrix products' precision: auto (bf16 where the CPU has AMX), f32 or bf16 (train: as
+    /// `--set common.precision`; serve: instead of the checkpoint's setting).
+    #[arg(long, value_enum)]
+    precision: Option<fql::agent::matmul::PrecisionSetting>,
     /// Namespace of the node and its topics, e.g. /sim0.
     #[arg(long, default_value = "")]
     namespace: String,
@@ -76,6 +80,7 @@ fn run(cli: Cli) -> Result<()> {
         seed: cli.seed,
         config: cli.config,
         overrides: cli.overrides,
+        precision: cli.precision,
         namespace: cli.namespace,
         steps: cli.steps,
         threads: cli.threads,

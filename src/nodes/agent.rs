@@ -22,7 +22,7 @@ use crate::agent::config::Config;
 use crate::agent::Algo;
 use crate::envs::{check_vector, GymTask, Step, Task, TaskId, TaskOptions, TaskSpec};
 use crate::train::agent::{Decision, OnlineAgent};
-use crate::train::run::{restore_agent, Run, RunInfo};
+use crate::train::run::{restore_agent_in, Run, RunInfo};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum AgentMode {
@@ -200,6 +200,9 @@ pub struct AgentOptions {
     pub seed: u64,
     pub config: Option<PathBuf>,
     pub overrides: Vec<String>,
+    /// The matrix products' precision (train: instead of `[common] precision`; serve: instead of the
+    /// checkpoint's).
+    pub precision: Option<crate::agent::matmul::PrecisionSetting>,
     pub namespace: String,
     /// Train: stop after this many environment steps (none: until stopped).
     pub steps: Option<u64>,
@@ -229,7 +232,10 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 // The simulator's side of the episode is not ours to restore: the agent rejoins the stream.
                 Some(dir) => Run::resume(dir, &spec, &mut eval_env, opts.steps)?.0,
                 None => {
-                    let config = Config::for_run(opts.task, opts.config.as_deref(), &opts.overrides)?;
+                    let mut config = Config::for_run(opts.task, opts.config.as_deref(), &opts.overrides)?;
+                    if let Some(p) = opts.precision {
+                        config.common.precision = p;
+                    }
                     let info = RunInfo {
                         algo: opts.algo,
                         task: opts.task.to_string(),
@@ -239,6 +245,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                         fql_version: env!("CARGO_PKG_VERSION").into(),
                         checkpoint_every: opts.checkpoint_every,
                         offline: None,
+                        precision: None,
                     };
                     Run::create(&info, &config, &spec, &mut eval_env, &opts.out)?
                 }
@@ -252,7 +259,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         AgentMode::Serve => {
             anyhow::ensure!(opts.rerun.is_none(), "--rerun shows training: a serving agent has nothing to show");
             let path = opts.checkpoint.as_ref().context("serve mode needs --checkpoint DIR")?;
-            let (agent, _, algo) = restore_agent(path, &spec)?;
+            let (agent, _, algo) = restore_agent_in(path, &spec, opts.precision)?;
             tracing::info!(%algo, steps = agent.env_steps, "serving {}", path.display());
             AgentCore::serving(agent, spec.clone())
         }
@@ -374,7 +381,7 @@ mod tests {
     }
 
     fn info() -> RunInfo {
-        RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed: 3, steps: 0, threads: 1, fql_version: "t".into(), checkpoint_every: None, offline: None }
+        RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed: 3, steps: 0, threads: 1, fql_version: "t".into(), checkpoint_every: None, offline: None, precision: None }
     }
 
     #[test]
@@ -461,8 +468,8 @@ mod tests {
         let mut run = Run::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
         let ckpt = run.checkpoint(None).unwrap();
         drop(run);
-        let (a, _, _) = restore_agent(&ckpt, &spec()).unwrap();
-        let (b, _, _) = restore_agent(&ckpt, &spec()).unwrap();
+        let (a, _, _) = crate::train::run::restore_agent(&ckpt, &spec()).unwrap();
+        let (b, _, _) = crate::train::run::restore_agent(&ckpt, &spec()).unwrap();
         let (mut a, mut b) = (AgentCore::serving(a, spec()), AgentCore::serving(b, spec()));
         let sim = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 1).unwrap();
         let o = sim.current().clone();

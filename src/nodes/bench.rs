@@ -89,7 +89,7 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
     // (a) A checkpoint to serve (fresh weights act exactly as fast as trained ones), and its acting time.
     let (ckpt_path, act_ms) = {
         let mut eval_env = GymTask::new(task, TaskOptions::default())?;
-        let info = RunInfo { algo: Algo::Fql, task: task.to_string(), seed: 0, steps: 0, threads: 1, fql_version: env!("CARGO_PKG_VERSION").into(), checkpoint_every: None, offline: None };
+        let info = RunInfo { algo: Algo::Fql, task: task.to_string(), seed: 0, steps: 0, threads: 1, fql_version: env!("CARGO_PKG_VERSION").into(), checkpoint_every: None, offline: None, precision: None };
         let mut run = Run::create(&info, &config, &spec, &mut eval_env, &dir.join("serve"))?;
         let mut env = GymTask::new(task, TaskOptions::default())?;
         let obs = env.reset(1)?;

@@ -55,6 +55,9 @@ pub struct Manifest {
     /// Further files of the generation (replay buffer, trainer state) and their SHA-256.
     #[serde(default)]
     pub files: std::collections::BTreeMap<String, String>,
+    /// The precision the learner's products ran in and their kernels (absent in checkpoints before bf16).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<crate::agent::matmul::Resolved>,
 }
 
 impl Manifest {
@@ -107,6 +110,7 @@ pub fn save(dir: &Path, header: Header, learner: &mut dyn Learner, extras: &[(&s
         agent_rng: header.agent_rng,
         tensors_sha256: sha256_hex(&bytes),
         files: extras.iter().map(|(name, b)| (name.to_string(), sha256_hex(b))).collect(),
+        precision: Some(learner.params().precision.clone()),
     };
     let name = format!("step-{:010}", manifest.env_steps);
     let tmp = dir.join(format!(".{name}.partial-{}", std::process::id()));

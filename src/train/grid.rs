@@ -20,7 +20,8 @@ pub struct Grid {
     pub algos: Vec<String>,
     pub seeds: Vec<u64>,
     pub steps: u64,
-    /// Where the runs go (relative to the working directory); default `runs/<file stem>`.
+    /// Where the runs go (relative to the working directory); default [`runs_root`]`/<file stem>`, outside
+    /// any checkout, so that a grid longer than one sitting survives a fresh clone.
     #[serde(default)]
     pub out: Option<PathBuf>,
     /// `section.key=value` overrides given to every run.
@@ -51,7 +52,7 @@ impl Grid {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read grid {}", path.display()))?;
         let grid: Grid = toml::from_str(&text).with_context(|| format!("grid {}", path.display()))?;
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "grid".into());
-        let out = grid.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(stem));
+        let out = grid.out.clone().unwrap_or_else(|| runs_root().join(stem));
         grid.runs(&out)?;
         Ok((grid, out))
     }
@@ -73,6 +74,13 @@ impl Grid {
         }
         Ok(runs)
     }
+}
+
+/// Where grids keep their runs by default: `$XDG_CACHE_HOME/fql/runs`, or `~/.cache/fql/runs`.
+pub fn runs_root() -> PathBuf {
+    let cache = std::env::var_os("XDG_CACHE_HOME").map(PathBuf::from).filter(|p| p.is_absolute());
+    let cache = cache.unwrap_or_else(|| PathBuf::from(std::env::var_os("HOME").unwrap_or_else(|| "/tmp".into())).join(".cache"));
+    cache.join("fql").join("runs")
 }
 
 /// The step of a run directory's latest checkpoint, if it has one.

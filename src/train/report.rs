@@ -187,7 +187,7 @@ mod tests {
 
     fn run(dir: &Path, seed: u64, means: &[(u64, f64)]) {
         std::fs::create_dir_all(dir).unwrap();
-        let info = RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed, steps: 30_000, threads: 1, fql_version: "t".into(), checkpoint_every: None, offline: None };
+        let info = RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed, steps: 30_000, threads: 1, fql_version: "t".into(), checkpoint_every: None, offline: None, precision: None };
         std::fs::write(dir.join("run.json"), serde_json::to_vec(&info).unwrap()).unwrap();
         let lines: String = means
             .iter()

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::config::Config;
 use crate::agent::replay_buffer::Transition;
+use crate::agent::matmul::PrecisionSetting;
 use crate::agent::{build_learner, Algo, Losses};
 use crate::envs::{Step, Task, TaskState};
 
@@ -37,6 +38,10 @@ pub struct RunInfo {
     /// The recording an offline run trains from (its steps are then gradient steps, no environment steps).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub offline: Option<PathBuf>,
+    /// The precision the learner's products ran in and their kernels, as resolved on the machine that
+    /// created the run (filled in by [`Run::create`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<crate::agent::matmul::Resolved>,
 }
 
 impl RunInfo {
@@ -202,9 +207,10 @@ impl<'e> Run<'e> {
     pub fn create(info: &RunInfo, config: &Config, spec: &crate::envs::TaskSpec, eval_env: &'e mut dyn Task, out: &Path) -> Result<Run<'e>> {
         config.validate_for(&spec.name, spec.action_dim)?;
         std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))?;
+        let learner = build_learner(info.algo, config, spec.obs_dim, spec.action_dim, info.seed)?;
+        let info = &RunInfo { precision: Some(learner.params().precision.clone()), ..info.clone() };
         crate::atomic_file::write_atomically(&out.join("run.json"), &serde_json::to_vec_pretty(info)?)?;
         crate::atomic_file::write_atomically(&out.join("config.toml"), config.to_toml().as_bytes())?;
-        let learner = build_learner(info.algo, config, spec.obs_dim, spec.action_dim, info.seed)?;
         let agent = OnlineAgent::new(learner, config.common_for(info.algo), spec.obs_dim, &spec.action_low, &spec.action_high, info.seed);
         Ok(Run {
             info: info.clone(),
@@ -400,7 +406,12 @@ impl<'e> Run<'e> {
         }
         let checkpoint_dir = out.join("checkpoint");
         let loaded = checkpoint::load(&checkpoint_dir)?;
-        let (mut agent, config, _) = restore_loaded(&loaded, spec)?;
+        let (mut agent, config, _) = restore_loaded(&loaded, spec, None)?;
+        let now = &agent.learner.params().precision;
+        if let Some(before) = info.precision.as_ref().filter(|b| b.precision != now.precision) {
+            tracing::warn!("{} ran its products in {} ({}) and resumes in {} ({}): it will not continue bit-identically",
+                           out.display(), before.precision, before.isa, now.precision, now.isa);
+        }
         let corrupt = |what: &str, e: String| anyhow::anyhow!("checkpoint {}: {what}: {e}", loaded.path.display());
         let buffer = loaded.extra(BUFFER_FILE)?.ok_or_else(|| corrupt(BUFFER_FILE, "missing: this checkpoint cannot resume training".into()))?;
         agent.buffer = crate::agent::replay_buffer::ReplayBuffer::from_bytes(&buffer, spec.obs_dim, spec.action_dim, config.common.buffer_size)
@@ -598,13 +609,22 @@ fn train_offline_loop(mut run: Run<'_>, on_progress: &mut dyn FnMut(&Progress)) 
 
 /// A learner restored from a checkpoint for a task, refusing one made for another task, algorithm or size.
 pub fn restore_agent(path: &Path, spec: &crate::envs::TaskSpec) -> Result<(OnlineAgent, Config, Algo)> {
-    restore_loaded(&checkpoint::load(path)?, spec)
+    restore_loaded(&checkpoint::load(path)?, spec, None)
 }
 
-fn restore_loaded(loaded: &checkpoint::Loaded, spec: &crate::envs::TaskSpec) -> Result<(OnlineAgent, Config, Algo)> {
+/// [`restore_agent`], its products in `precision` instead of the checkpoint's setting (a policy server's
+/// choice; the weights are f32 either way).
+pub fn restore_agent_in(path: &Path, spec: &crate::envs::TaskSpec, precision: Option<PrecisionSetting>) -> Result<(OnlineAgent, Config, Algo)> {
+    restore_loaded(&checkpoint::load(path)?, spec, precision)
+}
+
+fn restore_loaded(loaded: &checkpoint::Loaded, spec: &crate::envs::TaskSpec, precision: Option<PrecisionSetting>) -> Result<(OnlineAgent, Config, Algo)> {
     let algo: Algo = loaded.manifest.algo.parse().map_err(anyhow::Error::msg)?;
     loaded.check_fits(algo.name(), &spec.name, spec.obs_dim, spec.action_dim)?;
-    let config = loaded.manifest.config().context("checkpoint config")?;
+    let mut config = loaded.manifest.config().context("checkpoint config")?;
+    if let Some(p) = precision {
+        config.common.precision = p;
+    }
     let mut learner = build_learner(algo, &config, spec.obs_dim, spec.action_dim, 0)?;
     loaded.restore(learner.as_mut())?;
     let mut agent = OnlineAgent::new(learner, config.common_for(algo), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
@@ -651,9 +671,13 @@ mod tests {
     }
 
     fn run_algo(algo: Algo, seed: u64, steps: u64, out: &Path) -> RunSummary {
-        let info = RunInfo { algo, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into(), checkpoint_every: None, offline: None };
+        run_with(algo, seed, steps, out, &point_config()).unwrap()
+    }
+
+    fn run_with(algo: Algo, seed: u64, steps: u64, out: &Path, config: &Config) -> Result<RunSummary> {
+        let info = RunInfo { algo, task: crate::envs::point::NAME.into(), seed, steps, threads: 1, fql_version: "test".into(), checkpoint_every: None, offline: None, precision: None };
         let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
-        train(&info, &point_config(), &mut env, &mut eval_env, out, Outputs::default(), &mut |_| {}).unwrap()
+        train(&info, config, &mut env, &mut eval_env, out, Outputs::default(), &mut |_| {})
     }
 
     /// Each baseline learns the task through the same trainer, and its checkpoint reloads to the same acts.
@@ -689,6 +713,37 @@ mod tests {
             }
         }
         total / 10.0
+    }
+
+    /// FQL learns in each precision; run.json says which ran. Where the CPU has no AMX, bf16 is refused
+    /// with the reason and `auto` runs f32 (said in the test's output).
+    #[test]
+    fn fql_learns_to_reach_in_f32_and_bf16() {
+        use crate::agent::matmul::{resolve, Precision, PrecisionSetting};
+        let random = random_policy_return();
+        let bf16 = resolve(PrecisionSetting::Bf16);
+        for setting in [PrecisionSetting::F32, PrecisionSetting::Bf16] {
+            let dir = tempfile::tempdir().unwrap();
+            let mut config = point_config();
+            config.common.precision = setting;
+            let summary = match (run_with(Algo::Fql, 3, 3000, dir.path(), &config), &bf16) {
+                (Err(e), Err(_)) if setting == PrecisionSetting::Bf16 => {
+                    println!("no AMX here: bf16 refused ({e:#}); auto falls back to f32");
+                    assert!(format!("{e:#}").contains("bf16 is not available"), "{e:#}");
+                    assert_eq!(resolve(PrecisionSetting::Auto).unwrap().precision, Precision::F32);
+                    continue;
+                }
+                (r, _) => r.unwrap(),
+            };
+            let last = summary.evaluations.last().unwrap().mean;
+            assert!(last > -7.0, "{setting:?}: FQL after 3000 steps: {last} (random {random}); evaluations {:?}",
+                    summary.evaluations.iter().map(|e| e.mean).collect::<Vec<_>>());
+            let info = RunInfo::load(dir.path()).unwrap();
+            let ran = info.precision.expect("run.json records the precision");
+            assert_eq!(ran.precision, if setting == PrecisionSetting::F32 { Precision::F32 } else { Precision::Bf16 });
+            let manifest = checkpoint::load(&dir.path().join("checkpoint")).unwrap().manifest;
+            assert_eq!(manifest.precision, Some(ran));
+        }
     }
 
     #[test]

@@ -1,0 +1,534 @@
+//! Every matrix product of the networks, in the precision the learner was built with.
+//!
+//! [`Precision::F32`] runs gemm's f32 kernels. [`Precision::Bf16`] rounds both inputs to bf16 and has oneDNN
+//! multiply them on AMX, accumulating in f32 into an f32 destination; it is only ever chosen where the CPU has
+//! AMX, and products with a short inner dimension stay in f32 even then, because they gain nothing (below).
+//! Everything outside the products (weights, gradients' sums, Adam, losses, what is stored) is f32 in both.
+
+use candle_core::Result;
+use gemm::Parallelism;
+use serde::{Deserialize, Serialize};
+
+use crate::onednn;
+
+/// What `[common] precision` asks for.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum PrecisionSetting {
+    /// bf16 products where the CPU has AMX, f32 elsewhere.
+    #[default]
+    Auto,
+    F32,
+    Bf16,
+}
+
+/// The precision products actually run in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    F32,
+    Bf16,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.name())
+    }
+}
+
+/// A precision setting resolved on this machine.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Resolved {
+    pub precision: Precision,
+    /// The kernels that run the products, e.g. `oneDNN 2.6.3 brg:avx512_core_amx` or `gemm f32 avx512f`.
+    pub isa: String,
+    /// Why `auto` fell back to f32, when it did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fallback: Option<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("precision bf16 is not available here: {0}")]
+pub struct PrecisionError(pub onednn::Unavailable);
+
+/// The f32 kernels gemm picks on this CPU at run time.
+pub fn f32_isa() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") {
+            return "gemm f32 avx512f";
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return "gemm f32 avx2+fma";
+        }
+    }
+    "gemm f32 generic"
+}
+
+/// Resolves a setting: `bf16` without AMX is refused with the reason, `auto` falls back to f32 and says why
+/// (logged once per process).
+pub fn resolve(setting: PrecisionSetting) -> std::result::Result<Resolved, PrecisionError> {
+    let f32 = |fallback| Resolved { precision: Precision::F32, isa: f32_isa().to_string(), fallback };
+    match (setting, onednn::amx()) {
+        (PrecisionSetting::F32, _) => Ok(f32(None)),
+        (_, Ok(dnnl)) => Ok(Resolved { precision: Precision::Bf16, isa: dnnl.description.clone(), fallback: None }),
+        (PrecisionSetting::Bf16, Err(why)) => Err(PrecisionError(why)),
+        (PrecisionSetting::Auto, Err(why)) => {
+            static SAID: std::sync::Once = std::sync::Once::new();
+            SAID.call_once(|| tracing::info!("precision auto: f32, because {why}"));
+            Ok(f32(Some(why.to_string())))
+        }
+    }
+}
+
+/// Inner dimensions below which a bf16 product stays f32. Measured with `fql bench matmul` on an AMX Xeon
+/// (Sapphire Rapids): at k = 14 to 32 (first layers over a state and an action, latent heads) AMX does no
+/// better than f32 once the inputs' rounding is paid; from k = 64 it is 2.5× and more.
+pub const BF16_MIN_INNER: usize = 64;
+
+/// Output widths below which a bf16 product stays f32: a critic's single output or an actor's few actions
+/// leave AMX's tiles mostly empty while the rounding still reads the whole input (0.3–0.9× f32, measured).
+pub const BF16_MIN_OUTPUTS: usize = 16;
+
+impl Precision {
+    /// Whether a product with `n` outputs and inner dimension `k` runs in bf16 in this precision.
+    pub fn bf16_for(self, n: usize, k: usize) -> bool {
+        self == Precision::Bf16 && k >= BF16_MIN_INNER && n >= BF16_MIN_OUTPUTS
+    }
+}
+
+/// Multiply-adds below which a product stays on one thread: waking a second costs more than it saves.
+pub const PARALLEL_WORK: usize = 48 << 20;
+
+/// Values per block of a parallel bf16 conversion.
+const CONVERT_BLOCK: usize = 1 << 16;
+
+/// 64-byte aligned bf16 values (unaligned AMX tile loads cost about a quarter of the product).
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct Line([u16; 32]);
+
+/// A matrix as the product reads it: the caller's f32 values, or their bf16 rounding.
+pub struct Operand<'a> {
+    f32: &'a [f32],
+    bf16: Option<Vec<Line>>,
+}
+
+impl<'a> Operand<'a> {
+    /// The operand, rounded to bf16 when `bf16` (see [`Precision::bf16_for`]); a product runs in bf16 only
+    /// when both its operands are.
+    pub fn new(values: &'a [f32], bf16: bool) -> Operand<'a> {
+        let bf16 = bf16.then(|| {
+            let count = values.len().div_ceil(32);
+            let mut lines: Vec<Line> = Vec::with_capacity(count);
+            // SAFETY: u16 has no invalid bit patterns; the conversion below writes every value, and the last
+            // line's padding is zeroed first (filling the whole buffer with zeros would be a wasted pass).
+            unsafe { lines.set_len(count) };
+            if let Some(last) = lines.last_mut() {
+                *last = Line([0; 32]);
+            }
+            // SAFETY: `Line` is 32 plain u16 values; the view covers whole lines.
+            let out = unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr() as *mut u16, lines.len() * 32) };
+            let threads = candle_core::utils::get_num_threads();
+            if threads > 1 && values.len() >= 4 * CONVERT_BLOCK {
+                use rayon::prelude::*;
+                out[..values.len()].par_chunks_mut(CONVERT_BLOCK).zip(values.par_chunks(CONVERT_BLOCK)).for_each(|(d, s)| to_bf16(s, d));
+            } else {
+                to_bf16(values, &mut out[..values.len()]);
+            }
+            lines
+        });
+        Operand { f32: values, bf16 }
+    }
+
+    fn is_bf16(&self) -> bool {
+        self.bf16.is_some()
+    }
+
+    fn bf16_ptr(&self) -> *const u16 {
+        self.bf16.as_ref().map_or(std::ptr::null(), |l| l.as_ptr() as *const u16)
+    }
+}
+
+/// One matrix product's operands and strides: `a (m×k)` at `a[a_off + i·a_rs + p·a_cs]`, `b (k×n)` likewise.
+#[derive(Clone, Copy)]
+pub struct Product<'o, 'a> {
+    pub a: &'o Operand<'a>,
+    pub a_rs: usize,
+    pub a_cs: usize,
+    pub b: &'o Operand<'a>,
+    pub b_rs: usize,
+    pub b_cs: usize,
+}
+
+impl Product<'_, '_> {
+    /// `dst (m×n, row stride ldd) = [dst +] a[rows a0..a0+m] · b[columns b0..b0+n]` on the calling thread.
+    ///
+    /// # Safety
+    /// The rows and columns addressed must lie inside the operands, and `dst` must hold `m` rows of `ldd`.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn run(&self, dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: usize, k: usize, a0: usize, b0: usize) -> Result<()> {
+        let (a_off, b_off) = (a0 * self.a_rs, b0 * self.b_cs);
+        if self.a.is_bf16() && self.b.is_bf16() {
+            let dnnl = onednn::amx().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            return dnnl
+                .matmul(dst, ldd, accumulate, m, n, k, self.a.bf16_ptr().add(a_off), self.a_rs, self.a_cs, self.b.bf16_ptr().add(b_off), self.b_rs, self.b_cs)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()));
+        }
+        if n <= NARROW_MAX && (self.a_cs == 1 || self.a_rs == 1) {
+            narrow(dst, ldd, accumulate, m, n, k, self.a.f32.as_ptr().add(a_off), self.a_rs, self.a_cs, self.b.f32.as_ptr().add(b_off), self.b_rs, self.b_cs);
+            return Ok(());
+        }
+        gemm::gemm(
+            m, n, k,
+            dst, 1, ldd as isize, accumulate,
+            self.a.f32.as_ptr().add(a_off), self.a_cs as isize, self.a_rs as isize,
+            self.b.f32.as_ptr().add(b_off), self.b_cs as isize, self.b_rs as isize,
+            1.0, 1.0, false, false, false, Parallelism::None,
+        );
+        Ok(())
+    }
+
+    /// Checks that every element the product addresses, from row `a0` of `a`, lies inside its operand.
+    fn check(&self, dst: &[f32], m: usize, n: usize, k: usize, a0: usize) -> Result<()> {
+        let span = |rows: usize, cols: usize, rs: usize, cs: usize| if rows == 0 || cols == 0 { 0 } else { (rows - 1) * rs + (cols - 1) * cs + 1 };
+        if a0 * self.a_rs + span(m, k, self.a_rs, self.a_cs) > self.a.f32.len() || span(k, n, self.b_rs, self.b_cs) > self.b.f32.len() || dst.len() < m * n {
+            candle_core::bail!("matrix product {m}×{k} · {k}×{n}: an operand is smaller than its shape");
+        }
+        Ok(())
+    }
+
+    /// `dst (m×n) = [dst +] a · b` on the calling thread.
+    pub fn serial(&self, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
+        self.serial_from(0, dst, accumulate, m, n, k)
+    }
+
+    /// `dst (m×n) = [dst +] a[rows a0..a0+m] · b` on the calling thread.
+    pub fn serial_from(&self, a0: usize, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
+        if m == 0 || n == 0 {
+            return Ok(());
+        }
+        if k == 0 {
+            if !accumulate {
+                dst[..m * n].fill(0.0);
+            }
+            return Ok(());
+        }
+        self.check(dst, m, n, k, a0)?;
+        // SAFETY: checked above.
+        unsafe { self.run(dst.as_mut_ptr(), n, accumulate, m, n, k, a0, 0) }
+    }
+
+    /// `dst (m×n) = [dst +] a · b`, split over the thread pool into independent blocks of rows (or of columns,
+    /// when there are few rows), each a serial product: gemm's own threading divides these small products too
+    /// finely to pay, and blocks keep every element's arithmetic identical to the serial product's.
+    pub fn parallel(&self, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
+        let threads = candle_core::utils::get_num_threads().max(1);
+        const MIN_SPLIT: usize = 64;
+        if threads == 1 || m * n * k < PARALLEL_WORK || (m < 2 * MIN_SPLIT && n < 2 * MIN_SPLIT) || k == 0 {
+            return self.serial(dst, accumulate, m, n, k);
+        }
+        self.check(dst, m, n, k, 0)?;
+        /// The destination's address, shared by blocks that write disjoint parts of it.
+        #[derive(Clone, Copy)]
+        struct Dst(*mut f32);
+        // SAFETY: blocks write disjoint rows or columns of the destination.
+        unsafe impl Send for Dst {}
+        unsafe impl Sync for Dst {}
+        let by_rows = m >= 2 * MIN_SPLIT;
+        let len = if by_rows { m } else { n };
+        let chunk = len.div_ceil(threads);
+        let d = Dst(dst.as_mut_ptr());
+        use rayon::prelude::*;
+        (0..len).step_by(chunk).collect::<Vec<_>>().into_par_iter().try_for_each(|start| {
+            let size = chunk.min(len - start);
+            let d = d;
+            // SAFETY: the block lies inside the checked extents; blocks do not overlap.
+            unsafe {
+                if by_rows {
+                    self.run(d.0.add(start * n), n, accumulate, size, n, k, start, 0)
+                } else {
+                    self.run(d.0.add(start), n, accumulate, m, size, k, 0, start)
+                }
+            }
+        })
+    }
+}
+
+/// Outputs up to which [`narrow`] runs a product instead of gemm, whose kernels leave most of their registers
+/// idle on a critic's single output, an actor's or decoder's few actions, or a latent head's mean and scale
+/// (14–19 GFLOP/s at n = 1–6 against 160 at n = 256, measured with `fql bench matmul`).
+pub const NARROW_MAX: usize = 8;
+
+/// `dst (m×n) = [dst +] a·b` for `n <= NARROW_MAX`, where `a` has either contiguous rows (`a_cs == 1`: each
+/// output is a dot product of a row with a column of `b`) or contiguous columns (`a_rs == 1`, `aᵀ` of a
+/// weight gradient: each row of the stored matrix adds a multiple of itself to each output column). Sums run
+/// in a fixed order in 16 lanes, without fused multiply-adds, so the result is the same on every CPU.
+///
+/// # Safety
+/// As [`Product::run`]: every addressed element lies inside its allocation.
+#[allow(clippy::too_many_arguments)]
+unsafe fn narrow(dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: usize, k: usize, a: *const f32, a_rs: usize, a_cs: usize, b: *const f32, b_rs: usize, b_cs: usize) {
+    // `b` packed as n contiguous columns of k.
+    let mut bt = vec![0f32; n * k];
+    for j in 0..n {
+        for p in 0..k {
+            bt[j * k + p] = *b.add(p * b_rs + j * b_cs);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") {
+            return narrow_avx512(dst, ldd, accumulate, m, n, k, a, a_rs, a_cs, &bt);
+        }
+    }
+    narrow_body(dst, ldd, accumulate, m, n, k, a, a_rs, a_cs, &bt)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn narrow_avx512(dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: usize, k: usize, a: *const f32, a_rs: usize, a_cs: usize, bt: &[f32]) {
+    narrow_body(dst, ldd, accumulate, m, n, k, a, a_rs, a_cs, bt)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn narrow_body(dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: usize, k: usize, a: *const f32, a_rs: usize, a_cs: usize, bt: &[f32]) {
+    const L: usize = 16;
+    let store = |i: usize, j: usize, v: f32| {
+        let d = dst.add(i * ldd + j);
+        *d = if accumulate { *d + v } else { v };
+    };
+    if a_cs == 1 {
+        for i in 0..m {
+            let row = std::slice::from_raw_parts(a.add(i * a_rs), k);
+            for j in 0..n {
+                let col = &bt[j * k..(j + 1) * k];
+                // Four independent sums of 16 lanes keep the adds' latency hidden.
+                let mut acc = [[0f32; L]; 4];
+                let (rc, cc) = (row.chunks_exact(4 * L), col.chunks_exact(4 * L));
+                let tail: f32 = rc.remainder().iter().zip(cc.remainder()).map(|(x, y)| x * y).fold(0.0, |s, v| s + v);
+                for (x, y) in rc.zip(cc) {
+                    for u in 0..4 {
+                        for l in 0..L {
+                            acc[u][l] += x[u * L + l] * y[u * L + l];
+                        }
+                    }
+                }
+                // A tree over the lanes: a serial sum of 64 values would cost more than the products.
+                let mut v = [0f32; L];
+                for l in 0..L {
+                    v[l] = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
+                }
+                let mut width = L;
+                while width > 1 {
+                    width /= 2;
+                    for l in 0..width {
+                        v[l] += v[l + width];
+                    }
+                }
+                store(i, j, v[0] + tail);
+            }
+        }
+    } else {
+        // Column i of aᵀ is row p of the stored matrix: out[j][i] += stored[p][i] · b[p][j].
+        let mut out = vec![0f32; n * m];
+        for p in 0..k {
+            let stored = std::slice::from_raw_parts(a.add(p * a_cs), m);
+            for j in 0..n {
+                let s = bt[j * k + p];
+                for (o, x) in out[j * m..(j + 1) * m].iter_mut().zip(stored) {
+                    *o += x * s;
+                }
+            }
+        }
+        for i in 0..m {
+            for j in 0..n {
+                store(i, j, out[j * m + i]);
+            }
+        }
+    }
+}
+
+/// Rounds f32 values to bf16 (to nearest, ties to even; NaN stays NaN), with AVX512-BF16 where the CPU has it.
+pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
+    assert_eq!(src.len(), dst.len(), "to_bf16: lengths differ");
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512bf16") && is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { to_bf16_avx512(src, dst) };
+        }
+    }
+    to_bf16_scalar(src, dst)
+}
+
+fn to_bf16_scalar(src: &[f32], dst: &mut [u16]) {
+    for (d, &x) in dst.iter_mut().zip(src) {
+        *d = bf16_round(x);
+    }
+}
+
+/// One value rounded to bf16, to nearest with ties to even, as AVX512-BF16 does it: NaN made quiet,
+/// subnormals flushed to a zero of their sign.
+pub fn bf16_round(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    if b & 0x7f80_0000 == 0 {
+        return ((b >> 16) & 0x8000) as u16;
+    }
+    ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// The f32 a bf16 value stands for.
+pub fn bf16_value(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512bf16,avx512f")]
+unsafe fn to_bf16_avx512(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let n = src.len() / 32 * 32;
+    for i in (0..n).step_by(32) {
+        let lo = _mm512_loadu_ps(src.as_ptr().add(i));
+        let hi = _mm512_loadu_ps(src.as_ptr().add(i + 16));
+        let r: __m512bh = _mm512_cvtne2ps_pbh(hi, lo);
+        _mm512_storeu_si512(dst.as_mut_ptr().add(i) as *mut __m512i, std::mem::transmute::<__m512bh, __m512i>(r));
+    }
+    to_bf16_scalar(&src[n..], &mut dst[n..]);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn random(rng: &mut impl Rng, n: usize) -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-2.0f32..2.0)).collect()
+    }
+
+    /// bf16 products here, or `None` (said in the output) where the CPU has no AMX.
+    fn bf16_here() -> Option<Resolved> {
+        match resolve(PrecisionSetting::Bf16) {
+            Ok(r) => Some(r),
+            Err(e) => {
+                println!("bf16 products not tested on this machine ({e}); testing the refusal instead");
+                assert!(e.to_string().contains("bf16"), "{e}");
+                None
+            }
+        }
+    }
+
+    /// Every layout the kernels use (plain, Aᵀ for weight gradients, Bᵀ for input gradients), with and
+    /// without accumulation, serial and split over threads, against an f64 product. In bf16 each term's
+    /// error is bounded by the rounding of both inputs (relative 2⁻⁸ each) plus f32 accumulation.
+    #[test]
+    fn products_match_an_f64_reference_within_their_rounding() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut precisions = vec![Precision::F32];
+        precisions.extend(bf16_here().map(|r| r.precision));
+        for &p in &precisions {
+            for &(m, k, n) in &[(37, 64, 21), (130, 96, 70), (256, 300, 130), (5, 14, 9), (70, 128, 3), (300, 40, 1), (9, 33, 8)] {
+                for (ta, tb) in [(false, false), (true, false), (false, true)] {
+                    for accumulate in [false, true] {
+                        let (a, b) = (random(&mut rng, m * k), random(&mut rng, k * n));
+                        let (a_rs, a_cs) = if ta { (1, m) } else { (k, 1) };
+                        let (b_rs, b_cs) = if tb { (1, k) } else { (n, 1) };
+                        let init = random(&mut rng, m * n);
+                        let (ao, bo) = (Operand::new(&a, p.bf16_for(n, k)), Operand::new(&b, p.bf16_for(n, k)));
+                        let product = Product { a: &ao, a_rs, a_cs, b: &bo, b_rs, b_cs };
+                        let mut serial = init.clone();
+                        product.serial(&mut serial, accumulate, m, n, k).unwrap();
+                        let mut parallel = init.clone();
+                        product.parallel(&mut parallel, accumulate, m, n, k).unwrap();
+                        let rounded = p.bf16_for(n, k);
+                        let u = if rounded { 2f64.powi(-8) } else { 2f64.powi(-24) };
+                        for i in 0..m {
+                            for j in 0..n {
+                                let (mut exact, mut size) = (if accumulate { init[i * n + j] as f64 } else { 0.0 }, 0.0);
+                                for q in 0..k {
+                                    let t = a[i * a_rs + q * a_cs] as f64 * b[q * b_rs + j * b_cs] as f64;
+                                    exact += t;
+                                    size += t.abs();
+                                }
+                                let bound = size * (2.0 * u + u * u) + (size + exact.abs()) * (k as f64 + 2.0) * 2f64.powi(-24);
+                                for (what, got) in [("serial", serial[i * n + j]), ("parallel", parallel[i * n + j])] {
+                                    let err = (got as f64 - exact).abs();
+                                    assert!(err <= bound, "{p} {what} {m}x{k}x{n} ta={ta} tb={tb} acc={accumulate} [{i},{j}]: {got} vs {exact} (err {err:e}, bound {bound:e})");
+                                }
+                            }
+                        }
+                        if rounded {
+                            // Rounding really happened: the bf16 product is not the f32 one.
+                            let (af, bf) = (Operand::new(&a, false), Operand::new(&b, false));
+                            let mut f = init.clone();
+                            Product { a: &af, a_rs, a_cs, b: &bf, b_rs, b_cs }.serial(&mut f, accumulate, m, n, k).unwrap();
+                            assert_ne!(f, serial, "{m}x{k}x{n}: bf16 gave exactly the f32 product");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn an_operand_smaller_than_its_shape_is_refused() {
+        let (a, b) = (vec![1.0f32; 10], vec![1.0f32; 12]);
+        let (ao, bo) = (Operand::new(&a, false), Operand::new(&b, false));
+        let mut dst = vec![0.0f32; 9];
+        let err = Product { a: &ao, a_rs: 4, a_cs: 1, b: &bo, b_rs: 3, b_cs: 1 }.serial(&mut dst, false, 3, 3, 4).unwrap_err();
+        assert!(err.to_string().contains("smaller than its shape"), "{err}");
+    }
+
+    /// The vector conversion and the scalar one agree bit for bit, including ties, NaN, infinities, the
+    /// largest finite values (which round to infinity) and subnormals.
+    #[test]
+    fn bf16_rounding_is_to_nearest_even_on_every_path() {
+        let mut values: Vec<f32> = vec![0.0, -0.0, 1.0, -1.0, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, f32::MAX, f32::MIN_POSITIVE,
+                                        f32::from_bits(0x3f80_8000), f32::from_bits(0x3f81_8000), f32::from_bits(0x3f80_8001), 1e-40, -3e-39];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        values.extend((0..1000).map(|_| f32::from_bits(rng.random())));
+        let mut fast = vec![0u16; values.len()];
+        to_bf16(&values, &mut fast);
+        for (&x, &h) in values.iter().zip(&fast) {
+            if x.is_nan() {
+                assert!(bf16_value(h).is_nan(), "{x} -> {h:#x}");
+                continue;
+            }
+            assert_eq!(h, bf16_round(x), "{x:e} ({:#x})", x.to_bits());
+        }
+        assert_eq!(bf16_round(f32::from_bits(0x3f80_8000)), 0x3f80, "a tie rounds to even (down)");
+        assert_eq!(bf16_round(f32::from_bits(0x3f81_8000)), 0x3f82, "a tie rounds to even (up)");
+        assert_eq!(bf16_round(f32::MAX), 0x7f80, "beyond bf16's largest finite value: infinity");
+    }
+
+    #[test]
+    fn f32_is_always_available_and_bf16_is_refused_without_amx() {
+        let f = resolve(PrecisionSetting::F32).unwrap();
+        assert_eq!((f.precision, f.fallback), (Precision::F32, None));
+        let auto = resolve(PrecisionSetting::Auto).unwrap();
+        match bf16_here() {
+            Some(b) => {
+                assert_eq!(auto, b);
+                assert!(b.isa.contains("amx"), "{}", b.isa);
+            }
+            None => {
+                assert_eq!(auto.precision, Precision::F32);
+                assert!(auto.fallback.is_some());
+            }
+        }
+    }
+}
