@@ -13,19 +13,9 @@ use std::path::PathBuf;
 const HEADER_DIR_DEFAULT: &str = "/usr/include";
 
 fn main() {
-    let include = std::env::var("MUJOCO_INCLUDE_DIR").unwrap_or_else(|_| HEADER_DIR_DEFAULT.into());
-    let header = PathBuf::from(&include).join("mujoco/mujoco.h");
-    println!("cargo:rerun-if-env-changed=MUJOCO_INCLUDE_DIR");
+    let (include, header) = installed_header("MuJoCo", "MUJOCO_INCLUDE_DIR", "mujoco/mujoco.h", "libmujoco-dev");
     println!("cargo:rerun-if-env-changed=MUJOCO_LIB_DIR");
     println!("cargo:rerun-if-changed=src/mujoco/guard.c");
-    println!("cargo:rerun-if-changed={}", header.display());
-    if !header.exists() {
-        panic!(
-            "MuJoCo headers not found at {}. Install them with `apt-get install libmujoco-dev` \
-             (or run launch_scripts/setup.sh), or set MUJOCO_INCLUDE_DIR.",
-            header.display()
-        );
-    }
     if let Ok(dir) = std::env::var("MUJOCO_LIB_DIR") {
         println!("cargo:rustc-link-search=native={dir}");
     }
@@ -63,18 +53,25 @@ fn main() {
         .compile("fql_mujoco_guard");
 }
 
-fn dnnl_bindings() {
-    let include = std::env::var("DNNL_INCLUDE_DIR").unwrap_or_else(|_| HEADER_DIR_DEFAULT.into());
-    let header = PathBuf::from(&include).join("oneapi/dnnl/dnnl.h");
-    println!("cargo:rerun-if-env-changed=DNNL_INCLUDE_DIR");
+/// The include directory (`env_var`, default /usr/include) and the path of `relative` in it, which must
+/// exist: a missing header stops the build saying which Debian package holds it.
+fn installed_header(library: &str, env_var: &str, relative: &str, package: &str) -> (String, PathBuf) {
+    let include = std::env::var(env_var).unwrap_or_else(|_| HEADER_DIR_DEFAULT.into());
+    let header = PathBuf::from(&include).join(relative);
+    println!("cargo:rerun-if-env-changed={env_var}");
     println!("cargo:rerun-if-changed={}", header.display());
     if !header.exists() {
         panic!(
-            "oneDNN headers not found at {}. Install them with `apt-get install libdnnl-dev` \
-             (or run launch_scripts/setup.sh), or set DNNL_INCLUDE_DIR.",
+            "{library} headers not found at {}. Install them with `apt-get install {package}` \
+             (or run launch_scripts/setup.sh), or set {env_var}.",
             header.display()
         );
     }
+    (include, header)
+}
+
+fn dnnl_bindings() {
+    let (include, header) = installed_header("oneDNN", "DNNL_INCLUDE_DIR", "oneapi/dnnl/dnnl.h", "libdnnl-dev");
     let functions = [
         "dnnl_engine_create", "dnnl_engine_destroy", "dnnl_stream_create", "dnnl_stream_destroy", "dnnl_stream_wait",
         "dnnl_memory_desc_init_by_strides", "dnnl_memory_create", "dnnl_memory_set_data_handle",

@@ -18,9 +18,10 @@ done
 say() { echo "setup: $*" >&2; }
 as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
 
-# 1. System packages: MuJoCo 2.2.2, libclang for bindgen, fontconfig/freetype and a font for the report's
-#    plots, iproute2 for the tests' private network namespaces.
-packages=(libmujoco-dev libclang-dev pkg-config libfontconfig1-dev libfreetype-dev fonts-dejavu-core iproute2)
+# 1. System packages: MuJoCo 2.2.2, oneDNN 2.6 (bf16 matrix products on AMX; loaded at run time, f32 without
+#    it), libclang for bindgen, fontconfig/freetype and a font for the report's plots, iproute2 for the tests'
+#    private network namespaces.
+packages=(libmujoco-dev libdnnl-dev libclang-dev pkg-config libfontconfig1-dev libfreetype-dev fonts-dejavu-core iproute2)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

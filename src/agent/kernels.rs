@@ -1,14 +1,18 @@
-//! Fused CPU kernels behind the networks, as candle custom ops.
+//! The training-side kernels, as candle custom ops: the fused layer with its backward, Adam and the soft
+//! target update. (Inference outside candle's graph is in `inference.rs`; every matrix product, in either
+//! precision, in `matmul.rs`.)
 //!
 //! candle builds `act(x·W + b)` from three ops, and its backward turns each into several passes that allocate
 //! (ReLU's alone is `zeros_like`, `ge`, `to_dtype`, `mul`). At these sizes those passes cost more than the
-//! matrix multiplies. [`linear`] is one op: gemm accumulates into the broadcast bias, the activation is
-//! applied in place, and the backward is one fused pass over the gradient and two gemms, skipping the input's
-//! gradient when nothing needs it. Adam and the soft target update are single in-place loops.
+//! matrix multiplies. [`linear`] is one op: the product accumulates into the broadcast bias, the activation
+//! is applied in place, and the backward is one fused pass over the gradient and two products, skipping the
+//! input's gradient when nothing needs it. Adam and the soft target update are single in-place loops.
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, InplaceOp2, Layout, Result, Shape, Tensor};
 
-use super::matmul::{Operand, Precision, Product, PARALLEL_WORK};
+use std::sync::OnceLock;
+
+use super::matmul::{Operand, Precision, Product, Rounded, PARALLEL_WORK};
 
 /// The activation fused into a linear layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -27,8 +31,8 @@ fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     }
 }
 
-/// A buffer gemm will overwrite whole: zeroing it first would be a wasted pass over memory.
-fn output_buffer(len: usize) -> Vec<f32> {
+/// A buffer a product will overwrite whole: zeroing it first would be a wasted pass over memory.
+pub(super) fn output_buffer(len: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(len);
     // SAFETY: f32 has no invalid bit patterns, and every caller writes all `len` values (gemm with
     // `accumulate = false`, or a fill) before any is read.
@@ -39,7 +43,7 @@ fn output_buffer(len: usize) -> Vec<f32> {
 /// `y = act(x·W + b)` for row-major `x (rows×in)`, `W (in×out)`, `b (out)`; with several threads, blocks of
 /// rows go to different threads whole (bias, product and activation), so no step waits on a serial pass.
 #[allow(clippy::too_many_arguments)]
-fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, outputs: usize, act: Act, p: Precision) -> Result<Vec<f32>> {
+fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, outputs: usize, act: Act, p: Precision, kept: &Kept) -> Result<Vec<f32>> {
     let mut y = output_buffer(rows * outputs);
     if outputs == 0 || rows == 0 {
         return Ok(y);
@@ -47,7 +51,7 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, 
     let threads = candle_core::utils::get_num_threads().max(1);
     let block_rows = if threads > 1 && rows * inputs * outputs >= PARALLEL_WORK { rows.div_ceil(threads) } else { rows.max(1) };
     let bf16 = p.bf16_for(outputs, inputs);
-    let (xo, wo) = (Operand::new(x, bf16), Operand::new(w, bf16));
+    let (xo, wo) = (kept.x(x, bf16), kept.w(w, bf16));
     let product = Product { a: &xo, a_rs: inputs, a_cs: 1, b: &wo, b_rs: outputs, b_cs: 1 };
     let run = |(k, yb): (usize, &mut [f32])| -> Result<()> {
         let n = yb.len() / outputs;
@@ -69,7 +73,7 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, 
     Ok(y)
 }
 
-fn activate(y: &mut [f32], act: Act) {
+pub(super) fn activate(y: &mut [f32], act: Act) {
     match act {
         Act::Identity => {}
         Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
@@ -80,7 +84,7 @@ fn activate(y: &mut [f32], act: Act) {
 /// The gradients of one fused layer, from its output `y` and the gradient `g` reaching it.
 #[allow(clippy::too_many_arguments)]
 fn backward(
-    x: &Tensor, w: &Tensor, has_bias: bool, y: &Tensor, g: &Tensor, act: Act, p: Precision,
+    x: &Tensor, w: &Tensor, has_bias: bool, y: &Tensor, g: &Tensor, act: Act, p: Precision, kept: &Kept,
 ) -> Result<(Option<Tensor>, Tensor, Option<Tensor>)> {
     let (rows, inputs) = x.dims2()?;
     let outputs = w.dims2()?.1;
@@ -104,8 +108,11 @@ fn backward(
         gw.fill(0.0);
     }
     // dW = xᵀ·gz (inner dimension: the rows), dx = gz·Wᵀ (inner dimension: the outputs).
-    let bf16 = p.bf16_for(outputs, rows);
-    let (xo, gzo) = (Operand::new(xv, bf16), Operand::new(&gz, bf16));
+    let (bf16_w, bf16_x) = (p.bf16_for(outputs, rows), x.track_op() && p.bf16_for(inputs, outputs));
+    // gz serves both products; rounded once if either runs in bf16.
+    let gz_rounded = (bf16_w || bf16_x).then(|| Rounded::of(&gz));
+    let bf16 = bf16_w;
+    let (xo, gzo) = (kept.x(xv, bf16), Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16)));
     Product { a: &xo, a_rs: 1, a_cs: inputs, b: &gzo, b_rs: outputs, b_cs: 1 }.parallel(&mut gw, false, inputs, outputs, rows)?;
     let gw = Tensor::from_vec(gw, (inputs, outputs), dev)?;
     let gx = if x.track_op() {
@@ -113,8 +120,8 @@ fn backward(
         if outputs == 0 {
             gx.fill(0.0);
         }
-        let bf16 = p.bf16_for(inputs, outputs);
-        let (gzo, wo) = (Operand::new(&gz, bf16), Operand::new(wv, bf16));
+        let bf16 = bf16_x;
+        let (gzo, wo) = (Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16)), kept.w(wv, bf16));
         Product { a: &gzo, a_rs: outputs, a_cs: 1, b: &wo, b_rs: 1, b_cs: outputs }.parallel(&mut gx, false, rows, inputs, outputs)?;
         Some(Tensor::from_vec(gx, (rows, inputs), dev)?)
     } else {
@@ -132,15 +139,33 @@ fn backward(
     Ok((gx, gw, gb))
 }
 
-fn storage_f32<'a>(s: &'a candle_core::Storage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+pub(super) fn storage_f32<'a>(s: &'a candle_core::Storage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     match s {
         candle_core::Storage::Cpu(c) => f32s(c, l, what),
         _ => candle_core::bail!("{what}: CPU storage expected"),
     }
 }
 
-struct LinearBias(Act, Precision);
-struct LinearNoBias(Act, Precision);
+/// A layer's input and weights rounded to bf16 by its forward pass, kept for its backward pass (the same
+/// values: the backward runs before any optimiser step).
+#[derive(Default)]
+struct Kept {
+    x: OnceLock<Rounded>,
+    w: OnceLock<Rounded>,
+}
+
+impl Kept {
+    fn x<'a>(&'a self, values: &'a [f32], bf16: bool) -> Operand<'a> {
+        Operand::with(values, bf16.then(|| self.x.get_or_init(|| Rounded::of(values))))
+    }
+
+    fn w<'a>(&'a self, values: &'a [f32], bf16: bool) -> Operand<'a> {
+        Operand::with(values, bf16.then(|| self.w.get_or_init(|| Rounded::of(values))))
+    }
+}
+
+struct LinearBias(Act, Precision, Kept);
+struct LinearNoBias(Act, Precision, Kept);
 
 fn dims(l: &Layout, what: &str) -> Result<(usize, usize)> {
     l.shape().dims2().map_err(|e| candle_core::Error::Msg(format!("{what}: {e}")))
@@ -156,12 +181,12 @@ impl CustomOp3 for LinearBias {
         if win != inputs || bl.shape().elem_count() != outputs {
             candle_core::bail!("fused-linear: x {:?}, W {:?}, b {:?} do not fit", xl.dims(), wl.dims(), bl.dims());
         }
-        let y = forward(f32s(x, xl, "x")?, f32s(w, wl, "W")?, Some(f32s(b, bl, "b")?), rows, inputs, outputs, self.0, self.1)?;
+        let y = forward(f32s(x, xl, "x")?, f32s(w, wl, "W")?, Some(f32s(b, bl, "b")?), rows, inputs, outputs, self.0, self.1, &self.2)?;
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (gx, gw, gb) = backward(x, w, true, y, g, self.0, self.1)?;
+        let (gx, gw, gb) = backward(x, w, true, y, g, self.0, self.1, &self.2)?;
         Ok((gx, Some(gw), gb))
     }
 }
@@ -176,12 +201,12 @@ impl CustomOp2 for LinearNoBias {
         if win != inputs {
             candle_core::bail!("fused-linear: x {:?} and W {:?} do not fit", xl.dims(), wl.dims());
         }
-        let y = forward(f32s(x, xl, "x")?, f32s(w, wl, "W")?, None, rows, inputs, outputs, self.0, self.1)?;
+        let y = forward(f32s(x, xl, "x")?, f32s(w, wl, "W")?, None, rows, inputs, outputs, self.0, self.1, &self.2)?;
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (gx, gw, _) = backward(x, w, false, y, g, self.0, self.1)?;
+        let (gx, gw, _) = backward(x, w, false, y, g, self.0, self.1, &self.2)?;
         Ok((gx, Some(gw)))
     }
 }
@@ -190,8 +215,8 @@ impl CustomOp2 for LinearNoBias {
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Act, p: Precision) -> Result<Tensor> {
     let x = x.contiguous()?;
     match b {
-        Some(b) => x.apply_op3(w, b, LinearBias(act, p)),
-        None => x.apply_op2(w, LinearNoBias(act, p)),
+        Some(b) => x.apply_op3(w, b, LinearBias(act, p, Kept::default())),
+        None => x.apply_op2(w, LinearNoBias(act, p, Kept::default())),
     }
 }
 
@@ -229,13 +254,34 @@ impl InplaceOp2 for AdamUpdate<'_> {
             candle_core::bail!("adam: parameter, gradient and moments differ in size");
         }
         let step = self.lr / self.bias_correction1;
-        let (b1, b2, c2, eps) = (self.beta1, self.beta2, self.bias_correction2_sqrt, self.eps);
-        for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step * *m / (v.sqrt() / c2 + eps);
+        let k = [self.beta1, self.beta2, self.bias_correction2_sqrt, self.eps, step];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has the feature the function is compiled for.
+                unsafe { adam_avx512(p, g, &mut m, &mut v, k) };
+                return Ok(());
+            }
         }
+        adam_body(p, g, &mut m, &mut v, k);
         Ok(())
+    }
+}
+
+/// The same loop compiled for 16 lanes: IEEE square roots and divisions are exact in every width and no
+/// multiply-add is fused, so the result is the one the scalar loop gives.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_avx512(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: [f32; 5]) {
+    adam_body(p, g, m, v, k)
+}
+
+#[inline(always)]
+fn adam_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], [b1, b2, c2, eps, step]: [f32; 5]) {
+    for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        *m = b1 * *m + (1.0 - b1) * g;
+        *v = b2 * *v + (1.0 - b2) * g * g;
+        *p -= step * *m / (v.sqrt() / c2 + eps);
     }
 }
 
@@ -257,79 +303,6 @@ impl InplaceOp2 for SoftUpdate {
         t.iter_mut().zip(s).for_each(|(t, s)| *t = tau * s + (1.0 - tau) * *t);
         Ok(())
     }
-}
-
-/// A read-only view of one layer's weights, for inference without candle's graph.
-pub struct LayerRef<'a> {
-    pub w: &'a [f32],
-    pub b: Option<&'a [f32]>,
-    pub inputs: usize,
-    pub outputs: usize,
-    pub act: Act,
-}
-
-/// Holds the read locks of a set of parameter tensors for as long as their views are used.
-pub struct Pinned<'t> {
-    guards: Vec<(candle_core::StorageRef<'t>, &'t Layout)>,
-}
-
-impl<'t> Pinned<'t> {
-    pub fn new(tensors: &'t [Tensor]) -> Pinned<'t> {
-        Pinned { guards: tensors.iter().map(|t| t.storage_and_layout()).collect() }
-    }
-
-    pub fn slice(&self, i: usize) -> Result<&[f32]> {
-        let (s, l) = &self.guards[i];
-        storage_f32(s, l, "parameter")
-    }
-}
-
-/// Rows per block of [`infer`]: a block's widest intermediate (256 × 512 f32, 512 KiB) stays in cache.
-const BLOCK: usize = 256;
-
-/// Runs `x (rows×in)` through `layers` block by block, each block through every layer before the next, so
-/// that no intermediate leaves the cache; blocks are spread over the thread pool. `out` receives
-/// `rows × last.outputs`. Each block's arithmetic is the same whatever the thread count.
-pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision) -> Result<()> {
-    use rayon::prelude::*;
-    let last = layers.last().expect("at least one layer");
-    let (inputs, outputs) = (layers[0].inputs, last.outputs);
-    out.clear();
-    out.resize(rows * outputs, 0.0);
-    // Weights are rounded to bf16 once for all blocks.
-    let weights: Vec<Operand> = layers.iter().map(|l| Operand::new(l.w, p.bf16_for(l.outputs, l.inputs))).collect();
-    let run_block = |(k, dst): (usize, &mut [f32])| {
-        let start = k * BLOCK;
-        let n = dst.len() / outputs;
-        infer_block(&x[start * inputs..(start + n) * inputs], n, layers, &weights, dst, p)
-    };
-    if candle_core::utils::get_num_threads() > 1 && rows > BLOCK {
-        out.par_chunks_mut(BLOCK * outputs).enumerate().try_for_each(run_block)
-    } else {
-        out.chunks_mut(BLOCK * outputs).enumerate().try_for_each(run_block)
-    }
-}
-
-fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], weights: &[Operand], out: &mut [f32], p: Precision) -> Result<()> {
-    let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
-    let mut bufs = [output_buffer(n * widest), output_buffer(n * widest)];
-    for (i, l) in layers.iter().enumerate() {
-        let (left, right) = bufs.split_at_mut(1);
-        let (read, write) = if i % 2 == 0 { (&right[0], &mut left[0]) } else { (&left[0], &mut right[0]) };
-        let src: &[f32] = if i == 0 { x } else { &read[..n * l.inputs] };
-        let y = &mut write[..n * l.outputs];
-        if let Some(bias) = l.b {
-            for row in y.chunks_exact_mut(l.outputs) {
-                row.copy_from_slice(bias);
-            }
-        }
-        let xo = Operand::new(src, p.bf16_for(l.outputs, l.inputs));
-        Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: &weights[i], b_rs: l.outputs, b_cs: 1 }.serial(y, l.b.is_some(), n, l.outputs, l.inputs)?;
-        activate(y, l.act);
-    }
-    let last = layers.len() - 1;
-    out.copy_from_slice(&bufs[last % 2][..out.len()]);
-    Ok(())
 }
 
 #[cfg(test)]

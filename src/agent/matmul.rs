@@ -117,37 +117,61 @@ const CONVERT_BLOCK: usize = 1 << 16;
 #[repr(C, align(64))]
 struct Line([u16; 32]);
 
-/// A matrix as the product reads it: the caller's f32 values, or their bf16 rounding.
+/// Values rounded to bf16, 64-byte aligned, kept to be read by several products (a layer's input and weights
+/// serve its forward pass and both gradients).
+pub struct Rounded(Vec<Line>);
+
+impl Rounded {
+    pub fn of(values: &[f32]) -> Rounded {
+        let count = values.len().div_ceil(32);
+        let mut lines: Vec<Line> = Vec::with_capacity(count);
+        // SAFETY: u16 has no invalid bit patterns; the conversion below writes every value, and the last
+        // line's padding is zeroed first (filling the whole buffer with zeros would be a wasted pass).
+        unsafe { lines.set_len(count) };
+        if let Some(last) = lines.last_mut() {
+            *last = Line([0; 32]);
+        }
+        // SAFETY: `Line` is 32 plain u16 values; the view covers whole lines.
+        let out = unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr() as *mut u16, lines.len() * 32) };
+        let threads = candle_core::utils::get_num_threads();
+        if threads > 1 && values.len() >= 4 * CONVERT_BLOCK {
+            use rayon::prelude::*;
+            out[..values.len()].par_chunks_mut(CONVERT_BLOCK).zip(values.par_chunks(CONVERT_BLOCK)).for_each(|(d, s)| to_bf16(s, d));
+        } else {
+            to_bf16(values, &mut out[..values.len()]);
+        }
+        Rounded(lines)
+    }
+
+    fn as_ptr(&self) -> *const u16 {
+        self.0.as_ptr() as *const u16
+    }
+}
+
+/// A matrix as the product reads it: the caller's f32 values, and their bf16 rounding when the product
+/// runs in bf16.
 pub struct Operand<'a> {
     f32: &'a [f32],
-    bf16: Option<Vec<Line>>,
+    bf16: Option<std::borrow::Cow<'a, Rounded>>,
+}
+
+impl Clone for Rounded {
+    fn clone(&self) -> Rounded {
+        Rounded(self.0.clone())
+    }
 }
 
 impl<'a> Operand<'a> {
     /// The operand, rounded to bf16 when `bf16` (see [`Precision::bf16_for`]); a product runs in bf16 only
     /// when both its operands are.
     pub fn new(values: &'a [f32], bf16: bool) -> Operand<'a> {
-        let bf16 = bf16.then(|| {
-            let count = values.len().div_ceil(32);
-            let mut lines: Vec<Line> = Vec::with_capacity(count);
-            // SAFETY: u16 has no invalid bit patterns; the conversion below writes every value, and the last
-            // line's padding is zeroed first (filling the whole buffer with zeros would be a wasted pass).
-            unsafe { lines.set_len(count) };
-            if let Some(last) = lines.last_mut() {
-                *last = Line([0; 32]);
-            }
-            // SAFETY: `Line` is 32 plain u16 values; the view covers whole lines.
-            let out = unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr() as *mut u16, lines.len() * 32) };
-            let threads = candle_core::utils::get_num_threads();
-            if threads > 1 && values.len() >= 4 * CONVERT_BLOCK {
-                use rayon::prelude::*;
-                out[..values.len()].par_chunks_mut(CONVERT_BLOCK).zip(values.par_chunks(CONVERT_BLOCK)).for_each(|(d, s)| to_bf16(s, d));
-            } else {
-                to_bf16(values, &mut out[..values.len()]);
-            }
-            lines
-        });
-        Operand { f32: values, bf16 }
+        Operand { f32: values, bf16: bf16.then(|| std::borrow::Cow::Owned(Rounded::of(values))) }
+    }
+
+    /// The operand with its rounding already made (`rounded` must be [`Rounded::of`] these `values`), or
+    /// f32 when `rounded` is `None`.
+    pub fn with(values: &'a [f32], rounded: Option<&'a Rounded>) -> Operand<'a> {
+        Operand { f32: values, bf16: rounded.map(std::borrow::Cow::Borrowed) }
     }
 
     fn is_bf16(&self) -> bool {
@@ -155,7 +179,7 @@ impl<'a> Operand<'a> {
     }
 
     fn bf16_ptr(&self) -> *const u16 {
-        self.bf16.as_ref().map_or(std::ptr::null(), |l| l.as_ptr() as *const u16)
+        self.bf16.as_ref().map_or(std::ptr::null(), |r| r.as_ptr())
     }
 }
 

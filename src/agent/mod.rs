@@ -4,6 +4,7 @@ pub mod action_scale;
 pub mod config;
 pub mod cvae;
 pub mod fql;
+pub mod inference;
 pub mod kernels;
 pub mod matmul;
 pub mod nets;

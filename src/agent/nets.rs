@@ -5,7 +5,8 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 use rand::Rng;
 
-use super::kernels::{self, Act, AdamUpdate, LayerRef, Pinned, SoftUpdate};
+use super::inference::{self, LayerRef, Pinned};
+use super::kernels::{self, Act, AdamUpdate, SoftUpdate};
 use super::matmul::Precision;
 
 /// Creates named, seeded parameters in a [`VarMap`] (candle's own initialisers draw from an unseeded RNG).
@@ -151,7 +152,7 @@ impl Mlp {
         if x.len() != rows * self.layers[0].inputs() {
             candle_core::bail!("infer: {} values for {rows} rows of {}", x.len(), self.layers[0].inputs());
         }
-        kernels::infer(x, rows, &layers, out, self.layers[0].precision)
+        inference::infer(x, rows, &layers, out, self.layers[0].precision)
     }
 }
 

@@ -219,7 +219,7 @@ fn main() {
         fql::set_compute_threads(t);
     }
     fql::init_logging();
-    if let Err(e) = run(cli) {
+    if let Err(e) = fql::on_compute_threads(|| run(cli)) {
         eprintln!("fql: error: {e:#}");
         std::process::exit(1);
     }

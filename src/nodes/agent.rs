@@ -310,7 +310,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                     recorder.write(&sims[stream].observation, &obs, obs.header.stamp);
                     let before = core.run().map(|r| r.evaluations.len());
                     // Learning runs on this thread: in lockstep the simulator waits for the answer anyway.
-                    match tokio::task::block_in_place(|| core.on_observation_from(stream, &obs)) {
+                    match tokio::task::block_in_place(|| crate::on_compute_threads(|| core.on_observation_from(stream, &obs))) {
                         Ok(Some(answer)) => {
                             recorder.write(&sims[stream].action, &answer, answer.header.stamp);
                             if let Err(e) = action_pubs[stream].publish(answer) {

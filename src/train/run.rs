@@ -209,6 +209,8 @@ impl<'e> Run<'e> {
         std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))?;
         let learner = build_learner(info.algo, config, spec.obs_dim, spec.action_dim, info.seed)?;
         let info = &RunInfo { precision: Some(learner.params().precision.clone()), ..info.clone() };
+        let p = &learner.params().precision;
+        tracing::info!("{} on {}: matrix products in {} ({})", info.algo, spec.name, p.precision, p.isa);
         crate::atomic_file::write_atomically(&out.join("run.json"), &serde_json::to_vec_pretty(info)?)?;
         crate::atomic_file::write_atomically(&out.join("config.toml"), config.to_toml().as_bytes())?;
         let agent = OnlineAgent::new(learner, config.common_for(info.algo), spec.obs_dim, &spec.action_low, &spec.action_high, info.seed);
