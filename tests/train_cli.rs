@@ -205,6 +205,13 @@ fn a_learning_grid_runs_resumes_and_reports() {
     let again = fql(&["bench", "learn", grid.to_str().unwrap()]);
     assert!(again.status.success(), "{}", stderr(&again));
     assert_eq!(stderr(&again).matches(": done").count(), 4, "{}", stderr(&again));
+    // Without `out`, a grid's runs live under the user's cache (here `FQL_RUNS`), outside any checkout.
+    std::fs::write(&grid, format!("tasks = [\"Hopper-v4\"]\nalgos = [\"td3\"]\nseeds = [0]\nsteps = 100\nset = [{}]\n", set.join(", "))).unwrap();
+    let cache = dir.path().join("cache");
+    let o = common::fql().env("FQL_RUNS", &cache).args(["bench", "learn", grid.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(cache.join("g/Hopper-v4-td3-s0/checkpoint/LATEST").is_file(), "{}", stderr(&o));
+    assert!(cache.join("g/report.md").is_file());
     // A grid naming an unknown learner is refused before anything runs.
     std::fs::write(&grid, "tasks = [\"Hopper-v4\"]\nalgos = [\"ppo\"]\nseeds = [0]\nsteps = 10\n").unwrap();
     let bad = fql(&["bench", "learn", grid.to_str().unwrap()]);

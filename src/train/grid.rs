@@ -20,8 +20,9 @@ pub struct Grid {
     pub algos: Vec<String>,
     pub seeds: Vec<u64>,
     pub steps: u64,
-    /// Where the runs go (relative to the working directory); default [`runs_root`]`/<file stem>`, outside
-    /// any checkout, so that a grid longer than one sitting survives a fresh clone.
+    /// Where the runs go, relative to [`runs_root`] (outside any checkout, so that a grid longer than one
+    /// sitting survives a fresh clone) unless absolute; default the file's stem. Grids naming the same
+    /// directory share the runs they have in common.
     #[serde(default)]
     pub out: Option<PathBuf>,
     /// `section.key=value` overrides given to every run.
@@ -52,7 +53,7 @@ impl Grid {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read grid {}", path.display()))?;
         let grid: Grid = toml::from_str(&text).with_context(|| format!("grid {}", path.display()))?;
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "grid".into());
-        let out = grid.out.clone().unwrap_or_else(|| runs_root().join(stem));
+        let out = runs_root().join(grid.out.clone().unwrap_or_else(|| PathBuf::from(stem)));
         grid.runs(&out)?;
         Ok((grid, out))
     }
@@ -76,8 +77,12 @@ impl Grid {
     }
 }
 
-/// Where grids keep their runs by default: `$XDG_CACHE_HOME/fql/runs`, or `~/.cache/fql/runs`.
+/// Where grids keep their runs by default: `$FQL_RUNS`, else `$XDG_CACHE_HOME/fql/runs`, else
+/// `~/.cache/fql/runs` (beside the model files of `$FQL_MODELS`' default).
 pub fn runs_root() -> PathBuf {
+    if let Some(dir) = std::env::var_os("FQL_RUNS").filter(|d| !d.is_empty()) {
+        return PathBuf::from(dir);
+    }
     let cache = std::env::var_os("XDG_CACHE_HOME").map(PathBuf::from).filter(|p| p.is_absolute());
     let cache = cache.unwrap_or_else(|| PathBuf::from(std::env::var_os("HOME").unwrap_or_else(|| "/tmp".into())).join(".cache"));
     cache.join("fql").join("runs")
