@@ -204,6 +204,9 @@ fn a_learning_grid_runs_resumes_and_reports() {
 
     let again = fql(&["bench", "learn", grid.to_str().unwrap()]);
     assert!(again.status.success(), "{}", stderr(&again));
+    let status = fql(&["bench", "learn", grid.to_str().unwrap(), "--status"]);
+    assert!(status.status.success(), "{}", stderr(&status));
+    assert_eq!(stdout(&status).lines().filter(|l| l.starts_with("Hopper-v4-") && l.contains(" done ")).count(), 4, "{}", stdout(&status));
     assert_eq!(stderr(&again).matches(": done").count(), 4, "{}", stderr(&again));
     // Without `out`, a grid's runs live under the user's cache (here `FQL_RUNS`), outside any checkout.
     std::fs::write(&grid, format!("tasks = [\"Hopper-v4\"]\nalgos = [\"td3\"]\nseeds = [0]\nsteps = 100\nset = [{}]\n", set.join(", "))).unwrap();

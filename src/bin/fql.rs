@@ -167,6 +167,9 @@ enum Bench {
         /// Where the grid's runs live (default: the grid's `out`, else ~/.cache/fql/runs/<grid name>).
         #[arg(long, value_name = "DIR")]
         runs: Option<PathBuf>,
+        /// Only show where each run stands (step, steps/s, last evaluation, time to go); train nothing.
+        #[arg(long)]
+        status: bool,
     },
     /// Seconds to read the transitions of a recording into the replay buffer, for a synthetic recording of
     /// the task's sizes written first (offline training's start-up).
@@ -299,10 +302,23 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
-        Command::Bench { what: Bench::Learn { grid, jobs, runs } } => {
+        Command::Bench { what: Bench::Learn { grid, jobs, runs, status } } => {
             use fql::train::grid;
             let (g, out) = grid::Grid::load(&grid)?;
             let out = runs.unwrap_or(out);
+            if status {
+                println!("{} ({} steps per run)", out.display(), g.steps);
+                println!("{:<28} {:>9} {:>10} {:>9} {:>22} {:>9}", "run", "state", "step", "steps/s", "last evaluation", "ETA");
+                for s in grid::status(&g, &out)? {
+                    let name = s.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                    let state = match s.state { grid::RunState::Done => "done", grid::RunState::Partial(_) => "partial", grid::RunState::Missing => "missing" };
+                    let sps = s.steps_per_s.map_or("-".into(), |v| format!("{v:.1}"));
+                    let eval = s.last_eval.map_or("-".into(), |(st, m)| format!("{m:.1} at {st}"));
+                    let eta = s.eta_s.map_or("-".into(), |e| format!("{:.0} min", e / 60.0));
+                    println!("{name:<28} {state:>9} {:>10} {sps:>9} {eval:>22} {eta:>9}", s.step);
+                }
+                return Ok(());
+            }
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let exe = std::env::current_exe().context("the fql executable")?;
             grid::run(&exe, &g, &out, jobs)?;

@@ -102,6 +102,45 @@ pub fn state(run: &GridRun, steps: u64) -> RunState {
     }
 }
 
+/// Where one run of a grid stands, from its files (whether or not a process is training it now).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunStatus {
+    pub dir: PathBuf,
+    pub state: RunState,
+    /// The last step its losses log reached, and the steps/s it logged there.
+    pub step: u64,
+    pub steps_per_s: Option<f64>,
+    /// The last evaluation: step and mean return.
+    pub last_eval: Option<(u64, f64)>,
+    /// Seconds to the grid's steps at the last logged rate.
+    pub eta_s: Option<f64>,
+}
+
+fn last_json_line(path: &Path) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(path).ok()?;
+    text.lines().rev().find_map(|l| serde_json::from_str(l).ok())
+}
+
+/// Every run's state, step, speed, last evaluation and time to go.
+pub fn status(grid: &Grid, out: &Path) -> Result<Vec<RunStatus>> {
+    Ok(grid
+        .runs(out)?
+        .into_iter()
+        .map(|r| {
+            let state = state(&r, grid.steps);
+            let losses = last_json_line(&r.dir.join("losses.jsonl"));
+            let step = losses.as_ref().and_then(|v| v.get("step")?.as_u64()).unwrap_or(0).max(checkpointed_step(&r.dir).unwrap_or(0));
+            let steps_per_s = losses.as_ref().and_then(|v| v.get("steps_per_s")?.as_f64()).filter(|s| *s > 0.0);
+            let last_eval = last_json_line(&r.dir.join("evaluations.jsonl")).and_then(|v| Some((v.get("step")?.as_u64()?, v.get("mean")?.as_f64()?)));
+            let eta_s = match state {
+                RunState::Done => Some(0.0),
+                _ => steps_per_s.map(|s| grid.steps.saturating_sub(step) as f64 / s),
+            };
+            RunStatus { dir: r.dir, state, step, steps_per_s, last_eval, eta_s }
+        })
+        .collect())
+}
+
 /// Runs what is not done, `jobs` at a time, with `exe` (the `fql` binary); each run's output goes to
 /// `train.log` in its directory. Fails, after the others finish, if any run failed.
 pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {

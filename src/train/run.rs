@@ -745,6 +745,12 @@ mod tests {
             assert_eq!(ran.precision, if setting == PrecisionSetting::F32 { Precision::F32 } else { Precision::Bf16 });
             let manifest = checkpoint::load(&dir.path().join("checkpoint")).unwrap().manifest;
             assert_eq!(manifest.precision, Some(ran));
+            // A policy server may run a checkpoint in the other precision: the weights are f32 either way.
+            let spec = PointReach::new(EPISODE).spec().clone();
+            let other = if setting == PrecisionSetting::F32 { PrecisionSetting::Auto } else { PrecisionSetting::F32 };
+            let (mut served, _, _) = restore_agent_in(&dir.path().join("checkpoint"), &spec, Some(other)).unwrap();
+            assert_eq!(served.learner.params().precision, resolve(other).unwrap());
+            assert!(served.act(&[0.3, -0.4], false).unwrap().env_action.iter().all(|a| a.is_finite()));
         }
     }
 
