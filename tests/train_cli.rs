@@ -268,6 +268,16 @@ fn precision_is_resolved_recorded_and_refused_with_reasons() {
         assert!(o.status.success(), "{}", stderr(&o));
         assert!(info.unwrap()["precision"].get("fallback").is_none());
     }
+    // A checkpoint made in bf16 still evaluates where bf16 cannot run (in f32, said in the log).
+    if amx {
+        let (o, _) = run("made-in-bf16", "bf16", &[]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let ckpt = dir.path().join("made-in-bf16/checkpoint");
+        let e = common::fql().args(["eval", "--checkpoint", ckpt.to_str().unwrap(), "--env", "Hopper-v4", "--episodes", "1"])
+            .env("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_BF16").output().unwrap();
+        assert!(e.status.success() && stdout(&e).contains("mean return"), "{}", stderr(&e));
+        assert!(stderr(&e).contains("made in bf16, loaded in f32"), "{}", stderr(&e));
+    }
     // A setting that is none of the three is refused naming the key.
     let (o, _) = run("bad", "fp8", &[]);
     assert!(!o.status.success() && stderr(&o).contains("precision"), "{}", stderr(&o));

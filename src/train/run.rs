@@ -624,8 +624,16 @@ fn restore_loaded(loaded: &checkpoint::Loaded, spec: &crate::envs::TaskSpec, pre
     let algo: Algo = loaded.manifest.algo.parse().map_err(anyhow::Error::msg)?;
     loaded.check_fits(algo.name(), &spec.name, spec.obs_dim, spec.action_dim)?;
     let mut config = loaded.manifest.config().context("checkpoint config")?;
-    if let Some(p) = precision {
-        config.common.precision = p;
+    match precision {
+        Some(p) => config.common.precision = p,
+        // A checkpoint made with `precision = "bf16"` still loads where bf16 cannot run: its weights are f32.
+        None if config.common.precision == PrecisionSetting::Bf16 => {
+            if let Err(e) = crate::agent::matmul::resolve(PrecisionSetting::Bf16) {
+                tracing::warn!("{}: made in bf16, loaded in f32 ({e})", loaded.path.display());
+                config.common.precision = PrecisionSetting::F32;
+            }
+        }
+        None => {}
     }
     let mut learner = build_learner(algo, &config, spec.obs_dim, spec.action_dim, 0)?;
     loaded.restore(learner.as_mut())?;
