@@ -48,6 +48,9 @@ fn train_eval_report_round_trip_and_refusals() {
     assert!(e1.status.success(), "{}", stderr(&e1));
     assert!(stdout(&e1).contains("mean return") && stdout(&e1).contains("after 200 training steps"), "{}", stdout(&e1));
     assert_eq!(stdout(&e1), stdout(&e2));
+    // The run directory itself names its latest checkpoint, as for `--resume`.
+    let by_run = fql(&["eval", "--checkpoint", a.to_str().unwrap(), "--env", "Hopper-v4", "--episodes", "2"]);
+    assert_eq!(stdout(&by_run), stdout(&e1), "{}", stderr(&by_run));
 
     // Another task's sizes are refused, naming the mismatch.
     let other = eval("Walker2d-v4");

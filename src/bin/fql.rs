@@ -76,6 +76,7 @@ enum Command {
     /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds (spec §7).
     /// With --random instead, a uniformly random policy on the same seeds: the baseline a run must beat.
     Eval {
+        /// A run directory, its checkpoint/, or one step-N/ in it.
         #[arg(long, required_unless_present = "random", conflicts_with = "random")]
         checkpoint: Option<PathBuf>,
         #[arg(long)]
@@ -208,6 +209,7 @@ enum Bench {
 
 fn main() {
     fql::tune_allocator();
+    fql::nodes::default_ros_distro();
     let cli = Cli::parse();
     let threads = match &cli.command {
         // A resumed run keeps its own thread count: results are deterministic per thread count.

@@ -16,7 +16,7 @@ struct Cli {
     mode: AgentMode,
     #[arg(long, default_value = "fql")]
     algo: String,
-    /// serve: the checkpoint directory (a run's checkpoint/ or one step-N/ in it).
+    /// serve: a run directory, its checkpoint/, or one step-N/ in it.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// train: the run directory to write (as `fql train --out`).
@@ -62,6 +62,7 @@ struct Cli {
 fn main() {
     fql::tune_allocator();
     let cli = Cli::parse();
+    fql::nodes::default_ros_distro();
     fql::set_compute_threads(cli.threads);
     fql::init_logging();
     if let Err(e) = run(cli) {

@@ -35,6 +35,7 @@ struct Cli {
 }
 
 fn main() {
+    fql::nodes::default_ros_distro();
     fql::init_logging();
     if let Err(e) = run(Cli::parse()) {
         eprintln!("fql_sim: error: {e:#}");

@@ -7,6 +7,17 @@ pub mod bench;
 pub mod dds;
 pub mod sim;
 
+/// The ROS 2 distribution whose interfaces the nodes speak (ros2-client's `jazzy` feature).
+pub const ROS_DISTRO: &str = "jazzy";
+
+/// Sets `ROS_DISTRO` to [`ROS_DISTRO`] when the environment leaves it unset, as it is outside a sourced ROS
+/// workspace (ros2-client warns at every start otherwise). Call before any thread starts.
+pub fn default_ros_distro() {
+    if std::env::var_os("ROS_DISTRO").is_none_or(|v| v.is_empty()) {
+        std::env::set_var("ROS_DISTRO", ROS_DISTRO);
+    }
+}
+
 /// Logs `message` the first time `key` is seen by `seen`, so that a flood of bad input costs one log line.
 pub(crate) fn warn_once(seen: &mut std::collections::HashSet<&'static str>, key: &'static str, message: std::fmt::Arguments<'_>) {
     if seen.insert(key) {

@@ -147,13 +147,19 @@ fn prune(dir: &Path, newest: &str) {
     }
 }
 
-/// The generation a path names: the path itself if it holds a manifest, else the one its `LATEST` names.
+/// The generation a path names: the path itself if it holds a manifest, else the one its `LATEST` names (or, for
+/// a run directory, the one its `checkpoint/LATEST` names).
 pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
     if path.join(MANIFEST).is_file() {
         return Ok(path.to_path_buf());
     }
     let latest = path.join(LATEST);
     if !latest.is_file() {
+        // A run directory (as `fql train --out` wrote it, and as `--resume` takes it) stands for its checkpoints.
+        let run_checkpoints = path.join("checkpoint");
+        if run_checkpoints.join(LATEST).is_file() {
+            return resolve(&run_checkpoints);
+        }
         return Err(CheckpointError::Missing(path.to_path_buf()));
     }
     let name = String::from_utf8(read(&latest)?).unwrap_or_default();
