@@ -186,16 +186,8 @@ pub fn random_buffer(obs_dim: usize, act_dim: usize, n: usize, capacity: usize, 
 /// of each of `algos` at a task's sizes and shipped config, on one buffer of random transitions. The learners
 /// take their steps in turn, so that a busy moment of this shared machine falls on all of them alike.
 pub fn learner_step_ms(id: TaskId, algos: &[crate::agent::Algo], steps: usize, precision: PrecisionSetting) -> Result<Vec<f64>> {
-    use crate::agent::config::Config;
-    use rand_distr::StandardNormal;
-    let mut cfg = Config::for_task(id);
-    cfg.common.precision = precision;
-    let task = GymTask::new(id, TaskOptions::default())?;
-    let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let buffer = random_buffer(s, d, 20_000, 20_000, &mut rng);
+    let StepBench { cfg, s, d, buffer, obs } = StepBench::new(id, precision)?;
     let mut learners = algos.iter().map(|&a| crate::agent::build_learner(a, &cfg, s, d, 0)).collect::<candle_core::Result<Vec<_>>>()?;
-    let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
     let mut times = vec![Vec::with_capacity(steps); algos.len()];
     for i in 0..steps + 3 {
         for (learner, t) in learners.iter_mut().zip(&mut times) {
@@ -216,22 +208,38 @@ pub fn learner_step_ms(id: TaskId, algos: &[crate::agent::Algo], steps: usize, p
         .collect())
 }
 
+/// What the learner-step benchmarks share: the task's shipped config in `precision`, its sizes, a buffer of
+/// random transitions and one observation to act on, all from a fixed seed.
+struct StepBench {
+    cfg: crate::agent::config::Config,
+    s: usize,
+    d: usize,
+    buffer: crate::agent::replay_buffer::ReplayBuffer,
+    obs: Vec<f32>,
+}
+
+impl StepBench {
+    fn new(id: TaskId, precision: PrecisionSetting) -> Result<StepBench> {
+        use rand_distr::StandardNormal;
+        let mut cfg = crate::agent::config::Config::for_task(id);
+        cfg.common.precision = precision;
+        let task = GymTask::new(id, TaskOptions::default())?;
+        let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let buffer = random_buffer(s, d, 20_000, 20_000, &mut rng);
+        let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
+        Ok(StepBench { cfg, s, d, buffer, obs })
+    }
+}
+
 /// Times FQL's act + train step at a task's sizes, on a buffer of random transitions, part by part.
 pub fn train_step(id: TaskId, steps: usize, threads: usize, precision: PrecisionSetting) -> Result<TrainStepBench> {
-    use crate::agent::config::Config;
     use crate::agent::fql::{step_flops, Fql, PartTimes};
     use crate::agent::Learner;
-    use rand_distr::StandardNormal;
 
-    let mut cfg = Config::for_task(id);
-    cfg.common.precision = precision;
-    let task = GymTask::new(id, TaskOptions::default())?;
-    let (s, d) = (task.spec().obs_dim, task.spec().action_dim);
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let buffer = random_buffer(s, d, 20_000, 20_000, &mut rng);
+    let StepBench { cfg, s, d, buffer, obs } = StepBench::new(id, precision)?;
     let mut fql = Fql::new(cfg.common.clone(), cfg.fql.clone(), s, d, 0)?;
     let resolved = fql.params().precision.clone();
-    let obs: Vec<f32> = (0..s).map(|_| rng.sample(StandardNormal)).collect();
     for _ in 0..3 {
         fql.act(&obs, true)?;
         fql.train_step(&buffer)?;
