@@ -3,7 +3,7 @@
 
 use candle_core::{Layout, Result, Tensor};
 
-use super::kernels::{activate, output_buffer, storage_f32, Act};
+use super::kernels::{layer_into, output_buffer, storage_f32, Act};
 use super::matmul::{Operand, Precision, Product};
 
 /// A read-only view of one layer's weights, for inference without candle's graph.
@@ -64,15 +64,9 @@ fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], weights: &[Operand], ou
         let (left, right) = bufs.split_at_mut(1);
         let (read, write) = if i % 2 == 0 { (&right[0], &mut left[0]) } else { (&left[0], &mut right[0]) };
         let src: &[f32] = if i == 0 { x } else { &read[..n * l.inputs] };
-        let y = &mut write[..n * l.outputs];
-        if let Some(bias) = l.b {
-            for row in y.chunks_exact_mut(l.outputs) {
-                row.copy_from_slice(bias);
-            }
-        }
         let xo = Operand::new(src, p.bf16_for(l.outputs, l.inputs));
-        Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: &weights[i], b_rs: l.outputs, b_cs: 1 }.serial(y, l.b.is_some(), n, l.outputs, l.inputs)?;
-        activate(y, l.act);
+        let product = Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: &weights[i], b_rs: l.outputs, b_cs: 1 };
+        layer_into(&mut write[..n * l.outputs], &product, 0, l.b, l.outputs, l.inputs, l.act)?;
     }
     let last = layers.len() - 1;
     out.copy_from_slice(&bufs[last % 2][..out.len()]);

@@ -54,15 +54,7 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, 
     let (xo, wo) = (kept.x(x, bf16), kept.w(w, bf16));
     let product = Product { a: &xo, a_rs: inputs, a_cs: 1, b: &wo, b_rs: outputs, b_cs: 1 };
     let run = |(k, yb): (usize, &mut [f32])| -> Result<()> {
-        let n = yb.len() / outputs;
-        if let Some(b) = b {
-            for row in yb.chunks_exact_mut(outputs) {
-                row.copy_from_slice(b);
-            }
-        }
-        product.serial_from(k * block_rows, yb, b.is_some(), n, outputs, inputs)?;
-        activate(yb, act);
-        Ok(())
+        layer_into(yb, &product, k * block_rows, b, outputs, inputs, act)
     };
     if block_rows < rows {
         use rayon::prelude::*;
@@ -73,7 +65,22 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, 
     Ok(y)
 }
 
-pub(super) fn activate(y: &mut [f32], act: Act) {
+/// One layer on the calling thread: `y = act(a[rows a0..] · W + b)`, the bias broadcast into `y` first so the
+/// product accumulates onto it (the training forward and inference both run their layers through here).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn layer_into(y: &mut [f32], product: &Product, a0: usize, bias: Option<&[f32]>, outputs: usize, inputs: usize, act: Act) -> Result<()> {
+    let n = y.len() / outputs;
+    if let Some(bias) = bias {
+        for row in y.chunks_exact_mut(outputs) {
+            row.copy_from_slice(bias);
+        }
+    }
+    product.serial_from(a0, y, bias.is_some(), n, outputs, inputs)?;
+    activate(y, act);
+    Ok(())
+}
+
+fn activate(y: &mut [f32], act: Act) {
     match act {
         Act::Identity => {}
         Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
@@ -111,8 +118,7 @@ fn backward(
     let (bf16_w, bf16_x) = (p.bf16_for(outputs, rows), x.track_op() && p.bf16_for(inputs, outputs));
     // gz serves both products; rounded once if either runs in bf16.
     let gz_rounded = (bf16_w || bf16_x).then(|| Rounded::of(&gz));
-    let bf16 = bf16_w;
-    let (xo, gzo) = (kept.x(xv, bf16), Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16)));
+    let (xo, gzo) = (kept.x(xv, bf16_w), Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16_w)));
     Product { a: &xo, a_rs: 1, a_cs: inputs, b: &gzo, b_rs: outputs, b_cs: 1 }.parallel(&mut gw, false, inputs, outputs, rows)?;
     let gw = Tensor::from_vec(gw, (inputs, outputs), dev)?;
     let gx = if x.track_op() {
@@ -120,8 +126,7 @@ fn backward(
         if outputs == 0 {
             gx.fill(0.0);
         }
-        let bf16 = bf16_x;
-        let (gzo, wo) = (Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16)), kept.w(wv, bf16));
+        let (gzo, wo) = (Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16_x)), kept.w(wv, bf16_x));
         Product { a: &gzo, a_rs: outputs, a_cs: 1, b: &wo, b_rs: 1, b_cs: outputs }.parallel(&mut gx, false, rows, inputs, outputs)?;
         Some(Tensor::from_vec(gx, (rows, inputs), dev)?)
     } else {

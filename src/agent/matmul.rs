@@ -37,6 +37,11 @@ impl Precision {
             Precision::Bf16 => "bf16",
         }
     }
+
+    /// Whether a product with `n` outputs and inner dimension `k` runs in bf16 in this precision.
+    pub fn bf16_for(self, n: usize, k: usize) -> bool {
+        self == Precision::Bf16 && k >= BF16_MIN_INNER && n >= BF16_MIN_OUTPUTS
+    }
 }
 
 impl std::fmt::Display for Precision {
@@ -90,21 +95,14 @@ pub fn resolve(setting: PrecisionSetting) -> std::result::Result<Resolved, Preci
     }
 }
 
-/// Inner dimensions below which a bf16 product stays f32. Measured with `fql bench matmul` on an AMX Xeon
-/// (Sapphire Rapids): at k = 14 to 32 (first layers over a state and an action, latent heads) AMX does no
-/// better than f32 once the inputs' rounding is paid; from k = 64 it is 2.5× and more.
+/// Inner dimensions below which a bf16 product stays f32. On an AMX Xeon a first layer over a state and an
+/// action (k = 14) ran at about 100 GFLOP/s in bf16 against 122 in f32; from k = 64 bf16 gains 2.3× and
+/// more (`fql bench matmul`). Between the two was not measured, so the bound is cautious.
 pub const BF16_MIN_INNER: usize = 64;
 
 /// Output widths below which a bf16 product stays f32: a critic's single output or an actor's few actions
 /// leave AMX's tiles mostly empty while the rounding still reads the whole input (0.3–0.9× f32, measured).
 pub const BF16_MIN_OUTPUTS: usize = 16;
-
-impl Precision {
-    /// Whether a product with `n` outputs and inner dimension `k` runs in bf16 in this precision.
-    pub fn bf16_for(self, n: usize, k: usize) -> bool {
-        self == Precision::Bf16 && k >= BF16_MIN_INNER && n >= BF16_MIN_OUTPUTS
-    }
-}
 
 /// Multiply-adds below which a product stays on one thread: waking a second costs more than it saves.
 pub const PARALLEL_WORK: usize = 48 << 20;
@@ -119,6 +117,7 @@ struct Line([u16; 32]);
 
 /// Values rounded to bf16, 64-byte aligned, kept to be read by several products (a layer's input and weights
 /// serve its forward pass and both gradients).
+#[derive(Clone)]
 pub struct Rounded(Vec<Line>);
 
 impl Rounded {
@@ -153,12 +152,6 @@ impl Rounded {
 pub struct Operand<'a> {
     f32: &'a [f32],
     bf16: Option<std::borrow::Cow<'a, Rounded>>,
-}
-
-impl Clone for Rounded {
-    fn clone(&self) -> Rounded {
-        Rounded(self.0.clone())
-    }
 }
 
 impl<'a> Operand<'a> {
