@@ -2,7 +2,7 @@
 # Installs what fql needs on a Debian machine, then builds it. Safe to run again: it only does what is missing.
 #   launch_scripts/setup.sh          system packages, Gymnasium's model files, release build
 #   launch_scripts/setup.sh --test   the same, plus the Python venvs the reference tests compare against:
-#                                    .venv (Gymnasium), .venv-readers (Rerun SDK, mcap) and .venv-ros
+#                                    .venv (Gymnasium), .venv-readers (Rerun SDK, mcap, rosbags) and .venv-ros
 #                                    (rclpy, with fql_msgs built from msg/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -63,7 +63,7 @@ if [ $want_test = 1 ] && ! .venv/bin/python -c "import gymnasium, mujoco" 2>/dev
 fi
 
 # 4. The independent readers of recordings and telemetry: the Rerun SDK, mcap and mcap-ros2-support.
-if [ $want_test = 1 ] && ! .venv-readers/bin/python -c "import rerun, mcap_ros2" 2>/dev/null; then
+if [ $want_test = 1 ] && ! .venv-readers/bin/python -c "import rerun, mcap_ros2, rosbags" 2>/dev/null; then
   say "creating .venv-readers with $(tr '\n' ' ' < tests/reference/readers-requirements.txt)"
   python3 -m venv .venv-readers
   .venv-readers/bin/pip install --quiet --disable-pip-version-check -r tests/reference/readers-requirements.txt

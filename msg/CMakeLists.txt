@@ -9,6 +9,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Action.msg"
   "msg/Observation.msg"
   "msg/TrainingStatus.msg"
+  "srv/GetAction.srv"
   DEPENDENCIES std_msgs
 )
 

@@ -3,7 +3,7 @@
 <package format="3">
   <name>fql_msgs</name>
   <version>0.1.0</version>
-  <description>Messages of the fql policy server: observations, actions and training status.</description>
+  <description>Messages and services of the fql policy server: observations, actions, training status and the get-action service.</description>
   <maintainer email="fql@example.com">fql</maintainer>
   <license>MIT</license>
 

@@ -9,27 +9,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::agent::matmul::{Precision, PrecisionSetting, Resolved};
-use crate::envs::{GymTask, Task, TaskId, TaskOptions};
+use crate::envs::{GymTask, RandomPolicy, Task, TaskId, TaskOptions};
 
 const GYM_SPEED_PY: &str = include_str!("../benches/gym_speed.py");
-
-/// Uniform random actions within a task's bounds.
-pub struct RandomPolicy {
-    rng: ChaCha8Rng,
-    low: Vec<f64>,
-    high: Vec<f64>,
-}
-
-impl RandomPolicy {
-    pub fn new(task: &dyn Task, seed: u64) -> RandomPolicy {
-        let spec = task.spec();
-        RandomPolicy { rng: ChaCha8Rng::seed_from_u64(seed), low: spec.action_low.clone(), high: spec.action_high.clone() }
-    }
-
-    pub fn act(&mut self) -> Vec<f64> {
-        self.low.iter().zip(&self.high).map(|(&l, &h)| self.rng.random_range(l..h)).collect()
-    }
-}
 
 /// The CPU's model name from `/proc/cpuinfo`, with `amx` when it lists AMX-BF16 (every figure says which
 /// machine gave it).
@@ -234,7 +216,8 @@ impl StepBench {
 
 /// Times FQL's act + train step at a task's sizes, on a buffer of random transitions, part by part.
 pub fn train_step(id: TaskId, steps: usize, threads: usize, precision: PrecisionSetting) -> Result<TrainStepBench> {
-    use crate::agent::fql::{step_flops, Fql, PartTimes};
+    use crate::agent::fql::Fql;
+    use crate::agent::profile::{step_flops, PartTimes};
     use crate::agent::Learner;
 
     let StepBench { cfg, s, d, buffer, obs } = StepBench::new(id, precision)?;

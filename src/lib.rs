@@ -14,6 +14,8 @@ pub mod nodes;
 pub mod onednn;
 pub mod telemetry;
 pub mod train;
+#[cfg(test)]
+pub(crate) mod test_support;
 
 /// Keeps freed memory in the process instead of returning it to the kernel at once.
 ///
@@ -54,9 +56,17 @@ pub fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 }
 
 /// Log lines to stderr, filtered by `RUST_LOG` (default: `info`, with RustDDS's own chatter at errors only).
+///
+/// RustDDS 0.15's UDP listener has one error line, and it is spurious: on shutdown it leaves its multicast
+/// group on the unspecified interface instead of the ones it joined, which the kernel refuses (`No such
+/// device`, or `Address not available`) while closing the socket leaves the group anyway. The default filter
+/// silences that target so a clean stop logs no error. ros2-client's service wrappers warn on every request
+/// that carries its id in the sample identity rather than the related one (as ros2-client's own clients do)
+/// and then use it correctly: one line per request, which the default filter also drops.
 pub fn init_logging() {
+    let default = "info,rustdds=error,rustdds::network::udp_listener=off,ros2_client=warn,ros2_client::service::wrappers=error";
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,rustdds=error,ros2_client=warn".into()))
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into()))
         .with_writer(std::io::stderr)
         // Colour codes only for a terminal, not in log files.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))

@@ -85,6 +85,92 @@ pub struct JointState {
     pub effort: Vec<f64>,
 }
 
+/// `std_msgs/msg/MultiArrayDimension`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MultiArrayDimension {
+    pub label: String,
+    pub size: u32,
+    pub stride: u32,
+}
+
+/// `std_msgs/msg/MultiArrayLayout`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MultiArrayLayout {
+    pub dim: Vec<MultiArrayDimension>,
+    pub data_offset: u32,
+}
+
+/// `std_msgs/msg/Float64MultiArray`: what a ros2_control `forward_command_controller` takes on its
+/// `commands` topic, one value per joint it commands.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Float64MultiArray {
+    pub layout: MultiArrayLayout,
+    pub data: Vec<f64>,
+}
+
+impl Float64MultiArray {
+    /// A vector: one dimension of `label`, as long as `data`.
+    pub fn vector(label: &str, data: Vec<f64>) -> Float64MultiArray {
+        let n = data.len() as u32;
+        let dim = vec![MultiArrayDimension { label: label.into(), size: n, stride: n }];
+        Float64MultiArray { layout: MultiArrayLayout { dim, data_offset: 0 }, data }
+    }
+}
+
+/// `diagnostic_msgs/msg/KeyValue`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct KeyValue {
+    pub key: String,
+    pub value: String,
+}
+
+/// `diagnostic_msgs/msg/DiagnosticStatus`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DiagnosticStatus {
+    /// [`DiagnosticStatus::OK`], `WARN`, `ERROR` or `STALE`.
+    pub level: u8,
+    pub name: String,
+    pub message: String,
+    pub hardware_id: String,
+    pub values: Vec<KeyValue>,
+}
+
+impl DiagnosticStatus {
+    pub const OK: u8 = 0;
+    pub const WARN: u8 = 1;
+    pub const ERROR: u8 = 2;
+    pub const STALE: u8 = 3;
+}
+
+/// `diagnostic_msgs/msg/DiagnosticArray`, as robot monitors read it on `/diagnostics`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DiagnosticArray {
+    pub header: Header,
+    pub status: Vec<DiagnosticStatus>,
+}
+
+/// `fql_msgs/srv/GetAction`'s request.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GetActionRequest {
+    pub observation: Vec<f64>,
+}
+
+/// `fql_msgs/srv/GetAction`'s response.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GetActionResponse {
+    pub success: bool,
+    pub message: String,
+    pub action: Vec<f64>,
+    pub q: f64,
+    pub model_step: u64,
+}
+
+impl ros2_client::Message for GetActionRequest {}
+impl ros2_client::Message for GetActionResponse {}
+
+/// The `.srv` text of `fql_msgs/srv/GetAction`.
+pub const GET_ACTION_SRV: &str = include_str!("../msg/srv/GetAction.srv");
+
 /// A ROS 2 message type: its package, name and `.msg` definition.
 pub trait RosType {
     const PACKAGE: &'static str;
@@ -127,6 +213,25 @@ ros_type!(Observation, "fql_msgs", "Observation", include_str!("../msg/msg/Obser
 ros_type!(Action, "fql_msgs", "Action", include_str!("../msg/msg/Action.msg"));
 ros_type!(TrainingStatus, "fql_msgs", "TrainingStatus", include_str!("../msg/msg/TrainingStatus.msg"));
 ros_type!(JointState, "sensor_msgs", "JointState", "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n");
+
+const MULTI_ARRAY_LAYOUT: (&str, &str) = ("std_msgs/MultiArrayLayout", "MultiArrayDimension[] dim\nuint32 data_offset\n");
+const MULTI_ARRAY_DIMENSION: (&str, &str) = ("std_msgs/MultiArrayDimension", "string label\nuint32 size\nuint32 stride\n");
+impl RosType for Float64MultiArray {
+    const PACKAGE: &'static str = "std_msgs";
+    const NAME: &'static str = "Float64MultiArray";
+    const DEFINITION: &'static str = "MultiArrayLayout layout\nfloat64[] data\n";
+    const DEPENDENCIES: &'static [(&'static str, &'static str)] = &[MULTI_ARRAY_LAYOUT, MULTI_ARRAY_DIMENSION];
+}
+
+const DIAGNOSTIC_STATUS: (&str, &str) = ("diagnostic_msgs/DiagnosticStatus",
+    "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\nstring name\nstring message\nstring hardware_id\nKeyValue[] values\n");
+const KEY_VALUE: (&str, &str) = ("diagnostic_msgs/KeyValue", "string key\nstring value\n");
+impl RosType for DiagnosticArray {
+    const PACKAGE: &'static str = "diagnostic_msgs";
+    const NAME: &'static str = "DiagnosticArray";
+    const DEFINITION: &'static str = "std_msgs/Header header\nDiagnosticStatus[] status\n";
+    const DEPENDENCIES: &'static [(&'static str, &'static str)] = &[HEADER, TIME, DIAGNOSTIC_STATUS, KEY_VALUE];
+}
 
 /// The CDR encapsulation header of little-endian plain CDR, which starts every serialized ROS 2 message.
 const CDR_LE: [u8; 4] = [0, 1, 0, 0];

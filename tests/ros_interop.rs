@@ -86,7 +86,7 @@ fn rclpy_sees_a_served_policy_act_on_the_realtime_simulator() {
 fn rclpy_drives_the_lockstep_simulator() {
     ros_env();
     let ns = Netns::new("drive");
-    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "lockstep", "--seed", "3"]));
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--mode", "lockstep", "--seed", "3"]));
     let report = peer(&ns, &["drive", "200"]);
     assert_eq!(report["sent"], 200, "{report}");
     let out = sim.interrupt(10);
@@ -106,4 +106,90 @@ fn the_nodes_honour_ros_domain_id() {
     sim.interrupt(10);
     assert!(same["joint_states"].as_u64().unwrap() > 50, "{same}");
     assert_eq!(other["joint_states"], 0, "a peer on domain 0 heard domain 17: {other}");
+}
+
+/// Lines of a node's log at WARN or ERROR (the log has no colour codes off a terminal).
+fn warnings_and_errors(log: &str) -> Vec<&str> {
+    log.lines().filter(|l| l.contains(" WARN ") || l.contains(" ERROR ")).collect()
+}
+
+/// A robot stack uses a served policy as it is: rclpy receives the ros2_control commands (one value per
+/// actuator, the very actions of `/fql/action`), calls `/fql/get_action` and gets the action the topic path
+/// gave for the same observation (a malformed request gets a refusal with the reason), reads both nodes'
+/// `/diagnostics`, and sets `checkpoint`: another task's checkpoint and a missing one are refused with the
+/// reason while the old model answers on; a newer generation of the served run is taken. Both nodes start and
+/// stop without a warning or an error.
+#[test]
+fn a_robot_stack_uses_the_served_policy_as_it_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let walker = dir.path().join("walker");
+    common::run_ok(common::fql().args(["train", "--env", "Walker2d-v4", "--steps", "20", "--out"]).arg(&walker).args(common::SMALL_RUN_SETTINGS));
+    ros_env();
+
+    let ns = Netns::new("stack");
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "realtime"]));
+    let commands = "/forward_effort_controller/commands";
+    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--mode", "serve", "--checkpoint"]).arg(&run).args(["--command-topic", commands]));
+    let report = peer(&ns, &["use", "5", commands]);
+    let n = report["commands"].as_u64().unwrap();
+    assert!(n > 100, "{report}");
+    assert_eq!(report["command_sizes"], serde_json::json!([3]), "{report}");
+    // Every command is an action of the topic path, value for value: the same units and actuator order.
+    assert!(report["commands_that_are_actions"].as_u64().unwrap() + 2 >= n, "{report}");
+    assert_eq!(report["parameters"], serde_json::json!([["thigh_joint", "leg_joint", "foot_joint"], commands]), "{report}");
+    assert_eq!(report["get_action_same_as_topic"], serde_json::json!([true, true, true, true, true]), "{report}");
+    assert_eq!(report["model_step"], 300, "{report}");
+    let short = &report["short_request"];
+    assert!(short[0] == false && short[1].as_str().unwrap().contains("2 values"), "{report}");
+    assert!(report["nan_request"][0] == false, "{report}");
+    let diagnostics = &report["diagnostics"];
+    for (node, name) in [("/fql_agent", "fql_agent: policy"), ("/fql_sim", "fql_sim: simulation")] {
+        let statuses = diagnostics[node].as_array().unwrap_or_else(|| panic!("no diagnostics from {node}: {report}"));
+        // About one a second, over the 5 s watched and the calls after them.
+        assert!(statuses.len() >= 4, "{node}: {report}");
+        assert!(statuses.iter().all(|s| s["name"] == name), "{report}");
+    }
+    // The simulator's first report is the timeout before the agent answered; then all is well.
+    let sim_reports = diagnostics["/fql_sim"].as_array().unwrap();
+    assert!(sim_reports[0]["level"] == 2 && sim_reports[0]["message"].as_str().unwrap().contains("action timeout"), "{report}");
+    assert_eq!(sim_reports.last().unwrap()["level"], 0, "{report}");
+    // The agent is OK or, on this loaded 2-core machine, warns that its p99 passed the 8 ms control period.
+    for s in diagnostics["/fql_agent"].as_array().unwrap() {
+        let (level, message) = (s["level"].as_u64().unwrap(), s["message"].as_str().unwrap());
+        assert!(level == 0 || (level == 1 && (message.contains("latency p99") || message.contains("get_action requests refused"))), "{report}");
+    }
+    let agent_status = diagnostics["/fql_agent"].as_array().unwrap().last().unwrap();
+    assert_eq!(agent_status["values"]["model_step"], "300", "{report}");
+    let p50: f64 = agent_status["values"]["latency_p50_ms"].as_str().unwrap().parse().unwrap();
+    assert!(p50 > 0.0 && p50 < 50.0, "{report}");
+
+    // Refused switches: another task, and a path with no checkpoint. The old model answers on.
+    let refused = peer(&ns, &["set-checkpoint", walker.to_str().unwrap()]);
+    assert!(refused["result"][0] == false && refused["result"][1].as_str().unwrap().contains("Walker2d-v4"), "{refused}");
+    let missing = peer(&ns, &["set-checkpoint", dir.path().join("nothing").to_str().unwrap()]);
+    assert!(missing["result"][0] == false && missing["result"][1].as_str().unwrap().contains("nothing"), "{missing}");
+    // A newer generation of the same run (trained on by 100 steps) is taken.
+    common::run_ok(common::fql().args(["train", "--resume"]).arg(&run).args(["--steps", "400"]));
+    let newer = peer(&ns, &["set-checkpoint", run.to_str().unwrap()]);
+    assert_eq!(newer["result"][0], true, "{newer}");
+    let after = peer(&ns, &["use", "2", commands]);
+    assert_eq!(after["model_step"], 400, "{after}");
+    assert_eq!(after["get_action_same_as_topic"][0], true, "{after}");
+
+    let agent_out = agent.interrupt(10);
+    let sim_out = sim.interrupt(10);
+    assert!(agent_out.status.success() && sim_out.status.success());
+    // The agent's closing counts: each `use` made 6 good requests and 2 malformed ones.
+    let counts = String::from_utf8_lossy(&agent_out.stdout);
+    assert!(counts.contains(" get_action requests (4 refused)") && counts.contains("1 model switches"), "{counts}");
+    let (agent_log, sim_log) = (String::from_utf8_lossy(&agent_out.stderr), String::from_utf8_lossy(&sim_out.stderr));
+    // The refusals were answered to the caller, not logged as faults; the realtime simulator's timeout warning
+    // is the only one expected (it outlives the agent by a moment), so the agent stops first and the simulator
+    // is checked up to its own stop.
+    assert!(warnings_and_errors(&agent_log).iter().all(|l| l.contains("get_action")), "{agent_log}");
+    let before_stop = sim_log.split("SIGINT").next().unwrap();
+    assert!(warnings_and_errors(before_stop).iter().all(|l| l.contains("no action for")), "{sim_log}");
+    assert!(agent_log.contains("now serving") && agent_log.contains("step-0000000400"), "{agent_log}");
 }

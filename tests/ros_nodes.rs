@@ -30,17 +30,18 @@ fn same_files(a: &Path, b: &Path, names: &[&str]) {
 fn lockstep_training_over_dds_equals_the_in_process_trainer() {
     let dir = tempfile::tempdir().unwrap();
     let ns = Netns::new("lock");
-    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", "5"]));
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--seed", "5"]));
     let agent_dir = dir.path().join("agent");
     let mut agent = Child::spawn(
         ns.command(bin("fql_agent"))
-            .args(["--env", "Hopper-v4", "--seed", "5", "--steps", "300", "--out", agent_dir.to_str().unwrap()])
+            .args(["--json", "--env", "Hopper-v4", "--seed", "5", "--steps", "300", "--out", agent_dir.to_str().unwrap()])
             .args(TRAIN_ARGS),
     );
     let out = agent.wait(300);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("transitions: 300") && text.contains("dropped: 0") && text.contains("refused: 0"), "{text}");
+    let agent_stats = stats_json(&out);
+    assert!(agent_stats["transitions"] == 300 && agent_stats["dropped"] == 0 && agent_stats["refused"] == 0, "{text}");
     // The simulator waits in lockstep for another agent; SIGINT stops it cleanly with its counts.
     assert!(sim.is_running());
     let sim_out = sim.interrupt(10);
@@ -63,9 +64,9 @@ fn a_baseline_learns_over_dds_as_in_process() {
     let ns = Netns::new("algo");
     let settings = ["--algo", "sac", "--seed", "6", "--steps", "300", "--set", "sac.learning_starts=200", "--set", "sac.hidden=[32, 32]",
                     "--set", "common.eval_every=300", "--set", "common.eval_episodes=1"];
-    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", "6"]));
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--seed", "6"]));
     let agent_dir = dir.path().join("agent");
-    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--out", agent_dir.to_str().unwrap()]).args(settings));
+    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--json", "--env", "Hopper-v4", "--out", agent_dir.to_str().unwrap()]).args(settings));
     let out = agent.wait(300);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     sim.interrupt(10);
@@ -109,7 +110,7 @@ fn the_simulator_survives_bad_actions_from_a_foreign_peer() {
     }
     let mut sim = Child::spawn(
         std::process::Command::new(bin("fql_sim"))
-            .args(["--env", "Hopper-v4", "--seed", "1", "--republish", "0.2"]),
+            .args(["--json", "--env", "Hopper-v4", "--seed", "1", "--republish", "0.2"]),
     );
     let context = dds::context().unwrap();
     let mut node = dds::node(&context, "", "foreign_peer", ros2_client::NodeOptions::new()).unwrap();
@@ -163,9 +164,9 @@ fn a_served_policy_drives_the_realtime_simulator_and_its_loss_is_survived() {
     common::small_run(&run, 0);
 
     let ns = Netns::new("serve");
-    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "realtime", "--action-timeout", "0.3"]));
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--mode", "realtime", "--action-timeout", "0.3"]));
     let mut agent = Child::spawn(
-        ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--mode", "serve", "--checkpoint", run.join("checkpoint").to_str().unwrap()]),
+        ns.command(bin("fql_agent")).args(["--json", "--env", "Hopper-v4", "--mode", "serve", "--checkpoint", run.join("checkpoint").to_str().unwrap()]),
     );
     std::thread::sleep(Duration::from_secs(6));
     assert!(agent.is_running() && sim.is_running());
@@ -173,7 +174,8 @@ fn a_served_policy_drives_the_realtime_simulator_and_its_loss_is_survived() {
     assert!(agent_out.status.success(), "{}", String::from_utf8_lossy(&agent_out.stderr));
     let served = String::from_utf8_lossy(&agent_out.stdout).to_string();
     // The agent answered observations and learned nothing.
-    assert!(!served.contains("observations: 0,") && served.contains("transitions: "), "{served}");
+    let served_stats = stats_json(&agent_out);
+    assert!(served_stats["observations"].as_u64().unwrap() > 0 && served_stats["transitions"].as_u64().is_some(), "{served}");
     std::thread::sleep(Duration::from_secs(2));
     let out = sim.interrupt(10);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -233,10 +235,13 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     let left = std::process::Command::new("pgrep").arg("-f").arg(run.to_str().unwrap()).output().unwrap();
     assert!(left.stdout.is_empty(), "nodes left running: {}", String::from_utf8_lossy(&left.stdout));
     let out = String::from_utf8_lossy(&o.stdout);
-    // The simulator's counts: most of ~4 s at 125 Hz driven by the served policy.
-    let stats: serde_json::Value = serde_json::from_str(out.lines().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("{out}"))).unwrap();
-    let (steps, timeouts) = (stats["steps"].as_u64().unwrap(), stats["timeout_steps"].as_u64().unwrap());
-    assert!(steps > 250 && timeouts * 2 < steps, "{stats}");
+    // The simulator's counts, as the sentence a person reads at the end: most of ~4 s at 125 Hz driven by
+    // the served policy.
+    let line = out.lines().find(|l| l.starts_with("fql_sim: ")).unwrap_or_else(|| panic!("{out}"));
+    let number_before = |what: &str| -> u64 { line.split(what).next().unwrap().split_whitespace().last().unwrap().parse().unwrap() };
+    let (steps, timeouts) = (number_before(" steps in "), number_before(" steps with the zero action"));
+    assert!(steps > 250 && timeouts * 2 < steps, "{line}");
+    assert!(out.lines().any(|l| l.starts_with("fql_agent: ") && l.contains(" observations (0 refused")), "{out}");
 }
 
 #[test]
@@ -244,20 +249,21 @@ fn a_restarted_training_agent_resumes_from_its_checkpoint_and_the_waiting_simula
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("agent");
     let ns = Netns::new("resume");
-    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", "2"]));
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--seed", "2"]));
     let first = Child::spawn(
         ns.command(bin("fql_agent"))
-            .args(["--env", "Hopper-v4", "--seed", "2", "--steps", "250", "--checkpoint-every", "100", "--out", out.to_str().unwrap()])
+            .args(["--json", "--env", "Hopper-v4", "--seed", "2", "--steps", "250", "--checkpoint-every", "100", "--out", out.to_str().unwrap()])
             .args(TRAIN_ARGS),
     )
     .wait(120);
     assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
     assert_eq!(std::fs::read_to_string(out.join("checkpoint/LATEST")).unwrap().trim(), "step-0000000250");
     // A new agent process picks the run up; the simulator has been waiting in lockstep all along.
-    let second = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--resume", out.to_str().unwrap(), "--steps", "450"])).wait(120);
+    let second = Child::spawn(ns.command(bin("fql_agent")).args(["--json", "--env", "Hopper-v4", "--resume", out.to_str().unwrap(), "--steps", "450"])).wait(120);
     assert!(second.status.success(), "{}", String::from_utf8_lossy(&second.stderr));
     let text = String::from_utf8_lossy(&second.stdout);
-    assert!(text.contains("transitions: 200,") && text.contains("dropped: 0,"), "{text}");
+    let agent_stats = stats_json(&second);
+    assert!(agent_stats["transitions"] == 200 && agent_stats["dropped"] == 0, "{text}");
     assert_eq!(std::fs::read_to_string(out.join("checkpoint/LATEST")).unwrap().trim(), "step-0000000450");
     // Evaluations of the first part are kept once, the resumed part's appended after them.
     let evals = std::fs::read_to_string(out.join("evaluations.jsonl")).unwrap();
@@ -274,13 +280,13 @@ fn a_simulator_killed_mid_episode_and_restarted_costs_one_transition() {
     let ns = Netns::new("simkill");
     let sim_cmd = |seed: &str| {
         let mut c = ns.command(bin("fql_sim"));
-        c.args(["--env", "Hopper-v4", "--seed", seed]);
+        c.args(["--json", "--env", "Hopper-v4", "--seed", seed]);
         c
     };
     let mut sim = Child::spawn(&mut sim_cmd("1"));
     let mut agent = Child::spawn(
         ns.command(bin("fql_agent"))
-            .args(["--env", "Hopper-v4", "--seed", "1", "--steps", "3000", "--out", out.to_str().unwrap()])
+            .args(["--json", "--env", "Hopper-v4", "--seed", "1", "--steps", "3000", "--out", out.to_str().unwrap()])
             .args(["--set", "common.learning_starts=100000", "--set", "common.eval_every=100000"]),
     );
     // Let some episodes go by, then kill the simulator hard, mid-episode, and start another.
@@ -298,8 +304,8 @@ fn a_simulator_killed_mid_episode_and_restarted_costs_one_transition() {
     let text = String::from_utf8_lossy(&o.stdout);
     // 3000 transitions learned; the one spanning the restart (old session's step, new session's reset) is
     // not among them.
-    assert!(text.contains("transitions: 3000,"), "{text}");
-    let dropped: u64 = text.split("dropped: ").nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
+    assert_eq!(stats_json(&o)["transitions"], 3000, "{text}");
+    let dropped = stats_json(&o)["dropped"].as_u64().unwrap();
     assert!(dropped <= 1, "{text}");
     let log = String::from_utf8_lossy(&o.stderr);
     assert!(dropped == 0 || log.contains("the observation stream broke"), "{log}");
@@ -314,17 +320,18 @@ fn one_agent_learns_from_two_simulators_in_their_namespaces() {
     let mut sims: Vec<Child> = ["/sim0", "/sim1"]
         .iter()
         .enumerate()
-        .map(|(i, n)| Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", &i.to_string(), "--namespace", n])))
+        .map(|(i, n)| Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--seed", &i.to_string(), "--namespace", n])))
         .collect();
     let o = Child::spawn(
         ns.command(bin("fql_agent"))
-            .args(["--env", "Hopper-v4", "--sims", "/sim0,/sim1", "--steps", "1000", "--out", out.to_str().unwrap()])
+            .args(["--json", "--env", "Hopper-v4", "--sims", "/sim0,/sim1", "--steps", "1000", "--out", out.to_str().unwrap()])
             .args(["--set", "common.learning_starts=100000", "--set", "common.eval_every=100000"]),
     )
     .wait(120);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = String::from_utf8_lossy(&o.stdout);
-    assert!(text.contains("transitions: 1000,") && text.contains("dropped: 0,"), "{text}");
+    let agent_stats = stats_json(&o);
+    assert!(agent_stats["transitions"] == 1000 && agent_stats["dropped"] == 0, "{text}");
     let steps: Vec<u64> = sims.iter_mut().map(|s| stats_json(&s.interrupt(10))["steps"].as_u64().unwrap()).collect();
     // Both simulators contributed, each in its own episodes (not equally: one may be discovered later).
     assert!(steps.iter().all(|&s| s >= 100) && steps.iter().sum::<u64>() >= 1000, "{steps:?}");
@@ -387,11 +394,11 @@ fn the_agent_keeps_learning_when_a_simulator_host_is_cut_off_and_takes_it_back()
         .sims
         .iter()
         .enumerate()
-        .map(|(i, h)| Child::spawn(h.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--seed", &i.to_string(), "--namespace", &format!("/sim{i}")])))
+        .map(|(i, h)| Child::spawn(h.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--seed", &i.to_string(), "--namespace", &format!("/sim{i}")])))
         .collect();
     let mut agent = Child::spawn(
         hosts.agent.command(bin("fql_agent"))
-            .args(["--env", "Hopper-v4", "--sims", "/sim0,/sim1", "--steps", "100000000", "--out", out.to_str().unwrap()])
+            .args(["--json", "--env", "Hopper-v4", "--sims", "/sim0,/sim1", "--steps", "100000000", "--out", out.to_str().unwrap()])
             .args(["--set", "common.learning_starts=100000000", "--set", "common.eval_every=100000000"]),
     );
     let log = out.join("episodes.jsonl");
@@ -407,11 +414,73 @@ fn the_agent_keeps_learning_when_a_simulator_host_is_cut_off_and_takes_it_back()
     hosts.link(0, true);
     wait_until(60, "host 0 back", || episodes_of(&log, 0) >= cut0 + 3);
     assert!(agent.is_running() && sims.iter_mut().all(|s| s.is_running()));
-    let text = String::from_utf8_lossy(&agent.interrupt(20).stdout).to_string();
+    let stopped = agent.interrupt(20);
+    let text = String::from_utf8_lossy(&stopped.stdout).to_string();
     // At most the transition in flight at each change of the link is lost.
-    let dropped: u64 = text.split("dropped: ").nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
+    let dropped = stats_json(&stopped)["dropped"].as_u64().unwrap();
     assert!(dropped <= 2, "{text}");
     for s in &mut sims {
         s.interrupt(10);
     }
+}
+
+/// `--follow`: a server under a steady stream of `/fql/get_action` requests switches to the generation a
+/// training run saves while it serves, between two requests: every request is answered, the model's step
+/// only grows, and it reaches the new checkpoint's.
+#[test]
+fn a_following_server_switches_to_a_new_checkpoint_without_losing_a_request() {
+    if !enter_netns("a_following_server_switches_to_a_new_checkpoint_without_losing_a_request") {
+        return;
+    }
+    use fql::msgs::{GetActionRequest, GetActionResponse};
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let mut agent = Child::spawn(
+        std::process::Command::new(bin("fql_agent")).args(["--json", "--env", "Hopper-v4", "--mode", "serve", "--follow", "--checkpoint"]).arg(&run),
+    );
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let context = dds::context().unwrap();
+    let mut node = dds::node(&context, "", "follow_client", ros2_client::NodeOptions::new()).unwrap();
+    let client = dds::client::<GetActionRequest, GetActionResponse>(&mut node, "/fql/get_action", "fql_msgs", "GetAction").unwrap();
+    let _spinner = runtime.spawn(node.spinner().unwrap().spin());
+    let observation = vec![0.1; 11];
+    let call = |request: GetActionRequest| {
+        runtime.block_on(async { tokio::time::timeout(Duration::from_secs(5), client.async_call_service(request)).await })
+    };
+    // The first answer once the service is discovered.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut steps = Vec::new();
+    while steps.is_empty() {
+        assert!(Instant::now() < deadline, "get_action never answered");
+        if let Ok(Ok(r)) = call(GetActionRequest { observation: observation.clone() }) {
+            steps.push(r.model_step);
+        }
+    }
+    let first_action = runtime.block_on(client.async_call_service(GetActionRequest { observation: observation.clone() })).unwrap().action;
+    // Train the run on by 200 steps while the server answers.
+    let mut trainer = Child::spawn(common::fql().args(["train", "--resume"]).arg(&run).args(["--steps", "500"]));
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut last_action = first_action.clone();
+    while *steps.last().unwrap() < 500 {
+        assert!(Instant::now() < deadline, "never switched: steps {:?}", steps.last());
+        let Ok(r) = call(GetActionRequest { observation: observation.clone() }) else {
+            let out = agent.interrupt(10);
+            panic!("a request went unanswered after {} answers; the server's log:\n{}", steps.len(), String::from_utf8_lossy(&out.stderr));
+        };
+        let r = r.unwrap();
+        assert!(r.success, "{}", r.message);
+        steps.push(r.model_step);
+        last_action = r.action;
+    }
+    assert!(trainer.wait(60).status.success());
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{steps:?}");
+    assert_eq!((steps[0], *steps.last().unwrap()), (300, 500));
+    // The new model acts differently on the same observation (it trained 200 steps more).
+    assert_ne!(first_action, last_action);
+    let out = agent.interrupt(10);
+    assert!(out.status.success());
+    assert_eq!(stats_json(&out)["model_switches"], 1);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("now serving") && !log.contains(" ERROR "), "{log}");
 }

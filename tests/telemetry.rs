@@ -344,3 +344,49 @@ fn both_nodes_record_over_dds_and_the_simulator_received_what_the_agent_publishe
     assert!(by_step.as_object().unwrap().keys().any(|k| k.starts_with("/robot/")), "the robot's shapes");
     drop(ns);
 }
+
+/// `--record DIR` (no `.mcap`) writes a rosbag2 bag directory, as `ros2 bag record -s mcap` would: `rosbags`
+/// opens both nodes' bags and decodes every message of every topic (fql_msgs from the definitions the bag
+/// carries, the standard types from its Jazzy store), with the counts `metadata.yaml` gives; fql reads the
+/// bag back too.
+#[test]
+fn both_nodes_record_rosbag2_bags_that_an_independent_reader_decodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let (sim_bag, agent_bag) = (dir.path().join("sim_bag"), dir.path().join("agent_bag"));
+    let ns = Netns::new("bag");
+    let mut agent = Child::spawn(
+        ns.command(bin("fql_agent"))
+            .args(["--env", "Hopper-v4", "--mode", "serve", "--command-topic", "/effort_controller/commands", "--checkpoint"])
+            .arg(&run)
+            .args(["--record", agent_bag.to_str().unwrap()]),
+    );
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "realtime", "--record", sim_bag.to_str().unwrap()]));
+    std::thread::sleep(Duration::from_secs(4));
+    let (s, a) = (sim.interrupt(10), agent.interrupt(10));
+    assert!(s.status.success() && a.status.success(), "{}{}", stderr(&s), stderr(&a));
+    for (bag, topics) in [
+        (&sim_bag, &[("/fql/observation", "fql_msgs/msg/Observation"), ("/joint_states", "sensor_msgs/msg/JointState"), ("/fql/action", "fql_msgs/msg/Action"),
+                     ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")][..]),
+        (&agent_bag, &[("/fql/observation", "fql_msgs/msg/Observation"), ("/fql/action", "fql_msgs/msg/Action"), ("/fql/status", "fql_msgs/msg/TrainingStatus"),
+                       ("/effort_controller/commands", "std_msgs/msg/Float64MultiArray"), ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")][..]),
+    ] {
+        assert!(bag.join("metadata.yaml").is_file());
+        let r = reader(&["bag", bag.to_str().unwrap()]);
+        assert!(r["error"].is_null(), "{r}");
+        let mut total = 0;
+        for (topic, type_name) in topics {
+            let t = &r["topics"][topic];
+            assert_eq!(t["type"], *type_name, "{topic}: {r}");
+            let n = t["decoded"].as_u64().unwrap();
+            assert!(n >= 2 && t["metadata_count"] == n, "{topic}: {r}");
+            total += n;
+        }
+        assert_eq!(r["message_count"], total, "{r}");
+        assert!(r["duration_ns"].as_u64().unwrap() > 2_000_000_000, "{r}");
+    }
+    // fql's own reader takes the bag directory as it takes an MCAP file.
+    let recorded = fql::telemetry::recording::read(&agent_bag).unwrap();
+    assert!(recorded.messages > 100 && recorded.cut_short.is_none());
+}

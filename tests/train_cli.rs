@@ -285,3 +285,40 @@ fn precision_is_resolved_recorded_and_refused_with_reasons() {
     let (o, _) = run("bad", "fp8", &[]);
     assert!(!o.status.success() && stderr(&o).contains("precision"), "{}", stderr(&o));
 }
+
+/// FQL learns on a real task with its shipped defaults: Hopper-v4, 1 000 warm-up steps then 2 000 training
+/// steps, two seeds side by side. The uniform random policy returns 19.8 on the fixed evaluation seeds; each
+/// seed's best evaluation must beat it, and their mean must be three times it. (Measured on this AMX machine
+/// in bf16: bests of 96.3 and 151.1; a learner that stopped learning stays near 20–40.)
+#[test]
+fn fql_learns_to_hop_far_beyond_a_random_policy() {
+    const RANDOM: f64 = 19.8;
+    let dir = tempfile::tempdir().unwrap();
+    let runs: Vec<(u64, std::process::Child)> = [0u64, 2]
+        .into_iter()
+        .map(|seed| {
+            let child = common::fql()
+                .args(["train", "--env", "Hopper-v4", "--seed", &seed.to_string(), "--steps", "3000", "--out"])
+                .arg(dir.path().join(format!("s{seed}")))
+                .args(["--set", "common.learning_starts=1000", "--set", "common.eval_every=1000", "--set", "common.eval_episodes=5"])
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap();
+            (seed, child)
+        })
+        .collect();
+    let mut bests = Vec::new();
+    for (seed, child) in runs {
+        let out = child.wait_with_output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let evals = std::fs::read_to_string(dir.path().join(format!("s{seed}/evaluations.jsonl"))).unwrap();
+        let means: Vec<f64> = evals.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["mean"].as_f64().unwrap()).collect();
+        assert_eq!(means.len(), 3, "{evals}");
+        let best = means.iter().cloned().fold(f64::MIN, f64::max);
+        assert!(best > RANDOM, "seed {seed} never beat the random policy: {means:?}");
+        bests.push(best);
+    }
+    let mean = bests.iter().sum::<f64>() / bests.len() as f64;
+    assert!(mean > 3.0 * RANDOM, "best evaluations {bests:?}: mean {mean:.1}, not three times the random policy's {RANDOM}");
+}

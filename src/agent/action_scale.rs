@@ -1,4 +1,4 @@
-//! The normalised action space `[-1, 1]^D` all networks work in (spec §1): `a_env = c + r·a`.
+//! The normalised action space `[-1, 1]^D` all networks work in (algorithm §1): `a_env = c + r·a`.
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActionScale {

@@ -23,7 +23,7 @@ fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
     ConfigError::Invalid { key: key.to_string(), message: message.into() }
 }
 
-/// What the cVAE's background data is (spec §5 step 1).
+/// What the cVAE's background data is (algorithm §5 step 1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Background {
@@ -35,7 +35,7 @@ pub enum Background {
     Zero,
 }
 
-/// How the total-correlation term enters the cVAE loss (spec §5 step 2).
+/// How the total-correlation term enters the cVAE loss (algorithm §5 step 2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TcMode {
@@ -65,7 +65,7 @@ pub struct CommonConfig {
     pub precision: super::matmul::PrecisionSetting,
 }
 
-/// FQL's own hyperparameters (spec §3–§6).
+/// FQL's own hyperparameters (algorithm §3–§6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FqlConfig {
@@ -197,7 +197,7 @@ impl SacConfig {
 }
 
 /// What a run shows beyond its losses and returns: the paper's Figure 5 and the friction-angle diagnostic
-/// (spec §8), both sent to the viewer, the diagnostic also written with each evaluation.
+/// (algorithm §8), both sent to the viewer, the diagnostic also written with each evaluation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TelemetryConfig {
@@ -346,7 +346,7 @@ impl Config {
     }
 
     /// The shared settings as `algo` uses them: each learner starts training after its own reference's
-    /// number of random steps (FQL: `common.learning_starts`, the spec's per-task value).
+    /// number of random steps (FQL: `common.learning_starts`, algorithm §6's per-task value).
     pub fn common_for(&self, algo: super::Algo) -> CommonConfig {
         let learning_starts = match algo {
             super::Algo::Fql => self.common.learning_starts,

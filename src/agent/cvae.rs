@@ -1,6 +1,6 @@
-//! The state-conditioned contrastive VAE (Abid & Zou) of spec §3, and the total-correlation discriminator.
+//! The state-conditioned contrastive VAE (Abid & Zou) of algorithm §3, and the total-correlation discriminator.
 //!
-//! Names follow the spec: the *salient* latent `s̄` is encoded from target data `(s, a)` only; the
+//! Names follow docs/algorithm.md §3: the *salient* latent `s̄` is encoded from target data `(s, a)` only; the
 //! *irrelevant* latent `z` from target and background `(s, v)`. One decoder `f([s, z, s̄])` reconstructs
 //! both, background with `s̄ = 0`. No cVAE layer has a bias.
 
@@ -91,14 +91,6 @@ impl ContrastiveVae {
         self.decoder.forward(&Tensor::cat(&[s, z, salient], 1)?)
     }
 
-    /// Decodes `z, s̄ ~ N(0, I)` clipped to `[-1, 1]`, one sample per row of `s`.
-    pub fn sample(&self, s: &Tensor, rng: &mut impl Rng) -> Result<Tensor> {
-        let n = s.dims()[0];
-        let z = clipped_normal(rng, n, self.latent, s.device())?;
-        let salient = clipped_normal(rng, n, self.latent, s.device())?;
-        self.decode(s, &z, &salient)
-    }
-
     pub fn vars(&self) -> Vec<candle_core::Var> {
         let mut v = self.salient.vars();
         v.extend(self.irrelevant.vars());
@@ -110,12 +102,6 @@ impl ContrastiveVae {
 /// Standard normal samples of shape `(rows, cols)`.
 pub fn normal(rng: &mut impl Rng, rows: usize, cols: usize, device: &candle_core::Device) -> Result<Tensor> {
     let v: Vec<f32> = (0..rows * cols).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
-    Tensor::from_vec(v, (rows, cols), device)
-}
-
-/// Standard normal samples clipped to `[-1, 1]`: the decoder's sampling prior.
-pub fn clipped_normal(rng: &mut impl Rng, rows: usize, cols: usize, device: &candle_core::Device) -> Result<Tensor> {
-    let v: Vec<f32> = (0..rows * cols).map(|_| rng.sample::<f32, _>(StandardNormal).clamp(-1.0, 1.0)).collect();
     Tensor::from_vec(v, (rows, cols), device)
 }
 

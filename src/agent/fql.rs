@@ -1,4 +1,4 @@
-//! Frictional Q-learning (spec §3–§5): BCQ's batch-constrained acting over a contrastive VAE whose background
+//! Frictional Q-learning (algorithm §3–§5): BCQ's batch-constrained acting over a contrastive VAE whose background
 //! data are the orthonormal counterparts of buffer actions.
 
 use candle_core::{DType, Result, Tensor};
@@ -10,88 +10,49 @@ use super::config::{Background, CommonConfig, FqlConfig, TcMode};
 use super::cvae::{kl_to_standard_normal, normal, tc_pairs, ContrastiveVae, Discriminator};
 use super::nets::{argmax, argmin, cat, copy_into, repeat_rows, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::params::LearnerParams;
+use super::profile::{Part, PartTimes};
 use super::orthonormal;
 use super::replay_buffer::{Batch, ReplayBuffer};
 use super::{ActOutput, Learner, Losses};
 
-/// Wall time spent in each part of acting and training, summed over steps (for `fql bench train-step`).
-#[derive(Debug, Clone, Default)]
-pub struct PartTimes {
-    pub act: std::time::Duration,
-    pub background: std::time::Duration,
-    pub cvae: std::time::Duration,
-    pub target: std::time::Duration,
-    pub critic: std::time::Duration,
-    pub actor: std::time::Duration,
-}
-
-impl PartTimes {
-    pub fn parts(&self) -> [(&'static str, std::time::Duration); 6] {
-        [("act (128 candidates)", self.act), ("1 background", self.background), ("2 cVAE + discriminator", self.cvae),
-         ("3a critic target", self.target), ("3b critic update", self.critic), ("4 actor + soft updates", self.actor)]
+/// The spread of one state's candidates (`k × d`, row-major): the mean over action dimensions of their
+/// standard deviation across the candidates. Near zero when the decoder ignores its latents (all candidates one
+/// action), so that choosing the best of them chooses nothing.
+pub fn candidate_spread(rows: &[f32], d: usize) -> f32 {
+    let k = rows.len() / d;
+    if k < 2 {
+        return 0.0;
     }
+    let per_dim = (0..d).map(|j| {
+        let mean = (0..k).map(|i| rows[i * d + j] as f64).sum::<f64>() / k as f64;
+        ((0..k).map(|i| (rows[i * d + j] as f64 - mean).powi(2)).sum::<f64>() / k as f64).sqrt()
+    });
+    (per_dim.sum::<f64>() / d as f64) as f32
 }
 
-/// How a network's matrix multiplies are counted.
-#[derive(Clone, Copy)]
-enum Pass {
-    /// Forward only.
-    Forward,
-    /// Forward and backward to the weights (and to every layer's input but the first).
-    Train,
-    /// Forward and backward to the inputs only (frozen weights, as the critic in the actor loss).
-    InputGrad,
+/// Candidate spreads and argmax choices summed over several states, reported as means.
+#[derive(Debug, Default)]
+struct SpreadSum {
+    spread: f64,
+    /// States whose best candidate was not the first: 0 when the choice is no choice.
+    moved: u64,
+    states: u64,
 }
 
-/// Multiply-add FLOPs (2 per MAC) of an MLP over `rows` inputs.
-fn mlp_flops(rows: usize, sizes: &[usize], pass: Pass) -> f64 {
-    sizes
-        .windows(2)
-        .enumerate()
-        .map(|(i, w)| {
-            let fwd = 2.0 * rows as f64 * w[0] as f64 * w[1] as f64;
-            fwd * match pass {
-                Pass::Forward => 1.0,
-                Pass::Train if i == 0 => 2.0,
-                Pass::Train => 3.0,
-                Pass::InputGrad => 2.0,
-            }
-        })
-        .sum()
-}
+impl SpreadSum {
+    fn add(&mut self, candidates: &[f32], d: usize, best: usize) {
+        self.spread += candidate_spread(candidates, d) as f64;
+        self.moved += u64::from(best != 0);
+        self.states += 1;
+    }
 
-/// Matrix-multiply FLOPs of one environment step (one act and one training step), per part of
-/// [`PartTimes::parts`]; elementwise work is not counted.
-pub fn step_flops(obs: usize, act: usize, batch: usize, cfg: &FqlConfig) -> [f64; 6] {
-    let (s, d, n, h, hc) = (obs, act, batch, cfg.hidden, cfg.cvae_hidden);
-    let l = cfg.latent_per_action_dim * d;
-    let decoder = [s + 2 * l, hc, hc, d];
-    let actor = [s + d, h, h, d];
-    let critic = [s + d, h, h, 1];
-    let encoder = [s + d, hc, hc];
-    let (m, c) = (cfg.candidates, cfg.target_candidates);
-    let k = d.saturating_sub(1);
-    let nb = match cfg.background {
-        Background::Augmentation => n * k,
-        _ => n,
-    };
-    let act_part = mlp_flops(m, &decoder, Pass::Forward) + mlp_flops(m, &actor, Pass::Forward) + mlp_flops(m, &critic, Pass::Forward);
-    let background = if cfg.background == Background::Critic { mlp_flops(n * k, &critic, Pass::Forward) } else { 0.0 };
-    let heads = |rows: usize| 2.0 * 2.0 * 3.0 * rows as f64 * hc as f64 * l as f64;
-    let cvae = mlp_flops(n, &encoder, Pass::Train) + heads(n)
-        + mlp_flops(n + nb, &encoder, Pass::Train) + heads(n + nb)
-        + mlp_flops(n + nb, &decoder, Pass::Train);
-    let target = mlp_flops(n * c, &decoder, Pass::Forward) + mlp_flops(n * c, &actor, Pass::Forward)
-        + 2.0 * mlp_flops(n * c, &critic, Pass::Forward);
-    let critic_update = 2.0 * mlp_flops(n, &critic, Pass::Train);
-    let actor_update = (mlp_flops(n, &decoder, Pass::Forward) + mlp_flops(n, &actor, Pass::Train)
-        + mlp_flops(n, &critic, Pass::InputGrad)) / cfg.policy_delay as f64;
-    [act_part, background, cvae, target, critic_update, actor_update]
-}
-
-fn add_elapsed(profile: &mut Option<PartTimes>, part: fn(&mut PartTimes) -> &mut std::time::Duration, since: std::time::Instant) {
-    if let Some(p) = profile {
-        *part(p) += since.elapsed();
+    /// The mean spread and the share of states whose best was not candidate 0, under these two names.
+    fn report(&self, [spread, moved]: [&'static str; 2], losses: &mut Losses) {
+        if self.states == 0 {
+            return;
+        }
+        losses.push((spread, (self.spread / self.states as f64) as f32));
+        losses.push((moved, self.moved as f32 / self.states as f32));
     }
 }
 
@@ -112,6 +73,8 @@ pub struct Fql {
     opt_cvae: Adam,
     opt_discriminator: Adam,
     batch: Batch,
+    /// The acting candidates' spread since the last training step (reported with its losses).
+    acting: SpreadSum,
     /// When set, each part of acting and training adds its wall time here.
     pub profile: Option<PartTimes>,
 }
@@ -151,6 +114,7 @@ impl Fql {
             cvae,
             discriminator,
             batch: Batch::default(),
+            acting: SpreadSum::default(),
             profile: None,
         })
     }
@@ -188,18 +152,46 @@ impl Fql {
         net.on_state_action(states, self.obs_dim, k, actions, self.act_dim)
     }
 
-    /// `μ(s, ã)` for `k` decoder samples per state, with `actor` (the actor or its target). No gradient.
-    fn refined_samples(&mut self, states: &[f32], k: usize, target: bool) -> Result<Vec<f32>> {
+    /// The decoder samples `ã` (`k` per state) and their refinements `μ(s, ã)` by `actor` (the actor or its
+    /// target). No gradient.
+    fn refined_samples(&mut self, states: &[f32], k: usize, target: bool) -> Result<(Vec<f32>, Vec<f32>)> {
         let tilde = self.decode_samples(states, k)?;
         let actor = if target { &self.actor_target } else { &self.actor };
-        self.on_state_action(actor, states, k, &tilde)
+        let refined = self.on_state_action(actor, states, k, &tilde)?;
+        Ok((tilde, refined))
     }
 
-    /// The `m` refined candidates for one state (`m × D`, row-major) with their `Q1` values (spec §4).
+    /// The `m` refined candidates for one state (`m × D`, row-major) with their `Q1` values (algorithm §4).
     pub fn candidates(&mut self, obs: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
-        let a = self.refined_samples(obs, self.cfg.candidates, false)?;
+        let (_, a) = self.refined_samples(obs, self.cfg.candidates, false)?;
         let q = self.on_state_action(&self.critic.q1, obs, self.cfg.candidates, &a)?;
         Ok((a, q))
+    }
+
+    /// Algorithm §4 after warm-up: the best of the refined candidates, with exploration noise when training.
+    fn choose(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
+        let (candidates, q) = self.candidates(obs)?;
+        let best = argmax(&q);
+        let d = self.act_dim;
+        self.acting.add(&candidates, d, best);
+        let mut action = candidates[best * d..(best + 1) * d].to_vec();
+        if explore {
+            let sigma = self.common.exploration_noise as f32;
+            for a in &mut action {
+                *a = (*a + sigma * self.p.rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
+            }
+        }
+        Ok(ActOutput { action, q: q[best] })
+    }
+
+    /// Runs `f` as one part of the step, adding its wall time to the profile when one is kept.
+    fn timed<T>(&mut self, part: Part, f: impl FnOnce(&mut Self) -> T) -> T {
+        let start = self.profile.is_some().then(std::time::Instant::now);
+        let out = f(self);
+        if let (Some(profile), Some(t)) = (&mut self.profile, start) {
+            profile.add(part, t.elapsed());
+        }
+        out
     }
 
     /// Step 1: background actions (and the states they pair with) for a batch.
@@ -284,22 +276,31 @@ impl Fql {
         Ok(())
     }
 
-    /// The critic target of step 3: `r + γ(1 - done)·max_c min(Q1', Q2')(s', μ'(s', decode(s')))`.
-    pub fn critic_target(&mut self, next_obs: &[f32], reward: &[f32], done: &[f32]) -> Result<Vec<f32>> {
-        let c = self.cfg.target_candidates;
-        let a2 = self.refined_samples(next_obs, c, true)?;
+    /// The critic target of step 3: `r + γ(1 - done)·max_c min(Q1', Q2')(s', μ'(s', decode(s')))`, and how
+    /// far apart its candidates were (spread of the decoder samples and of the refined ones, and how often the
+    /// maximum is not the first candidate).
+    pub fn critic_target(&mut self, next_obs: &[f32], reward: &[f32], done: &[f32], losses: &mut Losses) -> Result<Vec<f32>> {
+        let (c, d) = (self.cfg.target_candidates, self.act_dim);
+        let (tilde, a2) = self.refined_samples(next_obs, c, true)?;
         let q1 = self.on_state_action(&self.critic_target.q1, next_obs, c, &a2)?;
         let q2 = self.on_state_action(&self.critic_target.q2, next_obs, c, &a2)?;
         let gamma = self.common.gamma as f32;
-        Ok(reward
+        let mut spread = SpreadSum::default();
+        let y = reward
             .iter()
             .zip(done)
             .enumerate()
-            .map(|(i, (r, d))| {
-                let best = (i * c..(i + 1) * c).map(|j| q1[j].min(q2[j])).fold(f32::NEG_INFINITY, f32::max);
-                r + gamma * (1.0 - d) * best
+            .map(|(i, (r, done))| {
+                let q: Vec<f32> = (i * c..(i + 1) * c).map(|j| q1[j].min(q2[j])).collect();
+                let best = argmax(&q);
+                spread.add(&a2[i * c * d..(i + 1) * c * d], d, best);
+                r + gamma * (1.0 - done) * q[best]
             })
-            .collect())
+            .collect();
+        let decoder: f32 = tilde.chunks_exact(c * d).map(|g| candidate_spread(g, d)).sum::<f32>() / reward.len().max(1) as f32;
+        losses.push(("target_decoder_spread", decoder));
+        spread.report(["target_spread", "target_argmax_moved"], losses);
+        Ok(y)
     }
 
     fn update_critic(&mut self, s: &Tensor, a: &Tensor, y: &Tensor, losses: &mut Losses) -> Result<()> {
@@ -330,19 +331,7 @@ impl Fql {
 
 impl Learner for Fql {
     fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
-        let t = std::time::Instant::now();
-        let (candidates, q) = self.candidates(obs)?;
-        let best = argmax(&q);
-        let d = self.act_dim;
-        let mut action = candidates[best * d..(best + 1) * d].to_vec();
-        if explore {
-            let sigma = self.common.exploration_noise as f32;
-            for a in &mut action {
-                *a = (*a + sigma * self.p.rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
-            }
-        }
-        add_elapsed(&mut self.profile, |p| &mut p.act, t);
-        Ok(ActOutput { action, q: q[best] })
+        self.timed(Part::Act, |f| f.choose(obs, explore))
     }
 
     fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
@@ -363,26 +352,18 @@ impl Learner for Fql {
         let mut losses = Losses::new();
 
         // 1. Background actions.
-        let t = std::time::Instant::now();
-        let (s_b, v) = self.background_step(&s, &batch)?;
-        add_elapsed(&mut self.profile, |p| &mut p.background, t);
+        let (s_b, v) = self.timed(Part::Background, |f| f.background_step(&s, &batch))?;
         // 2. cVAE (and discriminator) update.
-        let t = std::time::Instant::now();
-        self.update_cvae(&s, &a, &s_b, &v, &mut losses)?;
-        add_elapsed(&mut self.profile, |p| &mut p.cvae, t);
+        self.timed(Part::Cvae, |f| f.update_cvae(&s, &a, &s_b, &v, &mut losses))?;
         // 3. Critic update towards the batch-constrained target.
-        let t = std::time::Instant::now();
-        let y = Tensor::from_vec(self.critic_target(&batch.next_obs, &batch.reward, &batch.done)?, (n, 1), &dev)?;
-        add_elapsed(&mut self.profile, |p| &mut p.target, t);
-        let t = std::time::Instant::now();
-        self.update_critic(&s, &a, &y, &mut losses)?;
-        add_elapsed(&mut self.profile, |p| &mut p.critic, t);
+        let y = self.timed(Part::Target, |f| f.critic_target(&batch.next_obs, &batch.reward, &batch.done, &mut losses))?;
+        let y = Tensor::from_vec(y, (n, 1), &dev)?;
+        self.timed(Part::Critic, |f| f.update_critic(&s, &a, &y, &mut losses))?;
         // 4. Delayed actor update and soft target updates.
         if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
-            let t = std::time::Instant::now();
-            self.update_actor(&s, &mut losses)?;
-            add_elapsed(&mut self.profile, |p| &mut p.actor, t);
+            self.timed(Part::Actor, |f| f.update_actor(&s, &mut losses))?;
         }
+        std::mem::take(&mut self.acting).report(["act_spread", "act_argmax_moved"], &mut losses);
         self.p.train_steps += 1;
         self.batch = batch;
         Ok(losses)
@@ -399,50 +380,14 @@ impl Learner for Fql {
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use super::*;
+    use crate::test_support::{filled_buffer, manual_mlp, tiny_config};
     use candle_core::Var;
     use rand::SeedableRng;
     use crate::agent::config::Config;
-    use crate::agent::nets::Linear;
-    use crate::agent::replay_buffer::Transition;
     use crate::envs::TaskId;
     use crate::agent::RngState;
-
-    /// Hopper's config shrunk to tiny networks.
-    pub(crate) fn tiny_config(hidden: usize) -> Config {
-        let mut c = Config::for_task(TaskId::Hopper);
-        c.fql.hidden = hidden;
-        c.fql.cvae_hidden = hidden;
-        c.fql.candidates = 8;
-        c.fql.target_candidates = 3;
-        c.common.batch_size = 16;
-        c
-    }
-
-    fn weights(l: &Linear) -> (Vec<Vec<f32>>, Option<Vec<f32>>) {
-        (l.weight.as_tensor().to_vec2().unwrap(), l.bias.as_ref().map(|b| b.as_tensor().to_vec1().unwrap()))
-    }
-
-    /// A hand-written forward pass of an MLP in f64.
-    pub(crate) fn manual_mlp(x: &[f64], mlp: &Mlp) -> Vec<f64> {
-        let mut h = x.to_vec();
-        for (i, l) in mlp.layers.iter().enumerate() {
-            let (w, b) = weights(l);
-            let mut y = vec![0.0; l.outputs()];
-            for (o, yo) in y.iter_mut().enumerate() {
-                *yo = b.as_ref().map_or(0.0, |b| b[o] as f64) + h.iter().enumerate().map(|(k, hk)| hk * w[k][o] as f64).sum::<f64>();
-            }
-            if i + 1 < mlp.layers.len() || mlp.output == OutputActivation::Relu {
-                y.iter_mut().for_each(|v| *v = v.max(0.0));
-            }
-            h = y;
-        }
-        if mlp.output == OutputActivation::Tanh {
-            h.iter_mut().for_each(|v| *v = v.tanh());
-        }
-        h
-    }
 
     #[test]
     fn networks_have_the_spec_shapes_and_the_cvae_no_bias() {
@@ -475,7 +420,7 @@ pub(crate) mod tests {
         let next_obs = [0.3f32, -0.2, -0.5, 0.9];
         let (reward, done) = ([1.5f32, -0.25], [0.0f32, 1.0]);
         let mut rng = RngState::of(&f.p.rng).restore();
-        let y = f.critic_target(&next_obs, &reward, &done).unwrap();
+        let y = f.critic_target(&next_obs, &reward, &done, &mut Losses::new()).unwrap();
 
         // By hand: the same latent draws (all z first, then all s̄), then each network in f64.
         let (c_, latent) = (3, 4);
@@ -547,22 +492,6 @@ pub(crate) mod tests {
         let (tc, encoders) = latents_and_tc(&mut f, TcMode::Detached);
         let g = tc.backward().unwrap();
         assert!(encoders.iter().all(|v| g.get(v.as_tensor()).is_none()), "detached TC has no gradient");
-    }
-
-    pub(crate) fn filled_buffer(obs: usize, act: usize, n: usize) -> ReplayBuffer {
-        let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let mut b = ReplayBuffer::new(obs, act, n);
-        for _ in 0..n {
-            b.push(&Transition {
-                obs: (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect(),
-                action: (0..act).map(|_| rng.random_range(-1.0..1.0)).collect(),
-                reward: rng.random(),
-                next_obs: (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect(),
-                terminated: rng.random::<f32>() < 0.1,
-                truncated: false,
-            });
-        }
-        b
     }
 
     #[test]

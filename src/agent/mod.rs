@@ -10,6 +10,7 @@ pub mod matmul;
 pub mod nets;
 pub mod orthonormal;
 pub mod params;
+pub mod profile;
 pub mod replay_buffer;
 pub mod sac;
 pub mod td3;
@@ -96,7 +97,7 @@ pub trait Learner: Send {
 }
 
 /// The learners fql can train: FQL, and the paper's baselines behind the same interface.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Algo {
     Fql,

@@ -1,4 +1,4 @@
-//! Orthonormal counterparts of an action (spec §2): `D - 1` unit vectors that, with `a/|a|`, form an
+//! Orthonormal counterparts of an action (algorithm §2): `D - 1` unit vectors that, with `a/|a|`, form an
 //! orthonormal basis of `R^D`, from a Householder reflection.
 
 /// Below this norm an action has no direction, and the basis is `e_2 … e_D`.

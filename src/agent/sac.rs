@@ -208,7 +208,7 @@ impl Learner for Sac {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agent::fql::tests::{filled_buffer, manual_mlp};
+    use crate::test_support::{filled_buffer, manual_mlp};
 
     fn tiny(target_entropy: Option<f64>) -> Sac {
         let mut common = crate::agent::config::Config::for_task(crate::envs::TaskId::Hopper).common;

@@ -166,7 +166,7 @@ impl Learner for Td3 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agent::fql::tests::{filled_buffer, manual_mlp};
+    use crate::test_support::{filled_buffer, manual_mlp};
 
     fn tiny(cfg: Td3Config) -> Td3 {
         let mut common = crate::agent::config::Config::for_task(crate::envs::TaskId::Hopper).common;

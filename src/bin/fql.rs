@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand};
 
 use fql::envs::replay::{replay, Case};
 use fql::atomic_file::write_atomically;
-use fql::bench::RandomPolicy;
+use fql::envs::RandomPolicy;
 use fql::agent::config::Config;
 use fql::agent::matmul::{resolve, Precision, PrecisionSetting};
 use fql::envs::{GymTask, Task, TaskId, TaskOptions};
@@ -31,7 +31,7 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Train a learner in-process: act, step, train and evaluate (spec §7), writing everything to --out.
+    /// Train a learner in-process: act, step, train and evaluate (algorithm §7), writing everything to --out.
     Train {
         #[arg(long, required_unless_present = "resume")]
         env: Option<String>,
@@ -49,8 +49,8 @@ enum Command {
         /// Checkpoint every N steps besides every evaluation.
         #[arg(long, value_name = "N")]
         checkpoint_every: Option<u64>,
-        #[arg(long, default_value = "fql")]
-        algo: String,
+        #[arg(long, value_enum, default_value_t = fql::agent::Algo::Fql)]
+        algo: fql::agent::Algo,
         /// A config file (default: the shipped config/<task>.toml).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -73,7 +73,7 @@ enum Command {
         #[arg(long, value_name = "PATH.mcap")]
         offline: Option<PathBuf>,
     },
-    /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds (spec §7).
+    /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds (algorithm §7).
     /// With --random instead, a uniformly random policy on the same seeds: the baseline a run must beat.
     Eval {
         /// A run directory, its checkpoint/, or one step-N/ in it.
@@ -88,7 +88,7 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         threads: usize,
     },
-    /// The paper's Step / Seed / Final (spec §7) per task and algorithm over run directories, as a table,
+    /// The paper's Step / Seed / Final (algorithm §7) per task and algorithm over run directories, as a table,
     /// and one learning-curve PNG per task (mean ± std over seeds).
     Report {
         /// Run directories written by `fql train` (other files, such as earlier plots, are skipped).
@@ -252,7 +252,7 @@ fn run(cli: Cli) -> Result<()> {
             let id: TaskId = env.parse()?;
             let outputs = outputs(rerun.as_ref(), record.as_deref(), Some(id))?;
             let info = RunInfo {
-                algo: algo.parse().map_err(anyhow::Error::msg)?,
+                algo,
                 task: id.to_string(),
                 seed,
                 steps: steps.unwrap_or(100_000),
@@ -310,14 +310,8 @@ fn run(cli: Cli) -> Result<()> {
             let out = runs.unwrap_or(out);
             if status {
                 println!("{} ({} steps per run)", out.display(), g.steps);
-                println!("{:<28} {:>9} {:>10} {:>9} {:>22} {:>9}", "run", "state", "step", "steps/s", "last evaluation", "ETA");
                 for s in grid::status(&g, &out)? {
-                    let name = s.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                    let state = match s.state { grid::RunState::Done => "done", grid::RunState::Partial(_) => "partial", grid::RunState::Missing => "missing" };
-                    let sps = s.steps_per_s.map_or("-".into(), |v| format!("{v:.1}"));
-                    let eval = s.last_eval.map_or("-".into(), |(st, m)| format!("{m:.1} at {st}"));
-                    let eta = s.eta_s.map_or("-".into(), |e| format!("{:.0} min", e / 60.0));
-                    println!("{name:<28} {state:>9} {:>10} {sps:>9} {eval:>22} {eta:>9}", s.step);
+                    println!("{}", s.line(g.steps));
                 }
                 return Ok(());
             }
@@ -362,15 +356,15 @@ fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&
 fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathBuf>, overrides: &[String], outputs: fql::train::run::Outputs) -> Result<()> {
     let config = Config::for_run(id, config.as_deref(), overrides)?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
-    let mut progress = TrainProgress::new(info.steps);
+    let mut progress = fql::train::progress::Reporter::new(Some(info.steps)).with_file(out.join(fql::train::progress::PROGRESS_FILE));
     let summary = match &info.offline {
-        Some(recording) => fql::train::run::train_offline(info, &config, recording, &mut eval_task, out, outputs.viewer, &mut |p| progress.show(p))?,
+        Some(recording) => fql::train::run::train_offline(info, &config, recording, &mut eval_task, out, outputs.viewer, &mut |p| progress.update(p))?,
         None => {
             let mut task = GymTask::new(id, TaskOptions::default())?;
-            fql::train::run::train(info, &config, &mut task, &mut eval_task, out, outputs, &mut |p| progress.show(p))?
+            fql::train::run::train(info, &config, &mut task, &mut eval_task, out, outputs, &mut |p| progress.update(p))?
         }
     };
-    progress.done(&summary);
+    print_summary(progress, &summary);
     Ok(())
 }
 
@@ -379,9 +373,9 @@ fn resume(dir: &std::path::Path, steps: Option<u64>, outputs: fql::train::run::O
     let id: TaskId = info.task.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
-    let mut progress = TrainProgress::new(steps.unwrap_or(info.steps));
-    let summary = fql::train::run::resume(dir, &mut task, &mut eval_task, steps, outputs, &mut |p| progress.show(p))?;
-    progress.done(&summary);
+    let mut progress = fql::train::progress::Reporter::new(Some(steps.unwrap_or(info.steps))).with_file(dir.join(fql::train::progress::PROGRESS_FILE));
+    let summary = fql::train::run::resume(dir, &mut task, &mut eval_task, steps, outputs, &mut |p| progress.update(p))?;
+    print_summary(progress, &summary);
     Ok(())
 }
 
@@ -392,36 +386,13 @@ fn tempfile_dir(prefix: &str) -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// The trainer's progress bar, with each evaluation printed above it as it finishes.
-struct TrainProgress(indicatif::ProgressBar);
-
-impl TrainProgress {
-    fn new(steps: u64) -> TrainProgress {
-        let bar = indicatif::ProgressBar::new(steps);
-        bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").expect("progress template"));
-        TrainProgress(bar)
+/// The end of a training run: every evaluation, and where its checkpoint is.
+fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::train::run::RunSummary) {
+    progress.finish();
+    for e in &summary.evaluations {
+        println!("step {:>8}: evaluation mean return {:.2}", e.step, e.mean);
     }
-
-    fn show(&mut self, p: &fql::train::run::Progress) {
-        let bar = &self.0;
-        if p.evaluated {
-            // Printed above the bar, and the only progress a log file (no terminal) receives.
-            bar.suspend(|| eprintln!("step {:>8}: evaluation mean return {:.2} ({:.1} steps/s)", p.step, p.last_eval.unwrap_or(f64::NAN), p.steps_per_s));
-        }
-        if p.step % 100 == 0 || p.step == p.total {
-            bar.set_position(p.step);
-            let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
-            bar.set_message(format!("{:.0} steps/s | episode return {} | eval {}", p.steps_per_s, fmt(p.last_return), fmt(p.last_eval)));
-        }
-    }
-
-    fn done(self, summary: &fql::train::run::RunSummary) {
-        self.0.finish();
-        for e in &summary.evaluations {
-            println!("step {:>8}: evaluation mean return {:.2}", e.step, e.mean);
-        }
-        println!("{} episodes; checkpoint {}", summary.episodes, summary.checkpoint.display());
-    }
+    println!("{} episodes; checkpoint {}", summary.episodes, summary.checkpoint.display());
 }
 
 fn eval(checkpoint: &std::path::Path, env: &str, episodes: usize) -> Result<()> {

@@ -14,8 +14,8 @@ struct Cli {
     env: String,
     #[arg(long, value_enum, default_value_t = AgentMode::Train)]
     mode: AgentMode,
-    #[arg(long, default_value = "fql")]
-    algo: String,
+    #[arg(long, value_enum, default_value_t = fql::agent::Algo::Fql)]
+    algo: fql::agent::Algo,
     /// serve: a run directory, its checkpoint/, or one step-N/ in it.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
@@ -57,6 +57,18 @@ struct Cli {
     /// Record every observation received and every action and status published to an MCAP file.
     #[arg(long, value_name = "PATH.mcap")]
     record: Option<PathBuf>,
+    /// serve: also publish each action as std_msgs/msg/Float64MultiArray on TOPIC, one value per actuator in
+    /// the model's order (the actuator_names parameter), in actuator units: what a ros2_control
+    /// forward_command_controller takes on its commands topic.
+    #[arg(long, value_name = "TOPIC")]
+    command_topic: Option<String>,
+    /// serve: switch to each new checkpoint a training run saves under --checkpoint (a run or checkpoint
+    /// directory), between two requests.
+    #[arg(long)]
+    follow: bool,
+    /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
+    #[arg(long)]
+    json: bool,
 }
 
 fn main() {
@@ -72,10 +84,11 @@ fn main() {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    let json = cli.json;
     let opts = AgentOptions {
         task: cli.env.parse()?,
         mode: cli.mode,
-        algo: cli.algo.parse().map_err(anyhow::Error::msg)?,
+        algo: cli.algo,
         checkpoint: cli.checkpoint,
         out: cli.out,
         seed: cli.seed,
@@ -90,9 +103,15 @@ fn run(cli: Cli) -> Result<()> {
         sims: cli.sims,
         rerun: cli.rerun,
         record: cli.record,
+        command_topic: cli.command_topic,
+        follow: cli.follow,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::agent::run(opts, fql::nodes::shutdown_signal()))?;
-    println!("{stats:?}");
+    if json {
+        println!("{}", serde_json::to_string(&stats)?);
+    } else {
+        println!("fql_agent: {stats}");
+    }
     Ok(())
 }

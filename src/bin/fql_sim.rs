@@ -32,6 +32,9 @@ struct Cli {
     /// Record every joint state and observation published and every action received to an MCAP file.
     #[arg(long, value_name = "PATH.mcap")]
     record: Option<std::path::PathBuf>,
+    /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
+    #[arg(long)]
+    json: bool,
 }
 
 fn main() {
@@ -44,6 +47,7 @@ fn main() {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    let json = cli.json;
     let opts = SimOptions {
         task: cli.env.parse()?,
         mode: cli.mode,
@@ -57,6 +61,10 @@ fn run(cli: Cli) -> Result<()> {
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::sim::run(opts, fql::nodes::shutdown_signal()))?;
-    println!("{}", serde_json::to_string(&stats)?);
+    if json {
+        println!("{}", serde_json::to_string(&stats)?);
+    } else {
+        println!("fql_sim: {stats}");
+    }
     Ok(())
 }

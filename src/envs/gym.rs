@@ -152,6 +152,13 @@ pub struct GymTask {
     elapsed_steps: usize,
 }
 
+/// Each actuator's name, or, for an unnamed one (Gymnasium's models name none), the joint it drives: the
+/// names a ros2_control controller lists its joints by.
+fn actuator_names(model: &crate::mujoco::Model) -> Vec<String> {
+    let joints = model.actuator_joint();
+    model.names(ObjKind::Actuator).into_iter().zip(joints).map(|(name, j)| if name.is_empty() { model.name(ObjKind::Joint, j) } else { name }).collect()
+}
+
 impl GymTask {
     /// Builds a task on the verified model file from the model folder.
     pub fn new(id: TaskId, options: TaskOptions) -> Result<GymTask, EnvError> {
@@ -189,7 +196,7 @@ impl GymTask {
                 dt,
                 max_episode_steps: options.max_episode_steps,
                 joint_names,
-                actuator_names: model.names(ObjKind::Actuator),
+                actuator_names: actuator_names(&model),
             },
             options,
             init_qpos: data.qpos().to_vec(),
@@ -518,6 +525,8 @@ mod tests {
         assert_eq!(ant.spec().obs_dim, 27 + 84);
         assert!(GymTask::new(TaskId::Hopper, TaskOptions { use_contact_forces: true, ..TaskOptions::default() }).is_err());
         assert_eq!(task(TaskId::Hopper).spec().joint_names, ["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"]);
+        assert_eq!(task(TaskId::Hopper).spec().actuator_names, ["thigh_joint", "leg_joint", "foot_joint"]);
+        assert_eq!(task(TaskId::Humanoid).spec().actuator_names.len(), 17);
         assert!((task(TaskId::Hopper).spec().control_rate_hz - 125.0).abs() < 1e-9);
     }
 
@@ -589,7 +598,7 @@ mod tests {
         for id in TaskId::ALL {
             let mut t = GymTask::new(id, TaskOptions { terminate_when_unhealthy: false, ..TaskOptions::default() }).unwrap();
             t.reset(7).unwrap();
-            let mut policy = crate::bench::RandomPolicy::new(&t, 1);
+            let mut policy = crate::envs::RandomPolicy::new(&t, 1);
             for _ in 0..40 {
                 t.step(&policy.act()).unwrap();
             }

@@ -4,7 +4,10 @@ pub mod gym;
 pub mod models;
 pub mod point;
 pub mod replay;
+pub mod seeds;
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 pub use gym::{GymTask, TaskId, TaskOptions};
@@ -43,6 +46,7 @@ pub struct TaskSpec {
     pub max_episode_steps: usize,
     /// Names of the model's hinge and slide joints, in qpos order.
     pub joint_names: Vec<String>,
+    /// Each actuator's name, or the joint it drives where the model names none, in control order.
     pub actuator_names: Vec<String>,
 }
 
@@ -138,9 +142,22 @@ pub trait Task: Send {
     }
 }
 
-/// Builds a task by its Gymnasium id with default options.
-pub fn make(name: &str) -> Result<GymTask, EnvError> {
-    GymTask::new(name.parse()?, TaskOptions::default())
+/// Uniform random actions within a task's bounds.
+pub struct RandomPolicy {
+    rng: ChaCha8Rng,
+    low: Vec<f64>,
+    high: Vec<f64>,
+}
+
+impl RandomPolicy {
+    pub fn new(task: &dyn Task, seed: u64) -> RandomPolicy {
+        let spec = task.spec();
+        RandomPolicy { rng: ChaCha8Rng::seed_from_u64(seed), low: spec.action_low.clone(), high: spec.action_high.clone() }
+    }
+
+    pub fn act(&mut self) -> Vec<f64> {
+        self.low.iter().zip(&self.high).map(|(&l, &h)| self.rng.random_range(l..h)).collect()
+    }
 }
 
 /// Fails with [`EnvError`] unless `values` has `expected` finite entries.

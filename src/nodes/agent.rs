@@ -16,13 +16,13 @@ use anyhow::{Context, Result};
 use futures::StreamExt;
 
 use super::dds::{self, Topics};
-use crate::msgs::{Action, Header, Observation, Time, TrainingStatus};
+use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, GetActionResponse, Header, Observation, Time, TrainingStatus};
 use super::warn_once;
 use crate::agent::config::Config;
 use crate::agent::Algo;
 use crate::envs::{check_vector, GymTask, Step, Task, TaskId, TaskOptions, TaskSpec};
 use crate::train::agent::{Decision, OnlineAgent};
-use crate::train::run::{restore_agent_in, Run, RunInfo};
+use crate::train::run::{Run, RunInfo};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum AgentMode {
@@ -31,7 +31,7 @@ pub enum AgentMode {
 }
 
 /// What became of the observations the agent was sent.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct AgentStats {
     pub observations: u64,
     pub transitions: u64,
@@ -41,6 +41,25 @@ pub struct AgentStats {
     pub dropped: u64,
     /// Observations seen again (a simulator re-publishing while it waits): answered again, learned once.
     pub repeats: u64,
+    /// `/fql/get_action` requests answered, and those refused (wrong size, NaN/inf).
+    pub requests: u64,
+    pub requests_refused: u64,
+    /// Models switched to while serving (`ros2 param set ... checkpoint`, `--follow`).
+    pub model_switches: u64,
+}
+
+impl std::fmt::Display for AgentStats {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} observations ({} refused, {} repeated), {} transitions ({} dropped)",
+            self.observations, self.refused, self.repeats, self.transitions, self.dropped)?;
+        if self.requests > 0 || self.requests_refused > 0 {
+            write!(f, ", {} get_action requests ({} refused)", self.requests + self.requests_refused, self.requests_refused)?;
+        }
+        if self.model_switches > 0 {
+            write!(f, ", {} model switches", self.model_switches)?;
+        }
+        Ok(())
+    }
 }
 
 /// The observation the agent last answered, and its answer.
@@ -101,6 +120,49 @@ impl<'e> AgentCore<'e> {
         match &mut self.learning {
             Learning::Train(r) => &mut r.agent,
             Learning::Serve(a) => a,
+        }
+    }
+
+    /// The environment steps the acting model has learned from.
+    pub fn model_step(&self) -> u64 {
+        match &self.learning {
+            Learning::Train(r) => r.agent.env_steps,
+            Learning::Serve(a) => a.env_steps,
+        }
+    }
+
+    /// Serving: acts with `agent` from the next observation on (a pending answer stays as it was sent).
+    pub fn switch_model(&mut self, agent: OnlineAgent) -> Result<()> {
+        match &mut self.learning {
+            Learning::Serve(a) => {
+                *a = agent;
+                self.stats.model_switches += 1;
+                Ok(())
+            }
+            Learning::Train(_) => anyhow::bail!("a training agent learns its own model; only a serving one switches"),
+        }
+    }
+
+    /// `/fql/get_action`: the serving policy's action for one observation, the same the topic path gives for
+    /// it; a malformed request gets `success = false` and the reason.
+    pub fn get_action(&mut self, request: &GetActionRequest) -> GetActionResponse {
+        let model_step = self.model_step();
+        let refuse = |stats: &mut AgentStats, message: String| {
+            stats.requests_refused += 1;
+            GetActionResponse { success: false, message, action: Vec::new(), q: f64::NAN, model_step }
+        };
+        if !matches!(self.learning, Learning::Serve(_)) {
+            return refuse(&mut self.stats, "the agent is training: get_action serves a trained policy (--mode serve)".into());
+        }
+        if let Err(e) = check_vector("observation", &request.observation, self.spec.obs_dim) {
+            return refuse(&mut self.stats, e.to_string());
+        }
+        match self.agent().policy(&request.observation) {
+            Ok(d) => {
+                self.stats.requests += 1;
+                GetActionResponse { success: true, message: String::new(), action: d.env_action, q: d.q.map_or(f64::NAN, f64::from), model_step }
+            }
+            Err(e) => refuse(&mut self.stats, format!("the policy failed: {e}")),
         }
     }
 
@@ -165,8 +227,10 @@ impl<'e> AgentCore<'e> {
         if msg.terminated || msg.truncated {
             return Ok(None);
         }
-        let explore = matches!(self.learning, Learning::Train(_));
-        let decision = self.agent().act(&msg.observation, explore)?;
+        let decision = match self.learning {
+            Learning::Train(_) => self.agent().act(&msg.observation, true)?,
+            Learning::Serve(_) => self.agent().policy(&msg.observation)?,
+        };
         let answer = Action {
             header: Header { stamp: msg.header.stamp, frame_id: msg.header.frame_id.clone() },
             action: decision.env_action.clone(),
@@ -177,12 +241,13 @@ impl<'e> AgentCore<'e> {
         Ok(Some(answer))
     }
 
-    /// The training status now; clears the list of finished episode returns.
+    /// The training status now (serving: the model's step); clears the list of finished episode returns.
     pub fn status(&mut self) -> TrainingStatus {
         let dropped = self.stats.dropped + self.stats.refused;
+        let step = self.model_step();
         match self.run_mut() {
             Some(run) => run.take_status(dropped),
-            None => TrainingStatus { header: Header { stamp: Time::now(), frame_id: String::new() }, dropped_transitions: dropped, ..Default::default() },
+            None => TrainingStatus { header: Header { stamp: Time::now(), frame_id: String::new() }, step, dropped_transitions: dropped, ..Default::default() },
         }
     }
 }
@@ -217,15 +282,71 @@ pub struct AgentOptions {
     pub rerun: Option<crate::telemetry::viewer::RerunTarget>,
     /// Record the observations received and the actions and statuses published, as MCAP.
     pub record: Option<PathBuf>,
+    /// Serve: also publish each action as `std_msgs/msg/Float64MultiArray` here (a ros2_control
+    /// `forward_command_controller`'s `commands` topic).
+    pub command_topic: Option<String>,
+    /// Serve: switch to each new checkpoint generation the training run in `checkpoint` saves.
+    pub follow: bool,
 }
+
+/// The agent's diagnostic status: its counters since the last report, the handling latency, the model.
+struct Diagnosis {
+    name: String,
+    dt_ms: f64,
+    refused: super::diagnostics::Delta,
+    dropped: super::diagnostics::Delta,
+    requests_refused: super::diagnostics::Delta,
+    latencies: super::diagnostics::Latencies,
+    /// Why the newest checkpoint (`--follow`) could not be served, until one can.
+    model_error: Option<String>,
+}
+
+impl Diagnosis {
+    fn report(&mut self, core: &AgentCore<'_>, mode: AgentMode) -> DiagnosticArray {
+        use super::diagnostics::Report;
+        let s = &core.stats;
+        let mut r = Report::new("fql_agent: policy", self.name.clone());
+        let (refused, dropped, bad_requests) =
+            (self.refused.since_last(s.refused), self.dropped.since_last(s.dropped), self.requests_refused.since_last(s.requests_refused));
+        r.warn_if(refused > 0, || format!("{refused} observations refused (wrong size, NaN or inf)"));
+        r.warn_if(bad_requests > 0, || format!("{bad_requests} get_action requests refused"));
+        r.warn_if(dropped > 0, || format!("{dropped} transitions dropped (the observation stream broke)"));
+        let latency = self.latencies.take();
+        if let Some((_, p99)) = latency {
+            r.warn_if(p99 > self.dt_ms, || format!("latency p99 {p99:.2} ms exceeds the control period {:.2} ms", self.dt_ms));
+        }
+        if let Some(e) = &self.model_error {
+            r.error_if(true, || format!("the newest checkpoint is not served: {e}"));
+        }
+        r.value("mode", format!("{mode:?}").to_lowercase());
+        r.value("model_step", core.model_step());
+        let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
+        r.value("latency_p50_ms", fmt(latency.map(|l| l.0)));
+        r.value("latency_p99_ms", fmt(latency.map(|l| l.1)));
+        for (key, v) in [("observations", s.observations), ("refused", s.refused), ("transitions", s.transitions), ("dropped", s.dropped),
+                         ("repeats", s.repeats), ("requests", s.requests), ("requests_refused", s.requests_refused), ("model_switches", s.model_switches)] {
+            r.value(key, v);
+        }
+        r.array()
+    }
+}
+
+/// A model loaded beside the serving one (`ros2 param set`, `--follow`), or why it could not be.
+type Loaded = std::result::Result<super::model::Model, (PathBuf, String)>;
 
 /// Runs the agent node until `stop` resolves (or `steps` are learned); a training run checkpoints on the way
 /// out.
 pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>) -> Result<AgentStats> {
+    use super::model::{Follow, ModelRules};
     let topics = Topics::new(&opts.namespace)?;
     // The evaluation task also tells the sizes and bounds; serving never evaluates.
     let mut eval_env = GymTask::new(opts.task, TaskOptions::default())?;
     let spec = eval_env.spec().clone();
+    let serving = opts.mode == AgentMode::Serve;
+    anyhow::ensure!(serving || opts.command_topic.is_none(), "--command-topic commands a robot with a trained policy: use it with --mode serve");
+    anyhow::ensure!(serving || !opts.follow, "--follow switches a serving agent to new checkpoints: use it with --mode serve");
+    let mut rules = ModelRules { spec: spec.clone(), algo: None, precision: opts.precision };
+    let mut follow = None;
     let mut core = match opts.mode {
         AgentMode::Train => {
             let run = match &opts.resume {
@@ -259,26 +380,58 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         AgentMode::Serve => {
             anyhow::ensure!(opts.rerun.is_none(), "--rerun shows training: a serving agent has nothing to show");
             let path = opts.checkpoint.as_ref().context("serve mode needs --checkpoint DIR")?;
-            let (agent, _, algo) = restore_agent_in(path, &spec, opts.precision)?;
-            tracing::info!(%algo, steps = agent.env_steps, "serving {}", path.display());
-            AgentCore::serving(agent, spec.clone())
+            let model = rules.load(path)?;
+            rules.algo = Some(model.algo);
+            tracing::info!(algo = %model.algo, steps = model.agent.env_steps, "serving {}", model.generation.display());
+            if opts.follow {
+                follow = Some(Follow::new(path, &model.generation)?);
+            }
+            AgentCore::serving(model.agent, spec.clone())
         }
     };
 
     let mut recorder = super::NodeRecorder::open(opts.record.as_deref(), &spec, "fql_agent")?;
     let context = dds::context()?;
     use ros2_client::ParameterValue as P;
-    let options = dds::fixed_parameters("fql_agent", vec![
+    let fixed = vec![
         ("env", P::String(opts.task.to_string())),
         ("mode", P::String(format!("{:?}", opts.mode).to_lowercase())),
         ("algo", P::String(opts.algo.to_string())),
         ("seed", P::Integer(opts.seed as i64)),
-        ("checkpoint", P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default())),
         ("out", P::String(opts.out.display().to_string())),
         ("sims", P::StringArray(opts.sims.clone())),
-    ]);
+        ("actuator_names", P::StringArray(spec.actuator_names.clone())),
+        ("command_topic", P::String(opts.command_topic.clone().unwrap_or_default())),
+        ("follow", P::Boolean(opts.follow)),
+    ];
+    let checkpoint_param = P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default());
+    // Serving: `checkpoint` may be set to another checkpoint, which is loaded and checked before the set is
+    // accepted (a refusal says why, and the old model serves on); the main loop swaps it in.
+    let (loaded_tx, mut loaded_rx) = tokio::sync::mpsc::unbounded_channel::<Loaded>();
+    // The check runs on every declared value when the node is made too: only sets after that load a model.
+    let armed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let options = if serving {
+        let (rules, tx, armed) = (rules.clone(), loaded_tx.clone(), armed.clone());
+        dds::parameters("fql_agent", fixed, vec![("checkpoint", checkpoint_param, Box::new(move |value: &P| {
+            if !armed.load(std::sync::atomic::Ordering::Acquire) {
+                return Ok(());
+            }
+            let P::String(path) = value else { return Err("checkpoint is a path (a string)".into()) };
+            // Loaded and checked here, so that a refusal is the answer to the set; the main loop swaps it in.
+            let model = rules.load(std::path::Path::new(path)).map_err(|e| format!("refused, the current model serves on: {e:#}"))?;
+            tx.send(Ok(model)).map_err(|_| "the agent is stopping".to_string())
+        }))])
+    } else {
+        let mut fixed = fixed;
+        fixed.push(("checkpoint", checkpoint_param));
+        dds::parameters("fql_agent", fixed, Vec::new())
+    };
     let mut node = dds::node(&context, &opts.namespace, "fql_agent", options)?;
+    armed.store(true, std::sync::atomic::Ordering::Release);
     let status_pub = dds::publisher::<TrainingStatus>(&mut node, &topics.status)?;
+    let diagnostics_pub = dds::publisher::<DiagnosticArray>(&mut node, super::diagnostics::TOPIC)?;
+    let command_pub = opts.command_topic.as_deref().map(|t| dds::publisher::<Float64MultiArray>(&mut node, t)).transpose()?;
+    let server = if serving { Some(dds::server::<GetActionRequest, GetActionResponse>(&mut node, &topics.get_action, "fql_msgs", "GetAction")?) } else { None };
     // One observation subscription and one action publisher per simulator.
     let sims: Vec<Topics> = if opts.sims.is_empty() { vec![topics.clone()] } else { opts.sims.iter().map(|ns| Topics::new(ns)).collect::<Result<_, _>>()? };
     let mut obs_subs = Vec::new();
@@ -291,13 +444,39 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     for t in &sims {
         tracing::info!(task = %opts.task, mode = ?opts.mode, "fql_agent up: {} -> {}", t.observation, t.action);
     }
+    if let Some(t) = &opts.command_topic {
+        tracing::info!("commands as std_msgs/msg/Float64MultiArray on {t}, actuators {:?}", spec.actuator_names);
+    }
+    if serving {
+        tracing::info!("get_action service on {}", topics.get_action);
+    }
     ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_agent up: {} ({:?})", opts.task, opts.mode);
 
     let mut observations = futures::stream::select_all(obs_subs.iter().enumerate().map(|(i, sub)| sub.async_stream().map(move |m| (i, m)).boxed()));
+    let mut requests = match &server {
+        Some(s) => s.receive_request_stream().boxed(),
+        None => futures::stream::pending().boxed(),
+    };
     let mut stop = std::pin::pin!(stop);
     let mut decode_errors = 0u64;
     let mut last_status = Instant::now();
     let mut status_every = tokio::time::interval(Duration::from_secs(1));
+    let mut diagnostics_every = tokio::time::interval(super::diagnostics::PERIOD);
+    let mut follow_every = tokio::time::interval(Duration::from_secs(1));
+    let mut diagnosis = Diagnosis {
+        name: format!("{}/fql_agent", dds::normalise_namespace(&opts.namespace)?),
+        dt_ms: spec.dt * 1e3,
+        refused: Default::default(),
+        dropped: Default::default(),
+        requests_refused: Default::default(),
+        latencies: Default::default(),
+        model_error: None,
+    };
+    let run_dir = opts.resume.clone().unwrap_or_else(|| opts.out.clone());
+    let mut progress = crate::train::progress::Reporter::new(opts.steps);
+    if !serving {
+        progress = progress.with_file(run_dir.join(crate::train::progress::PROGRESS_FILE));
+    }
     let outcome: Result<()> = loop {
         let done = opts.steps.is_some_and(|n| core.run().is_some_and(|r| r.agent.env_steps >= n));
         if done {
@@ -307,18 +486,30 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             _ = &mut stop => break Ok(()),
             msg = observations.next() => match msg {
                 Some((stream, Ok((obs, _)))) => {
+                    let received = Instant::now();
                     recorder.write(&sims[stream].observation, &obs, obs.header.stamp);
                     let before = core.run().map(|r| r.evaluations.len());
                     // Learning runs on this thread: in lockstep the simulator waits for the answer anyway.
                     match tokio::task::block_in_place(|| crate::on_compute_threads(|| core.on_observation_from(stream, &obs))) {
                         Ok(Some(answer)) => {
                             recorder.write(&sims[stream].action, &answer, answer.header.stamp);
+                            if let Some(p) = &command_pub {
+                                let command = Float64MultiArray::vector("actuators", answer.action.clone());
+                                recorder.write(opts.command_topic.as_deref().unwrap_or_default(), &command, answer.header.stamp);
+                                if let Err(e) = p.publish(command) {
+                                    tracing::warn!("command not sent: {e:?}");
+                                }
+                            }
                             if let Err(e) = action_pubs[stream].publish(answer) {
                                 tracing::warn!("action not sent: {e:?}");
                             }
+                            diagnosis.latencies.add(received.elapsed());
                         }
                         Ok(None) => {}
                         Err(e) => break Err(e),
+                    }
+                    if let Some(run) = core.run() {
+                        progress.update(&run.progress);
                     }
                     if core.run().map(|r| r.evaluations.len()) != before {
                         if let Some(e) = core.run().and_then(|r| r.evaluations.last()) {
@@ -338,7 +529,49 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 }
                 None => break Ok(()),
             },
-            _ = status_every.tick() => if last_status.elapsed() >= Duration::from_secs(1) && core.run().is_some() {
+            request = requests.next() => match (request, &server) {
+                (Some(Ok((id, request))), Some(server)) => {
+                    let response = tokio::task::block_in_place(|| crate::on_compute_threads(|| core.get_action(&request)));
+                    if let Err(e) = server.send_response(id, response) {
+                        tracing::warn!("get_action response not sent: {e:?}");
+                    }
+                }
+                (Some(Err(e)), _) => {
+                    // An undecodable request has no id to answer to; it is counted and logged once.
+                    core.stats.requests_refused += 1;
+                    warn_once(&mut core.warned, "request", format_args!("an undecodable get_action request: {e:?}"));
+                }
+                _ => {}
+            },
+            loaded = loaded_rx.recv() => match loaded {
+                Some(Ok(model)) => {
+                    tracing::info!(algo = %model.algo, steps = model.agent.env_steps, "now serving {}", model.generation.display());
+                    core.switch_model(model.agent)?;
+                    diagnosis.model_error = None;
+                }
+                Some(Err((generation, e))) => {
+                    tracing::error!("cannot serve {}: {e}; the current model serves on", generation.display());
+                    diagnosis.model_error = Some(format!("{}: {e}", generation.display()));
+                }
+                None => {}
+            },
+            _ = follow_every.tick(), if follow.is_some() => {
+                let f = follow.as_mut().expect("guarded");
+                if let Some(generation) = f.newer() {
+                    // Loaded beside the serving model; requests are answered by the old one meanwhile.
+                    f.settle(generation.clone());
+                    let (rules, tx) = (rules.clone(), loaded_tx.clone());
+                    tokio::task::spawn_blocking(move || {
+                        let _ = tx.send(rules.load(&generation).map_err(|e| (generation, format!("{e:#}"))));
+                    });
+                }
+            },
+            _ = diagnostics_every.tick() => {
+                let report = diagnosis.report(&core, opts.mode);
+                recorder.write(super::diagnostics::TOPIC, &report, report.header.stamp);
+                let _ = diagnostics_pub.publish(report);
+            },
+            _ = status_every.tick() => if last_status.elapsed() >= Duration::from_secs(1) {
                 let status = core.status();
                 recorder.write(&topics.status, &status, status.header.stamp);
                 let _ = status_pub.publish(status);
@@ -347,9 +580,11 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         }
     };
     drop(observations);
+    drop(requests);
+    progress.finish();
     recorder.finish();
     let stats = core.stats.clone();
-    tracing::info!(?stats, decode_errors, "fql_agent stopping");
+    tracing::info!(decode_errors, "fql_agent stopping: {stats}");
     if let Some(run) = core.run_mut() {
         let path = tokio::task::block_in_place(|| run.checkpoint(None))?;
         tracing::info!("checkpoint {}", path.display());
@@ -357,6 +592,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     drop(obs_subs);
     drop(action_pubs);
     drop(status_pub);
+    drop(diagnostics_pub);
+    drop(command_pub);
+    drop(server);
     // Dropping the node stops its spinner.
     drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
@@ -373,7 +611,7 @@ mod tests {
     }
 
     fn run_config() -> Config {
-        let mut c = crate::agent::fql::tests::tiny_config(32);
+        let mut c = crate::test_support::tiny_config(32);
         c.common.learning_starts = 50;
         c.common.eval_every = 1_000_000;
         c.common.buffer_size = 1000;

@@ -91,6 +91,7 @@ pub struct Topics {
     pub action: String,
     pub status: String,
     pub joint_states: String,
+    pub get_action: String,
 }
 
 impl Topics {
@@ -101,6 +102,7 @@ impl Topics {
             action: format!("{ns}/fql/action"),
             status: format!("{ns}/fql/status"),
             joint_states: format!("{ns}/joint_states"),
+            get_action: format!("{ns}/fql/get_action"),
         })
     }
 }
@@ -115,18 +117,50 @@ pub fn node(context: &Context, namespace: &str, name: &str, options: NodeOptions
         .map_err(|e| RosError::Dds(format!("cannot create node {name}: {e:?}")))
 }
 
-/// Node options declaring `parameters` as read-only: `ros2 param list/get` show them, and `ros2 param set`
-/// of a different value is refused with the reason (they are fixed at start-up, from the command line).
-pub fn fixed_parameters(node: &'static str, parameters: Vec<(&'static str, ParameterValue)>) -> NodeOptions {
+/// Checks a new value of a parameter that may change while the node runs; an error is the reason the set is
+/// refused with.
+pub type ParameterCheck = Box<dyn Fn(&ParameterValue) -> Result<(), String> + Send + Sync>;
+
+/// Node options declaring `fixed` parameters as read-only (`ros2 param list/get` show them, and `ros2 param
+/// set` of a different value is refused with the reason: they are fixed at start-up, from the command line),
+/// and `live` ones whose new values their check accepts or refuses.
+pub fn parameters(node: &'static str, fixed: Vec<(&'static str, ParameterValue)>, live: Vec<(&'static str, ParameterValue, ParameterCheck)>) -> NodeOptions {
     let mut options = NodeOptions::new();
-    for (name, value) in &parameters {
+    for (name, value) in fixed.iter().map(|(n, v)| (n, v)).chain(live.iter().map(|(n, v, _)| (n, v))) {
         options = options.declare_parameter(name, value.clone());
     }
-    options.parameter_validator(Box::new(move |name, value| match parameters.iter().find(|(n, _)| *n == name) {
-        Some((_, v)) if v == value => Ok(()),
-        Some(_) => Err(format!("{name} is fixed at start-up; restart {node} with another value")),
-        None => Err(format!("{node} has no parameter {name}")),
+    options.parameter_validator(Box::new(move |name, value| {
+        if let Some((_, _, check)) = live.iter().find(|(n, _, _)| *n == name) {
+            return check(value);
+        }
+        match fixed.iter().find(|(n, _)| *n == name) {
+            Some((_, v)) if v == value => Ok(()),
+            Some(_) => Err(format!("{name} is fixed at start-up; restart {node} with another value")),
+            None => Err(format!("{node} has no parameter {name}")),
+        }
     }))
+}
+
+/// A service server for `pkg/srv/Type` at `name`, with ROS 2's default service QoS.
+pub fn server<Req, Resp>(node: &mut Node, name: &str, pkg: &str, type_name: &str) -> Result<ros2_client::Server<Req, Resp>, RosError>
+where
+    Req: ros2_client::Message + Clone + 'static,
+    Resp: ros2_client::Message + 'static,
+{
+    let service_name = Name::parse(name).map_err(|e| RosError::Dds(format!("service {name}: {e:?}")))?;
+    node.create_server(ros2_client::ServiceMapping::Enhanced, &service_name, &ros2_client::ServiceTypeName::new(pkg, type_name), ros_default_qos(), ros_default_qos())
+        .map_err(|e| RosError::Dds(format!("service {name}: {e:?}")))
+}
+
+/// A service client for `pkg/srv/Type` at `name`, with ROS 2's default service QoS.
+pub fn client<Req, Resp>(node: &mut Node, name: &str, pkg: &str, type_name: &str) -> Result<ros2_client::Client<Req, Resp>, RosError>
+where
+    Req: ros2_client::Message + Clone + 'static,
+    Resp: ros2_client::Message + 'static,
+{
+    let service_name = Name::parse(name).map_err(|e| RosError::Dds(format!("service {name}: {e:?}")))?;
+    node.create_client(ros2_client::ServiceMapping::Enhanced, &service_name, &ros2_client::ServiceTypeName::new(pkg, type_name), ros_default_qos(), ros_default_qos())
+        .map_err(|e| RosError::Dds(format!("service client {name}: {e:?}")))
 }
 
 fn topic<T: RosType>(node: &mut Node, name: &str) -> Result<ros2_client::dds::rustdds::Topic, RosError> {

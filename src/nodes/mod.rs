@@ -5,6 +5,8 @@
 pub mod agent;
 pub mod bench;
 pub mod dds;
+pub mod diagnostics;
+pub mod model;
 pub mod sim;
 
 /// The ROS 2 distribution whose interfaces the nodes speak (ros2-client's `jazzy` feature).

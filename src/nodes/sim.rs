@@ -18,7 +18,7 @@ use super::dds::{self, Topics};
 use crate::msgs::{Action, Header, JointState, Observation, Time};
 use super::warn_once;
 use crate::envs::{GymTask, Step, Task, TaskId, TaskOptions};
-use crate::train::evaluate::episode_seed;
+use crate::envs::seeds::episode_seed;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
 pub enum Mode {
@@ -48,6 +48,41 @@ pub struct SimStats {
     pub stale: u64,
     /// Realtime steps taken with the zero action because no action arrived in time.
     pub timeout_steps: u64,
+}
+
+impl std::fmt::Display for SimStats {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} steps in {} episodes; actions: {} refused, {} clipped, {} stale; {} steps with the zero action (no action in time)",
+            self.steps, self.episodes, self.refused, self.clipped, self.stale, self.timeout_steps)
+    }
+}
+
+/// The simulator's diagnostic status from its counters since the last report.
+struct Diagnosis {
+    name: String,
+    mode: Mode,
+    action_timeout: f64,
+    refused: super::diagnostics::Delta,
+    clipped: super::diagnostics::Delta,
+    timeouts: super::diagnostics::Delta,
+}
+
+impl Diagnosis {
+    /// `waiting`: how long the current lockstep observation has gone unanswered.
+    fn report(&mut self, s: &SimStats, waiting: Duration) -> crate::msgs::DiagnosticArray {
+        let mut r = super::diagnostics::Report::new("fql_sim: simulation", self.name.clone());
+        let (refused, clipped, timeouts) = (self.refused.since_last(s.refused), self.clipped.since_last(s.clipped), self.timeouts.since_last(s.timeout_steps));
+        r.error_if(timeouts > 0, || format!("action timeout: no action for {} s, {timeouts} steps with the zero action", self.action_timeout));
+        let waiting = waiting.as_secs_f64();
+        r.warn_if(self.mode == Mode::Lockstep && waiting > self.action_timeout, || format!("action timeout: the current observation has waited {waiting:.1} s for an action"));
+        r.warn_if(refused > 0, || format!("{refused} actions refused (wrong size, NaN or inf)"));
+        r.warn_if(clipped > 0, || format!("{clipped} actions clipped to the action bounds"));
+        r.value("mode", self.mode.name());
+        for (key, v) in [("steps", s.steps), ("episodes", s.episodes), ("refused", s.refused), ("clipped", s.clipped), ("stale", s.stale), ("timeout_steps", s.timeout_steps)] {
+            r.value(key, v);
+        }
+        r.array()
+    }
 }
 
 /// Why an action was not applied.
@@ -218,18 +253,19 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
 
     let context = dds::context()?;
     use ros2_client::ParameterValue as P;
-    let options = dds::fixed_parameters("fql_sim", vec![
+    let options = dds::parameters("fql_sim", vec![
         ("env", P::String(opts.task.to_string())),
         ("mode", P::String(opts.mode.name().into())),
         ("seed", P::Integer(opts.seed as i64)),
         ("rate_hz", P::Double(rate)),
         ("action_timeout", P::Double(opts.action_timeout)),
         ("republish", P::Double(opts.republish)),
-    ]);
+    ], Vec::new());
     let mut node = dds::node(&context, &opts.namespace, "fql_sim", options)?;
     let obs_pub = dds::publisher::<Observation>(&mut node, &topics.observation)?;
     let joints_pub = dds::publisher::<JointState>(&mut node, &topics.joint_states)?;
     let action_sub = dds::subscription::<Action>(&mut node, &topics.action)?;
+    let diagnostics_pub = dds::publisher::<crate::msgs::DiagnosticArray>(&mut node, super::diagnostics::TOPIC)?;
     let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
     tracing::info!(task = %opts.task, mode = opts.mode.name(), seed = opts.seed, session, rate, "fql_sim up: {} <- {}", topics.observation, topics.action);
     ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_sim up: {} in {} mode", opts.task, opts.mode.name());
@@ -260,6 +296,15 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     let timeout = Duration::from_secs_f64(opts.action_timeout);
     let mut last_answer = Instant::now();
     let mut actions = Box::pin(action_sub.async_stream());
+    let mut diagnostics_every = tokio::time::interval(super::diagnostics::PERIOD);
+    let mut diagnosis = Diagnosis {
+        name: format!("{}/fql_sim", dds::normalise_namespace(&opts.namespace)?),
+        mode: opts.mode,
+        action_timeout: opts.action_timeout,
+        refused: Default::default(),
+        clipped: Default::default(),
+        timeouts: Default::default(),
+    };
     while opts.max_steps.is_none_or(|m| core.stats.steps < m) {
         tokio::select! {
             _ = &mut stop => break,
@@ -285,6 +330,11 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
                     }
                 }
                 None => break,
+            },
+            _ = diagnostics_every.tick() => {
+                let report = diagnosis.report(&core.stats, last_answer.elapsed());
+                recorder.write(super::diagnostics::TOPIC, &report, report.header.stamp);
+                let _ = diagnostics_pub.publish(report);
             },
             _ = ticker.tick() => match opts.mode {
                 Mode::Lockstep => if last_answer.elapsed() >= period {
@@ -317,12 +367,13 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
             },
         }
     }
-    tracing::info!(stats = ?core.stats, decode_errors, "fql_sim stopping");
+    tracing::info!(decode_errors, "fql_sim stopping: {}", core.stats);
     recorder.finish();
     drop(actions);
     drop(action_sub);
     drop(obs_pub);
     drop(joints_pub);
+    drop(diagnostics_pub);
     // Dropping the node stops its spinner.
     drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;

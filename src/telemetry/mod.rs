@@ -6,7 +6,7 @@ pub mod viewer;
 
 use serde::{Deserialize, Serialize};
 
-/// The friction-angle diagnostic of one evaluation (spec §8): mean absolute gaps between `Q1` and the true
+/// The friction-angle diagnostic of one evaluation (algorithm §8): mean absolute gaps between `Q1` and the true
 /// discounted returns, of the policy's action (`e_h`) and of its critic-chosen background vector (`e_b`),
 /// and `theta = atan2(e_b, e_h)` in radians.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

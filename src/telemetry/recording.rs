@@ -65,9 +65,83 @@ impl RecordingInfo {
     }
 }
 
-/// An MCAP file being written.
+/// A rosbag2 bag directory being written around the MCAP file: its `metadata.yaml` counts what the file
+/// holds, as `ros2 bag info` shows it and `ros2 bag play` and other bag readers need it.
+struct Bag {
+    dir: PathBuf,
+    file_name: String,
+    /// Per topic: its type and message count.
+    topics: BTreeMap<String, (String, u64)>,
+    first_ns: Option<u64>,
+    last_ns: u64,
+}
+
+/// The name of the metadata file of a rosbag2 bag directory.
+pub const BAG_METADATA: &str = "metadata.yaml";
+
+/// The QoS every topic is offered with (ROS 2's default: reliable, volatile, keep-last 10; infinite
+/// durations), as rosbag2 writes it: the list `metadata.yaml` gives each topic, and the `offered_qos_profiles`
+/// metadata of each MCAP channel (which bag readers match against the metadata).
+const OFFERED_QOS: &str = "- history: 1
+  depth: 10
+  reliability: 1
+  durability: 2
+  deadline:
+    sec: 9223372036
+    nsec: 854775807
+  lifespan:
+    sec: 9223372036
+    nsec: 854775807
+  liveliness: 1
+  liveliness_lease_duration:
+    sec: 9223372036
+    nsec: 854775807
+  avoid_ros_namespace_conventions: false
+";
+
+impl Bag {
+    fn add(&mut self, topic: &str, type_name: &str, log_time: u64) {
+        self.topics.entry(topic.to_string()).or_insert_with(|| (type_name.to_string(), 0)).1 += 1;
+        self.first_ns.get_or_insert(log_time);
+        self.last_ns = self.last_ns.max(log_time);
+    }
+
+    /// `metadata.yaml` in rosbag2's version 9 (Jazzy) layout.
+    fn metadata(&self) -> String {
+        let start = self.first_ns.unwrap_or(0);
+        let duration = self.last_ns.saturating_sub(start);
+        let count: u64 = self.topics.values().map(|(_, n)| n).sum();
+        let mut y = String::from("rosbag2_bagfile_information:\n  version: 9\n  storage_identifier: mcap\n");
+        y += &format!("  duration:\n    nanoseconds: {duration}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n  message_count: {count}\n");
+        y += "  topics_with_message_count:\n";
+        for (topic, (type_name, n)) in &self.topics {
+            y += &format!("    - topic_metadata:\n        name: \"{topic}\"\n        type: \"{type_name}\"\n        serialization_format: cdr\n");
+            y += "        offered_qos_profiles:\n";
+            y += &OFFERED_QOS.lines().map(|l| format!("          {l}\n")).collect::<String>();
+            y += &format!("        type_description_hash: \"\"\n      message_count: {n}\n");
+        }
+        y += "  compression_format: \"\"\n  compression_mode: \"\"\n";
+        y += &format!("  relative_file_paths:\n    - \"{}\"\n", self.file_name);
+        y += &format!("  files:\n    - path: \"{}\"\n      starting_time:\n        nanoseconds_since_epoch: {start}\n      duration:\n        nanoseconds: {duration}\n      message_count: {count}\n", self.file_name);
+        y += &format!("  custom_data: ~\n  ros_distro: {}\n", crate::nodes::ROS_DISTRO);
+        y
+    }
+
+    fn write_metadata(&self) -> std::io::Result<()> {
+        crate::atomic_file::write_atomically(&self.dir.join(BAG_METADATA), self.metadata().as_bytes())
+    }
+}
+
+/// Whether `path` names a rosbag2 bag directory rather than one MCAP file: a recording path ending in `.mcap`
+/// is a file, any other is a bag directory.
+pub fn is_bag(path: &Path) -> bool {
+    path.extension().is_none_or(|e| e != "mcap")
+}
+
+/// An MCAP file being written, alone or as the storage of a rosbag2 bag directory.
 pub struct Recorder {
     path: PathBuf,
+    bag: Option<Bag>,
     writer: Option<mcap::Writer<BufWriter<File>>>,
     info: RecordingInfo,
     channels: HashMap<String, u16>,
@@ -86,7 +160,24 @@ impl Recorder {
         Recorder::create_chunked(path, info, CHUNK_SIZE)
     }
 
+    /// Records to `path`: an MCAP file if it ends in `.mcap`, else a rosbag2 bag directory (which must not
+    /// exist yet, as with `ros2 bag record -o`).
     fn create_chunked(path: &Path, info: RecordingInfo, chunk_size: u64) -> Result<Recorder, RecordingError> {
+        let create_err = |source| RecordingError::Create { path: path.into(), source };
+        let (bag, path) = if is_bag(path) {
+            if path.exists() {
+                return Err(create_err(std::io::Error::new(std::io::ErrorKind::AlreadyExists, "a bag directory must not exist yet")));
+            }
+            std::fs::create_dir_all(path).map_err(create_err)?;
+            let name = path.file_name().map_or("bag".into(), |n| n.to_string_lossy().into_owned());
+            let file_name = format!("{name}_0.mcap");
+            let bag = Bag { dir: path.to_path_buf(), file_name: file_name.clone(), topics: BTreeMap::new(), first_ns: None, last_ns: 0 };
+            bag.write_metadata().map_err(create_err)?;
+            (Some(bag), path.join(file_name))
+        } else {
+            (None, path.to_path_buf())
+        };
+        let path = path.as_path();
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|source| RecordingError::Create { path: path.into(), source })?;
         }
@@ -102,6 +193,7 @@ impl Recorder {
         writer.write_metadata(&mcap::records::Metadata { name: "fql".into(), metadata: info.to_map() }).map_err(mcap_err)?;
         Ok(Recorder {
             path: path.into(),
+            bag,
             writer: Some(writer),
             info,
             channels: HashMap::new(),
@@ -136,7 +228,8 @@ impl Recorder {
                 id
             }
         };
-        let metadata = if T::NAME == Observation::NAME { self.info.to_map() } else { BTreeMap::new() };
+        let mut metadata = if T::NAME == Observation::NAME { self.info.to_map() } else { BTreeMap::new() };
+        metadata.insert("offered_qos_profiles".to_string(), OFFERED_QOS.to_string());
         let id = writer.add_channel(schema, topic, "cdr", &metadata).map_err(mcap_err)?;
         self.channels.insert(topic.to_string(), id);
         Ok(id)
@@ -146,14 +239,22 @@ impl Recorder {
     pub fn write<T: RosType + Serialize>(&mut self, topic: &str, msg: &T, publish_time_ns: u64) -> Result<(), RecordingError> {
         let channel_id = self.channel::<T>(topic)?;
         self.sequence = self.sequence.wrapping_add(1);
-        let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: now_ns(), publish_time: publish_time_ns };
+        let log_time = now_ns();
+        let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time, publish_time: publish_time_ns };
         let path = self.path.clone();
         let mcap_err = |source| RecordingError::Mcap { path: path.clone(), source };
         let writer = self.writer.as_mut().expect("open until finished");
         writer.write_to_known_channel(&header, &to_cdr(msg)).map_err(mcap_err)?;
         self.messages += 1;
+        if let Some(bag) = &mut self.bag {
+            bag.add(topic, &T::type_name(), log_time);
+        }
         if self.last_flush.elapsed() >= FLUSH_EVERY {
             writer.flush().map_err(mcap_err)?;
+            // The metadata follows the flushed chunks, so a killed recorder leaves a bag that opens.
+            if let Some(bag) = &self.bag {
+                bag.write_metadata().map_err(|source| RecordingError::Create { path: bag.dir.clone(), source })?;
+            }
             self.last_flush = Instant::now();
         }
         Ok(())
@@ -167,7 +268,13 @@ impl Recorder {
     fn close(&mut self) -> Result<(), RecordingError> {
         if let Some(mut w) = self.writer.take() {
             w.finish().map_err(|source| RecordingError::Mcap { path: self.path.clone(), source })?;
-            tracing::info!("recorded {} messages to {}", self.messages, self.path.display());
+            match &self.bag {
+                Some(bag) => {
+                    bag.write_metadata().map_err(|source| RecordingError::Create { path: bag.dir.clone(), source })?;
+                    tracing::info!("recorded {} messages to the bag {}", self.messages, bag.dir.display());
+                }
+                None => tracing::info!("recorded {} messages to {}", self.messages, self.path.display()),
+            }
         }
         Ok(())
     }
@@ -270,9 +377,29 @@ pub enum Recorded1 {
 /// Reads every FQL observation and action of an MCAP file: complete files through their chunks, files of a
 /// killed writer up to the last complete chunk. Other topics are skipped; a message that does not decode is
 /// an error naming it.
+/// A rosbag2 bag directory is read through its MCAP file.
 pub fn read(path: &Path) -> Result<Recorded, RecordingError> {
+    let path = &bag_storage(path)?;
     let bytes = std::fs::read(path).map_err(|source| RecordingError::Read { path: path.into(), source })?;
     read_bytes(&bytes, path)
+}
+
+/// The MCAP file of a recording: the path itself, or the one MCAP file of a bag directory.
+fn bag_storage(path: &Path) -> Result<PathBuf, RecordingError> {
+    if !path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    let read_err = |source| RecordingError::Read { path: path.into(), source };
+    let mut files: Vec<PathBuf> = std::fs::read_dir(path).map_err(read_err)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    match files.as_slice() {
+        [one] => Ok(one.clone()),
+        [] => Err(RecordingError::Invalid { path: path.into(), message: "is a directory without an MCAP file (not a bag)".into() }),
+        _ => Err(RecordingError::Invalid { path: path.into(), message: format!("holds {} MCAP files; split bags are not read", files.len()) }),
+    }
 }
 
 /// The largest chunk this reader decompresses: a bound on memory that a lying size field cannot move (the

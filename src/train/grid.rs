@@ -114,7 +114,37 @@ pub struct RunStatus {
     pub last_eval: Option<(u64, f64)>,
     /// Seconds to the grid's steps at the last logged rate.
     pub eta_s: Option<f64>,
+    /// A process is training it now (its progress file is fresh).
+    pub running: bool,
 }
+
+impl RunStatus {
+    /// The run's name (its directory's).
+    pub fn name(&self) -> String {
+        self.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    }
+
+    /// `done`, `running`, `partial` (stopped short of the grid's steps) or `missing`.
+    pub fn state_name(&self) -> &'static str {
+        match self.state {
+            RunState::Done => "done",
+            _ if self.running => "running",
+            RunState::Partial(_) => "partial",
+            RunState::Missing => "missing",
+        }
+    }
+
+    /// One line: steps, steps/s, last evaluation, ETA.
+    pub fn line(&self, total: u64) -> String {
+        let sps = self.steps_per_s.map_or("-".into(), |v| format!("{v:.1}"));
+        let eval = self.last_eval.map_or("-".into(), |(st, m)| format!("{m:.1} at {st}"));
+        let eta = self.eta_s.map_or("-".into(), |e| super::progress::clock(Duration::from_secs_f64(e)));
+        format!("{:<28} {:>8} {:>8}/{total} {sps:>7} steps/s  eval {eval:<18} ETA {eta}", self.name(), self.state_name(), self.step)
+    }
+}
+
+/// A progress file older than this is a run no process is training.
+const STALE_AFTER_S: f64 = 30.0;
 
 fn last_json_line(path: &Path) -> Option<serde_json::Value> {
     let text = std::fs::read_to_string(path).ok()?;
@@ -132,11 +162,18 @@ pub fn status(grid: &Grid, out: &Path) -> Result<Vec<RunStatus>> {
             let step = losses.as_ref().and_then(|v| v.get("step")?.as_u64()).unwrap_or(0).max(checkpointed_step(&r.dir).unwrap_or(0));
             let steps_per_s = losses.as_ref().and_then(|v| v.get("steps_per_s")?.as_f64()).filter(|s| *s > 0.0);
             let last_eval = last_json_line(&r.dir.join("evaluations.jsonl")).and_then(|v| Some((v.get("step")?.as_u64()?, v.get("mean")?.as_f64()?)));
+            // The progress file of a run being trained is fresher than its logs.
+            let live = super::progress::ProgressFile::load(&r.dir.join(super::progress::PROGRESS_FILE)).filter(|p| p.step >= step);
+            let running = state != RunState::Done && live.as_ref().is_some_and(|p| p.age_s() < STALE_AFTER_S);
+            let (step, steps_per_s) = match &live {
+                Some(p) => (p.step, Some(p.steps_per_s).filter(|s| *s > 0.0)),
+                None => (step, steps_per_s),
+            };
             let eta_s = match state {
                 RunState::Done => Some(0.0),
                 _ => steps_per_s.map(|s| grid.steps.saturating_sub(step) as f64 / s),
             };
-            RunStatus { dir: r.dir, state, step, steps_per_s, last_eval, eta_s }
+            RunStatus { dir: r.dir, state, step, steps_per_s, last_eval, eta_s, running }
         })
         .collect())
 }
@@ -158,7 +195,9 @@ pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
     queue.reverse();
     let mut running: Vec<(GridRun, Child)> = Vec::new();
     let mut failed = Vec::new();
+    let mut lines = ProgressLines::new();
     while !queue.is_empty() || !running.is_empty() {
+        lines.show(grid, out, running.iter().map(|(r, _)| r));
         while running.len() < jobs.max(1) {
             let Some(r) = queue.pop() else { break };
             let child = start(exe, grid, &r)?;
@@ -181,10 +220,55 @@ pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
             }
         }
     }
+    lines.clear();
     if !failed.is_empty() {
         bail!("{} run(s) failed: {failed:?}", failed.len());
     }
     Ok(())
+}
+
+/// One progress line per running run: redrawn in place on a terminal, logged every minute otherwise.
+struct ProgressLines {
+    bars: Option<(indicatif::MultiProgress, Vec<indicatif::ProgressBar>)>,
+    last: Option<std::time::Instant>,
+}
+
+impl ProgressLines {
+    fn new() -> ProgressLines {
+        let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+        ProgressLines { bars: terminal.then(|| (indicatif::MultiProgress::new(), Vec::new())), last: None }
+    }
+
+    fn show<'a>(&mut self, grid: &Grid, out: &Path, running: impl Iterator<Item = &'a GridRun>) {
+        let every = if self.bars.is_some() { Duration::from_secs(1) } else { Duration::from_secs(60) };
+        if self.last.is_some_and(|t| t.elapsed() < every) {
+            return;
+        }
+        self.last = Some(std::time::Instant::now());
+        let dirs: Vec<&Path> = running.map(|r| r.dir.as_path()).collect();
+        let Ok(all) = status(grid, out) else { return };
+        let lines: Vec<String> = all.iter().filter(|s| dirs.contains(&s.dir.as_path())).map(|s| s.line(grid.steps)).collect();
+        match &mut self.bars {
+            Some((multi, bars)) => {
+                while bars.len() < lines.len() {
+                    let bar = multi.add(indicatif::ProgressBar::new_spinner());
+                    bar.set_style(indicatif::ProgressStyle::with_template("{msg}").expect("template"));
+                    bars.push(bar);
+                }
+                for (i, bar) in bars.iter().enumerate() {
+                    bar.set_message(lines.get(i).cloned().unwrap_or_default());
+                }
+            }
+            None => lines.iter().for_each(|l| tracing::info!("{l}")),
+        }
+    }
+
+    fn clear(&mut self) {
+        if let Some((multi, bars)) = &self.bars {
+            bars.iter().for_each(|b| b.finish_and_clear());
+            let _ = multi.clear();
+        }
+    }
 }
 
 fn start(exe: &Path, grid: &Grid, r: &GridRun) -> Result<Child> {

@@ -6,5 +6,6 @@ pub mod checkpoint;
 pub mod evaluate;
 pub mod grid;
 pub mod offline;
+pub mod progress;
 pub mod report;
 pub mod run;

@@ -1,4 +1,4 @@
-//! `fql report`: the paper's Step / Seed / Final metrics (spec §7) over runs, and learning-curve plots.
+//! `fql report`: the paper's Step / Seed / Final metrics (algorithm §7) over runs, and learning-curve plots.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -12,6 +12,14 @@ pub struct RunData {
     pub dir: PathBuf,
     pub info: RunInfo,
     pub evaluations: Vec<Evaluation>,
+    /// The step of its latest checkpoint: short of `info.steps`, the run is still going (or was stopped).
+    pub checkpointed: u64,
+}
+
+impl RunData {
+    pub fn complete(&self) -> bool {
+        self.checkpointed >= self.info.steps
+    }
 }
 
 pub fn load_run(dir: &Path) -> Result<RunData> {
@@ -27,7 +35,8 @@ pub fn load_run(dir: &Path) -> Result<RunData> {
             Err(e) => bail!("{} line {}: {e}", evals_path.display(), i + 1),
         }
     }
-    Ok(RunData { dir: dir.to_path_buf(), info, evaluations })
+    let checkpointed = super::grid::checkpointed_step(dir).unwrap_or(0);
+    Ok(RunData { dir: dir.to_path_buf(), info, evaluations, checkpointed })
 }
 
 /// Mean and sample standard deviation (ddof 1; 0 for a single value).
@@ -68,6 +77,8 @@ pub struct Summary {
     pub seed: MeanStd,
     /// Of each seed's last evaluation.
     pub final_: MeanStd,
+    /// The runs short of their steps (`seed N at step S of T`): a partial grid's numbers, not a result.
+    pub partial: Vec<String>,
 }
 
 /// Groups runs by task and algorithm and computes Step / Seed / Final on the evaluation steps all seeds share.
@@ -78,6 +89,13 @@ pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
     }
     let mut out = Vec::new();
     for ((task, algo), group) in groups {
+        let partial: Vec<String> = group.iter().filter(|r| !r.complete())
+            .map(|r| format!("seed {} at step {} of {}", r.info.seed, r.checkpointed, r.info.steps)).collect();
+        // A run that has not evaluated yet has nothing to add; it is listed as partial.
+        let group: Vec<&RunData> = group.into_iter().filter(|r| !r.evaluations.is_empty() || r.complete()).collect();
+        if group.is_empty() {
+            continue;
+        }
         let mut steps: Vec<u64> = group[0].evaluations.iter().map(|e| e.step).collect();
         for r in &group[1..] {
             steps.retain(|s| r.evaluations.iter().any(|e| e.step == *s));
@@ -101,19 +119,28 @@ pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
             curve,
             task,
             algo,
+            partial,
         });
     }
     Ok(out)
 }
 
-/// The summaries as a Markdown table in the layout of the paper's Table 3.
+/// The summaries as a Markdown table in the layout of the paper's Table 3. A row with runs still going is
+/// marked `(partial)`, and a note under the table says where each of them stands.
 pub fn table(summaries: &[Summary]) -> String {
     let mut s = String::from("| task | algorithm | seeds | steps | Step | Seed | Final |\n|---|---|---|---|---|---|---|\n");
     for m in summaries {
+        let mark = if m.partial.is_empty() { "" } else { " (partial)" };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} (at {}) | {} | {} |\n",
+            "| {} | {}{mark} | {} | {} | {} (at {}) | {} | {} |\n",
             m.task, m.algo, m.seeds.len(), m.steps.last().copied().unwrap_or(0), m.step, m.step_at, m.seed, m.final_
         ));
+    }
+    for m in summaries.iter().filter(|m| !m.partial.is_empty()) {
+        s.push_str(&format!("\n(partial) {} / {}: still going or stopped short: {}.", m.task, m.algo, m.partial.join(", ")));
+    }
+    if summaries.iter().any(|m| !m.partial.is_empty()) {
+        s.push('\n');
     }
     s
 }
@@ -194,6 +221,26 @@ mod tests {
             .map(|&(step, mean)| serde_json::to_string(&Evaluation { step, mean, returns: vec![mean], friction: None }).unwrap() + "\n")
             .collect();
         std::fs::write(dir.join("evaluations.jsonl"), lines).unwrap();
+        // Checkpointed at its last evaluation, as `fql train` leaves it.
+        let last = means.last().map_or(0, |m| m.0);
+        std::fs::create_dir_all(dir.join("checkpoint")).unwrap();
+        std::fs::write(dir.join("checkpoint/LATEST"), format!("step-{last:010}")).unwrap();
+    }
+
+    #[test]
+    fn a_partial_grid_is_reported_with_its_runs_still_going_marked() {
+        let d = tempfile::tempdir().unwrap();
+        run(&d.path().join("a"), 0, &[(10_000, 100.0), (20_000, 300.0), (30_000, 200.0)]);
+        run(&d.path().join("b"), 1, &[(10_000, 200.0), (20_000, 100.0)]);
+        run(&d.path().join("c"), 2, &[]);
+        let runs: Vec<RunData> = ["a", "b", "c"].iter().map(|n| load_run(&d.path().join(n)).unwrap()).collect();
+        assert!(runs[0].complete() && !runs[1].complete());
+        let s = summarize(&runs).unwrap();
+        // The shared steps of the two that have evaluated; the third is listed, not averaged.
+        assert_eq!((s[0].seeds.len(), *s[0].steps.last().unwrap()), (2, 20_000));
+        let t = table(&s);
+        assert!(t.contains("| Hopper-v4 | fql (partial) | 2 | 20000 |"), "{t}");
+        assert!(t.contains("seed 1 at step 20000 of 30000, seed 2 at step 0 of 30000"), "{t}");
     }
 
     #[test]

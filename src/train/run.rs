@@ -21,7 +21,8 @@ use crate::telemetry::Friction;
 
 use super::agent::{to_f32, Decision, OnlineAgent};
 use super::checkpoint::{self, Header};
-use super::evaluate::{episode_seed, evaluate_watched, friction, Watch};
+use super::evaluate::{evaluate_watched, friction, Watch};
+use crate::envs::seeds::episode_seed;
 
 /// What a run is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -59,7 +60,7 @@ pub struct Evaluation {
     pub step: u64,
     pub mean: f64,
     pub returns: Vec<f64>,
-    /// The friction-angle diagnostic (spec §8), where the run measures it.
+    /// The friction-angle diagnostic (algorithm §8), where the run measures it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub friction: Option<Friction>,
 }
@@ -341,7 +342,7 @@ impl<'e> Run<'e> {
         Ok(())
     }
 
-    /// The evaluation of spec §7 at the current step, with the friction diagnostic where the config asks
+    /// The evaluation of algorithm §7 at the current step, with the friction diagnostic where the config asks
     /// for it, drawing the robot for the viewer.
     fn evaluate(&mut self) -> Result<Evaluation> {
         let n = self.agent.env_steps;
@@ -646,9 +647,9 @@ fn restore_loaded(loaded: &checkpoint::Loaded, spec: &crate::envs::TaskSpec, pre
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bench::RandomPolicy;
+    use crate::envs::RandomPolicy;
     use crate::envs::point::PointReach;
-    use crate::train::evaluate::EVAL_SEED_BASE;
+    use crate::envs::seeds::EVAL_SEED_BASE;
 
     const EPISODE: usize = 25;
 

@@ -27,7 +27,7 @@ pub fn reference_python() -> &'static Path {
 /// mcap-ros2-support): the repository's `.venv-readers`, created here if it is missing.
 pub fn readers_python() -> &'static Path {
     static PYTHON: OnceLock<PathBuf> = OnceLock::new();
-    PYTHON.get_or_init(|| venv_python(".venv-readers", "readers-requirements.txt", "import rerun, mcap_ros2"))
+    PYTHON.get_or_init(|| venv_python(".venv-readers", "readers-requirements.txt", "import rerun, mcap_ros2, rosbags"))
 }
 
 fn venv_python(dir: &str, requirements: &str, probe: &str) -> PathBuf {

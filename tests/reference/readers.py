@@ -5,6 +5,9 @@
   readers.py mcap PATH [TOPIC]  one JSON object: the channels (topic, schema name and encoding, message
                                 encoding), every decoded message of TOPIC (all topics if none), and the error
                                 that ended reading early, if any (a file cut off by a crash)
+  readers.py bag DIR            one JSON object: a rosbag2 bag directory as `rosbags` (an independent rosbag2
+                                reader) opens it: per topic its type, the count the metadata gives and the
+                                number of messages decoded, the bag's totals, and the first error, if any
 """
 import json
 import sys
@@ -68,5 +71,26 @@ def read(reader, topic, channels, messages):
                          "message": plain(decoded)})
 
 
+def bag(path):
+    from pathlib import Path
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    out = {"topics": {}, "error": None}
+    try:
+        # The standard types come from rosbags' Jazzy store; fql_msgs' from the definitions in the bag.
+        with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+            for c in reader.connections:
+                out["topics"][c.topic] = {"type": c.msgtype, "metadata_count": c.msgcount, "decoded": 0}
+            for connection, _, raw in reader.messages():
+                reader.deserialize(raw, connection.msgtype)
+                out["topics"][connection.topic]["decoded"] += 1
+            out["message_count"] = reader.message_count
+            out["duration_ns"] = reader.duration
+    except Exception as e:
+        out["error"] = f"{type(e).__name__}: {e}"
+    print(json.dumps(out))
+
+
 if __name__ == "__main__":
-    {"rrd": rrd, "mcap": mcap}[sys.argv[1]](*sys.argv[2:])
+    {"rrd": rrd, "mcap": mcap, "bag": bag}[sys.argv[1]](*sys.argv[2:])

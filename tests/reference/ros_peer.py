@@ -2,6 +2,11 @@
 
   ros_peer.py echo SECONDS    subscribe like `ros2 topic echo` to /fql/observation, /fql/action, /joint_states
   ros_peer.py drive STEPS     answer fql_sim's lockstep observations with actions of rclpy's own
+  ros_peer.py use SECONDS COMMAND_TOPIC
+                              use a served policy as a robot stack would: its ros2_control commands, the
+                              /fql/get_action service beside the topic path, /diagnostics, its parameters
+  ros_peer.py set-checkpoint PATH
+                              `ros2 param set /fql_agent checkpoint PATH`, then one get_action call
 """
 import json
 import sys
@@ -94,7 +99,93 @@ def drive(steps):
     print(json.dumps({"sent": sent, "last_episode": last.episode if last else None, "last_step": last.step if last else None}))
 
 
+def call(node, client, request, timeout=5.0):
+    future = client.call_async(request)
+    end = time.time() + timeout
+    while not future.done() and time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.02)
+    return future.result() if future.done() else None
+
+
+def get_action(node, observation):
+    from fql_msgs.srv import GetAction
+    client = node.create_client(GetAction, "/fql/get_action")
+    if not client.wait_for_service(timeout_sec=10.0):
+        return None
+    request = GetAction.Request()
+    request.observation = [float(x) for x in observation]
+    return call(node, client, request)
+
+
+def use(seconds, command_topic):
+    from std_msgs.msg import Float64MultiArray
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rcl_interfaces.srv import GetParameters
+    node = Node("fql_policy_user")
+    seen = {"observation": [], "action": [], "command": [], "diagnostics": []}
+    node.create_subscription(Observation, "/fql/observation", lambda m: seen["observation"].append(m), QOS)
+    node.create_subscription(Action, "/fql/action", lambda m: seen["action"].append(m), QOS)
+    node.create_subscription(Float64MultiArray, command_topic, lambda m: seen["command"].append(m), QOS)
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: seen["diagnostics"].append(m), QOS)
+    end = time.time() + seconds
+    while time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    observations = {tuple(stamp(o.header)): list(o.observation) for o in seen["observation"]}
+    # The service beside the topic path: the same observation gets the same action.
+    answered = [(observations[tuple(stamp(a.header))], list(a.action), a.q) for a in seen["action"] if tuple(stamp(a.header)) in observations]
+    same = []
+    for obs, action, q in answered[:5]:
+        r = get_action(node, obs)
+        same.append(r is not None and r.success and list(r.action) == action and r.q == q)
+    last = get_action(node, answered[0][0]) if answered else None
+    short = get_action(node, [1.0, 2.0])
+    nan = get_action(node, [float("nan")] * len(answered[0][0])) if answered else None
+    client = node.create_client(GetParameters, "/fql_agent/get_parameters")
+    names = None
+    if client.wait_for_service(timeout_sec=5.0):
+        request = GetParameters.Request()
+        request.names = ["actuator_names", "command_topic"]
+        r = call(node, client, request)
+        names = [list(r.values[0].string_array_value), r.values[1].string_value] if r else None
+    # The topics went on arriving during the calls: compare what has arrived by now.
+    actions = {tuple(a.action) for a in seen["action"]}
+    statuses = [s for d in seen["diagnostics"] for s in d.status]
+    by_node = {}
+    for s in statuses:
+        by_node.setdefault(s.hardware_id, []).append({"name": s.name, "level": int.from_bytes(s.level, "little") if isinstance(s.level, bytes) else int(s.level),
+                                                      "message": s.message, "keys": [kv.key for kv in s.values],
+                                                      "values": {kv.key: kv.value for kv in s.values}})
+    print(json.dumps({
+        "commands": len(seen["command"]),
+        "command_sizes": sorted({len(c.data) for c in seen["command"]}),
+        "commands_that_are_actions": sum(tuple(c.data) in actions for c in seen["command"]),
+        "actions": len(seen["action"]),
+        "get_action_same_as_topic": same,
+        "model_step": last.model_step if last else None,
+        "short_request": [short.success, short.message] if short else None,
+        "nan_request": [nan.success, nan.message] if nan else None,
+        "parameters": names,
+        "diagnostics": by_node,
+    }))
+
+
+def set_checkpoint(path):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    node = Node("fql_param_setter")
+    client = node.create_client(SetParameters, "/fql_agent/set_parameters")
+    result = None
+    if client.wait_for_service(timeout_sec=10.0):
+        request = SetParameters.Request()
+        request.parameters = [Parameter(name="checkpoint", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=path))]
+        r = call(node, client, request, timeout=30.0)
+        result = [r.results[0].successful, r.results[0].reason] if r else None
+    print(json.dumps({"result": result}))
+
+
 if __name__ == "__main__":
     rclpy.init()
-    {"echo": lambda a: echo(float(a)), "drive": lambda a: drive(int(a))}[sys.argv[1]](sys.argv[2])
+    modes = {"echo": lambda a: echo(float(a[0])), "drive": lambda a: drive(int(a[0])), "use": lambda a: use(float(a[0]), a[1]),
+             "set-checkpoint": lambda a: set_checkpoint(a[0])}
+    modes[sys.argv[1]](sys.argv[2:])
     rclpy.shutdown()

@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 venv="$(realpath -m "${1:-.venv-ros}")"
 say() { echo "ros_setup: $*" >&2; }
-if ! "$venv/bin/python" -c "import rclpy" 2>/dev/null; then
+if ! "$venv/bin/python" -c "import rclpy, diagnostic_msgs" 2>/dev/null; then
   say "creating $venv"
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet --disable-pip-version-check -r tests/reference/ros-requirements.txt >&2
@@ -21,7 +21,7 @@ if ! "$venv/bin/python" -c "import rclpy" 2>/dev/null; then
 fi
 install="$venv/fql_msgs"
 stamp="$install/.built-from"
-want="$(cat msg/package.xml msg/CMakeLists.txt msg/msg/*.msg | sha256sum | cut -d' ' -f1)"
+want="$(cat msg/package.xml msg/CMakeLists.txt msg/msg/*.msg msg/srv/*.srv | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   say "building fql_msgs into $install"
   build="$(mktemp -d)"

@@ -1,0 +1,76 @@
+//! The model a serving agent acts with, and how it changes while the node runs: `ros2 param set /fql_agent
+//! checkpoint PATH` switches to another checkpoint, and `--follow` picks up each new generation a training run
+//! saves. A new model is loaded and checked beside the one serving, and swapped in between two requests; one
+//! that does not fit (another task, algorithm or size, or a corrupt file) is refused and the old one serves on.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+use crate::agent::matmul::PrecisionSetting;
+use crate::agent::Algo;
+use crate::envs::TaskSpec;
+use crate::train::agent::OnlineAgent;
+use crate::train::checkpoint;
+
+/// A loaded model and the generation it came from.
+pub struct Model {
+    pub agent: OnlineAgent,
+    pub algo: Algo,
+    /// The checkpoint generation (`.../checkpoint/step-N`).
+    pub generation: PathBuf,
+}
+
+/// What a serving node needs to load a model that fits it.
+#[derive(Debug, Clone)]
+pub struct ModelRules {
+    pub spec: TaskSpec,
+    /// The algorithm being served (none: whichever the first model holds).
+    pub algo: Option<Algo>,
+    pub precision: Option<PrecisionSetting>,
+}
+
+impl ModelRules {
+    /// Loads `path` (a generation, a checkpoint directory or a run directory), refusing a model that does not
+    /// fit the task, the sizes or the algorithm being served.
+    pub fn load(&self, path: &Path) -> Result<Model> {
+        let generation = checkpoint::resolve(path)?;
+        let (agent, _, algo) = crate::train::run::restore_agent_in(&generation, &self.spec, self.precision)?;
+        if let Some(serving) = self.algo {
+            anyhow::ensure!(algo == serving, "{} holds a {algo} model; this node serves {serving}", generation.display());
+        }
+        Ok(Model { agent, algo, generation })
+    }
+}
+
+/// `--follow`: the generation that `LATEST` names under a run or checkpoint directory, when it changes.
+#[derive(Debug)]
+pub struct Follow {
+    path: PathBuf,
+    current: PathBuf,
+}
+
+impl Follow {
+    /// Follows `path` from the generation `current` on; refuses a path with no `LATEST` to follow.
+    pub fn new(path: &Path, current: &Path) -> Result<Follow> {
+        let followable = path.join("LATEST").is_file() || path.join("checkpoint").join("LATEST").is_file();
+        anyhow::ensure!(followable, "--follow needs a run directory or a checkpoint directory (one with LATEST), not the single generation {}", path.display());
+        Ok(Follow { path: path.to_path_buf(), current: current.to_path_buf() })
+    }
+
+    /// The newest generation if it is not the current one. A `LATEST` being replaced reads as the old or the
+    /// new name (it is renamed into place), never as half of one.
+    pub fn newer(&self) -> Option<PathBuf> {
+        checkpoint::resolve(&self.path).ok().filter(|g| *g != self.current)
+    }
+
+    /// Marks `generation` as the one now served (or refused: it is not tried again until `LATEST` moves on).
+    pub fn settle(&mut self, generation: PathBuf) {
+        self.current = generation;
+    }
+}
+
+/// Loads `path` as [`ModelRules::load`] does, with the path in the error.
+pub fn load_with_context(rules: &ModelRules, path: &Path) -> Result<Model> {
+    rules.load(path).with_context(|| format!("cannot serve {}", path.display()))
+}

@@ -1,0 +1,190 @@
+//! A training run's progress, as the person who started it wants to see it: on a terminal, a bar with the
+//! steps, steps/s, the last episode's return, the last evaluation, the elapsed time and the ETA, with each
+//! evaluation printed above it; off a terminal (a log file, a launch script's output), the same as one INFO
+//! line every few seconds and one per evaluation.
+
+use std::io::IsTerminal;
+use std::time::{Duration, Instant};
+
+use super::run::Progress;
+
+/// How often a line is logged off a terminal (`FQL_PROGRESS_EVERY` seconds overrides it).
+const LINE_EVERY: Duration = Duration::from_secs(5);
+
+pub struct Reporter {
+    bar: Option<indicatif::ProgressBar>,
+    total: Option<u64>,
+    started: Instant,
+    /// The step and time of the first update: the rate counts this process's steps only (a resumed run's
+    /// earlier steps took no time here).
+    first: Option<(u64, Instant)>,
+    last_line: Option<Instant>,
+    every: Duration,
+    last: Option<Progress>,
+    /// Where the progress is also kept as JSON for other processes to show (`fql bench learn`), and when.
+    file: Option<(std::path::PathBuf, Option<Instant>)>,
+}
+
+/// What [`Reporter::with_file`] writes: a run's progress as another process shows it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ProgressFile {
+    pub step: u64,
+    pub total: Option<u64>,
+    pub steps_per_s: f64,
+    pub last_return: Option<f64>,
+    pub last_eval: Option<f64>,
+    pub elapsed_s: f64,
+    pub eta_s: Option<f64>,
+    /// Seconds since the epoch when it was written: a stale file is a run no longer going.
+    pub written: f64,
+}
+
+/// The name of the progress file in a run directory.
+pub const PROGRESS_FILE: &str = "progress.json";
+
+/// How often the progress file is rewritten.
+const FILE_EVERY: Duration = Duration::from_secs(2);
+
+impl ProgressFile {
+    pub fn load(path: &std::path::Path) -> Option<ProgressFile> {
+        serde_json::from_slice(&std::fs::read(path).ok()?).ok()
+    }
+
+    /// Seconds since it was written.
+    pub fn age_s(&self) -> f64 {
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs_f64();
+        now - self.written
+    }
+}
+
+impl Reporter {
+    /// A reporter for a run that stops at `total` steps (none: until stopped), on stderr.
+    pub fn new(total: Option<u64>) -> Reporter {
+        Self::with_terminal(total, std::io::stderr().is_terminal())
+    }
+
+    fn with_terminal(total: Option<u64>, terminal: bool) -> Reporter {
+        let bar = terminal.then(|| {
+            let (bar, template) = match total {
+                Some(n) => (indicatif::ProgressBar::new(n), "{bar:30} {pos}/{len} {msg} | {elapsed_precise} elapsed, ETA {eta_precise}"),
+                None => (indicatif::ProgressBar::new_spinner(), "{spinner} {pos} steps {msg} | {elapsed_precise} elapsed"),
+            };
+            bar.set_style(indicatif::ProgressStyle::with_template(template).expect("progress template"));
+            bar
+        });
+        let every = std::env::var("FQL_PROGRESS_EVERY").ok().and_then(|v| v.parse::<f64>().ok()).filter(|s| *s > 0.0).map_or(LINE_EVERY, Duration::from_secs_f64);
+        Reporter { bar, total, started: Instant::now(), first: None, last_line: None, every, last: None, file: None }
+    }
+
+    /// Also keeps the progress in `path` (rewritten every few seconds and at the end).
+    pub fn with_file(mut self, path: std::path::PathBuf) -> Reporter {
+        self.file = Some((path, None));
+        self
+    }
+
+    fn write_file(&mut self, p: &Progress, rate: f64, force: bool) {
+        let elapsed_s = self.started.elapsed().as_secs_f64();
+        let total = self.total;
+        let Some((path, written)) = &mut self.file else { return };
+        if !force && written.is_some_and(|t| t.elapsed() < FILE_EVERY) {
+            return;
+        }
+        *written = Some(Instant::now());
+        let eta_s = total.filter(|_| rate > 0.0).map(|n| n.saturating_sub(p.step) as f64 / rate);
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs_f64();
+        let f = ProgressFile { step: p.step, total, steps_per_s: rate, last_return: p.last_return, last_eval: p.last_eval, elapsed_s, eta_s, written: now };
+        let json = serde_json::to_vec(&f).expect("progress serializes");
+        // Not fsynced: a file lost in a crash only shows an older step, and the next write replaces it.
+        let tmp = path.with_extension("json.partial");
+        if std::fs::write(&tmp, json).and_then(|()| std::fs::rename(&tmp, &*path)).is_err() {
+            tracing::debug!("cannot write {}", path.display());
+        }
+    }
+
+    /// Takes the progress after one environment step.
+    pub fn update(&mut self, p: &Progress) {
+        let now = Instant::now();
+        let (first_step, first_at) = *self.first.get_or_insert((p.step, now));
+        let rate = (p.step - first_step) as f64 / now.duration_since(first_at).as_secs_f64().max(1e-9);
+        let rate = if p.step > first_step { rate } else { p.steps_per_s };
+        if p.evaluated {
+            let line = format!("step {}: evaluation mean return {:.2} ({:.1} steps/s)", p.step, p.last_eval.unwrap_or(f64::NAN), rate);
+            match &self.bar {
+                Some(bar) => bar.suspend(|| eprintln!("{line}")),
+                None => tracing::info!("{line}"),
+            }
+        }
+        match &self.bar {
+            Some(bar) => {
+                if p.step % 100 == 0 || Some(p.step) == self.total || p.evaluated {
+                    bar.set_position(p.step);
+                    bar.set_message(format!("{:.0} steps/s | episode return {} | eval {}", rate, fmt(p.last_return), fmt(p.last_eval)));
+                }
+            }
+            None => {
+                if self.last_line.is_none_or(|t| now.duration_since(t) >= self.every) {
+                    tracing::info!("{}", self.line(p, rate));
+                    self.last_line = Some(now);
+                }
+            }
+        }
+        self.write_file(p, rate, p.evaluated);
+        self.last = Some(Progress { steps_per_s: rate, ..p.clone() });
+    }
+
+    /// One line of progress: steps (of the total), steps/s, last episode return and evaluation, elapsed, ETA.
+    fn line(&self, p: &Progress, rate: f64) -> String {
+        let steps = match self.total {
+            Some(n) => format!("step {}/{} ({:.0}%)", p.step, n, 100.0 * p.step as f64 / n.max(1) as f64),
+            None => format!("step {}", p.step),
+        };
+        let eta = match self.total {
+            Some(n) if rate > 0.0 => format!(", ETA {}", clock(Duration::from_secs_f64(n.saturating_sub(p.step) as f64 / rate))),
+            _ => String::new(),
+        };
+        format!("{steps}, {rate:.1} steps/s, episode return {}, eval {}, elapsed {}{eta}",
+            fmt(p.last_return), fmt(p.last_eval), clock(self.started.elapsed()))
+    }
+
+    /// Ends the bar (or logs the last line).
+    pub fn finish(&mut self) {
+        if let Some(p) = self.last.clone() {
+            self.write_file(&p, p.steps_per_s, true);
+        }
+        match &self.bar {
+            Some(bar) => bar.finish(),
+            None => {
+                if let Some(p) = self.last.take() {
+                    tracing::info!("{}", self.line(&p, p.steps_per_s));
+                }
+            }
+        }
+    }
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |v| format!("{v:.1}"))
+}
+
+/// `H:MM:SS`.
+pub fn clock(d: Duration) -> String {
+    let s = d.as_secs();
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_line_has_steps_rate_returns_elapsed_and_eta() {
+        let r = Reporter::with_terminal(Some(10_000), false);
+        let p = Progress { step: 2_500, total: 10_000, steps_per_s: 50.0, last_return: Some(12.25), last_eval: None, evaluated: false };
+        let line = r.line(&p, 50.0);
+        assert!(line.starts_with("step 2500/10000 (25%), 50.0 steps/s, episode return 12.2, eval -, elapsed 0:00:0"), "{line}");
+        assert!(line.ends_with(", ETA 0:02:30"), "{line}");
+        let open = Reporter::with_terminal(None, false);
+        assert!(!open.line(&p, 50.0).contains("ETA"));
+        assert_eq!(clock(Duration::from_secs(3 * 3600 + 61)), "3:01:01");
+    }
+}
