@@ -34,25 +34,32 @@ pub fn candidate_spread(rows: &[f32], d: usize) -> f32 {
 #[derive(Debug, Default)]
 struct SpreadSum {
     spread: f64,
-    /// States whose best candidate was not the first: 0 when the choice is no choice.
+    /// States whose best candidate was not the first.
     moved: u64,
+    /// The best candidate's value above the candidates' mean: what choosing gains over taking any one.
+    gain: f64,
     states: u64,
 }
 
 impl SpreadSum {
-    fn add(&mut self, candidates: &[f32], d: usize, best: usize) {
+    /// One state's candidates (`k × d`) and their values.
+    fn add(&mut self, candidates: &[f32], d: usize, q: &[f32], best: usize) {
         self.spread += candidate_spread(candidates, d) as f64;
         self.moved += u64::from(best != 0);
+        self.gain += (q[best] - q.iter().sum::<f32>() / q.len() as f32) as f64;
         self.states += 1;
     }
 
-    /// The mean spread and the share of states whose best was not candidate 0, under these two names.
-    fn report(&self, [spread, moved]: [&'static str; 2], losses: &mut Losses) {
+    /// The mean spread, the share of states whose best was not candidate 0, and the mean gain of the
+    /// choice, under `<prefix>_spread`, `_argmax_moved` and `_q_gain`.
+    fn report(&self, [spread, moved, gain]: [&'static str; 3], losses: &mut Losses) {
         if self.states == 0 {
             return;
         }
-        losses.push((spread, (self.spread / self.states as f64) as f32));
-        losses.push((moved, self.moved as f32 / self.states as f32));
+        let n = self.states as f64;
+        losses.push((spread, (self.spread / n) as f32));
+        losses.push((moved, (self.moved as f64 / n) as f32));
+        losses.push((gain, (self.gain / n) as f32));
     }
 }
 
@@ -173,7 +180,7 @@ impl Fql {
         let (candidates, q) = self.candidates(obs)?;
         let best = argmax(&q);
         let d = self.act_dim;
-        self.acting.add(&candidates, d, best);
+        self.acting.add(&candidates, d, &q, best);
         let mut action = candidates[best * d..(best + 1) * d].to_vec();
         if explore {
             let sigma = self.common.exploration_noise as f32;
@@ -293,13 +300,13 @@ impl Fql {
             .map(|(i, (r, done))| {
                 let q: Vec<f32> = (i * c..(i + 1) * c).map(|j| q1[j].min(q2[j])).collect();
                 let best = argmax(&q);
-                spread.add(&a2[i * c * d..(i + 1) * c * d], d, best);
+                spread.add(&a2[i * c * d..(i + 1) * c * d], d, &q, best);
                 r + gamma * (1.0 - done) * q[best]
             })
             .collect();
         let decoder: f32 = tilde.chunks_exact(c * d).map(|g| candidate_spread(g, d)).sum::<f32>() / reward.len().max(1) as f32;
         losses.push(("target_decoder_spread", decoder));
-        spread.report(["target_spread", "target_argmax_moved"], losses);
+        spread.report(["target_spread", "target_argmax_moved", "target_q_gain"], losses);
         Ok(y)
     }
 
@@ -363,7 +370,7 @@ impl Learner for Fql {
         if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
             self.timed(Part::Actor, |f| f.update_actor(&s, &mut losses))?;
         }
-        std::mem::take(&mut self.acting).report(["act_spread", "act_argmax_moved"], &mut losses);
+        std::mem::take(&mut self.acting).report(["act_spread", "act_argmax_moved", "act_q_gain"], &mut losses);
         self.p.train_steps += 1;
         self.batch = batch;
         Ok(losses)

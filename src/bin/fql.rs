@@ -210,6 +210,8 @@ enum Bench {
 fn main() {
     fql::tune_allocator();
     fql::nodes::default_ros_distro();
+    // `fql ... | head` ends quietly, as a command-line tool should, instead of panicking on a closed pipe.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
     let threads = match &cli.command {
         // A resumed run keeps its own thread count: results are deterministic per thread count.

@@ -141,25 +141,31 @@ pub fn parameters(node: &'static str, fixed: Vec<(&'static str, ParameterValue)>
     }))
 }
 
+/// A service's name and type, checked.
+fn service(name: &str, pkg: &str, type_name: &str) -> Result<(Name, ros2_client::ServiceTypeName), RosError> {
+    let service_name = Name::parse(name).map_err(|e| RosError::Dds(format!("service {name}: {e:?}")))?;
+    Ok((service_name, ros2_client::ServiceTypeName::new(pkg, type_name)))
+}
+
 /// A service server for `pkg/srv/Type` at `name`, with ROS 2's default service QoS.
 pub fn server<Req, Resp>(node: &mut Node, name: &str, pkg: &str, type_name: &str) -> Result<ros2_client::Server<Req, Resp>, RosError>
 where
     Req: ros2_client::Message + Clone + 'static,
     Resp: ros2_client::Message + 'static,
 {
-    let service_name = Name::parse(name).map_err(|e| RosError::Dds(format!("service {name}: {e:?}")))?;
-    node.create_server(ros2_client::ServiceMapping::Enhanced, &service_name, &ros2_client::ServiceTypeName::new(pkg, type_name), ros_default_qos(), ros_default_qos())
+    let (service_name, service_type) = service(name, pkg, type_name)?;
+    node.create_server(ros2_client::ServiceMapping::Enhanced, &service_name, &service_type, ros_default_qos(), ros_default_qos())
         .map_err(|e| RosError::Dds(format!("service {name}: {e:?}")))
 }
 
-/// A service client for `pkg/srv/Type` at `name`, with ROS 2's default service QoS.
+/// A client of the service `pkg/srv/Type` at `name` (as [`server`] serves it).
 pub fn client<Req, Resp>(node: &mut Node, name: &str, pkg: &str, type_name: &str) -> Result<ros2_client::Client<Req, Resp>, RosError>
 where
     Req: ros2_client::Message + Clone + 'static,
     Resp: ros2_client::Message + 'static,
 {
-    let service_name = Name::parse(name).map_err(|e| RosError::Dds(format!("service {name}: {e:?}")))?;
-    node.create_client(ros2_client::ServiceMapping::Enhanced, &service_name, &ros2_client::ServiceTypeName::new(pkg, type_name), ros_default_qos(), ros_default_qos())
+    let (service_name, service_type) = service(name, pkg, type_name)?;
+    node.create_client(ros2_client::ServiceMapping::Enhanced, &service_name, &service_type, ros_default_qos(), ros_default_qos())
         .map_err(|e| RosError::Dds(format!("service client {name}: {e:?}")))
 }
 
