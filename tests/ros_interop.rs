@@ -151,9 +151,12 @@ fn a_robot_stack_uses_the_served_policy_as_it_is() {
         assert!(statuses.len() >= 4, "{node}: {report}");
         assert!(statuses.iter().all(|s| s["name"] == name), "{report}");
     }
-    // The simulator's first report is the timeout before the agent answered; then all is well.
+    // The simulator reports an action timeout (ERROR) until the agent answers, if rclpy is there to see it;
+    // then all is well.
     let sim_reports = diagnostics["/fql_sim"].as_array().unwrap();
-    assert!(sim_reports[0]["level"] == 2 && sim_reports[0]["message"].as_str().unwrap().contains("action timeout"), "{report}");
+    for r in sim_reports {
+        assert!(r["level"] == 0 || (r["level"] == 2 && r["message"].as_str().unwrap().contains("action timeout")), "{report}");
+    }
     assert_eq!(sim_reports.last().unwrap()["level"], 0, "{report}");
     // The agent is OK or, on this loaded 2-core machine, warns that its p99 passed the 8 ms control period.
     for s in diagnostics["/fql_agent"].as_array().unwrap() {

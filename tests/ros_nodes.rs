@@ -35,10 +35,18 @@ fn lockstep_training_over_dds_equals_the_in_process_trainer() {
     let mut agent = Child::spawn(
         ns.command(bin("fql_agent"))
             .args(["--json", "--env", "Hopper-v4", "--seed", "5", "--steps", "300", "--out", agent_dir.to_str().unwrap()])
-            .args(TRAIN_ARGS),
+            .args(TRAIN_ARGS)
+            .env("FQL_PROGRESS_EVERY", "0.2"),
     );
     let out = agent.wait(300);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // Off a terminal the main job's progress comes as INFO lines (steps of the total, rate, returns, times),
+    // and a clean start and stop log no warning and no error.
+    let log = String::from_utf8_lossy(&out.stderr);
+    let progress: Vec<&str> = log.lines().filter(|l| l.contains(" INFO ") && l.contains("/300 (") && l.contains(" steps/s, episode return ")).collect();
+    assert!(progress.len() >= 2 && progress.iter().any(|l| l.contains(", ETA ")) && log.contains("elapsed 0:0"), "{log}");
+    assert!(log.contains("step 300: evaluation mean return"), "{log}");
+    assert!(!log.lines().any(|l| l.contains(" WARN ") || l.contains(" ERROR ")), "{log}");
     let text = String::from_utf8_lossy(&out.stdout);
     let agent_stats = stats_json(&out);
     assert!(agent_stats["transitions"] == 300 && agent_stats["dropped"] == 0 && agent_stats["refused"] == 0, "{text}");
@@ -46,6 +54,8 @@ fn lockstep_training_over_dds_equals_the_in_process_trainer() {
     assert!(sim.is_running());
     let sim_out = sim.interrupt(10);
     assert!(sim_out.status.success(), "{}", String::from_utf8_lossy(&sim_out.stderr));
+    let sim_log = String::from_utf8_lossy(&sim_out.stderr);
+    assert!(!sim_log.lines().any(|l| l.contains(" WARN ") || l.contains(" ERROR ")), "{sim_log}");
     let stats = stats_json(&sim_out);
     assert!(stats["steps"].as_u64().unwrap() >= 300, "{stats}");
     assert_eq!(stats["refused"], 0);

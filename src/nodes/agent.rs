@@ -511,10 +511,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                     if let Some(run) = core.run() {
                         progress.update(&run.progress);
                     }
+                    // A finished evaluation (the progress display has logged it) goes out at once.
                     if core.run().map(|r| r.evaluations.len()) != before {
-                        if let Some(e) = core.run().and_then(|r| r.evaluations.last()) {
-                            tracing::info!(step = e.step, mean = e.mean, "evaluation");
-                        }
                         let status = core.status();
                         recorder.write(&topics.status, &status, status.header.stamp);
                         let _ = status_pub.publish(status);
