@@ -50,10 +50,6 @@ impl Report {
         self.values.push(KeyValue { key: key.into(), value: value.to_string() });
     }
 
-    pub fn level(&self) -> u8 {
-        self.level
-    }
-
     pub fn status(self) -> DiagnosticStatus {
         let message = if self.reasons.is_empty() { "OK".to_string() } else { self.reasons.join("; ") };
         DiagnosticStatus { level: self.level, name: self.name, message, hardware_id: self.hardware_id, values: self.values }

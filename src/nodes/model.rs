@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 
 use crate::agent::matmul::PrecisionSetting;
 use crate::agent::Algo;
@@ -53,7 +53,7 @@ pub struct Follow {
 impl Follow {
     /// Follows `path` from the generation `current` on; refuses a path with no `LATEST` to follow.
     pub fn new(path: &Path, current: &Path) -> Result<Follow> {
-        let followable = path.join("LATEST").is_file() || path.join("checkpoint").join("LATEST").is_file();
+        let followable = path.join(checkpoint::LATEST).is_file() || path.join("checkpoint").join(checkpoint::LATEST).is_file();
         anyhow::ensure!(followable, "--follow needs a run directory or a checkpoint directory (one with LATEST), not the single generation {}", path.display());
         Ok(Follow { path: path.to_path_buf(), current: current.to_path_buf() })
     }
@@ -68,9 +68,4 @@ impl Follow {
     pub fn settle(&mut self, generation: PathBuf) {
         self.current = generation;
     }
-}
-
-/// Loads `path` as [`ModelRules::load`] does, with the path in the error.
-pub fn load_with_context(rules: &ModelRules, path: &Path) -> Result<Model> {
-    rules.load(path).with_context(|| format!("cannot serve {}", path.display()))
 }

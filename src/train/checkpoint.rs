@@ -19,7 +19,7 @@ use crate::atomic_file::write_atomically;
 pub const FORMAT: u32 = 1;
 const MANIFEST: &str = "manifest.json";
 const TENSORS: &str = "model.safetensors";
-const LATEST: &str = "LATEST";
+pub const LATEST: &str = "LATEST";
 /// Generations kept besides the newest.
 const KEEP_OLDER: usize = 1;
 
