@@ -275,7 +275,6 @@ pub struct CheckpointBench {
 /// it back with every check a resume makes (checksums, sizes).
 pub fn checkpoint(id: TaskId, transitions: usize, dir: &Path) -> Result<CheckpointBench> {
     use crate::agent::config::Config;
-    use crate::agent::replay_buffer::ReplayBuffer;
     let mut config = Config::for_task(id);
     config.common.buffer_size = config.common.buffer_size.max(transitions);
     let task = GymTask::new(id, TaskOptions::default())?;
@@ -284,14 +283,13 @@ pub fn checkpoint(id: TaskId, transitions: usize, dir: &Path) -> Result<Checkpoi
     let mut agent = crate::train::agent::OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
     agent.buffer = random_buffer(spec.obs_dim, spec.action_dim, transitions, config.common.buffer_size, &mut ChaCha8Rng::seed_from_u64(3));
     let start = Instant::now();
-    let extras = [("replay_buffer.bin", agent.buffer.to_bytes())];
-    let path = crate::train::run::save_checkpoint(dir, crate::agent::Algo::Fql, &config, &mut agent, &extras)?;
+    let extras = [(crate::train::checkpoint::BUFFER_FILE, agent.buffer.to_bytes())];
+    let path = crate::train::checkpoint::save(dir, crate::agent::Algo::Fql, &config, &mut agent, &extras)?;
     let save_s = start.elapsed().as_secs_f64();
     let bytes = std::fs::read_dir(&path)?.filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum();
     let start = Instant::now();
     let loaded = crate::train::checkpoint::load(dir)?;
-    let buffer = loaded.extra("replay_buffer.bin")?.context("buffer file")?;
-    let restored = ReplayBuffer::from_bytes(&buffer, spec.obs_dim, spec.action_dim, config.common.buffer_size).map_err(anyhow::Error::msg)?;
+    let restored = loaded.buffer(spec.obs_dim, spec.action_dim, config.common.buffer_size)?;
     let load_s = start.elapsed().as_secs_f64();
     anyhow::ensure!(restored.len() == transitions, "restored {} transitions", restored.len());
     Ok(CheckpointBench { transitions, bytes, save_s, load_s })

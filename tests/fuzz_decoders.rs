@@ -112,7 +112,7 @@ fn checkpoint_files() {
         let original = std::fs::read(&path).unwrap();
         fuzz(file, &[original.clone()], |b| {
             std::fs::write(&path, b).unwrap();
-            drop(fql::train::run::restore_agent(&run.join("checkpoint"), &spec));
+            drop(fql::train::checkpoint::restore_agent(&run.join("checkpoint"), &spec));
             if let Ok(loaded) = fql::train::checkpoint::load(&run.join("checkpoint")) {
                 if let Ok(Some(buffer)) = loaded.extra("replay_buffer.bin") {
                     drop(fql::agent::replay_buffer::ReplayBuffer::from_bytes(&buffer, spec.obs_dim, spec.action_dim, 1_000_000));
@@ -122,7 +122,7 @@ fn checkpoint_files() {
         std::fs::write(&path, &original).unwrap();
     }
     // Untouched again, it loads.
-    fql::train::run::restore_agent(&run.join("checkpoint"), &spec).unwrap();
+    fql::train::checkpoint::restore_agent(&run.join("checkpoint"), &spec).unwrap();
 }
 
 /// Recordings for offline training: a small MCAP of every FQL topic, mutated; reading it and pairing its

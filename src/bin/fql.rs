@@ -11,7 +11,7 @@ use fql::envs::RandomPolicy;
 use fql::agent::config::Config;
 use fql::agent::matmul::{resolve, Precision, PrecisionSetting};
 use fql::envs::{GymTask, Task, TaskId, TaskOptions};
-use fql::train::run::RunInfo;
+use fql::train::run_dir::RunInfo;
 
 #[derive(Parser)]
 #[command(name = "fql", version, about = "Frictional Q-learning on MuJoCo")]
@@ -253,17 +253,7 @@ fn run(cli: Cli) -> Result<()> {
             let (env, out) = (env.expect("clap requires --env"), out.expect("clap requires --out"));
             let id: TaskId = env.parse()?;
             let outputs = outputs(rerun.as_ref(), record.as_deref(), Some(id))?;
-            let info = RunInfo {
-                algo,
-                task: id.to_string(),
-                seed,
-                steps: steps.unwrap_or(100_000),
-                threads,
-                fql_version: env!("CARGO_PKG_VERSION").into(),
-                checkpoint_every,
-                offline,
-                precision: None,
-            };
+            let info = RunInfo { checkpoint_every, offline, ..RunInfo::new(algo, &id.to_string(), seed, steps.unwrap_or(100_000), threads) };
             train(&info, id, &out, config, &overrides, outputs)
         }
         Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, &env, episodes),
@@ -340,7 +330,7 @@ fn run(cli: Cli) -> Result<()> {
 
 /// The viewer and recorder a training run asked for, started before the run so that a bad target fails
 /// at once.
-fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&std::path::Path>, task: Option<TaskId>) -> Result<fql::train::run::Outputs> {
+fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&std::path::Path>, task: Option<TaskId>) -> Result<fql::train::drive::Outputs> {
     use fql::telemetry::recording::{Recorder, RecordingInfo};
     let viewer = rerun.map(|t| fql::telemetry::viewer::Viewer::start(t, "fql train")).transpose()?;
     let recorder = match (record, task) {
@@ -352,31 +342,31 @@ fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&
         (Some(_), None) => anyhow::bail!("--record with --resume: give --record to the run's first start"),
         (None, _) => None,
     };
-    Ok(fql::train::run::Outputs { viewer, recorder })
+    Ok(fql::train::drive::Outputs { viewer, recorder })
 }
 
-fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathBuf>, overrides: &[String], outputs: fql::train::run::Outputs) -> Result<()> {
+fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathBuf>, overrides: &[String], outputs: fql::train::drive::Outputs) -> Result<()> {
     let config = Config::for_run(id, config.as_deref(), overrides)?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
     let mut progress = fql::train::progress::Reporter::new(Some(info.steps)).with_file(out.join(fql::train::progress::PROGRESS_FILE));
     let summary = match &info.offline {
-        Some(recording) => fql::train::run::train_offline(info, &config, recording, &mut eval_task, out, outputs.viewer, &mut |p| progress.update(p))?,
+        Some(recording) => fql::train::drive::offline(info, &config, recording, &mut eval_task, out, outputs.viewer, &mut |p| progress.update(p))?,
         None => {
             let mut task = GymTask::new(id, TaskOptions::default())?;
-            fql::train::run::train(info, &config, &mut task, &mut eval_task, out, outputs, &mut |p| progress.update(p))?
+            fql::train::drive::online(info, &config, &mut task, &mut eval_task, out, outputs, &mut |p| progress.update(p))?
         }
     };
     print_summary(progress, &summary);
     Ok(())
 }
 
-fn resume(dir: &std::path::Path, steps: Option<u64>, outputs: fql::train::run::Outputs) -> Result<()> {
+fn resume(dir: &std::path::Path, steps: Option<u64>, outputs: fql::train::drive::Outputs) -> Result<()> {
     let info = RunInfo::load(dir)?;
     let id: TaskId = info.task.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
     let mut progress = fql::train::progress::Reporter::new(Some(steps.unwrap_or(info.steps))).with_file(dir.join(fql::train::progress::PROGRESS_FILE));
-    let summary = fql::train::run::resume(dir, &mut task, &mut eval_task, steps, outputs, &mut |p| progress.update(p))?;
+    let summary = fql::train::drive::resumed(dir, &mut task, &mut eval_task, steps, outputs, &mut |p| progress.update(p))?;
     print_summary(progress, &summary);
     Ok(())
 }
@@ -389,7 +379,7 @@ fn tempfile_dir(prefix: &str) -> Result<PathBuf> {
 }
 
 /// The end of a training run: every evaluation, and where its checkpoint is.
-fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::train::run::RunSummary) {
+fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::train::run_dir::RunSummary) {
     progress.finish();
     for e in &summary.evaluations {
         println!("step {:>8}: evaluation mean return {:.2}", e.step, e.mean);
@@ -400,7 +390,7 @@ fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::tr
 fn eval(checkpoint: &std::path::Path, env: &str, episodes: usize) -> Result<()> {
     let id: TaskId = env.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
-    let (mut agent, _, algo) = fql::train::run::restore_agent(checkpoint, task.spec())?;
+    let (mut agent, _, algo) = fql::train::checkpoint::restore_agent(checkpoint, task.spec())?;
     let returns = fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?;
     let mean = print_returns(&returns);
     println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes (after {} training steps)", agent.env_steps);

@@ -22,7 +22,8 @@ use crate::agent::config::Config;
 use crate::agent::Algo;
 use crate::envs::{check_vector, GymTask, Step, Task, TaskId, TaskOptions, TaskSpec};
 use crate::train::agent::{Decision, OnlineAgent};
-use crate::train::run::{Run, RunInfo};
+use crate::train::run_dir::RunInfo;
+use crate::train::training::Training;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum AgentMode {
@@ -73,7 +74,7 @@ struct Pending {
 }
 
 enum Learning<'e> {
-    Train(Box<Run<'e>>),
+    Train(Box<Training<'e>>),
     Serve(OnlineAgent),
 }
 
@@ -90,11 +91,11 @@ pub struct AgentCore<'e> {
 }
 
 impl<'e> AgentCore<'e> {
-    pub fn training(run: Run<'e>, spec: TaskSpec) -> AgentCore<'e> {
-        Self::with(Learning::Train(Box::new(run)), spec)
+    pub fn trains(training: Training<'e>, spec: TaskSpec) -> AgentCore<'e> {
+        Self::with(Learning::Train(Box::new(training)), spec)
     }
 
-    pub fn serving(agent: OnlineAgent, spec: TaskSpec) -> AgentCore<'e> {
+    pub fn serves(agent: OnlineAgent, spec: TaskSpec) -> AgentCore<'e> {
         Self::with(Learning::Serve(agent), spec)
     }
 
@@ -102,14 +103,14 @@ impl<'e> AgentCore<'e> {
         AgentCore { learning, spec, pending: Default::default(), joined: HashSet::new(), stats: AgentStats::default(), warned: HashSet::new() }
     }
 
-    pub fn run(&self) -> Option<&Run<'e>> {
+    pub fn training(&self) -> Option<&Training<'e>> {
         match &self.learning {
             Learning::Train(r) => Some(r),
             Learning::Serve(_) => None,
         }
     }
 
-    pub fn run_mut(&mut self) -> Option<&mut Run<'e>> {
+    pub fn training_mut(&mut self) -> Option<&mut Training<'e>> {
         match &mut self.learning {
             Learning::Train(r) => Some(r),
             Learning::Serve(_) => None,
@@ -118,7 +119,7 @@ impl<'e> AgentCore<'e> {
 
     fn agent(&mut self) -> &mut OnlineAgent {
         match &mut self.learning {
-            Learning::Train(r) => &mut r.agent,
+            Learning::Train(r) => &mut r.trainer.agent,
             Learning::Serve(a) => a,
         }
     }
@@ -126,7 +127,7 @@ impl<'e> AgentCore<'e> {
     /// The environment steps the acting model has learned from.
     pub fn model_step(&self) -> u64 {
         match &self.learning {
-            Learning::Train(r) => r.agent.env_steps,
+            Learning::Train(r) => r.trainer.agent.env_steps,
             Learning::Serve(a) => a.env_steps,
         }
     }
@@ -202,7 +203,7 @@ impl<'e> AgentCore<'e> {
                 let step = Step { obs: msg.observation.clone(), reward: msg.reward, terminated: msg.terminated, truncated: msg.truncated };
                 self.stats.transitions += 1;
                 if let Learning::Train(run) = &mut self.learning {
-                    run.record_from(stream, &p.obs, &p.decision, &step)?;
+                    run.step_from(stream, &p.obs, &p.decision, &step)?;
                     if run.checkpoint_due() {
                         run.checkpoint(None)?;
                     }
@@ -213,8 +214,8 @@ impl<'e> AgentCore<'e> {
                 warn_once(&mut self.warned, "break", format_args!(
                     "the observation stream broke: answered session {} episode {} step {}, then got session {} episode {} step {}; dropping that transition",
                     p.session, p.episode, p.step, msg.session, msg.episode, msg.step));
-                if let Some(run) = self.run_mut() {
-                    run.abandon_episode(stream);
+                if let Some(run) = self.training_mut() {
+                    run.trainer.abandon_episode(stream);
                 }
             }
             (None, _) if msg.step != 0 && !first_of_stream => {
@@ -245,8 +246,8 @@ impl<'e> AgentCore<'e> {
     pub fn status(&mut self) -> TrainingStatus {
         let dropped = self.stats.dropped + self.stats.refused;
         let step = self.model_step();
-        match self.run_mut() {
-            Some(run) => run.take_status(dropped),
+        match self.training_mut() {
+            Some(run) => run.status(dropped),
             None => TrainingStatus { header: Header { stamp: Time::now(), frame_id: String::new() }, step, dropped_transitions: dropped, ..Default::default() },
         }
     }
@@ -351,31 +352,24 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         AgentMode::Train => {
             let run = match &opts.resume {
                 // The simulator's side of the episode is not ours to restore: the agent rejoins the stream.
-                Some(dir) => Run::resume(dir, &spec, &mut eval_env, opts.steps)?.0,
+                Some(dir) => Training::resume(dir, &spec, &mut eval_env, opts.steps)?.0,
                 None => {
                     let mut config = Config::for_run(opts.task, opts.config.as_deref(), &opts.overrides)?;
                     if let Some(p) = opts.precision {
                         config.common.precision = p;
                     }
                     let info = RunInfo {
-                        algo: opts.algo,
-                        task: opts.task.to_string(),
-                        seed: opts.seed,
-                        steps: opts.steps.unwrap_or(0),
-                        threads: opts.threads,
-                        fql_version: env!("CARGO_PKG_VERSION").into(),
                         checkpoint_every: opts.checkpoint_every,
-                        offline: None,
-                        precision: None,
+                        ..RunInfo::new(opts.algo, &opts.task.to_string(), opts.seed, opts.steps.unwrap_or(0), opts.threads)
                     };
-                    Run::create(&info, &config, &spec, &mut eval_env, &opts.out)?
+                    Training::create(&info, &config, &spec, &mut eval_env, &opts.out)?
                 }
             };
             let mut run = run;
             if let Some(target) = &opts.rerun {
                 run.attach_viewer(crate::telemetry::viewer::Viewer::start(target, "fql_agent")?);
             }
-            AgentCore::training(run, spec.clone())
+            AgentCore::trains(run, spec.clone())
         }
         AgentMode::Serve => {
             anyhow::ensure!(opts.rerun.is_none(), "--rerun shows training: a serving agent has nothing to show");
@@ -386,7 +380,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             if opts.follow {
                 follow = Some(Follow::new(path, &model.generation)?);
             }
-            AgentCore::serving(model.agent, spec.clone())
+            AgentCore::serves(model.agent, spec.clone())
         }
     };
 
@@ -478,7 +472,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         progress = progress.with_file(run_dir.join(crate::train::progress::PROGRESS_FILE));
     }
     let outcome: Result<()> = loop {
-        let done = opts.steps.is_some_and(|n| core.run().is_some_and(|r| r.agent.env_steps >= n));
+        let done = opts.steps.is_some_and(|n| core.training().is_some_and(|r| r.trainer.agent.env_steps >= n));
         if done {
             break Ok(());
         }
@@ -488,7 +482,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 Some((stream, Ok((obs, _)))) => {
                     let received = Instant::now();
                     recorder.write(&sims[stream].observation, &obs, obs.header.stamp);
-                    let before = core.run().map(|r| r.evaluations.len());
+                    let before = core.training().map(|r| r.trainer.evaluations.len());
                     // Learning runs on this thread: in lockstep the simulator waits for the answer anyway.
                     match tokio::task::block_in_place(|| crate::on_compute_threads(|| core.on_observation_from(stream, &obs))) {
                         Ok(Some(answer)) => {
@@ -508,11 +502,11 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                         Ok(None) => {}
                         Err(e) => break Err(e),
                     }
-                    if let Some(run) = core.run() {
-                        progress.update(&run.progress);
+                    if let Some(run) = core.training() {
+                        progress.update(&run.trainer.progress);
                     }
                     // A finished evaluation (the progress display has logged it) goes out at once.
-                    if core.run().map(|r| r.evaluations.len()) != before {
+                    if core.training().map(|r| r.trainer.evaluations.len()) != before {
                         let status = core.status();
                         recorder.write(&topics.status, &status, status.header.stamp);
                         let _ = status_pub.publish(status);
@@ -583,7 +577,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     recorder.finish();
     let stats = core.stats.clone();
     tracing::info!(decode_errors, "fql_agent stopping: {stats}");
-    if let Some(run) = core.run_mut() {
+    if let Some(run) = core.training_mut() {
         let path = tokio::task::block_in_place(|| run.checkpoint(None))?;
         tracing::info!("checkpoint {}", path.display());
     }
@@ -617,15 +611,15 @@ mod tests {
     }
 
     fn info() -> RunInfo {
-        RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed: 3, steps: 0, threads: 1, fql_version: "t".into(), checkpoint_every: None, offline: None, precision: None }
+        RunInfo::new(Algo::Fql, "Hopper-v4", 3, 0, 1)
     }
 
     #[test]
     fn a_clean_stream_makes_one_transition_per_step_and_repeats_answer_the_same() {
         let dir = tempfile::tempdir().unwrap();
         let mut eval_env = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
-        let run = Run::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
-        let mut agent = AgentCore::training(run, spec());
+        let run = Training::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
+        let mut agent = AgentCore::trains(run, spec());
         let mut sim = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 1).unwrap();
         let mut obs = vec![sim.current().clone()];
         for _ in 0..120 {
@@ -646,8 +640,8 @@ mod tests {
         assert_eq!(agent.stats.transitions, 120);
         assert_eq!(agent.stats.repeats, 120);
         assert_eq!((agent.stats.dropped, agent.stats.refused), (0, 0));
-        assert_eq!(agent.run().unwrap().agent.env_steps, 120);
-        assert_eq!(agent.run().unwrap().agent.buffer.len(), 120);
+        assert_eq!(agent.training().unwrap().trainer.agent.env_steps, 120);
+        assert_eq!(agent.training().unwrap().trainer.agent.buffer.len(), 120);
         // The status counts what happened; finished episodes are reported once.
         let status = agent.status();
         assert_eq!((status.step, status.dropped_transitions), (120, 0));
@@ -660,8 +654,8 @@ mod tests {
     fn breaks_and_bad_observations_make_no_transition() {
         let dir = tempfile::tempdir().unwrap();
         let mut eval_env = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
-        let run = Run::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
-        let mut agent = AgentCore::training(run, spec());
+        let run = Training::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
+        let mut agent = AgentCore::trains(run, spec());
         let mut sim = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 1).unwrap();
         let a0 = agent.on_observation(&sim.current().clone()).unwrap().unwrap();
         let o1 = sim.answer(&a0).unwrap().remove(0);
@@ -694,19 +688,19 @@ mod tests {
         assert!(agent.on_observation(&o5).unwrap().is_some());
         assert_eq!(agent.stats.dropped, 2);
         assert_eq!(agent.stats.transitions, 2);
-        assert_eq!(agent.run().unwrap().agent.buffer.len(), 2);
+        assert_eq!(agent.training().unwrap().trainer.agent.buffer.len(), 2);
     }
 
     #[test]
     fn serving_acts_without_noise_and_learns_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let mut eval_env = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
-        let mut run = Run::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
+        let mut run = Training::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
         let ckpt = run.checkpoint(None).unwrap();
         drop(run);
-        let (a, _, _) = crate::train::run::restore_agent(&ckpt, &spec()).unwrap();
-        let (b, _, _) = crate::train::run::restore_agent(&ckpt, &spec()).unwrap();
-        let (mut a, mut b) = (AgentCore::serving(a, spec()), AgentCore::serving(b, spec()));
+        let (a, _, _) = crate::train::checkpoint::restore_agent(&ckpt, &spec()).unwrap();
+        let (b, _, _) = crate::train::checkpoint::restore_agent(&ckpt, &spec()).unwrap();
+        let (mut a, mut b) = (AgentCore::serves(a, spec()), AgentCore::serves(b, spec()));
         let sim = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 1).unwrap();
         let o = sim.current().clone();
         let x = a.on_observation(&o).unwrap().unwrap();
@@ -715,6 +709,6 @@ mod tests {
         o2.session = 99;
         assert_eq!(x.action, b.on_observation(&o2).unwrap().unwrap().action);
         assert!(x.q.is_finite());
-        assert!(a.run().is_none());
+        assert!(a.training().is_none());
     }
 }

@@ -16,7 +16,8 @@ use crate::msgs::{Action, Header, Observation, Time};
 use crate::agent::config::Config;
 use crate::agent::Algo;
 use crate::envs::{GymTask, Task, TaskId, TaskOptions};
-use crate::train::run::{Run, RunInfo};
+use crate::train::run_dir::RunInfo;
+use crate::train::training::Training;
 
 const NETNS_ENV: &str = "FQL_BENCH_NETNS";
 
@@ -89,14 +90,14 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
     // (a) A checkpoint to serve (fresh weights act exactly as fast as trained ones), and its acting time.
     let (ckpt_path, act_ms) = {
         let mut eval_env = GymTask::new(task, TaskOptions::default())?;
-        let info = RunInfo { algo: Algo::Fql, task: task.to_string(), seed: 0, steps: 0, threads: 1, fql_version: env!("CARGO_PKG_VERSION").into(), checkpoint_every: None, offline: None, precision: None };
-        let mut run = Run::create(&info, &config, &spec, &mut eval_env, &dir.join("serve"))?;
+        let info = RunInfo::new(Algo::Fql, &task.to_string(), 0, 0, 1);
+        let mut run = Training::create(&info, &config, &spec, &mut eval_env, &dir.join("serve"))?;
         let mut env = GymTask::new(task, TaskOptions::default())?;
         let obs = env.reset(1)?;
         let mut act_ms = Vec::new();
         for i in 0..round_trips.min(1000) + 20 {
             let t = Instant::now();
-            run.agent.act(&obs, false)?;
+            run.trainer.agent.act(&obs, false)?;
             if i >= 20 {
                 act_ms.push(t.elapsed().as_secs_f64() * 1e3);
             }

@@ -13,8 +13,14 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::agent::config::Config;
-use crate::agent::{Learner, RngState};
+use crate::agent::matmul::PrecisionSetting;
+use crate::agent::replay_buffer::ReplayBuffer;
+use crate::agent::{build_learner, Algo, Learner, RngState};
 use crate::atomic_file::write_atomically;
+use crate::envs::{TaskSpec, TaskState};
+
+use super::agent::OnlineAgent;
+use super::run_dir::Evaluation;
 
 pub const FORMAT: u32 = 1;
 const MANIFEST: &str = "manifest.json";
@@ -78,36 +84,27 @@ fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_
     move |source| CheckpointError::Write { path: path.to_path_buf(), source }
 }
 
-/// What the caller knows of a checkpoint; the learner supplies its tensors, counters and RNG.
-pub struct Header {
-    pub algo: String,
-    pub task: String,
-    pub obs_dim: usize,
-    pub action_dim: usize,
-    pub config: String,
-    pub env_steps: u64,
-    pub agent_rng: RngState,
-}
-
-/// Writes a new generation into `dir` and makes it the latest; returns its path. `extras` are further files
-/// of the generation, checksummed in the manifest like the tensors.
-pub fn save(dir: &Path, header: Header, learner: &mut dyn Learner, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, CheckpointError> {
+/// Writes the agent's learner into `dir` as a new generation and makes it the latest; returns its path.
+/// `extras` are further files of the generation, checksummed in the manifest like the tensors.
+pub fn save(dir: &Path, algo: Algo, config: &Config, agent: &mut OnlineAgent, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, CheckpointError> {
     std::fs::create_dir_all(dir).map_err(write_err(dir))?;
+    let agent_rng = agent.rng_state();
+    let learner = agent.learner.as_mut();
     let tensors = learner.tensors();
     let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None).map_err(|e| {
         CheckpointError::Write { path: dir.to_path_buf(), source: std::io::Error::other(e.to_string()) }
     })?;
     let manifest = Manifest {
         format: FORMAT,
-        algo: header.algo,
-        task: header.task,
-        obs_dim: header.obs_dim,
-        action_dim: header.action_dim,
-        config: header.config,
-        env_steps: header.env_steps,
+        algo: algo.name().to_string(),
+        task: config.task.clone(),
+        obs_dim: agent.buffer.obs_dim(),
+        action_dim: agent.scale.dim(),
+        config: config.to_toml(),
+        env_steps: agent.env_steps,
         counters: learner.counters().into_iter().collect(),
         learner_rng: learner.rng_state(),
-        agent_rng: header.agent_rng,
+        agent_rng,
         tensors_sha256: sha256_hex(&bytes),
         files: extras.iter().map(|(name, b)| (name.to_string(), sha256_hex(b))).collect(),
         precision: Some(learner.params().precision.clone()),
@@ -241,6 +238,89 @@ impl Loaded {
     }
 }
 
+/// The agent a checkpoint holds, restored for a task; one made for another task, algorithm or size is refused.
+pub fn restore_agent(path: &Path, spec: &TaskSpec) -> anyhow::Result<(OnlineAgent, Config, Algo)> {
+    load(path)?.agent(spec, None)
+}
+
+/// [`restore_agent`], its products in `precision` instead of the checkpoint's setting (a policy server's
+/// choice; the weights are f32 either way).
+pub fn restore_agent_in(path: &Path, spec: &TaskSpec, precision: Option<PrecisionSetting>) -> anyhow::Result<(OnlineAgent, Config, Algo)> {
+    load(path)?.agent(spec, precision)
+}
+
+impl Loaded {
+    /// The agent this checkpoint holds for `spec`, its products in `precision` (none: the checkpoint's own
+    /// setting, where this CPU can run it).
+    pub fn agent(&self, spec: &TaskSpec, precision: Option<PrecisionSetting>) -> anyhow::Result<(OnlineAgent, Config, Algo)> {
+        use anyhow::Context;
+        let algo: Algo = self.manifest.algo.parse().map_err(anyhow::Error::msg)?;
+        self.check_fits(algo.name(), &spec.name, spec.obs_dim, spec.action_dim)?;
+        let mut config = self.manifest.config().context("checkpoint config")?;
+        match precision {
+            Some(p) => config.common.precision = p,
+            // A checkpoint made with `precision = "bf16"` still loads where bf16 cannot run: its weights are f32.
+            None if config.common.precision == PrecisionSetting::Bf16 => {
+                if let Err(e) = crate::agent::matmul::resolve(PrecisionSetting::Bf16) {
+                    tracing::warn!("{}: made in bf16, loaded in f32 ({e})", self.path.display());
+                    config.common.precision = PrecisionSetting::F32;
+                }
+            }
+            None => {}
+        }
+        let mut learner = build_learner(algo, &config, spec.obs_dim, spec.action_dim, 0)?;
+        self.restore(learner.as_mut())?;
+        let mut agent = OnlineAgent::new(learner, config.common_for(algo), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
+        agent.env_steps = self.manifest.env_steps;
+        agent.restore_rng(&self.manifest.agent_rng);
+        Ok((agent, config, algo))
+    }
+
+    /// The replay buffer a training checkpoint holds.
+    pub fn buffer(&self, obs_dim: usize, action_dim: usize, capacity: usize) -> Result<ReplayBuffer, CheckpointError> {
+        let corrupt = |reason: String| CheckpointError::Corrupt { path: self.path.clone(), reason: format!("{BUFFER_FILE}: {reason}") };
+        let bytes = self.extra(BUFFER_FILE)?.ok_or_else(|| corrupt("missing: this checkpoint cannot resume training".into()))?;
+        ReplayBuffer::from_bytes(&bytes, obs_dim, action_dim, capacity).map_err(corrupt)
+    }
+
+    /// Where the trainer stood when a training checkpoint was saved.
+    pub fn trainer_state(&self) -> Result<TrainerState, CheckpointError> {
+        let corrupt = |reason: String| CheckpointError::Corrupt { path: self.path.clone(), reason: format!("{TRAINER_FILE}: {reason}") };
+        let bytes = self.extra(TRAINER_FILE)?.ok_or_else(|| corrupt("missing".into()))?;
+        serde_json::from_slice(&bytes).map_err(|e| corrupt(e.to_string()))
+    }
+}
+
+/// A training checkpoint's replay buffer, beside the learner.
+pub const BUFFER_FILE: &str = "replay_buffer.bin";
+const TRAINER_FILE: &str = "trainer.json";
+
+/// Where the trainer stands, beside the learner in a checkpoint, so that `--resume` continues exactly.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainerState {
+    pub episode: u64,
+    /// Return and length so far of each stream's episode under way.
+    pub in_progress: Vec<(usize, f64, u64)>,
+    pub evaluations: Vec<Evaluation>,
+    /// The training task's state where the loop goes on (none for the ROS agent, whose task is remote).
+    pub task: Option<TaskState>,
+}
+
+/// A training checkpoint: the learner, its replay buffer and where the trainer stands.
+pub fn save_training(dir: &Path, algo: Algo, config: &Config, agent: &mut OnlineAgent, state: &TrainerState) -> anyhow::Result<PathBuf> {
+    let extras = [(BUFFER_FILE, agent.buffer.to_bytes()), (TRAINER_FILE, serde_json::to_vec(state)?)];
+    Ok(save(dir, algo, config, agent, &extras)?)
+}
+
+/// What [`save_training`] wrote, for a task: the agent with its buffer, its config and the trainer's state.
+pub fn restore_training(dir: &Path, spec: &TaskSpec) -> anyhow::Result<(OnlineAgent, Config, TrainerState)> {
+    let loaded = load(dir)?;
+    let (mut agent, config, _) = loaded.agent(spec, None)?;
+    agent.buffer = loaded.buffer(spec.obs_dim, spec.action_dim, config.common.buffer_size)?;
+    let state = loaded.trainer_state()?;
+    Ok((agent, config, state))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -249,7 +329,6 @@ mod tests {
     use crate::envs::point::PointReach;
     use crate::envs::Task;
     use crate::train::agent::OnlineAgent;
-    use crate::train::run::{restore_agent, save_checkpoint};
 
     fn config() -> Config {
         let mut c = Config::for_task(crate::envs::TaskId::Hopper);
@@ -279,7 +358,7 @@ mod tests {
             }).unwrap();
             obs = s.obs;
         }
-        save_checkpoint(dir, crate::agent::Algo::Fql, &c, &mut agent, &[]).unwrap();
+        save(dir, crate::agent::Algo::Fql, &c, &mut agent, &[]).unwrap();
         agent
     }
 

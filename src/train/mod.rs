@@ -1,11 +1,14 @@
-//! Driving a learner over a task: the online agent, the in-process training loop, evaluation, checkpoints and
-//! the results report.
+//! Driving a learner over a task: the online agent, the trainer and its sinks, the drivers of `fql train`,
+//! evaluation, checkpoints, the run directory, grids and the results report.
 
 pub mod agent;
 pub mod checkpoint;
+pub mod drive;
 pub mod evaluate;
 pub mod grid;
 pub mod offline;
 pub mod progress;
 pub mod report;
-pub mod run;
+pub mod run_dir;
+pub mod trainer;
+pub mod training;

@@ -6,7 +6,7 @@
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};
 
-use super::run::Progress;
+use super::trainer::Progress;
 
 /// How often a line is logged off a terminal (`FQL_PROGRESS_EVERY` seconds overrides it).
 const LINE_EVERY: Duration = Duration::from_secs(5);

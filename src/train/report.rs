@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use super::run::{Evaluation, RunInfo};
+use super::run_dir::{Evaluation, RunInfo};
 
 /// One run directory as `fql train` left it.
 pub struct RunData {
@@ -214,7 +214,7 @@ mod tests {
 
     fn run(dir: &Path, seed: u64, means: &[(u64, f64)]) {
         std::fs::create_dir_all(dir).unwrap();
-        let info = RunInfo { algo: Algo::Fql, task: "Hopper-v4".into(), seed, steps: 30_000, threads: 1, fql_version: "t".into(), checkpoint_every: None, offline: None, precision: None };
+        let info = RunInfo::new(Algo::Fql, "Hopper-v4", seed, 30_000, 1);
         std::fs::write(dir.join("run.json"), serde_json::to_vec(&info).unwrap()).unwrap();
         let lines: String = means
             .iter()

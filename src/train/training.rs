@@ -1,0 +1,201 @@
+//! A training run being written: the trainer wired to the sinks of what it does — the run directory's logs,
+//! the Rerun viewer, and the status `/fql/status` carries (and recordings hold). The in-process driver
+//! (`fql train`), the offline driver and the ROS agent node feed it steps; none of them handles a sink.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+use crate::agent::config::Config;
+use crate::envs::{Step, Task, TaskSpec, TaskState};
+use crate::msgs::{Header, Time, TrainingStatus};
+use crate::telemetry::viewer::Viewer;
+
+use super::agent::Decision;
+use super::run_dir::{Evaluation, RunInfo, RunLogs, RunSummary, CONFIG_FILE};
+use super::trainer::{EpisodeEnd, LossMeans, Outcome, Trainer};
+
+pub struct Training<'e> {
+    pub trainer: Trainer<'e>,
+    logs: RunLogs,
+    viewer: Option<ViewerSink>,
+    status: StatusSink,
+}
+
+impl<'e> Training<'e> {
+    /// Creates the run directory `out` (`run.json`, `config.toml`, empty logs) and a fresh trainer for `spec`.
+    pub fn create(info: &RunInfo, config: &Config, spec: &TaskSpec, eval_env: &'e mut dyn Task, out: &Path) -> Result<Training<'e>> {
+        let trainer = Trainer::new(info, config, spec, eval_env, out)?;
+        std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))?;
+        trainer.info.save(out)?;
+        crate::atomic_file::write_atomically(&out.join(CONFIG_FILE), config.to_toml().as_bytes())?;
+        Ok(Training { trainer, logs: RunLogs::create(out)?, viewer: None, status: StatusSink::default() })
+    }
+
+    /// Reopens the run in `out` at its latest checkpoint, its logs cut back to that step; `steps` extends the
+    /// run's length. Returns the training task's saved state beside it.
+    pub fn resume(out: &Path, spec: &TaskSpec, eval_env: &'e mut dyn Task, steps: Option<u64>) -> Result<(Training<'e>, Option<TaskState>)> {
+        let mut info = RunInfo::load(out)?;
+        if let Some(s) = steps {
+            info.steps = s;
+            info.save(out)?;
+        }
+        let (trainer, task) = Trainer::restore(info, out, spec, eval_env)?;
+        let step = trainer.agent.env_steps;
+        tracing::info!("resuming {} at step {step} of {}", out.display(), trainer.info.steps);
+        let logs = RunLogs::reopen_at(out, step)?;
+        Ok((Training { trainer, logs, viewer: None, status: StatusSink::default() }, task))
+    }
+
+    /// Sends the run's telemetry to a viewer from now on.
+    pub fn attach_viewer(&mut self, viewer: Viewer) {
+        self.viewer = Some(ViewerSink::new(viewer, &self.trainer));
+    }
+
+    /// One environment step on stream 0; see [`Training::step_from`].
+    pub fn step(&mut self, obs: &[f64], decision: &Decision, step: &Step) -> Result<()> {
+        self.step_from(0, obs, decision, step)
+    }
+
+    /// One environment step on `stream` (one per simulator): `decision` taken at `obs` led to `step`. Trains,
+    /// tells the sinks, and evaluates when due; the caller then saves the checkpoint that
+    /// [`Training::checkpoint_due`] asks for (only it knows the training task's state).
+    pub fn step_from(&mut self, stream: usize, obs: &[f64], decision: &Decision, step: &Step) -> Result<()> {
+        let outcome = self.trainer.observe(stream, obs, decision, step)?;
+        self.dispatch(outcome)
+    }
+
+    /// One gradient step of an offline run.
+    pub fn gradient_step(&mut self) -> Result<()> {
+        let outcome = self.trainer.gradient_step()?;
+        self.dispatch(outcome)
+    }
+
+    fn dispatch(&mut self, outcome: Outcome) -> Result<()> {
+        if let Some(e) = &outcome.episode {
+            self.logs.episode(e.step, e.episode, e.ret, e.length, e.stream)?;
+            self.status.episode(e);
+            if let Some(v) = &mut self.viewer {
+                v.viewer.episode(e.step, e.ret, e.length);
+            }
+        }
+        if let Some(l) = &outcome.losses {
+            self.logs.losses(l.step, &l.means, l.steps_per_s)?;
+            self.status.losses(l);
+            if let Some(v) = &mut self.viewer {
+                v.viewer.losses(l.step, &l.means, l.steps_per_s);
+            }
+        }
+        if let Some(v) = &mut self.viewer {
+            v.after_step(&mut self.trainer)?;
+        }
+        if outcome.evaluation_due {
+            let e = match &mut self.viewer {
+                Some(v) => v.evaluate(&mut self.trainer)?,
+                None => self.trainer.evaluate(0, &mut |_| {})?,
+            };
+            self.logs.evaluation(e)?;
+            if let Some(v) = &mut self.viewer {
+                v.viewer.evaluation(e.step, &e.returns, e.friction);
+            }
+        }
+        Ok(())
+    }
+
+    pub fn checkpoint_due(&self) -> bool {
+        self.trainer.checkpoint_due()
+    }
+
+    pub fn checkpoint(&mut self, task: Option<TaskState>) -> Result<PathBuf> {
+        self.trainer.checkpoint(task)
+    }
+
+    /// The training status now, with the episode returns finished since the last one.
+    pub fn status(&mut self, dropped: u64) -> TrainingStatus {
+        self.status.take(&self.trainer, dropped)
+    }
+
+    /// The last checkpoint, then the summary; the viewer gets what is still queued.
+    pub fn finish(mut self, task: Option<TaskState>) -> Result<RunSummary> {
+        let checkpoint = self.trainer.checkpoint(task)?;
+        if let Some(v) = self.viewer.take() {
+            v.viewer.close();
+        }
+        Ok(RunSummary { evaluations: self.trainer.evaluations, episodes: self.trainer.episode, checkpoint })
+    }
+}
+
+/// The Rerun viewer as a sink: episodes, losses and evaluations as they come, the robot drawn during
+/// evaluations, and the paper's Figure 5 (buffer actions against their background vectors) every
+/// `action_sample_every` steps.
+struct ViewerSink {
+    viewer: Viewer,
+    /// The evaluation task's shapes.
+    geoms: Vec<crate::envs::Geom>,
+    /// Draws the buffer rows of the action snapshots (apart from the agent's generators, so that watching
+    /// a run does not change it).
+    snapshot_rng: rand_chacha::ChaCha8Rng,
+}
+
+impl ViewerSink {
+    fn new(mut viewer: Viewer, trainer: &Trainer<'_>) -> ViewerSink {
+        let geoms = trainer.eval_geoms();
+        viewer.robot(&geoms);
+        let seed = trainer.info.seed ^ trainer.agent.env_steps;
+        ViewerSink { viewer, geoms, snapshot_rng: rand::SeedableRng::seed_from_u64(seed ^ 0xF16_5) }
+    }
+
+    fn after_step(&mut self, trainer: &mut Trainer<'_>) -> Result<()> {
+        let t = &trainer.config.telemetry;
+        let (every, size, bins) = (t.action_sample_every as u64, t.action_sample_size, t.histogram_bins);
+        let agent = &mut trainer.agent;
+        if agent.env_steps % every != 0 || agent.buffer.is_empty() {
+            return Ok(());
+        }
+        let mut batch = crate::agent::replay_buffer::Batch::default();
+        agent.buffer.sample_into(size, &mut self.snapshot_rng, &mut batch);
+        let Some(background) = agent.learner.background(&batch.obs, &batch.action)? else { return Ok(()) };
+        self.viewer.action_distributions(agent.env_steps, agent.buffer.action_dim(), batch.action, background, bins);
+        Ok(())
+    }
+
+    /// The trainer's evaluation, the robot drawn in its first `robot_episodes` episodes.
+    fn evaluate<'t>(&mut self, trainer: &'t mut Trainer<'_>) -> Result<&'t Evaluation> {
+        let (n, draw) = (trainer.agent.env_steps, if self.geoms.is_empty() { 0 } else { trainer.config.telemetry.robot_episodes });
+        let (viewer, geoms) = (&mut self.viewer, &self.geoms);
+        trainer.evaluate(draw, &mut |task: &dyn Task| viewer.robot_frame(n, geoms, task.geom_poses()))
+    }
+}
+
+/// What `/fql/status` says: the last window's loss means and the episodes finished since the last status.
+#[derive(Default)]
+struct StatusSink {
+    last_losses: Vec<(String, f64)>,
+    recent_returns: Vec<f64>,
+}
+
+impl StatusSink {
+    fn episode(&mut self, e: &EpisodeEnd) {
+        self.recent_returns.push(e.ret);
+    }
+
+    fn losses(&mut self, l: &LossMeans) {
+        self.last_losses = l.means.clone();
+    }
+
+    fn take(&mut self, trainer: &Trainer<'_>, dropped: u64) -> TrainingStatus {
+        let eval = trainer.evaluations.last();
+        TrainingStatus {
+            header: Header { stamp: Time::now(), frame_id: String::new() },
+            step: trainer.agent.env_steps,
+            episode: trainer.episode,
+            episode_returns: std::mem::take(&mut self.recent_returns),
+            loss_names: self.last_losses.iter().map(|(n, _)| n.clone()).collect(),
+            loss_values: self.last_losses.iter().map(|(_, v)| *v).collect(),
+            evaluation_step: eval.map_or(0, |e| e.step),
+            evaluation_returns: eval.map_or(Vec::new(), |e| e.returns.clone()),
+            steps_per_second: trainer.progress.steps_per_s,
+            dropped_transitions: dropped,
+        }
+    }
+}
