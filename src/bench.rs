@@ -311,7 +311,7 @@ pub fn offline_read(id: TaskId, transitions: usize, path: &Path) -> Result<Offli
     use rand_distr::StandardNormal;
     let task = GymTask::new(id, TaskOptions::default())?;
     let spec = task.spec().clone();
-    let info = RecordingInfo { task: spec.name.clone(), obs_dim: spec.obs_dim, action_dim: spec.action_dim, writer: "fql bench".into() };
+    let info = RecordingInfo::of(&spec, "fql bench");
     let topics = RecordedTopics::in_namespace("");
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let start = Instant::now();

@@ -1,7 +1,6 @@
 //! Hyperparameters: one typed struct per learner, loaded from `config/<task>.toml` (embedded in the binary as
 //! the defaults), with single values overridable as `section.key=value`.
 
-use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -109,6 +108,24 @@ pub struct Td3Config {
     pub critics: usize,
     /// Environment steps of uniformly random actions before training starts.
     pub learning_starts: usize,
+}
+
+impl FqlConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        for (key, lr) in [("fql.critic_lr", self.critic_lr), ("fql.actor_lr", self.actor_lr), ("fql.cvae_lr", self.cvae_lr),
+                          ("fql.discriminator_lr", self.discriminator_lr)] {
+            in_range(key, lr, 0.0, 1.0, false)?;
+        }
+        in_range("fql.beta", self.beta, 0.0, 1e6, true)?;
+        in_range("fql.tau", self.tau, 0.0, 1.0, false)?;
+        at_least("fql.policy_delay", self.policy_delay, 1)?;
+        at_least("fql.candidates", self.candidates, 1)?;
+        at_least("fql.target_candidates", self.target_candidates, 1)?;
+        at_least("fql.hidden", self.hidden, 1)?;
+        at_least("fql.cvae_hidden", self.cvae_hidden, 1)?;
+        at_least("fql.latent_per_action_dim", self.latent_per_action_dim, 1)?;
+        Ok(())
+    }
 }
 
 impl Td3Config {
@@ -266,20 +283,9 @@ impl Config {
         Config::parse(default_text(task), &format!("built-in {task}"), &[]).expect("shipped config files are valid")
     }
 
-    /// Reads a config file and applies overrides.
-    /// The config a run of `task` uses: `file` if given, else the shipped `config/<task>.toml`, then the
-    /// `section.key=value` overrides.
-    pub fn for_run(task: TaskId, file: Option<&Path>, overrides: &[String]) -> Result<Config, ConfigError> {
-        match file {
-            Some(path) => Config::load(path, overrides),
-            None => Config::parse(default_text(task), &format!("config for {task}"), overrides),
-        }
-    }
-
-    pub fn load(path: &Path, overrides: &[String]) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
-        Config::parse(&text, &path.display().to_string(), overrides)
+    /// The shipped `config/<task>.toml` with `section.key=value` overrides applied.
+    pub fn for_task_with(task: TaskId, overrides: &[String]) -> Result<Config, ConfigError> {
+        Config::parse(default_text(task), &format!("config for {task}"), overrides)
     }
 
     /// Parses TOML text, applies `section.key=value` overrides, and checks every value.
@@ -297,7 +303,6 @@ impl Config {
     /// Range checks that do not depend on the task.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let c = &self.common;
-        let f = &self.fql;
         if self.task.trim().is_empty() {
             return Err(invalid("task", "empty"));
         }
@@ -307,18 +312,7 @@ impl Config {
         in_range("common.exploration_noise", c.exploration_noise, 0.0, 10.0, true)?;
         at_least("common.eval_every", c.eval_every, 1)?;
         at_least("common.eval_episodes", c.eval_episodes, 1)?;
-        for (key, lr) in [("fql.critic_lr", f.critic_lr), ("fql.actor_lr", f.actor_lr), ("fql.cvae_lr", f.cvae_lr),
-                          ("fql.discriminator_lr", f.discriminator_lr)] {
-            in_range(key, lr, 0.0, 1.0, false)?;
-        }
-        in_range("fql.beta", f.beta, 0.0, 1e6, true)?;
-        in_range("fql.tau", f.tau, 0.0, 1.0, false)?;
-        at_least("fql.policy_delay", f.policy_delay, 1)?;
-        at_least("fql.candidates", f.candidates, 1)?;
-        at_least("fql.target_candidates", f.target_candidates, 1)?;
-        at_least("fql.hidden", f.hidden, 1)?;
-        at_least("fql.cvae_hidden", f.cvae_hidden, 1)?;
-        at_least("fql.latent_per_action_dim", f.latent_per_action_dim, 1)?;
+        self.fql.validate()?;
         self.td3.validate("td3")?;
         self.ddpg.validate("ddpg")?;
         self.sac.validate()?;
@@ -467,7 +461,6 @@ mod tests {
         z.fql.background = Background::Zero;
         z.validate_for("Hopper-v4", 1).unwrap();
         assert!(c.validate_for("Walker2d-v4", 6).unwrap_err().to_string().contains("Walker2d-v4"));
-        assert!(Config::load(Path::new("/nonexistent.toml"), &[]).unwrap_err().to_string().contains("/nonexistent.toml"));
     }
 
     #[test]

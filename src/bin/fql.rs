@@ -8,7 +8,6 @@ use clap::{Parser, Subcommand};
 use fql::envs::replay::{replay, Case};
 use fql::atomic_file::write_atomically;
 use fql::envs::RandomPolicy;
-use fql::agent::config::Config;
 use fql::agent::matmul::{resolve, Precision, PrecisionSetting};
 use fql::envs::{GymTask, Task, TaskId, TaskOptions};
 use fql::train::run_dir::RunInfo;
@@ -335,8 +334,7 @@ fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&
     let viewer = rerun.map(|t| fql::telemetry::viewer::Viewer::start(t, "fql train")).transpose()?;
     let recorder = match (record, task) {
         (Some(path), Some(id)) => {
-            let spec = GymTask::new(id, TaskOptions::default())?.spec().clone();
-            let info = RecordingInfo { task: id.to_string(), obs_dim: spec.obs_dim, action_dim: spec.action_dim, writer: "fql train".into() };
+            let info = RecordingInfo::of(GymTask::new(id, TaskOptions::default())?.spec(), "fql train");
             Some(Recorder::create(path, info)?)
         }
         (Some(_), None) => anyhow::bail!("--record with --resume: give --record to the run's first start"),
@@ -346,7 +344,7 @@ fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&
 }
 
 fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathBuf>, overrides: &[String], outputs: fql::train::drive::Outputs) -> Result<()> {
-    let config = Config::for_run(id, config.as_deref(), overrides)?;
+    let config = fql::train::config_file::run_config(id, config.as_deref(), overrides)?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
     let mut progress = fql::train::progress::Reporter::new(Some(info.steps)).with_file(out.join(fql::train::progress::PROGRESS_FILE));
     let summary = match &info.offline {
@@ -447,16 +445,8 @@ fn rollout(id: TaskId, episodes: usize, seed: u64) -> Result<()> {
     let start = std::time::Instant::now();
     let mut total_steps = 0;
     for episode in 0..episodes {
-        task.reset(seed.wrapping_add(episode as u64))?;
-        let (mut ret, mut len) = (0.0, 0);
-        loop {
-            let s = task.step(&policy.act())?;
-            ret += s.reward;
-            len += 1;
-            if s.terminated || s.truncated {
-                break;
-            }
-        }
+        let e = fql::envs::play_episode(&mut task, seed.wrapping_add(episode as u64), |_, _| Ok::<_, fql::envs::EnvError>(policy.act()), |_| {})?;
+        let (ret, len) = (e.ret, e.length);
         total_steps += len;
         println!("episode {episode}: return {ret:.3} length {len}");
     }

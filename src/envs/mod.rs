@@ -142,6 +142,37 @@ pub trait Task: Send {
     }
 }
 
+/// An episode's undiscounted return and length.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Episode {
+    pub ret: f64,
+    pub length: u64,
+}
+
+/// Plays one episode from `reset(seed)` to termination or the time limit: `policy` sees the task (before
+/// the action) and the observation and returns an action in the environment's units; `after_step` sees
+/// the task after each step.
+pub fn play_episode<E: From<EnvError>>(
+    task: &mut dyn Task,
+    seed: u64,
+    mut policy: impl FnMut(&dyn Task, &[f64]) -> Result<Vec<f64>, E>,
+    mut after_step: impl FnMut(&dyn Task),
+) -> Result<Episode, E> {
+    let mut obs = task.reset(seed)?;
+    let mut episode = Episode { ret: 0.0, length: 0 };
+    loop {
+        let action = policy(&*task, &obs)?;
+        let s = task.step(&action)?;
+        after_step(&*task);
+        episode.ret += s.reward;
+        episode.length += 1;
+        obs = s.obs;
+        if s.terminated || s.truncated {
+            return Ok(episode);
+        }
+    }
+}
+
 /// Uniform random actions within a task's bounds.
 pub struct RandomPolicy {
     rng: ChaCha8Rng,

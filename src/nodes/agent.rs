@@ -18,7 +18,6 @@ use futures::StreamExt;
 use super::dds::{self, Topics};
 use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, GetActionResponse, Header, Observation, Time, TrainingStatus};
 use super::warn_once;
-use crate::agent::config::Config;
 use crate::agent::Algo;
 use crate::envs::{check_vector, GymTask, Step, Task, TaskId, TaskOptions, TaskSpec};
 use crate::train::agent::{Decision, OnlineAgent};
@@ -354,7 +353,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 // The simulator's side of the episode is not ours to restore: the agent rejoins the stream.
                 Some(dir) => Training::resume(dir, &spec, &mut eval_env, opts.steps)?.0,
                 None => {
-                    let mut config = Config::for_run(opts.task, opts.config.as_deref(), &opts.overrides)?;
+                    let mut config = crate::train::config_file::run_config(opts.task, opts.config.as_deref(), &opts.overrides)?;
                     if let Some(p) = opts.precision {
                         config.common.precision = p;
                     }
@@ -596,6 +595,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::agent::config::Config;
     use crate::nodes::sim::SimCore;
 
     fn spec() -> TaskSpec {

@@ -34,7 +34,7 @@ pub struct NodeRecorder(Option<crate::telemetry::recording::Recorder>);
 impl NodeRecorder {
     pub fn open(path: Option<&std::path::Path>, spec: &crate::envs::TaskSpec, writer: &str) -> anyhow::Result<NodeRecorder> {
         use crate::telemetry::recording::{Recorder, RecordingInfo};
-        let info = RecordingInfo { task: spec.name.clone(), obs_dim: spec.obs_dim, action_dim: spec.action_dim, writer: writer.into() };
+        let info = RecordingInfo::of(spec, writer);
         Ok(NodeRecorder(path.map(|p| Recorder::create(p, info)).transpose()?))
     }
 

@@ -45,6 +45,11 @@ pub struct RecordingInfo {
 }
 
 impl RecordingInfo {
+    /// A recording of `spec`'s task written by `writer`.
+    pub fn of(spec: &crate::envs::TaskSpec, writer: &str) -> RecordingInfo {
+        RecordingInfo { task: spec.name.clone(), obs_dim: spec.obs_dim, action_dim: spec.action_dim, writer: writer.into() }
+    }
+
     fn to_map(&self) -> BTreeMap<String, String> {
         BTreeMap::from([
             ("fql.task".to_string(), self.task.clone()),

@@ -235,10 +235,7 @@ mod tests {
         let mut policy = RandomPolicy::new(&env, 0);
         let mut total = 0.0;
         for i in 0..10 {
-            env.reset(EVAL_SEED_BASE + i).unwrap();
-            for _ in 0..EPISODE {
-                total += env.step(&policy.act()).unwrap().reward;
-            }
+            total += crate::envs::play_episode(&mut env, EVAL_SEED_BASE + i, |_, _| Ok::<_, crate::envs::EnvError>(policy.act()), |_| {}).unwrap().ret;
         }
         total / 10.0
     }

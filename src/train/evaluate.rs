@@ -4,7 +4,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::envs::{Task, TaskState};
+use crate::envs::{play_episode, Task, TaskState};
 use crate::telemetry::Friction;
 
 use super::agent::OnlineAgent;
@@ -34,32 +34,25 @@ pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: u
     let (mut kept, mut seen) = (Vec::new(), 0usize);
     let mut returns = Vec::with_capacity(episodes);
     for i in 0..episodes {
-        let mut obs = env.reset(EVAL_SEED_BASE + i as u64)?;
-        let mut ret = 0.0;
-        loop {
+        let policy = |task: &dyn Task, obs: &[f64]| -> anyhow::Result<Vec<f64>> {
             if watch.keep_states > 0 {
                 // Reservoir sampling: every state is kept with the same probability.
                 seen += 1;
                 if kept.len() < watch.keep_states {
-                    kept.push(env.save_state());
+                    kept.push(task.save_state());
                 } else {
                     let j = rng.random_range(0..seen);
                     if j < watch.keep_states {
-                        kept[j] = env.save_state();
+                        kept[j] = task.save_state();
                     }
                 }
             }
-            let s = env.step(&agent.act(&obs, false)?.env_action)?;
-            if i < watch.draw_episodes {
-                (watch.on_frame)(&*env);
-            }
-            ret += s.reward;
-            obs = s.obs;
-            if s.terminated || s.truncated {
-                break;
-            }
-        }
-        returns.push(ret);
+            Ok(agent.act(obs, false)?.env_action)
+        };
+        let draw = i < watch.draw_episodes;
+        let on_frame = &mut *watch.on_frame;
+        let episode = play_episode(env, EVAL_SEED_BASE + i as u64, policy, |task| if draw { on_frame(task) })?;
+        returns.push(episode.ret);
     }
     Ok((returns, kept))
 }
@@ -126,18 +119,5 @@ pub fn evaluate_policy(
     episodes: usize,
     mut policy: impl FnMut(&[f64]) -> anyhow::Result<Vec<f64>>,
 ) -> anyhow::Result<Vec<f64>> {
-    (0..episodes as u64)
-        .map(|i| {
-            let mut obs = env.reset(EVAL_SEED_BASE + i)?;
-            let mut ret = 0.0;
-            loop {
-                let s = env.step(&policy(&obs)?)?;
-                ret += s.reward;
-                obs = s.obs;
-                if s.terminated || s.truncated {
-                    return Ok(ret);
-                }
-            }
-        })
-        .collect()
+    (0..episodes as u64).map(|i| Ok(play_episode(env, EVAL_SEED_BASE + i, |_, obs| policy(obs), |_| {})?.ret)).collect()
 }

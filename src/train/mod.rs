@@ -3,6 +3,7 @@
 
 pub mod agent;
 pub mod checkpoint;
+pub mod config_file;
 pub mod drive;
 pub mod evaluate;
 pub mod grid;
