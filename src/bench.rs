@@ -280,7 +280,7 @@ pub fn checkpoint(id: TaskId, transitions: usize, dir: &Path) -> Result<Checkpoi
     let task = GymTask::new(id, TaskOptions::default())?;
     let spec = task.spec().clone();
     let learner = crate::agent::build_learner(crate::agent::Algo::Fql, &config, spec.obs_dim, spec.action_dim, 0)?;
-    let mut agent = crate::train::agent::OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
+    let mut agent = crate::train::online_agent::OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
     agent.buffer = random_buffer(spec.obs_dim, spec.action_dim, transitions, config.common.buffer_size, &mut ChaCha8Rng::seed_from_u64(3));
     let start = Instant::now();
     let extras = [(crate::train::checkpoint::BUFFER_FILE, agent.buffer.to_bytes())];

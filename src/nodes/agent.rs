@@ -20,7 +20,7 @@ use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, 
 use super::warn_once;
 use crate::agent::Algo;
 use crate::envs::{check_vector, GymTask, Step, Task, TaskId, TaskOptions, TaskSpec};
-use crate::train::agent::{Decision, OnlineAgent};
+use crate::train::online_agent::{Decision, OnlineAgent};
 use crate::train::run_dir::RunInfo;
 use crate::train::training::Training;
 

@@ -10,7 +10,7 @@ use anyhow::Result;
 use crate::agent::matmul::PrecisionSetting;
 use crate::agent::Algo;
 use crate::envs::TaskSpec;
-use crate::train::agent::OnlineAgent;
+use crate::train::online_agent::OnlineAgent;
 use crate::train::checkpoint;
 
 /// A loaded model and the generation it came from.

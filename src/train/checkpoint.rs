@@ -19,7 +19,7 @@ use crate::agent::{build_learner, Algo, Learner, RngState};
 use crate::atomic_file::write_atomically;
 use crate::envs::{TaskSpec, TaskState};
 
-use super::agent::OnlineAgent;
+use super::online_agent::OnlineAgent;
 use super::run_dir::Evaluation;
 
 pub const FORMAT: u32 = 1;
@@ -328,7 +328,7 @@ mod tests {
     use crate::agent::fql::Fql;
     use crate::envs::point::PointReach;
     use crate::envs::Task;
-    use crate::train::agent::OnlineAgent;
+    use crate::train::online_agent::OnlineAgent;
 
     fn config() -> Config {
         let mut c = Config::for_task(crate::envs::TaskId::Hopper);

@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::envs::{play_episode, Task, TaskState};
 use crate::telemetry::Friction;
 
-use super::agent::OnlineAgent;
+use super::online_agent::OnlineAgent;
 
 use crate::envs::seeds::EVAL_SEED_BASE;
 
@@ -71,7 +71,7 @@ pub fn friction(agent: &mut OnlineAgent, env: &mut dyn Task, states: &[TaskState
     let gamma = agent.common.gamma;
     let (mut gap_b, mut gap_h) = (0.0, 0.0);
     for st in states {
-        let obs = crate::train::agent::to_f32(&st.obs);
+        let obs = crate::train::online_agent::to_f32(&st.obs);
         let d = agent.act(&st.obs, false)?;
         let Some(v) = agent.learner.background(&obs, &d.action)? else {
             agent.learner.restore_rng(&rng);

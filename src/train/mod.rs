@@ -1,13 +1,13 @@
 //! Driving a learner over a task: the online agent, the trainer and its sinks, the drivers of `fql train`,
 //! evaluation, checkpoints, the run directory, grids and the results report.
 
-pub mod agent;
 pub mod checkpoint;
 pub mod config_file;
 pub mod drive;
 pub mod evaluate;
 pub mod grid;
 pub mod offline;
+pub mod online_agent;
 pub mod progress;
 pub mod report;
 pub mod run_dir;

@@ -15,7 +15,7 @@ use crate::agent::replay_buffer::Transition;
 use crate::agent::{build_learner, Losses};
 use crate::envs::{Step, Task, TaskSpec, TaskState};
 
-use super::agent::{to_f32, Decision, OnlineAgent};
+use super::online_agent::{to_f32, Decision, OnlineAgent};
 use super::checkpoint::{self, TrainerState};
 use super::evaluate::{evaluate_watched, friction, Watch};
 use super::run_dir::{Evaluation, RunInfo, CHECKPOINT_DIR};

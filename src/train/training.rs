@@ -11,7 +11,7 @@ use crate::envs::{Step, Task, TaskSpec, TaskState};
 use crate::msgs::{Header, Time, TrainingStatus};
 use crate::telemetry::viewer::Viewer;
 
-use super::agent::Decision;
+use super::online_agent::Decision;
 use super::run_dir::{Evaluation, RunInfo, RunLogs, RunSummary, CONFIG_FILE};
 use super::trainer::{EpisodeEnd, LossMeans, Outcome, Trainer};
 
