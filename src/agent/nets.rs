@@ -257,6 +257,67 @@ impl Adam {
     }
 }
 
+/// Twin critics `Q1, Q2` on `[s, a]`.
+pub struct TwinCritic {
+    pub q1: Mlp,
+    pub q2: Mlp,
+}
+
+impl TwinCritic {
+    pub fn new<R: Rng>(init: &mut ParamInit<'_, R>, name: &str, inputs: usize, hidden: &[usize]) -> Result<TwinCritic> {
+        let sizes: Vec<usize> = std::iter::once(inputs).chain(hidden.iter().copied()).chain([1]).collect();
+        Ok(TwinCritic {
+            q1: Mlp::new(init, &format!("{name}.q1"), &sizes, true, OutputActivation::Identity)?,
+            q2: Mlp::new(init, &format!("{name}.q2"), &sizes, true, OutputActivation::Identity)?,
+        })
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        let mut v = self.q1.vars();
+        v.extend(self.q2.vars());
+        v
+    }
+}
+
+pub fn cat(parts: &[&Tensor]) -> Result<Tensor> {
+    Tensor::cat(parts, 1)
+}
+
+/// Each row of `x` repeated `k` times in a row: `(n, f) → (n·k, f)`.
+pub fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (n, f) = x.dims2()?;
+    x.unsqueeze(1)?.broadcast_as((n, k, f))?.contiguous()?.reshape((n * k, f))
+}
+
+/// Rows `[s_i, parts...]` where row `r` pairs state `r / k` with row `r` of each part (`(values, width)`).
+pub fn rows_with_state(states: &[f32], obs_dim: usize, k: usize, parts: &[(&[f32], usize)]) -> Vec<f32> {
+    let rows = states.len() / obs_dim * k;
+    let width = obs_dim + parts.iter().map(|p| p.1).sum::<usize>();
+    let mut x = Vec::with_capacity(rows * width);
+    for r in 0..rows {
+        let i = r / k;
+        x.extend_from_slice(&states[i * obs_dim..(i + 1) * obs_dim]);
+        for (values, w) in parts {
+            x.extend_from_slice(&values[r * w..(r + 1) * w]);
+        }
+    }
+    x
+}
+
+pub fn scalar(t: &Tensor) -> Result<f32> {
+    t.to_scalar::<f32>()
+}
+
+/// Index of the smallest value (the first on ties).
+pub fn argmin(v: &[f32]) -> usize {
+    v.iter().enumerate().fold(0, |best, (i, &x)| if x < v[best] { i } else { best })
+}
+
+/// Index of the largest value (the first on ties).
+pub fn argmax(v: &[f32]) -> usize {
+    v.iter().enumerate().fold(0, |best, (i, &x)| if x > v[best] { i } else { best })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -334,65 +395,3 @@ mod tests {
         assert_eq!(mlp.layers[0].weight.dims(), [3, 4], "weights stored (in, out)");
     }
 }
-
-/// Twin critics `Q1, Q2` on `[s, a]`.
-pub struct TwinCritic {
-    pub q1: Mlp,
-    pub q2: Mlp,
-}
-
-impl TwinCritic {
-    pub fn new<R: Rng>(init: &mut ParamInit<'_, R>, name: &str, inputs: usize, hidden: &[usize]) -> Result<TwinCritic> {
-        let sizes: Vec<usize> = std::iter::once(inputs).chain(hidden.iter().copied()).chain([1]).collect();
-        Ok(TwinCritic {
-            q1: Mlp::new(init, &format!("{name}.q1"), &sizes, true, OutputActivation::Identity)?,
-            q2: Mlp::new(init, &format!("{name}.q2"), &sizes, true, OutputActivation::Identity)?,
-        })
-    }
-
-    pub fn vars(&self) -> Vec<Var> {
-        let mut v = self.q1.vars();
-        v.extend(self.q2.vars());
-        v
-    }
-}
-
-pub fn cat(parts: &[&Tensor]) -> Result<Tensor> {
-    Tensor::cat(parts, 1)
-}
-
-/// Each row of `x` repeated `k` times in a row: `(n, f) → (n·k, f)`.
-pub fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
-    let (n, f) = x.dims2()?;
-    x.unsqueeze(1)?.broadcast_as((n, k, f))?.contiguous()?.reshape((n * k, f))
-}
-
-/// Rows `[s_i, parts...]` where row `r` pairs state `r / k` with row `r` of each part (`(values, width)`).
-pub fn rows_with_state(states: &[f32], obs_dim: usize, k: usize, parts: &[(&[f32], usize)]) -> Vec<f32> {
-    let rows = states.len() / obs_dim * k;
-    let width = obs_dim + parts.iter().map(|p| p.1).sum::<usize>();
-    let mut x = Vec::with_capacity(rows * width);
-    for r in 0..rows {
-        let i = r / k;
-        x.extend_from_slice(&states[i * obs_dim..(i + 1) * obs_dim]);
-        for (values, w) in parts {
-            x.extend_from_slice(&values[r * w..(r + 1) * w]);
-        }
-    }
-    x
-}
-
-pub fn scalar(t: &Tensor) -> Result<f32> {
-    t.to_scalar::<f32>()
-}
-
-/// Index of the smallest value (the first on ties).
-pub fn argmin(v: &[f32]) -> usize {
-    v.iter().enumerate().fold(0, |best, (i, &x)| if x < v[best] { i } else { best })
-}
-
-/// Index of the largest value (the first on ties).
-pub fn argmax(v: &[f32]) -> usize {
-    v.iter().enumerate().fold(0, |best, (i, &x)| if x > v[best] { i } else { best })
-}
-
