@@ -20,6 +20,15 @@ pub fn tiny_config(hidden: usize) -> Config {
     c
 }
 
+/// The shipped config retargeted to the PointReach task, FQL's networks `hidden` wide.
+pub fn point_config(hidden: usize) -> Config {
+    let mut c = Config::for_task(TaskId::Hopper);
+    c.task = crate::envs::point::NAME.to_string();
+    c.fql.hidden = hidden;
+    c.fql.cvae_hidden = hidden;
+    c
+}
+
 fn weights(l: &Linear) -> (Vec<Vec<f32>>, Option<Vec<f32>>) {
     (l.weight.as_tensor().to_vec2().unwrap(), l.bias.as_ref().map(|b| b.as_tensor().to_vec1().unwrap()))
 }

@@ -331,10 +331,7 @@ mod tests {
     use crate::train::online_agent::OnlineAgent;
 
     fn config() -> Config {
-        let mut c = Config::for_task(crate::envs::TaskId::Hopper);
-        c.task = crate::envs::point::NAME.into();
-        c.fql.hidden = 16;
-        c.fql.cvae_hidden = 16;
+        let mut c = crate::test_support::point_config(16);
         c.common.batch_size = 8;
         c.common.buffer_size = 100;
         c.common.learning_starts = 10;

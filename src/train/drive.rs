@@ -171,10 +171,7 @@ mod tests {
     const EPISODE: usize = 25;
 
     fn point_config() -> Config {
-        let mut c = Config::for_task(crate::envs::TaskId::Hopper);
-        c.task = crate::envs::point::NAME.to_string();
-        c.fql.hidden = 64;
-        c.fql.cvae_hidden = 64;
+        let mut c = crate::test_support::point_config(64);
         c.fql.candidates = 16;
         c.fql.target_candidates = 4;
         c.fql.critic_lr = 1e-3;
