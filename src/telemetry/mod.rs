@@ -17,3 +17,16 @@ pub struct Friction {
     /// States it was measured at.
     pub states: usize,
 }
+
+/// How far the critic is from the truth at the states of one evaluation (algorithm §8), for every learner:
+/// `Q1(s, π(s))` against the true discounted return of `(s, π(s))`. `bias > 0` is over-estimation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CriticError {
+    /// Mean of `Q1 − return`.
+    pub bias: f64,
+    /// Mean of `|Q1 − return|` (FQL's `e_h`).
+    pub abs: f64,
+    /// Mean true return of the policy's action at those states, for scale.
+    pub true_return: f64,
+    pub states: usize,
+}

@@ -154,7 +154,7 @@ impl Viewer {
         });
     }
 
-    pub fn evaluation(&mut self, step: u64, returns: &[f64], friction: Option<crate::telemetry::Friction>) {
+    pub fn evaluation(&mut self, step: u64, returns: &[f64], friction: Option<crate::telemetry::Friction>, critic: Option<crate::telemetry::CriticError>) {
         let returns = returns.to_vec();
         self.log(step, move |rec| {
             let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
@@ -164,6 +164,11 @@ impl Viewer {
                 rec.log("friction/e_b", &rerun::Scalars::single(f.e_b))?;
                 rec.log("friction/e_h", &rerun::Scalars::single(f.e_h))?;
                 rec.log("friction/theta", &rerun::Scalars::single(f.theta))?;
+            }
+            if let Some(c) = critic {
+                rec.log("critic_error/bias", &rerun::Scalars::single(c.bias))?;
+                rec.log("critic_error/abs", &rerun::Scalars::single(c.abs))?;
+                rec.log("critic_error/true_return", &rerun::Scalars::single(c.true_return))?;
             }
             Ok(())
         });

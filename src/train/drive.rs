@@ -205,6 +205,60 @@ mod tests {
         online(&info, config, &mut env, &mut eval_env, out, Outputs::default(), &mut |_| {})
     }
 
+    /// Every learner's critic is measured against true returns (FQL's also gives the friction angle), and
+    /// measuring changes nothing of the run.
+    #[test]
+    fn critic_diagnostics_measure_every_learner_without_changing_its_run() {
+        let mut measured = point_config();
+        measured.telemetry.friction_min_run_steps = 0;
+        measured.telemetry.friction_states = 4;
+        measured.telemetry.friction_horizon = 10;
+        for algo in [Algo::Fql, Algo::Td3] {
+            let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+            let on = run_with(algo, 5, 1000, a.path(), &measured).unwrap();
+            let off = run_with(algo, 5, 1000, b.path(), &point_config()).unwrap();
+            let (e_on, e_off) = (on.evaluations.last().unwrap(), off.evaluations.last().unwrap());
+            assert_eq!(e_on.returns, e_off.returns, "{algo}");
+            let read = |d: &Path| std::fs::read(d.join("checkpoint/step-0000001000/model.safetensors")).unwrap();
+            assert_eq!(read(a.path()), read(b.path()), "{algo}: the diagnostics changed training");
+            assert!(e_off.critic.is_none() && e_off.friction.is_none());
+            let c = e_on.critic.expect("every learner's critic is measured");
+            assert_eq!(c.states, 4);
+            assert!(c.bias.is_finite() && c.abs >= c.bias.abs() && c.true_return.is_finite(), "{c:?}");
+            match (algo, e_on.friction) {
+                (Algo::Fql, Some(f)) => assert_eq!(f.e_h, c.abs),
+                (Algo::Fql, None) => panic!("FQL has background vectors: the friction angle is measured"),
+                (_, f) => assert!(f.is_none(), "{algo} has no background vectors: {f:?}"),
+            }
+            let logged = std::fs::read_to_string(a.path().join("evaluations.jsonl")).unwrap();
+            assert!(logged.contains("\"critic\":{\"bias\""), "{logged}");
+        }
+    }
+
+    /// One state, a one-step horizon: the critic's error is `Q1(s, π(s)) − (r + γ·Q1(s', π(s')))`, computed
+    /// here by hand.
+    #[test]
+    fn the_critic_error_is_q_minus_the_bootstrapped_return() {
+        let dir = tempfile::tempdir().unwrap();
+        run_algo(Algo::Td3, 2, 800, dir.path());
+        let spec = PointReach::new(EPISODE).spec().clone();
+        let (mut agent, config, _) = restore_agent(&dir.path().join("checkpoint"), &spec).unwrap();
+        let mut env = PointReach::new(EPISODE);
+        env.reset(3).unwrap();
+        env.step(&[0.2, -0.1]).unwrap();
+        let state = env.save_state();
+        let d = agent.act(&state.obs, false).unwrap();
+        let s = env.step(&d.env_action).unwrap();
+        let next = agent.act(&s.obs, false).unwrap();
+        let g = s.reward + config.common.gamma * next.q.unwrap() as f64;
+        let want = d.q.unwrap() as f64 - g;
+        let (c, f) = crate::train::evaluate::critic_diagnostics(&mut agent, &mut env, &[state], 1).unwrap();
+        let c = c.unwrap();
+        assert!(f.is_none());
+        assert!((c.bias - want).abs() < 1e-9, "{} against {want}", c.bias);
+        assert!((c.true_return - g).abs() < 1e-9);
+    }
+
     /// Each baseline learns the task through the same trainer, and its checkpoint reloads to the same acts.
     #[test]
     fn the_baselines_learn_to_reach_and_reload_exactly() {

@@ -5,7 +5,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::envs::{play_episode, Task, TaskState};
-use crate::telemetry::Friction;
+use crate::telemetry::{CriticError, Friction};
 
 use super::online_agent::OnlineAgent;
 
@@ -57,36 +57,44 @@ pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: u
     Ok((returns, kept))
 }
 
-/// The friction-angle diagnostic of algorithm §8 at `states`: for each, `Q1` of the policy's action and of its
-/// critic-chosen background vector against the true discounted return of executing that action, then
+/// The diagnostics of algorithm §8 at `states`: for each, `Q1` of the policy's action (and, for FQL, of its
+/// critic-chosen background vector) against the true discounted return of executing that action, then
 /// following the policy for the rest of `horizon` steps and bootstrapping with `γ^H Q1(s_H, π(s_H))`
-/// (no bootstrap past a termination). None for a learner without background vectors or without states.
+/// (no bootstrap past a termination). The critic's error is measured for every learner; the friction
+/// angle only for one with background vectors. None without states.
 ///
-/// The learner's random state is put back afterwards, so that the diagnostic does not change training.
-pub fn friction(agent: &mut OnlineAgent, env: &mut dyn Task, states: &[TaskState], horizon: usize) -> anyhow::Result<Option<Friction>> {
+/// The learner's random state is put back afterwards, so that the diagnostics do not change training.
+pub fn critic_diagnostics(agent: &mut OnlineAgent, env: &mut dyn Task, states: &[TaskState], horizon: usize) -> anyhow::Result<(Option<CriticError>, Option<Friction>)> {
     if states.is_empty() {
-        return Ok(None);
+        return Ok((None, None));
     }
     let rng = agent.learner.rng_state();
     let gamma = agent.common.gamma;
-    let (mut gap_b, mut gap_h) = (0.0, 0.0);
+    let (mut bias, mut gap_h, mut true_return, mut gap_b, mut has_background) = (0.0, 0.0, 0.0, 0.0, true);
     for st in states {
         let obs = crate::train::online_agent::to_f32(&st.obs);
         let d = agent.act(&st.obs, false)?;
-        let Some(v) = agent.learner.background(&obs, &d.action)? else {
-            agent.learner.restore_rng(&rng);
-            return Ok(None);
+        let background = if has_background { agent.learner.background(&obs, &d.action)? } else { None };
+        has_background = background.is_some();
+        let q_v = match &background {
+            Some(v) => Some((agent.learner.q1(&obs, v)?[0] as f64, agent.scale.to_env(v))),
+            None => None,
         };
-        let q_v = agent.learner.q1(&obs, &v)?[0] as f64;
         let q_a = d.q.unwrap_or(f32::NAN) as f64;
-        let v_env = agent.scale.to_env(&v);
-        gap_h += (q_a - discounted_return(agent, env, st, &d.env_action, horizon, gamma)?).abs();
-        gap_b += (q_v - discounted_return(agent, env, st, &v_env, horizon, gamma)?).abs();
+        let g_a = discounted_return(agent, env, st, &d.env_action, horizon, gamma)?;
+        bias += q_a - g_a;
+        gap_h += (q_a - g_a).abs();
+        true_return += g_a;
+        if let Some((q_v, v_env)) = q_v {
+            gap_b += (q_v - discounted_return(agent, env, st, &v_env, horizon, gamma)?).abs();
+        }
     }
     agent.learner.restore_rng(&rng);
     let n = states.len() as f64;
+    let critic = CriticError { bias: bias / n, abs: gap_h / n, true_return: true_return / n, states: states.len() };
     let (e_b, e_h) = (gap_b / n, gap_h / n);
-    Ok(Some(Friction { e_b, e_h, theta: e_b.atan2(e_h), states: states.len() }))
+    let friction = has_background.then(|| Friction { e_b, e_h, theta: e_b.atan2(e_h), states: states.len() });
+    Ok((Some(critic), friction))
 }
 
 /// The return of `first` at `state`, then the policy, over `horizon` steps, bootstrapped with `Q1`.

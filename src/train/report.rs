@@ -218,7 +218,7 @@ mod tests {
         std::fs::write(dir.join("run.json"), serde_json::to_vec(&info).unwrap()).unwrap();
         let lines: String = means
             .iter()
-            .map(|&(step, mean)| serde_json::to_string(&Evaluation { step, mean, returns: vec![mean], friction: None }).unwrap() + "\n")
+            .map(|&(step, mean)| serde_json::to_string(&Evaluation { step, mean, returns: vec![mean], friction: None, critic: None }).unwrap() + "\n")
             .collect();
         std::fs::write(dir.join("evaluations.jsonl"), lines).unwrap();
         // Checkpointed at its last evaluation, as `fql train` leaves it.

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::agent::Algo;
-use crate::telemetry::Friction;
+use crate::telemetry::{CriticError, Friction};
 
 pub const RUN_FILE: &str = "run.json";
 pub const CONFIG_FILE: &str = "config.toml";
@@ -77,6 +77,9 @@ pub struct Evaluation {
     /// The friction-angle diagnostic (algorithm §8), where the run measures it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub friction: Option<Friction>,
+    /// The critic's error against true returns (algorithm §8), every learner, where the run measures it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic: Option<CriticError>,
 }
 
 /// What a finished run leaves.

@@ -17,7 +17,7 @@ use crate::envs::{Step, Task, TaskSpec, TaskState};
 
 use super::online_agent::{to_f32, Decision, OnlineAgent};
 use super::checkpoint::{self, TrainerState};
-use super::evaluate::{evaluate_watched, friction, Watch};
+use super::evaluate::{critic_diagnostics, evaluate_watched, Watch};
 use super::run_dir::{Evaluation, RunInfo, CHECKPOINT_DIR};
 
 /// Loss means are logged over windows of this many steps.
@@ -220,11 +220,11 @@ impl<'e> Trainer<'e> {
         let keep_states = if self.info.steps >= t.friction_min_run_steps { t.friction_states } else { 0 };
         let watch = Watch { on_frame, draw_episodes, keep_states, seed: n };
         let (returns, states) = evaluate_watched(&mut self.agent, self.eval_env, self.config.common.eval_episodes, watch)?;
-        let friction = friction(&mut self.agent, self.eval_env, &states, t.friction_horizon)?;
+        let (critic, friction) = critic_diagnostics(&mut self.agent, self.eval_env, &states, t.friction_horizon)?;
         let mean = returns.iter().sum::<f64>() / returns.len() as f64;
         self.progress.last_eval = Some(mean);
         self.progress.evaluated = true;
-        self.evaluations.push(Evaluation { step: n, mean, returns, friction });
+        self.evaluations.push(Evaluation { step: n, mean, returns, friction, critic });
         Ok(self.evaluations.last().expect("just pushed"))
     }
 

@@ -96,7 +96,7 @@ impl<'e> Training<'e> {
             };
             self.logs.evaluation(e)?;
             if let Some(v) = &mut self.viewer {
-                v.viewer.evaluation(e.step, &e.returns, e.friction);
+                v.viewer.evaluation(e.step, &e.returns, e.friction, e.critic);
             }
         }
         Ok(())
