@@ -429,7 +429,11 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>) -> Result<String> {
         .collect::<Result<_>>()?;
     anyhow::ensure!(!runs.is_empty(), "no run directories among {paths:?}");
     let summaries = report::summarize(&runs)?;
-    let table = report::table(&summaries);
+    let mut table = report::table(&summaries);
+    let critics = report::critic_table(&runs);
+    if !critics.is_empty() {
+        table = format!("{table}\n{critics}");
+    }
     print!("{table}");
     let out = out.unwrap_or_else(|| runs[0].dir.parent().map(|p| p.to_path_buf()).unwrap_or_default());
     let out = if out.as_os_str().is_empty() { PathBuf::from(".") } else { out };

@@ -145,6 +145,37 @@ pub fn table(summaries: &[Summary]) -> String {
     s
 }
 
+/// What the critics say about themselves (algorithm §8), per task and algorithm: each seed's evaluations in the
+/// second half of its run that measured the critic, averaged, then mean ± std over seeds. Empty when no run
+/// measured it (runs shorter than `telemetry.friction_min_run_steps`).
+pub fn critic_table(runs: &[RunData]) -> String {
+    let mut groups: BTreeMap<(String, String), Vec<[f64; 4]>> = BTreeMap::new();
+    for r in runs {
+        let late: Vec<&Evaluation> = r.evaluations.iter().filter(|e| e.critic.is_some() && 2 * e.step > r.info.steps).collect();
+        if late.is_empty() {
+            continue;
+        }
+        let n = late.len() as f64;
+        let mean = |f: &dyn Fn(&Evaluation) -> f64| late.iter().map(|e| f(e)).sum::<f64>() / n;
+        let critic = |e: &Evaluation| e.critic.expect("filtered");
+        let theta = if late.iter().all(|e| e.friction.is_some()) { mean(&|e| e.friction.expect("checked").theta) } else { f64::NAN };
+        let row = [mean(&|e| critic(e).bias), mean(&|e| critic(e).abs), mean(&|e| critic(e).true_return), theta];
+        groups.entry((r.info.task.clone(), r.info.algo.to_string())).or_default().push(row);
+    }
+    if groups.is_empty() {
+        return String::new();
+    }
+    let mut s = String::from("| task | algorithm | seeds | Q − true return | \\|Q − true return\\| | true return | θ (rad) |\n|---|---|---|---|---|---|---|\n");
+    for ((task, algo), rows) in groups {
+        let col = |i: usize| MeanStd::of(&rows.iter().map(|r| r[i]).collect::<Vec<_>>());
+        let theta = if rows.iter().all(|r| r[3].is_finite()) { format!("{:.2} ± {:.2}", col(3).mean, col(3).std) } else { "–".into() };
+        s.push_str(&format!("| {task} | {algo} | {} | {} | {} | {} | {theta} |\n", rows.len(), col(0), col(1), col(2)));
+    }
+    s.push_str("\nThe critic's error at evaluation states, second half of each run (algorithm §8): Q1(s, π(s)) against the true \
+                discounted return of that action and the policy after it; positive is over-estimation.\n");
+    s
+}
+
 const COLOURS: [plotters::style::RGBColor; 6] = [
     plotters::style::RGBColor(31, 119, 180),
     plotters::style::RGBColor(214, 39, 40),
@@ -241,6 +272,40 @@ mod tests {
         let t = table(&s);
         assert!(t.contains("| Hopper-v4 | fql (partial) | 2 | 20000 |"), "{t}");
         assert!(t.contains("seed 1 at step 20000 of 30000, seed 2 at step 0 of 30000"), "{t}");
+    }
+
+    /// The critic table averages each seed's second-half evaluations, then over seeds; runs that did not
+    /// measure are left out, and FQL's friction angle shows where every evaluation has it.
+    #[test]
+    fn the_critic_table_averages_the_second_half_then_the_seeds() {
+        use crate::telemetry::{CriticError, Friction};
+        let d = tempfile::tempdir().unwrap();
+        let write = |name: &str, algo: Algo, seed: u64, biases: &[(u64, f64)]| {
+            let dir = d.path().join(name);
+            std::fs::create_dir_all(&dir).unwrap();
+            std::fs::write(dir.join("run.json"), serde_json::to_vec(&RunInfo::new(algo, "Walker2d-v4", seed, 30_000, 1)).unwrap()).unwrap();
+            let lines: String = biases.iter().map(|&(step, bias)| {
+                let critic = Some(CriticError { bias, abs: bias.abs(), true_return: 100.0, states: 10 });
+                let friction = (algo == Algo::Fql).then_some(Friction { e_b: 1.0, e_h: bias.abs(), theta: 0.5, states: 10 });
+                serde_json::to_string(&Evaluation { step, mean: 0.0, returns: vec![0.0], friction, critic }).unwrap() + "\n"
+            }).collect();
+            std::fs::write(dir.join("evaluations.jsonl"), lines).unwrap();
+            dir
+        };
+        let dirs = [
+            write("f0", Algo::Fql, 0, &[(10_000, 99.0), (20_000, 10.0), (30_000, 20.0)]),
+            write("f1", Algo::Fql, 1, &[(10_000, 99.0), (20_000, 30.0), (30_000, 40.0)]),
+            write("t0", Algo::Td3, 0, &[(20_000, -5.0), (30_000, -15.0)]),
+        ];
+        let plain = d.path().join("plain");
+        run(&plain, 0, &[(10_000, 1.0)]);
+        let runs: Vec<RunData> = dirs.iter().chain([&plain]).map(|p| load_run(p).unwrap()).collect();
+        let t = critic_table(&runs);
+        // FQL: seeds average 15 and 35 (step 10 000 is the first half), so 25 ± 14.1 over seeds.
+        assert!(t.contains("| Walker2d-v4 | fql | 2 | 25.0 ± 14.1 | 25.0 ± 14.1 | 100.0 ± 0.0 | 0.50 ± 0.00 |"), "{t}");
+        assert!(t.contains("| Walker2d-v4 | td3 | 1 | -10.0 ± 0.0 | 10.0 ± 0.0 | 100.0 ± 0.0 | – |"), "{t}");
+        assert!(!t.contains("Hopper-v4"), "{t}");
+        assert_eq!(critic_table(&runs[3..]), "");
     }
 
     #[test]
