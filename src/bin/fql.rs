@@ -301,9 +301,15 @@ fn run(cli: Cli) -> Result<()> {
             let out = runs.unwrap_or(out);
             if status {
                 println!("{} ({} steps per run)", out.display(), g.steps);
-                for s in grid::status(&g, &out)? {
+                let statuses = grid::status(&g, &out)?;
+                for s in &statuses {
                     println!("{}", s.line(g.steps));
                 }
+                let (done, all, left) = grid::remaining(&statuses, g.steps);
+                let left = left.map_or("unknown until every task and algorithm has a rate".into(), |s| {
+                    format!("{} of one core at the runs' rates", fql::train::progress::clock(std::time::Duration::from_secs_f64(s)))
+                });
+                println!("{done} of {all} runs done; left: {left}");
                 return Ok(());
             }
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));

@@ -106,6 +106,8 @@ pub fn state(run: &GridRun, steps: u64) -> RunState {
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunStatus {
     pub dir: PathBuf,
+    pub task: TaskId,
+    pub algo: Algo,
     pub state: RunState,
     /// The last step its losses log reached, and the steps/s it logged there.
     pub step: u64,
@@ -143,6 +145,22 @@ impl RunStatus {
     }
 }
 
+/// What is left of a grid: runs done of all, and the core time the rest needs — each unfinished run at its
+/// own last rate, a run without one at the mean rate of the same task and algorithm's runs (`None` while some
+/// task and algorithm has no rate yet).
+pub fn remaining(statuses: &[RunStatus], steps: u64) -> (usize, usize, Option<f64>) {
+    let done = statuses.iter().filter(|s| s.state == RunState::Done).count();
+    let rate_of = |task: TaskId, algo: Algo| {
+        let rates: Vec<f64> = statuses.iter().filter(|s| s.task == task && s.algo == algo).filter_map(|s| s.steps_per_s).collect();
+        (!rates.is_empty()).then(|| rates.iter().sum::<f64>() / rates.len() as f64)
+    };
+    let left = statuses.iter().filter(|s| s.state != RunState::Done).map(|s| {
+        s.eta_s.or_else(|| rate_of(s.task, s.algo).map(|r| steps.saturating_sub(s.step) as f64 / r))
+    });
+    let total: Option<f64> = left.sum();
+    (done, statuses.len(), total)
+}
+
 /// A progress file older than this is a run no process is training.
 const STALE_AFTER_S: f64 = 30.0;
 
@@ -173,7 +191,7 @@ pub fn status(grid: &Grid, out: &Path) -> Result<Vec<RunStatus>> {
                 RunState::Done => Some(0.0),
                 _ => steps_per_s.map(|s| grid.steps.saturating_sub(step) as f64 / s),
             };
-            RunStatus { dir: r.dir, state, step, steps_per_s, last_eval, eta_s, running }
+            RunStatus { dir: r.dir, task: r.task, algo: r.algo, state, step, steps_per_s, last_eval, eta_s, running }
         })
         .collect())
 }
@@ -308,5 +326,22 @@ steps = 1000"#).unwrap();
         let bad = Grid { tasks: vec!["Pong".into()], ..g };
         assert!(format!("{:#}", bad.runs(Path::new("o")).unwrap_err()).contains("Pong"));
         assert!(toml::from_str::<Grid>("tasks = []\nalgos = []\nseeds = []\nsteps = 1\nextra = 1").is_err());
+    }
+
+    #[test]
+    fn what_is_left_counts_missing_runs_at_their_siblings_rate() {
+        let at = |algo: Algo, seed: u64, state: RunState, step: u64, rate: Option<f64>| RunStatus {
+            dir: PathBuf::from(format!("Hopper-v4-{algo}-s{seed}")), task: TaskId::Hopper, algo, state, step,
+            steps_per_s: rate, last_eval: None, eta_s: rate.map(|r| (1000 - step) as f64 / r).filter(|_| state != RunState::Done), running: false,
+        };
+        let mut runs = vec![
+            at(Algo::Fql, 0, RunState::Done, 1000, Some(10.0)),
+            at(Algo::Fql, 1, RunState::Partial(500), 500, Some(20.0)),
+            at(Algo::Fql, 2, RunState::Missing, 0, None),
+        ];
+        // 500 steps at 20/s, then 1000 at the mean of 10 and 20.
+        assert_eq!(remaining(&runs, 1000), (1, 3, Some(25.0 + 1000.0 / 15.0)));
+        runs.push(at(Algo::Td3, 0, RunState::Missing, 0, None));
+        assert_eq!(remaining(&runs, 1000), (1, 4, None), "no TD3 rate yet");
     }
 }
