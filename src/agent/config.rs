@@ -1,7 +1,6 @@
 //! Hyperparameters: one typed struct per learner, loaded from `config/<task>.toml` (embedded in the binary as
 //! the defaults), with single values overridable as `section.key=value`.
 
-
 use serde::{Deserialize, Serialize};
 
 use crate::envs::TaskId;
@@ -280,7 +279,7 @@ pub fn default_text(task: TaskId) -> &'static str {
 impl Config {
     /// The spec's defaults for a task.
     pub fn for_task(task: TaskId) -> Config {
-        Config::parse(default_text(task), &format!("built-in {task}"), &[]).expect("shipped config files are valid")
+        Config::for_task_with(task, &[]).expect("shipped config files are valid")
     }
 
     /// The shipped `config/<task>.toml` with `section.key=value` overrides applied.

@@ -74,8 +74,9 @@ pub fn critic_diagnostics(agent: &mut OnlineAgent, env: &mut dyn Task, states: &
     for st in states {
         let obs = crate::train::online_agent::to_f32(&st.obs);
         let d = agent.act(&st.obs, false)?;
-        let background = if has_background { agent.learner.background(&obs, &d.action)? } else { None };
-        has_background = background.is_some();
+        // A learner without background vectors answers None at once (the trait's default).
+        let background = agent.learner.background(&obs, &d.action)?;
+        has_background &= background.is_some();
         let q_v = match &background {
             Some(v) => Some((agent.learner.q1(&obs, v)?[0] as f64, agent.scale.to_env(v))),
             None => None,

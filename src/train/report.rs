@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 
 use super::run_dir::{Evaluation, RunInfo};
+use crate::telemetry::{CriticError, Friction};
 
 /// One run directory as `fql train` left it.
 pub struct RunData {
@@ -149,26 +150,35 @@ pub fn table(summaries: &[Summary]) -> String {
 /// second half of its run that measured the critic, averaged, then mean ± std over seeds. Empty when no run
 /// measured it (runs shorter than `telemetry.friction_min_run_steps`).
 pub fn critic_table(runs: &[RunData]) -> String {
-    let mut groups: BTreeMap<(String, String), Vec<[f64; 4]>> = BTreeMap::new();
+    // Per seed: mean bias, |error| and true return, and θ where every one of its evaluations has it.
+    let mut groups: BTreeMap<(String, String), Vec<([f64; 3], Option<f64>)>> = BTreeMap::new();
     for r in runs {
-        let late: Vec<&Evaluation> = r.evaluations.iter().filter(|e| e.critic.is_some() && 2 * e.step > r.info.steps).collect();
+        let late: Vec<(&CriticError, Option<&Friction>)> = r.evaluations.iter()
+            .filter(|e| 2 * e.step > r.info.steps)
+            .filter_map(|e| Some((e.critic.as_ref()?, e.friction.as_ref())))
+            .collect();
         if late.is_empty() {
             continue;
         }
-        let n = late.len() as f64;
-        let mean = |f: &dyn Fn(&Evaluation) -> f64| late.iter().map(|e| f(e)).sum::<f64>() / n;
-        let critic = |e: &Evaluation| e.critic.expect("filtered");
-        let theta = if late.iter().all(|e| e.friction.is_some()) { mean(&|e| e.friction.expect("checked").theta) } else { f64::NAN };
-        let row = [mean(&|e| critic(e).bias), mean(&|e| critic(e).abs), mean(&|e| critic(e).true_return), theta];
-        groups.entry((r.info.task.clone(), r.info.algo.to_string())).or_default().push(row);
+        let mean = |values: Vec<f64>| values.iter().sum::<f64>() / values.len() as f64;
+        let errors = [mean(late.iter().map(|(c, _)| c.bias).collect()), mean(late.iter().map(|(c, _)| c.abs).collect()),
+                      mean(late.iter().map(|(c, _)| c.true_return).collect())];
+        let theta = late.iter().map(|(_, f)| f.map(|f| f.theta)).collect::<Option<Vec<f64>>>().map(mean);
+        groups.entry((r.info.task.clone(), r.info.algo.to_string())).or_default().push((errors, theta));
     }
     if groups.is_empty() {
         return String::new();
     }
     let mut s = String::from("| task | algorithm | seeds | Q − true return | \\|Q − true return\\| | true return | θ (rad) |\n|---|---|---|---|---|---|---|\n");
     for ((task, algo), rows) in groups {
-        let col = |i: usize| MeanStd::of(&rows.iter().map(|r| r[i]).collect::<Vec<_>>());
-        let theta = if rows.iter().all(|r| r[3].is_finite()) { format!("{:.2} ± {:.2}", col(3).mean, col(3).std) } else { "–".into() };
+        let col = |i: usize| MeanStd::of(&rows.iter().map(|r| r.0[i]).collect::<Vec<_>>());
+        let theta = match rows.iter().map(|r| r.1).collect::<Option<Vec<f64>>>() {
+            Some(thetas) => {
+                let t = MeanStd::of(&thetas);
+                format!("{:.2} ± {:.2}", t.mean, t.std)
+            }
+            None => "–".into(),
+        };
         s.push_str(&format!("| {task} | {algo} | {} | {} | {} | {} | {theta} |\n", rows.len(), col(0), col(1), col(2)));
     }
     s.push_str("\nThe critic's error at evaluation states, second half of each run (algorithm §8): Q1(s, π(s)) against the true \
