@@ -1,21 +1,22 @@
-//! The state-conditioned contrastive VAE (Abid & Zou) of algorithm §3, and the total-correlation discriminator.
+//! The state-conditioned contrastive VAE (Abid & Zou) of algorithm §3, and the total-correlation discriminator,
+//! with the forward and hand-written backward of step 2's loss (see `backprop.rs` for why not candle's graph).
 //!
 //! Names follow docs/algorithm.md §3: the *salient* latent `s̄` is encoded from target data `(s, a)` only; the
 //! *irrelevant* latent `z` from target and background `(s, v)`. One decoder `f([s, z, s̄])` reconstructs
 //! both, background with `s̄ = 0`. No cVAE layer has a bias.
 
-use candle_core::{Result, Tensor, D};
+use candle_core::Result;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::config::TcMode;
+use super::backprop::{Grads, LayerTrace, MlpTrace};
 use super::kernels::Act;
-use super::nets::{Linear, Mlp, OutputActivation, ParamInit};
+use super::nets::{rows_with_state, Linear, Mlp, OutputActivation, ParamInit};
 
 /// log-std heads are clamped to this range.
-pub const LOG_STD_RANGE: (f64, f64) = (-5.0, 2.0);
+pub const LOG_STD_RANGE: (f32, f32) = (-5.0, 2.0);
 /// Discriminator outputs are clamped away from 0 and 1 before their logarithms (as the authors' code does).
-pub const PROB_EPS: f64 = 1e-6;
+pub const PROB_EPS: f32 = 1e-6;
 
 /// `[s, a] → 512 → 512` (ReLU after both), then mean and log-std heads.
 pub struct Encoder {
@@ -25,17 +26,47 @@ pub struct Encoder {
     pub log_std: Linear,
 }
 
-/// A reparameterised latent sample with the distribution it came from.
-pub struct Latent {
-    pub sample: Tensor,
-    pub mean: Tensor,
-    pub log_std: Tensor,
+/// One encoder's forward over a batch: the reparameterised sample `μ + exp(log σ)·ε`, with what its backward
+/// needs.
+pub struct Encoded {
+    x: Vec<f32>,
+    h0: LayerTrace,
+    h1: LayerTrace,
+    mean: LayerTrace,
+    log_std_raw: LayerTrace,
+    /// The log-std head's output clamped to [`LOG_STD_RANGE`].
+    pub log_std: Vec<f32>,
+    noise: Vec<f32>,
+    pub sample: Vec<f32>,
+    pub rows: usize,
+    pub latent: usize,
 }
 
-impl Latent {
-    /// Rows `start .. start + len` of the sample and its distribution.
-    pub fn rows(&self, start: usize, len: usize) -> Result<Latent> {
-        Ok(Latent { sample: self.sample.narrow(0, start, len)?, mean: self.mean.narrow(0, start, len)?, log_std: self.log_std.narrow(0, start, len)? })
+impl Encoded {
+    pub fn mean(&self) -> &[f32] {
+        &self.mean.y
+    }
+}
+
+/// The gradients reaching an encoder's mean and (clamped) log-std, filled by the loss terms.
+pub struct LatentGrads {
+    pub mean: Vec<f32>,
+    pub log_std: Vec<f32>,
+}
+
+impl LatentGrads {
+    fn zeros(e: &Encoded) -> LatentGrads {
+        LatentGrads { mean: vec![0.0; e.sample.len()], log_std: vec![0.0; e.sample.len()] }
+    }
+
+    /// Adds the gradient of the sample, through `μ + exp(log σ)·ε`, for rows `start..` of `d_sample`'s length.
+    fn add_sample(&mut self, e: &Encoded, start: usize, d_sample: &[f32]) {
+        let off = start * e.latent;
+        for (i, &g) in d_sample.iter().enumerate() {
+            let j = off + i;
+            self.mean[j] += g;
+            self.log_std[j] += g * e.log_std[j].exp() * e.noise[j];
+        }
     }
 }
 
@@ -49,13 +80,35 @@ impl Encoder {
         })
     }
 
-    /// Encodes `x = [s, a]`; `noise` is standard normal of the latent's shape.
-    pub fn encode(&self, x: &Tensor, noise: &Tensor) -> Result<Latent> {
-        let h = self.l1.apply(&self.l0.apply(x, Act::Relu, false)?, Act::Relu, false)?;
-        let mean = self.mean.forward(&h)?;
-        let log_std = self.log_std.forward(&h)?.clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)?;
-        let sample = (&mean + (log_std.exp()? * noise)?)?;
-        Ok(Latent { sample, mean, log_std })
+    /// Encodes `rows` rows of `x = [s, a]`; `noise` is standard normal, one value per latent value.
+    pub fn encode(&self, x: Vec<f32>, rows: usize, noise: Vec<f32>) -> Result<Encoded> {
+        let h0 = self.l0.forward_traced(&x, rows, Act::Relu)?;
+        let h1 = self.l1.forward_traced(&h0.y, rows, Act::Relu)?;
+        let mean = self.mean.forward_traced(&h1.y, rows, Act::Identity)?;
+        let log_std_raw = self.log_std.forward_traced(&h1.y, rows, Act::Identity)?;
+        let log_std: Vec<f32> = log_std_raw.y.iter().map(|v| v.clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1)).collect();
+        if noise.len() != log_std.len() {
+            candle_core::bail!("encoder: {} noise values for {} latent values", noise.len(), log_std.len());
+        }
+        let sample = mean.y.iter().zip(&log_std).zip(&noise).map(|((m, ls), e)| m + ls.exp() * e).collect();
+        Ok(Encoded { x, h0, h1, mean, log_std_raw, log_std, noise, sample, rows, latent: self.mean.outputs() })
+    }
+
+    /// The backward of [`Encoder::encode`] from the gradients of its mean and clamped log-std.
+    pub fn backward(&self, e: &Encoded, d: LatentGrads, grads: &mut Grads) -> Result<()> {
+        let LatentGrads { mean: d_mean, log_std: mut d_log_std } = d;
+        // The clamp passes the gradient only inside its range.
+        for (g, raw) in d_log_std.iter_mut().zip(&e.log_std_raw.y) {
+            if !(LOG_STD_RANGE.0 < *raw && *raw < LOG_STD_RANGE.1) {
+                *g = 0.0;
+            }
+        }
+        let mut dh = self.mean.backward_traced(&e.h1.y, &e.mean, d_mean, Some(grads), true)?.expect("asked for");
+        let dh_log_std = self.log_std.backward_traced(&e.h1.y, &e.log_std_raw, d_log_std, Some(grads), true)?.expect("asked for");
+        dh.iter_mut().zip(&dh_log_std).for_each(|(a, b)| *a += b);
+        let dh0 = self.l1.backward_traced(&e.h0.y, &e.h1, dh, Some(grads), true)?.expect("asked for");
+        self.l0.backward_traced(&e.x, &e.h0, dh0, Some(grads), false)?;
+        Ok(())
     }
 
     pub fn vars(&self) -> Vec<candle_core::Var> {
@@ -63,11 +116,20 @@ impl Encoder {
     }
 }
 
-/// `KL(N(μ, σ²) ‖ N(0, 1))` summed over latent dimensions, averaged over the batch.
-pub fn kl_to_standard_normal(l: &Latent) -> Result<Tensor> {
-    let two_log_std = (&l.log_std * 2.0)?;
-    let per_dim = ((two_log_std.exp()? + l.mean.sqr()?)? - 1.0)? - two_log_std;
-    (per_dim?.sum(D::Minus1)? * 0.5)?.mean_all()
+/// `KL(N(μ, σ²) ‖ N(0, 1))` summed over latent dimensions and averaged over `len` rows from `start`; adds
+/// `scale` times its gradient into `d`.
+pub fn kl_to_standard_normal(e: &Encoded, start: usize, len: usize, scale: f32, d: &mut LatentGrads) -> f32 {
+    let range = start * e.latent..(start + len) * e.latent;
+    let per_row = scale / len.max(1) as f32;
+    let mut total = 0.0f64;
+    for j in range {
+        let (m, ls) = (e.mean.y[j], e.log_std[j]);
+        let var = (2.0 * ls).exp();
+        total += 0.5 * (var + m * m - 1.0 - 2.0 * ls) as f64;
+        d.mean[j] += per_row * m;
+        d.log_std[j] += per_row * (var - 1.0);
+    }
+    (total / len.max(1) as f64) as f32
 }
 
 pub struct ContrastiveVae {
@@ -75,6 +137,41 @@ pub struct ContrastiveVae {
     pub irrelevant: Encoder,
     pub decoder: Mlp,
     pub latent: usize,
+}
+
+/// Step 2's data: target rows `(s, a)`, background rows `(s_b, v)`, and the standard normal noise of the
+/// salient latent, then of the irrelevant latent's target and background rows.
+pub struct CvaeBatch<'a> {
+    pub s: &'a [f32],
+    pub a: &'a [f32],
+    pub s_b: &'a [f32],
+    pub v: &'a [f32],
+    pub noise: [Vec<f32>; 3],
+}
+
+/// The cVAE's forward over a batch, with the gradients its loss terms have put on the latents so far.
+pub struct CvaeForward {
+    pub salient: Encoded,
+    /// Target rows first, then background rows.
+    pub irrelevant: Encoded,
+    recon: MlpTrace,
+    d_salient: LatentGrads,
+    d_irrelevant: LatentGrads,
+    d_recon: Vec<f32>,
+    /// Target rows `n`, background rows `nb`.
+    pub n: usize,
+    pub nb: usize,
+}
+
+/// The values of step 2's loss terms.
+#[derive(Debug, Clone, Copy)]
+pub struct CvaeLosses {
+    pub total: f32,
+    pub recon_target: f32,
+    pub recon_background: f32,
+    pub kl_salient: f32,
+    pub kl_irrelevant_target: f32,
+    pub kl_irrelevant_background: f32,
 }
 
 impl ContrastiveVae {
@@ -87,8 +184,49 @@ impl ContrastiveVae {
         })
     }
 
-    pub fn decode(&self, s: &Tensor, z: &Tensor, salient: &Tensor) -> Result<Tensor> {
-        self.decoder.forward(&Tensor::cat(&[s, z, salient], 1)?)
+    /// Encodes the target rows with both encoders and the background rows with the irrelevant one (one pass
+    /// over target and background rows together), then decodes every row, background ones with `s̄ = 0`.
+    pub fn forward(&self, b: CvaeBatch) -> Result<CvaeForward> {
+        let act = self.decoder.layers.last().expect("layers").outputs();
+        let obs = self.salient.l0.inputs() - act;
+        let (n, nb) = (b.a.len() / act, b.v.len() / act);
+        let [noise_s, noise_t, noise_b] = b.noise;
+        let target = rows_with_state(b.s, obs, 1, &[(b.a, act)]);
+        let salient = self.salient.encode(target.clone(), n, noise_s)?;
+        let mut both = target;
+        both.extend(rows_with_state(b.s_b, obs, 1, &[(b.v, act)]));
+        let irrelevant = self.irrelevant.encode(both, n + nb, [noise_t, noise_b].concat())?;
+        let mut s_all = b.s.to_vec();
+        s_all.extend_from_slice(b.s_b);
+        let mut salient_all = salient.sample.clone();
+        salient_all.resize((n + nb) * self.latent, 0.0);
+        let x = rows_with_state(&s_all, obs, 1, &[(&irrelevant.sample, self.latent), (&salient_all, self.latent)]);
+        let recon = self.decoder.forward_traced(x, n + nb)?;
+        Ok(CvaeForward {
+            d_salient: LatentGrads::zeros(&salient),
+            d_irrelevant: LatentGrads::zeros(&irrelevant),
+            d_recon: Vec::new(),
+            salient,
+            irrelevant,
+            recon,
+            n,
+            nb,
+        })
+    }
+
+    /// The backward of the loss terms added to `f`, into every cVAE parameter's gradient.
+    pub fn backward(&self, f: CvaeForward) -> Result<Grads> {
+        let mut grads = Grads::new();
+        let (l, obs) = (self.latent, self.decoder.layers[0].inputs() - 2 * self.latent);
+        let CvaeForward { salient, irrelevant, recon, mut d_salient, mut d_irrelevant, d_recon, n, nb } = f;
+        let dx = self.decoder.backward_traced(&recon, d_recon, Some(&mut grads), true)?.expect("asked for");
+        let width = obs + 2 * l;
+        let column = |rows: usize, from: usize| -> Vec<f32> { (0..rows).flat_map(|r| dx[r * width + from..r * width + from + l].iter().copied()).collect() };
+        d_irrelevant.add_sample(&irrelevant, 0, &column(n + nb, obs));
+        d_salient.add_sample(&salient, 0, &column(n, obs + l));
+        self.salient.backward(&salient, d_salient, &mut grads)?;
+        self.irrelevant.backward(&irrelevant, d_irrelevant, &mut grads)?;
+        Ok(grads)
     }
 
     pub fn vars(&self) -> Vec<candle_core::Var> {
@@ -99,10 +237,68 @@ impl ContrastiveVae {
     }
 }
 
-/// Standard normal samples of shape `(rows, cols)`.
-pub fn normal(rng: &mut impl Rng, rows: usize, cols: usize, device: &candle_core::Device) -> Result<Tensor> {
-    let v: Vec<f32> = (0..rows * cols).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
-    Tensor::from_vec(v, (rows, cols), device)
+impl CvaeForward {
+    /// `rec_t + rec_b + β·(KL_s + KL_z,t + KL_z,b)`, each reconstruction the squared error summed over action
+    /// dimensions and averaged over rows (`mse · D`); keeps their gradients for the backward.
+    pub fn loss(&mut self, a: &[f32], v: &[f32], beta: f32) -> CvaeLosses {
+        let (n, nb) = (self.n, self.nb);
+        let recon = self.recon.output();
+        let d = recon.len() / (n + nb).max(1);
+        let mut d_recon = vec![0.0f32; recon.len()];
+        let mut squared = |start: usize, rows: usize, want: &[f32]| -> f32 {
+            let mut total = 0.0f64;
+            let scale = 2.0 / rows.max(1) as f32;
+            for (j, &w) in want.iter().enumerate() {
+                let diff = recon[start * d + j] - w;
+                total += (diff * diff) as f64;
+                d_recon[start * d + j] = scale * diff;
+            }
+            (total / rows.max(1) as f64) as f32
+        };
+        let recon_target = squared(0, n, a);
+        let recon_background = squared(n, nb, v);
+        self.d_recon = d_recon;
+        let kl_salient = kl_to_standard_normal(&self.salient, 0, n, beta, &mut self.d_salient);
+        let kl_irrelevant_target = kl_to_standard_normal(&self.irrelevant, 0, n, beta, &mut self.d_irrelevant);
+        let kl_irrelevant_background = kl_to_standard_normal(&self.irrelevant, n, nb, beta, &mut self.d_irrelevant);
+        let total = recon_target + recon_background + beta * (kl_salient + kl_irrelevant_target + kl_irrelevant_background);
+        CvaeLosses { total, recon_target, recon_background, kl_salient, kl_irrelevant_target, kl_irrelevant_background }
+    }
+
+    /// Positive pairs `[z, s̄]` of the same target row and negative pairs across the batch's two halves
+    /// (`2·⌊n/2⌋` rows each).
+    pub fn tc_pairs(&self) -> (Vec<f32>, Vec<f32>) {
+        let (l, half) = (self.salient.latent, self.n / 2);
+        let (z, s) = (&self.irrelevant.sample, &self.salient.sample);
+        let pair = |zi: usize, si: usize, out: &mut Vec<f32>| {
+            out.extend_from_slice(&z[zi * l..(zi + 1) * l]);
+            out.extend_from_slice(&s[si * l..(si + 1) * l]);
+        };
+        let (mut pos, mut neg) = (Vec::with_capacity(2 * half * 2 * l), Vec::with_capacity(2 * half * 2 * l));
+        for i in 0..2 * half {
+            pair(i, i, &mut pos);
+            pair(i, if i < half { i + half } else { i - half }, &mut neg);
+        }
+        (pos, neg)
+    }
+
+    /// Adds the gradient of a term with respect to the positive pairs ([`CvaeForward::tc_pairs`]) to the
+    /// target rows' latents.
+    pub fn add_pair_grad(&mut self, d_pos: &[f32]) {
+        let l = self.salient.latent;
+        let rows = d_pos.len() / (2 * l);
+        let (dz, ds): (Vec<f32>, Vec<f32>) = (
+            (0..rows).flat_map(|r| d_pos[2 * r * l..(2 * r + 1) * l].iter().copied()).collect(),
+            (0..rows).flat_map(|r| d_pos[(2 * r + 1) * l..(2 * r + 2) * l].iter().copied()).collect(),
+        );
+        self.d_irrelevant.add_sample(&self.irrelevant, 0, &dz);
+        self.d_salient.add_sample(&self.salient, 0, &ds);
+    }
+}
+
+/// Standard normal samples, row-major.
+pub fn normal(rng: &mut impl Rng, len: usize) -> Vec<f32> {
+    (0..len).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
 }
 
 /// `σ(Linear(4D → 1))` over `[z, s̄]` pairs: tells a sample's own pair from a pair mixed across samples.
@@ -115,23 +311,60 @@ impl Discriminator {
         Ok(Discriminator { linear: Linear::new(init, "discriminator", 2 * latent, 1, true)? })
     }
 
-    fn prob(&self, pairs: &Tensor, frozen: bool) -> Result<Tensor> {
-        let logit = if frozen { self.linear.forward_frozen(pairs)? } else { self.linear.forward(pairs)? };
-        candle_nn::ops::sigmoid(&logit)?.clamp(PROB_EPS, 1.0 - PROB_EPS)
+    /// The logits of `pairs`, kept for the backward, and each row's `σ` before clamping.
+    fn forward(&self, pairs: &[f32]) -> Result<(LayerTrace, Vec<f32>)> {
+        let rows = pairs.len() / self.linear.inputs();
+        let logits = self.linear.forward_traced(pairs, rows, Act::Identity)?;
+        let sigma = logits.y.iter().map(|l| 1.0 / (1.0 + (-l).exp())).collect();
+        Ok((logits, sigma))
     }
 
-    /// `-mean log D(pos) - mean log(1 - D(neg))`, on constant inputs: trains only the discriminator.
-    pub fn loss(&self, pos: &Tensor, neg: &Tensor) -> Result<Tensor> {
-        let p = self.prob(&pos.detach(), false)?;
-        let n = self.prob(&neg.detach(), false)?;
-        p.log()?.mean_all()?.neg()? - (1.0 - n)?.log()?.mean_all()?
+    /// `-mean log D(pos) - mean log(1 - D(neg))` on constant pairs, and its gradients (the discriminator's
+    /// only).
+    pub fn loss(&self, pos: &[f32], neg: &[f32]) -> Result<(f32, Grads)> {
+        let mut grads = Grads::new();
+        let mut total = 0.0f32;
+        for (pairs, positive) in [(pos, true), (neg, false)] {
+            let (logits, sigma) = self.forward(pairs)?;
+            let rows = sigma.len().max(1) as f32;
+            let mut sum = 0.0f64;
+            let d: Vec<f32> = sigma
+                .iter()
+                .map(|&s| {
+                    let p = s.clamp(PROB_EPS, 1.0 - PROB_EPS);
+                    let inside = PROB_EPS < s && s < 1.0 - PROB_EPS;
+                    sum += if positive { p.ln() } else { (1.0 - p).ln() } as f64;
+                    // d(-log σ)/dl = -(1 - σ), d(-log(1 - σ))/dl = σ; nothing through the clamp.
+                    match (inside, positive) {
+                        (false, _) => 0.0,
+                        (true, true) => -(1.0 - s) / rows,
+                        (true, false) => s / rows,
+                    }
+                })
+                .collect();
+            total -= (sum / rows as f64) as f32;
+            self.linear.backward_traced(pairs, &logits, d, Some(&mut grads), false)?;
+        }
+        Ok((total, grads))
     }
 
-    /// `TC = mean log(D(pos) / (1 - D(pos)))` through frozen weights; `Detached` cuts its gradient too.
-    pub fn total_correlation(&self, pos: &Tensor, mode: TcMode) -> Result<Tensor> {
-        let d = self.prob(pos, true)?;
-        let tc = (d.log()? - (1.0 - &d)?.log()?)?.mean_all()?;
-        Ok(if mode == TcMode::Detached { tc.detach() } else { tc })
+    /// `TC = mean log(D(pos) / (1 - D(pos)))` through the frozen weights, and its gradient with respect to the
+    /// pairs.
+    pub fn total_correlation(&self, pos: &[f32]) -> Result<(f32, Vec<f32>)> {
+        let (logits, sigma) = self.forward(pos)?;
+        let rows = sigma.len().max(1) as f32;
+        let mut sum = 0.0f64;
+        let d: Vec<f32> = sigma
+            .iter()
+            .map(|&s| {
+                let p = s.clamp(PROB_EPS, 1.0 - PROB_EPS);
+                sum += (p.ln() - (1.0 - p).ln()) as f64;
+                // log σ - log(1 - σ) is the logit itself: its gradient is 1 inside the clamp.
+                if PROB_EPS < s && s < 1.0 - PROB_EPS { 1.0 / rows } else { 0.0 }
+            })
+            .collect();
+        let d_pos = self.linear.backward_traced(pos, &logits, d, None, true)?.expect("asked for");
+        Ok(((sum / rows as f64) as f32, d_pos))
     }
 
     pub fn vars(&self) -> Vec<candle_core::Var> {
@@ -139,13 +372,109 @@ impl Discriminator {
     }
 }
 
-/// Positive pairs `[z, s̄]` of the same sample and negative pairs across the batch's two halves.
-pub fn tc_pairs(z: &Tensor, salient: &Tensor) -> Result<(Tensor, Tensor)> {
-    let half = z.dims()[0] / 2;
-    let (z1, z2) = (z.narrow(0, 0, half)?, z.narrow(0, half, half)?);
-    let (s1, s2) = (salient.narrow(0, 0, half)?, salient.narrow(0, half, half)?);
-    let pair = |a: &Tensor, b: &Tensor| Tensor::cat(&[a, b], 1);
-    let pos = Tensor::cat(&[pair(&z1, &s1)?, pair(&z2, &s2)?], 0)?;
-    let neg = Tensor::cat(&[pair(&z1, &s2)?, pair(&z2, &s1)?], 0)?;
-    Ok((pos, neg))
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::matmul::Precision;
+    use candle_core::{Device, Tensor, D};
+    use candle_nn::VarMap;
+    use rand::SeedableRng;
+
+    /// Step 2's loss written with candle's ops and differentiated by its autograd: the reference the
+    /// hand-written backward must match.
+    fn reference(cvae: &ContrastiveVae, disc: &Discriminator, b: &CvaeBatch, beta: f64, tc: bool) -> (f32, candle_core::backprop::GradStore) {
+        let dev = Device::Cpu;
+        let act = cvae.decoder.layers.last().unwrap().outputs();
+        let (n, nb, l) = (b.a.len() / act, b.v.len() / act, cvae.latent);
+        let t = |v: &[f32], rows: usize| Tensor::from_slice(v, (rows, v.len() / rows.max(1)), &dev).unwrap();
+        let (s, a, s_b, v) = (t(b.s, n), t(b.a, n), t(b.s_b, nb), t(b.v, nb));
+        let encode = |e: &Encoder, x: &Tensor, noise: &Tensor| {
+            let h = e.l1.apply(&e.l0.apply(x, Act::Relu, false).unwrap(), Act::Relu, false).unwrap();
+            let mean = e.mean.forward(&h).unwrap();
+            let log_std = e.log_std.forward(&h).unwrap().clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1).unwrap();
+            let sample = (&mean + (log_std.exp().unwrap() * noise).unwrap()).unwrap();
+            (sample, mean, log_std)
+        };
+        let kl = |mean: &Tensor, log_std: &Tensor| {
+            let two = (log_std * 2.0).unwrap();
+            ((((two.exp().unwrap() + mean.sqr().unwrap()).unwrap() - 1.0).unwrap() - two).unwrap().sum(D::Minus1).unwrap() * 0.5).unwrap().mean_all().unwrap()
+        };
+        let target = Tensor::cat(&[&s, &a], 1).unwrap();
+        let (sal, sal_m, sal_ls) = encode(&cvae.salient, &target, &t(&b.noise[0], n));
+        let both = Tensor::cat(&[&target, &Tensor::cat(&[&s_b, &v], 1).unwrap()], 0).unwrap();
+        let (z, z_m, z_ls) = encode(&cvae.irrelevant, &both, &t(&[b.noise[1].clone(), b.noise[2].clone()].concat(), n + nb));
+        let s_all = Tensor::cat(&[&s, &s_b], 0).unwrap();
+        let sal_all = Tensor::cat(&[&sal, &Tensor::zeros((nb, l), candle_core::DType::F32, &dev).unwrap()], 0).unwrap();
+        let recon = cvae.decoder.forward(&Tensor::cat(&[&s_all, &z, &sal_all], 1).unwrap()).unwrap();
+        let d = act as f64;
+        let rec_t = (candle_nn::loss::mse(&recon.narrow(0, 0, n).unwrap(), &a).unwrap() * d).unwrap();
+        let rec_b = (candle_nn::loss::mse(&recon.narrow(0, n, nb).unwrap(), &v).unwrap() * d).unwrap();
+        let kls = (kl(&sal_m, &sal_ls) + kl(&z_m.narrow(0, 0, n).unwrap(), &z_ls.narrow(0, 0, n).unwrap())).unwrap();
+        let kls = (kls + kl(&z_m.narrow(0, n, nb).unwrap(), &z_ls.narrow(0, n, nb).unwrap())).unwrap();
+        let mut total = ((rec_t + rec_b).unwrap() + (kls * beta).unwrap()).unwrap();
+        if tc {
+            let half = n / 2;
+            let zt = z.narrow(0, 0, n).unwrap();
+            let pos = Tensor::cat(&[&zt.narrow(0, 0, 2 * half).unwrap(), &sal.narrow(0, 0, 2 * half).unwrap()], 1).unwrap();
+            let logit = disc.linear.forward_frozen(&pos).unwrap();
+            let p = candle_nn::ops::sigmoid(&logit).unwrap().clamp(PROB_EPS, 1.0 - PROB_EPS).unwrap();
+            let tc = (p.log().unwrap() - (1.0 - &p).unwrap().log().unwrap()).unwrap().mean_all().unwrap();
+            total = (total + tc).unwrap();
+        }
+        let value = total.to_scalar::<f32>().unwrap();
+        (value, total.backward().unwrap())
+    }
+
+    fn close(got: &[f32], want: &Tensor, what: &str) {
+        let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(got.len(), want.len(), "{what}");
+        let scale = want.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-4);
+        let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst <= 2e-4 * scale, "{what}: off by {worst} (scale {scale})");
+    }
+
+    /// The hand-written backward of step 2 (reconstructions, KL terms, TC through the frozen discriminator)
+    /// against candle's autograd of the same loss, for every cVAE parameter, in f32; and the discriminator's
+    /// own loss and gradients against candle's.
+    #[test]
+    fn the_cvae_backward_matches_candle_autograd() {
+        let (obs, act, hidden, latent, n, nb) = (5, 3, 24, 6, 10, 20);
+        let map = VarMap::new();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
+        let cvae = ContrastiveVae::new(&mut init, obs, act, hidden, latent).unwrap();
+        let disc = Discriminator::new(&mut init, latent).unwrap();
+        let uniform = |rng: &mut rand_chacha::ChaCha8Rng, len: usize| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        let (s, a, s_b, v) = (uniform(&mut rng, n * obs), uniform(&mut rng, n * act), uniform(&mut rng, nb * obs), uniform(&mut rng, nb * act));
+        for (beta, tc) in [(5.0f32, true), (0.5, false)] {
+            let noise = [normal(&mut rng, n * latent), normal(&mut rng, n * latent), normal(&mut rng, nb * latent)];
+            let batch = CvaeBatch { s: &s, a: &a, s_b: &s_b, v: &v, noise: noise.clone() };
+            let (want, reference) = reference(&cvae, &disc, &batch, beta as f64, tc);
+            let mut f = cvae.forward(batch).unwrap();
+            let mut total = f.loss(&a, &v, beta).total;
+            if tc {
+                let (pos, _) = f.tc_pairs();
+                let (value, d_pos) = disc.total_correlation(&pos).unwrap();
+                f.add_pair_grad(&d_pos);
+                total += value;
+            }
+            assert!((total - want).abs() <= 1e-4 * want.abs().max(1.0), "loss {total} vs {want}");
+            let grads = cvae.backward(f).unwrap();
+            for (i, var) in cvae.vars().iter().enumerate() {
+                close(grads.get(var).unwrap(), reference.get(var.as_tensor()).unwrap(), &format!("β {beta}, tc {tc}: cVAE parameter {i}"));
+            }
+            assert!(disc.vars().iter().all(|v| grads.get(v).is_none() && reference.get(v.as_tensor()).is_none()), "frozen discriminator");
+        }
+
+        let (pos, neg) = (uniform(&mut rng, 8 * 2 * latent), uniform(&mut rng, 8 * 2 * latent));
+        let (value, grads) = disc.loss(&pos, &neg).unwrap();
+        let t = |v: &[f32]| Tensor::from_slice(v, (8, 2 * latent), &Device::Cpu).unwrap();
+        let prob = |x: &Tensor| candle_nn::ops::sigmoid(&disc.linear.forward(x).unwrap()).unwrap().clamp(PROB_EPS, 1.0 - PROB_EPS).unwrap();
+        let want = (prob(&t(&pos)).log().unwrap().mean_all().unwrap().neg().unwrap() - (1.0 - prob(&t(&neg))).unwrap().log().unwrap().mean_all().unwrap()).unwrap();
+        assert!((value - want.to_scalar::<f32>().unwrap()).abs() < 1e-5);
+        let reference = want.backward().unwrap();
+        for var in disc.vars() {
+            close(grads.get(&var).unwrap(), reference.get(var.as_tensor()).unwrap(), "discriminator");
+        }
+    }
 }

@@ -1,14 +1,14 @@
 //! Frictional Q-learning (algorithm §3–§5): BCQ's batch-constrained acting over a contrastive VAE whose background
 //! data are the orthonormal counterparts of buffer actions.
 
-use candle_core::{DType, Result, Tensor};
+use candle_core::{Result, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{Background, CommonConfig, FqlConfig, TcMode};
-use super::cvae::{kl_to_standard_normal, normal, tc_pairs, ContrastiveVae, Discriminator};
-use super::nets::{argmax, argmin, cat, copy_into, repeat_rows, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use super::cvae::{normal, ContrastiveVae, CvaeBatch, Discriminator};
+use super::nets::{argmax, argmin, cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::params::LearnerParams;
 use super::profile::{Part, PartTimes};
 use super::orthonormal;
@@ -202,22 +202,19 @@ impl Fql {
     }
 
     /// Step 1: background actions (and the states they pair with) for a batch.
-    fn background_step(&self, s: &Tensor, batch: &Batch) -> Result<(Tensor, Tensor)> {
-        let (n, d) = (batch.n, self.act_dim);
+    fn background_step(&self, batch: &Batch) -> Result<(Vec<f32>, Vec<f32>)> {
+        let (n, sd, d) = (batch.n, self.obs_dim, self.act_dim);
         match self.cfg.background {
-            Background::Zero => Ok((s.clone(), Tensor::zeros((n, d), DType::F32, &self.p.device)?)),
+            Background::Zero => Ok((batch.obs.clone(), vec![0.0; n * d])),
             Background::Augmentation => {
                 let k = d - 1;
                 let mut basis = vec![0.0f32; n * k * d];
                 for (row, out) in batch.action.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
                     orthonormal::complement(row, out);
                 }
-                Ok((repeat_rows(s, k)?, Tensor::from_vec(basis, (n * k, d), &self.p.device)?))
+                Ok((rows_with_state(&batch.obs, sd, k, &[]), basis))
             }
-            Background::Critic => {
-                let chosen = self.critic_chosen_background(&batch.obs, &batch.action)?;
-                Ok((s.clone(), Tensor::from_vec(chosen, (n, d), &self.p.device)?))
-            }
+            Background::Critic => Ok((batch.obs.clone(), self.critic_chosen_background(&batch.obs, &batch.action)?)),
         }
     }
 
@@ -244,41 +241,30 @@ impl Fql {
     }
 
     /// Step 2: one cVAE update (and one discriminator update); returns the named loss terms.
-    fn update_cvae(&mut self, s: &Tensor, a: &Tensor, s_b: &Tensor, v: &Tensor, losses: &mut Losses) -> Result<()> {
-        let (n, nb, latent) = (s.dims()[0], s_b.dims()[0], self.cvae.latent);
-        let target = cat(&[s, a])?;
-        let salient = self.cvae.salient.encode(&target, &normal(&mut self.p.rng, n, latent, &self.p.device)?)?;
-        // The irrelevant encoder and the decoder take the target and background rows in one pass each: one
-        // product over n + nb rows instead of two, and no gradient sums across two calls. The noise is drawn
-        // in the same order as for separate passes (salient, then z_t, then z_b).
-        let noise_t = normal(&mut self.p.rng, n, latent, &self.p.device)?;
-        let noise_b = normal(&mut self.p.rng, nb, latent, &self.p.device)?;
-        let both = Tensor::cat(&[&target, &cat(&[s_b, v])?], 0)?;
-        let z = self.cvae.irrelevant.encode(&both, &Tensor::cat(&[&noise_t, &noise_b], 0)?)?;
-        let (z_t, z_b) = (z.rows(0, n)?, z.rows(n, nb)?);
-        let d = self.act_dim as f64;
-        let no_salient = Tensor::zeros((nb, latent), DType::F32, &self.p.device)?;
-        let recon = self.cvae.decode(&Tensor::cat(&[s, s_b], 0)?, &z.sample, &Tensor::cat(&[&salient.sample, &no_salient], 0)?)?;
-        let (recon_t, recon_b) = (recon.narrow(0, 0, n)?, recon.narrow(0, n, nb)?);
-        let rec_t = (candle_nn::loss::mse(&recon_t, a)? * d)?;
-        let rec_b = (candle_nn::loss::mse(&recon_b, v)? * d)?;
-        let kl_s = kl_to_standard_normal(&salient)?;
-        let kl_zt = kl_to_standard_normal(&z_t)?;
-        let kl_zb = kl_to_standard_normal(&z_b)?;
-        let mut total = ((&rec_t + &rec_b)? + ((&kl_s + &kl_zt)? + &kl_zb)?.affine(self.cfg.beta, 0.0)?)?;
+    fn update_cvae(&mut self, batch: &Batch, s_b: &[f32], v: &[f32], losses: &mut Losses) -> Result<()> {
+        let (n, nb, latent) = (batch.n, v.len() / self.act_dim, self.cvae.latent);
+        // The noise of the salient latent, then of the irrelevant latent's target and background rows.
+        let noise = [n, n, nb].map(|rows| normal(&mut self.p.rng, rows * latent));
+        let mut f = self.cvae.forward(CvaeBatch { s: &batch.obs, a: &batch.action, s_b, v, noise })?;
+        let mut terms = f.loss(&batch.action, v, self.cfg.beta as f32);
         if self.cfg.tc != TcMode::Off {
-            let (pos, neg) = tc_pairs(&z_t.sample, &salient.sample)?;
-            let disc = self.discriminator.loss(&pos, &neg)?;
-            self.opt_discriminator.step(&disc.backward()?)?;
-            let tc = self.discriminator.total_correlation(&pos, self.cfg.tc)?;
-            losses.push(("discriminator", scalar(&disc)?));
-            losses.push(("tc", scalar(&tc)?));
-            total = (total + tc)?;
+            let (pos, neg) = f.tc_pairs();
+            let (disc, grads) = self.discriminator.loss(&pos, &neg)?;
+            self.opt_discriminator.step_grads(&grads)?;
+            let (tc, d_pos) = self.discriminator.total_correlation(&pos)?;
+            if self.cfg.tc == TcMode::Grad {
+                f.add_pair_grad(&d_pos);
+            }
+            losses.push(("discriminator", disc));
+            losses.push(("tc", tc));
+            terms.total += tc;
         }
-        self.opt_cvae.step(&total.backward()?)?;
-        for (name, t) in [("cvae", &total), ("recon_target", &rec_t), ("recon_background", &rec_b),
-                          ("kl_salient", &kl_s), ("kl_irrelevant_target", &kl_zt), ("kl_irrelevant_background", &kl_zb)] {
-            losses.push((name, scalar(t)?));
+        let grads = self.cvae.backward(f)?;
+        self.opt_cvae.step_grads(&grads)?;
+        for (name, value) in [("cvae", terms.total), ("recon_target", terms.recon_target), ("recon_background", terms.recon_background),
+                              ("kl_salient", terms.kl_salient), ("kl_irrelevant_target", terms.kl_irrelevant_target),
+                              ("kl_irrelevant_background", terms.kl_irrelevant_background)] {
+            losses.push((name, value));
         }
         Ok(())
     }
@@ -359,9 +345,9 @@ impl Learner for Fql {
         let mut losses = Losses::new();
 
         // 1. Background actions.
-        let (s_b, v) = self.timed(Part::Background, |f| f.background_step(&s, &batch))?;
+        let (s_b, v) = self.timed(Part::Background, |f| f.background_step(&batch))?;
         // 2. cVAE (and discriminator) update.
-        self.timed(Part::Cvae, |f| f.update_cvae(&s, &a, &s_b, &v, &mut losses))?;
+        self.timed(Part::Cvae, |f| f.update_cvae(&batch, &s_b, &v, &mut losses))?;
         // 3. Critic update towards the batch-constrained target.
         let y = self.timed(Part::Target, |f| f.critic_target(&batch.next_obs, &batch.reward, &batch.done, &mut losses))?;
         let y = Tensor::from_vec(y, (n, 1), &dev)?;
@@ -473,32 +459,26 @@ mod tests {
         }
     }
 
-    fn latents_and_tc(f: &mut Fql, mode: TcMode) -> (Tensor, Vec<Var>) {
-        let n = 16;
-        let s = normal(&mut f.p.rng, n, f.obs_dim, &f.p.device).unwrap();
-        let a = normal(&mut f.p.rng, n, f.act_dim, &f.p.device).unwrap().tanh().unwrap();
-        let x = cat(&[&s, &a]).unwrap();
-        let latent = f.cvae.latent;
-        let sal = f.cvae.salient.encode(&x, &normal(&mut f.p.rng, n, latent, &f.p.device).unwrap()).unwrap();
-        let z = f.cvae.irrelevant.encode(&x, &normal(&mut f.p.rng, n, latent, &f.p.device).unwrap()).unwrap();
-        let (pos, _) = tc_pairs(&z.sample, &sal.sample).unwrap();
-        let mut encoders = f.cvae.salient.vars();
-        encoders.extend(f.cvae.irrelevant.vars());
-        (f.discriminator.total_correlation(&pos, mode).unwrap(), encoders)
-    }
-
+    /// TC through the frozen discriminator moves the encoders and nothing else: one step with `tc = grad`
+    /// and one with `detached`, from the same state, leave the decoder (and the discriminator, trained on
+    /// constant pairs either way) equal and the encoders different.
     #[test]
     fn tc_grad_reaches_the_encoders_and_detached_does_not() {
-        let c = tiny_config(8);
-        let mut f = Fql::new(c.common, c.fql, 3, 2, 2).unwrap();
-        let (tc, encoders) = latents_and_tc(&mut f, TcMode::Grad);
-        let g = tc.backward().unwrap();
-        let norm: f32 = encoders.iter().map(|v| g.get(v.as_tensor()).map_or(0.0, |t| t.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())).sum();
-        assert!(norm > 0.0, "TC alone moves the encoders");
-        assert!(f.discriminator.vars().iter().all(|v| g.get(v.as_tensor()).is_none()), "frozen discriminator");
-        let (tc, encoders) = latents_and_tc(&mut f, TcMode::Detached);
-        let g = tc.backward().unwrap();
-        assert!(encoders.iter().all(|v| g.get(v.as_tensor()).is_none()), "detached TC has no gradient");
+        let step = |tc: TcMode| {
+            let mut c = tiny_config(8);
+            c.fql.tc = tc;
+            let mut f = Fql::new(c.common, c.fql, 3, 2, 2).unwrap();
+            let b = filled_buffer(3, 2, 64);
+            f.train_step(&b).unwrap();
+            let values = |vars: Vec<Var>| -> Vec<Vec<f32>> { vars.iter().map(|v| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()).collect() };
+            let mut encoders = f.cvae.salient.vars();
+            encoders.extend(f.cvae.irrelevant.vars());
+            (values(encoders), values(f.cvae.decoder.vars()), values(f.discriminator.vars()))
+        };
+        let (grad, detached) = (step(TcMode::Grad), step(TcMode::Detached));
+        assert_eq!(grad.1, detached.1, "the decoder's gradient has no TC term");
+        assert_eq!(grad.2, detached.2, "the discriminator trains on constant pairs");
+        assert_ne!(grad.0, detached.0, "TC's gradient reaches the encoders");
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! is applied in place, and the backward is one fused pass over the gradient and two products, skipping the
 //! input's gradient when nothing needs it. Adam and the soft target update are single in-place loops.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, InplaceOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, InplaceOp1, InplaceOp2, Layout, Result, Shape, Tensor};
 
 use std::sync::OnceLock;
 
@@ -103,45 +103,90 @@ fn backward(
     let (gs, gl) = g.storage_and_layout();
     let (xv, wv) = (storage_f32(&xs, xl, "x")?, storage_f32(&ws, wl, "W")?);
     let (yv, gv) = (storage_f32(&ys, yl, "y")?, storage_f32(&gs, gl, "grad")?);
-    // The gradient at the pre-activation, in one pass.
-    let gz: Vec<f32> = match act {
-        Act::Identity => gv.to_vec(),
-        Act::Relu => gv.iter().zip(yv).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect(),
-        Act::Tanh => gv.iter().zip(yv).map(|(&g, &y)| g * (1.0 - y * y)).collect(),
-    };
+    let shape = LayerShape { rows, inputs, outputs, act, precision: p };
+    let grads = shape.backward(xv, wv, yv, gv.to_vec(), kept, true, x.track_op(), has_bias)?;
     let dev = x.device();
-    let mut gw = output_buffer(inputs * outputs);
-    if rows == 0 {
-        gw.fill(0.0);
-    }
-    // dW = xᵀ·gz (inner dimension: the rows), dx = gz·Wᵀ (inner dimension: the outputs).
-    let (bf16_w, bf16_x) = (p.bf16_for(outputs, rows), x.track_op() && p.bf16_for(inputs, outputs));
-    // gz serves both products; rounded once if either runs in bf16.
-    let gz_rounded = (bf16_w || bf16_x).then(|| Rounded::of(&gz));
-    let (xo, gzo) = (kept.x(xv, bf16_w), Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16_w)));
-    Product { a: &xo, a_rs: 1, a_cs: inputs, b: &gzo, b_rs: outputs, b_cs: 1 }.parallel(&mut gw, false, inputs, outputs, rows)?;
-    let gw = Tensor::from_vec(gw, (inputs, outputs), dev)?;
-    let gx = if x.track_op() {
-        let mut gx = output_buffer(rows * inputs);
-        if outputs == 0 {
-            gx.fill(0.0);
-        }
-        let (gzo, wo) = (Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16_x)), kept.w(wv, bf16_x));
-        Product { a: &gzo, a_rs: outputs, a_cs: 1, b: &wo, b_rs: 1, b_cs: outputs }.parallel(&mut gx, false, rows, inputs, outputs)?;
-        Some(Tensor::from_vec(gx, (rows, inputs), dev)?)
-    } else {
-        None
-    };
-    let gb = if has_bias {
-        let mut gb = vec![0.0f32; outputs];
-        for row in gz.chunks_exact(outputs) {
-            gb.iter_mut().zip(row).for_each(|(s, v)| *s += v);
-        }
-        Some(Tensor::from_vec(gb, outputs, dev)?)
-    } else {
-        None
-    };
+    let gx = grads.x.map(|v| Tensor::from_vec(v, (rows, inputs), dev)).transpose()?;
+    let gw = Tensor::from_vec(grads.w.expect("asked for"), (inputs, outputs), dev)?;
+    let gb = grads.b.map(|v| Tensor::from_vec(v, outputs, dev)).transpose()?;
     Ok((gx, gw, gb))
+}
+
+/// One fused layer's sizes, activation and precision, for running it on plain slices.
+#[derive(Clone, Copy, Debug)]
+pub struct LayerShape {
+    pub rows: usize,
+    pub inputs: usize,
+    pub outputs: usize,
+    pub act: Act,
+    pub precision: Precision,
+}
+
+/// What a layer's backward computed: the gradients of its input, weights and bias, each when asked for.
+pub struct LayerGrads {
+    pub x: Option<Vec<f32>>,
+    pub w: Option<Vec<f32>>,
+    pub b: Option<Vec<f32>>,
+}
+
+impl LayerShape {
+    /// `act(x·W + b)`; `kept` keeps the bf16 roundings of `x` and `W` for [`LayerShape::backward`].
+    pub fn forward(&self, x: &[f32], w: &[f32], b: Option<&[f32]>, kept: &Kept) -> Result<Vec<f32>> {
+        forward(x, w, b, self.rows, self.inputs, self.outputs, self.act, self.precision, kept)
+    }
+
+    /// The gradients from the layer's input `x`, weights `w`, output `y` and the gradient `g` reaching the
+    /// output (consumed: it becomes the pre-activation's gradient in place). `dW` needs the rows as inner
+    /// dimension, `dx` the outputs; each product is skipped when its gradient is not wanted.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(&self, x: &[f32], w: &[f32], y: &[f32], mut g: Vec<f32>, kept: &Kept, want_w: bool, want_x: bool, want_b: bool) -> Result<LayerGrads> {
+        let LayerShape { rows, inputs, outputs, act, precision: p } = *self;
+        if x.len() != rows * inputs || w.len() != inputs * outputs || y.len() != rows * outputs || g.len() != y.len() {
+            candle_core::bail!("layer backward: sizes do not fit {self:?}");
+        }
+        // The gradient at the pre-activation, in one pass.
+        match act {
+            Act::Identity => {}
+            Act::Relu => g.iter_mut().zip(y).for_each(|(g, &y)| *g = if y > 0.0 { *g } else { 0.0 }),
+            Act::Tanh => g.iter_mut().zip(y).for_each(|(g, &y)| *g *= 1.0 - y * y),
+        }
+        let gz = g;
+        let (bf16_w, bf16_x) = (want_w && p.bf16_for(outputs, rows), want_x && p.bf16_for(inputs, outputs));
+        // gz serves both products; rounded once if either runs in bf16.
+        let gz_rounded = (bf16_w || bf16_x).then(|| Rounded::of(&gz));
+        let gw = if want_w {
+            let mut gw = output_buffer(inputs * outputs);
+            if rows == 0 {
+                gw.fill(0.0);
+            }
+            // dW = xᵀ·gz (inner dimension: the rows).
+            let (xo, gzo) = (kept.x(x, bf16_w), Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16_w)));
+            Product { a: &xo, a_rs: 1, a_cs: inputs, b: &gzo, b_rs: outputs, b_cs: 1 }.parallel(&mut gw, false, inputs, outputs, rows)?;
+            Some(gw)
+        } else {
+            None
+        };
+        let gx = if want_x {
+            let mut gx = output_buffer(rows * inputs);
+            if outputs == 0 {
+                gx.fill(0.0);
+            }
+            // dx = gz·Wᵀ (inner dimension: the outputs).
+            let (gzo, wo) = (Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16_x)), kept.w(w, bf16_x));
+            Product { a: &gzo, a_rs: outputs, a_cs: 1, b: &wo, b_rs: 1, b_cs: outputs }.parallel(&mut gx, false, rows, inputs, outputs)?;
+            Some(gx)
+        } else {
+            None
+        };
+        let gb = want_b.then(|| {
+            let mut gb = vec![0.0f32; outputs];
+            for row in gz.chunks_exact(outputs) {
+                gb.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+            }
+            gb
+        });
+        Ok(LayerGrads { x: gx, w: gw, b: gb })
+    }
 }
 
 pub(super) fn storage_f32<'a>(s: &'a candle_core::Storage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -154,7 +199,7 @@ pub(super) fn storage_f32<'a>(s: &'a candle_core::Storage, l: &Layout, what: &st
 /// A layer's input and weights rounded to bf16 by its forward pass, kept for its backward pass (the same
 /// values: the backward runs before any optimiser step).
 #[derive(Default)]
-struct Kept {
+pub struct Kept {
     x: OnceLock<Rounded>,
     w: OnceLock<Rounded>,
 }
@@ -227,6 +272,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Act, p: Precision
 
 /// One Adam step on a parameter in place, with its moments held outside candle.
 pub struct AdamUpdate<'a> {
+    pub g: &'a [f32],
     pub m: std::cell::RefCell<&'a mut [f32]>,
     pub v: std::cell::RefCell<&'a mut [f32]>,
     pub lr: f32,
@@ -246,14 +292,14 @@ fn f32s_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> Result<&'a mut
     }
 }
 
-impl InplaceOp2 for AdamUpdate<'_> {
+impl InplaceOp1 for AdamUpdate<'_> {
     fn name(&self) -> &'static str {
         "adam"
     }
 
-    fn cpu_fwd(&self, p: &mut CpuStorage, pl: &Layout, g: &CpuStorage, gl: &Layout) -> Result<()> {
+    fn cpu_fwd(&self, p: &mut CpuStorage, pl: &Layout) -> Result<()> {
         let p = f32s_mut(p, pl, "param")?;
-        let g = f32s(g, gl, "grad")?;
+        let g = self.g;
         let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
         if g.len() != p.len() || m.len() != p.len() || v.len() != p.len() {
             candle_core::bail!("adam: parameter, gradient and moments differ in size");

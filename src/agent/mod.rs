@@ -1,6 +1,7 @@
 //! Learning: pure computation, no I/O. The trainer and the ROS agent node both drive a [`Learner`].
 
 pub mod action_scale;
+pub mod backprop;
 pub mod config;
 pub mod cvae;
 pub mod fql;

@@ -5,6 +5,7 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 use rand::Rng;
 
+use super::backprop::Grads;
 use super::inference::{self, LayerRef, Pinned};
 use super::kernels::{self, Act, AdamUpdate, SoftUpdate};
 use super::matmul::Precision;
@@ -123,7 +124,7 @@ impl Mlp {
         self.layers.iter().flat_map(Linear::vars).collect()
     }
 
-    fn act_of(&self, i: usize) -> Act {
+    pub(super) fn act_of(&self, i: usize) -> Act {
         match (i + 1 < self.layers.len(), self.output) {
             (true, _) => Act::Relu,
             (false, OutputActivation::Identity) => Act::Identity,
@@ -208,12 +209,29 @@ impl Adam {
 
     /// One update from the gradients in `grads`; parameters without a gradient are left alone.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        let tensors: Vec<Option<Tensor>> =
+            self.params.iter().map(|p| grads.get(p.as_tensor()).map(Tensor::contiguous).transpose()).collect::<Result<_>>()?;
+        let views: Vec<_> = tensors.iter().map(|t| t.as_ref().map(Tensor::storage_and_layout)).collect();
+        let slices: Vec<Option<&[f32]>> =
+            views.iter().map(|v| v.as_ref().map(|(s, l)| kernels::storage_f32(s, l, "grad")).transpose()).collect::<Result<_>>()?;
+        self.step_slices(&slices)
+    }
+
+    /// One update from gradients computed outside candle's graph ([`Grads`]).
+    pub fn step_grads(&mut self, grads: &Grads) -> Result<()> {
+        let slices: Vec<Option<&[f32]>> = self.params.iter().map(|p| grads.get(p)).collect();
+        self.step_slices(&slices)
+    }
+
+    /// One update from each parameter's gradient, in parameter order (`None`: left alone).
+    fn step_slices(&mut self, grads: &[Option<&[f32]>]) -> Result<()> {
         self.steps += 1;
         let bias_correction1 = (1.0 - self.beta1.powi(self.steps as i32)) as f32;
         let bias_correction2_sqrt = (1.0 - self.beta2.powi(self.steps as i32)).sqrt() as f32;
-        for ((p, m), v) in self.params.iter().zip(&mut self.m).zip(&mut self.v) {
-            let Some(g) = grads.get(p.as_tensor()) else { continue };
+        for (((p, m), v), g) in self.params.iter().zip(&mut self.m).zip(&mut self.v).zip(grads) {
+            let Some(g) = *g else { continue };
             let update = AdamUpdate {
+                g,
                 m: std::cell::RefCell::new(m.as_mut_slice()),
                 v: std::cell::RefCell::new(v.as_mut_slice()),
                 lr: self.lr as f32,
@@ -223,7 +241,7 @@ impl Adam {
                 bias_correction1,
                 bias_correction2_sqrt,
             };
-            p.as_tensor().inplace_op2(&g.contiguous()?, &update)?;
+            p.as_tensor().inplace_op1(&update)?;
         }
         Ok(())
     }
@@ -281,12 +299,6 @@ impl TwinCritic {
 
 pub fn cat(parts: &[&Tensor]) -> Result<Tensor> {
     Tensor::cat(parts, 1)
-}
-
-/// Each row of `x` repeated `k` times in a row: `(n, f) → (n·k, f)`.
-pub fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
-    let (n, f) = x.dims2()?;
-    x.unsqueeze(1)?.broadcast_as((n, k, f))?.contiguous()?.reshape((n * k, f))
 }
 
 /// Rows `[s_i, parts...]` where row `r` pairs state `r / k` with row `r` of each part (`(values, width)`).
