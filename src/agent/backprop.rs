@@ -127,6 +127,47 @@ impl Mlp {
     }
 }
 
+/// `scale · Σ_c mean((Q_c(x) - y)²)` over the critics, on `rows` rows of `x`: its value, each critic's mean
+/// output, and every critic parameter's gradient.
+pub fn regress(critics: &[&Mlp], x: &[f32], rows: usize, y: &[f32], scale: f32) -> Result<(f32, Vec<f32>, Grads)> {
+    if y.len() != rows {
+        candle_core::bail!("critic regression: {} targets for {rows} rows", y.len());
+    }
+    let mut grads = Grads::new();
+    let (mut loss, mut means) = (0.0f32, Vec::with_capacity(critics.len()));
+    let per_row = 2.0 * scale / rows.max(1) as f32;
+    for critic in critics {
+        let trace = critic.forward_traced(x.to_vec(), rows)?;
+        let q = trace.output();
+        let (mut squared, mut sum) = (0.0f64, 0.0f64);
+        let d: Vec<f32> = q
+            .iter()
+            .zip(y)
+            .map(|(&q, &y)| {
+                squared += ((q - y) * (q - y)) as f64;
+                sum += q as f64;
+                per_row * (q - y)
+            })
+            .collect();
+        loss += scale * (squared / rows.max(1) as f64) as f32;
+        means.push((sum / rows.max(1) as f64) as f32);
+        critic.backward_traced(&trace, d, Some(&mut grads), false)?;
+    }
+    Ok((loss, means, grads))
+}
+
+/// `-mean Q([s, a])` through the critic's frozen weights, for each state's one action: its value and its
+/// gradient with respect to the actions.
+pub fn ascend(critic: &Mlp, states: &[f32], obs_dim: usize, actions: &[f32], act_dim: usize) -> Result<(f32, Vec<f32>)> {
+    let rows = actions.len() / act_dim;
+    let x = super::nets::rows_with_state(states, obs_dim, 1, &[(actions, act_dim)]);
+    let trace = critic.forward_traced(x, rows)?;
+    let loss = -(trace.output().iter().map(|&q| q as f64).sum::<f64>() / rows.max(1) as f64) as f32;
+    let dx = critic.backward_traced(&trace, vec![-1.0 / rows.max(1) as f32; rows], None, true)?.expect("asked for");
+    let width = obs_dim + act_dim;
+    Ok((loss, (0..rows).flat_map(|r| dx[r * width + obs_dim..(r + 1) * width].iter().copied()).collect()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -179,5 +220,35 @@ mod tests {
                 assert_eq!(frozen, gx, "a frozen backward gives the same input gradient");
             }
         }
+    }
+
+    /// The critics' regression and the actor's ascent against candle's autograd of the same losses.
+    #[test]
+    fn regression_and_ascent_match_candle_autograd() {
+        let map = VarMap::new();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
+        let (obs, act, rows) = (4, 2, 12);
+        let q1 = Mlp::new(&mut init, "q1", &[obs + act, 16, 16, 1], true, OutputActivation::Identity).unwrap();
+        let q2 = Mlp::new(&mut init, "q2", &[obs + act, 16, 16, 1], true, OutputActivation::Identity).unwrap();
+        let (s, a, y) = (random(&mut rng, rows * obs), random(&mut rng, rows * act), random(&mut rng, rows));
+        let t = |v: &[f32], w: usize| Tensor::from_slice(v, (rows, w), &Device::Cpu).unwrap();
+        let x = crate::agent::nets::rows_with_state(&s, obs, 1, &[(&a, act)]);
+        let (loss, means, grads) = regress(&[&q1, &q2], &x, rows, &y, 0.5).unwrap();
+        let (p1, p2) = (q1.forward(&t(&x, obs + act)).unwrap(), q2.forward(&t(&x, obs + act)).unwrap());
+        let want = ((candle_nn::loss::mse(&p1, &t(&y, 1)).unwrap() + candle_nn::loss::mse(&p2, &t(&y, 1)).unwrap()).unwrap() * 0.5).unwrap();
+        assert!((loss - want.to_scalar::<f32>().unwrap()).abs() < 1e-5);
+        assert!((means[1] - p2.mean_all().unwrap().to_scalar::<f32>().unwrap()).abs() < 1e-6);
+        let reference = want.backward().unwrap();
+        for v in q1.vars().iter().chain(&q2.vars()) {
+            let (got, want) = (grads.get(v).unwrap(), reference.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            assert!(got.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-5), "{got:?} vs {want:?}");
+        }
+        let av = Var::from_vec(a.clone(), (rows, act), &Device::Cpu).unwrap();
+        let (loss, d_a) = ascend(&q1, &s, obs, &a, act).unwrap();
+        let want = q1.forward_frozen(&Tensor::cat(&[&t(&s, obs), av.as_tensor()], 1).unwrap()).unwrap().mean_all().unwrap().neg().unwrap();
+        assert!((loss - want.to_scalar::<f32>().unwrap()).abs() < 1e-6);
+        let want = want.backward().unwrap().get(av.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(d_a.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-6), "{d_a:?} vs {want:?}");
     }
 }

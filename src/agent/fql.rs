@@ -1,14 +1,15 @@
 //! Frictional Q-learning (algorithm §3–§5): BCQ's batch-constrained acting over a contrastive VAE whose background
 //! data are the orthonormal counterparts of buffer actions.
 
-use candle_core::{Result, Tensor};
+use candle_core::Result;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{Background, CommonConfig, FqlConfig, TcMode};
+use super::backprop::{ascend, regress, Grads};
 use super::cvae::{normal, ContrastiveVae, CvaeBatch, Discriminator};
-use super::nets::{argmax, argmin, cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use super::nets::{argmax, argmin, copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::params::LearnerParams;
 use super::profile::{Part, PartTimes};
 use super::orthonormal;
@@ -296,26 +297,26 @@ impl Fql {
         Ok(y)
     }
 
-    fn update_critic(&mut self, s: &Tensor, a: &Tensor, y: &Tensor, losses: &mut Losses) -> Result<()> {
-        let x = cat(&[s, a])?;
-        let (q1, q2) = (self.critic.q1.forward(&x)?, self.critic.q2.forward(&x)?);
-        let loss = (candle_nn::loss::mse(&q1, y)? + candle_nn::loss::mse(&q2, y)?)?;
-        self.opt_critic.step(&loss.backward()?)?;
-        losses.push(("critic", scalar(&loss)?));
-        losses.push(("q1_mean", scalar(&q1.mean_all()?)?));
-        losses.push(("q2_mean", scalar(&q2.mean_all()?)?));
+    fn update_critic(&mut self, batch: &Batch, y: &[f32], losses: &mut Losses) -> Result<()> {
+        let x = rows_with_state(&batch.obs, self.obs_dim, 1, &[(&batch.action, self.act_dim)]);
+        let (loss, means, grads) = regress(&[&self.critic.q1, &self.critic.q2], &x, batch.n, y, 1.0)?;
+        self.opt_critic.step_grads(&grads)?;
+        losses.push(("critic", loss));
+        losses.push(("q1_mean", means[0]));
+        losses.push(("q2_mean", means[1]));
         Ok(())
     }
 
     /// Step 4: `-mean Q1(s, μ(s, ã))`; only the actor's weights get gradients.
-    fn update_actor(&mut self, s: &Tensor, losses: &mut Losses) -> Result<()> {
-        let n = s.dims()[0];
-        let tilde = self.decode_samples(&s.flatten_all()?.to_vec1::<f32>()?, 1)?;
-        let tilde = Tensor::from_vec(tilde, (n, self.act_dim), &self.p.device)?;
-        let a = self.actor.forward(&cat(&[s, &tilde])?)?;
-        let loss = self.critic.q1.forward_frozen(&cat(&[s, &a])?)?.mean_all()?.neg()?;
-        self.opt_actor.step(&loss.backward()?)?;
-        losses.push(("actor", scalar(&loss)?));
+    fn update_actor(&mut self, batch: &Batch, losses: &mut Losses) -> Result<()> {
+        let (n, sd, ad) = (batch.n, self.obs_dim, self.act_dim);
+        let tilde = self.decode_samples(&batch.obs, 1)?;
+        let trace = self.actor.forward_traced(rows_with_state(&batch.obs, sd, 1, &[(&tilde, ad)]), n)?;
+        let (loss, d_action) = ascend(&self.critic.q1, &batch.obs, sd, trace.output(), ad)?;
+        let mut grads = Grads::new();
+        self.actor.backward_traced(&trace, d_action, Some(&mut grads), false)?;
+        self.opt_actor.step_grads(&grads)?;
+        losses.push(("actor", loss));
         soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
         soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
         Ok(())
@@ -338,10 +339,6 @@ impl Learner for Fql {
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         let mut batch = std::mem::take(&mut self.batch);
         buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
-        let (n, sd, ad) = (batch.n, self.obs_dim, self.act_dim);
-        let dev = self.p.device.clone();
-        let s = Tensor::from_slice(&batch.obs, (n, sd), &dev)?;
-        let a = Tensor::from_slice(&batch.action, (n, ad), &dev)?;
         let mut losses = Losses::new();
 
         // 1. Background actions.
@@ -350,11 +347,10 @@ impl Learner for Fql {
         self.timed(Part::Cvae, |f| f.update_cvae(&batch, &s_b, &v, &mut losses))?;
         // 3. Critic update towards the batch-constrained target.
         let y = self.timed(Part::Target, |f| f.critic_target(&batch.next_obs, &batch.reward, &batch.done, &mut losses))?;
-        let y = Tensor::from_vec(y, (n, 1), &dev)?;
-        self.timed(Part::Critic, |f| f.update_critic(&s, &a, &y, &mut losses))?;
+        self.timed(Part::Critic, |f| f.update_critic(&batch, &y, &mut losses))?;
         // 4. Delayed actor update and soft target updates.
         if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
-            self.timed(Part::Actor, |f| f.update_actor(&s, &mut losses))?;
+            self.timed(Part::Actor, |f| f.update_actor(&batch, &mut losses))?;
         }
         std::mem::take(&mut self.acting).report(["act_spread", "act_argmax_moved", "act_q_gain"], &mut losses);
         self.p.train_steps += 1;

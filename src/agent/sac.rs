@@ -6,8 +6,9 @@ use candle_core::{Result, Tensor, Var, D};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
+use super::backprop::regress;
 use super::config::{CommonConfig, SacConfig};
-use super::nets::{cat, copy_into, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use super::nets::{cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
 use super::{ActOutput, Learner, Losses};
@@ -157,7 +158,6 @@ impl Learner for Sac {
         buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
         let (n, dev) = (batch.n, self.p.device.clone());
         let s = Tensor::from_slice(&batch.obs, (n, self.obs_dim), &dev)?;
-        let a = Tensor::from_slice(&batch.action, (n, self.act_dim), &dev)?;
         let s2 = Tensor::from_slice(&batch.next_obs, (n, self.obs_dim), &dev)?;
         let mut losses = Losses::new();
 
@@ -174,14 +174,13 @@ impl Learner for Sac {
 
         // Critics towards the soft target, with the temperature of before its update.
         let eps2 = self.normal(n)?;
-        let y = Tensor::from_vec(self.critic_target(&s2, &batch.reward, &batch.done, &eps2, alpha)?, (n, 1), &dev)?;
-        let sa = cat(&[&s, &a])?;
-        let (q1, q2) = (self.critic.q1.forward(&sa)?, self.critic.q2.forward(&sa)?);
-        let critic_loss = ((candle_nn::loss::mse(&q1, &y)? + candle_nn::loss::mse(&q2, &y)?)? * 0.5)?;
-        self.opt_critic.step(&critic_loss.backward()?)?;
-        losses.push(("critic", scalar(&critic_loss)?));
-        losses.push(("q1_mean", scalar(&q1.mean_all()?)?));
-        losses.push(("q2_mean", scalar(&q2.mean_all()?)?));
+        let y = self.critic_target(&s2, &batch.reward, &batch.done, &eps2, alpha)?;
+        let sa = rows_with_state(&batch.obs, self.obs_dim, 1, &[(&batch.action, self.act_dim)]);
+        let (critic_loss, means, grads) = regress(&[&self.critic.q1, &self.critic.q2], &sa, n, &y, 0.5)?;
+        self.opt_critic.step_grads(&grads)?;
+        losses.push(("critic", critic_loss));
+        losses.push(("q1_mean", means[0]));
+        losses.push(("q2_mean", means[1]));
 
         // Actor: mean(α·log π - min Q) through the updated critics' frozen weights.
         let x = cat(&[&s, &a_pi])?;

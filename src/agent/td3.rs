@@ -2,12 +2,13 @@
 //! with one critic, no target-policy smoothing and no policy delay: a deterministic actor, one or two critics,
 //! and target copies of all of them.
 
-use candle_core::{Result, Tensor};
+use candle_core::Result;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
+use super::backprop::{ascend, regress, Grads};
 use super::config::{CommonConfig, Td3Config};
-use super::nets::{cat, copy_into, scalar, soft_update, Adam, Mlp, OutputActivation};
+use super::nets::{copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation};
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
 use super::{ActOutput, Learner, Losses};
@@ -118,33 +119,30 @@ impl Learner for Td3 {
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         let mut batch = std::mem::take(&mut self.batch);
         buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
-        let (n, dev) = (batch.n, self.p.device.clone());
-        let s = Tensor::from_slice(&batch.obs, (n, self.obs_dim), &dev)?;
-        let a = Tensor::from_slice(&batch.action, (n, self.act_dim), &dev)?;
+        let (n, sd, ad) = (batch.n, self.obs_dim, self.act_dim);
         let mut losses = Losses::new();
         self.p.train_steps += 1;
 
         // Critics towards the (smoothed) target, the minimum over the target critics.
         let noise = self.smoothing_noise(n);
-        let y = Tensor::from_vec(self.critic_target(&batch.next_obs, &batch.reward, &batch.done, &noise)?, (n, 1), &dev)?;
-        let sa = cat(&[&s, &a])?;
-        let qs = self.critics.iter().map(|q| q.forward(&sa)).collect::<Result<Vec<_>>>()?;
-        let mut loss = candle_nn::loss::mse(&qs[0], &y)?;
-        for q in &qs[1..] {
-            loss = (loss + candle_nn::loss::mse(q, &y)?)?;
-        }
-        self.opt_critic.step(&loss.backward()?)?;
-        losses.push(("critic", scalar(&loss)?));
-        for (name, q) in ["q1_mean", "q2_mean"].into_iter().zip(&qs) {
-            losses.push((name, scalar(&q.mean_all()?)?));
+        let y = self.critic_target(&batch.next_obs, &batch.reward, &batch.done, &noise)?;
+        let x = rows_with_state(&batch.obs, sd, 1, &[(&batch.action, ad)]);
+        let critics: Vec<&Mlp> = self.critics.iter().collect();
+        let (loss, means, grads) = regress(&critics, &x, n, &y, 1.0)?;
+        self.opt_critic.step_grads(&grads)?;
+        losses.push(("critic", loss));
+        for (name, q) in ["q1_mean", "q2_mean"].into_iter().zip(means) {
+            losses.push((name, q));
         }
 
         // Delayed: the actor up the first critic, then every target towards its network.
         if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
-            let pi = self.actor.forward(&s)?;
-            let loss = self.critics[0].forward_frozen(&cat(&[&s, &pi])?)?.mean_all()?.neg()?;
-            self.opt_actor.step(&loss.backward()?)?;
-            losses.push(("actor", scalar(&loss)?));
+            let trace = self.actor.forward_traced(batch.obs.clone(), n)?;
+            let (loss, d_action) = ascend(&self.critics[0], &batch.obs, sd, trace.output(), ad)?;
+            let mut grads = Grads::new();
+            self.actor.backward_traced(&trace, d_action, Some(&mut grads), false)?;
+            self.opt_actor.step_grads(&grads)?;
+            losses.push(("actor", loss));
             for (t, c) in self.critic_targets.iter().zip(&self.critics) {
                 soft_update(&t.vars(), &c.vars(), self.cfg.tau)?;
             }
