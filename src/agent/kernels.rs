@@ -65,26 +65,76 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, 
     Ok(y)
 }
 
-/// One layer on the calling thread: `y = act(a[rows a0..] · W + b)`, the bias broadcast into `y` first so the
-/// product accumulates onto it (the training forward and inference both run their layers through here).
+/// One layer on the calling thread: `y = act(a[rows a0..] · W + b)`, the bias and the activation applied in one
+/// pass after the product (the training forward and inference both run their layers through here).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn layer_into(y: &mut [f32], product: &Product, a0: usize, bias: Option<&[f32]>, outputs: usize, inputs: usize, act: Act) -> Result<()> {
     let n = y.len() / outputs;
-    if let Some(bias) = bias {
-        for row in y.chunks_exact_mut(outputs) {
-            row.copy_from_slice(bias);
-        }
-    }
-    product.serial_from(a0, y, bias.is_some(), n, outputs, inputs)?;
-    activate(y, act);
+    product.serial_from(a0, y, false, n, outputs, inputs)?;
+    bias_act(y, bias, outputs, act);
     Ok(())
 }
 
-fn activate(y: &mut [f32], act: Act) {
-    match act {
-        Act::Identity => {}
-        Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
-        Act::Tanh => y.iter_mut().for_each(|v| *v = v.tanh()),
+/// Defines a function whose body is compiled twice, for AVX-512 and for baseline x86-64 (what the crate is
+/// built for), and runs the first where the CPU has it: plain loops then vectorise 16 wide. The arithmetic is
+/// the same either way: no multiply-add is fused and every operation is IEEE in every width.
+macro_rules! wide_fn {
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
+        $(#[$meta])*
+        fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) $(-> $ret)? {
+                    body($($arg),*)
+                }
+                if is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the feature the function is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+wide_fn! {
+    /// `y ← act(y + b)` row by row.
+    fn bias_act(y: &mut [f32], bias: Option<&[f32]>, outputs: usize, act: Act) {
+        if let Some(bias) = bias {
+            for row in y.chunks_exact_mut(outputs) {
+                row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+            }
+        }
+        match act {
+            Act::Identity => {}
+            Act::Relu => y.iter_mut().for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 }),
+            Act::Tanh => y.iter_mut().for_each(|v| *v = v.tanh()),
+        }
+    }
+}
+
+wide_fn! {
+    /// The gradient `g` at a layer's output turned into the gradient at its pre-activation, from the output `y`.
+    fn activation_grad(g: &mut [f32], y: &[f32], act: Act) {
+        match act {
+            Act::Identity => {}
+            Act::Relu => g.iter_mut().zip(y).for_each(|(g, &y)| *g = if y > 0.0 { *g } else { 0.0 }),
+            Act::Tanh => g.iter_mut().zip(y).for_each(|(g, &y)| *g *= 1.0 - y * y),
+        }
+    }
+}
+
+wide_fn! {
+    /// Column sums of a row-major `rows × outputs` matrix (a bias' gradient).
+    fn column_sums(g: &[f32], outputs: usize) -> Vec<f32> {
+        let mut sums = vec![0.0f32; outputs];
+        for row in g.chunks_exact(outputs) {
+            sums.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+        }
+        sums
     }
 }
 
@@ -145,11 +195,7 @@ impl LayerShape {
             candle_core::bail!("layer backward: sizes do not fit {self:?}");
         }
         // The gradient at the pre-activation, in one pass.
-        match act {
-            Act::Identity => {}
-            Act::Relu => g.iter_mut().zip(y).for_each(|(g, &y)| *g = if y > 0.0 { *g } else { 0.0 }),
-            Act::Tanh => g.iter_mut().zip(y).for_each(|(g, &y)| *g *= 1.0 - y * y),
-        }
+        activation_grad(&mut g, y, act);
         let gz = g;
         let (bf16_w, bf16_x) = (want_w && p.bf16_for(outputs, rows), want_x && p.bf16_for(inputs, outputs));
         // gz serves both products; rounded once if either runs in bf16.
@@ -178,13 +224,7 @@ impl LayerShape {
         } else {
             None
         };
-        let gb = want_b.then(|| {
-            let mut gb = vec![0.0f32; outputs];
-            for row in gz.chunks_exact(outputs) {
-                gb.iter_mut().zip(row).for_each(|(s, v)| *s += v);
-            }
-            gb
-        });
+        let gb = want_b.then(|| column_sums(&gz, outputs));
         Ok(LayerGrads { x: gx, w: gw, b: gb })
     }
 }
