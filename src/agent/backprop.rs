@@ -59,7 +59,7 @@ impl Linear {
         if x.len() != rows * self.inputs() {
             candle_core::bail!("layer forward: {} values for {rows} rows of {}", x.len(), self.inputs());
         }
-        let kept = Kept::default();
+        let kept = Kept::with_weights(self.precision.bf16_for(self.outputs(), self.inputs()).then(|| self.rounded_weight(w)));
         let y = self.shape(rows, act).forward(x, w, b, &kept)?;
         Ok(LayerTrace { y, kept, rows, act })
     }

@@ -4,11 +4,13 @@
 use candle_core::{Layout, Result, Tensor};
 
 use super::kernels::{layer_into, output_buffer, storage_f32, Act};
-use super::matmul::{Operand, Precision, Product};
+use super::matmul::{Operand, Precision, Product, Rounded};
 
 /// A read-only view of one layer's weights, for inference without candle's graph.
 pub struct LayerRef<'a> {
     pub w: &'a [f32],
+    /// `w` rounded to bf16, when this layer's products run in bf16.
+    pub rounded: Option<std::sync::Arc<Rounded>>,
     pub b: Option<&'a [f32]>,
     pub inputs: usize,
     pub outputs: usize,
@@ -43,8 +45,7 @@ pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p:
     let (inputs, outputs) = (layers[0].inputs, last.outputs);
     out.clear();
     out.resize(rows * outputs, 0.0);
-    // Weights are rounded to bf16 once for all blocks.
-    let weights: Vec<Operand> = layers.iter().map(|l| Operand::new(l.w, p.bf16_for(l.outputs, l.inputs))).collect();
+    let weights: Vec<Operand> = layers.iter().map(|l| Operand::with(l.w, l.rounded.as_deref())).collect();
     let run_block = |(k, dst): (usize, &mut [f32])| {
         let start = k * BLOCK;
         let n = dst.len() / outputs;

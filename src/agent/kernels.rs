@@ -241,7 +241,7 @@ pub(super) fn storage_f32<'a>(s: &'a candle_core::Storage, l: &Layout, what: &st
 #[derive(Default)]
 pub struct Kept {
     x: OnceLock<Rounded>,
-    w: OnceLock<Rounded>,
+    w: OnceLock<std::sync::Arc<Rounded>>,
 }
 
 impl Kept {
@@ -250,7 +250,16 @@ impl Kept {
     }
 
     fn w<'a>(&'a self, values: &'a [f32], bf16: bool) -> Operand<'a> {
-        Operand::with(values, bf16.then(|| self.w.get_or_init(|| Rounded::of(values))))
+        Operand::with(values, bf16.then(|| &**self.w.get_or_init(|| std::sync::Arc::new(Rounded::of(values)))))
+    }
+
+    /// Kept with the weights' rounding already made (a layer's cached one).
+    pub fn with_weights(w: Option<std::sync::Arc<Rounded>>) -> Kept {
+        let kept = Kept::default();
+        if let Some(w) = w {
+            let _ = kept.w.set(w);
+        }
+        kept
     }
 }
 

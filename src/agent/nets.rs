@@ -8,7 +8,9 @@ use rand::Rng;
 use super::backprop::Grads;
 use super::inference::{self, LayerRef, Pinned};
 use super::kernels::{self, Act, AdamUpdate, SoftUpdate};
-use super::matmul::Precision;
+use super::matmul::{Precision, Rounded};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
 /// Creates named, seeded parameters in a [`VarMap`] (candle's own initialisers draw from an unseeded RNG).
 pub struct ParamInit<'a, R: Rng> {
@@ -33,12 +35,26 @@ impl<R: Rng> ParamInit<'_, R> {
     }
 }
 
+/// Counts writes to parameters (optimiser steps, soft updates, copies, checkpoint loads). A weight's bf16
+/// rounding made at one count stays that weight's rounding while the count stays: a serving agent writes
+/// nothing, so it rounds each weight once instead of on every request.
+static PARAMETER_WRITES: AtomicU64 = AtomicU64::new(0);
+
+/// Called after every write to a parameter's values.
+pub(super) fn parameters_written() {
+    PARAMETER_WRITES.fetch_add(1, Ordering::SeqCst);
+}
+
+/// A weight's bf16 rounding and the write count it was made at.
+type RoundedCache = Arc<Mutex<Option<(u64, Arc<Rounded>)>>>;
+
 /// `y = x·W + b` with `W` stored as `(in, out)`, so neither direction of the product needs a transpose copy.
 #[derive(Clone)]
 pub struct Linear {
     pub weight: Var,
     pub bias: Option<Var>,
     pub precision: Precision,
+    rounded: RoundedCache,
 }
 
 impl Linear {
@@ -46,7 +62,22 @@ impl Linear {
         let bound = 1.0 / (inputs as f64).sqrt();
         let weight = init.uniform(&format!("{name}.weight"), &[inputs, outputs], bound)?;
         let bias = if bias { Some(init.uniform(&format!("{name}.bias"), &[outputs], bound)?) } else { None };
-        Ok(Linear { weight, bias, precision: init.precision })
+        Ok(Linear { weight, bias, precision: init.precision, rounded: RoundedCache::default() })
+    }
+
+    /// The weights' bf16 rounding (`w` must be this layer's weight values), made once per parameter write
+    /// count.
+    pub fn rounded_weight(&self, w: &[f32]) -> Arc<Rounded> {
+        let count = PARAMETER_WRITES.load(Ordering::SeqCst);
+        let mut cache = self.rounded.lock().unwrap_or_else(|e| e.into_inner());
+        match &*cache {
+            Some((at, r)) if *at == count => r.clone(),
+            _ => {
+                let r = Arc::new(Rounded::of(w));
+                *cache = Some((count, r.clone()));
+                r
+            }
+        }
     }
 
     pub fn inputs(&self) -> usize {
@@ -148,7 +179,8 @@ impl Mlp {
             } else {
                 None
             };
-            layers.push(LayerRef { w, b, inputs: l.inputs(), outputs: l.outputs(), act: self.act_of(i) });
+            let rounded = l.precision.bf16_for(l.outputs(), l.inputs()).then(|| l.rounded_weight(w));
+            layers.push(LayerRef { w, rounded, b, inputs: l.inputs(), outputs: l.outputs(), act: self.act_of(i) });
         }
         if x.len() != rows * self.layers[0].inputs() {
             candle_core::bail!("infer: {} values for {rows} rows of {}", x.len(), self.layers[0].inputs());
@@ -172,6 +204,7 @@ pub fn soft_update(target: &[Var], source: &[Var], tau: f64) -> Result<()> {
     for (t, s) in target.iter().zip(source) {
         t.as_tensor().inplace_op2(s.as_tensor(), &SoftUpdate(tau as f32))?;
     }
+    parameters_written();
     Ok(())
 }
 
@@ -180,6 +213,7 @@ pub fn copy_into(target: &[Var], source: &[Var]) -> Result<()> {
     for (t, s) in target.iter().zip(source) {
         t.set(s.as_tensor())?;
     }
+    parameters_written();
     Ok(())
 }
 
@@ -243,6 +277,7 @@ impl Adam {
             };
             p.as_tensor().inplace_op1(&update)?;
         }
+        parameters_written();
         Ok(())
     }
 

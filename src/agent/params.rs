@@ -81,6 +81,7 @@ impl LearnerParams {
                 var.set(&tensors[name].to_dtype(DType::F32)?)?;
             }
         }
+        super::nets::parameters_written();
         self.train_steps = train_steps;
         self.rng = rng.restore();
         Ok(())
