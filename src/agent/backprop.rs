@@ -32,6 +32,18 @@ impl Grads {
         }
     }
 
+    /// Adds every gradient of `other`.
+    pub fn merge(&mut self, other: Grads) {
+        for (id, g) in other.0 {
+            match self.0.entry(id) {
+                std::collections::hash_map::Entry::Occupied(mut e) => e.get_mut().iter_mut().zip(&g).for_each(|(s, v)| *s += v),
+                std::collections::hash_map::Entry::Vacant(e) => {
+                    e.insert(g);
+                }
+            }
+        }
+    }
+
     pub fn get(&self, var: &Var) -> Option<&[f32]> {
         self.0.get(&var.as_tensor().id()).map(Vec::as_slice)
     }
@@ -133,10 +145,10 @@ pub fn regress(critics: &[&Mlp], x: &[f32], rows: usize, y: &[f32], scale: f32) 
     if y.len() != rows {
         candle_core::bail!("critic regression: {} targets for {rows} rows", y.len());
     }
-    let mut grads = Grads::new();
-    let (mut loss, mut means) = (0.0f32, Vec::with_capacity(critics.len()));
     let per_row = 2.0 * scale / rows.max(1) as f32;
-    for critic in critics {
+    // Each critic's forward and backward is independent of the others': they run side by side.
+    let one = |critic: &&Mlp| -> Result<(f64, f32, Grads)> {
+        let mut grads = Grads::new();
         let trace = critic.forward_traced(x.to_vec(), rows)?;
         let q = trace.output();
         let (mut squared, mut sum) = (0.0f64, 0.0f64);
@@ -149,9 +161,21 @@ pub fn regress(critics: &[&Mlp], x: &[f32], rows: usize, y: &[f32], scale: f32) 
                 per_row * (q - y)
             })
             .collect();
-        loss += scale * (squared / rows.max(1) as f64) as f32;
-        means.push((sum / rows.max(1) as f64) as f32);
         critic.backward_traced(&trace, d, Some(&mut grads), false)?;
+        Ok((squared / rows.max(1) as f64, (sum / rows.max(1) as f64) as f32, grads))
+    };
+    use rayon::prelude::*;
+    let each: Vec<(f64, f32, Grads)> = if candle_core::utils::get_num_threads() > 1 {
+        critics.par_iter().map(one).collect::<Result<_>>()?
+    } else {
+        critics.iter().map(one).collect::<Result<_>>()?
+    };
+    let mut grads = Grads::new();
+    let (mut loss, mut means) = (0.0f32, Vec::with_capacity(critics.len()));
+    for (squared, mean, g) in each {
+        loss += scale * squared as f32;
+        means.push(mean);
+        grads.merge(g);
     }
     Ok((loss, means, grads))
 }

@@ -192,10 +192,13 @@ impl ContrastiveVae {
         let (n, nb) = (b.a.len() / act, b.v.len() / act);
         let [noise_s, noise_t, noise_b] = b.noise;
         let target = rows_with_state(b.s, obs, 1, &[(b.a, act)]);
-        let salient = self.salient.encode(target.clone(), n, noise_s)?;
-        let mut both = target;
+        let mut both = target.clone();
         both.extend(rows_with_state(b.s_b, obs, 1, &[(b.v, act)]));
-        let irrelevant = self.irrelevant.encode(both, n + nb, [noise_t, noise_b].concat())?;
+        let (salient, irrelevant) = side_by_side(
+            || self.salient.encode(target, n, noise_s),
+            || self.irrelevant.encode(both, n + nb, [noise_t, noise_b].concat()),
+        );
+        let (salient, irrelevant) = (salient?, irrelevant?);
         let mut s_all = b.s.to_vec();
         s_all.extend_from_slice(b.s_b);
         let mut salient_all = salient.sample.clone();
@@ -224,8 +227,18 @@ impl ContrastiveVae {
         let column = |rows: usize, from: usize| -> Vec<f32> { (0..rows).flat_map(|r| dx[r * width + from..r * width + from + l].iter().copied()).collect() };
         d_irrelevant.add_sample(&irrelevant, 0, &column(n + nb, obs));
         d_salient.add_sample(&salient, 0, &column(n, obs + l));
-        self.salient.backward(&salient, d_salient, &mut grads)?;
-        self.irrelevant.backward(&irrelevant, d_irrelevant, &mut grads)?;
+        let (a, b) = side_by_side(
+            || {
+                let mut g = Grads::new();
+                self.salient.backward(&salient, d_salient, &mut g).map(|_| g)
+            },
+            || {
+                let mut g = Grads::new();
+                self.irrelevant.backward(&irrelevant, d_irrelevant, &mut g).map(|_| g)
+            },
+        );
+        grads.merge(a?);
+        grads.merge(b?);
         Ok(grads)
     }
 
@@ -293,6 +306,16 @@ impl CvaeForward {
         );
         self.d_irrelevant.add_sample(&self.irrelevant, 0, &dz);
         self.d_salient.add_sample(&self.salient, 0, &ds);
+    }
+}
+
+/// `a` and `b` on two threads when the pool has them, else one after the other (each computes the same
+/// either way).
+fn side_by_side<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
+    if candle_core::utils::get_num_threads() > 1 {
+        rayon::join(a, b)
+    } else {
+        (a(), b())
     }
 }
 

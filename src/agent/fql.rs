@@ -10,6 +10,7 @@ use super::config::{Background, CommonConfig, FqlConfig, TcMode};
 use super::backprop::{ascend, regress, Grads};
 use super::cvae::{normal, ContrastiveVae, CvaeBatch, Discriminator};
 use super::nets::{argmax, argmin, copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use super::matmul::with_threads_awake;
 use super::params::LearnerParams;
 use super::profile::{Part, PartTimes};
 use super::orthonormal;
@@ -323,20 +324,9 @@ impl Fql {
     }
 }
 
-impl Learner for Fql {
-    fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
-        self.timed(Part::Act, |f| f.choose(obs, explore))
-    }
-
-    fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        self.on_state_action(&self.critic.q1, obs, actions.len() / self.act_dim, actions)
-    }
-
-    fn background(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>> {
-        self.critic_chosen_background(obs, actions).map(Some)
-    }
-
-    fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
+impl Fql {
+    /// One gradient step (the learner's `train_step`).
+    fn gradient_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         let mut batch = std::mem::take(&mut self.batch);
         buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
         let mut losses = Losses::new();
@@ -356,6 +346,24 @@ impl Learner for Fql {
         self.p.train_steps += 1;
         self.batch = batch;
         Ok(losses)
+    }
+}
+
+impl Learner for Fql {
+    fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
+        self.timed(Part::Act, |f| f.choose(obs, explore))
+    }
+
+    fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
+        self.on_state_action(&self.critic.q1, obs, actions.len() / self.act_dim, actions)
+    }
+
+    fn background(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        self.critic_chosen_background(obs, actions).map(Some)
+    }
+
+    fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
+        with_threads_awake(|| self.gradient_step(buffer))
     }
 
     fn params(&self) -> &LearnerParams {

@@ -355,18 +355,32 @@ impl InplaceOp1 for AdamUpdate<'_> {
         }
         let step = self.lr / self.bias_correction1;
         let k = [self.beta1, self.beta2, self.bias_correction2_sqrt, self.eps, step];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has the feature the function is compiled for.
-                unsafe { adam_avx512(p, g, &mut m, &mut v, k) };
-                return Ok(());
+        let (m, v): (&mut [f32], &mut [f32]) = (&mut m, &mut v);
+        let run = |((p, g), (m, v)): ((&mut [f32], &[f32]), (&mut [f32], &mut [f32]))| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the feature the function is compiled for.
+                    unsafe { adam_avx512(p, g, m, v, k) };
+                    return;
+                }
             }
+            adam_body(p, g, m, v, k);
+        };
+        // Element by element, so blocks on several threads give the same values as one pass.
+        if candle_core::utils::get_num_threads() > 1 && p.len() >= 2 * ELEMENTWISE_BLOCK {
+            use rayon::prelude::*;
+            let b = ELEMENTWISE_BLOCK;
+            p.par_chunks_mut(b).zip(g.par_chunks(b)).zip(m.par_chunks_mut(b).zip(v.par_chunks_mut(b))).for_each(run);
+        } else {
+            run(((p, g), (m, v)));
         }
-        adam_body(p, g, &mut m, &mut v, k);
         Ok(())
     }
 }
+
+/// Values per block when an element-wise pass (Adam, the soft update) is spread over threads.
+const ELEMENTWISE_BLOCK: usize = 1 << 15;
 
 /// The same loop compiled for 16 lanes: IEEE square roots and divisions are exact in every width and no
 /// multiply-add is fused, so the result is the one the scalar loop gives.
@@ -400,7 +414,13 @@ impl InplaceOp2 for SoftUpdate {
             candle_core::bail!("soft-update: sizes differ");
         }
         let tau = self.0;
-        t.iter_mut().zip(s).for_each(|(t, s)| *t = tau * s + (1.0 - tau) * *t);
+        let run = |(t, s): (&mut [f32], &[f32])| t.iter_mut().zip(s).for_each(|(t, s)| *t = tau * s + (1.0 - tau) * *t);
+        if candle_core::utils::get_num_threads() > 1 && t.len() >= 2 * ELEMENTWISE_BLOCK {
+            use rayon::prelude::*;
+            t.par_chunks_mut(ELEMENTWISE_BLOCK).zip(s.par_chunks(ELEMENTWISE_BLOCK)).for_each(run);
+        } else {
+            run((t, s));
+        }
         Ok(())
     }
 }

@@ -107,6 +107,32 @@ pub const BF16_MIN_OUTPUTS: usize = 16;
 /// Multiply-adds below which a product stays on one thread: waking a second costs more than it saves.
 pub const PARALLEL_WORK: usize = 48 << 20;
 
+/// Runs `f` (a training step) with the compute pool's other threads kept awake: each spins, running the pool's
+/// jobs as they come, until `f` returns. A step splits its work a few dozen times; on a virtual machine
+/// waking an idle thread for each split costs about as much as the split saves, so without this two threads
+/// were slower than one. The values are the same either way (which thread runs a block changes nothing).
+pub fn with_threads_awake<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    let threads = candle_core::utils::get_num_threads();
+    if threads < 2 || rayon::current_thread_index().is_none() {
+        return f();
+    }
+    let done = std::sync::atomic::AtomicBool::new(false);
+    rayon::scope(|scope| {
+        for _ in 1..threads {
+            scope.spawn(|_| {
+                while !done.load(std::sync::atomic::Ordering::Acquire) {
+                    if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                        std::hint::spin_loop();
+                    }
+                }
+            });
+        }
+        let out = f();
+        done.store(true, std::sync::atomic::Ordering::Release);
+        out
+    })
+}
+
 /// Values per block of a parallel bf16 conversion.
 const CONVERT_BLOCK: usize = 1 << 16;
 

@@ -9,6 +9,7 @@ use rand_distr::StandardNormal;
 use super::backprop::regress;
 use super::config::{CommonConfig, SacConfig};
 use super::nets::{cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use super::matmul::with_threads_awake;
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
 use super::{ActOutput, Learner, Losses};
@@ -137,23 +138,9 @@ impl Sac {
     }
 }
 
-impl Learner for Sac {
-    fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
-        let (mu, log_std) = self.actor.infer(obs, 1)?;
-        let action: Vec<f32> = if explore {
-            mu.iter().zip(&log_std).map(|(m, l)| (m + l.exp() * self.p.rng.sample::<f32, _>(StandardNormal)).tanh()).collect()
-        } else {
-            mu.iter().map(|m| m.tanh()).collect()
-        };
-        let q = self.on_state_action(&self.critic.q1, obs, &action)?[0];
-        Ok(ActOutput { action, q })
-    }
-
-    fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        self.on_state_action(&self.critic.q1, obs, actions)
-    }
-
-    fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
+impl Sac {
+    /// One gradient step (the learner's `train_step`).
+    fn gradient_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         let mut batch = std::mem::take(&mut self.batch);
         buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
         let (n, dev) = (batch.n, self.p.device.clone());
@@ -193,6 +180,27 @@ impl Learner for Sac {
         self.p.train_steps += 1;
         self.batch = batch;
         Ok(losses)
+    }
+}
+
+impl Learner for Sac {
+    fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
+        let (mu, log_std) = self.actor.infer(obs, 1)?;
+        let action: Vec<f32> = if explore {
+            mu.iter().zip(&log_std).map(|(m, l)| (m + l.exp() * self.p.rng.sample::<f32, _>(StandardNormal)).tanh()).collect()
+        } else {
+            mu.iter().map(|m| m.tanh()).collect()
+        };
+        let q = self.on_state_action(&self.critic.q1, obs, &action)?[0];
+        Ok(ActOutput { action, q })
+    }
+
+    fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
+        self.on_state_action(&self.critic.q1, obs, actions)
+    }
+
+    fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
+        with_threads_awake(|| self.gradient_step(buffer))
     }
 
     fn params(&self) -> &LearnerParams {

@@ -9,6 +9,7 @@ use rand_distr::StandardNormal;
 use super::backprop::{ascend, regress, Grads};
 use super::config::{CommonConfig, Td3Config};
 use super::nets::{copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation};
+use super::matmul::with_threads_awake;
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
 use super::{ActOutput, Learner, Losses};
@@ -98,25 +99,9 @@ impl Td3 {
     }
 }
 
-impl Learner for Td3 {
-    fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
-        let mut action = Vec::new();
-        self.actor.infer(obs, 1, &mut action)?;
-        let q = self.on_state_action(&self.critics[0], obs, &action)?[0];
-        if explore {
-            let sigma = self.cfg.exploration_noise as f32;
-            for a in &mut action {
-                *a = (*a + sigma * self.p.rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
-            }
-        }
-        Ok(ActOutput { action, q })
-    }
-
-    fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        self.on_state_action(&self.critics[0], obs, actions)
-    }
-
-    fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
+impl Td3 {
+    /// One gradient step (the learner's `train_step`).
+    fn gradient_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         let mut batch = std::mem::take(&mut self.batch);
         buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
         let (n, sd, ad) = (batch.n, self.obs_dim, self.act_dim);
@@ -150,6 +135,29 @@ impl Learner for Td3 {
         }
         self.batch = batch;
         Ok(losses)
+    }
+}
+
+impl Learner for Td3 {
+    fn act(&mut self, obs: &[f32], explore: bool) -> Result<ActOutput> {
+        let mut action = Vec::new();
+        self.actor.infer(obs, 1, &mut action)?;
+        let q = self.on_state_action(&self.critics[0], obs, &action)?[0];
+        if explore {
+            let sigma = self.cfg.exploration_noise as f32;
+            for a in &mut action {
+                *a = (*a + sigma * self.p.rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
+            }
+        }
+        Ok(ActOutput { action, q })
+    }
+
+    fn q1(&mut self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
+        self.on_state_action(&self.critics[0], obs, actions)
+    }
+
+    fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
+        with_threads_awake(|| self.gradient_step(buffer))
     }
 
     fn params(&self) -> &LearnerParams {
