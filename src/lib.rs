@@ -46,7 +46,7 @@ pub fn set_compute_threads(threads: usize) {
 pub fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
     let pool = POOL.get_or_init(|| {
-        let threads = candle_core::utils::get_num_threads();
+        let threads = agent::matmul::threads();
         (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("fql-compute-{i}")).build().ok()).flatten()
     });
     match pool {

@@ -165,7 +165,7 @@ pub fn regress(critics: &[&Mlp], x: &[f32], rows: usize, y: &[f32], scale: f32) 
         Ok((squared / rows.max(1) as f64, (sum / rows.max(1) as f64) as f32, grads))
     };
     use rayon::prelude::*;
-    let each: Vec<(f64, f32, Grads)> = if candle_core::utils::get_num_threads() > 1 {
+    let each: Vec<(f64, f32, Grads)> = if super::matmul::threads() > 1 {
         critics.par_iter().map(one).collect::<Result<_>>()?
     } else {
         critics.iter().map(one).collect::<Result<_>>()?

@@ -312,7 +312,7 @@ impl CvaeForward {
 /// `a` and `b` on two threads when the pool has them, else one after the other (each computes the same
 /// either way).
 fn side_by_side<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
-    if candle_core::utils::get_num_threads() > 1 {
+    if super::matmul::threads() > 1 {
         rayon::join(a, b)
     } else {
         (a(), b())

@@ -51,7 +51,7 @@ pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p:
         let n = dst.len() / outputs;
         infer_block(&x[start * inputs..(start + n) * inputs], n, layers, &weights, dst, p)
     };
-    if candle_core::utils::get_num_threads() > 1 && rows > BLOCK {
+    if super::matmul::threads() > 1 && rows > BLOCK {
         out.par_chunks_mut(BLOCK * outputs).enumerate().try_for_each(run_block)
     } else {
         out.chunks_mut(BLOCK * outputs).enumerate().try_for_each(run_block)

@@ -48,7 +48,7 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, 
     if outputs == 0 || rows == 0 {
         return Ok(y);
     }
-    let threads = candle_core::utils::get_num_threads().max(1);
+    let threads = super::matmul::threads().max(1);
     let block_rows = if threads > 1 && rows * inputs * outputs >= PARALLEL_WORK { rows.div_ceil(threads) } else { rows.max(1) };
     let bf16 = p.bf16_for(outputs, inputs);
     let (xo, wo) = (kept.x(x, bf16), kept.w(w, bf16));
@@ -368,7 +368,7 @@ impl InplaceOp1 for AdamUpdate<'_> {
             adam_body(p, g, m, v, k);
         };
         // Element by element, so blocks on several threads give the same values as one pass.
-        if candle_core::utils::get_num_threads() > 1 && p.len() >= 2 * ELEMENTWISE_BLOCK {
+        if super::matmul::threads() > 1 && p.len() >= 2 * ELEMENTWISE_BLOCK {
             use rayon::prelude::*;
             let b = ELEMENTWISE_BLOCK;
             p.par_chunks_mut(b).zip(g.par_chunks(b)).zip(m.par_chunks_mut(b).zip(v.par_chunks_mut(b))).for_each(run);
@@ -415,7 +415,7 @@ impl InplaceOp2 for SoftUpdate {
         }
         let tau = self.0;
         let run = |(t, s): (&mut [f32], &[f32])| t.iter_mut().zip(s).for_each(|(t, s)| *t = tau * s + (1.0 - tau) * *t);
-        if candle_core::utils::get_num_threads() > 1 && t.len() >= 2 * ELEMENTWISE_BLOCK {
+        if super::matmul::threads() > 1 && t.len() >= 2 * ELEMENTWISE_BLOCK {
             use rayon::prelude::*;
             t.par_chunks_mut(ELEMENTWISE_BLOCK).zip(s.par_chunks(ELEMENTWISE_BLOCK)).for_each(run);
         } else {

@@ -107,12 +107,20 @@ pub const BF16_MIN_OUTPUTS: usize = 16;
 /// Multiply-adds below which a product stays on one thread: waking a second costs more than it saves.
 pub const PARALLEL_WORK: usize = 48 << 20;
 
+/// The compute thread count (`RAYON_NUM_THREADS`, which `set_compute_threads` fixes at start-up), read once:
+/// without that variable candle's own query parses `/proc/cpuinfo` on every call, and the products ask for
+/// every split.
+pub fn threads() -> usize {
+    static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *THREADS.get_or_init(|| candle_core::utils::get_num_threads().max(1))
+}
+
 /// Runs `f` (a training step) with the compute pool's other threads kept awake: each spins, running the pool's
 /// jobs as they come, until `f` returns. A step splits its work a few dozen times; on a virtual machine
 /// waking an idle thread for each split costs about as much as the split saves, so without this two threads
 /// were slower than one. The values are the same either way (which thread runs a block changes nothing).
 pub fn with_threads_awake<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    let threads = candle_core::utils::get_num_threads();
+    let threads = threads();
     if threads < 2 || rayon::current_thread_index().is_none() {
         return f();
     }
@@ -158,7 +166,7 @@ impl Rounded {
         }
         // SAFETY: `Line` is 32 plain u16 values; the view covers whole lines.
         let out = unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr() as *mut u16, lines.len() * 32) };
-        let threads = candle_core::utils::get_num_threads();
+        let threads = threads();
         if threads > 1 && values.len() >= 4 * CONVERT_BLOCK {
             use rayon::prelude::*;
             out[..values.len()].par_chunks_mut(CONVERT_BLOCK).zip(values.par_chunks(CONVERT_BLOCK)).for_each(|(d, s)| to_bf16(s, d));
@@ -275,7 +283,7 @@ impl Product<'_, '_> {
     /// when there are few rows), each a serial product: gemm's own threading divides these small products too
     /// finely to pay, and blocks keep every element's arithmetic identical to the serial product's.
     pub fn parallel(&self, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
-        let threads = candle_core::utils::get_num_threads().max(1);
+        let threads = threads().max(1);
         const MIN_SPLIT: usize = 64;
         if threads == 1 || m * n * k < PARALLEL_WORK || (m < 2 * MIN_SPLIT && n < 2 * MIN_SPLIT) || k == 0 {
             return self.serial(dst, accumulate, m, n, k);
