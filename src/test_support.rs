@@ -68,3 +68,13 @@ pub fn filled_buffer(obs: usize, act: usize, n: usize) -> ReplayBuffer {
     }
     b
 }
+
+/// Asserts that `got` matches the gradient `want` (candle's autograd, the reference) to within `tolerance`
+/// times the reference's largest magnitude (at least `floor`): the same products, summed in another order.
+pub fn assert_matches_reference(got: &[f32], want: &candle_core::Tensor, tolerance: f32, floor: f32, what: &str) {
+    let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(got.len(), want.len(), "{what}");
+    let scale = want.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(floor);
+    let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst <= tolerance * scale, "{what}: off by {worst} (scale {scale})");
+}

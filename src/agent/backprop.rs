@@ -197,6 +197,7 @@ mod tests {
     use super::*;
     use crate::agent::matmul::{resolve, Precision, PrecisionSetting};
     use crate::agent::nets::{OutputActivation, ParamInit};
+    use crate::test_support::assert_matches_reference;
     use candle_core::{Device, Tensor};
     use candle_nn::VarMap;
     use rand::{Rng, SeedableRng};
@@ -229,13 +230,8 @@ mod tests {
                 let trace = mlp.forward_traced(x, rows).unwrap();
                 let mut grads = Grads::new();
                 let gx = mlp.backward_traced(&trace, mix.clone(), Some(&mut grads), true).unwrap().unwrap();
-                let close = |got: &[f32], want: &Tensor, what: &str| {
-                    let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                    let scale = want.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-3);
-                    let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-                    // The same products on the same roundings: only summation order may differ.
-                    assert!(worst <= 1e-4 * scale, "{p} {output:?} {what}: off by {worst} (scale {scale})");
-                };
+                // The same products on the same roundings: only summation order may differ.
+                let close = |got: &[f32], want: &Tensor, what: &str| assert_matches_reference(got, want, 1e-4, 1e-3, &format!("{p} {output:?} {what}"));
                 for (i, v) in mlp.vars().iter().enumerate() {
                     close(grads.get(v).unwrap(), reference.get(v.as_tensor()).unwrap(), &format!("parameter {i}"));
                 }

@@ -334,12 +334,20 @@ impl Discriminator {
         Ok(Discriminator { linear: Linear::new(init, "discriminator", 2 * latent, 1, true)? })
     }
 
-    /// The logits of `pairs`, kept for the backward, and each row's `σ` before clamping.
-    fn forward(&self, pairs: &[f32]) -> Result<(LayerTrace, Vec<f32>)> {
+    /// The logits of `pairs`, kept for the backward, and per row `σ`, `σ` clamped to `[PROB_EPS, 1 - PROB_EPS]`
+    /// and whether it was inside (the clamp passes no gradient).
+    fn forward(&self, pairs: &[f32]) -> Result<(LayerTrace, Vec<(f32, f32, bool)>)> {
         let rows = pairs.len() / self.linear.inputs();
         let logits = self.linear.forward_traced(pairs, rows, Act::Identity)?;
-        let sigma = logits.y.iter().map(|l| 1.0 / (1.0 + (-l).exp())).collect();
-        Ok((logits, sigma))
+        let probs = logits
+            .y
+            .iter()
+            .map(|l| {
+                let s = 1.0 / (1.0 + (-l).exp());
+                (s, s.clamp(PROB_EPS, 1.0 - PROB_EPS), PROB_EPS < s && s < 1.0 - PROB_EPS)
+            })
+            .collect();
+        Ok((logits, probs))
     }
 
     /// `-mean log D(pos) - mean log(1 - D(neg))` on constant pairs, and its gradients (the discriminator's
@@ -348,23 +356,11 @@ impl Discriminator {
         let mut grads = Grads::new();
         let mut total = 0.0f32;
         for (pairs, positive) in [(pos, true), (neg, false)] {
-            let (logits, sigma) = self.forward(pairs)?;
-            let rows = sigma.len().max(1) as f32;
-            let mut sum = 0.0f64;
-            let d: Vec<f32> = sigma
-                .iter()
-                .map(|&s| {
-                    let p = s.clamp(PROB_EPS, 1.0 - PROB_EPS);
-                    let inside = PROB_EPS < s && s < 1.0 - PROB_EPS;
-                    sum += if positive { p.ln() } else { (1.0 - p).ln() } as f64;
-                    // d(-log σ)/dl = -(1 - σ), d(-log(1 - σ))/dl = σ; nothing through the clamp.
-                    match (inside, positive) {
-                        (false, _) => 0.0,
-                        (true, true) => -(1.0 - s) / rows,
-                        (true, false) => s / rows,
-                    }
-                })
-                .collect();
+            let (logits, probs) = self.forward(pairs)?;
+            let rows = probs.len().max(1) as f32;
+            let sum: f64 = probs.iter().map(|&(_, p, _)| if positive { p.ln() } else { (1.0 - p).ln() } as f64).sum();
+            // d(-log σ)/dl = -(1 - σ), d(-log(1 - σ))/dl = σ.
+            let d = probs.iter().map(|&(s, _, inside)| if !inside { 0.0 } else if positive { -(1.0 - s) / rows } else { s / rows }).collect();
             total -= (sum / rows as f64) as f32;
             self.linear.backward_traced(pairs, &logits, d, Some(&mut grads), false)?;
         }
@@ -374,18 +370,11 @@ impl Discriminator {
     /// `TC = mean log(D(pos) / (1 - D(pos)))` through the frozen weights, and its gradient with respect to the
     /// pairs.
     pub fn total_correlation(&self, pos: &[f32]) -> Result<(f32, Vec<f32>)> {
-        let (logits, sigma) = self.forward(pos)?;
-        let rows = sigma.len().max(1) as f32;
-        let mut sum = 0.0f64;
-        let d: Vec<f32> = sigma
-            .iter()
-            .map(|&s| {
-                let p = s.clamp(PROB_EPS, 1.0 - PROB_EPS);
-                sum += (p.ln() - (1.0 - p).ln()) as f64;
-                // log σ - log(1 - σ) is the logit itself: its gradient is 1 inside the clamp.
-                if PROB_EPS < s && s < 1.0 - PROB_EPS { 1.0 / rows } else { 0.0 }
-            })
-            .collect();
+        let (logits, probs) = self.forward(pos)?;
+        let rows = probs.len().max(1) as f32;
+        let sum: f64 = probs.iter().map(|&(_, p, _)| (p.ln() - (1.0 - p).ln()) as f64).sum();
+        // log σ - log(1 - σ) is the logit itself: its gradient is 1.
+        let d = probs.iter().map(|&(_, _, inside)| if inside { 1.0 / rows } else { 0.0 }).collect();
         let d_pos = self.linear.backward_traced(pos, &logits, d, None, true)?.expect("asked for");
         Ok(((sum / rows as f64) as f32, d_pos))
     }
@@ -449,11 +438,7 @@ mod tests {
     }
 
     fn close(got: &[f32], want: &Tensor, what: &str) {
-        let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_eq!(got.len(), want.len(), "{what}");
-        let scale = want.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-4);
-        let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        assert!(worst <= 2e-4 * scale, "{what}: off by {worst} (scale {scale})");
+        crate::test_support::assert_matches_reference(got, want, 2e-4, 1e-4, what);
     }
 
     /// The hand-written backward of step 2 (reconstructions, KL terms, TC through the frozen discriminator)
