@@ -187,8 +187,10 @@ pub fn status(grid: &Grid, out: &Path) -> Result<Vec<RunStatus>> {
                 Some(p) => (p.step, Some(p.steps_per_s).filter(|s| *s > 0.0)),
                 None => (step, steps_per_s),
             };
-            let eta_s = match state {
-                RunState::Done => Some(0.0),
+            let eta_s = match (state, &live) {
+                (RunState::Done, _) => Some(0.0),
+                // A live run's own estimate, from its training steps' rate (none yet during warm-up).
+                (_, Some(p)) if running => p.eta_s,
                 _ => steps_per_s.map(|s| grid.steps.saturating_sub(step) as f64 / s),
             };
             RunStatus { dir: r.dir, task: r.task, algo: r.algo, state, step, steps_per_s, last_eval, eta_s, running }

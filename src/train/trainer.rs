@@ -33,6 +33,8 @@ pub struct Progress {
     pub last_eval: Option<f64>,
     /// True on the step whose evaluation just finished.
     pub evaluated: bool,
+    /// The step from which every step also trains (before it, random actions: many times faster).
+    pub learning_starts: u64,
 }
 
 /// An episode that ended with the step just fed.
@@ -145,6 +147,7 @@ impl<'e> Trainer<'e> {
 
     fn assemble(info: RunInfo, config: Config, agent: OnlineAgent, eval_env: &'e mut dyn Task, out: &Path, progress: Progress) -> Trainer<'e> {
         let step = agent.env_steps;
+        let progress = Progress { learning_starts: agent.common.learning_starts as u64, ..progress };
         Trainer {
             info,
             config,
