@@ -103,15 +103,18 @@ macro_rules! wide_fn {
 wide_fn! {
     /// `y ← act(y + b)` row by row.
     fn bias_act(y: &mut [f32], bias: Option<&[f32]>, outputs: usize, act: Act) {
-        if let Some(bias) = bias {
-            for row in y.chunks_exact_mut(outputs) {
-                row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
-            }
+        #[inline(always)]
+        fn relu(v: f32) -> f32 {
+            if v > 0.0 { v } else { 0.0 }
         }
-        match act {
-            Act::Identity => {}
-            Act::Relu => y.iter_mut().for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 }),
-            Act::Tanh => y.iter_mut().for_each(|v| *v = v.tanh()),
+        // One pass over `y` for bias and activation together.
+        match (bias, act) {
+            (Some(bias), Act::Identity) => y.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v += b)),
+            (Some(bias), Act::Relu) => y.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v = relu(*v + b))),
+            (Some(bias), Act::Tanh) => y.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v = (*v + b).tanh())),
+            (None, Act::Identity) => {}
+            (None, Act::Relu) => y.iter_mut().for_each(|v| *v = relu(*v)),
+            (None, Act::Tanh) => y.iter_mut().for_each(|v| *v = v.tanh()),
         }
     }
 }
