@@ -120,24 +120,29 @@ wide_fn! {
 }
 
 wide_fn! {
-    /// The gradient `g` at a layer's output turned into the gradient at its pre-activation, from the output `y`.
-    fn activation_grad(g: &mut [f32], y: &[f32], act: Act) {
+    /// The gradient `g` at a layer's output turned into the gradient at its pre-activation, from the output
+    /// `y`, in place; with `sums`, also its column sums (the bias' gradient), in the same pass.
+    fn activation_grad(g: &mut [f32], y: &[f32], act: Act, outputs: usize, sums: bool) -> Option<Vec<f32>> {
+        #[inline(always)]
+        fn pass(g: &mut [f32], y: &[f32], outputs: usize, total: &mut Option<Vec<f32>>, grad: impl Fn(f32, f32) -> f32) {
+            for (g, y) in g.chunks_exact_mut(outputs).zip(y.chunks_exact(outputs)) {
+                match total {
+                    Some(t) => g.iter_mut().zip(y).zip(t.iter_mut()).for_each(|((g, &y), s)| {
+                        *g = grad(*g, y);
+                        *s += *g;
+                    }),
+                    None => g.iter_mut().zip(y).for_each(|(g, &y)| *g = grad(*g, y)),
+                }
+            }
+        }
+        let mut total = sums.then(|| vec![0.0f32; outputs]);
         match act {
-            Act::Identity => {}
-            Act::Relu => g.iter_mut().zip(y).for_each(|(g, &y)| *g = if y > 0.0 { *g } else { 0.0 }),
-            Act::Tanh => g.iter_mut().zip(y).for_each(|(g, &y)| *g *= 1.0 - y * y),
+            Act::Identity if !sums => {}
+            Act::Identity => pass(g, y, outputs, &mut total, |g, _| g),
+            Act::Relu => pass(g, y, outputs, &mut total, |g, y| if y > 0.0 { g } else { 0.0 }),
+            Act::Tanh => pass(g, y, outputs, &mut total, |g, y| g * (1.0 - y * y)),
         }
-    }
-}
-
-wide_fn! {
-    /// Column sums of a row-major `rows × outputs` matrix (a bias' gradient).
-    fn column_sums(g: &[f32], outputs: usize) -> Vec<f32> {
-        let mut sums = vec![0.0f32; outputs];
-        for row in g.chunks_exact(outputs) {
-            sums.iter_mut().zip(row).for_each(|(s, v)| *s += v);
-        }
-        sums
+        total
     }
 }
 
@@ -198,7 +203,7 @@ impl LayerShape {
             candle_core::bail!("layer backward: sizes do not fit {self:?}");
         }
         // The gradient at the pre-activation, in one pass.
-        activation_grad(&mut g, y, act);
+        let gb = activation_grad(&mut g, y, act, outputs.max(1), want_b);
         let gz = g;
         let (bf16_w, bf16_x) = (want_w && p.bf16_for(outputs, rows), want_x && p.bf16_for(inputs, outputs));
         // gz serves both products; rounded once if either runs in bf16.
@@ -227,7 +232,6 @@ impl LayerShape {
         } else {
             None
         };
-        let gb = want_b.then(|| column_sums(&gz, outputs));
         Ok(LayerGrads { x: gx, w: gw, b: gb })
     }
 }
