@@ -465,6 +465,20 @@ unsafe fn to_bf16_avx512(src: &[f32], dst: &mut [u16]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The pool's other threads spin only while the step runs: the step's own parallel work is done (by
+    /// either thread), its result comes back, and the spinners stop (a hang here would be a spinner left
+    /// running).
+    #[test]
+    fn threads_kept_awake_run_the_work_and_stop_with_it() {
+        use rayon::prelude::*;
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        for _ in 0..20 {
+            let sum: u64 = pool.install(|| with_threads_awake(|| (0..100_000u64).into_par_iter().map(|v| v * 2).sum()));
+            assert_eq!(sum, 100_000 * 99_999);
+        }
+        assert_eq!(with_threads_awake(|| 7), 7, "outside a pool it just runs");
+    }
     use rand::{Rng, SeedableRng};
 
     fn random(rng: &mut impl Rng, n: usize) -> Vec<f32> {
