@@ -219,11 +219,11 @@ fn main() {
         ),
         Command::Train { threads, .. } | Command::Eval { threads, .. } => Some(*threads),
         Command::Bench { what: Bench::TrainStep { threads, .. } | Bench::Matmul { threads, .. } } => Some(*threads),
+        // Everything else computes on one thread, as `fql_agent` does by default (`fql bench ros` times its
+        // acting beside the served agent's).
         _ => None,
     };
-    if let Some(t) = threads {
-        fql::set_compute_threads(t);
-    }
+    fql::set_compute_threads(threads.unwrap_or(1));
     fql::init_logging();
     if let Err(e) = fql::on_compute_threads(|| run(cli)) {
         eprintln!("fql: error: {e:#}");
