@@ -24,22 +24,21 @@ impl Grads {
 
     /// Adds `g` to the parameter's gradient (the first one is taken as it is).
     pub fn add(&mut self, var: &Var, g: Vec<f32>) {
-        match self.0.entry(var.as_tensor().id()) {
-            std::collections::hash_map::Entry::Occupied(mut e) => e.get_mut().iter_mut().zip(&g).for_each(|(s, v)| *s += v),
-            std::collections::hash_map::Entry::Vacant(e) => {
-                e.insert(g);
-            }
-        }
+        self.add_by_id(var.as_tensor().id(), g);
     }
 
     /// Adds every gradient of `other`.
     pub fn merge(&mut self, other: Grads) {
         for (id, g) in other.0 {
-            match self.0.entry(id) {
-                std::collections::hash_map::Entry::Occupied(mut e) => e.get_mut().iter_mut().zip(&g).for_each(|(s, v)| *s += v),
-                std::collections::hash_map::Entry::Vacant(e) => {
-                    e.insert(g);
-                }
+            self.add_by_id(id, g);
+        }
+    }
+
+    fn add_by_id(&mut self, id: TensorId, g: Vec<f32>) {
+        match self.0.entry(id) {
+            std::collections::hash_map::Entry::Occupied(mut e) => e.get_mut().iter_mut().zip(&g).for_each(|(s, v)| *s += v),
+            std::collections::hash_map::Entry::Vacant(e) => {
+                e.insert(g);
             }
         }
     }
@@ -71,7 +70,7 @@ impl Linear {
         if x.len() != rows * self.inputs() {
             candle_core::bail!("layer forward: {} values for {rows} rows of {}", x.len(), self.inputs());
         }
-        let kept = Kept::with_weights(self.precision.bf16_for(self.outputs(), self.inputs()).then(|| self.rounded_weight(w)));
+        let kept = Kept::with_weights(self.rounded_weight(w));
         let y = self.shape(rows, act).forward(x, w, b, &kept)?;
         Ok(LayerTrace { y, kept, rows, act })
     }
@@ -84,7 +83,6 @@ impl Linear {
         let w = storage_f32(&ws, wl, "W")?;
         let train = grads.is_some();
         let out = self.shape(trace.rows, trace.act).backward(x, w, &trace.y, g, &trace.kept, train, want_x, train && self.bias.is_some())?;
-        drop(ws);
         if let Some(grads) = grads {
             grads.add(&self.weight, out.w.expect("asked for"));
             if let (Some(b), Some(gb)) = (&self.bias, out.b) {
@@ -105,10 +103,6 @@ impl MlpTrace {
     pub fn output(&self) -> &[f32] {
         &self.layers.last().expect("at least one layer").y
     }
-
-    pub fn rows(&self) -> usize {
-        self.layers[0].rows
-    }
 }
 
 impl Mlp {
@@ -125,8 +119,7 @@ impl Mlp {
 
     /// The backward from the gradient `g` of the output: every layer's parameter gradients into `grads`
     /// (`None`: frozen), and the input's gradient when `want_x`.
-    pub fn backward_traced(&self, trace: &MlpTrace, g: Vec<f32>, mut grads: Option<&mut Grads>, want_x: bool) -> Result<Option<Vec<f32>>> {
-        let mut g = g;
+    pub fn backward_traced(&self, trace: &MlpTrace, mut g: Vec<f32>, mut grads: Option<&mut Grads>, want_x: bool) -> Result<Option<Vec<f32>>> {
         for (i, l) in self.layers.iter().enumerate().rev() {
             let input = if i == 0 { &trace.input } else { &trace.layers[i - 1].y };
             let gx = l.backward_traced(input, &trace.layers[i], g, grads.as_deref_mut(), i > 0 || want_x)?;
@@ -178,6 +171,17 @@ pub fn regress(critics: &[&Mlp], x: &[f32], rows: usize, y: &[f32], scale: f32) 
         grads.merge(g);
     }
     Ok((loss, means, grads))
+}
+
+/// The actor's step up the critic: `a = actor(input)` for `input`'s rows (one per state of `states`), then
+/// `-mean Q([s, a])` through the critic's frozen weights; its value and the actor's parameter gradients.
+pub fn actor_ascent(actor: &Mlp, input: Vec<f32>, critic: &Mlp, states: &[f32], obs_dim: usize, act_dim: usize) -> Result<(f32, Grads)> {
+    let rows = states.len() / obs_dim.max(1);
+    let trace = actor.forward_traced(input, rows)?;
+    let (loss, d_action) = ascend(critic, states, obs_dim, trace.output(), act_dim)?;
+    let mut grads = Grads::new();
+    actor.backward_traced(&trace, d_action, Some(&mut grads), false)?;
+    Ok((loss, grads))
 }
 
 /// `-mean Q([s, a])` through the critic's frozen weights, for each state's one action: its value and its

@@ -184,11 +184,16 @@ impl ContrastiveVae {
         })
     }
 
+    /// The state's and the action's sizes.
+    fn dims(&self) -> (usize, usize) {
+        let act = self.decoder.layers.last().expect("layers").outputs();
+        (self.salient.l0.inputs() - act, act)
+    }
+
     /// Encodes the target rows with both encoders and the background rows with the irrelevant one (one pass
     /// over target and background rows together), then decodes every row, background ones with `s̄ = 0`.
     pub fn forward(&self, b: CvaeBatch) -> Result<CvaeForward> {
-        let act = self.decoder.layers.last().expect("layers").outputs();
-        let obs = self.salient.l0.inputs() - act;
+        let (obs, act) = self.dims();
         let (n, nb) = (b.a.len() / act, b.v.len() / act);
         let [noise_s, noise_t, noise_b] = b.noise;
         let target = rows_with_state(b.s, obs, 1, &[(b.a, act)]);
@@ -220,7 +225,7 @@ impl ContrastiveVae {
     /// The backward of the loss terms added to `f`, into every cVAE parameter's gradient.
     pub fn backward(&self, f: CvaeForward) -> Result<Grads> {
         let mut grads = Grads::new();
-        let (l, obs) = (self.latent, self.decoder.layers[0].inputs() - 2 * self.latent);
+        let (l, obs) = (self.latent, self.dims().0);
         let CvaeForward { salient, irrelevant, recon, mut d_salient, mut d_irrelevant, d_recon, n, nb } = f;
         let dx = self.decoder.backward_traced(&recon, d_recon, Some(&mut grads), true)?.expect("asked for");
         let width = obs + 2 * l;

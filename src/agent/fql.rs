@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{Background, CommonConfig, FqlConfig, TcMode};
-use super::backprop::{ascend, regress, Grads};
+use super::backprop::{actor_ascent, regress};
 use super::cvae::{normal, ContrastiveVae, CvaeBatch, Discriminator};
 use super::nets::{argmax, argmin, copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::matmul::with_threads_awake;
@@ -310,12 +310,10 @@ impl Fql {
 
     /// Step 4: `-mean Q1(s, μ(s, ã))`; only the actor's weights get gradients.
     fn update_actor(&mut self, batch: &Batch, losses: &mut Losses) -> Result<()> {
-        let (n, sd, ad) = (batch.n, self.obs_dim, self.act_dim);
+        let (sd, ad) = (self.obs_dim, self.act_dim);
         let tilde = self.decode_samples(&batch.obs, 1)?;
-        let trace = self.actor.forward_traced(rows_with_state(&batch.obs, sd, 1, &[(&tilde, ad)]), n)?;
-        let (loss, d_action) = ascend(&self.critic.q1, &batch.obs, sd, trace.output(), ad)?;
-        let mut grads = Grads::new();
-        self.actor.backward_traced(&trace, d_action, Some(&mut grads), false)?;
+        let input = rows_with_state(&batch.obs, sd, 1, &[(&tilde, ad)]);
+        let (loss, grads) = actor_ascent(&self.actor, input, &self.critic.q1, &batch.obs, sd, ad)?;
         self.opt_actor.step_grads(&grads)?;
         losses.push(("actor", loss));
         soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;

@@ -363,17 +363,7 @@ impl InplaceOp1 for AdamUpdate<'_> {
         let step = self.lr / self.bias_correction1;
         let k = [self.beta1, self.beta2, self.bias_correction2_sqrt, self.eps, step];
         let (m, v): (&mut [f32], &mut [f32]) = (&mut m, &mut v);
-        let run = |((p, g), (m, v)): ((&mut [f32], &[f32]), (&mut [f32], &mut [f32]))| {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has the feature the function is compiled for.
-                    unsafe { adam_avx512(p, g, m, v, k) };
-                    return;
-                }
-            }
-            adam_body(p, g, m, v, k);
-        };
+        let run = |((p, g), (m, v)): ((&mut [f32], &[f32]), (&mut [f32], &mut [f32]))| adam(p, g, m, v, k);
         // Element by element, so blocks on several threads give the same values as one pass.
         if super::matmul::threads() > 1 && p.len() >= 2 * ELEMENTWISE_BLOCK {
             use rayon::prelude::*;
@@ -389,20 +379,16 @@ impl InplaceOp1 for AdamUpdate<'_> {
 /// Values per block when an element-wise pass (Adam, the soft update) is spread over threads.
 const ELEMENTWISE_BLOCK: usize = 1 << 15;
 
-/// The same loop compiled for 16 lanes: IEEE square roots and divisions are exact in every width and no
-/// multiply-add is fused, so the result is the one the scalar loop gives.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn adam_avx512(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: [f32; 5]) {
-    adam_body(p, g, m, v, k)
-}
-
-#[inline(always)]
-fn adam_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], [b1, b2, c2, eps, step]: [f32; 5]) {
-    for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-        *m = b1 * *m + (1.0 - b1) * g;
-        *v = b2 * *v + (1.0 - b2) * g * g;
-        *p -= step * *m / (v.sqrt() / c2 + eps);
+wide_fn! {
+    /// One Adam step over matching slices; `k` is `[beta1, beta2, sqrt(1 - beta2^t), eps, lr / (1 - beta1^t)]`.
+    /// IEEE square roots and divisions are exact in every width, so every width gives the scalar loop's values.
+    fn adam(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: [f32; 5]) {
+        let [b1, b2, c2, eps, step] = k;
+        for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p -= step * *m / (v.sqrt() / c2 + eps);
+        }
     }
 }
 

@@ -65,17 +65,20 @@ impl Linear {
         Ok(Linear { weight, bias, precision: init.precision, rounded: RoundedCache::default() })
     }
 
-    /// The weights' bf16 rounding (`w` must be this layer's weight values), made once per parameter write
-    /// count.
-    pub fn rounded_weight(&self, w: &[f32]) -> Arc<Rounded> {
+    /// The weights' bf16 rounding when this layer's forward product runs in bf16 (`w` must be its weight
+    /// values), made once per parameter write count.
+    pub fn rounded_weight(&self, w: &[f32]) -> Option<Arc<Rounded>> {
+        if !self.precision.bf16_for(self.outputs(), self.inputs()) {
+            return None;
+        }
         let count = PARAMETER_WRITES.load(Ordering::SeqCst);
         let mut cache = self.rounded.lock().unwrap_or_else(|e| e.into_inner());
         match &*cache {
-            Some((at, r)) if *at == count => r.clone(),
+            Some((at, r)) if *at == count => Some(r.clone()),
             _ => {
                 let r = Arc::new(Rounded::of(w));
                 *cache = Some((count, r.clone()));
-                r
+                Some(r)
             }
         }
     }
@@ -179,8 +182,7 @@ impl Mlp {
             } else {
                 None
             };
-            let rounded = l.precision.bf16_for(l.outputs(), l.inputs()).then(|| l.rounded_weight(w));
-            layers.push(LayerRef { w, rounded, b, inputs: l.inputs(), outputs: l.outputs(), act: self.act_of(i) });
+            layers.push(LayerRef { w, rounded: l.rounded_weight(w), b, inputs: l.inputs(), outputs: l.outputs(), act: self.act_of(i) });
         }
         if x.len() != rows * self.layers[0].inputs() {
             candle_core::bail!("infer: {} values for {rows} rows of {}", x.len(), self.layers[0].inputs());

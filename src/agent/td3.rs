@@ -6,7 +6,7 @@ use candle_core::Result;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::backprop::{ascend, regress, Grads};
+use super::backprop::{actor_ascent, regress};
 use super::config::{CommonConfig, Td3Config};
 use super::nets::{copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation};
 use super::matmul::with_threads_awake;
@@ -122,10 +122,7 @@ impl Td3 {
 
         // Delayed: the actor up the first critic, then every target towards its network.
         if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
-            let trace = self.actor.forward_traced(batch.obs.clone(), n)?;
-            let (loss, d_action) = ascend(&self.critics[0], &batch.obs, sd, trace.output(), ad)?;
-            let mut grads = Grads::new();
-            self.actor.backward_traced(&trace, d_action, Some(&mut grads), false)?;
+            let (loss, grads) = actor_ascent(&self.actor, batch.obs.clone(), &self.critics[0], &batch.obs, sd, ad)?;
             self.opt_actor.step_grads(&grads)?;
             losses.push(("actor", loss));
             for (t, c) in self.critic_targets.iter().zip(&self.critics) {
