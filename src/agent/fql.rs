@@ -150,9 +150,9 @@ impl Fql {
         };
         let z = draw(&mut self.p.rng);
         let salient = draw(&mut self.p.rng);
-        let x = rows_with_state(states, self.obs_dim, k, &[(&z, latent), (&salient, latent)]);
-        let mut tilde = Vec::new();
-        self.cvae.decoder.infer(&x, rows, &mut tilde)?;
+        // Each row's rest is `[z, s̄]`.
+        let rest: Vec<f32> = z.chunks_exact(latent).zip(salient.chunks_exact(latent)).flat_map(|(z, s)| z.iter().chain(s).copied()).collect();
+        let tilde = self.cvae.decoder.on_state_rows(states, self.obs_dim, k, &rest, 2 * latent)?;
         Ok(tilde)
     }
 

@@ -3,7 +3,7 @@
 
 use candle_core::{Layout, Result, Tensor};
 
-use super::kernels::{layer_into, output_buffer, storage_f32, Act};
+use super::kernels::{add_base_act, layer_into, output_buffer, short_inner_layer, storage_f32, Act, SHORT_INNER_MAX};
 use super::matmul::{Operand, Precision, Product, Rounded};
 
 /// A read-only view of one layer's weights, for inference without candle's graph.
@@ -36,20 +36,88 @@ impl<'t> Pinned<'t> {
 /// Rows per block of [`infer`]: a block's widest intermediate (256 × 512 f32, 512 KiB) stays in cache.
 const BLOCK: usize = 256;
 
+/// Rows made of a state and a rest, `k` consecutive rows per state: a critic's or actor's `[s, a]` over
+/// several candidate actions, the decoder's `[s, z, s̄]` over several latent draws. The first layer's state
+/// part `s·W_s + b` is then computed once per state instead of once per row (`x·W = s·W_s + rest·W_rest`).
+pub struct PerState<'a> {
+    pub states: &'a [f32],
+    pub obs_dim: usize,
+    pub k: usize,
+    /// `rows × rest_dim`, row-major, rows `i·k..(i + 1)·k` belonging to state `i`.
+    pub rest: &'a [f32],
+    pub rest_dim: usize,
+}
+
+impl PerState<'_> {
+    pub fn rows(&self) -> usize {
+        self.states.len() / self.obs_dim.max(1) * self.k
+    }
+}
+
 /// Runs `x (rows×in)` through `layers` block by block, each block through every layer before the next, so
 /// that no intermediate leaves the cache; blocks are spread over the thread pool. `out` receives
 /// `rows × last.outputs`. Each block's arithmetic is the same whatever the thread count.
 pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision) -> Result<()> {
+    let l = &layers[0];
+    let w = Operand::with(l.w, l.rounded.as_deref());
+    run_blocks(rows, layers, out, p, &|start, dst| {
+        let n = dst.len() / l.outputs;
+        let xo = Operand::new(&x[start * l.inputs..(start + n) * l.inputs], p.bf16_for(l.outputs, l.inputs));
+        let product = Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: &w, b_rs: l.outputs, b_cs: 1 };
+        layer_into(dst, &product, 0, l.b, l.outputs, l.inputs, l.act)
+    })
+}
+
+/// [`infer`] over rows that share states ([`PerState`]): the same values as `infer` on the rows
+/// `[s, rest]` up to the order of the first layer's sums.
+pub fn infer_per_state(input: &PerState, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision) -> Result<()> {
+    let PerState { states, obs_dim, k, rest, rest_dim } = *input;
+    let l = &layers[0];
+    let rows = input.rows();
+    if l.inputs != obs_dim + rest_dim || rest.len() != rows * rest_dim || states.len() % obs_dim.max(1) != 0 {
+        candle_core::bail!("infer: {} state values of {obs_dim} and {} of {rest_dim} do not make rows of {}", states.len(), rest.len(), l.inputs);
+    }
+    let w = Operand::with(l.w, l.rounded.as_deref());
+    let no_bias = if l.b.is_none() { vec![0.0f32; l.outputs] } else { Vec::new() };
+    let bias = l.b.unwrap_or(&no_bias);
+    run_blocks(rows, layers, out, p, &|start, dst| {
+        let n = dst.len() / l.outputs;
+        let (first, last) = (start / k, (start + n - 1) / k);
+        // The state part once per state of the block, then each row's rest on top.
+        let mut base = output_buffer((last - first + 1) * l.outputs);
+        let block_states = &states[first * obs_dim..(last + 1) * obs_dim];
+        partial_layer(&mut base, block_states, obs_dim, l, &w, 0, bias, usize::MAX, 0, Act::Identity, p)?;
+        partial_layer(dst, &rest[start * rest_dim..(start + n) * rest_dim], rest_dim, l, &w, obs_dim, &base, k, start, l.act, p)
+    })
+}
+
+/// `y = act(x·W[rows w0..w0 + inner] + base[g])` for a block of rows starting at row `row0`, `g` the row of
+/// `base` that `per_base` consecutive rows share.
+#[allow(clippy::too_many_arguments)]
+fn partial_layer(y: &mut [f32], x: &[f32], inner: usize, l: &LayerRef, w: &Operand, w0: usize, base: &[f32], per_base: usize, row0: usize, act: Act, p: Precision) -> Result<()> {
+    let (rows, outputs) = (y.len() / l.outputs, l.outputs);
+    let bf16 = p.bf16_for(outputs, inner);
+    if inner <= SHORT_INNER_MAX && !bf16 {
+        short_inner_layer(y, x, inner, &l.w[w0 * outputs..(w0 + inner) * outputs], base, per_base, row0, act);
+        return Ok(());
+    }
+    let xo = Operand::new(x, bf16);
+    Product { a: &xo, a_rs: inner, a_cs: 1, b: w, b_rs: outputs, b_cs: 1 }.serial_with_rows_of_b(w0, y, false, rows, outputs, inner)?;
+    add_base_act(y, base, outputs, per_base, row0, act);
+    Ok(())
+}
+
+/// The blocks of [`infer`]: `first(start, dst)` fills the first layer's outputs for the block's rows from
+/// `start`, the other layers follow in cache.
+fn run_blocks(rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision, first: &(dyn Fn(usize, &mut [f32]) -> Result<()> + Sync)) -> Result<()> {
     use rayon::prelude::*;
-    let last = layers.last().expect("at least one layer");
-    let (inputs, outputs) = (layers[0].inputs, last.outputs);
+    let outputs = layers.last().expect("at least one layer").outputs;
     out.clear();
     out.resize(rows * outputs, 0.0);
     let weights: Vec<Operand> = layers.iter().map(|l| Operand::with(l.w, l.rounded.as_deref())).collect();
     let run_block = |(k, dst): (usize, &mut [f32])| {
-        let start = k * BLOCK;
         let n = dst.len() / outputs;
-        infer_block(&x[start * inputs..(start + n) * inputs], n, layers, &weights, dst, p)
+        infer_block(k * BLOCK, n, layers, &weights, dst, p, first)
     };
     if super::matmul::threads() > 1 && rows > BLOCK {
         out.par_chunks_mut(BLOCK * outputs).enumerate().try_for_each(run_block)
@@ -58,13 +126,15 @@ pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p:
     }
 }
 
-fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], weights: &[Operand], out: &mut [f32], p: Precision) -> Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn infer_block(start: usize, n: usize, layers: &[LayerRef], weights: &[Operand], out: &mut [f32], p: Precision, first: &(dyn Fn(usize, &mut [f32]) -> Result<()> + Sync)) -> Result<()> {
     let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
     let mut bufs = [output_buffer(n * widest), output_buffer(n * widest)];
-    for (i, l) in layers.iter().enumerate() {
+    first(start, &mut bufs[0][..n * layers[0].outputs])?;
+    for (i, l) in layers.iter().enumerate().skip(1) {
         let (left, right) = bufs.split_at_mut(1);
         let (read, write) = if i % 2 == 0 { (&right[0], &mut left[0]) } else { (&left[0], &mut right[0]) };
-        let src: &[f32] = if i == 0 { x } else { &read[..n * l.inputs] };
+        let src: &[f32] = &read[..n * l.inputs];
         let xo = Operand::new(src, p.bf16_for(l.outputs, l.inputs));
         let product = Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: &weights[i], b_rs: l.outputs, b_cs: 1 };
         layer_into(&mut write[..n * l.outputs], &product, 0, l.b, l.outputs, l.inputs, l.act)?;
@@ -72,4 +142,56 @@ fn infer_block(x: &[f32], n: usize, layers: &[LayerRef], weights: &[Operand], ou
     let last = layers.len() - 1;
     out.copy_from_slice(&bufs[last % 2][..out.len()]);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::matmul::{resolve, PrecisionSetting};
+    use crate::agent::nets::{rows_with_state, Mlp, OutputActivation, ParamInit};
+    use candle_core::Device;
+    use candle_nn::VarMap;
+    use rand::{Rng, SeedableRng};
+
+    /// Rows sharing states give what the same rows written out in full give: short rests (one pass) and
+    /// long ones (a product), a state part short or long, with and without bias, `k` that splits a state
+    /// across two blocks, in f32 and (where the CPU has AMX) bf16.
+    #[test]
+    fn rows_sharing_states_give_the_full_rows_values() {
+        let mut precisions = vec![Precision::F32];
+        match resolve(PrecisionSetting::Bf16) {
+            Ok(r) => precisions.push(r.precision),
+            Err(e) => println!("bf16 not tested here: {e}"),
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for p in precisions {
+            for (obs, rest_dim, bias, k, states) in [(5, 3, true, 3, 100), (11, 12, false, 16, 20), (70, 68, true, 7, 40), (40, 2, false, 128, 1)] {
+                let map = VarMap::new();
+                let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: p };
+                let mlp = Mlp::new(&mut init, "m", &[obs + rest_dim, 96, 80, 3], bias, OutputActivation::Tanh).unwrap();
+                let s: Vec<f32> = (0..states * obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let rest: Vec<f32> = (0..states * k * rest_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let mut full = Vec::new();
+                mlp.infer(&rows_with_state(&s, obs, k, &[(&rest, rest_dim)]), states * k, &mut full).unwrap();
+                let mut shared = Vec::new();
+                mlp.infer_per_state(&PerState { states: &s, obs_dim: obs, k, rest: &rest, rest_dim }, &mut shared).unwrap();
+                // Only the first layer's sums run in another order; in bf16 that may move a later rounding.
+                let tolerance = if p == Precision::F32 { 1e-5 } else { 2e-2 };
+                assert_eq!(full.len(), shared.len());
+                let worst = full.iter().zip(&shared).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                assert!(worst <= tolerance, "{p}: obs {obs}, rest {rest_dim}, k {k}: largest difference {worst}");
+            }
+        }
+    }
+
+    #[test]
+    fn rows_that_do_not_fit_the_first_layer_are_refused() {
+        let map = VarMap::new();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
+        let mlp = Mlp::new(&mut init, "m", &[5, 8, 1], true, OutputActivation::Identity).unwrap();
+        let mut out = Vec::new();
+        let e = mlp.infer_per_state(&PerState { states: &[0.0; 6], obs_dim: 3, k: 2, rest: &[0.0; 7], rest_dim: 2 }, &mut out).unwrap_err();
+        assert!(e.to_string().contains("do not make rows"), "{e}");
+    }
 }

@@ -79,14 +79,16 @@ pub(super) fn layer_into(y: &mut [f32], product: &Product, a0: usize, bias: Opti
 /// built for), and runs the first where the CPU has it: plain loops then vectorise 16 wide. The arithmetic is
 /// the same either way: no multiply-add is fused and every operation is IEEE in every width.
 macro_rules! wide_fn {
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
         $(#[$meta])*
-        fn $name($($arg: $ty),*) $(-> $ret)? {
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
             #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
             fn body($($arg: $ty),*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f")]
+                #[allow(clippy::too_many_arguments)]
                 unsafe fn avx512($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
@@ -115,6 +117,94 @@ wide_fn! {
             (None, Act::Identity) => {}
             (None, Act::Relu) => y.iter_mut().for_each(|v| *v = relu(*v)),
             (None, Act::Tanh) => y.iter_mut().for_each(|v| *v = v.tanh()),
+        }
+    }
+}
+
+/// Inner dimensions up to which [`short_inner_layer`] runs a layer instead of a product and a pass: gemm's
+/// kernels are built for long inner loops (8 GFLOP/s at k = 3), while here each block of outputs stays in
+/// registers over the whole sum and is written once, activated. From k ≈ 12 gemm's fused multiply-adds win
+/// (measured side by side on the critic's and decoder's per-state rests, Intel Xeon with AMX).
+pub const SHORT_INNER_MAX: usize = 8;
+
+/// The row of `base` that row `i` of a block starting at row `row0` adds: `per_base` consecutive rows share
+/// one (the rows of one state), counted from the block's first.
+#[inline(always)]
+fn base_row(i: usize, row0: usize, per_base: usize) -> usize {
+    (row0 + i) / per_base - row0 / per_base
+}
+
+wide_fn! {
+    /// A layer with a short inner dimension in one pass: row `i` of `y` becomes
+    /// `act(base[g] + Σ_p x[i][p]·w[p])` (`x` rows of `inner`, `w` rows of `outputs`), with `g` from
+    /// [`base_row`], the sum taken in order of `p` from `base`. `base` holds a bias (`per_base` covering every
+    /// row) or the part of the layer computed once per state.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn short_inner_layer(y: &mut [f32], x: &[f32], inner: usize, w: &[f32], base: &[f32], per_base: usize, row0: usize, act: Act) {
+        // The activation chosen outside the loops, so that each loop is compiled for one.
+        #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
+        fn rows(y: &mut [f32], x: &[f32], inner: usize, w: &[f32], base: &[f32], per_base: usize, row0: usize, f: impl Fn(f32) -> f32) {
+            const L: usize = 64;
+            let outputs = w.len() / inner.max(1);
+            for (i, yr) in y.chunks_exact_mut(outputs).enumerate() {
+                let g = base_row(i, row0, per_base);
+                let br = &base[g * outputs..(g + 1) * outputs];
+                let xr = &x[i * inner..(i + 1) * inner];
+                for (c, (yc, bc)) in yr.chunks_mut(L).zip(br.chunks(L)).enumerate() {
+                    let j0 = c * L;
+                    if let (Ok(yc), Ok(bc)) = (<&mut [f32; L]>::try_from(&mut *yc), <&[f32; L]>::try_from(bc)) {
+                        // A whole chunk: the accumulators stay in registers across the inner loop.
+                        let mut acc = *bc;
+                        for (p, &xv) in xr.iter().enumerate() {
+                            let wr: &[f32; L] = w[p * outputs + j0..p * outputs + j0 + L].try_into().expect("chunk");
+                            for l in 0..L {
+                                acc[l] += xv * wr[l];
+                            }
+                        }
+                        for l in 0..L {
+                            yc[l] = f(acc[l]);
+                        }
+                    } else {
+                        let len = yc.len();
+                        let mut acc = [0f32; L];
+                        acc[..len].copy_from_slice(bc);
+                        for (p, &xv) in xr.iter().enumerate() {
+                            let wr = &w[p * outputs + j0..p * outputs + j0 + len];
+                            for l in 0..len {
+                                acc[l] += xv * wr[l];
+                            }
+                        }
+                        for l in 0..len {
+                            yc[l] = f(acc[l]);
+                        }
+                    }
+                }
+            }
+        }
+        match act {
+            Act::Identity => rows(y, x, inner, w, base, per_base, row0, |v| v),
+            Act::Relu => rows(y, x, inner, w, base, per_base, row0, |v| if v > 0.0 { v } else { 0.0 }),
+            Act::Tanh => rows(y, x, inner, w, base, per_base, row0, f32::tanh),
+        }
+    }
+}
+
+wide_fn! {
+    /// `y[i] ← act(y[i] + base[g])` row by row, `g` from [`base_row`]: a product's rows completed by their
+    /// state's part of the layer.
+    pub(super) fn add_base_act(y: &mut [f32], base: &[f32], outputs: usize, per_base: usize, row0: usize, act: Act) {
+        #[inline(always)]
+        fn rows(y: &mut [f32], base: &[f32], outputs: usize, per_base: usize, row0: usize, f: impl Fn(f32) -> f32) {
+            for (i, yr) in y.chunks_exact_mut(outputs).enumerate() {
+                let g = base_row(i, row0, per_base);
+                yr.iter_mut().zip(&base[g * outputs..(g + 1) * outputs]).for_each(|(v, b)| *v = f(*v + b));
+            }
+        }
+        match act {
+            Act::Identity => rows(y, base, outputs, per_base, row0, |v| v),
+            Act::Relu => rows(y, base, outputs, per_base, row0, |v| if v > 0.0 { v } else { 0.0 }),
+            Act::Tanh => rows(y, base, outputs, per_base, row0, f32::tanh),
         }
     }
 }

@@ -222,13 +222,13 @@ pub struct Product<'o, 'a> {
 }
 
 impl Product<'_, '_> {
-    /// `dst (m×n, row stride ldd) = [dst +] a[rows a0..a0+m] · b[columns b0..b0+n]` on the calling thread.
+    /// `dst (m×n, row stride ldd) = [dst +] a · b` on the calling thread, `a` and `b` starting `a_off` and
+    /// `b_off` elements into their operands.
     ///
     /// # Safety
-    /// The rows and columns addressed must lie inside the operands, and `dst` must hold `m` rows of `ldd`.
+    /// The elements addressed must lie inside the operands, and `dst` must hold `m` rows of `ldd`.
     #[allow(clippy::too_many_arguments)]
-    unsafe fn run(&self, dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: usize, k: usize, a0: usize, b0: usize) -> Result<()> {
-        let (a_off, b_off) = (a0 * self.a_rs, b0 * self.b_cs);
+    unsafe fn run(&self, dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: usize, k: usize, a_off: usize, b_off: usize) -> Result<()> {
         if self.a.is_bf16() && self.b.is_bf16() {
             let dnnl = onednn::amx().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             return dnnl
@@ -249,10 +249,10 @@ impl Product<'_, '_> {
         Ok(())
     }
 
-    /// Checks that every element the product addresses, from row `a0` of `a`, lies inside its operand.
-    fn check(&self, dst: &[f32], m: usize, n: usize, k: usize, a0: usize) -> Result<()> {
+    /// Checks that every element the product addresses, from `a_off` and `b_off`, lies inside its operand.
+    fn check(&self, dst: &[f32], m: usize, n: usize, k: usize, a_off: usize, b_off: usize) -> Result<()> {
         let span = |rows: usize, cols: usize, rs: usize, cs: usize| if rows == 0 || cols == 0 { 0 } else { (rows - 1) * rs + (cols - 1) * cs + 1 };
-        if a0 * self.a_rs + span(m, k, self.a_rs, self.a_cs) > self.a.f32.len() || span(k, n, self.b_rs, self.b_cs) > self.b.f32.len() || dst.len() < m * n {
+        if a_off + span(m, k, self.a_rs, self.a_cs) > self.a.f32.len() || b_off + span(k, n, self.b_rs, self.b_cs) > self.b.f32.len() || dst.len() < m * n {
             candle_core::bail!("matrix product {m}×{k} · {k}×{n}: an operand is smaller than its shape");
         }
         Ok(())
@@ -265,6 +265,17 @@ impl Product<'_, '_> {
 
     /// `dst (m×n) = [dst +] a[rows a0..a0+m] · b` on the calling thread.
     pub fn serial_from(&self, a0: usize, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
+        self.serial_at(a0 * self.a_rs, 0, dst, accumulate, m, n, k)
+    }
+
+    /// `dst (m×n) = [dst +] a · b[rows b0..b0+k]` on the calling thread: the product with a block of rows of
+    /// `b`, as a layer's weights split by the parts of its input.
+    pub fn serial_with_rows_of_b(&self, b0: usize, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
+        self.serial_at(0, b0 * self.b_rs, dst, accumulate, m, n, k)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn serial_at(&self, a_off: usize, b_off: usize, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
         if m == 0 || n == 0 {
             return Ok(());
         }
@@ -274,9 +285,9 @@ impl Product<'_, '_> {
             }
             return Ok(());
         }
-        self.check(dst, m, n, k, a0)?;
+        self.check(dst, m, n, k, a_off, b_off)?;
         // SAFETY: checked above.
-        unsafe { self.run(dst.as_mut_ptr(), n, accumulate, m, n, k, a0, 0) }
+        unsafe { self.run(dst.as_mut_ptr(), n, accumulate, m, n, k, a_off, b_off) }
     }
 
     /// `dst (m×n) = [dst +] a · b`, split over the thread pool into independent blocks of rows (or of columns,
@@ -288,7 +299,7 @@ impl Product<'_, '_> {
         if threads == 1 || m * n * k < PARALLEL_WORK || (m < 2 * MIN_SPLIT && n < 2 * MIN_SPLIT) || k == 0 {
             return self.serial(dst, accumulate, m, n, k);
         }
-        self.check(dst, m, n, k, 0)?;
+        self.check(dst, m, n, k, 0, 0)?;
         /// The destination's address, shared by blocks that write disjoint parts of it.
         #[derive(Clone, Copy)]
         struct Dst(*mut f32);
@@ -306,9 +317,9 @@ impl Product<'_, '_> {
             // SAFETY: the block lies inside the checked extents; blocks do not overlap.
             unsafe {
                 if by_rows {
-                    self.run(d.0.add(start * n), n, accumulate, size, n, k, start, 0)
+                    self.run(d.0.add(start * n), n, accumulate, size, n, k, start * self.a_rs, 0)
                 } else {
-                    self.run(d.0.add(start), n, accumulate, m, size, k, 0, start)
+                    self.run(d.0.add(start), n, accumulate, m, size, k, 0, start * self.b_cs)
                 }
             }
         })

@@ -6,7 +6,7 @@ use candle_nn::VarMap;
 use rand::Rng;
 
 use super::backprop::Grads;
-use super::inference::{self, LayerRef, Pinned};
+use super::inference::{self, LayerRef, PerState, Pinned};
 use super::kernels::{self, Act, AdamUpdate, SoftUpdate};
 use super::matmul::{Precision, Rounded};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -169,6 +169,19 @@ impl Mlp {
 
     /// Runs `x (rows × in)` through the network outside candle's graph (no gradient), into `out`.
     pub fn infer(&self, x: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<()> {
+        if x.len() != rows * self.layers[0].inputs() {
+            candle_core::bail!("infer: {} values for {rows} rows of {}", x.len(), self.layers[0].inputs());
+        }
+        self.with_layer_refs(|layers| inference::infer(x, rows, layers, out, self.layers[0].precision))
+    }
+
+    /// [`Mlp::infer`] over rows that share states, the first layer's state part computed once per state.
+    pub fn infer_per_state(&self, input: &PerState, out: &mut Vec<f32>) -> Result<()> {
+        self.with_layer_refs(|layers| inference::infer_per_state(input, layers, out, self.layers[0].precision))
+    }
+
+    /// `f` on read-only views of the layers' current weights.
+    fn with_layer_refs<T>(&self, f: impl FnOnce(&[LayerRef]) -> Result<T>) -> Result<T> {
         let tensors: Vec<Tensor> = self.vars().iter().map(|v| v.as_tensor().clone()).collect();
         let pinned = Pinned::new(&tensors);
         let mut layers = Vec::with_capacity(self.layers.len());
@@ -184,10 +197,7 @@ impl Mlp {
             };
             layers.push(LayerRef { w, rounded: l.rounded_weight(w), b, inputs: l.inputs(), outputs: l.outputs(), act: self.act_of(i) });
         }
-        if x.len() != rows * self.layers[0].inputs() {
-            candle_core::bail!("infer: {} values for {rows} rows of {}", x.len(), self.layers[0].inputs());
-        }
-        inference::infer(x, rows, &layers, out, self.layers[0].precision)
+        f(&layers)
     }
 }
 
@@ -195,8 +205,18 @@ impl Mlp {
     /// `net([s, a])` for `k` consecutive rows of `actions` (each `act_dim` wide) per state of `states`
     /// (each `obs_dim` wide), outside the graph (no gradient).
     pub fn on_state_action(&self, states: &[f32], obs_dim: usize, k: usize, actions: &[f32], act_dim: usize) -> Result<Vec<f32>> {
+        self.on_state_rows(states, obs_dim, k, actions, act_dim)
+    }
+
+    /// `net([s, rest])` for `k` consecutive rows of `rest` (each `rest_dim` wide) per state, outside the graph;
+    /// when states repeat, the first layer's state part once per state ([`PerState`]).
+    pub fn on_state_rows(&self, states: &[f32], obs_dim: usize, k: usize, rest: &[f32], rest_dim: usize) -> Result<Vec<f32>> {
         let mut out = Vec::new();
-        self.infer(&rows_with_state(states, obs_dim, k, &[(actions, act_dim)]), actions.len() / act_dim, &mut out)?;
+        if k > 1 {
+            self.infer_per_state(&PerState { states, obs_dim, k, rest, rest_dim }, &mut out)?;
+        } else {
+            self.infer(&rows_with_state(states, obs_dim, k, &[(rest, rest_dim)]), rest.len() / rest_dim.max(1), &mut out)?;
+        }
         Ok(out)
     }
 }

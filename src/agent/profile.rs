@@ -75,6 +75,17 @@ fn mlp_flops(rows: usize, sizes: &[usize], pass: Pass) -> f64 {
         .sum()
 }
 
+/// [`mlp_flops`] forward over `states × k` rows that share their states: the first layer's state columns
+/// (`obs` of `sizes[0]`) once per state (see `inference::PerState`), the rest per row.
+fn per_state_flops(states: usize, k: usize, obs: usize, sizes: &[usize]) -> f64 {
+    if k <= 1 {
+        return mlp_flops(states * k, sizes, Pass::Forward);
+    }
+    let mut rest = sizes.to_vec();
+    rest[0] -= obs;
+    2.0 * states as f64 * obs as f64 * sizes[1] as f64 + mlp_flops(states * k, &rest, Pass::Forward)
+}
+
 /// Matrix-multiply FLOPs of one environment step (one act and one training step), per part of
 /// [`Part::ALL`]; elementwise work is not counted.
 pub fn step_flops(obs: usize, act: usize, batch: usize, cfg: &FqlConfig) -> [f64; 6] {
@@ -90,14 +101,13 @@ pub fn step_flops(obs: usize, act: usize, batch: usize, cfg: &FqlConfig) -> [f64
         Background::Augmentation => n * k,
         _ => n,
     };
-    let act_part = mlp_flops(m, &decoder, Pass::Forward) + mlp_flops(m, &actor, Pass::Forward) + mlp_flops(m, &critic, Pass::Forward);
-    let background = if cfg.background == Background::Critic { mlp_flops(n * k, &critic, Pass::Forward) } else { 0.0 };
+    let act_part = per_state_flops(1, m, s, &decoder) + per_state_flops(1, m, s, &actor) + per_state_flops(1, m, s, &critic);
+    let background = if cfg.background == Background::Critic { per_state_flops(n, k, s, &critic) } else { 0.0 };
     let heads = |rows: usize| 2.0 * 2.0 * 3.0 * rows as f64 * hc as f64 * l as f64;
     let cvae = mlp_flops(n, &encoder, Pass::Train) + heads(n)
         + mlp_flops(n + nb, &encoder, Pass::Train) + heads(n + nb)
         + mlp_flops(n + nb, &decoder, Pass::Train);
-    let target = mlp_flops(n * c, &decoder, Pass::Forward) + mlp_flops(n * c, &actor, Pass::Forward)
-        + 2.0 * mlp_flops(n * c, &critic, Pass::Forward);
+    let target = per_state_flops(n, c, s, &decoder) + per_state_flops(n, c, s, &actor) + 2.0 * per_state_flops(n, c, s, &critic);
     let critic_update = 2.0 * mlp_flops(n, &critic, Pass::Train);
     let actor_update = (mlp_flops(n, &decoder, Pass::Forward) + mlp_flops(n, &actor, Pass::Train)
         + mlp_flops(n, &critic, Pass::InputGrad)) / cfg.policy_delay as f64;
