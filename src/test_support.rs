@@ -78,3 +78,14 @@ pub fn assert_matches_reference(got: &[f32], want: &candle_core::Tensor, toleran
     let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(worst <= tolerance * scale, "{what}: off by {worst} (scale {scale})");
 }
+
+/// The precisions products can run in here: f32, and bf16 where the CPU has AMX (told when it is not tested).
+pub fn precisions_here() -> Vec<crate::agent::matmul::Precision> {
+    use crate::agent::matmul::{resolve, Precision, PrecisionSetting};
+    let mut precisions = vec![Precision::F32];
+    match resolve(PrecisionSetting::Bf16) {
+        Ok(r) => precisions.push(r.precision),
+        Err(e) => println!("bf16 not tested on this machine: {e}"),
+    }
+    precisions
+}

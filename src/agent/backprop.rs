@@ -199,7 +199,7 @@ pub fn ascend(critic: &Mlp, states: &[f32], obs_dim: usize, actions: &[f32], act
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agent::matmul::{resolve, Precision, PrecisionSetting};
+    use crate::agent::matmul::Precision;
     use crate::agent::nets::{OutputActivation, ParamInit};
     use crate::test_support::assert_matches_reference;
     use candle_core::{Device, Tensor};
@@ -214,11 +214,7 @@ mod tests {
     /// input's, and a frozen backward that computes no parameter gradient.
     #[test]
     fn traced_backward_matches_candle_autograd() {
-        let mut precisions = vec![Precision::F32];
-        match resolve(PrecisionSetting::Bf16) {
-            Ok(r) => precisions.push(r.precision),
-            Err(e) => println!("bf16 traced backward not tested on this machine: {e}"),
-        }
+        let precisions = crate::test_support::precisions_here();
         for p in precisions {
             for output in [OutputActivation::Identity, OutputActivation::Tanh, OutputActivation::Relu] {
                 let map = VarMap::new();

@@ -147,7 +147,6 @@ fn infer_block(start: usize, n: usize, layers: &[LayerRef], weights: &[Operand],
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agent::matmul::{resolve, PrecisionSetting};
     use crate::agent::nets::{rows_with_state, Mlp, OutputActivation, ParamInit};
     use candle_core::Device;
     use candle_nn::VarMap;
@@ -158,11 +157,7 @@ mod tests {
     /// across two blocks, in f32 and (where the CPU has AMX) bf16.
     #[test]
     fn rows_sharing_states_give_the_full_rows_values() {
-        let mut precisions = vec![Precision::F32];
-        match resolve(PrecisionSetting::Bf16) {
-            Ok(r) => precisions.push(r.precision),
-            Err(e) => println!("bf16 not tested here: {e}"),
-        }
+        let precisions = crate::test_support::precisions_here();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for p in precisions {
             for (obs, rest_dim, bias, k, states) in [(5, 3, true, 3, 100), (11, 12, false, 16, 20), (70, 68, true, 7, 40), (40, 2, false, 128, 1)] {
