@@ -1,5 +1,7 @@
 //! Inference outside candle's graph: a network's layers applied to blocks of rows that stay in cache, for
 //! acting, the critic target's candidates and the background choice (no gradient is ever needed there).
+//! Those rows come many to a state (128 acting candidates, 16 target ones, D − 1 orthonormal counterparts),
+//! so [`infer_per_state`] computes the first layer's state part once per state ([`PerState`]).
 
 use candle_core::{Layout, Result, Tensor};
 
