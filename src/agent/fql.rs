@@ -158,7 +158,7 @@ impl Fql {
 
     /// `net([s, a])` for `k` consecutive rows of `actions` per state. No gradient.
     fn on_state_action(&self, net: &Mlp, states: &[f32], k: usize, actions: &[f32]) -> Result<Vec<f32>> {
-        net.on_state_action(states, self.obs_dim, k, actions, self.act_dim)
+        net.on_state_rows(states, self.obs_dim, k, actions, self.act_dim)
     }
 
     /// The decoder samples `ã` (`k` per state) and their refinements `μ(s, ã)` by `actor` (the actor or its

@@ -79,7 +79,6 @@ pub fn infer_per_state(input: &PerState, layers: &[LayerRef], out: &mut Vec<f32>
     if l.inputs != obs_dim + rest_dim || rest.len() != rows * rest_dim || states.len() % obs_dim.max(1) != 0 {
         candle_core::bail!("infer: {} state values of {obs_dim} and {} of {rest_dim} do not make rows of {}", states.len(), rest.len(), l.inputs);
     }
-    let w = Operand::with(l.w, l.rounded.as_deref());
     let no_bias = if l.b.is_none() { vec![0.0f32; l.outputs] } else { Vec::new() };
     let bias = l.b.unwrap_or(&no_bias);
     run_blocks(rows, layers, out, p, &|start, dst| {
@@ -88,23 +87,23 @@ pub fn infer_per_state(input: &PerState, layers: &[LayerRef], out: &mut Vec<f32>
         // The state part once per state of the block, then each row's rest on top.
         let mut base = output_buffer((last - first + 1) * l.outputs);
         let block_states = &states[first * obs_dim..(last + 1) * obs_dim];
-        partial_layer(&mut base, block_states, obs_dim, l, &w, 0, bias, usize::MAX, 0, Act::Identity, p)?;
-        partial_layer(dst, &rest[start * rest_dim..(start + n) * rest_dim], rest_dim, l, &w, obs_dim, &base, k, start, l.act, p)
+        partial_layer(&mut base, block_states, obs_dim, l, 0, bias, usize::MAX, 0, Act::Identity, p)?;
+        partial_layer(dst, &rest[start * rest_dim..(start + n) * rest_dim], rest_dim, l, obs_dim, &base, k, start, l.act, p)
     })
 }
 
-/// `y = act(x·W[rows w0..w0 + inner] + base[g])` for a block of rows starting at row `row0`, `g` the row of
+/// `y = act(x·W[rows w0..w0 + inner] + base[g])` (`W` the layer `l`'s weights) for a block of rows starting at row `row0`, `g` the row of
 /// `base` that `per_base` consecutive rows share.
 #[allow(clippy::too_many_arguments)]
-fn partial_layer(y: &mut [f32], x: &[f32], inner: usize, l: &LayerRef, w: &Operand, w0: usize, base: &[f32], per_base: usize, row0: usize, act: Act, p: Precision) -> Result<()> {
+fn partial_layer(y: &mut [f32], x: &[f32], inner: usize, l: &LayerRef, w0: usize, base: &[f32], per_base: usize, row0: usize, act: Act, p: Precision) -> Result<()> {
     let (rows, outputs) = (y.len() / l.outputs, l.outputs);
     let bf16 = p.bf16_for(outputs, inner);
     if inner <= SHORT_INNER_MAX && !bf16 {
         short_inner_layer(y, x, inner, &l.w[w0 * outputs..(w0 + inner) * outputs], base, per_base, row0, act);
         return Ok(());
     }
-    let xo = Operand::new(x, bf16);
-    Product { a: &xo, a_rs: inner, a_cs: 1, b: w, b_rs: outputs, b_cs: 1 }.serial_with_rows_of_b(w0, y, false, rows, outputs, inner)?;
+    let (xo, w) = (Operand::new(x, bf16), Operand::with(l.w, l.rounded.as_deref()));
+    Product { a: &xo, a_rs: inner, a_cs: 1, b: &w, b_rs: outputs, b_cs: 1 }.serial_with_rows_of_b(w0, y, false, rows, outputs, inner)?;
     add_base_act(y, base, outputs, per_base, row0, act);
     Ok(())
 }

@@ -105,15 +105,9 @@ macro_rules! wide_fn {
 wide_fn! {
     /// `y ← act(y + b)` row by row.
     fn bias_act(y: &mut [f32], bias: Option<&[f32]>, outputs: usize, act: Act) {
-        #[inline(always)]
-        fn relu(v: f32) -> f32 {
-            if v > 0.0 { v } else { 0.0 }
-        }
-        // One pass over `y` for bias and activation together.
+        // One pass over `y` for bias and activation together: the bias is a base every row shares.
         match (bias, act) {
-            (Some(bias), Act::Identity) => y.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v += b)),
-            (Some(bias), Act::Relu) => y.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v = relu(*v + b))),
-            (Some(bias), Act::Tanh) => y.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v = (*v + b).tanh())),
+            (Some(bias), act) => add_base_act(y, bias, outputs, usize::MAX, 0, act),
             (None, Act::Identity) => {}
             (None, Act::Relu) => y.iter_mut().for_each(|v| *v = relu(*v)),
             (None, Act::Tanh) => y.iter_mut().for_each(|v| *v = v.tanh()),
@@ -126,6 +120,15 @@ wide_fn! {
 /// registers over the whole sum and is written once, activated. From k ≈ 12 gemm's fused multiply-adds win
 /// (measured side by side on the critic's and decoder's per-state rests, Intel Xeon with AMX).
 pub const SHORT_INNER_MAX: usize = 8;
+
+#[inline(always)]
+fn relu(v: f32) -> f32 {
+    if v > 0.0 {
+        v
+    } else {
+        0.0
+    }
+}
 
 /// The row of `base` that row `i` of a block starting at row `row0` adds: `per_base` consecutive rows share
 /// one (the rows of one state), counted from the block's first.
@@ -184,7 +187,7 @@ wide_fn! {
         }
         match act {
             Act::Identity => rows(y, x, inner, w, base, per_base, row0, |v| v),
-            Act::Relu => rows(y, x, inner, w, base, per_base, row0, |v| if v > 0.0 { v } else { 0.0 }),
+            Act::Relu => rows(y, x, inner, w, base, per_base, row0, relu),
             Act::Tanh => rows(y, x, inner, w, base, per_base, row0, f32::tanh),
         }
     }
@@ -203,7 +206,7 @@ wide_fn! {
         }
         match act {
             Act::Identity => rows(y, base, outputs, per_base, row0, |v| v),
-            Act::Relu => rows(y, base, outputs, per_base, row0, |v| if v > 0.0 { v } else { 0.0 }),
+            Act::Relu => rows(y, base, outputs, per_base, row0, relu),
             Act::Tanh => rows(y, base, outputs, per_base, row0, f32::tanh),
         }
     }

@@ -202,14 +202,9 @@ impl Mlp {
 }
 
 impl Mlp {
-    /// `net([s, a])` for `k` consecutive rows of `actions` (each `act_dim` wide) per state of `states`
-    /// (each `obs_dim` wide), outside the graph (no gradient).
-    pub fn on_state_action(&self, states: &[f32], obs_dim: usize, k: usize, actions: &[f32], act_dim: usize) -> Result<Vec<f32>> {
-        self.on_state_rows(states, obs_dim, k, actions, act_dim)
-    }
-
-    /// `net([s, rest])` for `k` consecutive rows of `rest` (each `rest_dim` wide) per state, outside the graph;
-    /// when states repeat, the first layer's state part once per state ([`PerState`]).
+    /// `net([s, rest])` for `k` consecutive rows of `rest` (each `rest_dim` wide: an action, or the decoder's
+    /// latents) per state of `states` (each `obs_dim` wide), outside the graph (no gradient); when states
+    /// repeat, the first layer's state part once per state ([`PerState`]).
     pub fn on_state_rows(&self, states: &[f32], obs_dim: usize, k: usize, rest: &[f32], rest_dim: usize) -> Result<Vec<f32>> {
         let mut out = Vec::new();
         if k > 1 {

@@ -122,7 +122,7 @@ impl Sac {
     /// `net([s, a])` for each row of `actions`, the states' rows shared evenly among them. No gradient.
     fn on_state_action(&self, net: &Mlp, states: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
         let k = actions.len() / self.act_dim / (states.len() / self.obs_dim).max(1);
-        net.on_state_action(states, self.obs_dim, k, actions, self.act_dim)
+        net.on_state_rows(states, self.obs_dim, k, actions, self.act_dim)
     }
 
     /// `y = r + γ(1 - done)·(min(Q'_1, Q'_2)(s', a') - α·log π(a'|s'))`, `a' = tanh(μ + σ·eps)` from the

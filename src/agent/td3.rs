@@ -73,7 +73,7 @@ impl Td3 {
     /// `net([s, a])` for each row of `actions`, the states' rows shared evenly among them. No gradient.
     fn on_state_action(&self, net: &Mlp, states: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
         let k = actions.len() / self.act_dim / (states.len() / self.obs_dim).max(1);
-        net.on_state_action(states, self.obs_dim, k, actions, self.act_dim)
+        net.on_state_rows(states, self.obs_dim, k, actions, self.act_dim)
     }
 
     /// The target-policy smoothing noise of a batch: `σ·N(0, 1)` clipped to `±noise_clip` (zero for DDPG).
