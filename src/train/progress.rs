@@ -86,13 +86,15 @@ impl Reporter {
     }
 
     fn write_file(&mut self, p: &Progress, rate: f64, force: bool) {
+        // Called on every step: nothing is computed until a write is due.
+        let due = self.file.as_ref().is_some_and(|(_, written)| force || !written.is_some_and(|t| t.elapsed() < FILE_EVERY));
+        if !due {
+            return;
+        }
         let elapsed_s = self.started.elapsed().as_secs_f64();
         let total = self.total;
         let eta_s = self.eta(p, Instant::now()).map(|d| d.as_secs_f64());
         let Some((path, written)) = &mut self.file else { return };
-        if !force && written.is_some_and(|t| t.elapsed() < FILE_EVERY) {
-            return;
-        }
         *written = Some(Instant::now());
         let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs_f64();
         let f = ProgressFile { step: p.step, total, steps_per_s: rate, last_return: p.last_return, last_eval: p.last_eval, elapsed_s, eta_s, written: now };
