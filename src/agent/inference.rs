@@ -64,10 +64,15 @@ pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p:
     let w = Operand::with(l.w, l.rounded.as_deref());
     run_blocks(rows, layers, out, p, &|start, dst| {
         let n = dst.len() / l.outputs;
-        let xo = Operand::new(&x[start * l.inputs..(start + n) * l.inputs], p.bf16_for(l.outputs, l.inputs));
-        let product = Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: &w, b_rs: l.outputs, b_cs: 1 };
-        layer_into(dst, &product, 0, l.b, l.outputs, l.inputs, l.act)
+        whole_layer(dst, &x[start * l.inputs..(start + n) * l.inputs], l, &w, p)
     })
+}
+
+/// `y = act(x·W + b)` for the rows of `x`, `w` the layer `l`'s weights as an operand.
+fn whole_layer(y: &mut [f32], x: &[f32], l: &LayerRef, w: &Operand, p: Precision) -> Result<()> {
+    let xo = Operand::new(x, p.bf16_for(l.outputs, l.inputs));
+    let product = Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: w, b_rs: l.outputs, b_cs: 1 };
+    layer_into(y, &product, 0, l.b, l.outputs, l.inputs, l.act)
 }
 
 /// [`infer`] over rows that share states ([`PerState`]): the same values as `infer` on the rows
@@ -108,9 +113,12 @@ fn partial_layer(y: &mut [f32], x: &[f32], inner: usize, l: &LayerRef, w0: usize
     Ok(())
 }
 
-/// The blocks of [`infer`]: `first(start, dst)` fills the first layer's outputs for the block's rows from
-/// `start`, the other layers follow in cache.
-fn run_blocks(rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision, first: &(dyn Fn(usize, &mut [f32]) -> Result<()> + Sync)) -> Result<()> {
+/// A block's first layer: `(start, dst)` fills `dst` with the first layer's outputs for the block's rows
+/// from `start`.
+type FirstLayer<'f> = dyn Fn(usize, &mut [f32]) -> Result<()> + Sync + 'f;
+
+/// The blocks of [`infer`]: `first` fills the first layer's outputs, the other layers follow in cache.
+fn run_blocks(rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision, first: &FirstLayer) -> Result<()> {
     use rayon::prelude::*;
     let outputs = layers.last().expect("at least one layer").outputs;
     out.clear();
@@ -128,17 +136,14 @@ fn run_blocks(rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision
 }
 
 #[allow(clippy::too_many_arguments)]
-fn infer_block(start: usize, n: usize, layers: &[LayerRef], weights: &[Operand], out: &mut [f32], p: Precision, first: &(dyn Fn(usize, &mut [f32]) -> Result<()> + Sync)) -> Result<()> {
+fn infer_block(start: usize, n: usize, layers: &[LayerRef], weights: &[Operand], out: &mut [f32], p: Precision, first: &FirstLayer) -> Result<()> {
     let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
     let mut bufs = [output_buffer(n * widest), output_buffer(n * widest)];
     first(start, &mut bufs[0][..n * layers[0].outputs])?;
     for (i, l) in layers.iter().enumerate().skip(1) {
         let (left, right) = bufs.split_at_mut(1);
         let (read, write) = if i % 2 == 0 { (&right[0], &mut left[0]) } else { (&left[0], &mut right[0]) };
-        let src: &[f32] = &read[..n * l.inputs];
-        let xo = Operand::new(src, p.bf16_for(l.outputs, l.inputs));
-        let product = Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: &weights[i], b_rs: l.outputs, b_cs: 1 };
-        layer_into(&mut write[..n * l.outputs], &product, 0, l.b, l.outputs, l.inputs, l.act)?;
+        whole_layer(&mut write[..n * l.outputs], &read[..n * l.inputs], l, &weights[i], p)?;
     }
     let last = layers.len() - 1;
     out.copy_from_slice(&bufs[last % 2][..out.len()]);
