@@ -209,12 +209,8 @@ impl Fql {
         match self.cfg.background {
             Background::Zero => Ok((batch.obs.clone(), vec![0.0; n * d])),
             Background::Augmentation => {
-                let k = d - 1;
-                let mut basis = vec![0.0f32; n * k * d];
-                for (row, out) in batch.action.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
-                    orthonormal::complement(row, out);
-                }
-                Ok((rows_with_state(&batch.obs, sd, k, &[]), basis))
+                let basis = orthonormal::complements(&batch.action, d);
+                Ok((rows_with_state(&batch.obs, sd, d - 1, &[]), basis))
             }
             Background::Critic => Ok((batch.obs.clone(), self.critic_chosen_background(&batch.obs, &batch.action)?)),
         }
@@ -229,10 +225,7 @@ impl Fql {
         if k == 0 {
             return Ok(vec![0.0; n * d]);
         }
-        let mut basis = vec![0.0f32; n * k * d];
-        for (row, out) in actions.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
-            orthonormal::complement(row, out);
-        }
+        let basis = orthonormal::complements(actions, d);
         let q = self.on_state_action(&self.critic.q1, obs, k, &basis)?;
         let mut chosen = Vec::with_capacity(n * d);
         for i in 0..n {

@@ -32,6 +32,19 @@ pub fn complement(a: &[f32], out: &mut [f32]) {
     }
 }
 
+/// The counterparts of every row of `actions` (`n × D`, row-major): `n · (D - 1)` rows of `D`, each
+/// action's `D - 1` in turn.
+pub fn complements(actions: &[f32], d: usize) -> Vec<f32> {
+    let k = d.saturating_sub(1);
+    let mut basis = vec![0.0f32; actions.len() / d.max(1) * k * d];
+    if k > 0 {
+        for (row, out) in actions.chunks_exact(d).zip(basis.chunks_exact_mut(k * d)) {
+            complement(row, out);
+        }
+    }
+    basis
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -81,5 +94,18 @@ mod tests {
         assert_eq!(v, [0.0, 1.0, 0.0, 0.0, 0.0, 1.0], "e2, e3 for the zero action");
         complement(&[f32::NAN, 0.0, 0.0], &mut v);
         assert_eq!(v, [0.0, 1.0, 0.0, 0.0, 0.0, 1.0], "no direction for NaN either");
+    }
+
+    #[test]
+    fn a_batch_holds_each_rows_counterparts_in_turn() {
+        let actions = [0.3f32, -0.4, 0.5, 0.0, 0.0, 0.0];
+        let basis = complements(&actions, 3);
+        assert_eq!(basis.len(), 2 * 2 * 3);
+        for (row, got) in actions.chunks_exact(3).zip(basis.chunks_exact(6)) {
+            let mut one = vec![0.0; 6];
+            complement(row, &mut one);
+            assert_eq!(got, one.as_slice());
+        }
+        assert!(complements(&[0.7, -0.2], 1).is_empty(), "a one-dimensional action has no counterpart");
     }
 }

@@ -69,3 +69,50 @@ impl Follow {
         self.current = generation;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::envs::point::PointReach;
+    use crate::envs::Task;
+
+    /// An untrained `algo` agent for PointReach, checkpointed into `dir`.
+    fn saved(dir: &Path, algo: Algo) {
+        let mut c = crate::test_support::point_config(16);
+        for hidden in [&mut c.td3.hidden, &mut c.ddpg.hidden, &mut c.sac.hidden] {
+            *hidden = vec![16];
+        }
+        let spec = PointReach::new(20).spec().clone();
+        let learner = crate::agent::build_learner(algo, &c, spec.obs_dim, spec.action_dim, 1).unwrap();
+        let mut agent = OnlineAgent::new(learner, c.common_for(algo), spec.obs_dim, &spec.action_low, &spec.action_high, 1);
+        checkpoint::save(dir, algo, &c, &mut agent, &[]).unwrap();
+    }
+
+    #[test]
+    fn a_model_of_another_algorithm_task_or_size_is_refused_with_the_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let (fql, td3) = (dir.path().join("fql"), dir.path().join("td3"));
+        saved(&fql, Algo::Fql);
+        saved(&td3, Algo::Td3);
+        let spec = PointReach::new(20).spec().clone();
+        let serving_fql = ModelRules { spec: spec.clone(), algo: Some(Algo::Fql), precision: None };
+        let model = serving_fql.load(&fql).unwrap();
+        assert_eq!(model.algo, Algo::Fql);
+        assert!(model.generation.starts_with(&fql));
+        let e = format!("{:#}", serving_fql.load(&td3).err().unwrap());
+        assert!(e.contains("td3") && e.contains("serves fql"), "{e}");
+        // Whichever algorithm the first model holds when none is fixed yet.
+        let any = ModelRules { algo: None, ..serving_fql.clone() };
+        assert_eq!(any.load(&td3).unwrap().algo, Algo::Td3);
+        let mut other_task = spec.clone();
+        other_task.name = "Hopper-v4".into();
+        let e = format!("{:#}", ModelRules { spec: other_task, ..serving_fql.clone() }.load(&fql).err().unwrap());
+        assert!(e.contains("PointReach-v0") && e.contains("Hopper-v4"), "{e}");
+        let mut bigger = spec;
+        bigger.obs_dim += 1;
+        let e = format!("{:#}", ModelRules { spec: bigger, ..serving_fql.clone() }.load(&fql).err().unwrap());
+        assert!(e.contains("sizes"), "{e}");
+        let e = format!("{:#}", serving_fql.load(&dir.path().join("nothing")).err().unwrap());
+        assert!(e.contains("nothing"), "{e}");
+    }
+}
