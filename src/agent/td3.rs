@@ -69,7 +69,6 @@ impl Td3 {
         self.p.train_steps
     }
 
-    /// `net([s, a])` for one row of `actions` per state. No gradient.
     /// `net([s, a])` for each row of `actions`, the states' rows shared evenly among them. No gradient.
     fn on_state_action(&self, net: &Mlp, states: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
         let k = actions.len() / self.act_dim / (states.len() / self.obs_dim).max(1);
