@@ -39,6 +39,13 @@ fn train_eval_report_round_trip_and_refusals() {
         for f in ["run.json", "config.toml", "evaluations.jsonl", "episodes.jsonl", "losses.jsonl", "checkpoint/LATEST"] {
             assert!(run.join(f).exists(), "{f} missing");
         }
+        // Each evaluation episode's length beside its return, within Hopper's 1 000-step limit.
+        for line in std::fs::read_to_string(run.join("evaluations.jsonl")).unwrap().lines() {
+            let e: serde_json::Value = serde_json::from_str(line).unwrap();
+            let (returns, lengths) = (e["returns"].as_array().unwrap(), e["lengths"].as_array().unwrap());
+            assert_eq!(returns.len(), lengths.len(), "{line}");
+            assert!(lengths.iter().all(|l| (1..=1000).contains(&l.as_u64().unwrap())), "{line}");
+        }
     }
 
     // The checkpoint reloads and acts; evaluation is deterministic (fixed seeds, no noise).

@@ -395,26 +395,26 @@ fn eval(checkpoint: &std::path::Path, env: &str, episodes: usize) -> Result<()> 
     let id: TaskId = env.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let (mut agent, _, algo) = fql::train::checkpoint::restore_agent(checkpoint, task.spec())?;
-    let returns = fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?;
-    let mean = print_returns(&returns);
+    let played = fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?;
+    let mean = print_episodes(&played);
     println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes (after {} training steps)", agent.env_steps);
     Ok(())
 }
 
-/// Prints each evaluation episode's return; returns their mean.
-fn print_returns(returns: &[f64]) -> f64 {
-    for (i, r) in returns.iter().enumerate() {
-        println!("episode {i}: return {r:.3}");
+/// Prints each evaluation episode's return and length; returns the mean return.
+fn print_episodes(played: &[fql::envs::Episode]) -> f64 {
+    for (i, e) in played.iter().enumerate() {
+        println!("episode {i}: return {:.3} length {}", e.ret, e.length);
     }
-    returns.iter().sum::<f64>() / returns.len() as f64
+    played.iter().map(|e| e.ret).sum::<f64>() / played.len() as f64
 }
 
 fn eval_random(env: &str, episodes: usize) -> Result<()> {
     let id: TaskId = env.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut policy = RandomPolicy::new(&task, 0);
-    let returns = fql::train::evaluate::evaluate_policy(&mut task, episodes, |_| Ok(policy.act()))?;
-    let mean = print_returns(&returns);
+    let played = fql::train::evaluate::evaluate_policy(&mut task, episodes, |_| Ok(policy.act()))?;
+    let mean = print_episodes(&played);
     println!("uniform random policy on {id}: mean return {mean:.3} over {episodes} episodes");
     Ok(())
 }

@@ -4,15 +4,15 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::envs::{play_episode, Task, TaskState};
+use crate::envs::{play_episode, Episode, Task, TaskState};
 use crate::telemetry::{CriticError, Friction};
 
 use super::online_agent::OnlineAgent;
 
 use crate::envs::seeds::EVAL_SEED_BASE;
 
-/// Returns of `episodes` evaluation episodes of the agent.
-pub fn evaluate(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize) -> anyhow::Result<Vec<f64>> {
+/// `episodes` evaluation episodes of the agent (return and length of each).
+pub fn evaluate(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize) -> anyhow::Result<Vec<Episode>> {
     evaluate_policy(env, episodes, |obs| Ok(agent.act(obs, false)?.env_action))
 }
 
@@ -29,10 +29,10 @@ pub struct Watch<'a> {
 
 /// [`evaluate`], also drawing frames and keeping states as `watch` asks. The states are taken before each
 /// action, so each is a state the policy acted in.
-pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize, watch: Watch<'_>) -> anyhow::Result<(Vec<f64>, Vec<TaskState>)> {
+pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize, watch: Watch<'_>) -> anyhow::Result<(Vec<Episode>, Vec<TaskState>)> {
     let mut rng = ChaCha8Rng::seed_from_u64(watch.seed);
     let (mut kept, mut seen) = (Vec::new(), 0usize);
-    let mut returns = Vec::with_capacity(episodes);
+    let mut played = Vec::with_capacity(episodes);
     for i in 0..episodes {
         let policy = |task: &dyn Task, obs: &[f64]| -> anyhow::Result<Vec<f64>> {
             if watch.keep_states > 0 {
@@ -51,10 +51,9 @@ pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: u
         };
         let draw = i < watch.draw_episodes;
         let on_frame = &mut *watch.on_frame;
-        let episode = play_episode(env, EVAL_SEED_BASE + i as u64, policy, |task| if draw { on_frame(task) })?;
-        returns.push(episode.ret);
+        played.push(play_episode(env, EVAL_SEED_BASE + i as u64, policy, |task| if draw { on_frame(task) })?);
     }
-    Ok((returns, kept))
+    Ok((played, kept))
 }
 
 /// The diagnostics of algorithm §8 at `states`: for each, `Q1` of the policy's action (and, for FQL, of its
@@ -121,12 +120,12 @@ fn discounted_return(agent: &mut OnlineAgent, env: &mut dyn Task, state: &TaskSt
     Ok(ret + discount * d.q.unwrap_or(0.0) as f64)
 }
 
-/// Returns of `episodes` evaluation episodes of any policy (observation -> environment action): the same
+/// `episodes` evaluation episodes of any policy (observation -> environment action): the same
 /// seeds and scoring for a learner and for the baselines it is compared with.
 pub fn evaluate_policy(
     env: &mut dyn Task,
     episodes: usize,
     mut policy: impl FnMut(&[f64]) -> anyhow::Result<Vec<f64>>,
-) -> anyhow::Result<Vec<f64>> {
-    (0..episodes as u64).map(|i| Ok(play_episode(env, EVAL_SEED_BASE + i, |_, obs| policy(obs), |_| {})?.ret)).collect()
+) -> anyhow::Result<Vec<Episode>> {
+    (0..episodes as u64).map(|i| play_episode(env, EVAL_SEED_BASE + i, |_, obs| policy(obs), |_| {})).collect()
 }

@@ -259,7 +259,7 @@ mod tests {
         std::fs::write(dir.join("run.json"), serde_json::to_vec(&info).unwrap()).unwrap();
         let lines: String = means
             .iter()
-            .map(|&(step, mean)| serde_json::to_string(&Evaluation { step, mean, returns: vec![mean], friction: None, critic: None }).unwrap() + "\n")
+            .map(|&(step, mean)| serde_json::to_string(&Evaluation { step, mean, returns: vec![mean], lengths: vec![], friction: None, critic: None }).unwrap() + "\n")
             .collect();
         std::fs::write(dir.join("evaluations.jsonl"), lines).unwrap();
         // Checkpointed at its last evaluation, as `fql train` leaves it.
@@ -297,7 +297,7 @@ mod tests {
             let lines: String = biases.iter().map(|&(step, bias)| {
                 let critic = Some(CriticError { bias, abs: bias.abs(), true_return: 100.0, states: 10 });
                 let friction = (algo == Algo::Fql).then_some(Friction { e_b: 1.0, e_h: bias.abs(), theta: 0.5, states: 10 });
-                serde_json::to_string(&Evaluation { step, mean: 0.0, returns: vec![0.0], friction, critic }).unwrap() + "\n"
+                serde_json::to_string(&Evaluation { step, mean: 0.0, returns: vec![0.0], lengths: vec![], friction, critic }).unwrap() + "\n"
             }).collect();
             std::fs::write(dir.join("evaluations.jsonl"), lines).unwrap();
             dir

@@ -74,6 +74,9 @@ pub struct Evaluation {
     pub step: u64,
     pub mean: f64,
     pub returns: Vec<f64>,
+    /// Each episode's length in steps, in the order of `returns` (runs made before it was logged have none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lengths: Vec<u64>,
     /// The friction-angle diagnostic (algorithm §8), where the run measures it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub friction: Option<Friction>,

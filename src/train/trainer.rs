@@ -222,12 +222,14 @@ impl<'e> Trainer<'e> {
         let t = &self.config.telemetry;
         let keep_states = if self.info.steps >= t.friction_min_run_steps { t.friction_states } else { 0 };
         let watch = Watch { on_frame, draw_episodes, keep_states, seed: n };
-        let (returns, states) = evaluate_watched(&mut self.agent, self.eval_env, self.config.common.eval_episodes, watch)?;
+        let (episodes, states) = evaluate_watched(&mut self.agent, self.eval_env, self.config.common.eval_episodes, watch)?;
+        let returns: Vec<f64> = episodes.iter().map(|e| e.ret).collect();
+        let lengths = episodes.iter().map(|e| e.length).collect();
         let (critic, friction) = critic_diagnostics(&mut self.agent, self.eval_env, &states, t.friction_horizon)?;
         let mean = returns.iter().sum::<f64>() / returns.len() as f64;
         self.progress.last_eval = Some(mean);
         self.progress.evaluated = true;
-        self.evaluations.push(Evaluation { step: n, mean, returns, friction, critic });
+        self.evaluations.push(Evaluation { step: n, mean, returns, lengths, friction, critic });
         Ok(self.evaluations.last().expect("just pushed"))
     }
 
