@@ -93,16 +93,22 @@ impl OneDnn {
         let mut dnnl = OneDnn { lib, omp_set_num_threads, engine, description: String::new() };
         // What decides is the kernel oneDNN would run, which honours ONEDNN_MAX_CPU_ISA and the kernel's
         // AMX permission (arch_prctl), not the CPUID flags alone.
-        let implementation = Primitive::new(&dnnl, Key { m: 32, n: 32, k: 32, a_rs: 32, a_cs: 1, b_rs: 32, b_cs: 1, ldd: 32, accumulate: false })
-            .map(|p| p.implementation.clone())
-            .map_err(|e| Unavailable::Failed { what: "a test bf16 product".into(), status: e.status })?;
+        let hint = || match std::env::var("ONEDNN_MAX_CPU_ISA").or_else(|_| std::env::var("DNNL_MAX_CPU_ISA")) {
+            Ok(v) => format!(", limited by ONEDNN_MAX_CPU_ISA={v}"),
+            Err(_) => String::new(),
+        };
+        let implementation = match Primitive::new(&dnnl, Key { m: 32, n: 32, k: 32, a_rs: 32, a_cs: 1, b_rs: 32, b_cs: 1, ldd: 32, accumulate: false }) {
+            Ok(p) => p.implementation.clone(),
+            // Below AVX-512 (an AVX2 CPU, or one capped lower) oneDNN has no bf16 product at all: that is this
+            // CPU lacking AMX, not oneDNN failing.
+            Err(_) if isa != ffi::dnnl_cpu_isa_avx512_core_amx => {
+                return Err(Unavailable::NoAmx { isa: format!("{} (no bf16 product kernel)", isa_name(isa)), hint: hint() });
+            }
+            Err(e) => return Err(Unavailable::Failed { what: "a test bf16 product".into(), status: e.status }),
+        };
         dnnl.description = format!("oneDNN {}.{}.{} {implementation}", version.major, version.minor, version.patch);
         if isa != ffi::dnnl_cpu_isa_avx512_core_amx || !implementation.contains("amx") {
-            let hint = match std::env::var("ONEDNN_MAX_CPU_ISA").or_else(|_| std::env::var("DNNL_MAX_CPU_ISA")) {
-                Ok(v) => format!(", limited by ONEDNN_MAX_CPU_ISA={v}"),
-                Err(_) => String::new(),
-            };
-            return Err(Unavailable::NoAmx { isa: format!("{} ({implementation})", isa_name(isa)), hint });
+            return Err(Unavailable::NoAmx { isa: format!("{} ({implementation})", isa_name(isa)), hint: hint() });
         }
         Ok(dnnl)
     }
