@@ -3,18 +3,39 @@
 # Loopback only unless the caller chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 bin=./target/release
-[ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins
+[ -x "$bin/fql" ] && [ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins
 
 # A signal interrupts `wait`; wait again until the process has really gone, then return its status.
 reap() { while kill -0 "$1" 2>/dev/null; do wait "$1" || true; done; wait "$1"; }
 
-# Waits for the pair's MAIN process, then stops OTHER; a signal (Ctrl-C, SIGTERM) stops both.
-# Exits with MAIN's status.
+# run_pair MAY_END NAME_A PID_A NAME_B PID_B: runs until either node ends, then stops the other; a signal
+# (Ctrl-C, SIGTERM) stops both. Exits 0 only when the pair ended as asked: the node MAY_END ("" for none)
+# ended by itself with status 0, or a signal stopped both cleanly. A node that dies takes the other down
+# with it, and the script exits non-zero naming it.
 run_pair() {
-  local main="$1" other="$2" status=0
-  trap "kill -INT $main $other 2>/dev/null || true" INT TERM
-  reap "$main" || status=$?
+  local may_end="$1" name_a="$2" a="$3" name_b="$4" b="$5" stopping=0 ended="" status=0 other other_name
+  trap 'stopping=1; kill -INT "$a" "$b" 2>/dev/null || true' INT TERM
+  # Polled rather than `wait -n`, which misses a node that ended before it was called; the short waits let a
+  # trapped signal through at once. Bash reaps an ended child at once, so `kill -0` fails for it.
+  while kill -0 "$a" 2>/dev/null && kill -0 "$b" 2>/dev/null; do
+    sleep 0.2 &
+    wait $! || true
+  done
+  if kill -0 "$a" 2>/dev/null; then ended="$b"; else ended="$a"; fi
+  wait "$ended" && status=0 || status=$?
+  if [ "$ended" = "$a" ]; then other="$b"; other_name="$name_b"; ended_name="$name_a"; else other="$a"; other_name="$name_a"; ended_name="$name_b"; fi
   kill -INT "$other" 2>/dev/null || true
-  reap "$other" || true
+  local other_status=0
+  reap "$other" || other_status=$?
+  if [ "$stopping" = 1 ]; then
+    [ "$status" = 0 ] && [ "$other_status" = 0 ] && exit 0
+    echo "launch: stopped; $ended_name exited with status $status, $other_name with $other_status" >&2
+    exit 1
+  fi
+  if [ "$ended_name" = "$may_end" ] && [ "$status" = 0 ]; then
+    exit "$other_status"
+  fi
+  echo "launch: $ended_name ended (status $status) while $other_name was running; $other_name stopped" >&2
+  [ "$status" = 0 ] && exit 1
   exit "$status"
 }

@@ -1,20 +1,29 @@
 #!/usr/bin/env bash
 # Serves a trained policy: fql_sim in real time and fql_agent serving CHECKPOINT (no noise, no learning).
-#   launch_scripts/serve.sh CHECKPOINT [TASK]      e.g. serve.sh runs/Hopper-v4-s0/checkpoint Hopper-v4
+#   launch_scripts/serve.sh CHECKPOINT [TASK] [fql_agent options...]     e.g. serve.sh runs/ros-Hopper-v4-s0
+# CHECKPOINT is a run directory, its checkpoint/, or one step-N/ in it; the task is the checkpoint's own (a
+# TASK given must be it).
 # Watch it with `ros2 topic echo /fql/action` or `/joint_states`. Loopback-only unless
-# ROS_AUTOMATIC_DISCOVERY_RANGE is already set. Ctrl-C stops both nodes cleanly.
+# ROS_AUTOMATIC_DISCOVERY_RANGE is already set. Ctrl-C stops both nodes cleanly; if either node dies, the
+# other is stopped and the script exits non-zero.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -lt 1 ]; then
-  echo "usage: $0 CHECKPOINT [TASK]" >&2
+  echo "usage: $0 CHECKPOINT [TASK] [fql_agent options...]" >&2
   exit 2
 fi
 checkpoint="$1"
-task="${2:-$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["task"])' "$(dirname "$checkpoint")/run.json" 2>/dev/null || echo Hopper-v4)}"
+shift
 . launch_scripts/common.sh
+task="$("$bin/fql" info "$checkpoint" | awk '$1 == "task" { print $2 }')"
+[ -n "$task" ] || { echo "serve.sh: cannot tell the task of $checkpoint" >&2; exit 1; }
+if [ $# -gt 0 ] && [ "${1#-}" = "$1" ]; then
+  [ "$1" = "$task" ] || { echo "serve.sh: $checkpoint was trained on $task, not $1" >&2; exit 2; }
+  shift
+fi
 
-"$bin/fql_agent" --env "$task" --mode serve --checkpoint "$checkpoint" &
+"$bin/fql_agent" --env "$task" --mode serve --checkpoint "$checkpoint" "$@" &
 agent=$!
 "$bin/fql_sim" --env "$task" --mode realtime &
 sim=$!
-run_pair "$sim" "$agent"
+run_pair "" fql_agent "$agent" fql_sim "$sim"

@@ -26,7 +26,8 @@ first=""
 while [ $(( $(date +%s) - start )) -lt $(( minutes * 60 )) ]; do
   sleep 10
   kill -0 "$agent" 2>/dev/null && kill -0 "$sim" 2>/dev/null || { echo "soak: a node died" >&2; tail -5 "$out"/*.log >&2; exit 1; }
-  steps=$(tail -1 "$out/run/losses.jsonl" 2>/dev/null | grep -o '"step":[0-9]*' | cut -d: -f2 || true)
+  # progress.json is rewritten every 2 s (losses.jsonl only every 1000 steps).
+  steps=$(grep -o '"step": *[0-9]*' "$out/run/progress.json" 2>/dev/null | grep -o '[0-9]*$' || true)
   line="$(( $(date +%s) - start )),$(rss "$sim"),$(rss "$agent"),${steps:-0}"
   echo "$line"
   [ -n "$first" ] || first="$line"

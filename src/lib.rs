@@ -55,6 +55,19 @@ pub fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     }
 }
 
+/// An error and its causes on one line, each cause once: a cause whose text an outer message already holds
+/// (a message that embeds its source, as many `thiserror` messages do) is not repeated.
+pub fn error_line(e: &anyhow::Error) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if !text.is_empty() && !parts.iter().any(|p| p.contains(&text)) {
+            parts.push(text);
+        }
+    }
+    parts.join(": ")
+}
+
 /// Log lines to stderr, filtered by `RUST_LOG` (default: `info`, with RustDDS's own chatter at errors only).
 ///
 /// RustDDS 0.15's UDP listener has one error line, and it is spurious: on shutdown it leaves its multicast
@@ -71,4 +84,19 @@ pub fn init_logging() {
         // Colour codes only for a terminal, not in log files.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn an_error_line_states_each_cause_once() {
+        #[derive(Debug, thiserror::Error)]
+        #[error("cannot read config a.toml: {source}")]
+        struct Read {
+            source: std::io::Error,
+        }
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file or directory (os error 2)");
+        let e = anyhow::Error::new(Read { source: io }).context("starting the run");
+        assert_eq!(super::error_line(&e), "starting the run: cannot read config a.toml: No such file or directory (os error 2)");
+    }
 }

@@ -80,6 +80,14 @@ fn rclpy_sees_a_served_policy_act_on_the_realtime_simulator() {
     for p in ["env", "mode", "seed", "rate_hz", "action_timeout"] {
         assert!(params.contains(&p), "{p} not in {params:?}");
     }
+    // `ros2 param describe`: the settings fixed at start-up say so, with what they are (types: 4 string,
+    // 2 integer, 3 double).
+    let d = &seen["descriptors"];
+    for (name, type_id) in [("env", 4), ("seed", 2), ("action_timeout", 3)] {
+        assert_eq!(d[name]["read_only"], true, "{name}: {d}");
+        assert_eq!(d[name]["type"], type_id, "{name}: {d}");
+        assert!(d[name]["description"].as_str().is_some_and(|s| s.len() > 10), "{name}: {d}");
+    }
 }
 
 #[test]
@@ -139,6 +147,9 @@ fn a_robot_stack_uses_the_served_policy_as_it_is() {
     // Every command is an action of the topic path, value for value: the same units and actuator order.
     assert!(report["commands_that_are_actions"].as_u64().unwrap() + 2 >= n, "{report}");
     assert_eq!(report["parameters"], serde_json::json!([["thigh_joint", "leg_joint", "foot_joint"], commands]), "{report}");
+    // The checkpoint served may be set (the one writable parameter of a server); the actuators may not.
+    let d = &report["descriptors"];
+    assert_eq!((d["checkpoint"]["read_only"].as_bool(), d["actuator_names"]["read_only"].as_bool()), (Some(false), Some(true)), "{d}");
     assert_eq!(report["get_action_same_as_topic"], serde_json::json!([true, true, true, true, true]), "{report}");
     assert_eq!(report["model_step"], 300, "{report}");
     let short = &report["short_request"];

@@ -234,8 +234,8 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     let run = dir.path().join("served");
     common::small_run(&run, 0);
     let ns = Netns::new("serve-sh");
-    // The task is read from the run's run.json.
-    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(run.join("checkpoint")));
+    // The run directory itself, as `fql_agent --checkpoint` takes it; the task is the checkpoint's own.
+    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run));
     std::thread::sleep(Duration::from_secs(4));
     assert!(launched.is_running());
     let pid = launched.0.as_ref().unwrap().id() as i32;
@@ -252,6 +252,34 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     let (steps, timeouts) = (number_before(" steps in "), number_before(" steps with the zero action"));
     assert!(steps > 250 && timeouts * 2 < steps, "{line}");
     assert!(out.lines().any(|l| l.starts_with("fql_agent: ") && l.contains(" observations (0 refused")), "{out}");
+    // A normal start and stop warns of nothing: the simulator waits its action timeout before it says that
+    // no action came.
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(!log.contains(" WARN ") && !log.contains(" ERROR "), "{log}");
+}
+
+/// A launch script whose node dies stops the other and exits non-zero: a corrupt checkpoint kills the
+/// serving agent at start-up, and the simulator does not run on alone.
+#[test]
+fn a_launch_script_exits_non_zero_when_a_node_dies() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("corrupt");
+    common::small_run(&run, 0);
+    let latest = std::fs::read_to_string(run.join("checkpoint/LATEST")).unwrap();
+    let weights = run.join("checkpoint").join(latest.trim()).join("model.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xFF;
+    std::fs::write(&weights, bytes).unwrap();
+    let ns = Netns::new("serve-dies");
+    let o = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run)).wait(60);
+    assert!(!o.status.success(), "serve.sh exited 0 after its agent died");
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(log.contains("model.safetensors") && log.contains("fql_agent ended"), "{log}");
+    // (The script returns only once it has reaped the simulator it stopped.)
+    // A task given beside the checkpoint must be the checkpoint's own.
+    let o = std::process::Command::new(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg("Walker2d-v4").output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("trained on Hopper-v4"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]

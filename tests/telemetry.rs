@@ -271,27 +271,32 @@ fn a_recording_of_fql_train_decodes_with_mcap_ros2_and_trains_offline() {
     assert!(stderr(&o).contains("not an MCAP file"), "{}", stderr(&o));
 }
 
-#[test]
-fn a_recording_killed_with_sigkill_reads_up_to_its_last_complete_chunk() {
-    let dir = tempfile::tempdir().unwrap();
-    let rec = dir.path().join("killed.mcap");
-    // Random warm-up actions only: thousands of steps per second, chunks closed every second.
+/// `fql train --record RECORDING` of random warm-up actions (thousands of steps per second, chunks closed
+/// every second), killed with SIGKILL a few seconds after `file` (the MCAP file it writes) has data: several
+/// chunks are complete and one is open.
+fn record_then_kill(recording: &Path, file: &Path, run_dir: &Path) {
     let mut run = Child::spawn(
         common::fql()
-            .args(["train", "--env", "Hopper-v4", "--steps", "10000000", "--record", rec.to_str().unwrap(), "--out"])
-            .arg(dir.path().join("run"))
+            .args(["train", "--env", "Hopper-v4", "--steps", "10000000", "--record", recording.to_str().unwrap(), "--out"])
+            .arg(run_dir)
             .args(["--set", "common.learning_starts=100000000", "--set", "common.eval_every=100000000"]),
     );
     let start = Instant::now();
-    while std::fs::metadata(&rec).map_or(0, |m| m.len()) == 0 {
+    while std::fs::metadata(file).map_or(0, |m| m.len()) == 0 {
         assert!(start.elapsed() < Duration::from_secs(120), "no recording");
         std::thread::sleep(Duration::from_millis(50));
     }
-    // Chunks close at least every second: a few seconds in, several are complete and one is open.
     std::thread::sleep(Duration::from_millis(3500));
     let pid = run.0.as_ref().unwrap().id() as i32;
     unsafe { libc::kill(pid, libc::SIGKILL) };
     run.wait(10);
+}
+
+#[test]
+fn a_recording_killed_with_sigkill_reads_up_to_its_last_complete_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("killed.mcap");
+    record_then_kill(&rec, &rec, &dir.path().join("run"));
 
     let d = reader(&["mcap", rec.to_str().unwrap(), "/fql/action"]);
     let actions = actions_of(&d, "/fql/action");
@@ -389,4 +394,40 @@ fn both_nodes_record_rosbag2_bags_that_an_independent_reader_decodes() {
     // fql's own reader takes the bag directory as it takes an MCAP file.
     let recorded = fql::telemetry::recording::read(&agent_bag).unwrap();
     assert!(recorded.messages > 100 && recorded.cut_short.is_none());
+}
+
+/// A bag whose recorder was killed with SIGKILL lacks the MCAP summary and footer that rosbag2 readers need;
+/// `fql bag reindex` rewrites it whole, and `rosbags` then decodes every message `metadata.yaml` counts.
+#[test]
+fn a_bag_left_by_a_killed_recorder_opens_after_fql_bag_reindex() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("killed_bag");
+    let file = bag.join("killed_bag_0.mcap");
+    record_then_kill(&bag, &file, &dir.path().join("run"));
+    let before = reader(&["bag", bag.to_str().unwrap()]);
+    println!("rosbags on the killed bag: {}", before["error"]);
+
+    let o = common::fql().args(["bag", "reindex"]).arg(&bag).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(said.contains("complete and indexed"), "{said}");
+    assert!(bag.join("killed_bag_0.mcap.before-reindex").is_file(), "the original is kept");
+    let r = reader(&["bag", bag.to_str().unwrap()]);
+    assert!(r["error"].is_null(), "{r}");
+    let mut total = 0;
+    for topic in ["/fql/observation", "/fql/action", "/joint_states"] {
+        let t = &r["topics"][topic];
+        let n = t["decoded"].as_u64().unwrap_or(0);
+        assert!(n > 1000 && t["metadata_count"] == n, "{topic}: {r}");
+        total += n;
+    }
+    assert!(r["message_count"].as_u64().unwrap() >= total, "{r}");
+    // The standard MCAP reader reads the rewritten file through its index, and fql's own reader to its end.
+    let m = reader(&["mcap", file.to_str().unwrap(), "/fql/action"]);
+    assert!(m["error"].is_null() && m["linear"] == false, "{}", m["error"]);
+    let recorded = fql::telemetry::recording::read(&bag).unwrap();
+    assert!(recorded.cut_short.is_none() && recorded.messages == r["message_count"].as_u64().unwrap());
+    // A directory that is not a bag is refused by name.
+    let o = common::fql().args(["bag", "reindex"]).arg(dir.path().join("run")).output().unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("without an MCAP file"), "{}", stderr(&o));
 }

@@ -53,16 +53,19 @@ fn train_eval_report_round_trip_and_refusals() {
     let eval = |env: &str| fql(&["eval", "--checkpoint", ckpt.to_str().unwrap(), "--env", env, "--episodes", "2"]);
     let (e1, e2) = (eval("Hopper-v4"), eval("Hopper-v4"));
     assert!(e1.status.success(), "{}", stderr(&e1));
-    assert!(stdout(&e1).contains("mean return") && stdout(&e1).contains("after 200 training steps"), "{}", stdout(&e1));
+    // Environment steps and training steps (the 100 warm-up steps train nothing), each named.
+    assert!(stdout(&e1).contains("mean return") && stdout(&e1).contains("after 200 environment steps and 100 training steps"), "{}", stdout(&e1));
     assert_eq!(stdout(&e1), stdout(&e2));
     // The run directory itself names its latest checkpoint, as for `--resume`.
     let by_run = fql(&["eval", "--checkpoint", a.to_str().unwrap(), "--env", "Hopper-v4", "--episodes", "2"]);
     assert_eq!(stdout(&by_run), stdout(&e1), "{}", stderr(&by_run));
 
-    // Another task's sizes are refused, naming the mismatch.
+    // Another task's sizes are refused, naming the mismatch; without --env the checkpoint's own task is taken.
     let other = eval("Walker2d-v4");
     assert!(!other.status.success());
     assert!(stderr(&other).contains("Hopper-v4"), "{}", stderr(&other));
+    let own = fql(&["eval", "--checkpoint", ckpt.to_str().unwrap(), "--episodes", "2"]);
+    assert_eq!(stdout(&own), stdout(&e1), "{}", stderr(&own));
 
     // Step / Seed / Final over both seeds; the plot lands beside the runs, earlier plots are skipped.
     let r = fql(&["report", a.to_str().unwrap(), b.to_str().unwrap()]);
@@ -77,9 +80,21 @@ fn train_eval_report_round_trip_and_refusals() {
     assert!(again.status.success(), "{}", stderr(&again));
     assert_eq!(stdout(&again).lines().take(3).collect::<Vec<_>>(), table.lines().take(3).collect::<Vec<_>>());
 
-    // A corrupted weights file is refused, and the error says which file.
+    // Every file of the generation is verified, not only the model's: a truncated replay buffer and a garbled
+    // trainer state are refused by name, each restored afterwards.
     let latest = std::fs::read_to_string(ckpt.join("LATEST")).unwrap();
     let gen = ckpt.join(latest.trim());
+    for (file, damage) in [("replay_buffer.bin", "truncate"), ("trainer.json", "garble")] {
+        let path = gen.join(file);
+        let good = std::fs::read(&path).unwrap();
+        let bad = if damage == "truncate" { good[..good.len() / 2].to_vec() } else { b"{not json".to_vec() };
+        std::fs::write(&path, bad).unwrap();
+        let o = eval("Hopper-v4");
+        assert!(!o.status.success(), "{file} {damage}d: {}", stdout(&o));
+        assert!(stderr(&o).contains(file), "{}", stderr(&o));
+        std::fs::write(&path, good).unwrap();
+    }
+    // A corrupted weights file is refused, and the error says which file.
     let weights = std::fs::read_dir(&gen).unwrap().map(|e| e.unwrap().path())
         .find(|p| p.extension().is_some_and(|x| x == "safetensors")).expect("a safetensors file");
     let mut bytes = std::fs::read(&weights).unwrap();
@@ -110,6 +125,9 @@ fn bad_configs_are_refused_naming_the_key() {
         (&["--set", "fql.no_such_key=1"][..], "no_such_key"),
         (&["--set", "common.gamma=nan"][..], "common.gamma"),
         (&["--algo", "bogus"][..], "bogus"),
+        // A setting the chosen learner would not read is refused, naming the one it reads.
+        (&["--algo", "td3", "--set", "common.learning_starts=10"][..], "td3.learning_starts"),
+        (&["--set", "sac.tau=0.1"][..], "sac learner"),
     ] {
         let o = train(extra);
         assert!(!o.status.success(), "accepted {extra:?}");
@@ -193,7 +211,9 @@ fn a_learning_grid_runs_resumes_and_reports() {
     let mut first = vec!["train", "--env", "Hopper-v4", "--algo", "td3", "--seed", "1", "--steps", "100", "--out"];
     let partial = out.join("Hopper-v4-td3-s1");
     first.push(partial.to_str().unwrap());
-    let sets: Vec<&str> = settings.iter().flat_map(|s| ["--set", s]).collect();
+    // The TD3 run is given what TD3 reads, as the grid gives it (FQL's settings would be refused).
+    let sets: Vec<&str> = settings.iter().filter(|s| !s.starts_with("fql.") && !s.starts_with("common.learning_starts"))
+        .flat_map(|s| ["--set", s]).collect();
     let o = common::fql().args(&first).args(&sets).output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
 
@@ -219,7 +239,8 @@ fn a_learning_grid_runs_resumes_and_reports() {
     assert_eq!(stdout(&status).lines().filter(|l| l.starts_with("Hopper-v4-") && l.contains(" done ")).count(), 4, "{}", stdout(&status));
     assert_eq!(stderr(&again).matches(": done").count(), 4, "{}", stderr(&again));
     // Without `out`, a grid's runs live under the user's cache (here `FQL_RUNS`), outside any checkout.
-    std::fs::write(&grid, format!("tasks = [\"Hopper-v4\"]\nalgos = [\"td3\"]\nseeds = [0]\nsteps = 100\nset = [{}]\n", set.join(", "))).unwrap();
+    let td3_set: Vec<String> = settings.iter().filter(|s| s.starts_with("td3.") || s.starts_with("common.eval")).map(|s| format!("{s:?}")).collect();
+    std::fs::write(&grid, format!("tasks = [\"Hopper-v4\"]\nalgos = [\"td3\"]\nseeds = [0]\nsteps = 100\nset = [{}]\n", td3_set.join(", "))).unwrap();
     let cache = dir.path().join("cache");
     let o = common::fql().env("FQL_RUNS", &cache).args(["bench", "learn", grid.to_str().unwrap()]).output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
@@ -328,4 +349,130 @@ fn fql_learns_to_hop_far_beyond_a_random_policy() {
     }
     let mean = bests.iter().sum::<f64>() / bests.len() as f64;
     assert!(mean > 3.0 * RANDOM, "best evaluations {bests:?}: mean {mean:.1}, not three times the random policy's {RANDOM}");
+}
+
+/// Every file under `dir`, relative path to bytes.
+fn snapshot(dir: &Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+/// `fql train --out` on a run is refused and keeps every byte of it; `--move-aside` keeps it whole under
+/// another name and starts anew.
+#[test]
+fn a_run_directory_is_never_overwritten() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    assert!(short_run(&run, 0).status.success());
+    let before = snapshot(&run);
+    let again = short_run(&run, 1);
+    assert!(!again.status.success());
+    let e = stderr(&again);
+    assert!(e.contains("already holds a run") && e.contains("--resume") && e.contains("--move-aside"), "{e}");
+    assert_eq!(snapshot(&run), before, "a refused start changed the run");
+    // Not even a recording is started next to it.
+    let rec = dir.path().join("rec.mcap");
+    let o = fql(&["train", "--env", "Hopper-v4", "--steps", "10", "--out", run.to_str().unwrap(), "--record", rec.to_str().unwrap()]);
+    assert!(!o.status.success() && !rec.exists(), "{}", stderr(&o));
+
+    // The training node refuses it the same way (before any DDS starts), and a serving node refuses what only
+    // training reads.
+    let agent = |args: &[&str]| std::process::Command::new(common::bin("fql_agent")).args(args).output().unwrap();
+    let o = agent(&["--mode", "train", "--out", run.to_str().unwrap()]);
+    assert!(!o.status.success() && stderr(&o).contains("already holds a run"), "{}", stderr(&o));
+    let o = agent(&["--mode", "serve", "--checkpoint", run.to_str().unwrap(), "--steps", "10", "--seed", "2"]);
+    assert!(!o.status.success() && stderr(&o).contains("--steps, --seed configure training"), "{}", stderr(&o));
+    let o = agent(&["--mode", "serve", "--checkpoint", run.to_str().unwrap(), "--algo", "td3", "--out", "x"]);
+    assert!(!o.status.success() && stderr(&o).contains("--out names a training run"), "{}", stderr(&o));
+    assert_eq!(snapshot(&run), before, "a refused node changed the run");
+
+    let o = fql(&["train", "--env", "Hopper-v4", "--seed", "1", "--steps", "200", "--out", run.to_str().unwrap(), "--move-aside",
+                  "--set", "common.learning_starts=100", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let aside = dir.path().join("run.old-1");
+    assert_eq!(snapshot(&aside), before, "the run moved aside is the old run, whole");
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["seed"], 1);
+}
+
+/// `--resume` applies what may change (a longer run, threads, checkpoint cadence) and refuses what cannot,
+/// each with the reason; a run resumed on two threads ends bit-identical to one run on one thread throughout
+/// (products split into whole rows or columns, so every element's arithmetic is the serial one's).
+#[test]
+fn a_resume_applies_what_may_change_and_refuses_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, split) = (dir.path().join("whole"), dir.path().join("split"));
+    let train = |out: &Path, steps: &str| fql(&["train", "--env", "Hopper-v4", "--seed", "3", "--steps", steps, "--out", out.to_str().unwrap(),
+                                                 "--set", "common.learning_starts=100", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1"]);
+    let o = train(&whole, "300");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(train(&split, "200").status.success());
+    let run_json = || std::fs::read(split.join("run.json")).unwrap();
+    let before = snapshot(&split);
+    for (extra, needle) in [
+        (&["--steps", "150"][..], "cannot end before it (give at least 200)"),
+        (&["--seed", "4"][..], "seed 3"),
+        (&["--offline", "x.mcap"][..], "trains online"),
+        (&["--set", "fql.beta=1"][..], "--set"),
+    ] {
+        let o = fql(&[&["train", "--resume", split.to_str().unwrap()][..], extra].concat());
+        assert!(!o.status.success(), "accepted {extra:?}");
+        assert!(stderr(&o).contains(needle), "{extra:?}: {}", stderr(&o));
+    }
+    assert_eq!(snapshot(&split), before, "a refused resume changed the run");
+    // The run's own seed is accepted again.
+    let o = fql(&["train", "--resume", split.to_str().unwrap(), "--seed", "3", "--steps", "300", "--threads", "2", "--checkpoint-every", "50"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("threads 1 -> 2") && stderr(&o).contains("steps 200 -> 300"), "{}", stderr(&o));
+    let info: serde_json::Value = serde_json::from_slice(&run_json()).unwrap();
+    assert_eq!((info["threads"].as_u64(), info["steps"].as_u64(), info["checkpoint_every"].as_u64()), (Some(2), Some(300), Some(50)));
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
+    assert!(read(&whole, "checkpoint/step-0000000300/model.safetensors") == read(&split, "checkpoint/step-0000000300/model.safetensors"),
+            "two threads after step 200 changed the networks");
+    assert_eq!(read(&whole, "evaluations.jsonl"), read(&split, "evaluations.jsonl"));
+    // The cadence took effect: a generation at step 250 was written on the way (only the newest two are kept).
+    assert!(stderr(&o).contains("checkpoint_every evaluations only -> 50"), "{}", stderr(&o));
+}
+
+/// Refusals state each cause once: no part of an error line repeats another.
+#[test]
+fn no_error_message_repeats_its_cause() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("absent");
+    let m = missing.to_str().unwrap();
+    let case = dir.path().join("case.json");
+    std::fs::write(&case, r#"{"qpos": [0, 0, 0, 0, 0], "qvel": [0, 0, 0, 0, 0, 0], "actions": []}"#).unwrap();
+    let not_a_bag = dir.path().join("empty");
+    std::fs::create_dir(&not_a_bag).unwrap();
+    for args in [
+        vec!["train", "--env", "Hopper-v4", "--steps", "10", "--out", m, "--config", "/nonexistent/fql.toml"],
+        vec!["train", "--resume", m],
+        vec!["eval", "--checkpoint", m],
+        vec!["report", m],
+        vec!["info", m],
+        vec!["bag", "reindex", not_a_bag.to_str().unwrap()],
+        vec!["replay", "--env", "Hopper-v4", "--case", case.to_str().unwrap(), "--out", dir.path().join("o.jsonl").to_str().unwrap()],
+        vec!["train", "--env", "Hopper-v4", "--steps", "10", "--out", m, "--offline", "/nonexistent/rec.mcap"],
+        vec!["bench", "learn", "/nonexistent/grid.toml"],
+    ] {
+        let o = fql(&args);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        let e = stderr(&o);
+        let line = e.lines().find(|l| l.starts_with("fql: error: ")).unwrap_or_else(|| panic!("{args:?}: {e}"));
+        let parts: Vec<&str> = line.trim_start_matches("fql: error: ").split(": ").map(str::trim).filter(|p| p.len() > 3).collect();
+        for (i, p) in parts.iter().enumerate() {
+            assert!(!parts[..i].iter().any(|q| q.contains(p)), "{args:?}: {p:?} twice in {line}");
+        }
+    }
 }

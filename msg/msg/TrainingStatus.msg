@@ -1,4 +1,4 @@
-# Progress of a training agent, published after every evaluation and every 1000 environment steps.
+# Progress of a training agent, published after every evaluation and about once a second.
 std_msgs/Header header
 uint64 step
 uint64 episode

@@ -15,6 +15,8 @@ pub enum ConfigError {
     Invalid { key: String, message: String },
     #[error("override {0:?} is not of the form section.key=value")]
     BadOverride(String),
+    #[error("--set {key}: {why}")]
+    Ignored { key: String, why: String },
 }
 
 fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
@@ -284,7 +286,7 @@ impl Config {
 
     /// The shipped `config/<task>.toml` with `section.key=value` overrides applied.
     pub fn for_task_with(task: TaskId, overrides: &[String]) -> Result<Config, ConfigError> {
-        Config::parse(default_text(task), &format!("config for {task}"), overrides)
+        Config::parse(default_text(task), &format!("shipped for {task}"), overrides)
     }
 
     /// Parses TOML text, applies `section.key=value` overrides, and checks every value.
@@ -348,6 +350,53 @@ impl Config {
             super::Algo::Sac => self.sac.learning_starts,
         };
         CommonConfig { learning_starts, ..self.common.clone() }
+    }
+
+    /// Why an override of `key` (`section.key`) would not reach a run of `algo`, naming what does; none where
+    /// it does. Each learner reads `[common]` (but its own warm-up, and its own or no exploration noise), its
+    /// own section and `[telemetry]` (whose buffer-against-background snapshots only FQL has).
+    pub fn ignored_by(algo: super::Algo, key: &str) -> Option<String> {
+        use super::Algo;
+        let (section, name) = key.trim().split_once('.').unwrap_or(("", key.trim()));
+        let own = algo.name();
+        match (section, name) {
+            ("fql" | "td3" | "ddpg" | "sac", _) if section != own => Some(format!("{key} sets the {section} learner, which a {own} run does not use")),
+            ("common", "learning_starts") if algo != Algo::Fql => {
+                Some(format!("a {own} run warms up for {own}.learning_starts (its reference's), not common.learning_starts: set {own}.learning_starts"))
+            }
+            ("common", "exploration_noise") => match algo {
+                Algo::Td3 | Algo::Ddpg => Some(format!("a {own} run explores with {own}.exploration_noise, not common.exploration_noise: set {own}.exploration_noise")),
+                Algo::Sac => Some("SAC explores by sampling its stochastic policy: it has no exploration noise to set".into()),
+                Algo::Fql => None,
+            },
+            ("telemetry", "action_sample_every" | "action_sample_size" | "histogram_bins") if algo != Algo::Fql => {
+                Some(format!("{key} shapes the viewer's buffer-against-background action snapshots, which only FQL has"))
+            }
+            _ => None,
+        }
+    }
+
+    /// The key a run of `algo` reads in place of the shared `key` it ignores (`td3.learning_starts` for
+    /// `common.learning_starts`); none where it reads `key` itself or has no such setting.
+    pub fn own_key(algo: super::Algo, key: &str) -> Option<String> {
+        use super::Algo;
+        match (key.trim(), algo) {
+            ("common.learning_starts", Algo::Td3 | Algo::Ddpg | Algo::Sac) | ("common.exploration_noise", Algo::Td3 | Algo::Ddpg) => {
+                Some(format!("{}.{}", algo.name(), key.trim().trim_start_matches("common.")))
+            }
+            _ => None,
+        }
+    }
+
+    /// Refuses the first override that a run of `algo` would not read, with [`Config::ignored_by`]'s reason.
+    pub fn check_overrides_for(algo: super::Algo, overrides: &[String]) -> Result<(), ConfigError> {
+        for o in overrides {
+            let key = o.split_once('=').map_or(o.as_str(), |(k, _)| k).trim();
+            if let Some(why) = Config::ignored_by(algo, key) {
+                return Err(ConfigError::Ignored { key: key.to_string(), why });
+            }
+        }
+        Ok(())
     }
 
     pub fn to_toml(&self) -> String {

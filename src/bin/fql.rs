@@ -10,7 +10,7 @@ use fql::atomic_file::write_atomically;
 use fql::envs::RandomPolicy;
 use fql::agent::matmul::{resolve, Precision, PrecisionSetting};
 use fql::envs::{GymTask, Task, TaskId, TaskOptions};
-use fql::train::run_dir::RunInfo;
+use fql::train::run_dir::{Resume, RunInfo};
 
 #[derive(Parser)]
 #[command(name = "fql", version, about = "Frictional Q-learning on MuJoCo")]
@@ -32,20 +32,28 @@ enum Command {
     },
     /// Train a learner in-process: act, step, train and evaluate (algorithm §7), writing everything to --out.
     Train {
+        /// The task, e.g. Hopper-v4 (with --resume: the run's own).
         #[arg(long, required_unless_present = "resume")]
         env: Option<String>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Environment steps in all (with --resume: a new length for the run; default its own).
+        /// The run's seed (default 0; with --resume: the run's own, and only it is accepted).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Environment steps in all, or gradient steps with --offline (default 100000; with --resume: the run's
+        /// own length, or a new one not below its latest checkpoint).
         #[arg(long)]
         steps: Option<u64>,
-        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+        /// The run directory to create; one that already holds a run is refused (see --move-aside, --resume).
+        #[arg(long, value_name = "DIR", required_unless_present = "resume", conflicts_with = "resume")]
         out: Option<PathBuf>,
+        /// If --out already holds a run, rename it to DIR.old-N (the first free N) and start anew there.
+        #[arg(long, requires = "out")]
+        move_aside: bool,
         /// Continue the run in DIR from its latest checkpoint, exactly as if it had never stopped (its task,
-        /// seed, config and threads are the run's own).
+        /// algorithm, seed and config are the run's own; --steps, --threads and --checkpoint-every may change).
         #[arg(long, value_name = "DIR", conflicts_with_all = ["env", "config", "overrides", "algo"])]
         resume: Option<PathBuf>,
-        /// Checkpoint every N steps besides every evaluation.
+        /// Checkpoint every N steps besides every evaluation (default: at evaluations only; with --resume: the
+        /// run's own).
         #[arg(long, value_name = "N")]
         checkpoint_every: Option<u64>,
         #[arg(long, value_enum, default_value_t = fql::agent::Algo::Fql)]
@@ -53,39 +61,49 @@ enum Command {
         /// A config file (default: the shipped config/<task>.toml).
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Override one config value, e.g. --set fql.beta=2.0 (repeatable).
+        /// Override one config value, e.g. --set fql.beta=2.0 (repeatable); a key the chosen learner does not
+        /// read is refused, naming the one it does.
         #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
         overrides: Vec<String>,
-        /// Threads for the matrix multiplies (results are deterministic for a given seed and thread count).
-        #[arg(long, default_value_t = 1)]
-        threads: usize,
+        /// Threads for the matrix multiplies (default 1; with --resume: the run's own). Products split into
+        /// blocks of whole rows or columns, so the arithmetic, and the run, is the same for every count.
+        #[arg(long)]
+        threads: Option<usize>,
         /// Telemetry to Rerun: save=PATH.rrd (a file), or connect[=HOST:PORT] (a running viewer, default
         /// 127.0.0.1:9876). A viewer that is absent or goes away never stops or slows training.
         #[arg(long, value_name = "save=PATH|connect[=ADDR]")]
         rerun: Option<fql::telemetry::viewer::RerunTarget>,
-        /// Record the run's observations, actions, joint states and statuses to an MCAP file, as the ROS
-        /// nodes publish them.
-        #[arg(long, value_name = "PATH.mcap", conflicts_with = "offline")]
+        /// Record the run's observations, actions, joint states and statuses as the ROS nodes publish them:
+        /// PATH.mcap (one MCAP file) or a directory (a rosbag2 bag: metadata.yaml and its MCAP file).
+        #[arg(long, value_name = "PATH.mcap|BAG_DIR", conflicts_with = "offline")]
         record: Option<PathBuf>,
         /// Offline (batch) training: fill the replay buffer from a recording's transitions and train --steps
         /// gradient steps on it without stepping the simulator (evaluation still uses it).
-        #[arg(long, value_name = "PATH.mcap")]
+        #[arg(long, value_name = "PATH.mcap|BAG_DIR")]
         offline: Option<PathBuf>,
     },
     /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds (algorithm §7).
     /// With --random instead, a uniformly random policy on the same seeds: the baseline a run must beat.
     Eval {
-        /// A run directory, its checkpoint/, or one step-N/ in it.
+        /// A run directory, its checkpoint/, or one step-N/ in it; every file of the generation is verified.
         #[arg(long, required_unless_present = "random", conflicts_with = "random")]
         checkpoint: Option<PathBuf>,
         #[arg(long)]
         random: bool,
-        #[arg(long)]
-        env: String,
+        /// The task (default: the checkpoint's own; another one is refused). Required with --random.
+        #[arg(long, required_if_eq("random", "true"))]
+        env: Option<String>,
         #[arg(long, default_value_t = 10)]
         episodes: usize,
         #[arg(long, default_value_t = 1)]
         threads: usize,
+    },
+    /// What a run or checkpoint directory holds, one `key value` line each (task, algo, env_steps,
+    /// train_steps, generation; for a run also seed, steps and threads), for scripts such as
+    /// launch_scripts/serve.sh.
+    Info {
+        /// A run directory, its checkpoint/, or one step-N/ in it.
+        path: PathBuf,
     },
     /// The paper's Step / Seed / Final (algorithm §7) per task and algorithm over run directories, as a table,
     /// and one learning-curve PNG per task (mean ± std over seeds).
@@ -106,10 +124,26 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// rosbag2 bag directories, as `--record DIR` writes them.
+    Bag {
+        #[command(subcommand)]
+        what: BagCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
         what: Bench,
+    },
+}
+
+#[derive(Subcommand)]
+enum BagCommand {
+    /// Repair a bag whose recorder was killed, as `ros2 bag reindex` does: its MCAP file is rewritten complete
+    /// and indexed with every message up to its last complete chunk (the original kept beside it as
+    /// `<file>.before-reindex`), and metadata.yaml to match, so that every rosbag2 reader opens it.
+    Reindex {
+        /// The bag directory.
+        dir: PathBuf,
     },
 }
 
@@ -144,7 +178,8 @@ enum Bench {
     Sims {
         #[arg(long, default_value = "Hopper-v4")]
         env: String,
-        #[arg(long, value_delimiter = ',', default_values_t = [1, 2, 4])]
+        /// Simulator counts to measure, comma-separated [default: 1,2,4].
+        #[arg(long, value_delimiter = ',', default_values_t = [1, 2, 4], hide_default_value = true)]
         sims: Vec<usize>,
         #[arg(long, default_value_t = 20_000)]
         steps: u64,
@@ -213,11 +248,10 @@ fn main() {
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
     let threads = match &cli.command {
-        // A resumed run keeps its own thread count: results are deterministic per thread count.
-        Command::Train { resume: Some(dir), .. } => Some(
-            RunInfo::load(dir).map_or(1, |i| i.threads),
-        ),
-        Command::Train { threads, .. } | Command::Eval { threads, .. } => Some(*threads),
+        // A resumed run keeps its own thread count unless told another.
+        Command::Train { resume: Some(dir), threads, .. } => Some(threads.unwrap_or_else(|| RunInfo::load(dir).map_or(1, |i| i.threads))),
+        Command::Train { threads, .. } => *threads,
+        Command::Eval { threads, .. } => Some(*threads),
         Command::Bench { what: Bench::TrainStep { threads, .. } | Bench::Matmul { threads, .. } } => Some(*threads),
         // Everything else computes on one thread, as `fql_agent` does by default (`fql bench ros` times its
         // acting beside the served agent's).
@@ -226,7 +260,7 @@ fn main() {
     fql::set_compute_threads(threads.unwrap_or(1));
     fql::init_logging();
     if let Err(e) = fql::on_compute_threads(|| run(cli)) {
-        eprintln!("fql: error: {e:#}");
+        eprintln!("fql: error: {}", fql::error_line(&e));
         std::process::exit(1);
     }
 }
@@ -247,16 +281,33 @@ fn run(cli: Cli) -> Result<()> {
             tracing::debug!("replayed {steps} steps of {id}");
             Ok(())
         }
-        Command::Train { resume: Some(dir), steps, rerun, record, .. } => resume(&dir, steps, outputs(rerun.as_ref(), record.as_deref(), None)?),
-        Command::Train { env, seed, steps, out, algo, config, overrides, threads, checkpoint_every, rerun, record, offline, .. } => {
+        Command::Train { resume: Some(dir), steps, seed, threads, checkpoint_every, rerun, record, offline, .. } => {
+            let changes = Resume { steps, threads, checkpoint_every, seed, offline };
+            resume(&dir, &changes, outputs(rerun.as_ref(), record.as_deref(), None)?)
+        }
+        Command::Train { env, seed, steps, out, move_aside, algo, config, overrides, threads, checkpoint_every, rerun, record, offline, .. } => {
             let (env, out) = (env.expect("clap requires --env"), out.expect("clap requires --out"));
             let id: TaskId = env.parse()?;
+            anyhow::ensure!(threads != Some(0) && checkpoint_every != Some(0) && steps != Some(0), "--steps, --threads and --checkpoint-every take a positive number");
+            // Before the viewer and recorder start, so that a refusal leaves nothing behind.
+            if move_aside {
+                fql::train::run_dir::move_aside(&out)?;
+            } else {
+                fql::train::run_dir::refuse_existing(&out)?;
+            }
             let outputs = outputs(rerun.as_ref(), record.as_deref(), Some(id))?;
-            let info = RunInfo { checkpoint_every, offline, ..RunInfo::new(algo, &id.to_string(), seed, steps.unwrap_or(100_000), threads) };
+            let info = RunInfo { checkpoint_every, offline, ..RunInfo::new(algo, &id.to_string(), seed.unwrap_or(0), steps.unwrap_or(100_000), threads.unwrap_or(1)) };
             train(&info, id, &out, config, &overrides, outputs)
         }
-        Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, &env, episodes),
-        Command::Eval { checkpoint: None, env, episodes, .. } => eval_random(&env, episodes),
+        Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, env.as_deref(), episodes),
+        Command::Eval { checkpoint: None, env, episodes, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes),
+        Command::Info { path } => info(&path),
+        Command::Bag { what: BagCommand::Reindex { dir } } => {
+            let r = fql::telemetry::recording::reindex(&dir)?;
+            let cut = r.cut_short.map_or(String::new(), |e| format!("; the original ended early ({e}), what followed its last complete chunk is lost"));
+            println!("{}: {} messages, complete and indexed (the original is {}){cut}", r.file.display(), r.messages, r.original.display());
+            Ok(())
+        }
         Command::Report { runs, out } => report(&runs, out).map(drop),
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
@@ -350,7 +401,7 @@ fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&
 }
 
 fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathBuf>, overrides: &[String], outputs: fql::train::drive::Outputs) -> Result<()> {
-    let config = fql::train::config_file::run_config(id, config.as_deref(), overrides)?;
+    let config = fql::train::config_file::run_config(id, info.algo, config.as_deref(), overrides)?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
     let mut progress = fql::train::progress::Reporter::new(Some(info.steps)).with_file(out.join(fql::train::progress::PROGRESS_FILE));
     let summary = match &info.offline {
@@ -364,13 +415,13 @@ fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathB
     Ok(())
 }
 
-fn resume(dir: &std::path::Path, steps: Option<u64>, outputs: fql::train::drive::Outputs) -> Result<()> {
+fn resume(dir: &std::path::Path, changes: &Resume, outputs: fql::train::drive::Outputs) -> Result<()> {
     let info = RunInfo::load(dir)?;
     let id: TaskId = info.task.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut eval_task = GymTask::new(id, TaskOptions::default())?;
-    let mut progress = fql::train::progress::Reporter::new(Some(steps.unwrap_or(info.steps))).with_file(dir.join(fql::train::progress::PROGRESS_FILE));
-    let summary = fql::train::drive::resumed(dir, &mut task, &mut eval_task, steps, outputs, &mut |p| progress.update(p))?;
+    let mut progress = fql::train::progress::Reporter::new(Some(changes.steps.unwrap_or(info.steps))).with_file(dir.join(fql::train::progress::PROGRESS_FILE));
+    let summary = fql::train::drive::resumed(dir, &mut task, &mut eval_task, changes, outputs, &mut |p| progress.update(p))?;
     print_summary(progress, &summary);
     Ok(())
 }
@@ -391,13 +442,31 @@ fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::tr
     println!("{} episodes; checkpoint {}", summary.episodes, summary.checkpoint.display());
 }
 
-fn eval(checkpoint: &std::path::Path, env: &str, episodes: usize) -> Result<()> {
-    let id: TaskId = env.parse()?;
+fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize) -> Result<()> {
+    let loaded = fql::train::checkpoint::load(checkpoint)?;
+    loaded.verify()?;
+    let id: TaskId = env.unwrap_or(&loaded.manifest.task).parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
-    let (mut agent, _, algo) = fql::train::checkpoint::restore_agent(checkpoint, task.spec())?;
+    let (mut agent, _, algo) = loaded.agent(task.spec(), None)?;
+    let train_steps = agent.learner.params().train_steps;
     let played = fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?;
     let mean = print_episodes(&played);
-    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes (after {} training steps)", agent.env_steps);
+    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes ({} after {} environment steps and {train_steps} training steps)",
+             loaded.path.display(), agent.env_steps);
+    Ok(())
+}
+
+fn info(path: &std::path::Path) -> Result<()> {
+    let generation = fql::train::checkpoint::resolve(path)?;
+    let m = fql::train::checkpoint::manifest(&generation)?;
+    println!("task {}\nalgo {}\nenv_steps {}\ntrain_steps {}", m.task, m.algo, m.env_steps, m.counters.get("train_steps").copied().unwrap_or(0));
+    println!("generation {}", generation.display());
+    // A run directory, or a checkpoint directory inside one, says what the run is.
+    let run = [path, generation.as_path()].into_iter().flat_map(|p| p.ancestors().take(3)).find(|d| d.join(fql::train::run_dir::RUN_FILE).is_file());
+    if let Some(dir) = run {
+        let r = RunInfo::load(dir)?;
+        println!("run {}\nseed {}\nsteps {}\nthreads {}", dir.display(), r.seed, r.steps, r.threads);
+    }
     Ok(())
 }
 

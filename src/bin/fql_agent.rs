@@ -10,20 +10,29 @@ use fql::nodes::agent::{AgentMode, AgentOptions};
 #[derive(Parser)]
 #[command(name = "fql_agent", version, about = "FQL as a ROS 2 node: learns online from fql_sim, or serves a checkpoint")]
 struct Cli {
-    #[arg(long, default_value = "Hopper-v4")]
-    env: String,
+    /// The task (default: Hopper-v4 for a new training run; a resumed run's or a served checkpoint's own, and
+    /// another one is refused).
+    #[arg(long)]
+    env: Option<String>,
     #[arg(long, value_enum, default_value_t = AgentMode::Train)]
     mode: AgentMode,
-    #[arg(long, value_enum, default_value_t = fql::agent::Algo::Fql)]
-    algo: fql::agent::Algo,
+    /// train: the learner (default fql); serve: the learner served, refusing a checkpoint of another (default:
+    /// the checkpoint's own).
+    #[arg(long, value_enum)]
+    algo: Option<fql::agent::Algo>,
     /// serve: a run directory, its checkpoint/, or one step-N/ in it.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// train: the run directory to write (as `fql train --out`).
-    #[arg(long, default_value = "runs/agent")]
-    out: PathBuf,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    /// train: the run directory to create (as `fql train --out`; default runs/agent); one that already holds
+    /// a run is refused (see --move-aside, --resume).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// train: if --out already holds a run, rename it to DIR.old-N (the first free N) and start anew there.
+    #[arg(long, conflicts_with = "resume")]
+    move_aside: bool,
+    /// train: the run's seed (default 0; with --resume: the run's own, and only it is accepted).
+    #[arg(long)]
+    seed: Option<u64>,
     #[arg(long)]
     config: Option<PathBuf>,
     /// Override one config value, e.g. --set fql.beta=2.0 (repeatable).
@@ -39,10 +48,12 @@ struct Cli {
     /// train: stop (with a checkpoint) after this many environment steps.
     #[arg(long)]
     steps: Option<u64>,
-    #[arg(long, default_value_t = 1)]
-    threads: usize,
-    /// train: continue the run in DIR (as --out wrote it) from its latest checkpoint.
-    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "overrides"])]
+    /// Threads for the matrix multiplies (default 1; with --resume: the run's own).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// train: continue the run in DIR (as --out wrote it) from its latest checkpoint (its task, algorithm,
+    /// seed and config are the run's own; --steps, --threads and --checkpoint-every may change).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "overrides", "algo", "out"])]
     resume: Option<PathBuf>,
     /// Namespaces of the simulators to learn from or serve, e.g. --sims /sim0,/sim1 (default: --namespace).
     #[arg(long, value_delimiter = ',')]
@@ -54,8 +65,9 @@ struct Cli {
     /// or vanished viewer never stops or slows training.
     #[arg(long, value_name = "save=PATH|connect[=ADDR]")]
     rerun: Option<fql::telemetry::viewer::RerunTarget>,
-    /// Record every observation received and every action and status published to an MCAP file.
-    #[arg(long, value_name = "PATH.mcap")]
+    /// Record every observation received and every action and status published: PATH.mcap (one MCAP file)
+    /// or a directory (a rosbag2 bag: metadata.yaml and its MCAP file).
+    #[arg(long, value_name = "PATH.mcap|BAG_DIR")]
     record: Option<PathBuf>,
     /// serve: also publish each action as std_msgs/msg/Float64MultiArray on TOPIC, one value per actuator in
     /// the model's order (the actuator_names parameter), in actuator units: what a ros2_control
@@ -75,22 +87,33 @@ fn main() {
     fql::tune_allocator();
     let cli = Cli::parse();
     fql::nodes::default_ros_distro();
-    fql::set_compute_threads(cli.threads);
+    // A resumed run keeps its own thread count unless told another.
+    let run_threads = cli.resume.as_deref().and_then(|dir| fql::train::run_dir::RunInfo::load(dir).ok()).map(|i| i.threads);
+    fql::set_compute_threads(cli.threads.or(run_threads).unwrap_or(1));
     fql::init_logging();
     if let Err(e) = run(cli) {
-        eprintln!("fql_agent: error: {e:#}");
+        eprintln!("fql_agent: error: {}", fql::error_line(&e));
         std::process::exit(1);
     }
 }
 
 fn run(cli: Cli) -> Result<()> {
     let json = cli.json;
+    let task = match (&cli.env, &cli.resume, cli.mode, &cli.checkpoint) {
+        (Some(env), ..) => env.parse()?,
+        (None, Some(dir), ..) => fql::train::run_dir::RunInfo::load(dir)?.task.parse()?,
+        (None, None, AgentMode::Serve, Some(path)) => fql::train::checkpoint::manifest(path)?.task.parse()?,
+        _ => fql::envs::TaskId::Hopper,
+    };
+    anyhow::ensure!(cli.threads != Some(0), "--threads takes a positive number");
+    anyhow::ensure!(cli.mode == AgentMode::Train || cli.out.is_none(), "--out names a training run's directory: a serving agent writes none");
     let opts = AgentOptions {
-        task: cli.env.parse()?,
+        task,
         mode: cli.mode,
         algo: cli.algo,
         checkpoint: cli.checkpoint,
-        out: cli.out,
+        out: cli.out.unwrap_or_else(|| PathBuf::from("runs/agent")),
+        move_aside: cli.move_aside,
         seed: cli.seed,
         config: cli.config,
         overrides: cli.overrides,

@@ -17,7 +17,8 @@ struct Cli {
     /// Realtime steps per second (default: the task's control rate).
     #[arg(long)]
     rate: Option<f64>,
-    /// Realtime: seconds without an action before the zero action is applied.
+    /// Realtime: seconds without an action before the zero action is applied (and said; before the first
+    /// action the zero action is applied, quietly until this long after start-up).
     #[arg(long, default_value_t = 0.5)]
     action_timeout: f64,
     /// Lockstep: seconds between re-publications of an unanswered observation.
@@ -29,8 +30,9 @@ struct Cli {
     /// Stop after this many environment steps.
     #[arg(long)]
     max_steps: Option<u64>,
-    /// Record every joint state and observation published and every action received to an MCAP file.
-    #[arg(long, value_name = "PATH.mcap")]
+    /// Record every joint state and observation published and every action received: PATH.mcap (one MCAP
+    /// file) or a directory (a rosbag2 bag: metadata.yaml and its MCAP file).
+    #[arg(long, value_name = "PATH.mcap|BAG_DIR")]
     record: Option<std::path::PathBuf>,
     /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
     #[arg(long)]
@@ -41,7 +43,7 @@ fn main() {
     fql::nodes::default_ros_distro();
     fql::init_logging();
     if let Err(e) = run(Cli::parse()) {
-        eprintln!("fql_sim: error: {e:#}");
+        eprintln!("fql_sim: error: {}", fql::error_line(&e));
         std::process::exit(1);
     }
 }

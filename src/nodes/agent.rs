@@ -21,7 +21,7 @@ use super::warn_once;
 use crate::agent::Algo;
 use crate::envs::{check_vector, GymTask, Step, Task, TaskId, TaskOptions, TaskSpec};
 use crate::train::online_agent::{Decision, OnlineAgent};
-use crate::train::run_dir::RunInfo;
+use crate::train::run_dir::{Resume, RunInfo};
 use crate::train::training::Training;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -257,12 +257,17 @@ impl<'e> AgentCore<'e> {
 pub struct AgentOptions {
     pub task: TaskId,
     pub mode: AgentMode,
-    pub algo: Algo,
+    /// Train: the learner (none: FQL); serve: the only learner served (none: the checkpoint's).
+    pub algo: Option<Algo>,
     /// Serve: the checkpoint to act with.
     pub checkpoint: Option<PathBuf>,
-    /// Train: the run directory (as `fql train --out` writes it).
+    /// Train: the run directory (as `fql train --out` writes it); one that holds a run is refused unless
+    /// `move_aside`.
     pub out: PathBuf,
-    pub seed: u64,
+    /// Train: rename a run already in `out` to `OUT.old-N` and start anew there.
+    pub move_aside: bool,
+    /// Train: the run's seed (none: 0, or a resumed run's own).
+    pub seed: Option<u64>,
     pub config: Option<PathBuf>,
     pub overrides: Vec<String>,
     /// The matrix products' precision (train: instead of `[common] precision`; serve: instead of the
@@ -271,7 +276,8 @@ pub struct AgentOptions {
     pub namespace: String,
     /// Train: stop after this many environment steps (none: until stopped).
     pub steps: Option<u64>,
-    pub threads: usize,
+    /// Train: the compute threads recorded in `run.json` (none: 1, or a resumed run's own).
+    pub threads: Option<usize>,
     /// Train: continue the run in this directory from its latest checkpoint.
     pub resume: Option<PathBuf>,
     /// Train: checkpoint every this many steps besides every evaluation.
@@ -334,6 +340,11 @@ impl Diagnosis {
 /// A model loaded beside the serving one (`ros2 param set`, `--follow`), or why it could not be.
 type Loaded = std::result::Result<super::model::Model, (PathBuf, String)>;
 
+/// The run directory a training agent writes: the one it resumes, else `out`.
+fn run_dir_of(opts: &AgentOptions) -> PathBuf {
+    opts.resume.clone().unwrap_or_else(|| opts.out.clone())
+}
+
 /// Runs the agent node until `stop` resolves (or `steps` are learned); a training run checkpoints on the way
 /// out.
 pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>) -> Result<AgentStats> {
@@ -345,21 +356,38 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let serving = opts.mode == AgentMode::Serve;
     anyhow::ensure!(serving || opts.command_topic.is_none(), "--command-topic commands a robot with a trained policy: use it with --mode serve");
     anyhow::ensure!(serving || !opts.follow, "--follow switches a serving agent to new checkpoints: use it with --mode serve");
-    let mut rules = ModelRules { spec: spec.clone(), algo: None, precision: opts.precision };
+    if serving {
+        // What only training reads is refused, not dropped.
+        let given: Vec<&str> = [("--steps", opts.steps.is_some()), ("--resume", opts.resume.is_some()), ("--seed", opts.seed.is_some()),
+                                ("--config", opts.config.is_some()), ("--set", !opts.overrides.is_empty()), ("--checkpoint-every", opts.checkpoint_every.is_some()),
+                                ("--move-aside", opts.move_aside)]
+            .into_iter().filter(|(_, g)| *g).map(|(n, _)| n).collect();
+        anyhow::ensure!(given.is_empty(), "{} configure training: a serving agent acts with its checkpoint as it is", given.join(", "));
+    } else {
+        anyhow::ensure!(opts.checkpoint.is_none(), "--checkpoint names what a serving agent acts with: to continue a training run, give --resume DIR");
+    }
+    // A serving agent given --algo serves only that learner's checkpoints.
+    let mut rules = ModelRules { spec: spec.clone(), algo: if serving { opts.algo } else { None }, precision: opts.precision };
     let mut follow = None;
     let mut core = match opts.mode {
         AgentMode::Train => {
             let run = match &opts.resume {
                 // The simulator's side of the episode is not ours to restore: the agent rejoins the stream.
-                Some(dir) => Training::resume(dir, &spec, &mut eval_env, opts.steps)?.0,
+                Some(dir) => {
+                    let changes = Resume { steps: opts.steps, threads: opts.threads, checkpoint_every: opts.checkpoint_every, seed: opts.seed, offline: None };
+                    Training::resume(dir, &spec, &mut eval_env, &changes)?.0
+                }
                 None => {
-                    let mut config = crate::train::config_file::run_config(opts.task, opts.config.as_deref(), &opts.overrides)?;
+                    if opts.move_aside {
+                        crate::train::run_dir::move_aside(&opts.out)?;
+                    }
+                    let mut config = crate::train::config_file::run_config(opts.task, opts.algo.unwrap_or(Algo::Fql), opts.config.as_deref(), &opts.overrides)?;
                     if let Some(p) = opts.precision {
                         config.common.precision = p;
                     }
                     let info = RunInfo {
                         checkpoint_every: opts.checkpoint_every,
-                        ..RunInfo::new(opts.algo, &opts.task.to_string(), opts.seed, opts.steps.unwrap_or(0), opts.threads)
+                        ..RunInfo::new(opts.algo.unwrap_or(Algo::Fql), &opts.task.to_string(), opts.seed.unwrap_or(0), opts.steps.unwrap_or(0), opts.threads.unwrap_or(1))
                     };
                     Training::create(&info, &config, &spec, &mut eval_env, &opts.out)?
                 }
@@ -386,41 +414,40 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let mut recorder = super::NodeRecorder::open(opts.record.as_deref(), &spec, "fql_agent")?;
     let context = dds::context()?;
     use ros2_client::ParameterValue as P;
-    let fixed = vec![
-        ("env", P::String(opts.task.to_string())),
-        ("mode", P::String(format!("{:?}", opts.mode).to_lowercase())),
-        ("algo", P::String(opts.algo.to_string())),
-        ("seed", P::Integer(opts.seed as i64)),
-        ("out", P::String(opts.out.display().to_string())),
-        ("sims", P::StringArray(opts.sims.clone())),
-        ("actuator_names", P::StringArray(spec.actuator_names.clone())),
-        ("command_topic", P::String(opts.command_topic.clone().unwrap_or_default())),
-        ("follow", P::Boolean(opts.follow)),
+    use super::parameters::{Declared, NodeParameters};
+    let mut declared = vec![
+        Declared::fixed("env", P::String(opts.task.to_string()), "the Gymnasium v4 task the policy acts in"),
+        Declared::fixed("mode", P::String(format!("{:?}", opts.mode).to_lowercase()), "train: learns online from the simulators; serve: acts with a checkpoint, without noise or learning"),
+        Declared::fixed("algo", P::String(rules.algo.or(core.training().map(|r| r.trainer.info.algo)).unwrap_or(Algo::Fql).to_string()), "the learner: fql, td3, sac or ddpg"),
+        Declared::fixed("seed", P::Integer(core.training().map_or(opts.seed.unwrap_or(0), |r| r.trainer.info.seed) as i64), "train: the run's seed"),
+        Declared::fixed("out", P::String(run_dir_of(&opts).display().to_string()), "train: the run directory (logs, checkpoints)"),
+        Declared::fixed("sims", P::StringArray(opts.sims.clone()), "the namespaces of the simulators learned from or served (empty: the node's own)"),
+        Declared::fixed("actuator_names", P::StringArray(spec.actuator_names.clone()), "the model's actuators, in the order of every action and command"),
+        Declared::fixed("command_topic", P::String(opts.command_topic.clone().unwrap_or_default()), "serve: where each action also goes as std_msgs/msg/Float64MultiArray (empty: nowhere)"),
+        Declared::fixed("follow", P::Boolean(opts.follow), "serve: switch to each new checkpoint the run under checkpoint saves"),
     ];
     let checkpoint_param = P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default());
     // Serving: `checkpoint` may be set to another checkpoint, which is loaded and checked before the set is
     // accepted (a refusal says why, and the old model serves on); the main loop swaps it in.
     let (loaded_tx, mut loaded_rx) = tokio::sync::mpsc::unbounded_channel::<Loaded>();
-    // The check runs on every declared value when the node is made too: only sets after that load a model.
-    let armed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let options = if serving {
-        let (rules, tx, armed) = (rules.clone(), loaded_tx.clone(), armed.clone());
-        dds::parameters("fql_agent", fixed, vec![("checkpoint", checkpoint_param, Box::new(move |value: &P| {
-            if !armed.load(std::sync::atomic::Ordering::Acquire) {
-                return Ok(());
-            }
-            let P::String(path) = value else { return Err("checkpoint is a path (a string)".into()) };
-            // Loaded and checked here, so that a refusal is the answer to the set; the main loop swaps it in.
-            let model = rules.load(std::path::Path::new(path)).map_err(|e| format!("refused, the current model serves on: {e:#}"))?;
-            tx.send(Ok(model)).map_err(|_| "the agent is stopping".to_string())
-        }))])
+    if serving {
+        let (rules, tx) = (rules.clone(), loaded_tx.clone());
+        declared.push(Declared {
+            name: "checkpoint",
+            value: checkpoint_param,
+            description: "the checkpoint served (a run directory, its checkpoint/, or one step-N/); set it to switch: the new one is loaded and checked first, and a refusal keeps the current model",
+            check: Some(Box::new(move |value: &P| {
+                let P::String(path) = value else { return Err("checkpoint is a path (a string)".into()) };
+                // Loaded and checked here, so that a refusal is the answer to the set; the main loop swaps it in.
+                let model = rules.load(std::path::Path::new(path)).map_err(|e| format!("refused, the current model serves on: {e:#}"))?;
+                tx.send(Ok(model)).map_err(|_| "the agent is stopping".to_string())
+            })),
+        });
     } else {
-        let mut fixed = fixed;
-        fixed.push(("checkpoint", checkpoint_param));
-        dds::parameters("fql_agent", fixed, Vec::new())
-    };
-    let mut node = dds::node(&context, &opts.namespace, "fql_agent", options)?;
-    armed.store(true, std::sync::atomic::Ordering::Release);
+        declared.push(Declared::fixed("checkpoint", checkpoint_param, "serve: the checkpoint served (empty in training)"));
+    }
+    let mut node = dds::node(&context, &opts.namespace, "fql_agent", ros2_client::NodeOptions::new())?;
+    let parameter_services = tokio::spawn(NodeParameters::new("fql_agent", declared).serve(&mut node)?);
     let status_pub = dds::publisher::<TrainingStatus>(&mut node, &topics.status)?;
     let diagnostics_pub = dds::publisher::<DiagnosticArray>(&mut node, super::diagnostics::TOPIC)?;
     let command_pub = opts.command_topic.as_deref().map(|t| dds::publisher::<Float64MultiArray>(&mut node, t)).transpose()?;
@@ -465,7 +492,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         latencies: Default::default(),
         model_error: None,
     };
-    let run_dir = opts.resume.clone().unwrap_or_else(|| opts.out.clone());
+    let run_dir = run_dir_of(&opts);
     let mut progress = crate::train::progress::Reporter::new(opts.steps);
     if !serving {
         progress = progress.with_file(run_dir.join(crate::train::progress::PROGRESS_FILE));
@@ -586,6 +613,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     drop(diagnostics_pub);
     drop(command_pub);
     drop(server);
+    parameter_services.abort();
     // Dropping the node stops its spinner.
     drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;

@@ -195,6 +195,13 @@ fn round_trip_times(task: TaskId, n: usize) -> Result<Vec<f64>> {
         step += 1;
         obs = s.obs;
         if s.terminated || s.truncated {
+            // The episode's last observation, as fql_sim sends it (the agent answers none): without it the
+            // next episode's reset would read as a broken stream.
+            let last = Observation {
+                header: Header { stamp: Time { sec: 2, nanosec: i }, frame_id: String::new() },
+                observation: obs.clone(), reward: s.reward, terminated: s.terminated, truncated: s.truncated, episode, step, session,
+            };
+            obs_pub.publish(last).map_err(|e| anyhow::anyhow!("publish: {e:?}"))?;
             episode += 1;
             step = 0;
             obs = env.reset(episode)?;

@@ -5,7 +5,7 @@ use std::net::{IpAddr, Ipv4Addr};
 
 use ros2_client::dds::rustdds::DomainParticipantBuilder;
 use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, QosProfile};
+use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, QosProfile};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
@@ -107,38 +107,14 @@ impl Topics {
     }
 }
 
-/// A node named `name` in `namespace`, with rosout and parameter services.
+/// A node named `name` in `namespace`, with rosout; its parameter services are `parameters::NodeParameters`'.
 pub fn node(context: &Context, namespace: &str, name: &str, options: NodeOptions) -> Result<Node, RosError> {
     let ns = normalise_namespace(namespace)?;
     let ns = if ns.is_empty() { "/".to_string() } else { ns };
     let node_name = NodeName::new(&ns, name).map_err(|e| RosError::Dds(format!("node name {ns}/{name}: {e:?}")))?;
     context
-        .new_node(node_name, options.enable_rosout(true).start_parameter_services(true))
+        .new_node(node_name, options.enable_rosout(true).start_parameter_services(false))
         .map_err(|e| RosError::Dds(format!("cannot create node {name}: {e:?}")))
-}
-
-/// Checks a new value of a parameter that may change while the node runs; an error is the reason the set is
-/// refused with.
-pub type ParameterCheck = Box<dyn Fn(&ParameterValue) -> Result<(), String> + Send + Sync>;
-
-/// Node options declaring `fixed` parameters as read-only (`ros2 param list/get` show them, and `ros2 param
-/// set` of a different value is refused with the reason: they are fixed at start-up, from the command line),
-/// and `live` ones whose new values their check accepts or refuses.
-pub fn parameters(node: &'static str, fixed: Vec<(&'static str, ParameterValue)>, live: Vec<(&'static str, ParameterValue, ParameterCheck)>) -> NodeOptions {
-    let mut options = NodeOptions::new();
-    for (name, value) in fixed.iter().map(|(n, v)| (n, v)).chain(live.iter().map(|(n, v, _)| (n, v))) {
-        options = options.declare_parameter(name, value.clone());
-    }
-    options.parameter_validator(Box::new(move |name, value| {
-        if let Some((_, _, check)) = live.iter().find(|(n, _, _)| *n == name) {
-            return check(value);
-        }
-        match fixed.iter().find(|(n, _)| *n == name) {
-            Some((_, v)) if v == value => Ok(()),
-            Some(_) => Err(format!("{name} is fixed at start-up; restart {node} with another value")),
-            None => Err(format!("{node} has no parameter {name}")),
-        }
-    }))
 }
 
 /// A service's name and type, checked.

@@ -7,6 +7,7 @@ pub mod bench;
 pub mod dds;
 pub mod diagnostics;
 pub mod model;
+pub mod parameters;
 pub mod sim;
 
 /// The ROS 2 distribution whose interfaces the nodes speak (ros2-client's `jazzy` feature).

@@ -5,7 +5,8 @@
 //! echoes the observation's), so no transition is lost or duplicated; the current observation is published
 //! again every `republish` until an agent answers it, so a late or restarted agent picks up where the sim is.
 //! Realtime (serving): steps at the task's control rate, holding the last action, and goes to the zero action
-//! when none has arrived for `action_timeout`.
+//! when none has arrived for `action_timeout` (before the first action it applies the zero action, and says
+//! so only once `action_timeout` has passed since start-up).
 
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
@@ -253,15 +254,17 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
 
     let context = dds::context()?;
     use ros2_client::ParameterValue as P;
-    let options = dds::parameters("fql_sim", vec![
-        ("env", P::String(opts.task.to_string())),
-        ("mode", P::String(opts.mode.name().into())),
-        ("seed", P::Integer(opts.seed as i64)),
-        ("rate_hz", P::Double(rate)),
-        ("action_timeout", P::Double(opts.action_timeout)),
-        ("republish", P::Double(opts.republish)),
-    ], Vec::new());
-    let mut node = dds::node(&context, &opts.namespace, "fql_sim", options)?;
+    use super::parameters::{Declared, NodeParameters};
+    let parameters = NodeParameters::new("fql_sim", vec![
+        Declared::fixed("env", P::String(opts.task.to_string()), "the Gymnasium v4 task simulated (MuJoCo)"),
+        Declared::fixed("mode", P::String(opts.mode.name().into()), "lockstep: one step per answering action (training); realtime: steps at rate_hz holding the last action (serving)"),
+        Declared::fixed("seed", P::Integer(opts.seed as i64), "seeds the episodes' resets as fql train does"),
+        Declared::fixed("rate_hz", P::Double(rate), "realtime: environment steps per second (default: the task's control rate)"),
+        Declared::fixed("action_timeout", P::Double(opts.action_timeout), "realtime: seconds without an action before the zero action is applied"),
+        Declared::fixed("republish", P::Double(opts.republish), "lockstep: seconds between re-sends of an unanswered observation"),
+    ]);
+    let mut node = dds::node(&context, &opts.namespace, "fql_sim", ros2_client::NodeOptions::new())?;
+    let parameter_services = tokio::spawn(parameters.serve(&mut node)?);
     let obs_pub = dds::publisher::<Observation>(&mut node, &topics.observation)?;
     let joints_pub = dds::publisher::<JointState>(&mut node, &topics.joint_states)?;
     let action_sub = dds::subscription::<Action>(&mut node, &topics.action)?;
@@ -290,7 +293,10 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut stop = std::pin::pin!(stop);
+    // Realtime: the newest good action and when it came. Before the first one the zero action is applied,
+    // quietly until `action_timeout` has passed since start-up (the agent may still be starting).
     let mut held: Option<(Vec<f64>, Instant)> = None;
+    let started = Instant::now();
     let mut timed_out = false;
     let mut decode_errors = 0u64;
     let timeout = Duration::from_secs_f64(opts.action_timeout);
@@ -341,7 +347,8 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
                     publish(&core, &core.current().clone(), &mut recorder);
                 },
                 Mode::Realtime => {
-                    let fresh = held.as_ref().filter(|(_, at)| at.elapsed() < timeout).map(|(a, _)| a.clone());
+                    let since = held.as_ref().map_or(started, |(_, at)| *at).elapsed();
+                    let fresh = (since < timeout).then(|| held.as_ref().map_or_else(|| vec![0.0; core.task().spec().action_dim], |(a, _)| a.clone()));
                     let action = match fresh {
                         Some(a) => {
                             if timed_out {
@@ -374,6 +381,7 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     drop(obs_pub);
     drop(joints_pub);
     drop(diagnostics_pub);
+    parameter_services.abort();
     // Dropping the node stops its spinner.
     drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;

@@ -156,6 +156,16 @@ pub struct Recorder {
     messages: u64,
 }
 
+/// An MCAP writer as every recording here is written: ROS 2 profile, zstd chunks of `chunk_size` bytes.
+fn mcap_writer(file: File, library_note: &str, chunk_size: u64) -> Result<mcap::Writer<BufWriter<File>>, mcap::McapError> {
+    mcap::WriteOptions::new()
+        .profile("ros2")
+        .library(format!("fql {}{library_note}", env!("CARGO_PKG_VERSION")))
+        .compression(Some(mcap::Compression::Zstd))
+        .chunk_size(Some(chunk_size))
+        .create(BufWriter::new(file))
+}
+
 fn now_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos() as u64
 }
@@ -188,13 +198,7 @@ impl Recorder {
         }
         let file = File::create(path).map_err(|source| RecordingError::Create { path: path.into(), source })?;
         let mcap_err = |source| RecordingError::Mcap { path: path.into(), source };
-        let mut writer = mcap::WriteOptions::new()
-            .profile("ros2")
-            .library(format!("fql {}", env!("CARGO_PKG_VERSION")))
-            .compression(Some(mcap::Compression::Zstd))
-            .chunk_size(Some(chunk_size))
-            .create(BufWriter::new(file))
-            .map_err(mcap_err)?;
+        let mut writer = mcap_writer(file, "", chunk_size).map_err(mcap_err)?;
         writer.write_metadata(&mcap::records::Metadata { name: "fql".into(), metadata: info.to_map() }).map_err(mcap_err)?;
         Ok(Recorder {
             path: path.into(),
@@ -405,6 +409,94 @@ fn bag_storage(path: &Path) -> Result<PathBuf, RecordingError> {
         [] => Err(RecordingError::Invalid { path: path.into(), message: "is a directory without an MCAP file (not a bag)".into() }),
         _ => Err(RecordingError::Invalid { path: path.into(), message: format!("holds {} MCAP files; split bags are not read", files.len()) }),
     }
+}
+
+/// What [`reindex`] made of a bag.
+#[derive(Debug)]
+pub struct Reindexed {
+    /// The bag's MCAP file, now complete and indexed.
+    pub file: PathBuf,
+    /// The file as it was, kept beside it.
+    pub original: PathBuf,
+    pub messages: u64,
+    /// Why reading stopped before the end of the original file (a killed recorder's open chunk), if it did.
+    pub cut_short: Option<String>,
+}
+
+/// Repairs the bag directory `dir` as `ros2 bag reindex` does: its MCAP file, as a killed recorder left it
+/// (no summary or footer, perhaps a partial last chunk), is rewritten complete and indexed with every record
+/// up to its last complete chunk, and `metadata.yaml` is rewritten to count exactly those messages, so that
+/// every rosbag2 reader opens it. The original file is kept beside it as `<file>.before-reindex`.
+pub fn reindex(dir: &Path) -> Result<Reindexed, RecordingError> {
+    if !dir.is_dir() {
+        return Err(RecordingError::Invalid { path: dir.into(), message: "is not a bag directory (rosbag2 bags are directories; a lone MCAP file needs no metadata.yaml)".into() });
+    }
+    let file = bag_storage(dir)?;
+    let bytes = std::fs::read(&file).map_err(|source| RecordingError::Read { path: file.clone(), source })?;
+    let invalid = |message: String| RecordingError::Invalid { path: file.clone(), message };
+    let file_name = file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{file_name}.reindex-{}", std::process::id()));
+    let create_err = |source| RecordingError::Create { path: tmp.clone(), source };
+    let mcap_err = |source| RecordingError::Mcap { path: tmp.clone(), source };
+    let mut writer = mcap_writer(File::create(&tmp).map_err(create_err)?, " (reindexed)", CHUNK_SIZE).map_err(mcap_err)?;
+    let mut bag = Bag { dir: dir.to_path_buf(), file_name: file_name.clone(), topics: BTreeMap::new(), first_ns: None, last_ns: 0 };
+    // Old ids to the new file's: schemas by (name, encoding, data), channels with their topic and type.
+    let mut schemas: HashMap<u16, (String, String, Vec<u8>, Option<u16>)> = HashMap::new();
+    let mut channels: HashMap<u16, (u16, String, String)> = HashMap::new();
+    let mut messages = 0u64;
+    let mut copy = |record: mcap::records::Record<'_>, writer: &mut mcap::Writer<BufWriter<File>>| -> Result<(), String> {
+        use mcap::records::Record;
+        match record {
+            Record::Schema { header, data } => {
+                schemas.insert(header.id, (header.name, header.encoding, data.into_owned(), None));
+            }
+            Record::Channel(c) => {
+                let schema = schemas.get_mut(&c.schema_id).ok_or_else(|| format!("channel {} names schema {}, which was never defined", c.topic, c.schema_id))?;
+                let schema_id = if let Some(id) = schema.3 {
+                    id
+                } else {
+                    let id = writer.add_schema(&schema.0, &schema.1, &schema.2).map_err(|e| e.to_string())?;
+                    schema.3 = Some(id);
+                    id
+                };
+                let id = writer.add_channel(schema_id, &c.topic, &c.message_encoding, &c.metadata).map_err(|e| e.to_string())?;
+                channels.insert(c.id, (id, c.topic, schema.0.clone()));
+            }
+            Record::Message { header, data } => {
+                let (id, topic, type_name) = channels.get(&header.channel_id).ok_or_else(|| format!("message {} is on channel {}, which was never defined", header.sequence, header.channel_id))?;
+                writer.write_to_known_channel(&mcap::records::MessageHeader { channel_id: *id, ..header }, &data).map_err(|e| e.to_string())?;
+                bag.add(topic, type_name, header.log_time);
+                messages += 1;
+            }
+            Record::Metadata(m) => writer.write_metadata(&m).map_err(|e| e.to_string())?,
+            _ => {}
+        }
+        Ok(())
+    };
+    let records = mcap::read::LinearReader::new_with_options(&bytes, enumset::enum_set!(mcap::read::Options::IgnoreEndMagic))
+        .map_err(|e| invalid(format!("is not an MCAP file: {e}")))?;
+    let mut cut_short = None;
+    for record in records {
+        let outcome = record.map_err(|e| e.to_string()).and_then(|r| match r {
+            mcap::records::Record::Chunk { header, data } => {
+                let content = decompress(&header, &data)?;
+                mcap::read::LinearReader::sans_magic(&content).try_for_each(|r| copy(r.map_err(|e| e.to_string())?, &mut writer))
+            }
+            other => copy(other, &mut writer),
+        });
+        if let Err(e) = outcome {
+            cut_short = Some(e);
+            break;
+        }
+    }
+    writer.finish().map_err(mcap_err)?;
+    drop(writer);
+    let original = (0..).map(|n| dir.join(if n == 0 { format!("{file_name}.before-reindex") } else { format!("{file_name}.before-reindex-{n}") }))
+        .find(|p| !p.exists()).expect("a free name");
+    std::fs::rename(&file, &original).map_err(|source| RecordingError::Create { path: original.clone(), source })?;
+    std::fs::rename(&tmp, &file).map_err(|source| RecordingError::Create { path: file.clone(), source })?;
+    bag.write_metadata().map_err(|source| RecordingError::Create { path: dir.join(BAG_METADATA), source })?;
+    Ok(Reindexed { file, original, messages, cut_short })
 }
 
 /// The largest chunk this reader decompresses: a bound on memory that a lying size field cannot move (the

@@ -167,6 +167,17 @@ pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
     Ok(path.join(name))
 }
 
+/// The manifest of the generation a path names (see [`resolve`]), without reading its tensors: what a
+/// checkpoint is, for a caller that only needs to know its task or algorithm.
+pub fn manifest(path: &Path) -> Result<Manifest, CheckpointError> {
+    let path = resolve(path)?;
+    let manifest_path = path.join(MANIFEST);
+    if !manifest_path.is_file() {
+        return Err(CheckpointError::Missing(path));
+    }
+    serde_json::from_slice(&read(&manifest_path)?).map_err(|e| CheckpointError::Corrupt { path, reason: format!("{MANIFEST}: {e}") })
+}
+
 /// A loaded checkpoint, checked for integrity, not yet for fit.
 pub struct Loaded {
     pub path: PathBuf,
@@ -228,6 +239,19 @@ impl Loaded {
             return Err(CheckpointError::Corrupt { path: self.path.clone(), reason: format!("{name} has SHA-256 {found}, the manifest says {want} (truncated or altered)") });
         }
         Ok(Some(bytes))
+    }
+
+    /// Verifies every further file the manifest lists against its checksum, and that the trainer state
+    /// parses: a generation with a damaged replay buffer or trainer state is refused even by a reader that
+    /// uses only its model, since it can no longer resume.
+    pub fn verify(&self) -> Result<(), CheckpointError> {
+        for name in self.manifest.files.keys() {
+            self.extra(name)?;
+        }
+        if self.manifest.files.contains_key(TRAINER_FILE) {
+            self.trainer_state()?;
+        }
+        Ok(())
     }
 
     /// Restores the learner's tensors, counters and RNG.

@@ -13,7 +13,7 @@ use crate::msgs::Time;
 use crate::telemetry::recording::{Recorder, StreamRecorder};
 use crate::telemetry::viewer::Viewer;
 
-use super::run_dir::{RunInfo, RunSummary};
+use super::run_dir::{Resume, RunInfo, RunSummary};
 use super::trainer::{Progress, LOSS_WINDOW};
 use super::training::Training;
 
@@ -43,18 +43,18 @@ pub fn online(
     step_task(run, env, obs, recorder, on_progress)
 }
 
-/// Continues the run in `out` from its latest checkpoint to its length (or to `steps`), exactly as if it
-/// had never stopped.
+/// Continues the run in `out` from its latest checkpoint to its length (or to `resume.steps`), exactly as if
+/// it had never stopped.
 pub fn resumed(
     out: &Path,
     env: &mut dyn Task,
     eval_env: &mut dyn Task,
-    steps: Option<u64>,
+    resume: &Resume,
     outputs: Outputs,
     on_progress: &mut dyn FnMut(&Progress),
 ) -> Result<RunSummary> {
     let spec = env.spec().clone();
-    let (mut run, task) = Training::resume(out, &spec, eval_env, steps)?;
+    let (mut run, task) = Training::resume(out, &spec, eval_env, resume)?;
     let recorder = wire(&mut run, outputs, env);
     if run.trainer.info.offline.is_some() {
         anyhow::ensure!(recorder.is_none(), "an offline run steps no simulator: there is nothing to record");
@@ -366,7 +366,7 @@ mod tests {
         let a = run(21, 1100, whole.path());
         run(21, 700, split.path());
         let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
-        let b = resumed(split.path(), &mut env, &mut eval_env, Some(1100), Outputs::default(), &mut |_| {}).unwrap();
+        let b = resumed(split.path(), &mut env, &mut eval_env, &Resume { steps: Some(1100), ..Resume::default() }, Outputs::default(), &mut |_| {}).unwrap();
         assert_eq!(a.evaluations, b.evaluations);
         assert_eq!(a.episodes, b.episodes);
         let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
@@ -381,7 +381,7 @@ mod tests {
         bytes[100] ^= 1;
         std::fs::write(&gen, bytes).unwrap();
         let (mut env, mut eval_env) = (PointReach::new(EPISODE), PointReach::new(EPISODE));
-        let err = resumed(split.path(), &mut env, &mut eval_env, Some(1200), Outputs::default(), &mut |_| {}).err().unwrap();
+        let err = resumed(split.path(), &mut env, &mut eval_env, &Resume { steps: Some(1200), ..Resume::default() }, Outputs::default(), &mut |_| {}).err().unwrap();
         assert!(format!("{err:#}").contains("replay_buffer.bin"), "{err:#}");
     }
 }

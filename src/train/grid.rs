@@ -9,6 +9,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
+use crate::agent::config::Config;
 use crate::agent::Algo;
 use crate::envs::TaskId;
 
@@ -55,7 +56,52 @@ impl Grid {
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "grid".into());
         let out = runs_root().join(grid.out.clone().unwrap_or_else(|| PathBuf::from(stem)));
         grid.runs(&out)?;
+        grid.check_overrides().with_context(|| format!("grid {}", path.display()))?;
         Ok((grid, out))
+    }
+
+    /// The grid's overrides a run of `algo` is given: those it reads (a grid of several learners sets each
+    /// one's section for its own runs, and FQL's warm-up in `[common]`).
+    pub fn overrides_for(&self, algo: Algo) -> Vec<String> {
+        self.set.iter().filter(|o| Config::ignored_by(algo, override_key(o)).is_none()).cloned().collect()
+    }
+
+    /// Refuses an override that would be silently dropped: one that no learner of the grid reads, or a shared
+    /// one that a learner of the grid reads under its own key (`td3.learning_starts` for
+    /// `common.learning_starts`) unless the grid sets that key too.
+    pub fn check_overrides(&self) -> Result<()> {
+        let algos: Vec<Algo> = self.algos.iter().map(|a| a.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?;
+        let keys: Vec<&str> = self.set.iter().map(|o| override_key(o)).collect();
+        for key in &keys {
+            if algos.iter().all(|&a| Config::ignored_by(a, key).is_some()) {
+                bail!("set {key:?}: no learner of the grid ({}) reads it", self.algos.join(", "));
+            }
+            for &a in &algos {
+                if let Some(own) = Config::own_key(a, key).filter(|own| !keys.contains(&own.as_str())) {
+                    bail!("set {key:?} does not reach the grid's {a} runs, which read {own}: set {own} too");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Refuses a run directory that holds a run other than the one this grid would make there (another
+    /// task, learner, seed or config, such as one of another grid sharing the directory): resuming it would
+    /// silently train what the grid did not ask for.
+    pub fn check_run(&self, r: &GridRun) -> Result<()> {
+        let Ok(info) = super::run_dir::RunInfo::load(&r.dir) else { return Ok(()) };
+        let name = r.dir.display();
+        if (info.algo, info.task.as_str(), info.seed) != (r.algo, r.task.to_string().as_str(), r.seed) {
+            bail!("{name} holds a {} run of {} with seed {}, not the grid's {} run of {} with seed {}", info.algo, info.task, info.seed, r.algo, r.task, r.seed);
+        }
+        let path = r.dir.join(super::run_dir::CONFIG_FILE);
+        let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
+        let theirs = Config::parse(&text, &path.display().to_string(), &[])?;
+        let ours = Config::for_task_with(r.task, &self.overrides_for(r.algo))?;
+        if theirs != ours {
+            bail!("{name} holds a run made with another config than the grid's (set = {:?}): give the grid its own `out`, or move the run aside", self.set);
+        }
+        Ok(())
     }
 
     /// Every run, task by task, then algorithm, then seed; refuses unknown tasks and algorithms by name.
@@ -75,6 +121,11 @@ impl Grid {
         }
         Ok(runs)
     }
+}
+
+/// The `section.key` of a `section.key=value` override.
+fn override_key(o: &str) -> &str {
+    o.split_once('=').map_or(o, |(k, _)| k).trim()
 }
 
 /// Where grids keep their runs by default: `$FQL_RUNS`, else `$XDG_CACHE_HOME/fql/runs`, else
@@ -204,14 +255,13 @@ pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut queue: Vec<GridRun> = Vec::new();
     for r in grid.runs(out)? {
+        grid.check_run(&r)?;
         match state(&r, grid.steps) {
             RunState::Done => tracing::info!("{}: done", r.dir.display()),
-            s => {
-                tracing::info!("{}: {}", r.dir.display(), if let RunState::Partial(k) = s { format!("resuming at step {k}") } else { "starting".into() });
-                queue.push(r);
-            }
+            _ => queue.push(r),
         }
     }
+    tracing::info!("{} run(s) to train, {} at a time", queue.len(), jobs.max(1));
     queue.reverse();
     let mut running: Vec<(GridRun, Child)> = Vec::new();
     let mut failed = Vec::new();
@@ -295,14 +345,20 @@ fn start(exe: &Path, grid: &Grid, r: &GridRun) -> Result<Child> {
     std::fs::create_dir_all(&r.dir)?;
     let log = std::fs::OpenOptions::new().create(true).append(true).open(r.dir.join("train.log"))?;
     let mut cmd = Command::new(exe);
-    if checkpointed_step(&r.dir).is_some() {
+    if let Some(k) = checkpointed_step(&r.dir) {
+        tracing::info!("{}: resuming at step {k}", r.dir.display());
         cmd.args(["train", "--resume"]).arg(&r.dir).args(["--steps", &grid.steps.to_string()]);
     } else {
+        tracing::info!("{}: starting", r.dir.display());
         cmd.args(["train", "--env", &r.task.to_string(), "--algo", r.algo.name(), "--seed", &r.seed.to_string()])
             .args(["--steps", &grid.steps.to_string(), "--out"])
             .arg(&r.dir);
-        for s in &grid.set {
-            cmd.args(["--set", s]);
+        // A start that never reached a checkpoint has nothing to resume; it is kept beside the new one.
+        if !super::run_dir::run_contents(&r.dir).is_empty() {
+            cmd.arg("--move-aside");
+        }
+        for s in grid.overrides_for(r.algo) {
+            cmd.args(["--set", &s]);
         }
     }
     cmd.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null());
@@ -328,6 +384,41 @@ steps = 1000"#).unwrap();
         let bad = Grid { tasks: vec!["Pong".into()], ..g };
         assert!(format!("{:#}", bad.runs(Path::new("o")).unwrap_err()).contains("Pong"));
         assert!(toml::from_str::<Grid>("tasks = []\nalgos = []\nseeds = []\nsteps = 1\nextra = 1").is_err());
+    }
+
+    #[test]
+    fn each_run_gets_the_overrides_its_learner_reads_and_nothing_is_dropped_silently() {
+        let grid = |algos: &[&str], set: &[&str]| Grid {
+            tasks: vec!["Hopper-v4".into()], algos: algos.iter().map(|a| a.to_string()).collect(), seeds: vec![0], steps: 10, out: None,
+            set: set.iter().map(|s| s.to_string()).collect(),
+        };
+        let g = grid(&["fql", "td3"], &["common.eval_every=5000", "common.learning_starts=5000", "td3.learning_starts=5000", "fql.beta=1"]);
+        g.check_overrides().unwrap();
+        assert_eq!(g.overrides_for(Algo::Fql), ["common.eval_every=5000", "common.learning_starts=5000", "fql.beta=1"]);
+        assert_eq!(g.overrides_for(Algo::Td3), ["common.eval_every=5000", "td3.learning_starts=5000"]);
+        // FQL's warm-up without TD3's would leave TD3 at its reference's 25 000 steps unsaid.
+        let e = grid(&["fql", "td3"], &["common.learning_starts=5000"]).check_overrides().unwrap_err().to_string();
+        assert!(e.contains("set td3.learning_starts too"), "{e}");
+        let e = grid(&["td3"], &["fql.beta=1"]).check_overrides().unwrap_err().to_string();
+        assert!(e.contains("no learner of the grid"), "{e}");
+    }
+
+    #[test]
+    fn a_run_directory_holding_another_run_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let g = Grid { tasks: vec!["Hopper-v4".into()], algos: vec!["fql".into()], seeds: vec![0], steps: 10, out: None, set: vec!["fql.beta=1".into()] };
+        let r = &g.runs(dir.path()).unwrap()[0];
+        g.check_run(r).unwrap();
+        std::fs::create_dir_all(&r.dir).unwrap();
+        let info = crate::train::run_dir::RunInfo::new(Algo::Fql, "Hopper-v4", 0, 10, 1);
+        info.save(&r.dir).unwrap();
+        let ours = Config::for_task_with(TaskId::Hopper, &g.set).unwrap();
+        std::fs::write(r.dir.join("config.toml"), ours.to_toml()).unwrap();
+        g.check_run(r).unwrap();
+        std::fs::write(r.dir.join("config.toml"), Config::for_task(TaskId::Hopper).to_toml()).unwrap();
+        assert!(g.check_run(r).unwrap_err().to_string().contains("another config"));
+        crate::train::run_dir::RunInfo { seed: 3, ..info }.save(&r.dir).unwrap();
+        assert!(g.check_run(r).unwrap_err().to_string().contains("with seed 3"));
     }
 
     #[test]

@@ -231,6 +231,8 @@ pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
                     .chain(xs.iter().zip(&s.curve).rev().map(|(&x, c)| (x, c.mean - c.std)))
                     .collect();
                 chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2))))?;
+                // A marker at every evaluation: a learner evaluated once is a point, which a line alone never draws.
+                chart.draw_series(xs.iter().zip(&s.curve).map(|(&x, c)| Circle::new((x, c.mean), 3, colour.filled())))?;
                 chart
                     .draw_series(LineSeries::new(xs.iter().zip(&s.curve).map(|(&x, c)| (x, c.mean)), colour.stroke_width(2)))?
                     .label(format!("{} ({} seeds)", s.algo, s.seeds.len()))

@@ -68,6 +68,93 @@ impl RunInfo {
     }
 }
 
+/// What `--resume` was given besides the run: what may change on resume (a longer run, threads, the
+/// checkpoint cadence) and what, given again, must be the run's own (its seed and offline source).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Resume {
+    pub steps: Option<u64>,
+    pub threads: Option<usize>,
+    pub checkpoint_every: Option<u64>,
+    pub seed: Option<u64>,
+    pub offline: Option<PathBuf>,
+}
+
+impl RunInfo {
+    /// Applies what a resume may change, refusing what it cannot; `checkpoint_step` is where the run's latest
+    /// checkpoint stands. Returns each change made, as `what old -> new`.
+    pub fn apply_resume(&mut self, r: &Resume, checkpoint_step: u64) -> Result<Vec<String>> {
+        if let Some(seed) = r.seed.filter(|&s| s != self.seed) {
+            anyhow::bail!("--seed {seed}: the run was made with seed {}, and a resumed run keeps its seed (start a new run for another)", self.seed);
+        }
+        if let Some(path) = &r.offline {
+            let same = |a: &Path, b: &Path| a == b || std::fs::canonicalize(a).ok().is_some_and(|a| std::fs::canonicalize(b).ok() == Some(a));
+            match &self.offline {
+                Some(own) if same(own, path) => {}
+                Some(own) => anyhow::bail!("--offline {}: the run trains from {}, and a resumed run keeps its recording", path.display(), own.display()),
+                None => anyhow::bail!("--offline {}: the run trains online, and a resumed run cannot switch to a recording", path.display()),
+            }
+        }
+        if let Some(steps) = r.steps.filter(|&s| s < checkpoint_step) {
+            anyhow::bail!("--steps {steps}: the run's latest checkpoint is at step {checkpoint_step}, and a resumed run cannot end before it (give at least {checkpoint_step})");
+        }
+        if r.threads == Some(0) || r.checkpoint_every == Some(0) {
+            anyhow::bail!("--threads and --checkpoint-every take a positive number");
+        }
+        let mut changes = Vec::new();
+        if let Some(steps) = r.steps.filter(|&s| s != self.steps) {
+            changes.push(format!("steps {} -> {steps}", self.steps));
+            self.steps = steps;
+        }
+        if let Some(threads) = r.threads.filter(|&t| t != self.threads) {
+            changes.push(format!("threads {} -> {threads}", self.threads));
+            self.threads = threads;
+        }
+        if let Some(every) = r.checkpoint_every.filter(|&e| Some(e) != self.checkpoint_every) {
+            let old = self.checkpoint_every.map_or("evaluations only".to_string(), |e| e.to_string());
+            changes.push(format!("checkpoint_every {old} -> {every}"));
+            self.checkpoint_every = Some(every);
+        }
+        Ok(changes)
+    }
+}
+
+/// What a run directory holds once a run has started in it; any one of them makes it a run (a grid's
+/// `train.log` or a progress file alone do not).
+const RUN_CONTENTS: [&str; 6] = [RUN_FILE, CONFIG_FILE, EVALUATIONS_FILE, EPISODES_FILE, LOSSES_FILE, CHECKPOINT_DIR];
+
+/// The files of a run found in `dir` (none: nothing a new run would overwrite).
+pub fn run_contents(dir: &Path) -> Vec<&'static str> {
+    RUN_CONTENTS.into_iter().filter(|name| dir.join(name).exists()).collect()
+}
+
+/// Refuses to start a new run in `dir` where a run already is: a new run would empty its logs and mix its
+/// checkpoints with the old ones.
+pub fn refuse_existing(dir: &Path) -> Result<()> {
+    let found = run_contents(dir);
+    if found.is_empty() {
+        return Ok(());
+    }
+    anyhow::bail!(
+        "{} already holds a run ({}): continue it with --resume {}, or give --move-aside to keep it under another name and start anew",
+        dir.display(),
+        found.join(", "),
+        dir.display()
+    )
+}
+
+/// Renames a run in `dir` to the first free `DIR.old-N` so that a new run can start there; returns where it
+/// went (none: `dir` held no run).
+pub fn move_aside(dir: &Path) -> Result<Option<PathBuf>> {
+    if run_contents(dir).is_empty() {
+        return Ok(None);
+    }
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    let aside = (1..).map(|n| dir.with_file_name(format!("{name}.old-{n}"))).find(|p| !p.exists()).expect("a free name");
+    std::fs::rename(dir, &aside).with_context(|| format!("cannot move {} aside to {}", dir.display(), aside.display()))?;
+    tracing::info!("moved the run in {} aside to {}", dir.display(), aside.display());
+    Ok(Some(aside))
+}
+
 /// One evaluation, as `evaluations.jsonl` holds it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Evaluation {
@@ -163,5 +250,46 @@ impl RunLogs {
 
     pub fn evaluation(&mut self, e: &Evaluation) -> Result<()> {
         self.evaluations.write(e)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_is_refused_or_moved_aside_whole_and_an_empty_directory_is_not_a_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("r");
+        refuse_existing(&run).unwrap();
+        std::fs::create_dir(&run).unwrap();
+        // What a grid writes before the run starts is not a run.
+        std::fs::write(run.join("train.log"), "x").unwrap();
+        refuse_existing(&run).unwrap();
+        std::fs::write(run.join(EVALUATIONS_FILE), "{}\n").unwrap();
+        let e = refuse_existing(&run).unwrap_err().to_string();
+        assert!(e.contains(EVALUATIONS_FILE) && e.contains("--resume") && e.contains("--move-aside"), "{e}");
+        assert_eq!(move_aside(&run).unwrap(), Some(dir.path().join("r.old-1")));
+        assert!(!run.exists());
+        assert_eq!(std::fs::read_to_string(dir.path().join("r.old-1").join(EVALUATIONS_FILE)).unwrap(), "{}\n");
+        std::fs::create_dir(&run).unwrap();
+        std::fs::write(run.join(RUN_FILE), "{}").unwrap();
+        assert_eq!(move_aside(&run).unwrap(), Some(dir.path().join("r.old-2")), "the first free name");
+        assert_eq!(move_aside(&run).unwrap(), None);
+    }
+
+    #[test]
+    fn a_resume_changes_what_may_change_and_refuses_the_rest() {
+        let mut info = RunInfo::new(Algo::Fql, "Hopper-v4", 3, 1000, 1);
+        let refused = |info: &mut RunInfo, r: Resume| info.apply_resume(&r, 600).unwrap_err().to_string();
+        assert!(refused(&mut info, Resume { steps: Some(500), ..Resume::default() }).contains("give at least 600"));
+        assert!(refused(&mut info, Resume { seed: Some(4), ..Resume::default() }).contains("seed 3"));
+        assert!(refused(&mut info, Resume { offline: Some("a.mcap".into()), ..Resume::default() }).contains("trains online"));
+        assert!(refused(&mut info, Resume { threads: Some(0), ..Resume::default() }).contains("positive"));
+        assert_eq!(info, RunInfo::new(Algo::Fql, "Hopper-v4", 3, 1000, 1), "a refusal changes nothing");
+        assert!(info.apply_resume(&Resume { seed: Some(3), steps: Some(1000), threads: Some(1), ..Resume::default() }, 600).unwrap().is_empty());
+        let changes = info.apply_resume(&Resume { steps: Some(600), threads: Some(2), checkpoint_every: Some(50), ..Resume::default() }, 600).unwrap();
+        assert_eq!(changes, ["steps 1000 -> 600", "threads 1 -> 2", "checkpoint_every evaluations only -> 50"]);
+        assert_eq!((info.steps, info.threads, info.checkpoint_every), (600, 2, Some(50)));
     }
 }

@@ -12,7 +12,7 @@ use crate::msgs::{Header, Time, TrainingStatus};
 use crate::telemetry::viewer::Viewer;
 
 use super::online_agent::Decision;
-use super::run_dir::{Evaluation, RunInfo, RunLogs, RunSummary, CONFIG_FILE};
+use super::run_dir::{Evaluation, Resume, RunInfo, RunLogs, RunSummary, CONFIG_FILE};
 use super::trainer::{EpisodeEnd, LossMeans, Outcome, Trainer};
 
 pub struct Training<'e> {
@@ -23,8 +23,10 @@ pub struct Training<'e> {
 }
 
 impl<'e> Training<'e> {
-    /// Creates the run directory `out` (`run.json`, `config.toml`, empty logs) and a fresh trainer for `spec`.
+    /// Creates the run directory `out` (`run.json`, `config.toml`, empty logs) and a fresh trainer for `spec`;
+    /// a directory that already holds a run is refused, every byte of it kept.
     pub fn create(info: &RunInfo, config: &Config, spec: &TaskSpec, eval_env: &'e mut dyn Task, out: &Path) -> Result<Training<'e>> {
+        super::run_dir::refuse_existing(out)?;
         let trainer = Trainer::new(info, config, spec, eval_env, out)?;
         std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))?;
         trainer.info.save(out)?;
@@ -32,16 +34,19 @@ impl<'e> Training<'e> {
         Ok(Training { trainer, logs: RunLogs::create(out)?, viewer: None, status: StatusSink::default() })
     }
 
-    /// Reopens the run in `out` at its latest checkpoint, its logs cut back to that step; `steps` extends the
-    /// run's length. Returns the training task's saved state beside it.
-    pub fn resume(out: &Path, spec: &TaskSpec, eval_env: &'e mut dyn Task, steps: Option<u64>) -> Result<(Training<'e>, Option<TaskState>)> {
-        let mut info = RunInfo::load(out)?;
-        if let Some(s) = steps {
-            info.steps = s;
-            info.save(out)?;
-        }
-        let (trainer, task) = Trainer::restore(info, out, spec, eval_env)?;
+    /// Reopens the run in `out` at its latest checkpoint, its logs cut back to that step, with what `resume`
+    /// may change applied (and saved in `run.json`) or refused. Returns the training task's saved state
+    /// beside it.
+    pub fn resume(out: &Path, spec: &TaskSpec, eval_env: &'e mut dyn Task, resume: &Resume) -> Result<(Training<'e>, Option<TaskState>)> {
+        let info = RunInfo::load(out)?;
+        let (mut trainer, task) = Trainer::restore(info, out, spec, eval_env)?;
         let step = trainer.agent.env_steps;
+        let changes = trainer.info.apply_resume(resume, step)?;
+        if !changes.is_empty() {
+            trainer.info.save(out)?;
+            trainer.progress.total = trainer.info.steps;
+            tracing::info!("{}: {}", out.display(), changes.join(", "));
+        }
         tracing::info!("resuming {} at step {step} of {}", out.display(), trainer.info.steps);
         let logs = RunLogs::reopen_at(out, step)?;
         Ok((Training { trainer, logs, viewer: None, status: StatusSink::default() }, task))

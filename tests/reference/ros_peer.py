@@ -50,7 +50,23 @@ def echo(seconds):
         "joint_names": list(joints[-1].name) if joints else [],
         "joint_sizes": [len(joints[-1].position), len(joints[-1].velocity), len(joints[-1].effort)] if joints else [],
         "params": params(node, "/fql_sim"),
+        "descriptors": descriptors(node, "/fql_sim", ["env", "seed", "action_timeout"]),
     }))
+
+
+def descriptors(node, target, names):
+    """Each named parameter's descriptor, through the standard service (as `ros2 param describe`)."""
+    from rcl_interfaces.srv import DescribeParameters
+    client = node.create_client(DescribeParameters, f"{target}/describe_parameters")
+    if not client.wait_for_service(timeout_sec=5.0):
+        return None
+    future = client.call_async(DescribeParameters.Request(names=names))
+    end = time.time() + 5
+    while not future.done() and time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    if not future.done():
+        return None
+    return {d.name: {"type": d.type, "read_only": d.read_only, "description": d.description} for d in future.result().descriptors}
 
 
 def params(node, target):
@@ -165,6 +181,7 @@ def use(seconds, command_topic):
         "short_request": [short.success, short.message] if short else None,
         "nan_request": [nan.success, nan.message] if nan else None,
         "parameters": names,
+        "descriptors": descriptors(node, "/fql_agent", ["checkpoint", "actuator_names"]),
         "diagnostics": by_node,
     }))
 
