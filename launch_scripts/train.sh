@@ -11,20 +11,22 @@ task="${1:-Hopper-v4}"
 [ $# -gt 0 ] && shift
 seed=0
 out=""
-fresh=0
+resume=0
+move_aside=0
 args=("$@")
 for ((i = 0; i < ${#args[@]}; i++)); do
   case "${args[$i]}" in
     --seed) seed="${args[$((i + 1))]}" ;;
     --out) out="${args[$((i + 1))]}" ;;
-    --move-aside|--resume) fresh=1 ;;
+    --resume) resume=1 ;;
+    --move-aside) move_aside=1 ;;
   esac
 done
 . launch_scripts/common.sh
 
-if [ -z "$out" ]; then
+if [ -z "$out" ] && [ $resume = 0 ]; then
   out="runs/ros-$task-s$seed"
-  if [ $fresh = 0 ] && [ -f "$out/checkpoint/LATEST" ]; then
+  if [ $move_aside = 0 ] && [ -f "$out/checkpoint/LATEST" ]; then
     echo "train.sh: $out holds a run checkpointed at $(cat "$out/checkpoint/LATEST"): resuming it (--move-aside starts anew)" >&2
     args+=(--resume "$out")
   else

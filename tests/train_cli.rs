@@ -396,6 +396,8 @@ fn a_run_directory_is_never_overwritten() {
     let o = agent(&["--mode", "serve", "--checkpoint", run.to_str().unwrap(), "--algo", "td3", "--out", "x"]);
     assert!(!o.status.success() && stderr(&o).contains("--out names a training run"), "{}", stderr(&o));
     assert_eq!(snapshot(&run), before, "a refused node changed the run");
+    let o = std::process::Command::new(common::bin("fql_sim")).args(["--mode", "lockstep", "--rate", "50"]).output().unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("--rate sets a realtime simulator's"), "{}", stderr(&o));
 
     let o = fql(&["train", "--env", "Hopper-v4", "--seed", "1", "--steps", "200", "--out", run.to_str().unwrap(), "--move-aside",
                   "--set", "common.learning_starts=100", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1"]);

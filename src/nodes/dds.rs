@@ -107,7 +107,8 @@ impl Topics {
     }
 }
 
-/// A node named `name` in `namespace`, with rosout; its parameter services are `parameters::NodeParameters`'.
+/// A node named `name` in `namespace`, with rosout; its parameters are served by `parameters::NodeParameters`,
+/// not by ros2-client.
 pub fn node(context: &Context, namespace: &str, name: &str, options: NodeOptions) -> Result<Node, RosError> {
     let ns = normalise_namespace(namespace)?;
     let ns = if ns.is_empty() { "/".to_string() } else { ns };

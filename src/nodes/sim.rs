@@ -244,6 +244,7 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     let topics = Topics::new(&opts.namespace)?;
     let task = GymTask::new(opts.task, TaskOptions::default())?;
     let control_rate = task.spec().control_rate_hz;
+    anyhow::ensure!(opts.mode == Mode::Realtime || opts.rate_hz.is_none(), "--rate sets a realtime simulator's stepping rate: a lockstep one steps once per answering action");
     let rate = opts.rate_hz.unwrap_or(control_rate);
     anyhow::ensure!(rate.is_finite() && rate > 0.0, "rate_hz must be a positive number, not {rate}");
     anyhow::ensure!(opts.action_timeout.is_finite() && opts.action_timeout > 0.0, "action_timeout must be positive");

@@ -189,12 +189,7 @@ pub struct Loaded {
 pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
     let path = resolve(path)?;
     let corrupt = |reason: String| CheckpointError::Corrupt { path: path.clone(), reason };
-    let manifest_path = path.join(MANIFEST);
-    if !manifest_path.is_file() {
-        return Err(CheckpointError::Missing(path.clone()));
-    }
-    let manifest: Manifest =
-        serde_json::from_slice(&read(&manifest_path)?).map_err(|e| corrupt(format!("{MANIFEST}: {e}")))?;
+    let manifest = manifest(&path)?;
     if manifest.format != FORMAT {
         return Err(corrupt(format!("format {} is not the supported {FORMAT}", manifest.format)));
     }
