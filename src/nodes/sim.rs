@@ -382,7 +382,10 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     drop(obs_pub);
     drop(joints_pub);
     drop(diagnostics_pub);
+    // The services' readers and writers go before the node they belong to (dropped after it, each would log
+    // an error that it could not be removed).
     parameter_services.abort();
+    let _ = parameter_services.await;
     // Dropping the node stops its spinner.
     drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
