@@ -391,7 +391,7 @@ impl Config {
     /// Refuses the first override that a run of `algo` would not read, with [`Config::ignored_by`]'s reason.
     pub fn check_overrides_for(algo: super::Algo, overrides: &[String]) -> Result<(), ConfigError> {
         for o in overrides {
-            let key = o.split_once('=').map_or(o.as_str(), |(k, _)| k).trim();
+            let key = override_key(o);
             if let Some(why) = Config::ignored_by(algo, key) {
                 return Err(ConfigError::Ignored { key: key.to_string(), why });
             }
@@ -416,6 +416,11 @@ fn in_range(key: &str, v: f64, lo: f64, hi: f64, lo_inclusive: bool) -> Result<(
 
 fn at_least(key: &str, v: usize, min: usize) -> Result<(), ConfigError> {
     if v >= min { Ok(()) } else { Err(invalid(key, format!("{v} is below the minimum {min}"))) }
+}
+
+/// The `section.key` of a `section.key=value` override.
+pub fn override_key(o: &str) -> &str {
+    o.split_once('=').map_or(o, |(k, _)| k).trim()
 }
 
 /// Sets `section.key` (or a top-level `key`) to `value`, read as a TOML value (a bare word is a string).

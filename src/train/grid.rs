@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
-use crate::agent::config::Config;
+use crate::agent::config::{override_key, Config};
 use crate::agent::Algo;
 use crate::envs::TaskId;
 
@@ -121,11 +121,6 @@ impl Grid {
         }
         Ok(runs)
     }
-}
-
-/// The `section.key` of a `section.key=value` override.
-fn override_key(o: &str) -> &str {
-    o.split_once('=').map_or(o, |(k, _)| k).trim()
 }
 
 /// Where grids keep their runs by default: `$FQL_RUNS`, else `$XDG_CACHE_HOME/fql/runs`, else
