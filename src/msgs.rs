@@ -117,6 +117,183 @@ impl Float64MultiArray {
     }
 }
 
+/// `geometry_msgs/msg/Point` (and `Vector3`, which has the same fields).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Vector3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+/// `geometry_msgs/msg/Quaternion`: x, y, z, w (MuJoCo orders w first).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Quaternion {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub w: f64,
+}
+
+impl Default for Quaternion {
+    fn default() -> Self {
+        Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }
+    }
+}
+
+/// `geometry_msgs/msg/Pose`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub position: Vector3,
+    pub orientation: Quaternion,
+}
+
+/// `geometry_msgs/msg/Twist`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Twist {
+    pub linear: Vector3,
+    pub angular: Vector3,
+}
+
+/// A `float64[36]` row-major 6×6 covariance: a fixed array, so CDR carries its 36 values without a length.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Covariance(pub [f64; 36]);
+
+impl Default for Covariance {
+    fn default() -> Self {
+        Covariance([0.0; 36])
+    }
+}
+
+impl Serialize for Covariance {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let mut t = s.serialize_tuple(36)?;
+        for v in &self.0 {
+            t.serialize_element(v)?;
+        }
+        t.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for Covariance {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Values;
+        impl<'de> serde::de::Visitor<'de> for Values {
+            type Value = Covariance;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("36 float64 values")
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<Covariance, A::Error> {
+                let mut c = [0.0; 36];
+                for (i, v) in c.iter_mut().enumerate() {
+                    *v = seq.next_element()?.ok_or_else(|| serde::de::Error::invalid_length(i, &self))?;
+                }
+                Ok(Covariance(c))
+            }
+        }
+        d.deserialize_tuple(36, Values)
+    }
+}
+
+/// `geometry_msgs/msg/PoseWithCovariance`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PoseWithCovariance {
+    pub pose: Pose,
+    pub covariance: Covariance,
+}
+
+/// `geometry_msgs/msg/TwistWithCovariance`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct TwistWithCovariance {
+    pub twist: Twist,
+    pub covariance: Covariance,
+}
+
+/// `nav_msgs/msg/Odometry`: the pose in `header.frame_id` (the world, `odom`), the twist in `child_frame_id`
+/// (the base body's own frame).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Odometry {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub pose: PoseWithCovariance,
+    pub twist: TwistWithCovariance,
+}
+
+/// `lifecycle_msgs/msg/State`.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LifecycleState {
+    pub id: u8,
+    pub label: String,
+}
+
+/// `lifecycle_msgs/msg/Transition`.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LifecycleTransition {
+    pub id: u8,
+    pub label: String,
+}
+
+/// `lifecycle_msgs/msg/TransitionDescription`.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TransitionDescription {
+    pub transition: LifecycleTransition,
+    pub start_state: LifecycleState,
+    pub goal_state: LifecycleState,
+}
+
+/// `lifecycle_msgs/msg/TransitionEvent`, published on `~/transition_event` at each state change.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TransitionEvent {
+    /// Nanoseconds since the epoch.
+    pub timestamp: u64,
+    pub transition: LifecycleTransition,
+    pub start_state: LifecycleState,
+    pub goal_state: LifecycleState,
+}
+
+/// The request of a service whose request has no fields: ROS 2 gives such a message one placeholder byte.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EmptyRequest {
+    pub structure_needs_at_least_one_member: u8,
+}
+
+/// `lifecycle_msgs/srv/GetState`'s response.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GetStateResponse {
+    pub current_state: LifecycleState,
+}
+
+/// `lifecycle_msgs/srv/ChangeState`'s request.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ChangeStateRequest {
+    pub transition: LifecycleTransition,
+}
+
+/// `lifecycle_msgs/srv/ChangeState`'s response.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ChangeStateResponse {
+    pub success: bool,
+}
+
+/// `lifecycle_msgs/srv/GetAvailableStates`'s response.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GetAvailableStatesResponse {
+    pub available_states: Vec<LifecycleState>,
+}
+
+/// `lifecycle_msgs/srv/GetAvailableTransitions`'s response (also `~/get_transition_graph`'s).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GetAvailableTransitionsResponse {
+    pub available_transitions: Vec<TransitionDescription>,
+}
+
+impl ros2_client::Message for EmptyRequest {}
+impl ros2_client::Message for GetStateResponse {}
+impl ros2_client::Message for ChangeStateRequest {}
+impl ros2_client::Message for ChangeStateResponse {}
+impl ros2_client::Message for GetAvailableStatesResponse {}
+impl ros2_client::Message for GetAvailableTransitionsResponse {}
+
 /// `diagnostic_msgs/msg/KeyValue`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct KeyValue {
@@ -223,6 +400,30 @@ impl RosType for Float64MultiArray {
     const DEPENDENCIES: &'static [(&'static str, &'static str)] = &[MULTI_ARRAY_LAYOUT, MULTI_ARRAY_DIMENSION];
 }
 
+const POSE_WITH_COVARIANCE: (&str, &str) = ("geometry_msgs/PoseWithCovariance", "Pose pose\nfloat64[36] covariance\n");
+const POSE: (&str, &str) = ("geometry_msgs/Pose", "Point position\nQuaternion orientation\n");
+const POINT: (&str, &str) = ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z\n");
+const QUATERNION: (&str, &str) = ("geometry_msgs/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n");
+const TWIST_WITH_COVARIANCE: (&str, &str) = ("geometry_msgs/TwistWithCovariance", "Twist twist\nfloat64[36] covariance\n");
+const TWIST: (&str, &str) = ("geometry_msgs/Twist", "Vector3 linear\nVector3 angular\n");
+const VECTOR3: (&str, &str) = ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n");
+impl RosType for Odometry {
+    const PACKAGE: &'static str = "nav_msgs";
+    const NAME: &'static str = "Odometry";
+    const DEFINITION: &'static str = "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist\n";
+    const DEPENDENCIES: &'static [(&'static str, &'static str)] =
+        &[HEADER, TIME, POSE_WITH_COVARIANCE, POSE, POINT, QUATERNION, TWIST_WITH_COVARIANCE, TWIST, VECTOR3];
+}
+
+const LIFECYCLE_TRANSITION: (&str, &str) = ("lifecycle_msgs/Transition", "uint8 id\nstring label\n");
+const LIFECYCLE_STATE: (&str, &str) = ("lifecycle_msgs/State", "uint8 id\nstring label\n");
+impl RosType for TransitionEvent {
+    const PACKAGE: &'static str = "lifecycle_msgs";
+    const NAME: &'static str = "TransitionEvent";
+    const DEFINITION: &'static str = "uint64 timestamp\nTransition transition\nState start_state\nState goal_state\n";
+    const DEPENDENCIES: &'static [(&'static str, &'static str)] = &[LIFECYCLE_TRANSITION, LIFECYCLE_STATE];
+}
+
 const DIAGNOSTIC_STATUS: (&str, &str) = ("diagnostic_msgs/DiagnosticStatus",
     "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\nstring name\nstring message\nstring hardware_id\nKeyValue[] values\n");
 const KEY_VALUE: (&str, &str) = ("diagnostic_msgs/KeyValue", "string key\nstring value\n");
@@ -316,6 +517,28 @@ mod tests {
         assert_eq!(bytes, want);
         let (back, _) = cdr_encoding::from_bytes::<Action, LittleEndian>(&bytes).unwrap();
         assert_eq!(back, a);
+    }
+
+    /// Odometry's covariances are fixed arrays: 36 values each, no length, so the whole message is the header,
+    /// the child frame and 85 float64s.
+    #[test]
+    fn odometry_encodes_fixed_arrays_without_a_length() {
+        let mut o = Odometry { child_frame_id: "torso".into(), ..Default::default() };
+        o.pose.pose.position.z = 0.75;
+        o.pose.covariance.0[35] = 2.5;
+        o.twist.twist.angular.x = -1.0;
+        let bytes = cdr_encoding::to_vec::<_, LittleEndian>(&o).unwrap();
+        // header: stamp 8 + "" (4 + 1, pad 3) = 16; "torso" 4 + 6 = 26, pad to 32; 85 float64s.
+        assert_eq!(bytes.len(), 32 + 85 * 8);
+        assert_eq!(bytes[32 + 2 * 8..32 + 3 * 8], 0.75f64.to_le_bytes());
+        assert_eq!(bytes[32 + 3 * 8..32 + 6 * 8], [0u8; 24], "quaternion x, y, z");
+        assert_eq!(bytes[32 + 6 * 8..32 + 7 * 8], 1.0f64.to_le_bytes(), "w");
+        let (back, _) = cdr_encoding::from_bytes::<Odometry, LittleEndian>(&bytes).unwrap();
+        assert_eq!(back, o);
+        assert!(cdr_encoding::from_bytes::<Odometry, LittleEndian>(&bytes[..bytes.len() - 8]).is_err());
+        assert!(Odometry::ros2msg_schema().contains("MSG: geometry_msgs/Quaternion"));
+        let e = EmptyRequest::default();
+        assert_eq!(cdr_encoding::to_vec::<_, LittleEndian>(&e).unwrap(), [0]);
     }
 
     #[test]

@@ -289,30 +289,42 @@ impl GymTask {
         let obs = &mut self.obs;
         obs.clear();
         match self.id {
-            TaskId::Hopper | TaskId::Walker2d => {
-                obs.extend_from_slice(&d.qpos()[1..]);
-                obs.extend(d.qvel().iter().map(|v| v.clamp(-10.0, 10.0)));
-            }
-            TaskId::HalfCheetah => {
-                obs.extend_from_slice(&d.qpos()[1..]);
-                obs.extend_from_slice(d.qvel());
-            }
-            TaskId::Ant => {
-                obs.extend_from_slice(&d.qpos()[2..]);
-                obs.extend_from_slice(d.qvel());
-                if self.options.use_contact_forces {
-                    obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-1.0, 1.0)));
-                }
+            TaskId::Ant if self.options.use_contact_forces => {
+                kinematic_observation(self.id, d.qpos(), d.qvel(), obs);
+                obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-1.0, 1.0)));
             }
             TaskId::Humanoid => {
-                obs.extend_from_slice(&d.qpos()[2..]);
-                obs.extend_from_slice(d.qvel());
+                kinematic_observation(self.id, d.qpos(), d.qvel(), obs);
                 obs.extend_from_slice(d.cinert());
                 obs.extend_from_slice(d.cvel());
                 obs.extend_from_slice(d.qfrc_actuator());
                 obs.extend_from_slice(d.cfrc_ext());
             }
+            _ => kinematic_observation(self.id, d.qpos(), d.qvel(), obs),
         }
+    }
+
+    /// The floating base's state as odometry reports it (none for planar robots, whose root is joints):
+    /// `qvel`'s linear part is in the world frame, odometry's twist in the body frame.
+    pub fn base_state(&self) -> Option<super::state::BaseState> {
+        let m = self.data.model();
+        if m.njnt() == 0 || m.joint_is_scalar(0) {
+            return None;
+        }
+        let (q, v) = (self.data.qpos(), self.data.qvel());
+        let orientation = [q[3], q[4], q[5], q[6]];
+        Some(super::state::BaseState {
+            position: [q[0], q[1], q[2]],
+            orientation,
+            linear_velocity: super::state::rotate(super::state::conjugate(orientation), [v[0], v[1], v[2]]),
+            angular_velocity: [v[3], v[4], v[5]],
+        })
+    }
+
+    /// The body the floating base's joint moves (odometry's `child_frame_id`), if there is one.
+    pub fn base_body(&self) -> Option<String> {
+        let m = self.data.model();
+        (m.njnt() > 0 && !m.joint_is_scalar(0)).then(|| m.name(ObjKind::Body, m.jnt_bodyid()[0] as usize))
     }
 
     fn draw_reset_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
@@ -466,6 +478,26 @@ impl Task for GymTask {
             .filter(|&g| geom_shape(m, g).is_some())
             .map(|g| GeomPose { pos: pos[3 * g..3 * g + 3].try_into().unwrap(), mat: mat[9 * g..9 * g + 9].try_into().unwrap() })
             .collect()
+    }
+}
+
+/// The part of a task's observation that reads only `qpos` and `qvel` (all of it but for Humanoid-v4 and Ant-v4
+/// with contact forces), in Gymnasium v4's order and clipping. The state topics' observer builds observations
+/// through these same lines.
+pub(crate) fn kinematic_observation(id: TaskId, qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
+    match id {
+        TaskId::Hopper | TaskId::Walker2d => {
+            obs.extend_from_slice(&qpos[1..]);
+            obs.extend(qvel.iter().map(|v| v.clamp(-10.0, 10.0)));
+        }
+        TaskId::HalfCheetah => {
+            obs.extend_from_slice(&qpos[1..]);
+            obs.extend_from_slice(qvel);
+        }
+        TaskId::Ant | TaskId::Humanoid => {
+            obs.extend_from_slice(&qpos[2..]);
+            obs.extend_from_slice(qvel);
+        }
     }
 }
 

@@ -5,6 +5,7 @@ pub mod models;
 pub mod point;
 pub mod replay;
 pub mod seeds;
+pub mod state;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

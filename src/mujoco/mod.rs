@@ -183,6 +183,7 @@ impl Model {
         t == ffi::mjJNT_HINGE || t == ffi::mjJNT_SLIDE
     }
     pub fn jnt_qposadr(&self) -> &[c_int] { unsafe { view(self.raw().jnt_qposadr, self.njnt()) } }
+    pub fn jnt_bodyid(&self) -> &[c_int] { unsafe { view(self.raw().jnt_bodyid, self.njnt()) } }
     pub fn jnt_dofadr(&self) -> &[c_int] { unsafe { view(self.raw().jnt_dofadr, self.njnt()) } }
     pub fn geom_type(&self) -> &[c_int] { unsafe { view(self.raw().geom_type, self.ngeom()) } }
     pub fn geom_bodyid(&self) -> &[c_int] { unsafe { view(self.raw().geom_bodyid, self.ngeom()) } }

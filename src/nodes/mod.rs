@@ -6,6 +6,7 @@ pub mod agent;
 pub mod bench;
 pub mod dds;
 pub mod diagnostics;
+pub mod lifecycle;
 pub mod model;
 pub mod parameters;
 pub mod sim;

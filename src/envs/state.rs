@@ -1,0 +1,264 @@
+//! Observations rebuilt from a robot's own state, as a robot stack publishes it: the joints' positions and
+//! velocities by name (`sensor_msgs/JointState`) and, for a floating base, its pose and body-frame twist
+//! (`nav_msgs/Odometry`). The observation is the one the task computes from the same MuJoCo state: `qpos` and
+//! `qvel` are put back together and passed through the task's own observation code.
+
+use super::gym::{kinematic_observation, GymTask, TaskId};
+use super::Task;
+
+/// Why a robot state gives no observation.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StateError {
+    #[error("{task}'s observation holds {what}, which no standard state topic carries")]
+    Unobservable { task: String, what: &'static str },
+    #[error("the joint state has {names} names but {positions} positions and {velocities} velocities")]
+    Lengths { names: usize, positions: usize, velocities: usize },
+    #[error("the joint state carries no velocities, and the observation needs them")]
+    NoVelocities,
+    #[error("the joint state lacks joint {0:?}, which the observation needs")]
+    MissingJoint(String),
+    #[error("joint {joint:?} has {what} {value}, not a finite number")]
+    NonFinite { joint: String, what: &'static str, value: f64 },
+    #[error("odometry's {what} is not finite")]
+    BaseNonFinite { what: &'static str },
+    #[error("odometry's orientation has norm {0}, not a unit quaternion")]
+    NotUnit(f64),
+    #[error("{0} has a floating base: its observation needs odometry too")]
+    NoBase(String),
+}
+
+/// A floating base's state in odometry's frames: position and orientation (w, x, y, z) of the base body in the
+/// world (odometry's `odom` frame), linear and angular velocity in the base body's own frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaseState {
+    pub position: [f64; 3],
+    pub orientation: [f64; 4],
+    pub linear_velocity: [f64; 3],
+    pub angular_velocity: [f64; 3],
+}
+
+/// How far a quaternion's norm may be from 1: MuJoCo renormalises its own, a robot's estimator may drift a
+/// little; beyond this it is not an orientation.
+const UNIT_TOLERANCE: f64 = 1e-3;
+
+impl BaseState {
+    pub fn check(&self) -> Result<(), StateError> {
+        let parts: [(&'static str, &[f64]); 4] =
+            [("position", &self.position), ("orientation", &self.orientation), ("linear velocity", &self.linear_velocity), ("angular velocity", &self.angular_velocity)];
+        if let Some((what, _)) = parts.iter().find(|(_, v)| v.iter().any(|x| !x.is_finite())) {
+            return Err(StateError::BaseNonFinite { what });
+        }
+        let norm = self.orientation.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if (norm - 1.0).abs() > UNIT_TOLERANCE {
+            return Err(StateError::NotUnit(norm));
+        }
+        Ok(())
+    }
+}
+
+/// `v` rotated by the unit quaternion `q` (w, x, y, z): `v + 2w (u × v) + 2 u × (u × v)`.
+pub fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    let u = [q[1], q[2], q[3]];
+    let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let t = cross(u, v);
+    let t = [2.0 * t[0], 2.0 * t[1], 2.0 * t[2]];
+    let ut = cross(u, t);
+    [v[0] + q[0] * t[0] + ut[0], v[1] + q[0] * t[1] + ut[1], v[2] + q[0] * t[2] + ut[2]]
+}
+
+/// The inverse rotation of a unit quaternion.
+pub fn conjugate(q: [f64; 4]) -> [f64; 4] {
+    [q[0], -q[1], -q[2], -q[3]]
+}
+
+/// One joint state's positions and velocities, in the task's joint order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Joints {
+    pub position: Vec<f64>,
+    pub velocity: Vec<f64>,
+}
+
+/// Builds a task's observation from its joints (and base), or says why it cannot.
+#[derive(Debug, Clone)]
+pub struct StateObserver {
+    task: TaskId,
+    /// The hinge and slide joints, in `qpos` order.
+    joints: Vec<String>,
+    floating_base: bool,
+}
+
+impl StateObserver {
+    /// The observer of `task`'s observation; Humanoid-v4 and Ant-v4 with contact forces are refused.
+    pub fn new(task: &GymTask) -> Result<StateObserver, StateError> {
+        let name = task.spec().name.clone();
+        if task.id() == TaskId::Humanoid {
+            return Err(StateError::Unobservable { task: name, what: "the bodies' inertias and velocities, actuator forces and external contact forces" });
+        }
+        if task.options().use_contact_forces {
+            return Err(StateError::Unobservable { task: name, what: "external contact forces" });
+        }
+        Ok(StateObserver { task: task.id(), joints: task.spec().joint_names.clone(), floating_base: task.base_body().is_some() })
+    }
+
+    /// Whether the observation needs a base state (a free joint's pose and twist).
+    pub fn floating_base(&self) -> bool {
+        self.floating_base
+    }
+
+    pub fn joint_names(&self) -> &[String] {
+        &self.joints
+    }
+
+    /// Picks the task's joints out of a joint state (matched by name, in any order; other joints ignored).
+    pub fn joints(&self, name: &[String], position: &[f64], velocity: &[f64]) -> Result<Joints, StateError> {
+        if velocity.is_empty() && !name.is_empty() {
+            return Err(StateError::NoVelocities);
+        }
+        if position.len() != name.len() || velocity.len() != name.len() {
+            return Err(StateError::Lengths { names: name.len(), positions: position.len(), velocities: velocity.len() });
+        }
+        let mut joints = Joints { position: Vec::with_capacity(self.joints.len()), velocity: Vec::with_capacity(self.joints.len()) };
+        for joint in &self.joints {
+            let i = name.iter().position(|n| n == joint).ok_or_else(|| StateError::MissingJoint(joint.clone()))?;
+            for (what, value) in [("position", position[i]), ("velocity", velocity[i])] {
+                if !value.is_finite() {
+                    return Err(StateError::NonFinite { joint: joint.clone(), what, value });
+                }
+            }
+            joints.position.push(position[i]);
+            joints.velocity.push(velocity[i]);
+        }
+        Ok(joints)
+    }
+
+    /// The observation of the state `joints` (from [`StateObserver::joints`]) and `base` (checked).
+    pub fn observe(&self, joints: &Joints, base: Option<&BaseState>) -> Result<Vec<f64>, StateError> {
+        let (mut qpos, mut qvel) = (Vec::with_capacity(joints.position.len() + 7), Vec::with_capacity(joints.velocity.len() + 6));
+        if self.floating_base {
+            let b = base.ok_or_else(|| StateError::NoBase(self.task.to_string()))?;
+            b.check()?;
+            qpos.extend_from_slice(&b.position);
+            qpos.extend_from_slice(&b.orientation);
+            qvel.extend_from_slice(&rotate(b.orientation, b.linear_velocity));
+            qvel.extend_from_slice(&b.angular_velocity);
+        }
+        qpos.extend_from_slice(&joints.position);
+        qvel.extend_from_slice(&joints.velocity);
+        let mut obs = Vec::new();
+        kinematic_observation(self.task, &qpos, &qvel, &mut obs);
+        Ok(obs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::envs::{RandomPolicy, TaskOptions};
+
+    fn task(id: TaskId) -> GymTask {
+        GymTask::new(id, TaskOptions::default()).unwrap()
+    }
+
+    /// The observation rebuilt from the joint readings (and base state) a simulator publishes, over whole
+    /// episodes of random actions: planar tasks bit for bit in f64; Ant, whose linear velocity goes through
+    /// the body frame and back, bit for bit as the f32 a policy reads (and within a few ulp in f64).
+    #[test]
+    fn the_rebuilt_observation_is_the_tasks_own() {
+        for id in [TaskId::Hopper, TaskId::Walker2d, TaskId::HalfCheetah, TaskId::Ant] {
+            let mut t = task(id);
+            let observer = StateObserver::new(&t).unwrap();
+            assert_eq!(observer.floating_base(), id == TaskId::Ant);
+            let mut policy = RandomPolicy::new(&t, 1);
+            let names = t.spec().joint_names.clone();
+            let mut steps = 0;
+            for episode in 0..2 {
+                let mut obs = t.reset(10 + episode).unwrap();
+                loop {
+                    let r = t.joint_readings();
+                    let joints = observer.joints(&names, &r.position, &r.velocity).unwrap();
+                    let rebuilt = observer.observe(&joints, t.base_state().as_ref()).unwrap();
+                    if id == TaskId::Ant {
+                        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+                        assert_eq!(f32s(&rebuilt), f32s(&obs), "{id} step {steps}");
+                        for (a, b) in rebuilt.iter().zip(&obs) {
+                            assert!((a - b).abs() <= 8.0 * f64::EPSILON * b.abs().max(1.0), "{id}: {a} vs {b}");
+                        }
+                    } else {
+                        assert_eq!(rebuilt, obs, "{id} step {steps}");
+                    }
+                    let s = t.step(&policy.act()).unwrap();
+                    steps += 1;
+                    obs = s.obs;
+                    if s.terminated || s.truncated || steps > 1500 {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn joints_are_matched_by_name_in_any_order_and_bad_states_say_why() {
+        let t = task(TaskId::Hopper);
+        let observer = StateObserver::new(&t).unwrap();
+        let r = t.joint_readings();
+        let mut names: Vec<String> = t.spec().joint_names.clone();
+        let (mut pos, mut vel) = (r.position.clone(), r.velocity.clone());
+        let want = observer.joints(&names, &pos, &vel).unwrap();
+        // Reversed, with a joint the task does not have: the same joints.
+        names.reverse();
+        pos.reverse();
+        vel.reverse();
+        names.push("gripper".into());
+        pos.push(f64::NAN);
+        vel.push(1.0);
+        assert_eq!(observer.joints(&names, &pos, &vel).unwrap(), want);
+        assert_eq!(observer.joints(&names, &pos, &[]).unwrap_err(), StateError::NoVelocities);
+        assert!(matches!(observer.joints(&names, &pos[1..], &vel), Err(StateError::Lengths { .. })));
+        let missing = observer.joints(&names[1..], &pos[1..], &vel[1..]).unwrap_err();
+        assert_eq!(missing, StateError::MissingJoint(names[0].clone()));
+        pos[0] = f64::INFINITY;
+        assert!(observer.joints(&names, &pos, &vel).unwrap_err().to_string().contains("not a finite number"));
+        // Hopper needs no base; Ant does, and checks it.
+        let ant = task(TaskId::Ant);
+        let ant_observer = StateObserver::new(&ant).unwrap();
+        let r = ant.joint_readings();
+        let joints = ant_observer.joints(&ant.spec().joint_names, &r.position, &r.velocity).unwrap();
+        assert_eq!(ant_observer.observe(&joints, None).unwrap_err(), StateError::NoBase("Ant-v4".into()));
+        let mut base = ant.base_state().unwrap();
+        base.orientation = [0.9, 0.0, 0.0, 0.0];
+        assert!(matches!(ant_observer.observe(&joints, Some(&base)), Err(StateError::NotUnit(_))));
+        base.orientation = [1.0, 0.0, 0.0, 0.0];
+        base.linear_velocity[1] = f64::NAN;
+        assert_eq!(ant_observer.observe(&joints, Some(&base)).unwrap_err(), StateError::BaseNonFinite { what: "linear velocity" });
+        assert!(StateObserver::new(&task(TaskId::Humanoid)).unwrap_err().to_string().contains("contact forces"));
+        let contact = GymTask::new(TaskId::Ant, TaskOptions { use_contact_forces: true, ..Default::default() }).unwrap();
+        assert!(StateObserver::new(&contact).is_err());
+    }
+
+    /// MuJoCo's free joint: `qvel`'s linear part is the world-frame velocity of the body origin (the position
+    /// moves by it), its angular part is in the body frame (what odometry's twist holds as it is).
+    #[test]
+    fn the_free_joints_linear_velocity_is_in_the_world_frame() {
+        let mut ant = task(TaskId::Ant);
+        let mut qvel = vec![0.0; ant.qvel().len()];
+        qvel[..6].copy_from_slice(&[0.3, -0.2, 0.1, 0.5, 0.7, -0.4]);
+        let mut qpos = ant.qpos().to_vec();
+        // Turned 90° about z: a world-frame x velocity is body-frame -y.
+        qpos[3..7].copy_from_slice(&[std::f64::consts::FRAC_1_SQRT_2, 0.0, 0.0, std::f64::consts::FRAC_1_SQRT_2]);
+        ant.set_state(&qpos, &qvel).unwrap();
+        let base = ant.base_state().unwrap();
+        assert!((base.linear_velocity[0] - -0.2).abs() < 1e-12 && (base.linear_velocity[1] - -0.3).abs() < 1e-12, "{base:?}");
+        let before = ant.qpos()[..3].to_vec();
+        ant.step_physics(1).unwrap();
+        let dt = ant.spec().dt / TaskId::Ant.frame_skip() as f64;
+        // Ant integrates with RK4: the position moves by about the mean velocity over the step. Read as
+        // body-frame, the same qvel would move it along (-0.2, -0.3) instead.
+        for (k, v) in [0.3, -0.2].into_iter().enumerate() {
+            let moved = (ant.qpos()[k] - before[k]) / dt;
+            assert!((moved - v).abs() < 0.02, "axis {k}: moved at {moved}, qvel said {v}");
+        }
+        assert_eq!(ant.base_body().as_deref(), Some("torso"));
+        assert_eq!(task(TaskId::Hopper).base_body(), None);
+    }
+}
