@@ -34,6 +34,12 @@ struct Cli {
     /// file) or a directory (a rosbag2 bag: metadata.yaml and its MCAP file).
     #[arg(long, value_name = "PATH.mcap|BAG_DIR")]
     record: Option<std::path::PathBuf>,
+    /// Also take std_msgs/msg/Float64MultiArray commands on TOPIC, as a ros2_control forward command
+    /// controller does: one value per actuator in the model's order, in actuator units (a wrong length or a
+    /// non-finite value is refused, an out-of-range one clipped, each counted). Realtime: held like an
+    /// action; lockstep: each answers the current state.
+    #[arg(long, value_name = "TOPIC")]
+    command_topic: Option<String>,
     /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
     #[arg(long)]
     json: bool,
@@ -60,6 +66,7 @@ fn run(cli: Cli) -> Result<()> {
         namespace: cli.namespace,
         max_steps: cli.max_steps,
         record: cli.record,
+        command_topic: cli.command_topic,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::sim::run(opts, fql::nodes::shutdown_signal()))?;

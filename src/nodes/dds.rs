@@ -91,6 +91,7 @@ pub struct Topics {
     pub action: String,
     pub status: String,
     pub joint_states: String,
+    pub odometry: String,
     pub get_action: String,
 }
 
@@ -102,6 +103,7 @@ impl Topics {
             action: format!("{ns}/fql/action"),
             status: format!("{ns}/fql/status"),
             joint_states: format!("{ns}/joint_states"),
+            odometry: format!("{ns}/odom"),
             get_action: format!("{ns}/fql/get_action"),
         })
     }

@@ -9,6 +9,7 @@ pub mod diagnostics;
 pub mod lifecycle;
 pub mod model;
 pub mod parameters;
+pub mod robot;
 pub mod sim;
 
 /// The ROS 2 distribution whose interfaces the nodes speak (ros2-client's `jazzy` feature).

@@ -1,5 +1,6 @@
-//! `fql_sim`: one MuJoCo task on ROS 2. Publishes `/fql/observation` and `/joint_states`, takes
-//! `/fql/action`.
+//! `fql_sim`: one MuJoCo task on ROS 2. Publishes `/fql/observation`, `/joint_states` and, for a floating
+//! base (Ant-v4, Humanoid-v4), `/odom`; takes `/fql/action` and, with `--command-topic`, a ros2_control
+//! forward command controller's `std_msgs/Float64MultiArray` commands (one value per actuator).
 //!
 //! Lockstep (training): one environment step per action that answers the current observation (its stamp
 //! echoes the observation's), so no transition is lost or duplicated; the current observation is published
@@ -16,7 +17,7 @@ use futures::StreamExt;
 use serde::Serialize;
 
 use super::dds::{self, Topics};
-use crate::msgs::{Action, Header, JointState, Observation, Time};
+use crate::msgs::{Action, Float64MultiArray, Header, JointState, Observation, Odometry, Time};
 use super::warn_once;
 use crate::envs::{GymTask, Step, Task, TaskId, TaskOptions};
 use crate::envs::seeds::episode_seed;
@@ -220,6 +221,28 @@ impl SimCore {
     }
 }
 
+impl SimCore {
+    /// The floating base's odometry (none for planar robots): the pose in `odom`, the twist in the base body's
+    /// frame, as REP 105 and `nav_msgs/Odometry` have them; stamped like the observation of the same state.
+    pub fn odometry(&self, stamp: Time) -> Option<Odometry> {
+        use crate::msgs::{Quaternion, Vector3};
+        let b = self.task.base_state()?;
+        let v = |a: [f64; 3]| Vector3 { x: a[0], y: a[1], z: a[2] };
+        let mut o = Odometry { header: Header { stamp, frame_id: "odom".into() }, child_frame_id: self.task.base_body()?, ..Default::default() };
+        o.pose.pose.position = v(b.position);
+        let [w, x, y, z] = b.orientation;
+        o.pose.pose.orientation = Quaternion { x, y, z, w };
+        o.twist.twist.linear = v(b.linear_velocity);
+        o.twist.twist.angular = v(b.angular_velocity);
+        Some(o)
+    }
+
+    /// A command (actuator units, no stamp) as the action answering the current observation.
+    pub fn command_as_action(&self, command: &Float64MultiArray) -> Action {
+        Action { header: self.current.header.clone(), action: command.data.clone(), q: f64::NAN }
+    }
+}
+
 /// `fql_sim`'s settings; each is also a ROS parameter of the node.
 #[derive(Debug, Clone)]
 pub struct SimOptions {
@@ -237,6 +260,9 @@ pub struct SimOptions {
     pub max_steps: Option<u64>,
     /// Record the joint states and observations published and the actions received, as MCAP.
     pub record: Option<std::path::PathBuf>,
+    /// Also take commands here as `std_msgs/msg/Float64MultiArray` (a forward command controller's
+    /// `commands`): held in realtime; in lockstep each answers the current state.
+    pub command_topic: Option<String>,
 }
 
 /// Runs the simulator node until `stop` resolves (or `max_steps`), then returns what happened.
@@ -263,18 +289,30 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
         Declared::fixed("rate_hz", P::Double(rate), "realtime: environment steps per second (default: the task's control rate)"),
         Declared::fixed("action_timeout", P::Double(opts.action_timeout), "realtime: seconds without an action before the zero action is applied"),
         Declared::fixed("republish", P::Double(opts.republish), "lockstep: seconds between re-sends of an unanswered observation"),
+        Declared::fixed("command_topic", P::String(opts.command_topic.clone().unwrap_or_default()), "where std_msgs/msg/Float64MultiArray commands (one per actuator, actuator units) are also taken (empty: nowhere)"),
     ]);
     let mut node = dds::node(&context, &opts.namespace, "fql_sim", ros2_client::NodeOptions::new())?;
     let parameter_services = tokio::spawn(parameters.serve(&mut node)?);
     let obs_pub = dds::publisher::<Observation>(&mut node, &topics.observation)?;
     let joints_pub = dds::publisher::<JointState>(&mut node, &topics.joint_states)?;
     let action_sub = dds::subscription::<Action>(&mut node, &topics.action)?;
+    let odom_pub = if core.task().base_body().is_some() { Some(dds::publisher::<Odometry>(&mut node, &topics.odometry)?) } else { None };
+    let command_sub = opts.command_topic.as_deref().map(|t| dds::subscription::<Float64MultiArray>(&mut node, t)).transpose()?;
     let diagnostics_pub = dds::publisher::<crate::msgs::DiagnosticArray>(&mut node, super::diagnostics::TOPIC)?;
     let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
     tracing::info!(task = %opts.task, mode = opts.mode.name(), seed = opts.seed, session, rate, "fql_sim up: {} <- {}", topics.observation, topics.action);
     ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_sim up: {} in {} mode", opts.task, opts.mode.name());
 
+    if let Some(t) = &opts.command_topic {
+        tracing::info!("commands as std_msgs/msg/Float64MultiArray on {t}, actuators {:?}", core.task().spec().actuator_names);
+    }
     let publish = |core: &SimCore, obs: &Observation, recorder: &mut super::NodeRecorder| {
+        if let (Some(p), Some(odom)) = (&odom_pub, core.odometry(obs.header.stamp)) {
+            recorder.write(&topics.odometry, &odom, obs.header.stamp);
+            if let Err(e) = p.publish(odom) {
+                tracing::debug!("odometry not sent: {e:?}");
+            }
+        }
         let joints = core.joint_state(obs.header.stamp);
         recorder.write(&topics.joint_states, &joints, obs.header.stamp);
         if let Err(e) = joints_pub.publish(joints) {
@@ -302,7 +340,13 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     let mut decode_errors = 0u64;
     let timeout = Duration::from_secs_f64(opts.action_timeout);
     let mut last_answer = Instant::now();
-    let mut actions = Box::pin(action_sub.async_stream());
+    // Actions and commands are one stream: a command is the action for the current state.
+    let commands = match &command_sub {
+        Some(sub) => sub.async_stream().map(|m| m.map(|(c, _)| Err(c))).boxed(),
+        None => futures::stream::pending().boxed(),
+    };
+    let mut actions = futures::stream::select(action_sub.async_stream().map(|m| m.map(|(a, _)| Ok(a))).boxed(), commands);
+    let command_topic = opts.command_topic.clone().unwrap_or_default();
     let mut diagnostics_every = tokio::time::interval(super::diagnostics::PERIOD);
     let mut diagnosis = Diagnosis {
         name: format!("{}/fql_sim", dds::normalise_namespace(&opts.namespace)?),
@@ -316,8 +360,17 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
         tokio::select! {
             _ = &mut stop => break,
             msg = actions.next() => match msg {
-                Some(Ok((action, _))) => {
-                    recorder.write(&topics.action, &action, action.header.stamp);
+                Some(Ok(received)) => {
+                    let action = match received {
+                        Ok(action) => {
+                            recorder.write(&topics.action, &action, action.header.stamp);
+                            action
+                        }
+                        Err(command) => {
+                            recorder.write(&command_topic, &command, Time::now());
+                            core.command_as_action(&command)
+                        }
+                    };
                     match opts.mode {
                         Mode::Lockstep => if let Ok(out) = core.answer(&action) {
                             last_answer = Instant::now();
@@ -333,7 +386,7 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
                 Some(Err(e)) => {
                     decode_errors += 1;
                     if decode_errors == 1 {
-                        tracing::warn!("an undecodable message on {}: {e:?} (further ones are counted)", topics.action);
+                        tracing::warn!("an undecodable action or command: {e:?} (further ones are counted)");
                     }
                 }
                 None => break,
@@ -379,6 +432,8 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     recorder.finish();
     drop(actions);
     drop(action_sub);
+    drop(command_sub);
+    drop(odom_pub);
     drop(obs_pub);
     drop(joints_pub);
     drop(diagnostics_pub);
