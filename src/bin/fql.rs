@@ -97,6 +97,13 @@ enum Command {
         episodes: usize,
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Act exactly as `fql_agent --mode serve` does (the policy's sampling seeded from each observation),
+        /// so the return predicts what a served robot gets; without it, as the training logs' evaluations.
+        #[arg(long, conflicts_with = "random")]
+        served: bool,
+        /// Print the episodes as one JSON line (returns in full precision) after the table.
+        #[arg(long)]
+        json: bool,
     },
     /// What a run or checkpoint directory holds, one `key value` line each (task, algo, env_steps,
     /// train_steps, generation; for a run also seed, steps and threads), for scripts such as
@@ -299,8 +306,8 @@ fn run(cli: Cli) -> Result<()> {
             let info = RunInfo { checkpoint_every, offline, ..RunInfo::new(algo, &id.to_string(), seed.unwrap_or(0), steps.unwrap_or(100_000), threads.unwrap_or(1)) };
             train(&info, id, &out, config, &overrides, outputs)
         }
-        Command::Eval { checkpoint: Some(checkpoint), env, episodes, .. } => eval(&checkpoint, env.as_deref(), episodes),
-        Command::Eval { checkpoint: None, env, episodes, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes),
+        Command::Eval { checkpoint: Some(checkpoint), env, episodes, served, json, .. } => eval(&checkpoint, env.as_deref(), episodes, served, json),
+        Command::Eval { checkpoint: None, env, episodes, json, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes, json),
         Command::Info { path } => info(&path),
         Command::Bag { what: BagCommand::Reindex { dir } } => {
             let r = fql::telemetry::recording::reindex(&dir)?;
@@ -442,16 +449,21 @@ fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::tr
     println!("{} episodes; checkpoint {}", summary.episodes, summary.checkpoint.display());
 }
 
-fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize) -> Result<()> {
+fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, served: bool, json: bool) -> Result<()> {
     let loaded = fql::train::checkpoint::load(checkpoint)?;
     loaded.verify()?;
     let id: TaskId = env.unwrap_or(&loaded.manifest.task).parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let (mut agent, _, algo) = loaded.agent(task.spec(), None)?;
     let train_steps = agent.learner.params().train_steps;
-    let played = fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?;
-    let mean = print_episodes(&played);
-    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes ({} after {} environment steps and {train_steps} training steps)",
+    let played = if served {
+        fql::train::evaluate::evaluate_policy(&mut task, episodes, |obs| Ok(agent.policy(obs)?.env_action))?
+    } else {
+        fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?
+    };
+    let mean = print_episodes(&played, json);
+    let how = if served { ", acting as served" } else { "" };
+    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes ({} after {} environment steps and {train_steps} training steps{how})",
              loaded.path.display(), agent.env_steps);
     Ok(())
 }
@@ -470,20 +482,25 @@ fn info(path: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
-/// Prints each evaluation episode's return and length; returns the mean return.
-fn print_episodes(played: &[fql::envs::Episode]) -> f64 {
+/// Prints each evaluation episode's return and length (and, with `json`, all of them as one JSON line);
+/// returns the mean return.
+fn print_episodes(played: &[fql::envs::Episode], json: bool) -> f64 {
     for (i, e) in played.iter().enumerate() {
         println!("episode {i}: return {:.3} length {}", e.ret, e.length);
+    }
+    if json {
+        let episodes: Vec<serde_json::Value> = played.iter().map(|e| serde_json::json!({"return": e.ret, "length": e.length})).collect();
+        println!("{}", serde_json::json!({ "episodes": episodes }));
     }
     played.iter().map(|e| e.ret).sum::<f64>() / played.len() as f64
 }
 
-fn eval_random(env: &str, episodes: usize) -> Result<()> {
+fn eval_random(env: &str, episodes: usize, json: bool) -> Result<()> {
     let id: TaskId = env.parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let mut policy = RandomPolicy::new(&task, 0);
     let played = fql::train::evaluate::evaluate_policy(&mut task, episodes, |_| Ok(policy.act()))?;
-    let mean = print_episodes(&played);
+    let mean = print_episodes(&played, json);
     println!("uniform random policy on {id}: mean return {mean:.3} over {episodes} episodes");
     Ok(())
 }

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Parser;
 
-use fql::nodes::agent::{AgentMode, AgentOptions};
+use fql::nodes::agent::{AgentMode, AgentOptions, LifecycleMode};
+use fql::nodes::robot::SafeCommand;
 
 #[derive(Parser)]
 #[command(name = "fql_agent", version, about = "FQL as a ROS 2 node: learns online from fql_sim, or serves a checkpoint")]
@@ -78,6 +79,31 @@ struct Cli {
     /// directory), between two requests.
     #[arg(long)]
     follow: bool,
+    /// serve: build each observation from this sensor_msgs/msg/JointState topic (e.g. ros2_control's
+    /// /joint_states; joints matched by name, in any order) instead of fql_msgs/msg/Observation, and command
+    /// at --control-rate. Humanoid-v4 is refused (its observation needs more than joint states and odometry).
+    #[arg(long, value_name = "TOPIC")]
+    joint_states: Option<String>,
+    /// serve, with --joint-states: the floating base's nav_msgs/msg/Odometry topic (Ant-v4; pose in odom,
+    /// twist in the base frame, as REP 105).
+    #[arg(long, value_name = "TOPIC")]
+    odometry: Option<String>,
+    /// With --joint-states: commands per second on a timer, from the newest state (default: the task's
+    /// control rate, Hopper-v4 125); 0: one command per joint state received (a lockstep simulator, a test).
+    #[arg(long, value_name = "HZ")]
+    control_rate: Option<f64>,
+    /// With --joint-states: seconds after which the newest state is too old to act on; commanding then stops
+    /// with the safe command (once) until a fresh state comes (default: three control periods).
+    #[arg(long, value_name = "SECONDS")]
+    state_timeout: Option<f64>,
+    /// serve: managed starts unconfigured and waits for the lifecycle services (ros2 lifecycle set
+    /// /fql_agent configure, then activate); auto configures and activates itself at start.
+    #[arg(long, value_enum, default_value_t = LifecycleMode::Auto)]
+    lifecycle: LifecycleMode,
+    /// What deactivation and a stale state send on the command topic: zero (zero effort on every actuator)
+    /// or hold (the last command again).
+    #[arg(long, value_enum, default_value_t = SafeCommand::Zero)]
+    safe_command: SafeCommand,
     /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
     #[arg(long)]
     json: bool,
@@ -128,6 +154,12 @@ fn run(cli: Cli) -> Result<()> {
         record: cli.record,
         command_topic: cli.command_topic,
         follow: cli.follow,
+        joint_states: cli.joint_states,
+        odometry: cli.odometry,
+        control_rate: cli.control_rate,
+        state_timeout: cli.state_timeout,
+        lifecycle: cli.lifecycle,
+        safe_command: cli.safe_command,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::agent::run(opts, fql::nodes::shutdown_signal()))?;

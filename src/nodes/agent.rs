@@ -16,7 +16,10 @@ use anyhow::{Context, Result};
 use futures::StreamExt;
 
 use super::dds::{self, Topics};
-use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, GetActionResponse, Header, Observation, Time, TrainingStatus};
+use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, GetActionResponse, Header, JointState, Observation, Odometry, Time, TrainingStatus};
+use super::lifecycle::{Lifecycle, LifecycleServices, Outcome, Request, State as LifecycleState, Transition};
+use super::robot::{Commander, Newest, RobotInput};
+use crate::envs::state::StateObserver;
 use super::warn_once;
 use crate::agent::Algo;
 use crate::envs::{check_vector, GymTask, Step, Task, TaskId, TaskOptions, TaskSpec};
@@ -46,6 +49,9 @@ pub struct AgentStats {
     pub requests_refused: u64,
     /// Models switched to while serving (`ros2 param set ... checkpoint`, `--follow`).
     pub model_switches: u64,
+    /// Serving on a robot's state topics: the states and commands.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robot: Option<super::robot::RobotStats>,
 }
 
 impl std::fmt::Display for AgentStats {
@@ -57,6 +63,10 @@ impl std::fmt::Display for AgentStats {
         }
         if self.model_switches > 0 {
             write!(f, ", {} model switches", self.model_switches)?;
+        }
+        if let Some(r) = &self.robot {
+            write!(f, "; robot: {} joint states, {} odometry ({} refused), {} commands, {} stale stops, {} safe commands",
+                r.joint_states, r.odometry, r.states_refused, r.commands, r.stale_stops, r.safe_commands)?;
         }
         Ok(())
     }
@@ -75,6 +85,8 @@ struct Pending {
 enum Learning<'e> {
     Train(Box<Training<'e>>),
     Serve(OnlineAgent),
+    /// A managed node before configuration or after cleanup: no model, nothing to act with.
+    Unloaded,
 }
 
 /// The agent's protocol, without DDS.
@@ -98,6 +110,27 @@ impl<'e> AgentCore<'e> {
         Self::with(Learning::Serve(agent), spec)
     }
 
+    /// A serving agent without a model yet (a managed node, unconfigured).
+    pub fn unloaded(spec: TaskSpec) -> AgentCore<'e> {
+        Self::with(Learning::Unloaded, spec)
+    }
+
+    /// Serving: acts with `agent` from now on (configure).
+    pub fn load(&mut self, agent: OnlineAgent) {
+        self.learning = Learning::Serve(agent);
+        self.pending.clear();
+    }
+
+    /// Serving: drops the model (cleanup, shutdown).
+    pub fn unload(&mut self) {
+        self.learning = Learning::Unloaded;
+        self.pending.clear();
+    }
+
+    pub fn loaded(&self) -> bool {
+        !matches!(self.learning, Learning::Unloaded)
+    }
+
     fn with(learning: Learning<'e>, spec: TaskSpec) -> AgentCore<'e> {
         AgentCore { learning, spec, pending: Default::default(), joined: HashSet::new(), stats: AgentStats::default(), warned: HashSet::new() }
     }
@@ -105,21 +138,14 @@ impl<'e> AgentCore<'e> {
     pub fn training(&self) -> Option<&Training<'e>> {
         match &self.learning {
             Learning::Train(r) => Some(r),
-            Learning::Serve(_) => None,
+            Learning::Serve(_) | Learning::Unloaded => None,
         }
     }
 
     pub fn training_mut(&mut self) -> Option<&mut Training<'e>> {
         match &mut self.learning {
             Learning::Train(r) => Some(r),
-            Learning::Serve(_) => None,
-        }
-    }
-
-    fn agent(&mut self) -> &mut OnlineAgent {
-        match &mut self.learning {
-            Learning::Train(r) => &mut r.trainer.agent,
-            Learning::Serve(a) => a,
+            Learning::Serve(_) | Learning::Unloaded => None,
         }
     }
 
@@ -128,6 +154,7 @@ impl<'e> AgentCore<'e> {
         match &self.learning {
             Learning::Train(r) => r.trainer.agent.env_steps,
             Learning::Serve(a) => a.env_steps,
+            Learning::Unloaded => 0,
         }
     }
 
@@ -140,6 +167,7 @@ impl<'e> AgentCore<'e> {
                 Ok(())
             }
             Learning::Train(_) => anyhow::bail!("a training agent learns its own model; only a serving one switches"),
+            Learning::Unloaded => anyhow::bail!("the agent is not configured: configure loads the checkpoint parameter's model"),
         }
     }
 
@@ -151,13 +179,15 @@ impl<'e> AgentCore<'e> {
             stats.requests_refused += 1;
             GetActionResponse { success: false, message, action: Vec::new(), q: f64::NAN, model_step }
         };
-        if !matches!(self.learning, Learning::Serve(_)) {
-            return refuse(&mut self.stats, "the agent is training: get_action serves a trained policy (--mode serve)".into());
-        }
+        let agent = match &mut self.learning {
+            Learning::Serve(a) => a,
+            Learning::Train(_) => return refuse(&mut self.stats, "the agent is training: get_action serves a trained policy (--mode serve)".into()),
+            Learning::Unloaded => return refuse(&mut self.stats, "the agent is not configured: no model is loaded".into()),
+        };
         if let Err(e) = check_vector("observation", &request.observation, self.spec.obs_dim) {
             return refuse(&mut self.stats, e.to_string());
         }
-        match self.agent().policy(&request.observation) {
+        match agent.policy(&request.observation) {
             Ok(d) => {
                 self.stats.requests += 1;
                 GetActionResponse { success: true, message: String::new(), action: d.env_action, q: d.q.map_or(f64::NAN, f64::from), model_step }
@@ -227,9 +257,10 @@ impl<'e> AgentCore<'e> {
         if msg.terminated || msg.truncated {
             return Ok(None);
         }
-        let decision = match self.learning {
-            Learning::Train(_) => self.agent().act(&msg.observation, true)?,
-            Learning::Serve(_) => self.agent().policy(&msg.observation)?,
+        let decision = match &mut self.learning {
+            Learning::Train(r) => r.trainer.agent.act(&msg.observation, true)?,
+            Learning::Serve(a) => a.policy(&msg.observation)?,
+            Learning::Unloaded => return Ok(None),
         };
         let answer = Action {
             header: Header { stamp: msg.header.stamp, frame_id: msg.header.frame_id.clone() },
@@ -239,6 +270,20 @@ impl<'e> AgentCore<'e> {
         let p = Pending { session: msg.session, episode: msg.episode, step: msg.step, obs: msg.observation.clone(), decision, answer: answer.clone() };
         self.pending.insert(stream, p);
         Ok(Some(answer))
+    }
+
+    /// The served policy's decision for an observation rebuilt from a robot's state (none without a model).
+    pub fn act_on_state(&mut self, observation: &[f64]) -> Result<Option<crate::train::online_agent::Decision>> {
+        match &mut self.learning {
+            Learning::Serve(a) => Ok(Some(a.policy(observation)?)),
+            Learning::Train(_) | Learning::Unloaded => Ok(None),
+        }
+    }
+
+    /// A `get_action` request the node does not answer with a policy now, and why.
+    pub fn refuse_request(&mut self, message: String) -> GetActionResponse {
+        self.stats.requests_refused += 1;
+        GetActionResponse { success: false, message, action: Vec::new(), q: f64::NAN, model_step: self.model_step() }
     }
 
     /// The training status now (serving: the model's step); clears the list of finished episode returns.
@@ -293,6 +338,30 @@ pub struct AgentOptions {
     pub command_topic: Option<String>,
     /// Serve: switch to each new checkpoint generation the training run in `checkpoint` saves.
     pub follow: bool,
+    /// Serve: build observations from this `sensor_msgs/msg/JointState` topic (a robot stack's
+    /// `/joint_states`) instead of waiting for `fql_msgs/msg/Observation`s.
+    pub joint_states: Option<String>,
+    /// Serve, with `joint_states`: the floating base's `nav_msgs/msg/Odometry` (Ant-v4).
+    pub odometry: Option<String>,
+    /// With `joint_states`: commands per second on a timer (none: the task's control rate); 0: one per joint
+    /// state received.
+    pub control_rate: Option<f64>,
+    /// With `joint_states`: seconds after which a state is too old to act on (none: three control periods).
+    pub state_timeout: Option<f64>,
+    /// Serve: `managed` starts unconfigured and waits for the lifecycle services; `auto` configures and
+    /// activates itself.
+    pub lifecycle: LifecycleMode,
+    /// What deactivation and a stale state send on the command topic.
+    pub safe_command: super::robot::SafeCommand,
+}
+
+/// Whether the node waits to be driven through ROS 2's lifecycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LifecycleMode {
+    /// Configures and activates itself at start-up (the lifecycle services still answer).
+    Auto,
+    /// Starts unconfigured: configure loads the checkpoint, activate starts commanding.
+    Managed,
 }
 
 /// The agent's diagnostic status: its counters since the last report, the handling latency, the model.
@@ -303,12 +372,14 @@ struct Diagnosis {
     dropped: super::diagnostics::Delta,
     requests_refused: super::diagnostics::Delta,
     latencies: super::diagnostics::Latencies,
-    /// Why the newest checkpoint (`--follow`) could not be served, until one can.
+    /// Why the newest checkpoint (`--follow`) could not be served, or configure failed, until one can.
     model_error: Option<String>,
+    states_refused: super::diagnostics::Delta,
+    stale_stops: super::diagnostics::Delta,
 }
 
 impl Diagnosis {
-    fn report(&mut self, core: &AgentCore<'_>, mode: AgentMode) -> DiagnosticArray {
+    fn report(&mut self, core: &AgentCore<'_>, mode: AgentMode, robot: Option<&RobotLoop>, lifecycle: Option<LifecycleState>) -> DiagnosticArray {
         use super::diagnostics::Report;
         let s = &core.stats;
         let mut r = Report::new("fql_agent: policy", self.name.clone());
@@ -324,6 +395,20 @@ impl Diagnosis {
         if let Some(e) = &self.model_error {
             r.error_if(true, || format!("the newest checkpoint is not served: {e}"));
         }
+        if let Some(robot) = robot {
+            let st = &robot.input.stats;
+            let (refused, stops) = (self.states_refused.since_last(st.states_refused), self.stale_stops.since_last(st.stale_stops));
+            r.warn_if(refused > 0, || format!("{refused} state messages refused: {}", robot.input.last_refusal.as_deref().unwrap_or("")));
+            r.warn_if(robot.commander.stopped() && lifecycle == Some(LifecycleState::Active), || format!("stale state: nothing newer than {:.3} s, commanding stopped (safe command sent)", robot.timeout.as_secs_f64()));
+            r.warn_if(stops > 0 && !robot.commander.stopped(), || format!("the state went stale {stops} times (safe command sent each time)"));
+            for (key, v) in [("joint_states", st.joint_states), ("odometry", st.odometry), ("states_refused", st.states_refused), ("commands", st.commands),
+                             ("stale_stops", st.stale_stops), ("safe_commands", st.safe_commands)] {
+                r.value(key, v);
+            }
+        }
+        if let Some(state) = lifecycle {
+            r.value("lifecycle_state", state.label());
+        }
         r.value("mode", format!("{mode:?}").to_lowercase());
         r.value("model_step", core.model_step());
         let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
@@ -334,6 +419,90 @@ impl Diagnosis {
             r.value(key, v);
         }
         r.array()
+    }
+}
+
+/// The robot-state side of a serving agent: its newest state, its commands, and their pace.
+struct RobotLoop {
+    input: RobotInput,
+    commander: Commander,
+    timeout: Duration,
+    period: Duration,
+    /// `--control-rate 0`: one command per joint state; the timer only watches for a stale state.
+    event_driven: bool,
+}
+
+/// What goes out on the command topic.
+enum RobotOut {
+    Command { action: Vec<f64>, q: f64, stamp: Time, received: Instant },
+    Safe(Vec<f64>),
+}
+
+impl RobotLoop {
+    /// The command for the newest state, or the safe command once if it is stale (nothing while waiting for
+    /// a first state, or without a model).
+    fn act(&mut self, core: &mut AgentCore<'_>, now: Instant) -> Result<Option<RobotOut>> {
+        match self.input.newest(now, self.timeout) {
+            Newest::Fresh { observation, received, stamp } => {
+                let Some(d) = core.act_on_state(&observation)? else { return Ok(None) };
+                if self.commander.stopped() {
+                    tracing::info!("the state is fresh again: commanding");
+                }
+                self.commander.command(&d.env_action);
+                self.input.stats.commands += 1;
+                Ok(Some(RobotOut::Command { action: d.env_action, q: d.q.map_or(f64::NAN, f64::from), stamp, received }))
+            }
+            Newest::Stale(age) => Ok(self.stop_stale(age)),
+            Newest::Waiting => Ok(None),
+        }
+    }
+
+    /// Event-driven: the safe command once if the state has gone stale.
+    fn check_stale(&mut self, now: Instant) -> Option<RobotOut> {
+        match self.input.newest(now, self.timeout) {
+            Newest::Stale(age) => self.stop_stale(age),
+            _ => None,
+        }
+    }
+
+    fn stop_stale(&mut self, age: Duration) -> Option<RobotOut> {
+        let safe = self.commander.stop()?;
+        self.input.stats.stale_stops += 1;
+        self.input.stats.safe_commands += 1;
+        tracing::warn!("stale state: nothing new for {:.3} s (timeout {:.3} s); commanding stopped with the safe command", age.as_secs_f64(), self.timeout.as_secs_f64());
+        Some(RobotOut::Safe(safe))
+    }
+}
+
+/// Where a serving agent's commands go: the command topic (if any) and its action topic.
+struct Outputs<'a> {
+    command: Option<&'a ros2_client::Publisher<Float64MultiArray>>,
+    command_topic: &'a str,
+    action: &'a ros2_client::Publisher<Action>,
+    action_topic: &'a str,
+}
+
+impl Outputs<'_> {
+    fn send(&self, out: &RobotOut, recorder: &mut super::NodeRecorder, latencies: &mut super::diagnostics::Latencies) {
+        let (data, stamp, q) = match out {
+            RobotOut::Command { action, q, stamp, .. } => (action.clone(), *stamp, *q),
+            RobotOut::Safe(data) => (data.clone(), Time::now(), f64::NAN),
+        };
+        if let Some(p) = self.command {
+            let command = Float64MultiArray::vector("actuators", data.clone());
+            recorder.write(self.command_topic, &command, stamp);
+            if let Err(e) = p.publish(command) {
+                tracing::warn!("command not sent: {e:?}");
+            }
+        }
+        let action = Action { header: Header { stamp, frame_id: String::new() }, action: data, q };
+        recorder.write(self.action_topic, &action, stamp);
+        if let Err(e) = self.action.publish(action) {
+            tracing::warn!("action not sent: {e:?}");
+        }
+        if let RobotOut::Command { received, .. } = out {
+            latencies.add(received.elapsed());
+        }
     }
 }
 
@@ -366,6 +535,30 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     } else {
         anyhow::ensure!(opts.checkpoint.is_none(), "--checkpoint names what a serving agent acts with: to continue a training run, give --resume DIR");
     }
+    let robot_mode = opts.joint_states.is_some();
+    anyhow::ensure!(serving || !robot_mode, "--joint-states feeds a serving agent a robot's state: use it with --mode serve");
+    anyhow::ensure!(serving || opts.lifecycle == LifecycleMode::Auto, "--lifecycle managed is for a serving agent (--mode serve); a training one runs as started");
+    anyhow::ensure!(robot_mode || (opts.odometry.is_none() && opts.control_rate.is_none() && opts.state_timeout.is_none()),
+        "--odometry, --control-rate and --state-timeout go with --joint-states (acting on a robot's own state topics)");
+    let robot = if robot_mode {
+        let observer = StateObserver::new(&eval_env).with_context(|| format!("--joint-states cannot serve {}", opts.task))?;
+        anyhow::ensure!(!observer.floating_base() || opts.odometry.is_some(), "{} has a floating base: its observation needs --odometry TOPIC (nav_msgs/msg/Odometry) beside --joint-states", opts.task);
+        anyhow::ensure!(observer.floating_base() || opts.odometry.is_none(), "{}'s root is joints (in /joint_states): it takes no --odometry", opts.task);
+        let rate = opts.control_rate.unwrap_or(spec.control_rate_hz);
+        anyhow::ensure!(rate.is_finite() && rate >= 0.0, "--control-rate is commands per second (0: one per joint state), not {rate}");
+        let period = Duration::from_secs_f64(1.0 / if rate > 0.0 { rate } else { spec.control_rate_hz });
+        let timeout = match opts.state_timeout {
+            Some(t) => {
+                anyhow::ensure!(t.is_finite() && t > 0.0, "--state-timeout is a positive number of seconds, not {t}");
+                Duration::from_secs_f64(t)
+            }
+            None => 3 * period,
+        };
+        Some(RobotLoop { input: RobotInput::new(observer), commander: Commander::new(opts.safe_command, spec.action_dim), timeout, period, event_driven: rate == 0.0 })
+    } else {
+        None
+    };
+    let mut robot = robot;
     // A serving agent given --algo serves only that learner's checkpoints.
     let mut rules = ModelRules { spec: spec.clone(), algo: if serving { opts.algo } else { None }, precision: opts.precision };
     let mut follow = None;
@@ -401,13 +594,18 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         AgentMode::Serve => {
             anyhow::ensure!(opts.rerun.is_none(), "--rerun shows training: a serving agent has nothing to show");
             let path = opts.checkpoint.as_ref().context("serve mode needs --checkpoint DIR")?;
-            let model = rules.load(path)?;
-            rules.algo = Some(model.algo);
-            tracing::info!(algo = %model.algo, steps = model.agent.env_steps, "serving {}", model.generation.display());
-            if opts.follow {
-                follow = Some(Follow::new(path, &model.generation)?);
+            match opts.lifecycle {
+                LifecycleMode::Auto => {
+                    let model = rules.load(path)?;
+                    rules.algo = Some(model.algo);
+                    tracing::info!(algo = %model.algo, steps = model.agent.env_steps, "serving {}", model.generation.display());
+                    if opts.follow {
+                        follow = Some(Follow::new(path, &model.generation)?);
+                    }
+                    AgentCore::serves(model.agent, spec.clone())
+                }
+                LifecycleMode::Managed => AgentCore::unloaded(spec.clone()),
             }
-            AgentCore::serves(model.agent, spec.clone())
         }
     };
 
@@ -425,6 +623,12 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         Declared::fixed("actuator_names", P::StringArray(spec.actuator_names.clone()), "the model's actuators, in the order of every action and command"),
         Declared::fixed("command_topic", P::String(opts.command_topic.clone().unwrap_or_default()), "serve: where each action also goes as std_msgs/msg/Float64MultiArray (empty: nowhere)"),
         Declared::fixed("follow", P::Boolean(opts.follow), "serve: switch to each new checkpoint the run under checkpoint saves"),
+        Declared::fixed("joint_states", P::String(opts.joint_states.clone().unwrap_or_default()), "serve: the sensor_msgs/msg/JointState topic observations are built from (empty: fql_msgs/msg/Observation on /fql/observation)"),
+        Declared::fixed("odometry", P::String(opts.odometry.clone().unwrap_or_default()), "serve: the floating base's nav_msgs/msg/Odometry topic (pose in odom, twist in the base frame)"),
+        Declared::fixed("control_rate", P::Double(robot.as_ref().map_or(0.0, |r| if r.event_driven { 0.0 } else { 1.0 / r.period.as_secs_f64() })), "serve with joint_states: commands per second on a timer (0: one per joint state)"),
+        Declared::fixed("state_timeout", P::Double(robot.as_ref().map_or(0.0, |r| r.timeout.as_secs_f64())), "serve with joint_states: seconds after which the state is too old to act on (commanding stops with the safe command)"),
+        Declared::fixed("lifecycle", P::String(format!("{:?}", opts.lifecycle).to_lowercase()), "auto: configures and activates itself; managed: starts unconfigured, driven by the lifecycle services"),
+        Declared::fixed("safe_command", P::String(format!("{:?}", opts.safe_command).to_lowercase()), "what deactivation and a stale state send on the command topic: zero (zero effort) or hold (the last command)"),
     ];
     let checkpoint_param = P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default());
     // Serving: `checkpoint` may be set to another checkpoint, which is loaded and checked before the set is
@@ -447,7 +651,20 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         declared.push(Declared::fixed("checkpoint", checkpoint_param, "serve: the checkpoint served (empty in training)"));
     }
     let mut node = dds::node(&context, &opts.namespace, "fql_agent", ros2_client::NodeOptions::new())?;
-    let parameter_services = tokio::spawn(NodeParameters::new("fql_agent", declared).serve(&mut node)?);
+    let parameters = NodeParameters::new("fql_agent", declared);
+    let parameter_services = tokio::spawn(parameters.clone().serve(&mut node)?);
+    // Serving nodes are managed nodes; an `auto` one walks itself to active.
+    let lifecycle_services = if serving { Some(LifecycleServices::new(&mut node)?) } else { None };
+    let mut lifecycle = Lifecycle::new();
+    if let (Some(services), LifecycleMode::Auto) = (&lifecycle_services, opts.lifecycle) {
+        for t in [Transition::Configure, Transition::Activate] {
+            services.publish(lifecycle.begin(t));
+            services.publish(lifecycle.finish(t, &Outcome::Success));
+        }
+    }
+    let mut active = !serving || lifecycle.state() == LifecycleState::Active;
+    let joint_sub = opts.joint_states.as_deref().map(|t| dds::subscription::<JointState>(&mut node, t)).transpose()?;
+    let odom_sub = opts.odometry.as_deref().map(|t| dds::subscription::<Odometry>(&mut node, t)).transpose()?;
     let status_pub = dds::publisher::<TrainingStatus>(&mut node, &topics.status)?;
     let diagnostics_pub = dds::publisher::<DiagnosticArray>(&mut node, super::diagnostics::TOPIC)?;
     let command_pub = opts.command_topic.as_deref().map(|t| dds::publisher::<Float64MultiArray>(&mut node, t)).transpose()?;
@@ -457,12 +674,16 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let mut obs_subs = Vec::new();
     let mut action_pubs = Vec::new();
     for t in &sims {
-        obs_subs.push(dds::subscription::<Observation>(&mut node, &t.observation)?);
+        // On a robot's own state topics, fql_msgs observations are not acted on (two sources would fight).
+        if !robot_mode {
+            obs_subs.push(dds::subscription::<Observation>(&mut node, &t.observation)?);
+        }
         action_pubs.push(dds::publisher::<Action>(&mut node, &t.action)?);
     }
     let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
     for t in &sims {
-        tracing::info!(task = %opts.task, mode = ?opts.mode, "fql_agent up: {} -> {}", t.observation, t.action);
+        let from = opts.joint_states.as_deref().unwrap_or(&t.observation);
+        tracing::info!(task = %opts.task, mode = ?opts.mode, "fql_agent up: {from} -> {}", t.action);
     }
     if let Some(t) = &opts.command_topic {
         tracing::info!("commands as std_msgs/msg/Float64MultiArray on {t}, actuators {:?}", spec.actuator_names);
@@ -470,13 +691,38 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     if serving {
         tracing::info!("get_action service on {}", topics.get_action);
     }
+    if let (Some(t), Some(r)) = (&opts.joint_states, &robot) {
+        let pace = if r.event_driven { "one command per joint state".to_string() } else { format!("commands at {:.1} Hz", 1.0 / r.period.as_secs_f64()) };
+        tracing::info!("observations from {t}{}; {pace}; states older than {:.3} s are not acted on", opts.odometry.as_ref().map(|o| format!(" and {o}")).unwrap_or_default(), r.timeout.as_secs_f64());
+    }
+    if opts.lifecycle == LifecycleMode::Managed {
+        tracing::info!("unconfigured: configure loads {}, activate starts commanding", opts.checkpoint.as_ref().map_or(String::new(), |p| p.display().to_string()));
+    }
     ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_agent up: {} ({:?})", opts.task, opts.mode);
 
-    let mut observations = futures::stream::select_all(obs_subs.iter().enumerate().map(|(i, sub)| sub.async_stream().map(move |m| (i, m)).boxed()));
+    // Never ends when there are no subscriptions (on a robot's state topics): stopping is `stop`'s to say.
+    let mut observations = futures::stream::select_all(obs_subs.iter().enumerate().map(|(i, sub)| sub.async_stream().map(move |m| (i, m)).boxed()))
+        .chain(futures::stream::pending());
     let mut requests = match &server {
         Some(s) => s.receive_request_stream().boxed(),
         None => futures::stream::pending().boxed(),
     };
+    let mut joint_states = match &joint_sub {
+        Some(s) => s.async_stream().boxed(),
+        None => futures::stream::pending().boxed(),
+    };
+    let mut odometry = match &odom_sub {
+        Some(s) => s.async_stream().boxed(),
+        None => futures::stream::pending().boxed(),
+    };
+    let mut lifecycle_requests = match &lifecycle_services {
+        Some(l) => l.requests().boxed(),
+        None => futures::stream::pending().boxed(),
+    };
+    let mut control_every = tokio::time::interval(robot.as_ref().map_or(Duration::from_secs(1), |r| r.period));
+    control_every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let command_topic = opts.command_topic.clone().unwrap_or_default();
+    let out = Outputs { command: command_pub.as_ref(), command_topic: &command_topic, action: &action_pubs[0], action_topic: &sims[0].action };
     let mut stop = std::pin::pin!(stop);
     let mut decode_errors = 0u64;
     let mut last_status = Instant::now();
@@ -491,6 +737,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         requests_refused: Default::default(),
         latencies: Default::default(),
         model_error: None,
+        states_refused: Default::default(),
+        stale_stops: Default::default(),
     };
     let run_dir = run_dir_of(&opts);
     let mut progress = crate::train::progress::Reporter::new(opts.steps);
@@ -508,6 +756,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 Some((stream, Ok((obs, _)))) => {
                     let received = Instant::now();
                     recorder.write(&sims[stream].observation, &obs, obs.header.stamp);
+                    if !active {
+                        continue;
+                    }
                     let before = core.training().map(|r| r.trainer.evaluations.len());
                     // Learning runs on this thread: in lockstep the simulator waits for the answer anyway.
                     match tokio::task::block_in_place(|| crate::on_compute_threads(|| core.on_observation_from(stream, &obs))) {
@@ -549,7 +800,11 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             },
             request = requests.next() => match (request, &server) {
                 (Some(Ok((id, request))), Some(server)) => {
-                    let response = tokio::task::block_in_place(|| crate::on_compute_threads(|| core.get_action(&request)));
+                    let response = if active {
+                        tokio::task::block_in_place(|| crate::on_compute_threads(|| core.get_action(&request)))
+                    } else {
+                        core.refuse_request(format!("the node is {}: it acts only when active", lifecycle.state().label()))
+                    };
                     if let Err(e) = server.send_response(id, response) {
                         tracing::warn!("get_action response not sent: {e:?}");
                     }
@@ -562,11 +817,12 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 _ => {}
             },
             loaded = loaded_rx.recv() => match loaded {
-                Some(Ok(model)) => {
+                Some(Ok(model)) if core.loaded() => {
                     tracing::info!(algo = %model.algo, steps = model.agent.env_steps, "now serving {}", model.generation.display());
                     core.switch_model(model.agent)?;
                     diagnosis.model_error = None;
                 }
+                Some(Ok(model)) => tracing::info!("{} checked; configure will load it", model.generation.display()),
                 Some(Err((generation, e))) => {
                     tracing::error!("cannot serve {}: {e}; the current model serves on", generation.display());
                     diagnosis.model_error = Some(format!("{}: {e}", generation.display()));
@@ -584,8 +840,118 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                     });
                 }
             },
+            msg = joint_states.next() => match (msg, robot.as_mut()) {
+                (Some(Ok((js, _))), Some(r)) => {
+                    let now = Instant::now();
+                    recorder.write(opts.joint_states.as_deref().unwrap_or_default(), &js, js.header.stamp);
+                    match r.input.on_joint_state(&js, now) {
+                        Err(e) => warn_once(&mut core.warned, "joint_state", format_args!("refused a joint state: {e}")),
+                        Ok(()) if r.event_driven && active => {
+                            if let Some(o) = tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(&mut core, now)))? {
+                                out.send(&o, &mut recorder, &mut diagnosis.latencies);
+                            }
+                        }
+                        Ok(()) => {}
+                    }
+                }
+                (Some(Err(e)), _) => {
+                    decode_errors += 1;
+                    warn_once(&mut core.warned, "joint_state_decode", format_args!("an undecodable joint state: {e:?}"));
+                }
+                _ => {}
+            },
+            msg = odometry.next() => match (msg, robot.as_mut()) {
+                (Some(Ok((odom, _))), Some(r)) => {
+                    recorder.write(opts.odometry.as_deref().unwrap_or_default(), &odom, odom.header.stamp);
+                    if let Err(e) = r.input.on_odometry(&odom, Instant::now()) {
+                        warn_once(&mut core.warned, "odometry", format_args!("refused odometry: {e}"));
+                    }
+                }
+                (Some(Err(e)), _) => {
+                    decode_errors += 1;
+                    warn_once(&mut core.warned, "odometry_decode", format_args!("an undecodable odometry message: {e:?}"));
+                }
+                _ => {}
+            },
+            _ = control_every.tick(), if robot.is_some() && active => {
+                let r = robot.as_mut().expect("guarded");
+                let now = Instant::now();
+                let o = if r.event_driven { r.check_stale(now) } else { tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(&mut core, now)))? };
+                if let Some(o) = o {
+                    out.send(&o, &mut recorder, &mut diagnosis.latencies);
+                }
+            },
+            request = lifecycle_requests.next() => if let (Some(request), Some(services)) = (request, &lifecycle_services) {
+                let (id, asked) = match request {
+                    Request::ChangeState(id, asked) => (id, asked),
+                    other => {
+                        services.answer(&other, &lifecycle);
+                        continue;
+                    }
+                };
+                let transition = match lifecycle.resolve(&asked) {
+                    Ok(t) => t,
+                    Err(why) => {
+                        tracing::warn!("lifecycle: refused: {why}");
+                        services.answer_change(id, false);
+                        continue;
+                    }
+                };
+                services.publish(lifecycle.begin(transition));
+                let outcome = match transition {
+                    Transition::Configure => {
+                        let path = match parameters.get("checkpoint") {
+                            Some(ros2_client::ParameterValue::String(p)) if !p.is_empty() => Ok(PathBuf::from(p)),
+                            _ => Err(anyhow::anyhow!("no checkpoint to load: give --checkpoint or set the checkpoint parameter")),
+                        };
+                        match path.and_then(|p| tokio::task::block_in_place(|| rules.load(&p)).map(|m| (p, m))) {
+                            Ok((path, model)) => {
+                                tracing::info!(algo = %model.algo, steps = model.agent.env_steps, "configured: {} loaded", model.generation.display());
+                                follow = if opts.follow { Some(Follow::new(&path, &model.generation)?) } else { None };
+                                if rules.algo.is_none() {
+                                    rules.algo = Some(model.algo);
+                                }
+                                core.load(model.agent);
+                                diagnosis.model_error = None;
+                                Outcome::Success
+                            }
+                            Err(e) => {
+                                let why = format!("{e:#}");
+                                tracing::error!("configure failed, the node stays unconfigured: {why}");
+                                diagnosis.model_error = Some(format!("configure failed: {why}"));
+                                Outcome::Failure(why)
+                            }
+                        }
+                    }
+                    Transition::Activate => {
+                        active = true;
+                        Outcome::Success
+                    }
+                    Transition::Deactivate | Transition::ActiveShutdown => {
+                        active = false;
+                        if let Some(r) = robot.as_mut() {
+                            out.send(&RobotOut::Safe(r.commander.safe_now()), &mut recorder, &mut diagnosis.latencies);
+                            r.input.stats.safe_commands += 1;
+                        }
+                        if transition == Transition::ActiveShutdown {
+                            core.unload();
+                            follow = None;
+                        }
+                        Outcome::Success
+                    }
+                    Transition::Cleanup | Transition::InactiveShutdown | Transition::UnconfiguredShutdown => {
+                        core.unload();
+                        follow = None;
+                        Outcome::Success
+                    }
+                };
+                let event = lifecycle.finish(transition, &outcome);
+                tracing::info!("lifecycle: {} -> {}", event.start_state.label, event.goal_state.label);
+                services.publish(event);
+                services.answer_change(id, outcome == Outcome::Success);
+            },
             _ = diagnostics_every.tick() => {
-                let report = diagnosis.report(&core, opts.mode);
+                let report = diagnosis.report(&core, opts.mode, robot.as_ref(), serving.then(|| lifecycle.state()));
                 recorder.write(super::diagnostics::TOPIC, &report, report.header.stamp);
                 let _ = diagnostics_pub.publish(report);
             },
@@ -599,9 +965,13 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     };
     drop(observations);
     drop(requests);
+    drop(joint_states);
+    drop(odometry);
+    drop(lifecycle_requests);
     progress.finish();
     recorder.finish();
-    let stats = core.stats.clone();
+    let mut stats = core.stats.clone();
+    stats.robot = robot.as_ref().map(|r| r.input.stats.clone());
     tracing::info!(decode_errors, "fql_agent stopping: {stats}");
     if let Some(run) = core.training_mut() {
         let path = tokio::task::block_in_place(|| run.checkpoint(None))?;
@@ -613,6 +983,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     drop(diagnostics_pub);
     drop(command_pub);
     drop(server);
+    drop(joint_sub);
+    drop(odom_sub);
+    drop(lifecycle_services);
     // The services' readers and writers go before the node they belong to (dropped after it, each would log
     // an error that it could not be removed).
     parameter_services.abort();

@@ -137,6 +137,15 @@ impl Commander {
         })
     }
 
+    /// The safe command now, whatever came before (deactivation).
+    pub fn safe_now(&mut self) -> Vec<f64> {
+        self.stopped = true;
+        match (&self.safe, &self.last) {
+            (SafeCommand::Hold, Some(last)) => last.clone(),
+            _ => vec![0.0; self.dim],
+        }
+    }
+
     pub fn stopped(&self) -> bool {
         self.stopped
     }
