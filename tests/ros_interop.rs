@@ -207,3 +207,143 @@ fn a_robot_stack_uses_the_served_policy_as_it_is() {
     assert!(warnings_and_errors(before_stop).iter().all(|l| l.contains("no action for")), "{sim_log}");
     assert!(agent_log.contains("now serving") && agent_log.contains("step-0000000400"), "{agent_log}");
 }
+
+/// A robot stack's own topics, a planar robot simulated by Gymnasium itself behind rclpy: its joints go out on
+/// `/joint_states` in the order Gymnasium's model lists them, the served policy answers each on the command
+/// topic (event-driven, `--control-rate 0`), and the episode from the first evaluation seed's initial state
+/// has exactly the return and length `fql eval --served` predicts for the same checkpoint.
+#[test]
+fn rclpy_plays_the_robot_and_gets_the_return_fql_eval_served_predicts() {
+    use fql::envs::{GymTask, Task, TaskId, TaskOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    ros_env();
+    let predicted = common::run_ok(common::fql().args(["eval", "--served", "--json", "--episodes", "1", "--checkpoint"]).arg(&run));
+    let text = String::from_utf8_lossy(&predicted.stdout);
+    let line = text.lines().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no JSON from fql eval: {text}"));
+    let predicted: serde_json::Value = serde_json::from_str(line).unwrap();
+    let episode = &predicted["episodes"][0];
+    let mut task = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
+    task.reset(fql::envs::seeds::EVAL_SEED_BASE).unwrap();
+    let init = dir.path().join("init.json");
+    std::fs::write(&init, serde_json::json!({"qpos": task.qpos(), "qvel": task.qvel()}).to_string()).unwrap();
+
+    let ns = Netns::new("robot");
+    let commands = "/effort_controller/commands";
+    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--mode", "serve", "--checkpoint"]).arg(&run)
+        .args(["--joint-states", "/joint_states", "--control-rate", "0", "--state-timeout", "60", "--command-topic", commands, "--json"]));
+    let gym_python = common::reference_python().to_str().unwrap().to_string();
+    let played = peer(&ns, &["robot", "Hopper-v4", init.to_str().unwrap(), &gym_python, commands]);
+    let out = agent.interrupt(10);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(played["lost"], 0, "{played}");
+    assert_eq!(played["length"], episode["length"], "played {played}, predicted {predicted}");
+    assert_eq!(played["return"].as_f64().unwrap().to_bits(), episode["return"].as_f64().unwrap().to_bits(), "played {played}, predicted {predicted}");
+    // One command per joint state, three values each; nothing else was sent.
+    assert_eq!(played["commands"], played["length"], "{played}");
+    assert_eq!(played["command_sizes"], serde_json::json!([3]), "{played}");
+    let stats: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    assert_eq!(stats["robot"]["states_refused"], 0, "{stats}");
+    assert_eq!(stats["robot"]["commands"], played["commands"], "{stats}");
+}
+
+/// The joint names and a state of Hopper-v4, as a JSON file for the peer to publish.
+fn hopper_joints(dir: &std::path::Path) -> std::path::PathBuf {
+    use fql::envs::{GymTask, Task, TaskId, TaskOptions};
+    let task = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
+    let r = task.joint_readings();
+    let path = dir.join("joints.json");
+    std::fs::write(&path, serde_json::json!({"name": task.spec().joint_names, "position": r.position, "velocity": r.velocity}).to_string()).unwrap();
+    path
+}
+
+/// On a timer at the task's control rate (125 Hz for Hopper-v4), the commands arrive at that rate within 2 %
+/// however fast the states come; when the states stop, commanding goes on from the newest state until it is
+/// `--state-timeout` old, then stops with one safe (zero) command.
+#[test]
+fn commands_come_at_the_control_rate_and_stop_with_one_safe_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    ros_env();
+    let joints = hopper_joints(dir.path());
+    let ns = Netns::new("rate");
+    let commands = "/effort_controller/commands";
+    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--mode", "serve", "--checkpoint"]).arg(&run)
+        .args(["--joint-states", "/joint_states", "--state-timeout", "0.1", "--command-topic", commands, "--json"]));
+    let seen = peer(&ns, &["rate", "4", joints.to_str().unwrap(), commands]);
+    let out = agent.interrupt(10);
+    assert!(out.status.success());
+    let rate = seen["rate_hz"].as_f64().unwrap();
+    assert!((rate - 125.0).abs() <= 0.02 * 125.0, "measured {rate} Hz: {seen}");
+    // The newest state is acted on until it is 0.1 s old (about 12 more commands), then one zero command.
+    let after: Vec<&serde_json::Value> = seen["after_stop"].as_array().unwrap().iter().collect();
+    let zero = serde_json::json!([0.0, 0.0, 0.0]);
+    assert_eq!(after.last(), Some(&&zero), "{seen}");
+    assert_eq!(after.iter().filter(|c| ***c == zero).count(), 1, "{seen}");
+    assert!(after.len() <= 16, "{seen}");
+    let stats: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    assert_eq!(stats["robot"]["stale_stops"], 1, "{stats}");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("stale state"), "{log}");
+}
+
+/// A lifecycle manager drives a `--lifecycle managed` server with the `lifecycle_msgs` services as `ros2
+/// lifecycle` calls them: it starts unconfigured and commands nothing; an invalid transition is refused; a
+/// configure with a corrupt checkpoint fails and the node stays unconfigured; with a good checkpoint set, it
+/// configures (by id), activates (by label) and commands; deactivation sends one zero command and then
+/// nothing; cleanup and shutdown end in finalized; every step is announced on `transition_event`.
+#[test]
+fn rclpy_drives_a_managed_server_through_its_lifecycle() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    ros_env();
+    let joints = hopper_joints(dir.path());
+    // A copy of the run whose networks are garbled.
+    let corrupt = dir.path().join("corrupt");
+    common::run_ok(std::process::Command::new("cp").arg("-r").arg(&run).arg(&corrupt));
+    let generation = fql::train::checkpoint::resolve(&corrupt).unwrap();
+    let weights = std::fs::read_dir(&generation).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "safetensors")).unwrap();
+    std::fs::write(&weights, b"not safetensors").unwrap();
+
+    let ns = Netns::new("lifecycle");
+    let commands = "/effort_controller/commands";
+    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--mode", "serve", "--lifecycle", "managed", "--checkpoint"]).arg(&corrupt)
+        .args(["--joint-states", "/joint_states", "--state-timeout", "0.5", "--command-topic", commands]));
+    let seen = peer(&ns, &["lifecycle", run.to_str().unwrap(), joints.to_str().unwrap(), commands]);
+    assert!(agent.is_running(), "the node lives on in finalized until stopped");
+    let out = agent.interrupt(10);
+    assert!(out.status.success());
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(seen["initial"], "unconfigured", "{seen}");
+    assert_eq!(seen["states"].as_array().unwrap().len(), 10, "{seen}");
+    assert_eq!(seen["transitions_unconfigured"], serde_json::json!([[1, "configure", "configuring"], [5, "shutdown", "shuttingdown"]]), "{seen}");
+    assert_eq!(seen["activate_from_unconfigured"], serde_json::json!(["unknown transition", false, false]), "{seen}");
+    assert_eq!((&seen["configure_corrupt"], &seen["after_corrupt"]), (&serde_json::json!(false), &serde_json::json!("unconfigured")), "{seen}");
+    assert!(log.contains("configure failed, the node stays unconfigured"), "{log}");
+    assert_eq!(seen["set_checkpoint"], true, "{seen}");
+    assert_eq!((&seen["configure_by_id"], &seen["after_configure"]), (&serde_json::json!(true), &serde_json::json!("inactive")), "{seen}");
+    assert_eq!(seen["commands_before_activate"], 0, "nothing is commanded before activation: {seen}");
+    assert_eq!((&seen["activate"], &seen["after_activate"]), (&serde_json::json!(true), &serde_json::json!("active")), "{seen}");
+    assert!(seen["commands_while_active"].as_u64().unwrap() > 50, "{seen}");
+    assert_eq!(seen["deactivate"], true, "{seen}");
+    assert_eq!(seen["last_command_after_deactivate"], serde_json::json!([0.0, 0.0, 0.0]), "the safe command: {seen}");
+    assert_eq!((&seen["commands_after_deactivate_settled"], &seen["late_commands"]), (&serde_json::json!(0), &serde_json::json!(0)), "{seen}");
+    assert_eq!(seen["after_deactivate"], "inactive", "{seen}");
+    assert_eq!((&seen["cleanup"], &seen["after_cleanup"]), (&serde_json::json!(true), &serde_json::json!("unconfigured")), "{seen}");
+    assert_eq!((&seen["shutdown"], &seen["final"]), (&serde_json::json!(true), &serde_json::json!("finalized")), "{seen}");
+    let events: Vec<(u64, String, String)> = seen["events"].as_array().unwrap().iter()
+        .map(|e| (e[0].as_u64().unwrap(), e[2].as_str().unwrap().to_string(), e[3].as_str().unwrap().to_string())).collect();
+    let want: Vec<(u64, &str, &str)> = vec![
+        (1, "unconfigured", "configuring"), (11, "configuring", "unconfigured"),
+        (1, "unconfigured", "configuring"), (10, "configuring", "inactive"),
+        (3, "inactive", "activating"), (30, "activating", "active"),
+        (4, "active", "deactivating"), (40, "deactivating", "inactive"),
+        (2, "inactive", "cleaningup"), (20, "cleaningup", "unconfigured"),
+        (5, "unconfigured", "shuttingdown"), (50, "shuttingdown", "finalized"),
+    ];
+    let want: Vec<(u64, String, String)> = want.into_iter().map(|(i, a, b)| (i, a.to_string(), b.to_string())).collect();
+    assert_eq!(events, want, "{seen}");
+}

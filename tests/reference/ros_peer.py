@@ -7,6 +7,15 @@
                               /fql/get_action service beside the topic path, /diagnostics, its parameters
   ros_peer.py set-checkpoint PATH
                               `ros2 param set /fql_agent checkpoint PATH`, then one get_action call
+  ros_peer.py robot TASK INIT_JSON GYM_PYTHON COMMAND_TOPIC
+                              play the robot: Gymnasium (gym_robot.py, run by GYM_PYTHON) simulates one episode
+                              from INIT_JSON's state; its joints go out on /joint_states, commands come back
+  ros_peer.py rate SECONDS JOINTS_JSON COMMAND_TOPIC
+                              publish one joint state at 250 Hz for SECONDS, time the commands, then stop and
+                              see what a stale state brings
+  ros_peer.py lifecycle GOOD_CHECKPOINT JOINTS_JSON COMMAND_TOPIC
+                              drive a managed /fql_agent as `ros2 lifecycle` does, from a corrupt checkpoint
+                              to a good one, through activate, deactivate, cleanup and shutdown
 """
 import json
 import sys
@@ -200,9 +209,179 @@ def set_checkpoint(path):
     print(json.dumps({"result": result}))
 
 
+def joint_state(node, joints):
+    m = JointState()
+    m.header.stamp = node.get_clock().now().to_msg()
+    m.name = list(joints["name"])
+    m.position = [float(x) for x in joints["position"]]
+    m.velocity = [float(x) for x in joints["velocity"]]
+    return m
+
+
+def wait_matched(node, publisher, subscription, timeout=10.0):
+    end = time.time() + timeout
+    while time.time() < end and (publisher.get_subscription_count() < 1 or subscription.get_publisher_count() < 1):
+        rclpy.spin_once(node, timeout_sec=0.05)
+
+
+def robot(task, init_file, gym_python, command_topic):
+    import os
+    import subprocess
+    from std_msgs.msg import Float64MultiArray
+    node = Node("fql_robot")
+    commands = []
+    pub = node.create_publisher(JointState, "/joint_states", QOS)
+    sub = node.create_subscription(Float64MultiArray, command_topic, lambda m: commands.append(list(m.data)), QOS)
+    sim = subprocess.Popen([gym_python, os.path.join(os.path.dirname(__file__), "gym_robot.py"), task],
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    with open(init_file) as f:
+        sim.stdin.write(f.read().strip() + "\n")
+    sim.stdin.flush()
+    state = json.loads(sim.stdout.readline())
+    wait_matched(node, pub, sub)
+    ret, length, lost = 0.0, 0, 0
+    while length < 1000:
+        pub.publish(joint_state(node, state))
+        end = time.time() + 5.0
+        while len(commands) <= length and time.time() < end:
+            rclpy.spin_once(node, timeout_sec=0.01)
+        if len(commands) <= length:
+            lost += 1
+            break
+        sim.stdin.write(json.dumps(commands[length]) + "\n")
+        sim.stdin.flush()
+        state = json.loads(sim.stdout.readline())
+        ret += state["reward"]
+        length += 1
+        if state["terminated"]:
+            break
+    sim.stdin.close()
+    sim.wait()
+    # Nothing more comes: one command per joint state.
+    end = time.time() + 0.5
+    while time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    print(json.dumps({"return": ret, "length": length, "commands": len(commands), "lost": lost,
+                      "command_sizes": sorted({len(c) for c in commands})}))
+
+
+def rate(seconds, joints_file, command_topic):
+    from std_msgs.msg import Float64MultiArray
+    with open(joints_file) as f:
+        joints = json.load(f)
+    node = Node("fql_rate")
+    arrivals = []
+    pub = node.create_publisher(JointState, "/joint_states", QOS)
+    sub = node.create_subscription(Float64MultiArray, command_topic, lambda m: arrivals.append((time.monotonic(), list(m.data))), QOS)
+    wait_matched(node, pub, sub)
+    timer = node.create_timer(1 / 250, lambda: pub.publish(joint_state(node, joints)))
+    start = time.monotonic()
+    while time.monotonic() < start + seconds:
+        rclpy.spin_once(node, timeout_sec=0.002)
+    node.destroy_timer(timer)
+    stopped = time.monotonic()
+    while time.monotonic() < stopped + 1.0:
+        rclpy.spin_once(node, timeout_sec=0.01)
+    # The rate over the steady part (after the first half second), from arrival times.
+    steady = [t for t, _ in arrivals if start + 0.5 <= t <= stopped]
+    measured = (len(steady) - 1) / (steady[-1] - steady[0]) if len(steady) > 1 else 0.0
+    after = [c for t, c in arrivals if t > stopped]
+    print(json.dumps({"commands": len(arrivals), "rate_hz": measured, "after_stop": after}))
+
+
+def lifecycle(good_checkpoint, joints_file, command_topic):
+    from std_msgs.msg import Float64MultiArray
+    from lifecycle_msgs.msg import Transition, TransitionEvent
+    from lifecycle_msgs.srv import ChangeState, GetAvailableStates, GetAvailableTransitions, GetState
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    with open(joints_file) as f:
+        joints = json.load(f)
+    node = Node("fql_lifecycle_manager")
+    events, commands = [], []
+    node.create_subscription(TransitionEvent, "/fql_agent/transition_event", lambda m: events.append(
+        [m.transition.id, m.transition.label, m.start_state.label, m.goal_state.label]), QOS)
+    node.create_subscription(Float64MultiArray, command_topic, lambda m: commands.append((time.monotonic(), list(m.data))), QOS)
+    pub = node.create_publisher(JointState, "/joint_states", QOS)
+    node.create_timer(1 / 100, lambda: pub.publish(joint_state(node, joints)))
+    clients = {name: node.create_client(t, "/fql_agent/" + name) for name, t in
+               [("get_state", GetState), ("change_state", ChangeState), ("get_available_states", GetAvailableStates),
+                ("get_available_transitions", GetAvailableTransitions)]}
+    for c in clients.values():
+        c.wait_for_service(timeout_sec=10.0)
+    out = {}
+
+    def get_state():
+        r = call(node, clients["get_state"], GetState.Request())
+        return r.current_state.label if r else None
+
+    def change(transition_id=0, label=""):
+        request = ChangeState.Request()
+        request.transition = Transition(id=transition_id, label=label)
+        r = call(node, clients["change_state"], request, timeout=30.0)
+        return r.success if r else None
+
+    def cli_set(transition):
+        # `ros2 lifecycle set /fql_agent TRANSITION`: the label or id looked up among the available transitions.
+        r = call(node, clients["get_available_transitions"], GetAvailableTransitions.Request())
+        found = [t.transition for t in r.available_transitions if t.transition.label == transition or str(t.transition.id) == transition]
+        if not found:
+            return "unknown transition"
+        request = ChangeState.Request()
+        request.transition = found[0]
+        r = call(node, clients["change_state"], request, timeout=30.0)
+        return r.success if r else None
+
+    def spin(seconds):
+        end = time.time() + seconds
+        while time.time() < end:
+            rclpy.spin_once(node, timeout_sec=0.01)
+
+    spin(0.5)
+    out["initial"] = get_state()
+    r = call(node, clients["get_available_states"], GetAvailableStates.Request())
+    out["states"] = [s.label for s in r.available_states] if r else None
+    r = call(node, clients["get_available_transitions"], GetAvailableTransitions.Request())
+    out["transitions_unconfigured"] = [[t.transition.id, t.transition.label, t.goal_state.label] for t in r.available_transitions] if r else None
+    out["activate_from_unconfigured"] = [cli_set("activate"), change(label="activate"), change(transition_id=3)]
+    out["configure_corrupt"] = cli_set("configure")
+    out["after_corrupt"] = get_state()
+    setter = node.create_client(SetParameters, "/fql_agent/set_parameters")
+    setter.wait_for_service(timeout_sec=10.0)
+    request = SetParameters.Request()
+    request.parameters = [Parameter(name="checkpoint", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=good_checkpoint))]
+    r = call(node, setter, request, timeout=30.0)
+    out["set_checkpoint"] = r.results[0].successful if r else None
+    out["configure_by_id"] = change(transition_id=1)
+    out["after_configure"] = get_state()
+    spin(0.5)
+    out["commands_before_activate"] = len(commands)
+    out["activate"] = cli_set("activate")
+    out["after_activate"] = get_state()
+    spin(1.0)
+    out["commands_while_active"] = len(commands)
+    out["deactivate"] = cli_set("deactivate")
+    deactivated = time.monotonic()
+    spin(0.3)
+    out["last_command_after_deactivate"] = commands[-1][1] if commands else None
+    settled = len(commands)
+    spin(1.0)
+    out["commands_after_deactivate_settled"] = len(commands) - settled
+    out["late_commands"] = sum(1 for t, _ in commands if t > deactivated + 0.3)
+    out["after_deactivate"] = get_state()
+    out["cleanup"] = cli_set("cleanup")
+    out["after_cleanup"] = get_state()
+    out["shutdown"] = cli_set("shutdown")
+    out["final"] = get_state()
+    spin(0.3)
+    out["events"] = events
+    print(json.dumps(out))
+
+
 if __name__ == "__main__":
     rclpy.init()
     modes = {"echo": lambda a: echo(float(a[0])), "drive": lambda a: drive(int(a[0])), "use": lambda a: use(float(a[0]), a[1]),
-             "set-checkpoint": lambda a: set_checkpoint(a[0])}
+             "set-checkpoint": lambda a: set_checkpoint(a[0]), "robot": lambda a: robot(a[0], a[1], a[2], a[3]),
+             "rate": lambda a: rate(float(a[0]), a[1], a[2]), "lifecycle": lambda a: lifecycle(a[0], a[1], a[2])}
     modes[sys.argv[1]](sys.argv[2:])
     rclpy.shutdown()

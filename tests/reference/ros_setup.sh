@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 venv="$(realpath -m "${1:-.venv-ros}")"
 say() { echo "ros_setup: $*" >&2; }
-if ! "$venv/bin/python" -c "import rclpy, diagnostic_msgs" 2>/dev/null; then
+if ! "$venv/bin/python" -c "import rclpy, diagnostic_msgs, nav_msgs, lifecycle_msgs" 2>/dev/null; then
   say "creating $venv"
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet --disable-pip-version-check -r tests/reference/ros-requirements.txt >&2
