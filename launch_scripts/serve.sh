@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # Serves a trained policy: fql_sim in real time and fql_agent serving CHECKPOINT (no noise, no learning).
-#   launch_scripts/serve.sh CHECKPOINT [TASK] [fql_agent options...]     e.g. serve.sh runs/ros-Hopper-v4-s0
+#   launch_scripts/serve.sh CHECKPOINT [TASK] [--standard-topics] [fql_agent options...]
+#   e.g. serve.sh runs/ros-Hopper-v4-s0
 # CHECKPOINT is a run directory, its checkpoint/, or one step-N/ in it; the task is the checkpoint's own (a
 # TASK given must be it).
+# --standard-topics: the loop runs on standard messages only, as on a robot: the agent builds observations
+# from /joint_states (and /odom for a floating base) and commands the simulator with
+# std_msgs/msg/Float64MultiArray on /forward_effort_controller/commands at the task's control rate.
 # Watch it with `ros2 topic echo /fql/action` or `/joint_states`. Loopback-only unless
 # ROS_AUTOMATIC_DISCOVERY_RANGE is already set. Ctrl-C stops both nodes cleanly; if either node dies, the
 # other is stopped and the script exits non-zero.
@@ -22,8 +26,18 @@ if [ $# -gt 0 ] && [ "${1#-}" = "$1" ]; then
   shift
 fi
 
-"$bin/fql_agent" --env "$task" --mode serve --checkpoint "$checkpoint" "$@" &
+agent_args=()
+sim_args=()
+if [ $# -gt 0 ] && [ "$1" = "--standard-topics" ]; then
+  shift
+  commands=/forward_effort_controller/commands
+  agent_args=(--joint-states /joint_states --command-topic "$commands")
+  case "$task" in Ant-v4) agent_args+=(--odometry /odom) ;; esac
+  sim_args=(--command-topic "$commands")
+fi
+
+"$bin/fql_agent" --env "$task" --mode serve --checkpoint "$checkpoint" "${agent_args[@]}" "$@" &
 agent=$!
-"$bin/fql_sim" --env "$task" --mode realtime &
+"$bin/fql_sim" --env "$task" --mode realtime "${sim_args[@]}" &
 sim=$!
 run_pair "" fql_agent "$agent" fql_sim "$sim"

@@ -522,3 +522,108 @@ fn a_following_server_switches_to_a_new_checkpoint_without_losing_a_request() {
     let log = String::from_utf8_lossy(&out.stderr);
     assert!(log.contains("now serving") && !log.contains(" ERROR "), "{log}");
 }
+
+/// A robot stack's bad input over DDS: joint states with mismatched lengths, a missing joint, NaN, no
+/// velocities, odometry that is not a rotation; commands of the wrong length or with NaN. Each is refused with
+/// the reason and counted (the agent's in `/diagnostics`), none moves the robot: the agent commands once,
+/// for the one good state, and the simulator steps once, for the one good (clipped) command.
+#[test]
+fn bad_joint_states_and_commands_are_refused_and_counted() {
+    use fql::msgs::{DiagnosticArray, Float64MultiArray, JointState, Odometry};
+    if !enter_netns("bad_joint_states_and_commands_are_refused_and_counted") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let mut agent = Child::spawn(std::process::Command::new(bin("fql_agent")).args(["--json", "--mode", "serve", "--checkpoint"]).arg(&run)
+        .args(["--joint-states", "/robot/joint_states", "--control-rate", "0", "--state-timeout", "30", "--command-topic", "/agent_commands"]));
+    let mut sim = Child::spawn(std::process::Command::new(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--command-topic", "/sim_commands"]));
+    let context = dds::context().unwrap();
+    let mut node = dds::node(&context, "", "robot_stack", ros2_client::NodeOptions::new()).unwrap();
+    // Not the simulator's own /joint_states, which it publishes too.
+    let joints_pub = dds::publisher::<JointState>(&mut node, "/robot/joint_states").unwrap();
+    let odom_pub = dds::publisher::<Odometry>(&mut node, "/odom").unwrap();
+    let commands_pub = dds::publisher::<Float64MultiArray>(&mut node, "/sim_commands").unwrap();
+    let agent_commands = dds::subscription::<Float64MultiArray>(&mut node, "/agent_commands").unwrap();
+    let diagnostics = dds::subscription::<DiagnosticArray>(&mut node, "/diagnostics").unwrap();
+    let observations = dds::subscription::<Observation>(&mut node, "/fql/observation").unwrap();
+    // Both nodes are up once each has said how it is (the simulator re-publishes its first state meanwhile).
+    wait_for(&diagnostics, 30, |d| d.status.iter().any(|s| s.hardware_id == "/fql_agent"));
+    let first = wait_for(&observations, 30, |o| o.step == 0);
+
+    let names: Vec<String> = ["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"].map(String::from).to_vec();
+    let good = JointState { name: names.clone(), position: vec![0.0, 1.25, 0.0, 0.0, 0.0, 0.0], velocity: vec![0.0; 6], ..Default::default() };
+    let mut bad = Vec::new();
+    bad.push(JointState { position: vec![0.0; 5], ..good.clone() });
+    bad.push(JointState { name: names[1..].to_vec(), position: vec![0.0; 5], velocity: vec![0.0; 5], ..good.clone() });
+    let mut nan = good.clone();
+    nan.velocity[4] = f64::NAN;
+    bad.push(nan);
+    bad.push(JointState { velocity: Vec::new(), ..good.clone() });
+    for m in bad {
+        joints_pub.publish(m).unwrap();
+    }
+    let mut odom = Odometry::default();
+    odom.pose.pose.orientation.w = 0.5;
+    odom_pub.publish(odom).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(agent_commands.take().unwrap().is_none(), "a bad state was acted on");
+    joints_pub.publish(good).unwrap();
+    let command = wait_for(&agent_commands, 10, |_| true);
+    assert_eq!(command.data.len(), 3);
+    let warned = wait_for(&diagnostics, 10, |d| d.status.iter().any(|s| s.hardware_id == "/fql_agent" && s.level == fql::msgs::DiagnosticStatus::WARN));
+    let status = warned.status.iter().find(|s| s.hardware_id == "/fql_agent").unwrap();
+    assert!(status.message.contains("4 state messages refused"), "{status:?}");
+
+    for data in [vec![0.0; 2], vec![0.0, f64::NAN, 0.0], vec![f64::INFINITY; 3]] {
+        commands_pub.publish(Float64MultiArray::vector("actuators", data)).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    commands_pub.publish(Float64MultiArray::vector("actuators", vec![2.0, -2.0, 0.5])).unwrap();
+    let next = wait_for(&observations, 10, |o| o.step == 1);
+    assert_eq!(next.session, first.session);
+
+    drop((joints_pub, odom_pub, commands_pub, agent_commands, diagnostics, observations));
+    let out = agent.interrupt(10);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stats = stats_json(&out);
+    // Hopper's root is joints: odometry is not subscribed to, so the bad one is not even seen.
+    assert_eq!((stats["robot"]["states_refused"].as_u64(), stats["robot"]["commands"].as_u64(), stats["robot"]["joint_states"].as_u64()), (Some(4), Some(1), Some(5)), "{stats}");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("refused a joint state: the joint state has 6 names but 5 positions"), "{log}");
+    let out = sim.interrupt(10);
+    let stats = stats_json(&out);
+    assert_eq!((stats["steps"].as_u64(), stats["refused"].as_u64(), stats["clipped"].as_u64()), (Some(1), Some(3), Some(1)), "{stats}");
+}
+
+/// The whole loop on standard messages only, a floating base: `serve.sh --standard-topics` on an Ant-v4
+/// checkpoint: the simulator publishes `/joint_states` and `/odom`, the agent rebuilds Ant's observation from
+/// them and commands on the forward command controller's topic, which alone drives the simulator.
+#[test]
+fn the_serve_script_runs_a_floating_base_on_standard_topics() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("ant");
+    common::run_ok(common::fql().args(["train", "--env", "Ant-v4", "--steps", "300", "--out"]).arg(&run).args(TRAIN_ARGS));
+    let ns = Netns::new("serve-std");
+    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg("--standard-topics"));
+    std::thread::sleep(Duration::from_secs(5));
+    assert!(launched.is_running());
+    let pid = launched.0.as_ref().unwrap().id() as i32;
+    unsafe { libc::kill(pid, libc::SIGTERM) };
+    let o = launched.wait(30);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = String::from_utf8_lossy(&o.stdout);
+    let agent = out.lines().find(|l| l.starts_with("fql_agent: ")).unwrap_or_else(|| panic!("{out}"));
+    let number_before = |line: &str, what: &str| -> u64 { line.split(what).next().unwrap().split_whitespace().last().unwrap().parse().unwrap() };
+    // Ant runs at 20 Hz: about 5 s of states and commands, none refused.
+    let (states, odometry, commands) = (number_before(agent, " joint states"), number_before(agent, " odometry"), number_before(agent, " commands"));
+    assert!(states > 60 && odometry > 60 && commands > 60, "{agent}");
+    assert!(agent.contains("(0 refused)"), "{agent}");
+    let sim = out.lines().find(|l| l.starts_with("fql_sim: ")).unwrap_or_else(|| panic!("{out}"));
+    let (steps, timeouts) = (number_before(sim, " steps in "), number_before(sim, " steps with the zero action"));
+    assert!(steps > 60 && timeouts * 3 < steps, "{sim}");
+    assert!(sim.contains("0 refused"), "{sim}");
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(!log.contains(" ERROR "), "{log}");
+}

@@ -34,8 +34,8 @@ struct Cli {
     /// file) or a directory (a rosbag2 bag: metadata.yaml and its MCAP file).
     #[arg(long, value_name = "PATH.mcap|BAG_DIR")]
     record: Option<std::path::PathBuf>,
-    /// Also take std_msgs/msg/Float64MultiArray commands on TOPIC, as a ros2_control forward command
-    /// controller does: one value per actuator in the model's order, in actuator units (a wrong length or a
+    /// Take std_msgs/msg/Float64MultiArray commands on TOPIC instead of actions on /fql/action, as a
+    /// ros2_control forward command controller does: one value per actuator in the model's order, in actuator units (a wrong length or a
     /// non-finite value is refused, an out-of-range one clipped, each counted). Realtime: held like an
     /// action; lockstep: each answers the current state.
     #[arg(long, value_name = "TOPIC")]

@@ -1,6 +1,6 @@
 //! `fql_sim`: one MuJoCo task on ROS 2. Publishes `/fql/observation`, `/joint_states` and, for a floating
-//! base (Ant-v4, Humanoid-v4), `/odom`; takes `/fql/action` and, with `--command-topic`, a ros2_control
-//! forward command controller's `std_msgs/Float64MultiArray` commands (one value per actuator).
+//! base (Ant-v4, Humanoid-v4), `/odom`; takes `/fql/action` or, with `--command-topic`, a ros2_control
+//! forward command controller's `std_msgs/Float64MultiArray` commands instead (one value per actuator).
 //!
 //! Lockstep (training): one environment step per action that answers the current observation (its stamp
 //! echoes the observation's), so no transition is lost or duplicated; the current observation is published
@@ -260,8 +260,8 @@ pub struct SimOptions {
     pub max_steps: Option<u64>,
     /// Record the joint states and observations published and the actions received, as MCAP.
     pub record: Option<std::path::PathBuf>,
-    /// Also take commands here as `std_msgs/msg/Float64MultiArray` (a forward command controller's
-    /// `commands`): held in realtime; in lockstep each answers the current state.
+    /// Take commands here as `std_msgs/msg/Float64MultiArray` (a forward command controller's `commands`)
+    /// instead of actions on `/fql/action`: held in realtime; in lockstep each answers the current state.
     pub command_topic: Option<String>,
 }
 
@@ -289,7 +289,7 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
         Declared::fixed("rate_hz", P::Double(rate), "realtime: environment steps per second (default: the task's control rate)"),
         Declared::fixed("action_timeout", P::Double(opts.action_timeout), "realtime: seconds without an action before the zero action is applied"),
         Declared::fixed("republish", P::Double(opts.republish), "lockstep: seconds between re-sends of an unanswered observation"),
-        Declared::fixed("command_topic", P::String(opts.command_topic.clone().unwrap_or_default()), "where std_msgs/msg/Float64MultiArray commands (one per actuator, actuator units) are also taken (empty: nowhere)"),
+        Declared::fixed("command_topic", P::String(opts.command_topic.clone().unwrap_or_default()), "where std_msgs/msg/Float64MultiArray commands (one per actuator, actuator units) are taken instead of /fql/action (empty: /fql/action)"),
     ]);
     let mut node = dds::node(&context, &opts.namespace, "fql_sim", ros2_client::NodeOptions::new())?;
     let parameter_services = tokio::spawn(parameters.serve(&mut node)?);
@@ -345,7 +345,13 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
         Some(sub) => sub.async_stream().map(|m| m.map(|(c, _)| Err(c))).boxed(),
         None => futures::stream::pending().boxed(),
     };
-    let mut actions = futures::stream::select(action_sub.async_stream().map(|m| m.map(|(a, _)| Ok(a))).boxed(), commands);
+    // With a command topic, it alone drives the simulator (an agent also echoing its commands as actions on
+    // /fql/action would apply each twice).
+    let own_actions = match &command_sub {
+        Some(_) => futures::stream::pending().boxed(),
+        None => action_sub.async_stream().map(|m| m.map(|(a, _)| Ok(a))).boxed(),
+    };
+    let mut actions = futures::stream::select(own_actions, commands);
     let command_topic = opts.command_topic.clone().unwrap_or_default();
     let mut diagnostics_every = tokio::time::interval(super::diagnostics::PERIOD);
     let mut diagnosis = Diagnosis {
