@@ -607,10 +607,14 @@ fn bench_ros(id: TaskId, round_trips: usize, warmup: u64, train: u64) -> Result<
     println!("serve: observation -> action over DDS, {} round trips: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
              rtt.len(), percentile(rtt, 0.5), percentile(rtt, 0.99), rtt.last().copied().unwrap_or(f64::NAN));
     println!("       of which acting (128 candidates, in-process): p50 {:.3} ms, p99 {:.3} ms", percentile(act, 0.5), percentile(act, 0.99));
+    let st = &b.state_round_trips_ms;
+    println!("robot: joint state -> Float64MultiArray command over DDS (--joint-states, one command per state), {} round trips: p50 {:.3} ms, p99 {:.3} ms",
+             st.len(), percentile(st, 0.5), percentile(st, 0.99));
     let (dds, local) = (b.train_steps as f64 / b.dds_seconds, b.train_steps as f64 / b.in_process_seconds);
     println!("lockstep training, {} steps ({warmup} warm-up + {train} training), wall time from start to final checkpoint:", b.train_steps);
     println!("       over DDS (fql_sim + fql_agent) {:.1} s = {dds:.1} steps/s; in-process (fql train) {:.1} s = {local:.1} steps/s", b.dds_seconds, b.in_process_seconds);
-    println!("serve_p50_ms={:.3} serve_p99_ms={:.3} lockstep_ratio={:.3}", percentile(rtt, 0.5), percentile(rtt, 0.99), dds / local);
+    println!("serve_p50_ms={:.3} serve_p99_ms={:.3} state_p50_ms={:.3} state_p99_ms={:.3} lockstep_ratio={:.3}",
+             percentile(rtt, 0.5), percentile(rtt, 0.99), percentile(st, 0.5), percentile(st, 0.99), dds / local);
     Ok(())
 }
 

@@ -27,6 +27,9 @@ pub struct RosBench {
     pub round_trips_ms: Vec<f64>,
     /// The agent's acting alone (128 candidates), milliseconds, sorted.
     pub act_ms: Vec<f64>,
+    /// A robot's joint state (and odometry) published → its command received, over DDS (`--joint-states`,
+    /// one command per state), milliseconds, sorted.
+    pub state_round_trips_ms: Vec<f64>,
     pub train_steps: u64,
     pub dds_seconds: f64,
     pub in_process_seconds: f64,
@@ -115,6 +118,19 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
     interrupt(&mut agent);
     let mut round_trips_ms = rtt?;
     round_trips_ms.sort_by(f64::total_cmp);
+    // (a') The same on a robot's own topics: joint states in, Float64MultiArray commands out.
+    let mut agent = Command::new(sibling(exe, "fql_agent"))
+        .args(["--env", &task.to_string(), "--mode", "serve", "--checkpoint"])
+        .arg(&ckpt_path)
+        .args(["--joint-states", "/bench/joint_states", "--control-rate", "0", "--state-timeout", "60", "--command-topic", "/bench/commands"])
+        .args(if task == TaskId::Ant { &["--odometry", "/bench/odom"][..] } else { &[] })
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .context("cannot start fql_agent")?;
+    let state_rtt = state_round_trip_times(task, round_trips);
+    interrupt(&mut agent);
+    let mut state_round_trips_ms = state_rtt?;
+    state_round_trips_ms.sort_by(f64::total_cmp);
 
     // (b) Lockstep over DDS, then in-process, same seed and config; timed from start to the final checkpoint.
     let total = warmup + train;
@@ -144,7 +160,7 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
         bail!("fql train failed");
     }
     let _ = std::fs::remove_dir_all(&dir);
-    Ok(RosBench { task, round_trips_ms, act_ms, train_steps: total, dds_seconds, in_process_seconds })
+    Ok(RosBench { task, round_trips_ms, act_ms, state_round_trips_ms, train_steps: total, dds_seconds, in_process_seconds })
 }
 
 fn tempfile_dir() -> Result<PathBuf> {
@@ -206,6 +222,50 @@ fn round_trip_times(task: TaskId, n: usize) -> Result<Vec<f64>> {
             step = 0;
             obs = env.reset(episode)?;
         }
+    }
+    Ok(times)
+}
+
+/// Plays a robot: publishes its joint state (and odometry), waits for the command it brings, `n` times.
+fn state_round_trip_times(task: TaskId, n: usize) -> Result<Vec<f64>> {
+    use crate::msgs::{Float64MultiArray, JointState, Odometry};
+    let context = dds::context()?;
+    let mut node = dds::node(&context, "", "fql_bench_robot", ros2_client::NodeOptions::new())?;
+    let joints_pub = dds::publisher::<JointState>(&mut node, "/bench/joint_states")?;
+    let odom_pub = dds::publisher::<Odometry>(&mut node, "/bench/odom")?;
+    let command_sub = dds::subscription::<Float64MultiArray>(&mut node, "/bench/commands")?;
+    let mut sim = super::sim::SimCore::new(GymTask::new(task, TaskOptions::default())?, 0, rand::random())?;
+    let mut times = Vec::with_capacity(n);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut sent_states = 0usize;
+    while times.len() < n {
+        if Instant::now() > deadline {
+            bail!("no command from fql_agent within 60 s ({} round trips done)", times.len());
+        }
+        // Commands answering earlier states (a late one after a resend) are not this state's.
+        while let Ok(Some(_)) = command_sub.take() {}
+        let stamp = sim.current().header.stamp;
+        if let Some(odom) = sim.odometry(stamp) {
+            odom_pub.publish(odom).map_err(|e| anyhow::anyhow!("publish: {e:?}"))?;
+        }
+        let sent = Instant::now();
+        joints_pub.publish(sim.joint_state(stamp)).map_err(|e| anyhow::anyhow!("publish: {e:?}"))?;
+        sent_states += 1;
+        let command = loop {
+            match command_sub.take() {
+                Ok(Some((c, _))) => break Some(c),
+                Ok(None) if sent.elapsed() > Duration::from_millis(500) => break None,
+                Ok(None) => std::thread::sleep(Duration::from_micros(20)),
+                Err(e) => bail!("take: {e:?}"),
+            }
+        };
+        let Some(c) = command else { continue };
+        // The first answers include discovery; they are discarded.
+        if sent_states > 20 {
+            times.push(sent.elapsed().as_secs_f64() * 1e3);
+        }
+        let action = sim.check(&c.data).map_err(|e| anyhow::anyhow!("the agent's command: {e}"))?;
+        sim.step(&action)?;
     }
     Ok(times)
 }
