@@ -317,6 +317,7 @@ fn rclpy_drives_a_managed_server_through_its_lifecycle() {
     let out = agent.interrupt(10);
     assert!(out.status.success());
     let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(seen["lifecycle_nodes"], serde_json::json!(["/fql_agent"]), "as `ros2 lifecycle nodes` finds it: {seen}");
     assert_eq!(seen["initial"], "unconfigured", "{seen}");
     assert_eq!(seen["states"].as_array().unwrap().len(), 10, "{seen}");
     assert_eq!(seen["transitions_unconfigured"], serde_json::json!([[1, "configure", "configuring"], [5, "shutdown", "shuttingdown"]]), "{seen}");

@@ -338,6 +338,10 @@ def lifecycle(good_checkpoint, joints_file, command_topic):
             rclpy.spin_once(node, timeout_sec=0.01)
 
     spin(0.5)
+    # `ros2 lifecycle nodes`: the nodes in the graph that offer NODE/get_state of type GetState.
+    names = ["/".join([ns.rstrip("/"), n]) if ns != "/" else "/" + n for n, ns in node.get_node_names_and_namespaces()]
+    services = node.get_service_names_and_types()
+    out["lifecycle_nodes"] = sorted(n for n in names if any(s == n + "/get_state" and "lifecycle_msgs/srv/GetState" in t for s, t in services))
     out["initial"] = get_state()
     r = call(node, clients["get_available_states"], GetAvailableStates.Request())
     out["states"] = [s.label for s in r.available_states] if r else None
