@@ -627,3 +627,27 @@ fn the_serve_script_runs_a_floating_base_on_standard_topics() {
     let log = String::from_utf8_lossy(&o.stderr);
     assert!(!log.contains(" ERROR "), "{log}");
 }
+
+/// What cannot work on a robot's state topics is refused at start-up with the reason, before DDS starts.
+#[test]
+fn robot_topic_options_that_cannot_work_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let ns = Netns::new("robot-opts");
+    let refused = |args: &[&str], reason: &str| {
+        let o = ns.command(bin("fql_agent")).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(reason), "{args:?}: {err}");
+    };
+    let ck = run.to_str().unwrap();
+    refused(&["--mode", "train", "--joint-states", "/joint_states"], "use it with --mode serve");
+    refused(&["--mode", "train", "--lifecycle", "managed"], "--lifecycle managed is for a serving agent");
+    refused(&["--mode", "train", "--safe-command", "hold"], "--safe-command");
+    refused(&["--mode", "serve", "--checkpoint", ck, "--control-rate", "50"], "go with --joint-states");
+    refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--control-rate=-1"], "--control-rate");
+    refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--state-timeout", "0"], "--state-timeout");
+    refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--odometry", "/odom"], "takes no --odometry");
+    refused(&["--mode", "serve", "--env", "Ant-v4", "--checkpoint", ck, "--joint-states", "/js"], "needs --odometry");
+    refused(&["--mode", "serve", "--env", "Humanoid-v4", "--checkpoint", ck, "--joint-states", "/js"], "no standard state topic carries");
+}

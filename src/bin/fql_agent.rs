@@ -100,10 +100,10 @@ struct Cli {
     /// /fql_agent configure, then activate); auto configures and activates itself at start.
     #[arg(long, value_enum, default_value_t = LifecycleMode::Auto)]
     lifecycle: LifecycleMode,
-    /// What deactivation and a stale state send on the command topic: zero (zero effort on every actuator)
-    /// or hold (the last command again).
-    #[arg(long, value_enum, default_value_t = SafeCommand::Zero)]
-    safe_command: SafeCommand,
+    /// serve: what deactivation and a stale state send on the command topic: zero (zero effort on every
+    /// actuator; the default) or hold (the last command again).
+    #[arg(long, value_enum)]
+    safe_command: Option<SafeCommand>,
     /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
     #[arg(long)]
     json: bool,

@@ -351,8 +351,8 @@ pub struct AgentOptions {
     /// Serve: `managed` starts unconfigured and waits for the lifecycle services; `auto` configures and
     /// activates itself.
     pub lifecycle: LifecycleMode,
-    /// What deactivation and a stale state send on the command topic.
-    pub safe_command: super::robot::SafeCommand,
+    /// Serve: what deactivation and a stale state send on the command topic (none: zero).
+    pub safe_command: Option<super::robot::SafeCommand>,
 }
 
 /// Whether the node waits to be driven through ROS 2's lifecycle.
@@ -399,8 +399,8 @@ impl Diagnosis {
             let st = &robot.input.stats;
             let (refused, stops) = (self.states_refused.since_last(st.states_refused), self.stale_stops.since_last(st.stale_stops));
             r.warn_if(refused > 0, || format!("{refused} state messages refused: {}", robot.input.last_refusal.as_deref().unwrap_or("")));
-            r.warn_if(robot.commander.stopped() && lifecycle == Some(LifecycleState::Active), || format!("stale state: nothing newer than {:.3} s, commanding stopped (safe command sent)", robot.timeout.as_secs_f64()));
-            r.warn_if(stops > 0 && !robot.commander.stopped(), || format!("the state went stale {stops} times (safe command sent each time)"));
+            r.warn_if(robot.stale && lifecycle == Some(LifecycleState::Active), || format!("stale state: nothing newer than {:.3} s, commanding stopped (safe command sent)", robot.timeout.as_secs_f64()));
+            r.warn_if(stops > 0 && !robot.stale, || format!("the state went stale {stops} times (safe command sent each time)"));
             for (key, v) in [("joint_states", st.joint_states), ("odometry", st.odometry), ("states_refused", st.states_refused), ("commands", st.commands),
                              ("stale_stops", st.stale_stops), ("safe_commands", st.safe_commands)] {
                 r.value(key, v);
@@ -425,7 +425,8 @@ impl Diagnosis {
 /// The robot-state side of a serving agent: its newest state, its commands, and their pace.
 struct RobotLoop {
     input: RobotInput,
-    commander: Commander,
+    /// The newest state has gone stale and commanding has stopped, until a fresh one comes.
+    stale: bool,
     timeout: Duration,
     period: Duration,
     /// `--control-rate 0`: one command per joint state; the timer only watches for a stale state.
@@ -441,32 +442,37 @@ enum RobotOut {
 impl RobotLoop {
     /// The command for the newest state, or the safe command once if it is stale (nothing while waiting for
     /// a first state, or without a model).
-    fn act(&mut self, core: &mut AgentCore<'_>, now: Instant) -> Result<Option<RobotOut>> {
+    fn act(&mut self, core: &mut AgentCore<'_>, commander: &mut Commander, now: Instant) -> Result<Option<RobotOut>> {
         match self.input.newest(now, self.timeout) {
             Newest::Fresh { observation, received, stamp } => {
                 let Some(d) = core.act_on_state(&observation)? else { return Ok(None) };
-                if self.commander.stopped() {
+                if self.stale {
                     tracing::info!("the state is fresh again: commanding");
+                    self.stale = false;
                 }
-                self.commander.command(&d.env_action);
+                commander.command(&d.env_action);
                 self.input.stats.commands += 1;
                 Ok(Some(RobotOut::Command { action: d.env_action, q: d.q.map_or(f64::NAN, f64::from), stamp, received }))
             }
-            Newest::Stale(age) => Ok(self.stop_stale(age)),
+            Newest::Stale(age) => Ok(self.stop_stale(commander, age)),
             Newest::Waiting => Ok(None),
         }
     }
 
     /// Event-driven: the safe command once if the state has gone stale.
-    fn check_stale(&mut self, now: Instant) -> Option<RobotOut> {
+    fn check_stale(&mut self, commander: &mut Commander, now: Instant) -> Option<RobotOut> {
         match self.input.newest(now, self.timeout) {
-            Newest::Stale(age) => self.stop_stale(age),
+            Newest::Stale(age) => self.stop_stale(commander, age),
             _ => None,
         }
     }
 
-    fn stop_stale(&mut self, age: Duration) -> Option<RobotOut> {
-        let safe = self.commander.stop()?;
+    fn stop_stale(&mut self, commander: &mut Commander, age: Duration) -> Option<RobotOut> {
+        if self.stale {
+            return None;
+        }
+        self.stale = true;
+        let safe = commander.stop()?;
         self.input.stats.stale_stops += 1;
         self.input.stats.safe_commands += 1;
         tracing::warn!("stale state: nothing new for {:.3} s (timeout {:.3} s); commanding stopped with the safe command", age.as_secs_f64(), self.timeout.as_secs_f64());
@@ -538,6 +544,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let robot_mode = opts.joint_states.is_some();
     anyhow::ensure!(serving || !robot_mode, "--joint-states feeds a serving agent a robot's state: use it with --mode serve");
     anyhow::ensure!(serving || opts.lifecycle == LifecycleMode::Auto, "--lifecycle managed is for a serving agent (--mode serve); a training one runs as started");
+    anyhow::ensure!(serving || opts.safe_command.is_none(), "--safe-command is what a serving agent sends when it stops commanding: use it with --mode serve");
     anyhow::ensure!(robot_mode || (opts.odometry.is_none() && opts.control_rate.is_none() && opts.state_timeout.is_none()),
         "--odometry, --control-rate and --state-timeout go with --joint-states (acting on a robot's own state topics)");
     let robot = if robot_mode {
@@ -554,11 +561,14 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             }
             None => 3 * period,
         };
-        Some(RobotLoop { input: RobotInput::new(observer), commander: Commander::new(opts.safe_command, spec.action_dim), timeout, period, event_driven: rate == 0.0 })
+        Some(RobotLoop { input: RobotInput::new(observer), stale: false, timeout, period, event_driven: rate == 0.0 })
     } else {
         None
     };
     let mut robot = robot;
+    anyhow::ensure!(robot.is_none() || opts.sims.len() <= 1, "--joint-states serves one robot: --sims names several simulators");
+    // What goes out on the command topic, on either input path: commands, and the safe command.
+    let mut commander = Commander::new(opts.safe_command.unwrap_or(super::robot::SafeCommand::Zero), spec.action_dim);
     // A serving agent given --algo serves only that learner's checkpoints.
     let mut rules = ModelRules { spec: spec.clone(), algo: if serving { opts.algo } else { None }, precision: opts.precision };
     let mut follow = None;
@@ -628,7 +638,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         Declared::fixed("control_rate", P::Double(robot.as_ref().map_or(0.0, |r| if r.event_driven { 0.0 } else { 1.0 / r.period.as_secs_f64() })), "serve with joint_states: commands per second on a timer (0: one per joint state)"),
         Declared::fixed("state_timeout", P::Double(robot.as_ref().map_or(0.0, |r| r.timeout.as_secs_f64())), "serve with joint_states: seconds after which the state is too old to act on (commanding stops with the safe command)"),
         Declared::fixed("lifecycle", P::String(format!("{:?}", opts.lifecycle).to_lowercase()), "auto: configures and activates itself; managed: starts unconfigured, driven by the lifecycle services"),
-        Declared::fixed("safe_command", P::String(format!("{:?}", opts.safe_command).to_lowercase()), "what deactivation and a stale state send on the command topic: zero (zero effort) or hold (the last command)"),
+        Declared::fixed("safe_command", P::String(format!("{:?}", opts.safe_command.unwrap_or(super::robot::SafeCommand::Zero)).to_lowercase()), "what deactivation and a stale state send on the command topic: zero (zero effort) or hold (the last command)"),
     ];
     let checkpoint_param = P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default());
     // Serving: `checkpoint` may be set to another checkpoint, which is loaded and checked before the set is
@@ -764,6 +774,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                     match tokio::task::block_in_place(|| crate::on_compute_threads(|| core.on_observation_from(stream, &obs))) {
                         Ok(Some(answer)) => {
                             recorder.write(&sims[stream].action, &answer, answer.header.stamp);
+                            commander.command(&answer.action);
                             if let Some(p) = &command_pub {
                                 let command = Float64MultiArray::vector("actuators", answer.action.clone());
                                 recorder.write(opts.command_topic.as_deref().unwrap_or_default(), &command, answer.header.stamp);
@@ -847,7 +858,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                     match r.input.on_joint_state(&js, now) {
                         Err(e) => warn_once(&mut core.warned, "joint_state", format_args!("refused a joint state: {e}")),
                         Ok(()) if r.event_driven && active => {
-                            if let Some(o) = tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(&mut core, now)))? {
+                            if let Some(o) = tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(&mut core, &mut commander, now)))? {
                                 out.send(&o, &mut recorder, &mut diagnosis.latencies);
                             }
                         }
@@ -876,7 +887,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             _ = control_every.tick(), if robot.is_some() && active => {
                 let r = robot.as_mut().expect("guarded");
                 let now = Instant::now();
-                let o = if r.event_driven { r.check_stale(now) } else { tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(&mut core, now)))? };
+                let o = if r.event_driven { r.check_stale(&mut commander, now) } else { tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(&mut core, &mut commander, now)))? };
                 if let Some(o) = o {
                     out.send(&o, &mut recorder, &mut diagnosis.latencies);
                 }
@@ -904,13 +915,13 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                             Some(ros2_client::ParameterValue::String(p)) if !p.is_empty() => Ok(PathBuf::from(p)),
                             _ => Err(anyhow::anyhow!("no checkpoint to load: give --checkpoint or set the checkpoint parameter")),
                         };
-                        match path.and_then(|p| tokio::task::block_in_place(|| rules.load(&p)).map(|m| (p, m))) {
+                        // A configure after cleanup is a fresh start: only --algo restricts the learner.
+                        let fresh = ModelRules { algo: opts.algo, ..rules.clone() };
+                        match path.and_then(|p| tokio::task::block_in_place(|| fresh.load(&p)).map(|m| (p, m))) {
                             Ok((path, model)) => {
                                 tracing::info!(algo = %model.algo, steps = model.agent.env_steps, "configured: {} loaded", model.generation.display());
                                 follow = if opts.follow { Some(Follow::new(&path, &model.generation)?) } else { None };
-                                if rules.algo.is_none() {
-                                    rules.algo = Some(model.algo);
-                                }
+                                rules.algo = Some(model.algo);
                                 core.load(model.agent);
                                 diagnosis.model_error = None;
                                 Outcome::Success
@@ -929,8 +940,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                     }
                     Transition::Deactivate | Transition::ActiveShutdown => {
                         active = false;
+                        out.send(&RobotOut::Safe(commander.safe_now()), &mut recorder, &mut diagnosis.latencies);
                         if let Some(r) = robot.as_mut() {
-                            out.send(&RobotOut::Safe(r.commander.safe_now()), &mut recorder, &mut diagnosis.latencies);
                             r.input.stats.safe_commands += 1;
                         }
                         if transition == Transition::ActiveShutdown {
