@@ -193,6 +193,40 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_networks() {
     }
 }
 
+/// SIGTERM (a cluster's preemption, `scontrol requeue`) stops a run at the next step with a checkpoint there,
+/// exiting 143 as a process killed by it would; the resumed run ends with the networks, buffer and logs of
+/// one never stopped.
+#[test]
+fn a_run_stopped_by_sigterm_checkpoints_where_it_stands_and_resumes_bit_identically() {
+    use rand::Rng;
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, stopped) = (dir.path().join("whole"), dir.path().join("stopped"));
+    let args = |out: &Path| -> Vec<String> {
+        ["train", "--env", "Hopper-v4", "--seed", "5", "--steps", "500", "--out", out.to_str().unwrap(),
+         "--set", "common.learning_starts=150", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1",
+         "--set", "fql.hidden=64", "--set", "fql.cvae_hidden=64"]
+            .map(String::from).to_vec()
+    };
+    let o = common::fql().args(args(&whole)).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut child = common::fql().args(args(&stopped)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    wait_for_checkpoint(&stopped.join("checkpoint/LATEST"), 200, &mut child);
+    std::thread::sleep(std::time::Duration::from_millis(rand::rng().random_range(0..1000)));
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(143), "{log}");
+    let at: u64 = std::fs::read_to_string(stopped.join("checkpoint/LATEST")).unwrap().trim().trim_start_matches("step-").parse().unwrap();
+    assert!(log.contains(&format!("stopped by SIGTERM at step {at}, checkpointed")), "{log}");
+    assert!((200..500).contains(&at), "stopped at {at}");
+    let o = common::fql().args(["train", "--resume", stopped.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "resume after SIGTERM at {at}: {}", String::from_utf8_lossy(&o.stderr));
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap_or_else(|e| panic!("{}/{f}: {e}", d.display()));
+    for f in ["checkpoint/step-0000000500/model.safetensors", "checkpoint/step-0000000500/replay_buffer.bin", "evaluations.jsonl", "episodes.jsonl"] {
+        assert!(read(&whole, f) == read(&stopped, f), "{f} differs after SIGTERM at {at} and a resume");
+    }
+}
+
 /// `fql bench learn`: a grid of two algorithms × two seeds, one already under way; the grid resumes that one,
 /// starts the others, reports Step / Seed / Final per algorithm with one plot, and a second call trains
 /// nothing more.

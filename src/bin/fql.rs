@@ -266,7 +266,15 @@ fn main() {
     };
     fql::set_compute_threads(threads.unwrap_or(1));
     fql::init_logging();
+    if matches!(cli.command, Command::Train { .. }) {
+        // A signal stops training at the next step with a checkpoint (cluster preemption, Ctrl-C).
+        fql::train::interrupt::install();
+    }
     if let Err(e) = fql::on_compute_threads(|| run(cli)) {
+        if let Some(stopped) = e.downcast_ref::<fql::train::interrupt::Interrupted>() {
+            eprintln!("fql: {stopped}");
+            std::process::exit(stopped.exit_code());
+        }
         eprintln!("fql: error: {}", fql::error_line(&e));
         std::process::exit(1);
     }

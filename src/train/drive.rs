@@ -135,6 +135,10 @@ fn step_task(mut run: Training<'_>, env: &mut dyn Task, mut obs: Vec<f64>, mut r
                 r.status(&run.status(0))?;
             }
         }
+        if let Some(signal) = super::interrupt::requested() {
+            run.checkpoint(Some(env.save_state()))?;
+            return Err(super::interrupt::Interrupted { signal, step: run.trainer.agent.env_steps }.into());
+        }
         if run.checkpoint_due() {
             run.checkpoint(Some(env.save_state()))?;
         }
@@ -150,6 +154,10 @@ fn step_task(mut run: Training<'_>, env: &mut dyn Task, mut obs: Vec<f64>, mut r
 fn gradient_steps(mut run: Training<'_>, on_progress: &mut dyn FnMut(&Progress)) -> Result<RunSummary> {
     while run.trainer.agent.env_steps < run.trainer.info.steps {
         run.gradient_step()?;
+        if let Some(signal) = super::interrupt::requested() {
+            run.checkpoint(None)?;
+            return Err(super::interrupt::Interrupted { signal, step: run.trainer.agent.env_steps }.into());
+        }
         if run.checkpoint_due() {
             run.checkpoint(None)?;
         }

@@ -6,6 +6,7 @@ pub mod config_file;
 pub mod drive;
 pub mod evaluate;
 pub mod grid;
+pub mod interrupt;
 pub mod offline;
 pub mod online_agent;
 pub mod progress;

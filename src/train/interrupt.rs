@@ -1,0 +1,55 @@
+//! Stopping a training run on SIGTERM or SIGINT at the next step boundary, with a checkpoint, so that it
+//! resumes exactly where it stopped: what a cluster's preemption (Slurm's `--signal`, `scontrol requeue`) and
+//! a Ctrl-C need. A second signal while the checkpoint is written ends the process at once.
+
+use std::sync::atomic::{AtomicI32, Ordering};
+
+/// The signal received (0: none).
+static RECEIVED: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn on_signal(signal: libc::c_int) {
+    if RECEIVED.swap(signal, Ordering::SeqCst) != 0 {
+        // Only async-signal-safe calls here.
+        unsafe { libc::_exit(128 + signal) };
+    }
+}
+
+/// From now on SIGTERM and SIGINT ask the running loop to checkpoint and stop (see [`requested`]).
+pub fn install() {
+    unsafe {
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+/// The signal that asked the run to stop, if one did.
+pub fn requested() -> Option<i32> {
+    match RECEIVED.load(Ordering::SeqCst) {
+        0 => None,
+        s => Some(s),
+    }
+}
+
+/// A run stopped by a signal after checkpointing: `--resume` continues it bit-identically.
+#[derive(Debug, thiserror::Error)]
+#[error("stopped by {} at step {step}, checkpointed: --resume continues it", signal_name(*.signal))]
+pub struct Interrupted {
+    pub signal: i32,
+    pub step: u64,
+}
+
+impl Interrupted {
+    /// The exit status a process killed by the signal would have had (128 + signal), as shells and Slurm
+    /// read it.
+    pub fn exit_code(&self) -> i32 {
+        128 + self.signal
+    }
+}
+
+fn signal_name(signal: i32) -> &'static str {
+    match signal {
+        libc::SIGTERM => "SIGTERM",
+        libc::SIGINT => "SIGINT",
+        _ => "a signal",
+    }
+}
