@@ -209,9 +209,53 @@ enum Bench {
         /// Where the grid's runs live (default: the grid's `out`, else ~/.cache/fql/runs/<grid name>).
         #[arg(long, value_name = "DIR")]
         runs: Option<PathBuf>,
-        /// Only show where each run stands (step, steps/s, last evaluation, time to go); train nothing.
+        /// Only show where each run stands (step, steps/s, last evaluation, time to go; with Slurm also queued
+        /// and failed with the reason); train nothing.
         #[arg(long)]
         status: bool,
+        /// Submit the unfinished runs to Slurm as one job array (one task per run, at most --jobs at once) and
+        /// return; each task resumes its run from its checkpoint when requeued or preempted.
+        #[arg(long)]
+        slurm: bool,
+        /// With --slurm: print the batch script, submit nothing.
+        #[arg(long, requires = "slurm")]
+        dry_run: bool,
+        /// Wait until every run of the grid has finished (trained here, by Slurm, or by another process), then
+        /// print the report; exit non-zero if a run failed.
+        #[arg(long, conflicts_with = "status")]
+        wait: bool,
+        /// With --slurm: compute threads per run, and each task's --cpus-per-task.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// With --slurm: sbatch --partition.
+        #[arg(long, requires = "slurm")]
+        partition: Option<String>,
+        /// With --slurm: sbatch --time, the tasks' time limit (e.g. 12:00:00); they checkpoint and requeue
+        /// before it.
+        #[arg(long, requires = "slurm")]
+        time: Option<String>,
+        /// With --slurm: sbatch --account.
+        #[arg(long, requires = "slurm")]
+        account: Option<String>,
+        /// With --slurm: sbatch --qos.
+        #[arg(long, requires = "slurm")]
+        qos: Option<String>,
+        /// With --slurm: sbatch --mem (per task, e.g. 8G).
+        #[arg(long, requires = "slurm")]
+        mem: Option<String>,
+        /// With --slurm: one more sbatch option, written into the batch script (repeatable), e.g.
+        /// --sbatch-arg=--constraint=amx.
+        #[arg(long = "sbatch-arg", value_name = "OPTION", requires = "slurm", allow_hyphen_values = true)]
+        sbatch_args: Vec<String>,
+        /// With --slurm: seconds before the time limit a task is told to checkpoint (--signal=B:TERM@S).
+        #[arg(long, default_value_t = 120, requires = "slurm")]
+        signal_before: u64,
+        /// Seconds between looks at the runs while --wait waits.
+        #[arg(long, default_value_t = 30.0, hide = true)]
+        poll: f64,
+        /// The body of one Slurm array task (the batch script calls it): train run INDEX of the grid.
+        #[arg(long, value_name = "INDEX", hide = true)]
+        slurm_task: Option<usize>,
     },
     /// Seconds to read the transitions of a recording into the replay buffer, for a synthetic recording of
     /// the task's sizes written first (offline training's start-up).
@@ -361,15 +405,36 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
-        Command::Bench { what: Bench::Learn { grid, jobs, runs, status } } => {
-            use fql::train::grid;
+        Command::Bench { what: Bench::Learn { grid, jobs, runs, status, slurm, dry_run, wait, threads, partition, time, account, qos, mem, sbatch_args, signal_before, poll, slurm_task } } => {
+            use fql::train::{grid, slurm as cluster};
             let (g, out) = grid::Grid::load(&grid)?;
             let out = runs.unwrap_or(out);
+            anyhow::ensure!(threads > 0, "--threads takes a positive number");
+            let exe = std::env::current_exe().context("the fql executable")?;
+            if let Some(index) = slurm_task {
+                return cluster::run_task(&exe, &g, &out, index, threads);
+            }
+            if slurm {
+                let opts = cluster::SlurmOptions { jobs, threads, partition, time, account, qos, mem, extra: sbatch_args, signal_before_s: signal_before };
+                if let Some(job) = cluster::submit(&exe, &grid, &g, &out, &opts, dry_run)? {
+                    println!("submitted job {job}: fql bench learn {} --runs {} --status (or --wait)", grid.display(), out.display());
+                }
+                if !wait || dry_run {
+                    return Ok(());
+                }
+            }
+            if wait {
+                return wait_for_grid(&g, &out, std::time::Duration::from_secs_f64(poll.max(0.1)));
+            }
             if status {
                 println!("{} ({} steps per run)", out.display(), g.steps);
                 let statuses = grid::status(&g, &out)?;
-                for s in &statuses {
-                    println!("{}", s.line(g.steps));
+                for (s, (state, reason)) in statuses.iter().zip(grid_states(&out, &statuses)?) {
+                    let line = s.line(g.steps).replacen(s.state_name(), &format!("{state:>8}"), 1);
+                    match reason {
+                        Some(r) => println!("{line}  {r}"),
+                        None => println!("{line}"),
+                    }
                 }
                 let (done, all, left) = grid::remaining(&statuses, g.steps);
                 let left = left.map_or("unknown until every task and algorithm has a rate".into(), |s| {
@@ -379,13 +444,8 @@ fn run(cli: Cli) -> Result<()> {
                 return Ok(());
             }
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let exe = std::env::current_exe().context("the fql executable")?;
             grid::run(&exe, &g, &out, jobs)?;
-            let dirs: Vec<PathBuf> = g.runs(&out)?.into_iter().map(|r| r.dir).collect();
-            let table = report(&dirs, Some(out.clone()))?;
-            write_atomically(&out.join("report.md"), table.as_bytes())?;
-            println!("table: {}", out.join("report.md").display());
-            Ok(())
+            grid_report(&g, &out)
         }
         Command::Bench { what: Bench::OfflineRead { env, transitions } } => {
             let dir = tempfile_dir("fql-bench-offline")?;
@@ -604,6 +664,58 @@ fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The grid's report (report.md and the plots in its directory).
+fn grid_report(g: &fql::train::grid::Grid, out: &std::path::Path) -> Result<()> {
+    let dirs: Vec<PathBuf> = g.runs(out)?.into_iter().map(|r| r.dir).collect();
+    let table = report(&dirs, Some(out.to_path_buf()))?;
+    write_atomically(&out.join("report.md"), table.as_bytes())?;
+    println!("table: {}", out.join("report.md").display());
+    Ok(())
+}
+
+/// Each run's state as a cluster user reads it: done, running, queued (in Slurm's queue), failed (with the
+/// reason, from its task's log), partial or missing.
+fn grid_states(out: &std::path::Path, statuses: &[fql::train::grid::RunStatus]) -> Result<Vec<(String, Option<String>)>> {
+    use fql::train::{grid::RunState, slurm};
+    let submitted = slurm::dir(out).join("submissions.jsonl").is_file();
+    let queued = if submitted { slurm::queued(out)? } else { Default::default() };
+    Ok(statuses
+        .iter()
+        .enumerate()
+        .map(|(i, s)| match (s.state, queued.get(&i)) {
+            (RunState::Done, _) => ("done".into(), None),
+            _ if s.running => ("running".into(), None),
+            (_, Some(q)) if q == "RUNNING" => ("running".into(), None),
+            (_, Some(q)) => ("queued".into(), Some(q.to_lowercase())),
+            _ => match submitted.then(|| slurm::failure(out, i, &s.dir)).flatten() {
+                Some(reason) => ("failed".into(), Some(reason)),
+                None => (s.state_name().into(), None),
+            },
+        })
+        .collect())
+}
+
+/// `--wait`: until no run of the grid is running or queued; then the report, and an error if some run did
+/// not finish.
+fn wait_for_grid(g: &fql::train::grid::Grid, out: &std::path::Path, poll: std::time::Duration) -> Result<()> {
+    use fql::train::grid;
+    loop {
+        let statuses = grid::status(g, out)?;
+        let states = grid_states(out, &statuses)?;
+        if states.iter().all(|(s, _)| s == "done") {
+            println!("every run of {} is done", out.display());
+            return grid_report(g, out);
+        }
+        if !states.iter().any(|(s, _)| s == "running" || s == "queued") {
+            let unfinished: Vec<String> = statuses.iter().zip(&states).filter(|(_, (s, _))| s != "done")
+                .map(|(st, (s, r))| format!("{} {s}{}", st.name(), r.as_ref().map(|r| format!(": {r}")).unwrap_or_default())).collect();
+            grid_report(g, out)?;
+            anyhow::bail!("{} run(s) did not finish: {}", unfinished.len(), unfinished.join("; "));
+        }
+        std::thread::sleep(poll);
+    }
 }
 
 fn bench_ros(id: TaskId, round_trips: usize, warmup: u64, train: u64) -> Result<()> {

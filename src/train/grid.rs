@@ -265,7 +265,7 @@ pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
         lines.show(grid, out, running.iter().map(|(r, _)| r));
         while running.len() < jobs.max(1) {
             let Some(r) = queue.pop() else { break };
-            let child = start(exe, grid, &r)?;
+            let child = start(exe, grid, &r, None)?;
             running.push((r, child));
         }
         std::thread::sleep(Duration::from_millis(200));
@@ -336,7 +336,9 @@ impl ProgressLines {
     }
 }
 
-fn start(exe: &Path, grid: &Grid, r: &GridRun) -> Result<Child> {
+/// Starts `fql train` for one run: resuming it from its checkpoint, else starting it (on `threads` compute
+/// threads, default one), its output appended to `train.log` in its directory.
+pub(crate) fn start(exe: &Path, grid: &Grid, r: &GridRun, threads: Option<usize>) -> Result<Child> {
     std::fs::create_dir_all(&r.dir)?;
     let log = std::fs::OpenOptions::new().create(true).append(true).open(r.dir.join("train.log"))?;
     let mut cmd = Command::new(exe);
@@ -348,6 +350,9 @@ fn start(exe: &Path, grid: &Grid, r: &GridRun) -> Result<Child> {
         cmd.args(["train", "--env", &r.task.to_string(), "--algo", r.algo.name(), "--seed", &r.seed.to_string()])
             .args(["--steps", &grid.steps.to_string(), "--out"])
             .arg(&r.dir);
+        if let Some(t) = threads {
+            cmd.args(["--threads", &t.to_string()]);
+        }
         // A start that never reached a checkpoint has nothing to resume; it is kept beside the new one.
         if !super::run_dir::run_contents(&r.dir).is_empty() {
             cmd.arg("--move-aside");

@@ -12,5 +12,6 @@ pub mod online_agent;
 pub mod progress;
 pub mod report;
 pub mod run_dir;
+pub mod slurm;
 pub mod trainer;
 pub mod training;
