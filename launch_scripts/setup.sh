@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Installs what fql needs on a Debian machine, then builds it. Safe to run again: it only does what is missing.
 #   launch_scripts/setup.sh          system packages, Gymnasium's model files, release build
-#   launch_scripts/setup.sh --test   the same, plus the Python venvs the reference tests compare against:
-#                                    .venv (Gymnasium), .venv-readers (Rerun SDK, mcap, rosbags) and .venv-ros
-#                                    (rclpy, with fql_msgs built from msg/)
+#   launch_scripts/setup.sh --test   the same, plus Slurm (slurm-wlm, for the cluster tests) and the Python
+#                                    venvs the reference tests compare against: .venv (Gymnasium),
+#                                    .venv-readers (Rerun SDK, mcap, rosbags) and .venv-ros (rclpy, with
+#                                    fql_msgs built from msg/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,6 +23,8 @@ as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
 #    it), libclang for bindgen, fontconfig/freetype and a font for the report's plots, iproute2 for the tests'
 #    private network namespaces.
 packages=(libmujoco-dev libdnnl-dev libclang-dev pkg-config libfontconfig1-dev libfreetype-dev fonts-dejavu-core iproute2)
+# The tests' one-node Slurm cluster (fql bench learn --slurm against the real thing).
+[ $want_test = 1 ] && packages+=(slurm-wlm)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -107,8 +107,12 @@ const SETTINGS: [&str; 9] = ["common.learning_starts=150", "common.eval_every=30
 
 fn grid_file(dir: &Path, name: &str, algos: &[&str], seeds: &[u64], steps: u64, out: &Path) -> PathBuf {
     // Each learner's settings only for a grid that has it (a setting no learner of the grid reads is refused).
-    let set: Vec<String> = SETTINGS.iter().filter(|s| algos.iter().any(|a| !s.starts_with("fql.") && !s.starts_with("td3.") || s.starts_with(&format!("{a}."))))
-        .map(|s| format!("{s:?}")).collect();
+    let reads = |s: &str| match s.split_once('.').map(|(section, _)| section) {
+        Some("common") => !s.starts_with("common.learning_starts") || algos.contains(&"fql"),
+        Some(section) => algos.contains(&section),
+        None => false,
+    };
+    let set: Vec<String> = SETTINGS.iter().filter(|s| reads(s)).map(|s| format!("{s:?}")).collect();
     let algos: Vec<String> = algos.iter().map(|a| format!("{a:?}")).collect();
     let seeds: Vec<String> = seeds.iter().map(|s| s.to_string()).collect();
     let path = dir.join(format!("{name}.toml"));
@@ -199,4 +203,36 @@ fn a_requeued_task_resumes_and_ends_bit_identical_to_an_uninterrupted_run() {
     for f in ["evaluations.jsonl", "episodes.jsonl"] {
         assert_eq!(std::fs::read_to_string(run.join(f)).unwrap(), std::fs::read_to_string(local.join(f)).unwrap(), "{f}");
     }
+}
+
+/// A task the node kills outright (as the OOM killer or a failing node would, SIGKILL: no checkpoint, no
+/// requeue) leaves its run failed: `--status` says so with the task named, `--wait` ends non-zero naming the
+/// run, and the run directory is whole (resubmitting continues it from its last checkpoint).
+#[test]
+fn a_task_killed_by_the_node_is_reported_failed_and_resubmitted() {
+    let Some((cluster, _one)) = Cluster::start() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("runs");
+    let grid = grid_file(dir.path(), "killed", &["td3"], &[0], 4000, &out);
+    let printed = ok(cluster.fql().args(["bench", "learn"]).arg(&grid).arg("--slurm").output().unwrap());
+    let job = printed.split("submitted job ").nth(1).unwrap().split(':').next().unwrap().trim().to_string();
+    let run = out.join("Hopper-v4-td3-s0");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !run.join("checkpoint/LATEST").is_file() {
+        assert!(Instant::now() < deadline, "no checkpoint");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let o = Command::new("scancel").args(["--signal=KILL", "--full", &format!("{job}_0")]).env("SLURM_CONF", cluster.conf()).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let waited = cluster.fql().args(["bench", "learn"]).arg(&grid).args(["--wait", "--poll", "1"]).output().unwrap();
+    let err = String::from_utf8_lossy(&waited.stderr);
+    assert!(!waited.status.success() && err.contains("1 run(s) did not finish: Hopper-v4-td3-s0 failed"), "{err}");
+    let status = ok(cluster.fql().args(["bench", "learn"]).arg(&grid).arg("--status").output().unwrap());
+    assert!(status.contains("failed") && status.contains(&format!("{job}_0")), "{status}");
+    // Resubmitted, it resumes from its checkpoint and finishes.
+    ok(cluster.fql().args(["bench", "learn"]).arg(&grid).arg("--slurm").output().unwrap());
+    ok(cluster.fql().args(["bench", "learn"]).arg(&grid).args(["--wait", "--poll", "1"]).output().unwrap());
+    let train_log = std::fs::read_to_string(run.join("train.log")).unwrap();
+    assert!(train_log.contains("resum"), "{train_log}");
+    assert_eq!(std::fs::read_to_string(run.join("checkpoint/LATEST")).unwrap().trim(), "step-0000004000");
 }

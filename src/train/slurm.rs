@@ -239,7 +239,8 @@ pub fn failure(out: &Path, index: usize, run_dir: &Path) -> Option<String> {
     let job = subs.iter().rev().find(|s| s.indices.contains(&index))?;
     let log = log_of(out, &job.job, index);
     let reason = last_error(&log).or_else(|| last_error(&run_dir.join("train.log")));
-    Some(reason.unwrap_or_else(|| format!("its task {}_{index} ended short of the grid's steps (see {})", job.job, log.display())))
+    let reason = reason.unwrap_or_else(|| "it ended short of the grid's steps".into());
+    Some(format!("task {}_{index}: {reason} (log {})", job.job, log.display()))
 }
 
 #[cfg(test)]
