@@ -143,7 +143,7 @@ fn a_grid_runs_as_a_slurm_job_array() {
         assert_eq!(std::fs::read_to_string(out.join(run).join("checkpoint/LATEST")).unwrap().trim(), "step-0000000600", "{run}");
     }
     let script = std::fs::read_to_string(out.join("slurm/submit-0.sbatch")).unwrap();
-    assert!(script.contains("#SBATCH --array=0,1,2,3%2") && script.contains("#SBATCH --time=0:30:00") && script.contains("#SBATCH --requeue"), "{script}");
+    assert!(script.contains("#SBATCH --array=0-3%2") && script.contains("#SBATCH --time=0:30:00") && script.contains("#SBATCH --requeue"), "{script}");
     let status = ok(cluster.fql().args(["bench", "learn"]).arg(&grid).arg("--status").output().unwrap());
     assert!(status.contains("4 of 4 runs done"), "{status}");
     let again = ok(cluster.fql().args(["bench", "learn"]).arg(&grid).arg("--slurm").output().unwrap());

@@ -54,13 +54,13 @@ fn log_of(out: &Path, job: &str, index: usize) -> PathBuf {
 
 /// The batch script of an array over `indices` (of the grid's runs), run by `exe` from `RUNS/slurm/grid.toml`.
 pub fn batch_script(exe: &Path, out: &Path, name: &str, indices: &[usize], opts: &SlurmOptions) -> String {
-    let array: Vec<String> = indices.iter().map(|i| i.to_string()).collect();
+    let array = ranges(indices);
     let cap = opts.jobs.map(|n| format!("%{n}")).unwrap_or_default();
     let mut lines = vec![
         "#!/bin/bash".to_string(),
         format!("# fql bench learn --slurm: one array task per run of {name}; each resumes its run directory if it holds a checkpoint."),
         format!("#SBATCH --job-name=fql-{name}"),
-        format!("#SBATCH --array={}{cap}", array.join(",")),
+        format!("#SBATCH --array={array}{cap}"),
         "#SBATCH --ntasks=1".into(),
         format!("#SBATCH --cpus-per-task={}", opts.threads),
         "#SBATCH --requeue".into(),
@@ -83,6 +83,21 @@ pub fn batch_script(exe: &Path, out: &Path, name: &str, indices: &[usize], opts:
         opts.threads
     ));
     lines.join("\n") + "\n"
+}
+
+/// Array indices as sbatch writes them: runs of consecutive ones as `a-b` (`0-3,5,7-9`).
+fn ranges(indices: &[usize]) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < indices.len() {
+        let mut j = i;
+        while j + 1 < indices.len() && indices[j + 1] == indices[j] + 1 {
+            j += 1;
+        }
+        parts.push(if j > i { format!("{}-{}", indices[i], indices[j]) } else { indices[i].to_string() });
+        i = j + 1;
+    }
+    parts.join(",")
 }
 
 fn shell_quote(s: &str) -> String {
@@ -251,8 +266,9 @@ mod tests {
     fn the_batch_script_asks_for_what_a_requeued_run_needs() {
         let opts = SlurmOptions { jobs: Some(3), threads: 2, partition: Some("gpu".into()), time: Some("2-00:00:00".into()), mem: Some("8G".into()),
                                   extra: vec!["--constraint=amx".into()], signal_before_s: 120, ..Default::default() };
-        let s = batch_script(Path::new("/opt/fql bin/fql"), Path::new("/shared/runs/g"), "paper", &[0, 2, 5], &opts);
-        for line in ["#SBATCH --array=0,2,5%3", "#SBATCH --cpus-per-task=2", "#SBATCH --requeue", "#SBATCH --open-mode=append",
+        assert_eq!(ranges(&[0, 1, 2, 3, 5, 7, 8, 9]), "0-3,5,7-9");
+        let s = batch_script(Path::new("/opt/fql bin/fql"), Path::new("/shared/runs/g"), "paper", &[0, 2, 3, 5], &opts);
+        for line in ["#SBATCH --array=0,2-3,5%3", "#SBATCH --cpus-per-task=2", "#SBATCH --requeue", "#SBATCH --open-mode=append",
                      "#SBATCH --signal=B:TERM@120", "#SBATCH --output=/shared/runs/g/slurm/logs/%A_%a.log", "#SBATCH --partition=gpu",
                      "#SBATCH --time=2-00:00:00", "#SBATCH --mem=8G", "#SBATCH --constraint=amx"] {
             assert!(s.lines().any(|l| l == line), "{line} missing:\n{s}");
