@@ -1,6 +1,6 @@
-//! `fql bench learn --slurm` against the real thing: Debian's Slurm (slurm-wlm 22.05), a one-node cluster the
-//! test starts from a temporary directory (slurmctld and slurmd on 127.0.0.1, ports of its own, no system
-//! path touched) and stops by the pids it started. Skipped, saying so, where Slurm is not installed
+//! `fql bench learn --slurm` against the real thing: Debian's Slurm (slurm-wlm 22.05) with munge, a one-node
+//! cluster the test starts from a temporary directory (munged, slurmctld and slurmd, on 127.0.0.1 and ports of
+//! its own, no system path touched) and stops by the pids it started. Skipped, saying so, where Slurm is not installed
 //! (`launch_scripts/setup.sh --test` installs it).
 
 mod common;
@@ -24,9 +24,9 @@ impl Cluster {
     }
 
     fn start_alone() -> Option<Cluster> {
-        let found = ["slurmctld", "slurmd", "sbatch"].iter().all(|b| Command::new("sh").arg("-c").arg(format!("command -v {b} || test -x /usr/sbin/{b}")).output().is_ok_and(|o| o.status.success()));
+        let found = ["slurmctld", "slurmd", "sbatch", "munged", "mungekey"].iter().all(|b| Command::new("sh").arg("-c").arg(format!("command -v {b} || test -x /usr/sbin/{b}")).output().is_ok_and(|o| o.status.success()));
         if !found {
-            println!("skipped: Slurm is not installed (launch_scripts/setup.sh --test installs slurm-wlm)");
+            println!("skipped: Slurm or munge is not installed (launch_scripts/setup.sh --test installs slurm-wlm, which brings munge)");
             return None;
         }
         let dir = tempfile::Builder::new().prefix("fql-slurm").tempdir().unwrap();
@@ -45,18 +45,30 @@ impl Cluster {
             std::fs::create_dir(dir.path().join(sub)).unwrap();
         }
         let user = String::from_utf8(Command::new("id").arg("-un").output().unwrap().stdout).unwrap().trim().to_string();
+        // munge authenticates the daemons and clients to each other, with a key and socket of this cluster.
+        let (key, socket) = (dir.path().join("munge.key"), dir.path().join("munge.sock"));
+        let o = Command::new("mungekey").arg("-c").arg("-k").arg(&key).output().expect("mungekey (Debian: munge, a dependency of slurm-wlm)");
+        assert!(o.status.success(), "mungekey: {}", String::from_utf8_lossy(&o.stderr));
+        let munged = Command::new("munged").arg("-F").arg(format!("--socket={}", socket.display())).arg(format!("--key-file={}", key.display()))
+            .arg(format!("--pid-file={d}/munged.pid")).arg(format!("--log-file={d}/munged.log")).arg(format!("--seed-file={d}/munged.seed"))
+            .stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().expect("munged");
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !socket.exists() {
+            assert!(Instant::now() < deadline, "munged did not start: {}", std::fs::read_to_string(dir.path().join("munged.log")).unwrap_or_default());
+            std::thread::sleep(Duration::from_millis(50));
+        }
         std::fs::write(dir.path().join("slurm.conf"), format!(
-            "ClusterName=fqltest\nSlurmctldHost={host}(127.0.0.1)\nSlurmctldPort={port}\nSlurmdPort={}\nAuthType=auth/none\nCredType=cred/none\n\
-             AuthInfo=cred_expire=10\nSlurmUser={user}\nStateSaveLocation={d}/state\nSlurmdSpoolDir={d}/spool\nSlurmctldPidFile={d}/slurmctld.pid\n\
+            "ClusterName=fqltest\nSlurmctldHost={host}(127.0.0.1)\nSlurmctldPort={port}\nSlurmdPort={}\nAuthType=auth/munge\nCredType=cred/munge\n\
+             AuthInfo=socket={}/munge.sock,cred_expire=10\nSlurmUser={user}\nStateSaveLocation={d}/state\nSlurmdSpoolDir={d}/spool\nSlurmctldPidFile={d}/slurmctld.pid\n\
              SlurmdPidFile={d}/slurmd.pid\nSlurmctldLogFile={d}/slurmctld.log\nSlurmdLogFile={d}/slurmd.log\nProctrackType=proctrack/linuxproc\n\
              TaskPlugin=task/none\nSelectType=select/cons_tres\nSelectTypeParameters=CR_Core\nReturnToService=2\nMpiDefault=none\n\
              JobAcctGatherType=jobacct_gather/none\nAccountingStorageType=accounting_storage/none\n\
              NodeName={host} NodeAddr=127.0.0.1 CPUs={cpus} RealMemory={mem_mb} State=UNKNOWN\nPartitionName=debug Nodes={host} Default=YES MaxTime=INFINITE State=UP\n",
-            port + 1)).unwrap();
+            port + 1, d)).unwrap();
         let conf = dir.path().join("slurm.conf");
         let spawn = |daemon: &str| Command::new(daemon).arg("-D").arg("-f").arg(&conf).env("SLURM_CONF", &conf)
             .stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
-        let daemons = vec![spawn("slurmctld"), spawn("slurmd")];
+        let daemons = vec![spawn("slurmctld"), spawn("slurmd"), munged];
         let cluster = Cluster { dir, daemons };
         let deadline = Instant::now() + Duration::from_secs(30);
         while cluster.slurm("sinfo", &["-h", "-o", "%T"]).trim() != "idle" {
