@@ -47,6 +47,22 @@ pub enum TcMode {
     Off,
 }
 
+/// The total-correlation discriminator over `[z, s̄]` pairs (algorithm §5 step 2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DiscriminatorKind {
+    /// `σ(Linear(4D → 1))`, as the spec and the authors' code have it.
+    #[default]
+    Linear,
+    /// An extension beyond the paper: a ReLU MLP over the pair (`discriminator_hidden` wide), which can tell
+    /// joint from swapped pairs where no linear function can.
+    Mlp,
+}
+
+fn default_discriminator_hidden() -> Vec<usize> {
+    vec![64, 64]
+}
+
 /// Settings every learner shares: replay, exploration, evaluation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -82,6 +98,12 @@ pub struct FqlConfig {
     pub target_candidates: usize,
     pub background: Background,
     pub tc: TcMode,
+    /// `linear` (the spec) or `mlp` (an extension).
+    #[serde(default)]
+    pub discriminator: DiscriminatorKind,
+    /// The MLP discriminator's hidden layer widths.
+    #[serde(default = "default_discriminator_hidden")]
+    pub discriminator_hidden: Vec<usize>,
     pub hidden: usize,
     pub cvae_hidden: usize,
     pub latent_per_action_dim: usize,
@@ -125,6 +147,9 @@ impl FqlConfig {
         at_least("fql.hidden", self.hidden, 1)?;
         at_least("fql.cvae_hidden", self.cvae_hidden, 1)?;
         at_least("fql.latent_per_action_dim", self.latent_per_action_dim, 1)?;
+        if self.discriminator == DiscriminatorKind::Mlp && (self.discriminator_hidden.is_empty() || self.discriminator_hidden.contains(&0)) {
+            return Err(invalid("fql.discriminator_hidden", "the MLP discriminator needs at least one hidden layer, each of positive width"));
+        }
         Ok(())
     }
 }

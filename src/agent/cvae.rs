@@ -329,30 +329,41 @@ pub fn normal(rng: &mut impl Rng, len: usize) -> Vec<f32> {
     (0..len).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
 }
 
-/// `σ(Linear(4D → 1))` over `[z, s̄]` pairs: tells a sample's own pair from a pair mixed across samples.
+/// `σ(net([z, s̄]))` over `[z, s̄]` pairs: tells a sample's own pair from a pair mixed across samples. `net`
+/// is the spec's `Linear(4D → 1)` or, as an extension, a small ReLU MLP: no linear function of a pair can
+/// tell joint pairs from swapped ones (they have the same marginals, hence the same mean), a non-linear one
+/// can (FactorVAE's total-correlation discriminator is an MLP).
 pub struct Discriminator {
-    pub linear: Linear,
+    pub net: Mlp,
 }
 
 impl Discriminator {
+    /// The spec's linear discriminator (parameters `discriminator.weight`, `discriminator.bias`).
     pub fn new<R: Rng>(init: &mut ParamInit<'_, R>, latent: usize) -> Result<Self> {
-        Ok(Discriminator { linear: Linear::new(init, "discriminator", 2 * latent, 1, true)? })
+        let linear = Linear::new(init, "discriminator", 2 * latent, 1, true)?;
+        Ok(Discriminator { net: Mlp { layers: vec![linear], output: OutputActivation::Identity } })
     }
 
-    /// The logits of `pairs`, kept for the backward, and per row `σ`, `σ` clamped to `[PROB_EPS, 1 - PROB_EPS]`
+    /// An MLP discriminator `4D → hidden… → 1` with ReLU between layers (`discriminator.l0`, …).
+    pub fn mlp<R: Rng>(init: &mut ParamInit<'_, R>, latent: usize, hidden: &[usize]) -> Result<Self> {
+        let sizes: Vec<usize> = std::iter::once(2 * latent).chain(hidden.iter().copied()).chain([1]).collect();
+        Ok(Discriminator { net: Mlp::new(init, "discriminator", &sizes, true, OutputActivation::Identity)? })
+    }
+
+    /// The forward of `pairs`, kept for the backward, and per row `σ`, `σ` clamped to `[PROB_EPS, 1 - PROB_EPS]`
     /// and whether it was inside (the clamp passes no gradient).
-    fn forward(&self, pairs: &[f32]) -> Result<(LayerTrace, Vec<(f32, f32, bool)>)> {
-        let rows = pairs.len() / self.linear.inputs();
-        let logits = self.linear.forward_traced(pairs, rows, Act::Identity)?;
-        let probs = logits
-            .y
+    fn forward(&self, pairs: &[f32]) -> Result<(MlpTrace, Vec<(f32, f32, bool)>)> {
+        let rows = pairs.len() / self.net.layers[0].inputs();
+        let trace = self.net.forward_traced(pairs.to_vec(), rows)?;
+        let probs = trace
+            .output()
             .iter()
             .map(|l| {
                 let s = 1.0 / (1.0 + (-l).exp());
                 (s, s.clamp(PROB_EPS, 1.0 - PROB_EPS), PROB_EPS < s && s < 1.0 - PROB_EPS)
             })
             .collect();
-        Ok((logits, probs))
+        Ok((trace, probs))
     }
 
     /// `-mean log D(pos) - mean log(1 - D(neg))` on constant pairs, and its gradients (the discriminator's
@@ -361,13 +372,13 @@ impl Discriminator {
         let mut grads = Grads::new();
         let mut total = 0.0f32;
         for (pairs, positive) in [(pos, true), (neg, false)] {
-            let (logits, probs) = self.forward(pairs)?;
+            let (trace, probs) = self.forward(pairs)?;
             let rows = probs.len().max(1) as f32;
             let sum: f64 = probs.iter().map(|&(_, p, _)| if positive { p.ln() } else { (1.0 - p).ln() } as f64).sum();
             // d(-log σ)/dl = -(1 - σ), d(-log(1 - σ))/dl = σ.
             let d = probs.iter().map(|&(s, _, inside)| if !inside { 0.0 } else if positive { -(1.0 - s) / rows } else { s / rows }).collect();
             total -= (sum / rows as f64) as f32;
-            self.linear.backward_traced(pairs, &logits, d, Some(&mut grads), false)?;
+            self.net.backward_traced(&trace, d, Some(&mut grads), false)?;
         }
         Ok((total, grads))
     }
@@ -375,17 +386,22 @@ impl Discriminator {
     /// `TC = mean log(D(pos) / (1 - D(pos)))` through the frozen weights, and its gradient with respect to the
     /// pairs.
     pub fn total_correlation(&self, pos: &[f32]) -> Result<(f32, Vec<f32>)> {
-        let (logits, probs) = self.forward(pos)?;
+        let (trace, probs) = self.forward(pos)?;
         let rows = probs.len().max(1) as f32;
         let sum: f64 = probs.iter().map(|&(_, p, _)| (p.ln() - (1.0 - p).ln()) as f64).sum();
         // log σ - log(1 - σ) is the logit itself: its gradient is 1.
         let d = probs.iter().map(|&(_, _, inside)| if inside { 1.0 / rows } else { 0.0 }).collect();
-        let d_pos = self.linear.backward_traced(pos, &logits, d, None, true)?.expect("asked for");
+        let d_pos = self.net.backward_traced(&trace, d, None, true)?.expect("asked for");
         Ok(((sum / rows as f64) as f32, d_pos))
     }
 
     pub fn vars(&self) -> Vec<candle_core::Var> {
-        self.linear.vars()
+        self.net.vars()
+    }
+
+    /// The probability it gives each pair (`pairs.len() / 4D` rows) that it is a sample's own.
+    pub fn probabilities(&self, pairs: &[f32]) -> Result<Vec<f32>> {
+        Ok(self.forward(pairs)?.1.into_iter().map(|(s, _, _)| s).collect())
     }
 }
 
@@ -433,7 +449,7 @@ mod tests {
             let half = n / 2;
             let zt = z.narrow(0, 0, n).unwrap();
             let pos = Tensor::cat(&[&zt.narrow(0, 0, 2 * half).unwrap(), &sal.narrow(0, 0, 2 * half).unwrap()], 1).unwrap();
-            let logit = disc.linear.forward_frozen(&pos).unwrap();
+            let logit = disc.net.forward_frozen(&pos).unwrap();
             let p = candle_nn::ops::sigmoid(&logit).unwrap().clamp(PROB_EPS, 1.0 - PROB_EPS).unwrap();
             let tc = (p.log().unwrap() - (1.0 - &p).unwrap().log().unwrap()).unwrap().mean_all().unwrap();
             total = (total + tc).unwrap();
@@ -456,13 +472,21 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
         let cvae = ContrastiveVae::new(&mut init, obs, act, hidden, latent).unwrap();
-        let disc = Discriminator::new(&mut init, latent).unwrap();
+        let linear = Discriminator::new(&mut init, latent).unwrap();
+        let mlp = Discriminator::mlp(&mut init, latent, &[16, 12]).unwrap();
+        for disc in [&linear, &mlp] {
+            check_cvae_and_discriminator(&cvae, disc, &mut rng, obs, act, latent, n, nb);
+        }
+    }
+
+    fn check_cvae_and_discriminator(cvae: &ContrastiveVae, disc: &Discriminator, rng: &mut rand_chacha::ChaCha8Rng, obs: usize, act: usize, latent: usize, n: usize, nb: usize) {
+        let layers = disc.net.layers.len();
         let uniform = |rng: &mut rand_chacha::ChaCha8Rng, len: usize| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
-        let (s, a, s_b, v) = (uniform(&mut rng, n * obs), uniform(&mut rng, n * act), uniform(&mut rng, nb * obs), uniform(&mut rng, nb * act));
+        let (s, a, s_b, v) = (uniform(rng, n * obs), uniform(rng, n * act), uniform(rng, nb * obs), uniform(rng, nb * act));
         for (beta, tc) in [(5.0f32, true), (0.5, false)] {
-            let noise = [normal(&mut rng, n * latent), normal(&mut rng, n * latent), normal(&mut rng, nb * latent)];
+            let noise = [normal(rng, n * latent), normal(rng, n * latent), normal(rng, nb * latent)];
             let batch = CvaeBatch { s: &s, a: &a, s_b: &s_b, v: &v, noise: noise.clone() };
-            let (want, reference) = reference(&cvae, &disc, &batch, beta as f64, tc);
+            let (want, reference) = reference(cvae, disc, &batch, beta as f64, tc);
             let mut f = cvae.forward(batch).unwrap();
             let mut total = f.loss(&a, &v, beta).total;
             if tc {
@@ -474,20 +498,58 @@ mod tests {
             assert!((total - want).abs() <= 1e-4 * want.abs().max(1.0), "loss {total} vs {want}");
             let grads = cvae.backward(f).unwrap();
             for (i, var) in cvae.vars().iter().enumerate() {
-                close(grads.get(var).unwrap(), reference.get(var.as_tensor()).unwrap(), &format!("β {beta}, tc {tc}: cVAE parameter {i}"));
+                close(grads.get(var).unwrap(), reference.get(var.as_tensor()).unwrap(), &format!("{layers}-layer discriminator, β {beta}, tc {tc}: cVAE parameter {i}"));
             }
             assert!(disc.vars().iter().all(|v| grads.get(v).is_none() && reference.get(v.as_tensor()).is_none()), "frozen discriminator");
         }
 
-        let (pos, neg) = (uniform(&mut rng, 8 * 2 * latent), uniform(&mut rng, 8 * 2 * latent));
+        let (pos, neg) = (uniform(rng, 8 * 2 * latent), uniform(rng, 8 * 2 * latent));
         let (value, grads) = disc.loss(&pos, &neg).unwrap();
         let t = |v: &[f32]| Tensor::from_slice(v, (8, 2 * latent), &Device::Cpu).unwrap();
-        let prob = |x: &Tensor| candle_nn::ops::sigmoid(&disc.linear.forward(x).unwrap()).unwrap().clamp(PROB_EPS, 1.0 - PROB_EPS).unwrap();
+        let prob = |x: &Tensor| candle_nn::ops::sigmoid(&disc.net.forward(x).unwrap()).unwrap().clamp(PROB_EPS, 1.0 - PROB_EPS).unwrap();
         let want = (prob(&t(&pos)).log().unwrap().mean_all().unwrap().neg().unwrap() - (1.0 - prob(&t(&neg))).unwrap().log().unwrap().mean_all().unwrap()).unwrap();
         assert!((value - want.to_scalar::<f32>().unwrap()).abs() < 1e-5);
         let reference = want.backward().unwrap();
         for var in disc.vars() {
-            close(grads.get(&var).unwrap(), reference.get(var.as_tensor()).unwrap(), "discriminator");
+            close(grads.get(&var).unwrap(), reference.get(var.as_tensor()).unwrap(), &format!("{layers}-layer discriminator"));
         }
+    }
+
+    /// Pairs whose halves are equal (`s̄ = z`) against the same halves mixed across samples: the same marginals,
+    /// so the same mean. After the same training, the linear discriminator stays at chance (loss 2 ln 2) on
+    /// held-out pairs; the MLP tells them apart.
+    #[test]
+    fn an_mlp_discriminator_separates_dependent_pairs_that_a_linear_one_cannot() {
+        let latent = 2;
+        let map = VarMap::new();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
+        let linear = Discriminator::new(&mut init, latent).unwrap();
+        let mlp = Discriminator::mlp(&mut init, latent, &[32, 32]).unwrap();
+        let pairs = |rng: &mut rand_chacha::ChaCha8Rng, n: usize| -> (Vec<f32>, Vec<f32>) {
+            let z = normal(rng, n * latent);
+            let other = normal(rng, n * latent);
+            let pos: Vec<f32> = (0..n).flat_map(|i| [&z[i * latent..(i + 1) * latent], &z[i * latent..(i + 1) * latent]].concat()).collect();
+            let neg: Vec<f32> = (0..n).flat_map(|i| [&z[i * latent..(i + 1) * latent], &other[i * latent..(i + 1) * latent]].concat()).collect();
+            (pos, neg)
+        };
+        let mut results = Vec::new();
+        for disc in [&linear, &mlp] {
+            let mut opt = crate::agent::nets::Adam::new(disc.vars(), 1e-3).unwrap();
+            for _ in 0..1500 {
+                let (pos, neg) = pairs(&mut rng, 128);
+                let (_, grads) = disc.loss(&pos, &neg).unwrap();
+                opt.step_grads(&grads).unwrap();
+            }
+            let (pos, neg) = pairs(&mut rng, 2000);
+            let (loss, _) = disc.loss(&pos, &neg).unwrap();
+            let right = disc.probabilities(&pos).unwrap().iter().filter(|&&p| p > 0.5).count()
+                + disc.probabilities(&neg).unwrap().iter().filter(|&&p| p < 0.5).count();
+            results.push((loss, right as f32 / 4000.0));
+        }
+        let chance = 2.0 * std::f32::consts::LN_2;
+        let ((linear_loss, linear_acc), (mlp_loss, mlp_acc)) = (results[0], results[1]);
+        assert!((linear_loss - chance).abs() < 0.05 && (linear_acc - 0.5).abs() < 0.05, "linear: loss {linear_loss}, accuracy {linear_acc}");
+        assert!(mlp_loss < 0.6 * chance && mlp_acc > 0.85, "mlp: loss {mlp_loss}, accuracy {mlp_acc}");
     }
 }

@@ -6,7 +6,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::config::{Background, CommonConfig, FqlConfig, TcMode};
+use super::config::{Background, CommonConfig, DiscriminatorKind, FqlConfig, TcMode};
 use super::backprop::{actor_ascent, regress};
 use super::cvae::{normal, ContrastiveVae, CvaeBatch, Discriminator};
 use super::nets::{argmax, argmin, copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
@@ -103,7 +103,10 @@ impl Fql {
         let actor = Mlp::new(&mut init, "actor", &actor_sizes, true, OutputActivation::Tanh)?;
         let actor_target = Mlp::new(&mut init, "actor_target", &actor_sizes, true, OutputActivation::Tanh)?;
         let cvae = ContrastiveVae::new(&mut init, obs_dim, act_dim, cfg.cvae_hidden, latent)?;
-        let discriminator = Discriminator::new(&mut init, latent)?;
+        let discriminator = match cfg.discriminator {
+            DiscriminatorKind::Linear => Discriminator::new(&mut init, latent)?,
+            DiscriminatorKind::Mlp => Discriminator::mlp(&mut init, latent, &cfg.discriminator_hidden)?,
+        };
         copy_into(&critic_target.vars(), &critic.vars())?;
         copy_into(&actor_target.vars(), &actor.vars())?;
         Ok(Fql {
@@ -398,7 +401,7 @@ mod tests {
         assert!(f.cvae.vars().len() == 11, "8 encoder + 3 decoder weight matrices, no bias vector");
         let names: Vec<String> = f.p.named().into_iter().map(|(n, _)| n).collect();
         assert!(names.iter().filter(|n| n.starts_with("cvae.")).all(|n| n.ends_with(".weight")), "{names:?}");
-        assert_eq!(shapes(&Mlp { layers: vec![f.discriminator.linear.clone()], output: OutputActivation::Identity }), [(4 * d, 1, true)], "Linear(4D -> 1)");
+        assert_eq!(shapes(&f.discriminator.net), [(4 * d, 1, true)], "Linear(4D -> 1)");
     }
 
     #[test]
