@@ -90,6 +90,14 @@ pub struct FqlConfig {
     pub cvae_lr: f64,
     pub discriminator_lr: f64,
     pub beta: f64,
+    /// An extension beyond the paper (0: the spec): training steps over which β rises linearly from 0 to
+    /// `beta` (KL annealing).
+    #[serde(default)]
+    pub beta_warmup: usize,
+    /// An extension beyond the paper (0: the spec): a floor, in nats per latent dimension, below which a
+    /// dimension's batch-mean KL is charged the floor and passes no gradient ("free bits").
+    #[serde(default)]
+    pub kl_free_bits: f64,
     pub tau: f64,
     pub policy_delay: usize,
     /// cVAE samples refined and ranked per action (`m`).
@@ -134,12 +142,22 @@ pub struct Td3Config {
 }
 
 impl FqlConfig {
+    /// β at training step `step` (0-based): `beta` itself unless a warm-up is set.
+    pub fn beta_at(&self, step: u64) -> f64 {
+        if self.beta_warmup == 0 {
+            self.beta
+        } else {
+            self.beta * (step as f64 / self.beta_warmup as f64).min(1.0)
+        }
+    }
+
     fn validate(&self) -> Result<(), ConfigError> {
         for (key, lr) in [("fql.critic_lr", self.critic_lr), ("fql.actor_lr", self.actor_lr), ("fql.cvae_lr", self.cvae_lr),
                           ("fql.discriminator_lr", self.discriminator_lr)] {
             in_range(key, lr, 0.0, 1.0, false)?;
         }
         in_range("fql.beta", self.beta, 0.0, 1e6, true)?;
+        in_range("fql.kl_free_bits", self.kl_free_bits, 0.0, 100.0, true)?;
         in_range("fql.tau", self.tau, 0.0, 1.0, false)?;
         at_least("fql.policy_delay", self.policy_delay, 1)?;
         at_least("fql.candidates", self.candidates, 1)?;
@@ -495,7 +513,17 @@ mod tests {
             assert_eq!((c.fql.candidates, c.fql.target_candidates), (128, 16));
             assert_eq!((c.fql.actor_lr, c.fql.cvae_lr), (3e-4, 1e-3));
             assert_eq!((c.fql.background, c.fql.tc), (Background::Critic, TcMode::Grad));
+            assert_eq!((c.fql.discriminator, c.fql.beta_warmup, c.fql.kl_free_bits), (DiscriminatorKind::Linear, 0, 0.0), "the extensions are off");
         }
+    }
+
+    #[test]
+    fn a_beta_warmup_rises_linearly_then_holds() {
+        let mut c = Config::for_task(TaskId::Hopper).fql;
+        assert_eq!((c.beta_at(0), c.beta_at(1_000_000)), (5.0, 5.0));
+        c.beta_warmup = 1000;
+        assert_eq!([0, 250, 1000, 5000].map(|t| c.beta_at(t)), [0.0, 1.25, 5.0, 5.0]);
+        assert!(error_of(default_text(TaskId::Hopper), &["fql.kl_free_bits=-0.1"]).contains("fql.kl_free_bits"));
     }
 
     #[test]

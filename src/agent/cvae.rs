@@ -116,20 +116,50 @@ impl Encoder {
     }
 }
 
-/// `KL(N(μ, σ²) ‖ N(0, 1))` summed over latent dimensions and averaged over `len` rows from `start`; adds
-/// `scale` times its gradient into `d`.
-pub fn kl_to_standard_normal(e: &Encoded, start: usize, len: usize, scale: f32, d: &mut LatentGrads) -> f32 {
-    let range = start * e.latent..(start + len) * e.latent;
-    let per_row = scale / len.max(1) as f32;
-    let mut total = 0.0f64;
-    for j in range {
+/// One KL term of step 2: its value, and what the loss charges for it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Kl {
+    /// `KL(N(μ, σ²) ‖ N(0, 1))` summed over latent dimensions and averaged over rows.
+    pub value: f32,
+    /// `Σ_j max(KL_j, λ)` with `KL_j` dimension `j`'s batch mean and `λ` the free-bits floor: the value itself
+    /// when `λ = 0` (the spec).
+    pub charged: f32,
+}
+
+/// The KL term of `len` rows from `start`, with a per-dimension floor of `free_bits` nats ("free bits",
+/// Kingma et al. 2016): a dimension whose batch-mean KL is below the floor is charged the floor and gets no
+/// gradient, so the encoder may keep that much information per dimension at no cost. Adds `scale` times the
+/// charged term's gradient into `d`.
+pub fn kl_to_standard_normal(e: &Encoded, start: usize, len: usize, scale: f32, free_bits: f32, d: &mut LatentGrads) -> Kl {
+    let (latent, rows) = (e.latent, len.max(1));
+    let range = start * latent..(start + len) * latent;
+    let term = |j: usize| {
         let (m, ls) = (e.mean.y[j], e.log_std[j]);
-        let var = (2.0 * ls).exp();
-        total += 0.5 * (var + m * m - 1.0 - 2.0 * ls) as f64;
-        d.mean[j] += per_row * m;
-        d.log_std[j] += per_row * (var - 1.0);
+        0.5 * ((2.0 * ls).exp() + m * m - 1.0 - 2.0 * ls)
+    };
+    let total: f64 = range.clone().map(|j| term(j) as f64).sum::<f64>() / rows as f64;
+    let mut charged = total;
+    // Which dimensions pass their gradient: all of them without a floor.
+    let mut open = vec![true; latent];
+    if free_bits > 0.0 {
+        let mut per_dim = vec![0.0f64; latent];
+        for j in range.clone() {
+            per_dim[j % latent] += term(j) as f64 / rows as f64;
+        }
+        charged = per_dim.iter().map(|&k| k.max(free_bits as f64)).sum();
+        for (open, &k) in open.iter_mut().zip(&per_dim) {
+            *open = k > free_bits as f64;
+        }
     }
-    (total / len.max(1) as f64) as f32
+    let per_row = scale / rows as f32;
+    for j in range {
+        if open[j % latent] {
+            let (m, ls) = (e.mean.y[j], e.log_std[j]);
+            d.mean[j] += per_row * m;
+            d.log_std[j] += per_row * ((2.0 * ls).exp() - 1.0);
+        }
+    }
+    Kl { value: total as f32, charged: charged as f32 }
 }
 
 pub struct ContrastiveVae {
@@ -257,8 +287,9 @@ impl ContrastiveVae {
 
 impl CvaeForward {
     /// `rec_t + rec_b + β·(KL_s + KL_z,t + KL_z,b)`, each reconstruction the squared error summed over action
-    /// dimensions and averaged over rows (`mse · D`); keeps their gradients for the backward.
-    pub fn loss(&mut self, a: &[f32], v: &[f32], beta: f32) -> CvaeLosses {
+    /// dimensions and averaged over rows (`mse · D`), each KL term as charged with a per-dimension floor of
+    /// `free_bits` nats (0: the spec); keeps their gradients for the backward.
+    pub fn loss(&mut self, a: &[f32], v: &[f32], beta: f32, free_bits: f32) -> CvaeLosses {
         let (n, nb) = (self.n, self.nb);
         let recon = self.recon.output();
         let d = recon.len() / (n + nb).max(1);
@@ -276,11 +307,18 @@ impl CvaeForward {
         let recon_target = squared(0, n, a);
         let recon_background = squared(n, nb, v);
         self.d_recon = d_recon;
-        let kl_salient = kl_to_standard_normal(&self.salient, 0, n, beta, &mut self.d_salient);
-        let kl_irrelevant_target = kl_to_standard_normal(&self.irrelevant, 0, n, beta, &mut self.d_irrelevant);
-        let kl_irrelevant_background = kl_to_standard_normal(&self.irrelevant, n, nb, beta, &mut self.d_irrelevant);
-        let total = recon_target + recon_background + beta * (kl_salient + kl_irrelevant_target + kl_irrelevant_background);
-        CvaeLosses { total, recon_target, recon_background, kl_salient, kl_irrelevant_target, kl_irrelevant_background }
+        let kl_salient = kl_to_standard_normal(&self.salient, 0, n, beta, free_bits, &mut self.d_salient);
+        let kl_irrelevant_target = kl_to_standard_normal(&self.irrelevant, 0, n, beta, free_bits, &mut self.d_irrelevant);
+        let kl_irrelevant_background = kl_to_standard_normal(&self.irrelevant, n, nb, beta, free_bits, &mut self.d_irrelevant);
+        let total = recon_target + recon_background + beta * (kl_salient.charged + kl_irrelevant_target.charged + kl_irrelevant_background.charged);
+        CvaeLosses {
+            total,
+            recon_target,
+            recon_background,
+            kl_salient: kl_salient.value,
+            kl_irrelevant_target: kl_irrelevant_target.value,
+            kl_irrelevant_background: kl_irrelevant_background.value,
+        }
     }
 
     /// Positive pairs `[z, s̄]` of the same target row and negative pairs across the batch's two halves
@@ -329,6 +367,13 @@ pub fn normal(rng: &mut impl Rng, len: usize) -> Vec<f32> {
     (0..len).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
 }
 
+/// The discriminator's loss on a batch of pairs, its accuracy there, and its gradients.
+pub struct DiscriminatorLoss {
+    pub loss: f32,
+    pub accuracy: f32,
+    pub grads: Grads,
+}
+
 /// `σ(net([z, s̄]))` over `[z, s̄]` pairs: tells a sample's own pair from a pair mixed across samples. `net`
 /// is the spec's `Linear(4D → 1)` or, as an extension, a small ReLU MLP: no linear function of a pair can
 /// tell joint pairs from swapped ones (they have the same marginals, hence the same mean), a non-linear one
@@ -366,21 +411,24 @@ impl Discriminator {
         Ok((trace, probs))
     }
 
-    /// `-mean log D(pos) - mean log(1 - D(neg))` on constant pairs, and its gradients (the discriminator's
-    /// only).
-    pub fn loss(&self, pos: &[f32], neg: &[f32]) -> Result<(f32, Grads)> {
+    /// `-mean log D(pos) - mean log(1 - D(neg))` on constant pairs, its gradients (the discriminator's only),
+    /// and the share of pairs it classifies right. Computed before the update these pairs train it on, they
+    /// measure it on pairs it has not seen.
+    pub fn loss(&self, pos: &[f32], neg: &[f32]) -> Result<DiscriminatorLoss> {
         let mut grads = Grads::new();
-        let mut total = 0.0f32;
+        let (mut total, mut right, mut pairs_seen) = (0.0f32, 0usize, 0usize);
         for (pairs, positive) in [(pos, true), (neg, false)] {
             let (trace, probs) = self.forward(pairs)?;
             let rows = probs.len().max(1) as f32;
             let sum: f64 = probs.iter().map(|&(_, p, _)| if positive { p.ln() } else { (1.0 - p).ln() } as f64).sum();
+            right += probs.iter().filter(|&&(s, _, _)| (s > 0.5) == positive).count();
+            pairs_seen += probs.len();
             // d(-log σ)/dl = -(1 - σ), d(-log(1 - σ))/dl = σ.
             let d = probs.iter().map(|&(s, _, inside)| if !inside { 0.0 } else if positive { -(1.0 - s) / rows } else { s / rows }).collect();
             total -= (sum / rows as f64) as f32;
             self.net.backward_traced(&trace, d, Some(&mut grads), false)?;
         }
-        Ok((total, grads))
+        Ok(DiscriminatorLoss { loss: total, accuracy: right as f32 / pairs_seen.max(1) as f32, grads })
     }
 
     /// `TC = mean log(D(pos) / (1 - D(pos)))` through the frozen weights, and its gradient with respect to the
@@ -415,7 +463,7 @@ mod tests {
 
     /// Step 2's loss written with candle's ops and differentiated by its autograd: the reference the
     /// hand-written backward must match.
-    fn reference(cvae: &ContrastiveVae, disc: &Discriminator, b: &CvaeBatch, beta: f64, tc: bool) -> (f32, candle_core::backprop::GradStore) {
+    fn reference(cvae: &ContrastiveVae, disc: &Discriminator, b: &CvaeBatch, beta: f64, free_bits: f64, tc: bool) -> (f32, candle_core::backprop::GradStore) {
         let dev = Device::Cpu;
         let act = cvae.decoder.layers.last().unwrap().outputs();
         let (n, nb, l) = (b.a.len() / act, b.v.len() / act, cvae.latent);
@@ -428,9 +476,11 @@ mod tests {
             let sample = (&mean + (log_std.exp().unwrap() * noise).unwrap()).unwrap();
             (sample, mean, log_std)
         };
+        // Per dimension: the batch mean of its KL, floored at the free bits.
         let kl = |mean: &Tensor, log_std: &Tensor| {
             let two = (log_std * 2.0).unwrap();
-            ((((two.exp().unwrap() + mean.sqr().unwrap()).unwrap() - 1.0).unwrap() - two).unwrap().sum(D::Minus1).unwrap() * 0.5).unwrap().mean_all().unwrap()
+            let per_dim = (((((two.exp().unwrap() + mean.sqr().unwrap()).unwrap() - 1.0).unwrap() - two).unwrap() * 0.5).unwrap().mean(0)).unwrap();
+            per_dim.maximum(free_bits).unwrap().sum_all().unwrap()
         };
         let target = Tensor::cat(&[&s, &a], 1).unwrap();
         let (sal, sal_m, sal_ls) = encode(&cvae.salient, &target, &t(&b.noise[0], n));
@@ -483,12 +533,26 @@ mod tests {
         let layers = disc.net.layers.len();
         let uniform = |rng: &mut rand_chacha::ChaCha8Rng, len: usize| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
         let (s, a, s_b, v) = (uniform(rng, n * obs), uniform(rng, n * act), uniform(rng, nb * obs), uniform(rng, nb * act));
-        for (beta, tc) in [(5.0f32, true), (0.5, false)] {
+        // The third case floors the KL terms at the salient latent's median dimension, so that some dimensions
+        // pass their gradient and some do not.
+        for (beta, floored, tc) in [(5.0f32, false, true), (0.5, false, false), (2.0, true, true)] {
             let noise = [normal(rng, n * latent), normal(rng, n * latent), normal(rng, nb * latent)];
-            let batch = CvaeBatch { s: &s, a: &a, s_b: &s_b, v: &v, noise: noise.clone() };
-            let (want, reference) = reference(cvae, disc, &batch, beta as f64, tc);
-            let mut f = cvae.forward(batch).unwrap();
-            let mut total = f.loss(&a, &v, beta).total;
+            let batch = || CvaeBatch { s: &s, a: &a, s_b: &s_b, v: &v, noise: noise.clone() };
+            let mut f = cvae.forward(batch()).unwrap();
+            let free_bits = if floored {
+                let e = &f.salient;
+                let mut per_dim: Vec<f32> = (0..latent)
+                    .map(|j| (0..n).map(|i| { let (m, ls) = (e.mean()[i * latent + j], e.log_std[i * latent + j]); 0.5 * ((2.0 * ls).exp() + m * m - 1.0 - 2.0 * ls) }).sum::<f32>() / n as f32)
+                    .collect();
+                per_dim.sort_by(f32::total_cmp);
+                let floor = 0.5 * (per_dim[latent / 2 - 1] + per_dim[latent / 2]);
+                assert!(per_dim[0] < floor && floor < per_dim[latent - 1], "{per_dim:?}");
+                floor
+            } else {
+                0.0
+            };
+            let (want, reference) = reference(cvae, disc, &batch(), beta as f64, free_bits as f64, tc);
+            let mut total = f.loss(&a, &v, beta, free_bits).total;
             if tc {
                 let (pos, _) = f.tc_pairs();
                 let (value, d_pos) = disc.total_correlation(&pos).unwrap();
@@ -498,13 +562,15 @@ mod tests {
             assert!((total - want).abs() <= 1e-4 * want.abs().max(1.0), "loss {total} vs {want}");
             let grads = cvae.backward(f).unwrap();
             for (i, var) in cvae.vars().iter().enumerate() {
-                close(grads.get(var).unwrap(), reference.get(var.as_tensor()).unwrap(), &format!("{layers}-layer discriminator, β {beta}, tc {tc}: cVAE parameter {i}"));
+                close(grads.get(var).unwrap(), reference.get(var.as_tensor()).unwrap(), &format!("{layers}-layer discriminator, β {beta}, free bits {free_bits}, tc {tc}: cVAE parameter {i}"));
             }
             assert!(disc.vars().iter().all(|v| grads.get(v).is_none() && reference.get(v.as_tensor()).is_none()), "frozen discriminator");
         }
 
         let (pos, neg) = (uniform(rng, 8 * 2 * latent), uniform(rng, 8 * 2 * latent));
-        let (value, grads) = disc.loss(&pos, &neg).unwrap();
+        let DiscriminatorLoss { loss: value, accuracy, grads } = disc.loss(&pos, &neg).unwrap();
+        let right = disc.probabilities(&pos).unwrap().iter().filter(|&&p| p > 0.5).count() + disc.probabilities(&neg).unwrap().iter().filter(|&&p| p < 0.5).count();
+        assert_eq!(accuracy, right as f32 / 16.0);
         let t = |v: &[f32]| Tensor::from_slice(v, (8, 2 * latent), &Device::Cpu).unwrap();
         let prob = |x: &Tensor| candle_nn::ops::sigmoid(&disc.net.forward(x).unwrap()).unwrap().clamp(PROB_EPS, 1.0 - PROB_EPS).unwrap();
         let want = (prob(&t(&pos)).log().unwrap().mean_all().unwrap().neg().unwrap() - (1.0 - prob(&t(&neg))).unwrap().log().unwrap().mean_all().unwrap()).unwrap();
@@ -538,14 +604,11 @@ mod tests {
             let mut opt = crate::agent::nets::Adam::new(disc.vars(), 1e-3).unwrap();
             for _ in 0..1500 {
                 let (pos, neg) = pairs(&mut rng, 128);
-                let (_, grads) = disc.loss(&pos, &neg).unwrap();
-                opt.step_grads(&grads).unwrap();
+                opt.step_grads(&disc.loss(&pos, &neg).unwrap().grads).unwrap();
             }
             let (pos, neg) = pairs(&mut rng, 2000);
-            let (loss, _) = disc.loss(&pos, &neg).unwrap();
-            let right = disc.probabilities(&pos).unwrap().iter().filter(|&&p| p > 0.5).count()
-                + disc.probabilities(&neg).unwrap().iter().filter(|&&p| p < 0.5).count();
-            results.push((loss, right as f32 / 4000.0));
+            let held_out = disc.loss(&pos, &neg).unwrap();
+            results.push((held_out.loss, held_out.accuracy));
         }
         let chance = 2.0 * std::f32::consts::LN_2;
         let ((linear_loss, linear_acc), (mlp_loss, mlp_acc)) = (results[0], results[1]);

@@ -244,16 +244,21 @@ impl Fql {
         // The noise of the salient latent, then of the irrelevant latent's target and background rows.
         let noise = [n, n, nb].map(|rows| normal(&mut self.p.rng, rows * latent));
         let mut f = self.cvae.forward(CvaeBatch { s: &batch.obs, a: &batch.action, s_b, v, noise })?;
-        let mut terms = f.loss(&batch.action, v, self.cfg.beta as f32);
+        let beta = self.cfg.beta_at(self.p.train_steps);
+        let mut terms = f.loss(&batch.action, v, beta as f32, self.cfg.kl_free_bits as f32);
+        if self.cfg.beta_warmup > 0 {
+            losses.push(("beta", beta as f32));
+        }
         if self.cfg.tc != TcMode::Off {
             let (pos, neg) = f.tc_pairs();
-            let (disc, grads) = self.discriminator.loss(&pos, &neg)?;
-            self.opt_discriminator.step_grads(&grads)?;
+            let disc = self.discriminator.loss(&pos, &neg)?;
+            self.opt_discriminator.step_grads(&disc.grads)?;
             let (tc, d_pos) = self.discriminator.total_correlation(&pos)?;
             if self.cfg.tc == TcMode::Grad {
                 f.add_pair_grad(&d_pos);
             }
-            losses.push(("discriminator", disc));
+            losses.push(("discriminator", disc.loss));
+            losses.push(("discriminator_accuracy", disc.accuracy));
             losses.push(("tc", tc));
             terms.total += tc;
         }
