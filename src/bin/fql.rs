@@ -121,6 +121,10 @@ enum Command {
         /// Where the PNGs go (default: the directory holding the first run).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Also a table per FQL run of its mechanism at each evaluation: KL terms, the discriminator's loss and
+        /// held-out accuracy, the candidates' spread, how often the argmax moves and what it gains in Q.
+        #[arg(long)]
+        mechanism: bool,
     },
     /// Run episodes of a uniformly random policy and print their returns.
     Rollout {
@@ -367,7 +371,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}: {} messages, complete and indexed (the original is {}){cut}", r.file.display(), r.messages, r.original.display());
             Ok(())
         }
-        Command::Report { runs, out } => report(&runs, out).map(drop),
+        Command::Report { runs, out, mechanism } => report(&runs, out, mechanism).map(drop),
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps, algo, precision } } if algo == "fql" => bench_train_step(env.parse()?, threads, steps, precision),
@@ -574,7 +578,7 @@ fn eval_random(env: &str, episodes: usize, json: bool) -> Result<()> {
 }
 
 /// Prints the table (and returns it) and writes the PNGs.
-fn report(paths: &[PathBuf], out: Option<PathBuf>) -> Result<String> {
+fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: bool) -> Result<String> {
     use fql::train::report;
     let runs: Vec<report::RunData> = paths
         .iter()
@@ -593,6 +597,9 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>) -> Result<String> {
     let critics = report::critic_table(&runs);
     if !critics.is_empty() {
         table = format!("{table}\n{critics}");
+    }
+    if mechanism {
+        table.push_str(&report::mechanism_table(&runs));
     }
     print!("{table}");
     let out = out.unwrap_or_else(|| runs[0].dir.parent().map(|p| p.to_path_buf()).unwrap_or_default());
@@ -669,7 +676,7 @@ fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
 /// The grid's report (report.md and the plots in its directory).
 fn grid_report(g: &fql::train::grid::Grid, out: &std::path::Path) -> Result<()> {
     let dirs: Vec<PathBuf> = g.runs(out)?.into_iter().map(|r| r.dir).collect();
-    let table = report(&dirs, Some(out.to_path_buf()))?;
+    let table = report(&dirs, Some(out.to_path_buf()), true)?;
     write_atomically(&out.join("report.md"), table.as_bytes())?;
     println!("table: {}", out.join("report.md").display());
     Ok(())

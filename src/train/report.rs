@@ -186,6 +186,80 @@ pub fn critic_table(runs: &[RunData]) -> String {
     s
 }
 
+/// The columns of [`mechanism_table`]: `losses.jsonl` keys (each a mean over the 1 000 steps before its line)
+/// and their headings.
+const MECHANISM: [(&str, &str); 11] = [
+    ("kl_salient", "KL s̄"),
+    ("kl_irrelevant_target", "KL z (target)"),
+    ("kl_irrelevant_background", "KL z (background)"),
+    ("discriminator", "discriminator loss"),
+    ("discriminator_accuracy", "held-out accuracy"),
+    ("target_decoder_spread", "decoder spread"),
+    ("target_spread", "target candidates' spread"),
+    ("act_spread", "acting candidates' spread"),
+    ("act_argmax_moved", "argmax ≠ candidate 0"),
+    ("act_q_gain", "Q gain of the argmax"),
+    ("target_argmax_moved", "target argmax ≠ 0"),
+];
+
+/// What FQL's mechanism did in each run, at each of its evaluations: the evaluation's mean return beside the
+/// `losses.jsonl` line logged at that step (its means over the preceding 1 000 steps) for every KL term, the
+/// discriminator (chance is 2 ln 2 = 1.386 and 50 %), and the spread and choice among candidates. One table
+/// per run, named by its directory, since variants of one learner share task and algorithm. Runs with no such
+/// keys (the baselines) are skipped; a key a run did not log is `–`.
+pub fn mechanism_table(runs: &[RunData]) -> String {
+    let mut s = String::new();
+    for r in runs {
+        let path = r.dir.join("losses.jsonl");
+        let Ok(text) = std::fs::read_to_string(&path) else { continue };
+        let mut by_step: BTreeMap<u64, serde_json::Map<String, serde_json::Value>> = BTreeMap::new();
+        for line in text.lines().filter(|l| !l.trim().is_empty()) {
+            // A run killed mid-write leaves at most a partial last line.
+            let Ok(serde_json::Value::Object(map)) = serde_json::from_str::<serde_json::Value>(line) else { continue };
+            if let Some(step) = map.get("step").and_then(|v| v.as_u64()) {
+                by_step.insert(step, map);
+            }
+        }
+        if !by_step.values().any(|m| m.contains_key("kl_salient")) {
+            continue;
+        }
+        let name: Vec<String> = r.dir.iter().rev().take(2).map(|c| c.to_string_lossy().into_owned()).collect();
+        s.push_str(&format!("\n{} ({}, {} steps)\n\n| step | return |", name.iter().rev().cloned().collect::<Vec<_>>().join("/"), r.info.task, r.checkpointed));
+        s.push_str(&MECHANISM.iter().map(|(_, h)| format!(" {h} |")).collect::<String>());
+        s.push_str(&format!("\n|---|---|{}\n", "---|".repeat(MECHANISM.len())));
+        for e in &r.evaluations {
+            let Some(line) = by_step.get(&e.step).filter(|l| MECHANISM.iter().any(|(k, _)| l.contains_key(*k))) else { continue };
+            s.push_str(&format!("| {} | {:.1} |", e.step, e.mean));
+            for (key, _) in MECHANISM {
+                match line.get(key).and_then(|v| v.as_f64()) {
+                    Some(v) => s.push_str(&format!(" {} |", significant(v))),
+                    None => s.push_str(" – |"),
+                }
+            }
+            s.push('\n');
+        }
+    }
+    if !s.is_empty() {
+        s.push_str("\nFQL's mechanism at each evaluation (losses.jsonl: means over the 1 000 steps before it). KL in nats; the \
+                    discriminator's chance level is 2 ln 2 = 1.386 and 50 %, its accuracy measured on each batch's pairs before \
+                    it trains on them; spreads are the mean per-dimension standard deviation over one state's candidates, in \
+                    normalised action units (uniform actions: 0.577).\n");
+    }
+    s
+}
+
+/// Three significant digits; below 10⁻³ (a collapsed KL term) two, with an exponent.
+fn significant(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    if v.abs() < 1e-3 {
+        return format!("{v:.1e}");
+    }
+    let digits = (2 - v.abs().log10().floor() as i32).max(0) as usize;
+    format!("{v:.digits$}")
+}
+
 const COLOURS: [plotters::style::RGBColor; 6] = [
     plotters::style::RGBColor(31, 119, 180),
     plotters::style::RGBColor(214, 39, 40),
@@ -268,6 +342,31 @@ mod tests {
         let last = means.last().map_or(0, |m| m.0);
         std::fs::create_dir_all(dir.join("checkpoint")).unwrap();
         std::fs::write(dir.join("checkpoint/LATEST"), format!("step-{last:010}")).unwrap();
+    }
+
+    #[test]
+    fn the_mechanism_table_reads_each_evaluation_s_losses_line() {
+        let d = tempfile::tempdir().unwrap();
+        let (fql, td3) = (d.path().join("free-bits/Hopper-v4-fql-s0"), d.path().join("Hopper-v4-td3-s0"));
+        run(&fql, 0, &[(10_000, 100.0), (20_000, 300.0)]);
+        run(&td3, 0, &[(10_000, 50.0)]);
+        let line = |step: u64, kl: f64, acc: Option<f64>| {
+            let mut m = serde_json::json!({"step": step, "kl_salient": kl, "act_spread": 0.0123456});
+            if let Some(a) = acc {
+                m["discriminator_accuracy"] = a.into();
+            }
+            m.to_string() + "\n"
+        };
+        let losses = [line(9_000, 9.0, None), line(10_000, 0.25, None), line(20_000, 0.5, Some(0.75))].concat() + "{\"step\": 21";
+        std::fs::write(fql.join("losses.jsonl"), losses).unwrap();
+        std::fs::write(td3.join("losses.jsonl"), "{\"step\": 10000, \"critic\": 1.0}\n").unwrap();
+        let t = mechanism_table(&[load_run(&fql).unwrap(), load_run(&td3).unwrap()]);
+        assert!(t.contains("free-bits/Hopper-v4-fql-s0 (Hopper-v4, 20000 steps)"), "{t}");
+        assert!(!t.contains("td3"), "baselines have no mechanism: {t}");
+        let rows: Vec<&str> = t.lines().filter(|l| l.starts_with("| 10000") || l.starts_with("| 20000")).collect();
+        assert_eq!(rows.len(), 2, "{t}");
+        assert!(rows[0].starts_with("| 10000 | 100.0 | 0.250 | – |"), "{}", rows[0]);
+        assert!(rows[0].contains("| 0.0123 |") && rows[1].contains("| 0.750 |"), "{t}");
     }
 
     #[test]
