@@ -354,3 +354,60 @@ pub fn offline_read(id: TaskId, transitions: usize, path: &Path) -> Result<Offli
     anyhow::ensure!(data.transitions.len() + (transitions / 1000) >= transitions, "read {} transitions", data.transitions.len());
     Ok(OfflineReadBench { transitions: data.transitions.len(), bytes, write_s, read_s })
 }
+
+/// One discriminator fitted to a run's latent pairs, measured on pairs it never trained on.
+pub struct DiscriminatorFit {
+    /// `linear` or the MLP's hidden widths (`64-64`).
+    pub shape: String,
+    pub lr: f64,
+    /// Loss on the held-out pairs (chance: 2 ln 2) and the share of them it classifies right.
+    pub loss: f32,
+    pub accuracy: f32,
+}
+
+/// The shapes `fql bench discriminator` tries: the spec's linear one, then MLPs of one and two hidden layers.
+pub const DISCRIMINATOR_SHAPES: [&[usize]; 7] = [&[], &[32], &[64], &[128], &[32, 32], &[64, 64], &[128, 128]];
+
+/// Fits each discriminator shape at each learning rate to the `[z, s̄]` pairs of an FQL checkpoint's own cVAE
+/// on its own replay buffer (`train_batches` batches, one Adam step each, as in training), then measures it on
+/// `held_out` other batches. The pairs are drawn once and shared, so every shape sees the same data. A
+/// checkpoint without a replay buffer (a model-only export) is refused.
+pub fn discriminator_sweep(checkpoint: &Path, lrs: &[f64], train_batches: usize, held_out: usize) -> Result<Vec<DiscriminatorFit>> {
+    use crate::agent::cvae::Discriminator;
+    use crate::agent::fql::Fql;
+    use crate::agent::nets::{Adam, ParamInit};
+
+    let loaded = crate::train::checkpoint::load(checkpoint)?;
+    anyhow::ensure!(loaded.manifest.algo == "fql", "{}: a {} checkpoint; the discriminator is FQL's", loaded.path.display(), loaded.manifest.algo);
+    let config = loaded.manifest.config()?;
+    let (s, d) = (loaded.manifest.obs_dim, loaded.manifest.action_dim);
+    let mut fql = Fql::new(config.common.clone(), config.fql.clone(), s, d, 0)?;
+    loaded.restore(&mut fql)?;
+    let buffer = loaded.buffer(s, d, config.common.buffer_size)?;
+    anyhow::ensure!(!buffer.is_empty(), "{}: its replay buffer is empty (a checkpoint made before any step)", loaded.path.display());
+    let pairs = (0..train_batches + held_out).map(|_| fql.latent_pairs(&buffer)).collect::<candle_core::Result<Vec<_>>>()?;
+    let (train, test) = pairs.split_at(train_batches);
+    let latent = fql.cvae.latent;
+    let mut fits = Vec::new();
+    for shape in DISCRIMINATOR_SHAPES {
+        for &lr in lrs {
+            let map = candle_nn::VarMap::new();
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let mut init = ParamInit { map: &map, rng: &mut rng, device: &candle_core::Device::Cpu, precision: Precision::F32 };
+            let disc = if shape.is_empty() { Discriminator::new(&mut init, latent)? } else { Discriminator::mlp(&mut init, latent, shape)? };
+            let mut opt = Adam::new(disc.vars(), lr)?;
+            for (pos, neg) in train {
+                opt.step_grads(&disc.loss(pos, neg)?.grads)?;
+            }
+            let (mut loss, mut accuracy) = (0.0, 0.0);
+            for (pos, neg) in test {
+                let m = disc.loss(pos, neg)?;
+                loss += m.loss / test.len() as f32;
+                accuracy += m.accuracy / test.len() as f32;
+            }
+            let shape = if shape.is_empty() { "linear".to_string() } else { shape.iter().map(|w| w.to_string()).collect::<Vec<_>>().join("-") };
+            fits.push(DiscriminatorFit { shape, lr, loss, accuracy });
+        }
+    }
+    Ok(fits)
+}

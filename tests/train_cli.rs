@@ -80,6 +80,22 @@ fn train_eval_report_round_trip_and_refusals() {
     assert!(again.status.success(), "{}", stderr(&again));
     assert_eq!(stdout(&again).lines().take(3).collect::<Vec<_>>(), table.lines().take(3).collect::<Vec<_>>());
 
+    // The mechanism per run, at its evaluations after training started (step 100 trained nothing yet).
+    let m = fql(&["report", "--mechanism", a.to_str().unwrap()]);
+    let mechanism = stdout(&m);
+    assert!(mechanism.contains("runs/s0 (Hopper-v4, 200 steps)") && mechanism.contains("held-out accuracy"), "{mechanism}");
+    let rows: Vec<&str> = mechanism.lines().filter(|l| l.starts_with("| 200 |")).collect();
+    assert_eq!(rows.len(), 1, "{mechanism}");
+    assert!(!rows[0].contains('–'), "every mechanism column logged: {}", rows[0]);
+
+    // Discriminators fitted to the run's own latent pairs: every shape at the one rate, each a finite loss.
+    let d = fql(&["bench", "discriminator", a.to_str().unwrap(), "--lr", "0.001", "--batches", "20", "--held-out", "4"]);
+    assert!(d.status.success(), "{}", stderr(&d));
+    let table = stdout(&d);
+    let fits: Vec<&str> = table.lines().filter(|l| l.starts_with("| ") && l.contains("| 0.001 |")).collect();
+    assert_eq!(fits.iter().map(|l| l.split('|').nth(1).unwrap().trim()).collect::<Vec<_>>(), ["linear", "32", "64", "128", "32-32", "64-64", "128-128"]);
+    assert!(fits.iter().all(|l| l.split('|').nth(3).unwrap().trim().parse::<f32>().is_ok_and(f32::is_finite)), "{table}");
+
     // Every file of the generation is verified, not only the model's: a truncated replay buffer and a garbled
     // trainer state are refused by name, each restored afterwards.
     let latest = std::fs::read_to_string(ckpt.join("LATEST")).unwrap();
@@ -284,6 +300,32 @@ fn a_learning_grid_runs_resumes_and_reports() {
     std::fs::write(&grid, "tasks = [\"Hopper-v4\"]\nalgos = [\"ppo\"]\nseeds = [0]\nsteps = 10\n").unwrap();
     let bad = fql(&["bench", "learn", grid.to_str().unwrap()]);
     assert!(!bad.status.success() && stderr(&bad).contains("ppo"), "{}", stderr(&bad));
+}
+
+/// A run of a local grid stopped by SIGTERM (a Ctrl-C, an operator) is reported as stopped with its checkpoint,
+/// not as failed, and the same command resumes it to the end.
+#[test]
+fn a_grid_run_stopped_by_a_signal_is_reported_stopped_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("grid");
+    let grid = dir.path().join("g.toml");
+    std::fs::write(&grid, format!("tasks = [\"Hopper-v4\"]\nalgos = [\"td3\"]\nseeds = [0]\nsteps = 100000\nout = {:?}\nset = {:?}\n", out.to_str().unwrap(),
+                                  ["common.eval_every=100", "common.eval_episodes=1", "td3.learning_starts=100", "td3.hidden=[16, 16]"])).unwrap();
+    let mut child = common::fql().args(["bench", "learn", grid.to_str().unwrap()]).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let run = out.join("Hopper-v4-td3-s0");
+    wait_for_checkpoint(&run.join("checkpoint/LATEST"), 100, &mut child);
+    let killed = std::process::Command::new("pkill").args(["-TERM", "-f", &format!("train .*--out {}", run.display())]).status().unwrap();
+    assert!(killed.success(), "no fql train of the grid to stop");
+    let o = child.wait_with_output().unwrap();
+    assert!(!o.status.success());
+    let log = stderr(&o);
+    assert!(log.contains("stopped by a signal, checkpointed at step") && log.contains("the same command resumes them") && !log.contains("failed"), "{log}");
+    let step: u64 = std::fs::read_to_string(run.join("checkpoint/LATEST")).unwrap().trim().trim_start_matches("step-").parse().unwrap();
+    // Resumed, to an end brought nearer.
+    std::fs::write(&grid, std::fs::read_to_string(&grid).unwrap().replace("steps = 100000", &format!("steps = {}", step + 100))).unwrap();
+    let again = fql(&["bench", "learn", grid.to_str().unwrap()]);
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert!(stderr(&again).contains(&format!("resuming at step {step}")), "{}", stderr(&again));
 }
 
 /// The precision a run asks for, on this machine and with AMX or oneDNN taken away: `bf16` without them is

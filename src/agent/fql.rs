@@ -238,6 +238,19 @@ impl Fql {
         Ok(chosen)
     }
 
+    /// The `[z, s̄]` pairs step 2 would show the discriminator for one batch from `buffer` (positive, then
+    /// negative), with fresh noise; nothing is updated. For measuring discriminators on a run's own latents.
+    pub fn latent_pairs(&mut self, buffer: &ReplayBuffer) -> Result<(Vec<f32>, Vec<f32>)> {
+        let mut batch = std::mem::take(&mut self.batch);
+        buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
+        let (s_b, v) = self.background_step(&batch)?;
+        let (n, nb, latent) = (batch.n, v.len() / self.act_dim, self.cvae.latent);
+        let noise = [n, n, nb].map(|rows| normal(&mut self.p.rng, rows * latent));
+        let f = self.cvae.forward(CvaeBatch { s: &batch.obs, a: &batch.action, s_b: &s_b, v: &v, noise })?;
+        self.batch = batch;
+        Ok(f.tc_pairs())
+    }
+
     /// Step 2: one cVAE update (and one discriminator update); returns the named loss terms.
     fn update_cvae(&mut self, batch: &Batch, s_b: &[f32], v: &[f32], losses: &mut Losses) -> Result<()> {
         let (n, nb, latent) = (batch.n, v.len() / self.act_dim, self.cvae.latent);

@@ -195,6 +195,22 @@ enum Bench {
         #[arg(long, default_value_t = 20_000)]
         steps: u64,
     },
+    /// Which total-correlation discriminator can tell a run's own latent pairs apart: each shape (the spec's
+    /// linear one, MLPs of one and two hidden layers) at each learning rate, fitted to the `[z, s̄]` pairs of an
+    /// FQL training checkpoint's cVAE on its replay buffer and measured on pairs it never saw.
+    Discriminator {
+        /// An FQL run directory, its checkpoint/, or one step-N/ in it (with its replay buffer).
+        checkpoint: PathBuf,
+        /// Learning rates to try, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "0.0003,0.001,0.003")]
+        lr: Vec<f64>,
+        /// Training batches (one Adam step each).
+        #[arg(long, default_value_t = 2000)]
+        batches: usize,
+        /// Held-out batches it is measured on.
+        #[arg(long, default_value_t = 50)]
+        held_out: usize,
+    },
     /// Size, save time and load time of a checkpoint whose replay buffer is full.
     Checkpoint {
         #[arg(long, default_value = "Hopper-v4")]
@@ -396,6 +412,17 @@ fn run(cli: Cli) -> Result<()> {
             let one = rows.first().map(|r| r.1).unwrap_or(f64::NAN);
             for (n, sps) in &rows {
                 println!("{n} simulator(s): {sps:.0} env steps/s ({:.2}x one)", sps / one);
+            }
+            Ok(())
+        }
+        Command::Bench { what: Bench::Discriminator { checkpoint, lr, batches, held_out } } => {
+            anyhow::ensure!(batches > 0 && held_out > 0 && !lr.is_empty(), "--batches, --held-out and --lr need at least one each");
+            let fits = fql::bench::discriminator_sweep(&checkpoint, &lr, batches, held_out)
+                .with_context(|| format!("measuring discriminators on {}", checkpoint.display()))?;
+            println!("discriminators fitted to {}'s latent pairs ({batches} batches, one Adam step each), measured on {held_out} held-out batches; CPU {}", checkpoint.display(), fql::bench::cpu_model());
+            println!("| shape | lr | held-out loss (chance 1.386) | held-out accuracy |\n|---|---|---|---|");
+            for f in fits {
+                println!("| {} | {} | {:.3} | {:.1} % |", f.shape, f.lr, f.loss, 100.0 * f.accuracy);
             }
             Ok(())
         }

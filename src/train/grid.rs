@@ -259,7 +259,7 @@ pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
     tracing::info!("{} run(s) to train, {} at a time", queue.len(), jobs.max(1));
     queue.reverse();
     let mut running: Vec<(GridRun, Child)> = Vec::new();
-    let mut failed = Vec::new();
+    let (mut failed, mut stopped) = (Vec::new(), Vec::new());
     let mut lines = ProgressLines::new();
     while !queue.is_empty() || !running.is_empty() {
         lines.show(grid, out, running.iter().map(|(r, _)| r));
@@ -276,6 +276,10 @@ pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
                     let (r, _) = running.remove(i);
                     if status.success() {
                         tracing::info!("{}: finished", r.dir.display());
+                    } else if super::interrupt::stopped_with_checkpoint(&status) {
+                        let step = checkpointed_step(&r.dir).unwrap_or(0);
+                        tracing::warn!("{}: stopped by a signal, checkpointed at step {step} ({status})", r.dir.display());
+                        stopped.push(r.dir);
                     } else {
                         tracing::warn!("{}: failed ({status}); see {}", r.dir.display(), r.dir.join("train.log").display());
                         failed.push(r.dir);
@@ -288,6 +292,9 @@ pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
     lines.clear();
     if !failed.is_empty() {
         bail!("{} run(s) failed: {failed:?}", failed.len());
+    }
+    if !stopped.is_empty() {
+        bail!("{} run(s) stopped by a signal before their end, each with a checkpoint: {stopped:?}; the same command resumes them", stopped.len());
     }
     Ok(())
 }

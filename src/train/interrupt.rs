@@ -46,6 +46,12 @@ impl Interrupted {
     }
 }
 
+/// Whether a child `fql train` ended as [`Interrupted`] does (exit 128 + SIGTERM or SIGINT): it stopped with a
+/// checkpoint, so its run is unfinished, not failed.
+pub fn stopped_with_checkpoint(status: &std::process::ExitStatus) -> bool {
+    matches!(status.code(), Some(c) if c == 128 + libc::SIGTERM || c == 128 + libc::SIGINT)
+}
+
 fn signal_name(signal: i32) -> &'static str {
     match signal {
         libc::SIGTERM => "SIGTERM",

@@ -213,8 +213,7 @@ pub fn run_task(exe: &Path, g: &Grid, out: &Path, index: usize, threads: usize) 
     };
     // Slurm signals every process of the job, so fql train may have been told before this task passed it
     // on: stopped by a signal is stopped with a checkpoint either way.
-    let signalled = matches!(status.code(), Some(c) if c == 128 + libc::SIGTERM || c == 128 + libc::SIGINT);
-    if forwarded || signalled {
+    if forwarded || super::interrupt::stopped_with_checkpoint(&status) {
         let step = grid::checkpointed_step(&r.dir).unwrap_or(0);
         tracing::info!("{}: checkpointed at step {step} ({status})", r.dir.display());
         requeue_unless_slurm_does();

@@ -203,7 +203,8 @@ impl<'e> Trainer<'e> {
         }
         let n = self.agent.env_steps;
         let mut outcome = Outcome::default();
-        if n % LOSS_WINDOW == 0 {
+        // The last window of a run whose length is not a multiple of it is logged too, shorter.
+        if n % LOSS_WINDOW == 0 || n == self.progress.total {
             let steps_per_s = (n - self.window_start.1) as f64 / self.window_start.0.elapsed().as_secs_f64();
             self.window_start = (Instant::now(), n);
             outcome.losses = Some(LossMeans { step: n, means: self.window.take(), steps_per_s });
