@@ -12,6 +12,8 @@ use std::time::{Duration, Instant};
 struct Cluster {
     dir: tempfile::TempDir,
     daemons: Vec<std::process::Child>,
+    /// The user the cluster runs as, whose jobs it cancels when it stops.
+    user: String,
 }
 
 impl Cluster {
@@ -69,7 +71,7 @@ impl Cluster {
         let spawn = |daemon: &str| Command::new(daemon).arg("-D").arg("-f").arg(&conf).env("SLURM_CONF", &conf)
             .stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
         let daemons = vec![spawn("slurmctld"), spawn("slurmd"), munged];
-        let cluster = Cluster { dir, daemons };
+        let cluster = Cluster { dir, daemons, user };
         let deadline = Instant::now() + Duration::from_secs(30);
         while cluster.slurm("sinfo", &["-h", "-o", "%T"]).trim() != "idle" {
             assert!(Instant::now() < deadline, "the test cluster did not come up: {}", std::fs::read_to_string(cluster.dir.path().join("slurmctld.log")).unwrap_or_default());
@@ -97,7 +99,7 @@ impl Cluster {
 impl Drop for Cluster {
     fn drop(&mut self) {
         // Jobs first (killing the daemons alone would leave their processes behind), then the daemons.
-        let _ = Command::new("scancel").args(["--full", "-u", &String::from_utf8_lossy(&Command::new("id").arg("-un").output().unwrap().stdout).trim().to_string()])
+        let _ = Command::new("scancel").args(["--full", "-u", &self.user])
             .env("SLURM_CONF", self.conf()).output();
         std::thread::sleep(Duration::from_millis(500));
         for d in &mut self.daemons {

@@ -457,7 +457,7 @@ impl Discriminator {
 mod tests {
     use super::*;
     use crate::agent::matmul::Precision;
-    use candle_core::{Device, Tensor, D};
+    use candle_core::{Device, Tensor};
     use candle_nn::VarMap;
     use rand::SeedableRng;
 

@@ -460,9 +460,9 @@ fn run(cli: Cli) -> Result<()> {
             if status {
                 println!("{} ({} steps per run)", out.display(), g.steps);
                 let statuses = grid::status(&g, &out)?;
-                for (s, (state, reason)) in statuses.iter().zip(grid_states(&out, &statuses)?) {
-                    let line = s.line(g.steps).replacen(s.state_name(), &format!("{state:>8}"), 1);
-                    match reason {
+                for (s, standing) in statuses.iter().zip(cluster::standings(&out, &statuses)?) {
+                    let line = s.line(g.steps).replacen(s.state_name(), &format!("{:>8}", standing.state), 1);
+                    match standing.detail {
                         Some(r) => println!("{line}  {r}"),
                         None => println!("{line}"),
                     }
@@ -709,47 +709,18 @@ fn grid_report(g: &fql::train::grid::Grid, out: &std::path::Path) -> Result<()> 
     Ok(())
 }
 
-/// Each run's state as a cluster user reads it: done, running, queued (in Slurm's queue), failed (with the
-/// reason, from its task's log), partial or missing.
-fn grid_states(out: &std::path::Path, statuses: &[fql::train::grid::RunStatus]) -> Result<Vec<(String, Option<String>)>> {
-    use fql::train::{grid::RunState, slurm};
-    let submitted = slurm::dir(out).join("submissions.jsonl").is_file();
-    let queued = if submitted { slurm::queued(out)? } else { Default::default() };
-    Ok(statuses
-        .iter()
-        .enumerate()
-        .map(|(i, s)| match (s.state, queued.get(&i)) {
-            (RunState::Done, _) => ("done".into(), None),
-            _ if s.running => ("running".into(), None),
-            (_, Some(q)) if q == "RUNNING" => ("running".into(), None),
-            (_, Some(q)) => ("queued".into(), Some(q.to_lowercase())),
-            _ => match submitted.then(|| slurm::failure(out, i, &s.dir)).flatten() {
-                Some(reason) => ("failed".into(), Some(reason)),
-                None => (s.state_name().into(), None),
-            },
-        })
-        .collect())
-}
-
 /// `--wait`: until no run of the grid is running or queued; then the report, and an error if some run did
 /// not finish.
 fn wait_for_grid(g: &fql::train::grid::Grid, out: &std::path::Path, poll: std::time::Duration) -> Result<()> {
-    use fql::train::grid;
-    loop {
-        let statuses = grid::status(g, out)?;
-        let states = grid_states(out, &statuses)?;
-        if states.iter().all(|(s, _)| s == "done") {
-            println!("every run of {} is done", out.display());
-            return grid_report(g, out);
-        }
-        if !states.iter().any(|(s, _)| s == "running" || s == "queued") {
-            let unfinished: Vec<String> = statuses.iter().zip(&states).filter(|(_, (s, _))| s != "done")
-                .map(|(st, (s, r))| format!("{} {s}{}", st.name(), r.as_ref().map(|r| format!(": {r}")).unwrap_or_default())).collect();
-            grid_report(g, out)?;
-            anyhow::bail!("{} run(s) did not finish: {}", unfinished.len(), unfinished.join("; "));
-        }
-        std::thread::sleep(poll);
+    let runs = fql::train::slurm::wait_until_settled(g, out, poll)?;
+    let unfinished: Vec<String> = runs.iter().filter(|(_, s)| s.state != "done")
+        .map(|(st, s)| format!("{} {}{}", st.name(), s.state, s.detail.as_ref().map(|r| format!(": {r}")).unwrap_or_default())).collect();
+    if unfinished.is_empty() {
+        println!("every run of {} is done", out.display());
     }
+    grid_report(g, out)?;
+    anyhow::ensure!(unfinished.is_empty(), "{} run(s) did not finish: {}", unfinished.len(), unfinished.join("; "));
+    Ok(())
 }
 
 fn bench_ros(id: TaskId, round_trips: usize, warmup: u64, train: u64) -> Result<()> {

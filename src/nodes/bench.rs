@@ -108,25 +108,27 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
         act_ms.sort_by(f64::total_cmp);
         (run.checkpoint(None)?, act_ms)
     };
-    let mut agent = Command::new(sibling(exe, "fql_agent"))
-        .args(["--env", &task.to_string(), "--mode", "serve", "--checkpoint"])
-        .arg(&ckpt_path)
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .context("cannot start fql_agent")?;
+    // A serving fql_agent of this checkpoint, with `extra` options.
+    let serve = |extra: &[&str]| {
+        Command::new(sibling(exe, "fql_agent"))
+            .args(["--env", &task.to_string(), "--mode", "serve", "--checkpoint"])
+            .arg(&ckpt_path)
+            .args(extra)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .context("cannot start fql_agent")
+    };
+    let mut agent = serve(&[])?;
     let rtt = round_trip_times(task, round_trips);
     interrupt(&mut agent);
     let mut round_trips_ms = rtt?;
     round_trips_ms.sort_by(f64::total_cmp);
     // (a') The same on a robot's own topics: joint states in, Float64MultiArray commands out.
-    let mut agent = Command::new(sibling(exe, "fql_agent"))
-        .args(["--env", &task.to_string(), "--mode", "serve", "--checkpoint"])
-        .arg(&ckpt_path)
-        .args(["--joint-states", "/bench/joint_states", "--control-rate", "0", "--state-timeout", "60", "--command-topic", "/bench/commands"])
-        .args(if task == TaskId::Ant { &["--odometry", "/bench/odom"][..] } else { &[] })
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .context("cannot start fql_agent")?;
+    let mut robot = vec!["--joint-states", "/bench/joint_states", "--control-rate", "0", "--state-timeout", "60", "--command-topic", "/bench/commands"];
+    if GymTask::new(task, TaskOptions::default())?.base_body().is_some() {
+        robot.extend(["--odometry", "/bench/odom"]);
+    }
+    let mut agent = serve(&robot)?;
     let state_rtt = state_round_trip_times(task, round_trips);
     interrupt(&mut agent);
     let mut state_round_trips_ms = state_rtt?;

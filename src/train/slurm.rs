@@ -276,3 +276,54 @@ mod tests {
         assert!(s.trim_end().ends_with("exec '/opt/fql bin/fql' bench learn /shared/runs/g/slurm/grid.toml --runs /shared/runs/g --slurm-task \"$SLURM_ARRAY_TASK_ID\" --threads 2"), "{s}");
     }
 }
+
+/// Where one run of a grid stands for its user, from its directory and, once the grid has been submitted,
+/// Slurm's queue and the task's log.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Standing {
+    /// `done`, `running`, `queued`, `failed`, or the run directory's own state (`partial`, `missing`).
+    pub state: &'static str,
+    /// Slurm's state of a queued task (`pending`), or why a task failed.
+    pub detail: Option<String>,
+}
+
+impl Standing {
+    /// Neither running nor waiting in the queue: nothing more will happen to it by itself.
+    pub fn settled(&self) -> bool {
+        !matches!(self.state, "running" | "queued")
+    }
+}
+
+/// Each run's [`Standing`], in the grid's order.
+pub fn standings(out: &Path, statuses: &[grid::RunStatus]) -> Result<Vec<Standing>> {
+    let submitted = dir(out).join("submissions.jsonl").is_file();
+    let queue = if submitted { queued(out)? } else { Default::default() };
+    let standing = |state: &'static str, detail: Option<String>| Standing { state, detail };
+    Ok(statuses
+        .iter()
+        .enumerate()
+        .map(|(i, s)| match (s.state, queue.get(&i)) {
+            (RunState::Done, _) => standing("done", None),
+            _ if s.running => standing("running", None),
+            (_, Some(q)) if q == "RUNNING" => standing("running", None),
+            (_, Some(q)) => standing("queued", Some(q.to_lowercase())),
+            _ => match submitted.then(|| failure(out, i, &s.dir)).flatten() {
+                Some(reason) => standing("failed", Some(reason)),
+                None => standing(s.state_name(), None),
+            },
+        })
+        .collect())
+}
+
+/// Waits, looking every `poll`, until no run of the grid is running or queued; returns each run's status and
+/// standing then.
+pub fn wait_until_settled(g: &Grid, out: &Path, poll: Duration) -> Result<Vec<(grid::RunStatus, Standing)>> {
+    loop {
+        let statuses = grid::status(g, out)?;
+        let standings = standings(out, &statuses)?;
+        if standings.iter().all(Standing::settled) {
+            return Ok(statuses.into_iter().zip(standings).collect());
+        }
+        std::thread::sleep(poll);
+    }
+}
