@@ -121,10 +121,11 @@ enum Command {
         /// Where the PNGs go (default: the directory holding the first run).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Also a table per FQL run of its mechanism at each evaluation: KL terms, the discriminator's loss and
-        /// held-out accuracy, the candidates' spread, how often the argmax moves and what it gains in Q.
-        #[arg(long)]
-        mechanism: bool,
+        /// Also a table per FQL run of its mechanism every N steps (a multiple of 1 000; bare: at each
+        /// evaluation): KL terms, the discriminator's loss and held-out accuracy, the candidates' spread, how
+        /// often the argmax moves and what it gains in Q.
+        #[arg(long, value_name = "N", num_args = 0..=1, default_missing_value = "0")]
+        mechanism: Option<u64>,
     },
     /// Run episodes of a uniformly random policy and print their returns.
     Rollout {
@@ -605,7 +606,8 @@ fn eval_random(env: &str, episodes: usize, json: bool) -> Result<()> {
 }
 
 /// Prints the table (and returns it) and writes the PNGs.
-fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: bool) -> Result<String> {
+/// `mechanism`: none, no mechanism table; 0, at each evaluation; N, every N steps.
+fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: Option<u64>) -> Result<String> {
     use fql::train::report;
     let runs: Vec<report::RunData> = paths
         .iter()
@@ -625,8 +627,8 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: bool) -> Result<St
     if !critics.is_empty() {
         table = format!("{table}\n{critics}");
     }
-    if mechanism {
-        table.push_str(&report::mechanism_table(&runs));
+    if let Some(every) = mechanism {
+        table.push_str(&report::mechanism_table(&runs, (every > 0).then_some(every)));
     }
     print!("{table}");
     let out = out.unwrap_or_else(|| runs[0].dir.parent().map(|p| p.to_path_buf()).unwrap_or_default());
@@ -703,7 +705,7 @@ fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
 /// The grid's report (report.md and the plots in its directory).
 fn grid_report(g: &fql::train::grid::Grid, out: &std::path::Path) -> Result<()> {
     let dirs: Vec<PathBuf> = g.runs(out)?.into_iter().map(|r| r.dir).collect();
-    let table = report(&dirs, Some(out.to_path_buf()), true)?;
+    let table = report(&dirs, Some(out.to_path_buf()), Some(0))?;
     write_atomically(&out.join("report.md"), table.as_bytes())?;
     println!("table: {}", out.join("report.md").display());
     Ok(())

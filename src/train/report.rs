@@ -202,12 +202,12 @@ const MECHANISM: [(&str, &str); 11] = [
     ("target_argmax_moved", "target argmax ≠ 0"),
 ];
 
-/// What FQL's mechanism did in each run, at each of its evaluations: the evaluation's mean return beside the
-/// `losses.jsonl` line logged at that step (its means over the preceding 1 000 steps) for every KL term, the
-/// discriminator (chance is 2 ln 2 = 1.386 and 50 %), and the spread and choice among candidates. One table
-/// per run, named by its directory, since variants of one learner share task and algorithm. Runs with no such
-/// keys (the baselines) are skipped; a key a run did not log is `–`.
-pub fn mechanism_table(runs: &[RunData]) -> String {
+/// What FQL's mechanism did in each run: the `losses.jsonl` lines (means over the preceding 1 000 steps) at
+/// each evaluation (`every` none) or at every multiple of `every` steps, with every KL term, the discriminator
+/// (chance is 2 ln 2 = 1.386 and 50 %), and the spread and choice among candidates, beside the evaluation's
+/// mean return where there is one. One table per run, named by its directory, since variants of one learner
+/// share task and algorithm. Runs with no such keys (the baselines) are skipped; a key a run did not log is `–`.
+pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> String {
     let mut s = String::new();
     for r in runs {
         let path = r.dir.join("losses.jsonl");
@@ -227,9 +227,17 @@ pub fn mechanism_table(runs: &[RunData]) -> String {
         s.push_str(&format!("\n{} ({}, {} steps)\n\n| step | return |", name.iter().rev().cloned().collect::<Vec<_>>().join("/"), r.info.task, r.checkpointed));
         s.push_str(&MECHANISM.iter().map(|(_, h)| format!(" {h} |")).collect::<String>());
         s.push_str(&format!("\n|---|---|{}\n", "---|".repeat(MECHANISM.len())));
-        for e in &r.evaluations {
-            let Some(line) = by_step.get(&e.step).filter(|l| MECHANISM.iter().any(|(k, _)| l.contains_key(*k))) else { continue };
-            s.push_str(&format!("| {} | {:.1} |", e.step, e.mean));
+        let returns: BTreeMap<u64, f64> = r.evaluations.iter().map(|e| (e.step, e.mean)).collect();
+        for (step, line) in &by_step {
+            let wanted = match every {
+                Some(k) => step % k.max(1) == 0,
+                None => returns.contains_key(step),
+            };
+            if !wanted || !MECHANISM.iter().any(|(k, _)| line.contains_key(*k)) {
+                continue;
+            }
+            let ret = returns.get(step).map_or(String::new(), |m| format!("{m:.1}"));
+            s.push_str(&format!("| {step} | {ret} |"));
             for (key, _) in MECHANISM {
                 match line.get(key).and_then(|v| v.as_f64()) {
                     Some(v) => s.push_str(&format!(" {} |", significant(v))),
@@ -240,7 +248,7 @@ pub fn mechanism_table(runs: &[RunData]) -> String {
         }
     }
     if !s.is_empty() {
-        s.push_str("\nFQL's mechanism at each evaluation (losses.jsonl: means over the 1 000 steps before it). KL in nats; the \
+        s.push_str("\nFQL's mechanism (losses.jsonl: means over the 1 000 steps before each line). KL in nats; the \
                     discriminator's chance level is 2 ln 2 = 1.386 and 50 %, its accuracy measured on each batch's pairs before \
                     it trains on them; spreads are the mean per-dimension standard deviation over one state's candidates, in \
                     normalised action units (uniform actions: 0.577).\n");
@@ -360,7 +368,11 @@ mod tests {
         let losses = [line(9_000, 9.0, None), line(10_000, 0.25, None), line(20_000, 0.5, Some(0.75))].concat() + "{\"step\": 21";
         std::fs::write(fql.join("losses.jsonl"), losses).unwrap();
         std::fs::write(td3.join("losses.jsonl"), "{\"step\": 10000, \"critic\": 1.0}\n").unwrap();
-        let t = mechanism_table(&[load_run(&fql).unwrap(), load_run(&td3).unwrap()]);
+        let runs = [load_run(&fql).unwrap(), load_run(&td3).unwrap()];
+        let every = mechanism_table(&runs, Some(1000));
+        assert!(every.lines().any(|l| l.starts_with("| 9000 |  | 9.00 |")), "a line between evaluations, without a return: {every}");
+        let t = mechanism_table(&runs, None);
+        assert!(!t.contains("| 9000 |"), "{t}");
         assert!(t.contains("free-bits/Hopper-v4-fql-s0 (Hopper-v4, 20000 steps)"), "{t}");
         assert!(!t.contains("td3"), "baselines have no mechanism: {t}");
         let rows: Vec<&str> = t.lines().filter(|l| l.starts_with("| 10000") || l.starts_with("| 20000")).collect();
