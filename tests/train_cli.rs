@@ -24,6 +24,7 @@ fn short_run(out: &Path, seed: u64) -> Output {
     fql(&[
         "train", "--env", "Hopper-v4", "--seed", &seed.to_string(), "--steps", "200", "--out", out.to_str().unwrap(),
         "--set", "common.learning_starts=100", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1",
+        "--set", "telemetry.action_sample_every=100",
     ])
 }
 
@@ -79,6 +80,20 @@ fn train_eval_report_round_trip_and_refusals() {
     let again = common::fql().arg("report").args(&all).output().unwrap();
     assert!(again.status.success(), "{}", stderr(&again));
     assert_eq!(stdout(&again).lines().take(3).collect::<Vec<_>>(), table.lines().take(3).collect::<Vec<_>>());
+
+    // Figure 5 from the run's own snapshots: at steps 100 and 200, each dimension's 40 bins holding every sample.
+    let snapshots: Vec<serde_json::Value> = std::fs::read_to_string(a.join("actions.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(snapshots.iter().map(|h| h["step"].as_u64().unwrap()).collect::<Vec<_>>(), [100, 200]);
+    for h in &snapshots {
+        for set in ["buffer", "background"] {
+            let dims = h[set].as_array().unwrap();
+            assert_eq!(dims.len(), 3, "Hopper's three action dimensions");
+            assert!(dims.iter().all(|c| c.as_array().unwrap().len() == 40 && c.as_array().unwrap().iter().map(|n| n.as_u64().unwrap()).sum::<u64>() == 1000), "{h}");
+        }
+    }
+    let figure = runs.join("runs-s0-actions.png");
+    assert!(table.contains("Hopper-v4 | fql") && stdout(&r).contains(figure.to_str().unwrap()), "{}", stdout(&r));
+    assert_eq!(&std::fs::read(&figure).unwrap()[..4], b"\x89PNG");
 
     // The mechanism per run, at its evaluations after training started (step 100 trained nothing yet).
     let m = fql(&["report", "--mechanism", a.to_str().unwrap()]);

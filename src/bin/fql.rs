@@ -121,11 +121,13 @@ enum Command {
         /// Where the PNGs go (default: the directory holding the first run).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Also a table per FQL run of its mechanism every N steps (a multiple of 1 000; bare: at each
-        /// evaluation): KL terms, the discriminator's loss and held-out accuracy, the candidates' spread, how
-        /// often the argmax moves and what it gains in Q.
-        #[arg(long, value_name = "N", num_args = 0..=1, default_missing_value = "0")]
-        mechanism: Option<u64>,
+        /// Also a table per FQL run of its mechanism at each evaluation: KL terms, the discriminator's loss and
+        /// held-out accuracy, the candidates' spread, how often the argmax moves and what it gains in Q.
+        #[arg(long)]
+        mechanism: bool,
+        /// With --mechanism: every N steps instead (a multiple of 1 000, the loss window).
+        #[arg(long, value_name = "N", requires = "mechanism")]
+        mechanism_every: Option<u64>,
     },
     /// Run episodes of a uniformly random policy and print their returns.
     Rollout {
@@ -388,7 +390,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}: {} messages, complete and indexed (the original is {}){cut}", r.file.display(), r.messages, r.original.display());
             Ok(())
         }
-        Command::Report { runs, out, mechanism } => report(&runs, out, mechanism).map(drop),
+        Command::Report { runs, out, mechanism, mechanism_every } => report(&runs, out, mechanism.then_some(mechanism_every.unwrap_or(0))).map(drop),
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps, algo, precision } } if algo == "fql" => bench_train_step(env.parse()?, threads, steps, precision),
@@ -635,6 +637,9 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: Option<u64>) -> Re
     let out = if out.as_os_str().is_empty() { PathBuf::from(".") } else { out };
     for png in report::plot(&summaries, &out)? {
         println!("learning curves: {}", png.display());
+    }
+    for png in report::action_plots(&runs, &out)? {
+        println!("buffer against orthonormal actions (Figure 5): {}", png.display());
     }
     Ok(table)
 }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use super::run_dir::{Evaluation, RunInfo};
+use super::run_dir::{ActionHistograms, Evaluation, RunInfo, ACTIONS_FILE};
 use crate::telemetry::{CriticError, Friction};
 
 /// One run directory as `fql train` left it.
@@ -332,6 +332,75 @@ pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(written)
 }
 
+/// The last snapshot of a run's buffer actions against their background vectors, if it logged any.
+pub fn last_action_histograms(dir: &Path) -> Result<Option<ActionHistograms>> {
+    let path = dir.join(ACTIONS_FILE);
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    // A run killed mid-write leaves at most a partial last line: the one before it is the last whole one.
+    for (i, line) in lines.iter().enumerate().rev() {
+        match serde_json::from_str::<ActionHistograms>(line) {
+            Ok(h) => return Ok(Some(h)),
+            Err(_) if i + 1 == lines.len() => continue,
+            Err(e) => bail!("{} line {}: {e}", path.display(), i + 1),
+        }
+    }
+    Ok(None)
+}
+
+/// The paper's Figure 5 for each run that logged action snapshots (FQL): one panel per action dimension, the
+/// density over `[-1, 1]` of its buffer actions and of their critic-chosen orthonormal background vectors, at
+/// the run's last snapshot. Written to `dir/<parent>-<run>-actions.png`.
+pub fn action_plots(runs: &[RunData], dir: &Path) -> Result<Vec<PathBuf>> {
+    use plotters::prelude::*;
+    let mut written = Vec::new();
+    for r in runs {
+        let Some(h) = last_action_histograms(&r.dir)? else { continue };
+        let dims = h.buffer.len();
+        if dims == 0 || h.bins == 0 || h.background.len() != dims || h.buffer.iter().chain(&h.background).any(|c| c.len() != h.bins) {
+            bail!("{}: a snapshot at step {} with {dims} dimensions does not hold {} bins per dimension for both sets", r.dir.join(ACTIONS_FILE).display(), h.step, h.bins);
+        }
+        let name: Vec<String> = r.dir.iter().rev().take(2).map(|c| c.to_string_lossy().into_owned()).collect();
+        let label = name.iter().rev().cloned().collect::<Vec<_>>().join("/");
+        let path = dir.join(format!("{}-actions.png", label.replace('/', "-")));
+        // Density: the share of samples per bin over the bin's width, so that both sets integrate to 1.
+        let width = 2.0 / h.bins as f64;
+        let density = |counts: &[u32]| -> Vec<(f64, f64)> {
+            let total = counts.iter().sum::<u32>().max(1) as f64;
+            counts.iter().enumerate().map(|(b, &c)| (-1.0 + (b as f64 + 0.5) * width, c as f64 / total / width)).collect()
+        };
+        let cols = dims.min(4);
+        let rows = dims.div_ceil(cols);
+        let root = BitMapBackend::new(&path, (300 * cols as u32, 60 + 240 * rows as u32)).into_drawing_area();
+        let draw = || -> Result<(), Box<dyn std::error::Error>> {
+            root.fill(&WHITE)?;
+            let body = root.titled(&format!("{label}, step {}: {} buffer actions (blue) and their orthonormal backgrounds (orange), density per action dimension", h.step, h.samples), ("sans-serif", 16))?;
+            for (d, panel) in body.split_evenly((rows, cols)).into_iter().enumerate().take(dims) {
+                let (buffer, background) = (density(&h.buffer[d]), density(&h.background[d]));
+                let top = buffer.iter().chain(&background).map(|p| p.1).fold(0.0, f64::max).max(1e-9) * 1.1;
+                let mut chart = ChartBuilder::on(&panel)
+                    .caption(format!("dimension {d}"), ("sans-serif", 14))
+                    .margin(8)
+                    .x_label_area_size(24)
+                    .y_label_area_size(36)
+                    .build_cartesian_2d(-1.0..1.0, 0.0..top)?;
+                chart.configure_mesh().x_labels(5).y_labels(4).draw()?;
+                for (points, colour) in [(&buffer, RGBColor(66, 133, 244)), (&background, RGBColor(244, 140, 40))] {
+                    chart.draw_series(points.iter().map(|&(x, y)| Rectangle::new([(x - width / 2.0, 0.0), (x + width / 2.0, y)], colour.mix(0.35).filled())))?;
+                    chart.draw_series(LineSeries::new(points.iter().copied(), colour.stroke_width(2)))?;
+                }
+            }
+            root.present()?;
+            Ok(())
+        };
+        let drawn = draw().map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()));
+        drop(root);
+        drawn?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -379,6 +448,27 @@ mod tests {
         assert_eq!(rows.len(), 2, "{t}");
         assert!(rows[0].starts_with("| 10000 | 100.0 | 0.250 | – |"), "{}", rows[0]);
         assert!(rows[0].contains("| 0.0123 |") && rows[1].contains("| 0.750 |"), "{t}");
+    }
+
+    #[test]
+    fn figure_5_is_drawn_from_the_last_whole_snapshot_and_a_malformed_one_is_named() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("grid/Hopper-v4-fql-s0");
+        run(&dir, 0, &[(10_000, 100.0)]);
+        let h = |step: u64| ActionHistograms { step, samples: 4, bins: 2, buffer: vec![vec![1, 3], vec![4, 0], vec![2, 2]], background: vec![vec![2, 2], vec![0, 4], vec![3, 1]] };
+        let lines = format!("{}\n{}\n{{\"step\": 3", serde_json::to_string(&h(1000)).unwrap(), serde_json::to_string(&h(2000)).unwrap());
+        std::fs::write(dir.join(ACTIONS_FILE), lines).unwrap();
+        assert_eq!(last_action_histograms(&dir).unwrap(), Some(h(2000)));
+        let out = d.path().join("out");
+        std::fs::create_dir(&out).unwrap();
+        let pngs = action_plots(&[load_run(&dir).unwrap()], &out).unwrap();
+        assert_eq!(pngs, [out.join("grid-Hopper-v4-fql-s0-actions.png")]);
+        assert_eq!(&std::fs::read(&pngs[0]).unwrap()[..4], b"\x89PNG");
+        // A snapshot whose dimensions disagree is refused by file and step, not drawn wrong.
+        let bad = ActionHistograms { background: vec![vec![1, 1]], ..h(3000) };
+        std::fs::write(dir.join(ACTIONS_FILE), serde_json::to_string(&bad).unwrap() + "\n").unwrap();
+        let e = action_plots(&[load_run(&dir).unwrap()], &out).unwrap_err().to_string();
+        assert!(e.contains("actions.jsonl") && e.contains("step 3000"), "{e}");
     }
 
     #[test]

@@ -15,6 +15,9 @@ pub const CONFIG_FILE: &str = "config.toml";
 pub const EVALUATIONS_FILE: &str = "evaluations.jsonl";
 pub const EPISODES_FILE: &str = "episodes.jsonl";
 pub const LOSSES_FILE: &str = "losses.jsonl";
+/// FQL's buffer actions against their background vectors (the paper's Figure 5), as histograms per action
+/// dimension every `telemetry.action_sample_every` steps.
+pub const ACTIONS_FILE: &str = "actions.jsonl";
 /// The run's checkpoint generations (see `checkpoint`).
 pub const CHECKPOINT_DIR: &str = "checkpoint";
 
@@ -120,7 +123,7 @@ impl RunInfo {
 
 /// What a run directory holds once a run has started in it; any one of them makes it a run (a grid's
 /// `train.log` or a progress file alone do not).
-const RUN_CONTENTS: [&str; 6] = [RUN_FILE, CONFIG_FILE, EVALUATIONS_FILE, EPISODES_FILE, LOSSES_FILE, CHECKPOINT_DIR];
+const RUN_CONTENTS: [&str; 7] = [RUN_FILE, CONFIG_FILE, EVALUATIONS_FILE, EPISODES_FILE, LOSSES_FILE, ACTIONS_FILE, CHECKPOINT_DIR];
 
 /// The files of a run found in `dir` (none: nothing a new run would overwrite).
 pub fn run_contents(dir: &Path) -> Vec<&'static str> {
@@ -210,11 +213,24 @@ impl JsonLines {
     }
 }
 
-/// The run directory's three logs, written as the trainer's events happen.
+/// The run directory's logs, written as the trainer's events happen.
 pub struct RunLogs {
     evaluations: JsonLines,
     episodes: JsonLines,
     losses: JsonLines,
+    actions: JsonLines,
+}
+
+/// One line of [`ACTIONS_FILE`]: at `step`, `samples` buffer actions and the background vector step 1 chose
+/// for each, counted per action dimension in `bins` equal bins over `[-1, 1]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionHistograms {
+    pub step: u64,
+    pub samples: usize,
+    pub bins: usize,
+    /// `buffer[d][b]`: buffer actions whose dimension `d` falls in bin `b`.
+    pub buffer: Vec<Vec<u32>>,
+    pub background: Vec<Vec<u32>>,
 }
 
 impl RunLogs {
@@ -224,6 +240,7 @@ impl RunLogs {
             evaluations: JsonLines::create(&dir.join(EVALUATIONS_FILE))?,
             episodes: JsonLines::create(&dir.join(EPISODES_FILE))?,
             losses: JsonLines::create(&dir.join(LOSSES_FILE))?,
+            actions: JsonLines::create(&dir.join(ACTIONS_FILE))?,
         })
     }
 
@@ -233,6 +250,7 @@ impl RunLogs {
             evaluations: JsonLines::reopen_at(&dir.join(EVALUATIONS_FILE), step)?,
             episodes: JsonLines::reopen_at(&dir.join(EPISODES_FILE), step)?,
             losses: JsonLines::reopen_at(&dir.join(LOSSES_FILE), step)?,
+            actions: JsonLines::reopen_at(&dir.join(ACTIONS_FILE), step)?,
         })
     }
 
@@ -250,6 +268,10 @@ impl RunLogs {
 
     pub fn evaluation(&mut self, e: &Evaluation) -> Result<()> {
         self.evaluations.write(e)
+    }
+
+    pub fn actions(&mut self, h: &ActionHistograms) -> Result<()> {
+        self.actions.write(h)
     }
 }
 

@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use crate::agent::config::Config;
 use crate::envs::{Step, Task, TaskSpec, TaskState};
 use crate::msgs::{Header, Time, TrainingStatus};
-use crate::telemetry::viewer::Viewer;
+use crate::telemetry::viewer::{histogram, Viewer};
 
 use super::online_agent::Decision;
 use super::run_dir::{Evaluation, Resume, RunInfo, RunLogs, RunSummary, CONFIG_FILE};
@@ -91,8 +91,12 @@ impl<'e> Training<'e> {
                 v.viewer.losses(l.step, &l.means, l.steps_per_s);
             }
         }
-        if let Some(v) = &mut self.viewer {
-            v.after_step(&mut self.trainer)?;
+        if let Some(snapshot) = action_snapshot(&mut self.trainer)? {
+            let bins = self.trainer.config.telemetry.histogram_bins;
+            self.logs.actions(&snapshot.histograms(bins))?;
+            if let Some(v) = &mut self.viewer {
+                v.viewer.action_distributions(snapshot.step, snapshot.dim, snapshot.buffer, snapshot.background, bins);
+            }
         }
         if outcome.evaluation_due {
             let e = match &mut self.viewer {
@@ -131,37 +135,18 @@ impl<'e> Training<'e> {
 }
 
 /// The Rerun viewer as a sink: episodes, losses and evaluations as they come, the robot drawn during
-/// evaluations, and the paper's Figure 5 (buffer actions against their background vectors) every
-/// `action_sample_every` steps.
+/// evaluations, and the paper's Figure 5 (buffer actions against their background vectors).
 struct ViewerSink {
     viewer: Viewer,
     /// The evaluation task's shapes.
     geoms: Vec<crate::envs::Geom>,
-    /// Draws the buffer rows of the action snapshots (apart from the agent's generators, so that watching
-    /// a run does not change it).
-    snapshot_rng: rand_chacha::ChaCha8Rng,
 }
 
 impl ViewerSink {
     fn new(mut viewer: Viewer, trainer: &Trainer<'_>) -> ViewerSink {
         let geoms = trainer.eval_geoms();
         viewer.robot(&geoms);
-        let seed = trainer.info.seed ^ trainer.agent.env_steps;
-        ViewerSink { viewer, geoms, snapshot_rng: rand::SeedableRng::seed_from_u64(seed ^ 0xF16_5) }
-    }
-
-    fn after_step(&mut self, trainer: &mut Trainer<'_>) -> Result<()> {
-        let t = &trainer.config.telemetry;
-        let (every, size, bins) = (t.action_sample_every as u64, t.action_sample_size, t.histogram_bins);
-        let agent = &mut trainer.agent;
-        if agent.env_steps % every != 0 || agent.buffer.is_empty() {
-            return Ok(());
-        }
-        let mut batch = crate::agent::replay_buffer::Batch::default();
-        agent.buffer.sample_into(size, &mut self.snapshot_rng, &mut batch);
-        let Some(background) = agent.learner.background(&batch.obs, &batch.action)? else { return Ok(()) };
-        self.viewer.action_distributions(agent.env_steps, agent.buffer.action_dim(), batch.action, background, bins);
-        Ok(())
+        ViewerSink { viewer, geoms }
     }
 
     /// The trainer's evaluation, the robot drawn in its first `robot_episodes` episodes.
@@ -170,6 +155,42 @@ impl ViewerSink {
         let (viewer, geoms) = (&mut self.viewer, &self.geoms);
         trainer.evaluate(draw, &mut |task: &dyn Task| viewer.robot_frame(n, geoms, task.geom_poses()))
     }
+}
+
+/// Buffer actions and the background vectors step 1 would choose for them, drawn at one step.
+struct ActionSnapshot {
+    step: u64,
+    dim: usize,
+    buffer: Vec<f32>,
+    background: Vec<f32>,
+}
+
+impl ActionSnapshot {
+    fn histograms(&self, bins: usize) -> super::run_dir::ActionHistograms {
+        let per_dim = |values: &[f32]| -> Vec<Vec<u32>> {
+            (0..self.dim).map(|d| histogram(values.iter().skip(d).step_by(self.dim).copied(), bins).into_iter().map(|c| c as u32).collect()).collect()
+        };
+        super::run_dir::ActionHistograms { step: self.step, samples: self.buffer.len() / self.dim.max(1), bins, buffer: per_dim(&self.buffer), background: per_dim(&self.background) }
+    }
+}
+
+/// Every `telemetry.action_sample_every` steps, for a learner with background vectors (FQL), a snapshot of
+/// `action_sample_size` buffer actions and their backgrounds. The rows are drawn by a generator seeded from
+/// the run's seed and the step alone, apart from the agent's, so that neither logging nor watching changes
+/// the run, and a resumed run logs the same snapshots.
+fn action_snapshot(trainer: &mut Trainer<'_>) -> Result<Option<ActionSnapshot>> {
+    let t = &trainer.config.telemetry;
+    let (every, size) = (t.action_sample_every as u64, t.action_sample_size);
+    let agent = &mut trainer.agent;
+    let step = agent.env_steps;
+    if step % every != 0 || agent.buffer.is_empty() {
+        return Ok(None);
+    }
+    let mut rng: rand_chacha::ChaCha8Rng = rand::SeedableRng::seed_from_u64(trainer.info.seed ^ step.rotate_left(32) ^ 0xF165);
+    let mut batch = crate::agent::replay_buffer::Batch::default();
+    agent.buffer.sample_into(size, &mut rng, &mut batch);
+    let Some(background) = agent.learner.background(&batch.obs, &batch.action)? else { return Ok(None) };
+    Ok(Some(ActionSnapshot { step, dim: agent.buffer.action_dim(), buffer: batch.action, background }))
 }
 
 /// What `/fql/status` says: the last window's loss means and the episodes finished since the last status.
