@@ -184,6 +184,29 @@ pub fn actor_ascent(actor: &Mlp, input: Vec<f32>, critic: &Mlp, states: &[f32], 
     Ok((loss, grads))
 }
 
+/// BCQ's perturbation: `clip(ã + Φ·out, -1, 1)` for each row of the actor's outputs `out` and the samples
+/// `tilde` it refines.
+pub fn perturb(tilde: &[f32], out: &[f32], phi: f32) -> Vec<f32> {
+    tilde.iter().zip(out).map(|(&t, &o)| (t + phi * o).clamp(-1.0, 1.0)).collect()
+}
+
+/// [`actor_ascent`] for an actor that perturbs its input's sample `tilde` (one per state, `act_dim` wide):
+/// `a = clip(ã + Φ·actor(input), -1, 1)`, the gradient passing the clip only inside it.
+pub fn perturbation_ascent(actor: &Mlp, input: Vec<f32>, tilde: &[f32], phi: f32, critic: &Mlp, states: &[f32], obs_dim: usize, act_dim: usize) -> Result<(f32, Grads)> {
+    let rows = states.len() / obs_dim.max(1);
+    let trace = actor.forward_traced(input, rows)?;
+    let out = trace.output();
+    let a = perturb(tilde, out, phi);
+    let (loss, d_action) = ascend(critic, states, obs_dim, &a, act_dim)?;
+    let d_out = d_action.iter().zip(tilde.iter().zip(out)).map(|(&g, (&t, &o))| {
+        let inside = (-1.0..=1.0).contains(&(t + phi * o));
+        if inside { g * phi } else { 0.0 }
+    }).collect();
+    let mut grads = Grads::new();
+    actor.backward_traced(&trace, d_out, Some(&mut grads), false)?;
+    Ok((loss, grads))
+}
+
 /// `-mean Q([s, a])` through the critic's frozen weights, for each state's one action: its value and its
 /// gradient with respect to the actions.
 pub fn ascend(critic: &Mlp, states: &[f32], obs_dim: usize, actions: &[f32], act_dim: usize) -> Result<(f32, Vec<f32>)> {
@@ -270,5 +293,34 @@ mod tests {
         assert!((loss - want.to_scalar::<f32>().unwrap()).abs() < 1e-6);
         let want = want.backward().unwrap().get(av.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!(d_a.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-6), "{d_a:?} vs {want:?}");
+    }
+
+    /// BCQ's perturbation actor, `clip(ã + Φ·μ(s, ã), -1, 1)`, against candle's autograd, with samples near
+    /// the bounds so that some rows are clipped (no gradient) and some are not.
+    #[test]
+    fn perturbation_ascent_matches_candle_autograd() {
+        let map = VarMap::new();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
+        let (obs, act, rows, phi) = (4, 3, 16, 0.6f32);
+        let q1 = Mlp::new(&mut init, "q1", &[obs + act, 16, 16, 1], true, OutputActivation::Identity).unwrap();
+        let actor = Mlp::new(&mut init, "actor", &[obs + act, 16, 16, act], true, OutputActivation::Tanh).unwrap();
+        let s = random(&mut rng, rows * obs);
+        let tilde: Vec<f32> = random(&mut rng, rows * act).into_iter().map(|t| t.signum() * (0.6 + 0.4 * t.abs())).collect();
+        let input = crate::agent::nets::rows_with_state(&s, obs, 1, &[(&tilde, act)]);
+        let (loss, grads) = perturbation_ascent(&actor, input.clone(), &tilde, phi, &q1, &s, obs, act).unwrap();
+        let t = |v: &[f32], w: usize| Tensor::from_slice(v, (rows, w), &Device::Cpu).unwrap();
+        let out = actor.forward(&t(&input, obs + act)).unwrap();
+        let pre = (t(&tilde, act) + (&out * phi as f64).unwrap()).unwrap();
+        let clipped = pre.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().filter(|v| v.abs() > 1.0).count();
+        assert!(clipped > 0 && clipped < rows * act, "{clipped} of {} clipped", rows * act);
+        let a = pre.clamp(-1.0f32, 1.0f32).unwrap();
+        let want = q1.forward_frozen(&Tensor::cat(&[&t(&s, obs), &a], 1).unwrap()).unwrap().mean_all().unwrap().neg().unwrap();
+        assert!((loss - want.to_scalar::<f32>().unwrap()).abs() < 1e-6);
+        let reference = want.backward().unwrap();
+        for v in actor.vars() {
+            assert_matches_reference(grads.get(&v).unwrap(), reference.get(v.as_tensor()).unwrap(), 1e-4, 1e-5, "perturbation actor");
+        }
+        assert!(q1.vars().iter().all(|v| grads.get(v).is_none()), "the critic is frozen");
     }
 }

@@ -98,6 +98,11 @@ pub struct FqlConfig {
     /// dimension's batch-mean KL is charged the floor and passes no gradient ("free bits").
     #[serde(default)]
     pub kl_free_bits: f64,
+    /// An extension beyond the paper (0: the spec's free actor, `a = μ(s, ã)`): BCQ's perturbation actor,
+    /// `a = clip(ã + Φ·μ(s, ã), -1, 1)` with this `Φ`, so that candidates stay as far apart as the cVAE's
+    /// samples.
+    #[serde(default)]
+    pub perturbation: f64,
     pub tau: f64,
     pub policy_delay: usize,
     /// cVAE samples refined and ranked per action (`m`).
@@ -158,6 +163,7 @@ impl FqlConfig {
         }
         in_range("fql.beta", self.beta, 0.0, 1e6, true)?;
         in_range("fql.kl_free_bits", self.kl_free_bits, 0.0, 100.0, true)?;
+        in_range("fql.perturbation", self.perturbation, 0.0, 2.0, true)?;
         in_range("fql.tau", self.tau, 0.0, 1.0, false)?;
         at_least("fql.policy_delay", self.policy_delay, 1)?;
         at_least("fql.candidates", self.candidates, 1)?;
@@ -513,7 +519,7 @@ mod tests {
             assert_eq!((c.fql.candidates, c.fql.target_candidates), (128, 16));
             assert_eq!((c.fql.actor_lr, c.fql.cvae_lr), (3e-4, 1e-3));
             assert_eq!((c.fql.background, c.fql.tc), (Background::Critic, TcMode::Grad));
-            assert_eq!((c.fql.discriminator, c.fql.beta_warmup, c.fql.kl_free_bits), (DiscriminatorKind::Linear, 0, 0.0), "the extensions are off");
+            assert_eq!((c.fql.discriminator, c.fql.beta_warmup, c.fql.kl_free_bits, c.fql.perturbation), (DiscriminatorKind::Linear, 0, 0.0, 0.0), "the extensions are off");
         }
     }
 

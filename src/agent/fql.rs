@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{Background, CommonConfig, DiscriminatorKind, FqlConfig, TcMode};
-use super::backprop::{actor_ascent, regress};
+use super::backprop::{actor_ascent, perturb, perturbation_ascent, regress};
 use super::cvae::{normal, ContrastiveVae, CvaeBatch, Discriminator};
 use super::nets::{argmax, argmin, copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::matmul::with_threads_awake;
@@ -169,7 +169,11 @@ impl Fql {
     fn refined_samples(&mut self, states: &[f32], k: usize, target: bool) -> Result<(Vec<f32>, Vec<f32>)> {
         let tilde = self.decode_samples(states, k)?;
         let actor = if target { &self.actor_target } else { &self.actor };
-        let refined = self.on_state_action(actor, states, k, &tilde)?;
+        let out = self.on_state_action(actor, states, k, &tilde)?;
+        let refined = match self.cfg.perturbation {
+            0.0 => out,
+            phi => perturb(&tilde, &out, phi as f32),
+        };
         Ok((tilde, refined))
     }
 
@@ -327,7 +331,10 @@ impl Fql {
         let (sd, ad) = (self.obs_dim, self.act_dim);
         let tilde = self.decode_samples(&batch.obs, 1)?;
         let input = rows_with_state(&batch.obs, sd, 1, &[(&tilde, ad)]);
-        let (loss, grads) = actor_ascent(&self.actor, input, &self.critic.q1, &batch.obs, sd, ad)?;
+        let (loss, grads) = match self.cfg.perturbation {
+            0.0 => actor_ascent(&self.actor, input, &self.critic.q1, &batch.obs, sd, ad)?,
+            phi => perturbation_ascent(&self.actor, input, &tilde, phi as f32, &self.critic.q1, &batch.obs, sd, ad)?,
+        };
         self.opt_actor.step_grads(&grads)?;
         losses.push(("actor", loss));
         soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
@@ -514,6 +521,24 @@ mod tests {
                 assert!(first.iter().all(|(_, v)| v.is_finite()), "{background:?} {tc:?}: {first:?}");
             }
         }
+    }
+
+    /// Each extension trains alongside the others; the perturbation actor keeps every candidate within Φ of
+    /// its cVAE sample, and the warm-up logs its β.
+    #[test]
+    fn the_extensions_train_and_the_perturbation_actor_stays_within_phi() {
+        let mut c = tiny_config(8);
+        (c.fql.discriminator, c.fql.kl_free_bits, c.fql.beta_warmup, c.fql.perturbation) = (DiscriminatorKind::Mlp, 0.25, 10, 0.05);
+        let mut f = Fql::new(c.common, c.fql, 3, 3, 0).unwrap();
+        let b = filled_buffer(3, 3, 64);
+        for _ in 0..4 {
+            let losses = f.train_step(&b).unwrap();
+            assert!(losses.iter().all(|(_, v)| v.is_finite()), "{losses:?}");
+            assert!(losses.iter().any(|(n, _)| *n == "beta") && losses.iter().any(|(n, _)| *n == "discriminator_accuracy"), "{losses:?}");
+        }
+        let (tilde, refined) = f.refined_samples(&[0.1, -0.3, 0.7], 32, false).unwrap();
+        assert!(tilde.iter().zip(&refined).all(|(t, a)| (t - a).abs() <= 0.05 + 1e-6 && a.abs() <= 1.0));
+        assert!(tilde.iter().zip(&refined).any(|(t, a)| t != a), "the actor moves them");
     }
 
     #[test]
