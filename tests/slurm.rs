@@ -151,7 +151,7 @@ fn a_grid_runs_as_a_slurm_job_array() {
     let printed = ok(cluster.fql().args(["bench", "learn"]).arg(&grid).args(["--slurm", "--jobs", "2", "--time", "0:30:00"]).output().unwrap());
     assert!(printed.contains("submitted job "), "{printed}");
     let waited = ok(cluster.fql().args(["bench", "learn"]).arg(&grid).args(["--wait", "--poll", "1"]).output().unwrap());
-    assert!(waited.contains("every run of") && waited.contains("| Hopper-v4 | fql | 2 | 600 |") && waited.contains("| Hopper-v4 | td3 | 2 | 600 |"), "{waited}");
+    assert!(waited.contains("every run of") && ["fql", "td3"].iter().all(|a| waited.lines().any(|l| l.starts_with(&format!("| Hopper-v4 | {a}")) && l.contains(" | 2 | 600 |"))), "{waited}");
     assert!(out.join("report.md").is_file() && out.join("Hopper-v4.png").is_file());
     for run in ["Hopper-v4-fql-s0", "Hopper-v4-fql-s1", "Hopper-v4-td3-s0", "Hopper-v4-td3-s1"] {
         assert_eq!(std::fs::read_to_string(out.join(run).join("checkpoint/LATEST")).unwrap().trim(), "step-0000000600", "{run}");

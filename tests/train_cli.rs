@@ -72,7 +72,8 @@ fn train_eval_report_round_trip_and_refusals() {
     let r = fql(&["report", a.to_str().unwrap(), b.to_str().unwrap()]);
     assert!(r.status.success(), "{}", stderr(&r));
     let table = stdout(&r);
-    assert!(table.contains("| Hopper-v4 | fql | 2 | 200 |"), "{table}");
+    // The learner named with what the runs changed from the shipped config (evaluation settings aside).
+    assert!(table.contains("| Hopper-v4 | fql [common.learning_starts=100] | 2 | 200 |"), "{table}");
     let png = runs.join("Hopper-v4.png");
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
     let mut all: Vec<String> = std::fs::read_dir(&runs).unwrap().map(|e| e.unwrap().path().display().to_string()).collect();
@@ -287,7 +288,7 @@ fn a_learning_grid_runs_resumes_and_reports() {
     assert!(stderr(&o).contains("Hopper-v4-td3-s1: resuming at step 100"), "{}", stderr(&o));
     let table = std::fs::read_to_string(out.join("report.md")).unwrap();
     for algo in ["fql", "td3"] {
-        assert!(table.lines().any(|l| l.starts_with(&format!("| Hopper-v4 | {algo} | 2 | 200 |"))), "{table}");
+        assert!(table.lines().any(|l| l.starts_with(&format!("| Hopper-v4 | {algo} [")) && l.contains(" | 2 | 200 |")), "{table}");
     }
     assert!(out.join("Hopper-v4.png").is_file());
     let resumed = std::fs::read_to_string(partial.join("evaluations.jsonl")).unwrap();

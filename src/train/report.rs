@@ -36,7 +36,12 @@ pub fn load_run(dir: &Path) -> Result<RunData> {
             Err(e) => bail!("{} line {}: {e}", evals_path.display(), i + 1),
         }
     }
-    let checkpointed = super::grid::checkpointed_step(dir).unwrap_or(0);
+    // A run's logs kept without its checkpoints (benches/results/) reached their last evaluation.
+    let checkpointed = match super::grid::checkpointed_step(dir) {
+        Some(step) => step,
+        None if !dir.join(super::run_dir::CHECKPOINT_DIR).exists() => evaluations.last().map_or(0, |e| e.step),
+        None => 0,
+    };
     Ok(RunData { dir: dir.to_path_buf(), info, evaluations, checkpointed })
 }
 
@@ -82,11 +87,41 @@ pub struct Summary {
     pub partial: Vec<String>,
 }
 
-/// Groups runs by task and algorithm and computes Step / Seed / Final on the evaluation steps all seeds share.
+/// The learner's name with the settings its run changed from the task's shipped config (`fql
+/// [fql.kl_free_bits=0.25]`), so that variants of one learner are reported apart. Evaluation and telemetry
+/// settings, which change no learning, are left out; so is everything of a run without a readable config.
+pub fn learner_label(r: &RunData) -> String {
+    let algo = r.info.algo.to_string();
+    let flat = |text: &str| -> BTreeMap<String, String> {
+        let mut out = BTreeMap::new();
+        if let Ok(t) = toml::from_str::<toml::Table>(text) {
+            for (section, v) in t {
+                if let toml::Value::Table(keys) = v {
+                    for (k, v) in keys {
+                        out.insert(format!("{section}.{k}"), v.to_string());
+                    }
+                }
+            }
+        }
+        out
+    };
+    let (Ok(task), Ok(text)) = (r.info.task.parse::<crate::envs::TaskId>(), std::fs::read_to_string(r.dir.join(super::run_dir::CONFIG_FILE))) else { return algo };
+    let (ours, shipped) = (flat(&text), flat(crate::agent::config::default_text(task)));
+    let own = [format!("{algo}."), "common.".to_string()];
+    let changed: Vec<String> = ours
+        .iter()
+        .filter(|(k, v)| own.iter().any(|p| k.starts_with(p.as_str())) && !k.starts_with("common.eval_") && shipped.get(*k) != Some(*v))
+        .map(|(k, v)| format!("{k}={}", v.trim_matches('"')))
+        .collect();
+    if changed.is_empty() { algo } else { format!("{algo} [{}]", changed.join(", ")) }
+}
+
+/// Groups runs by task and learner (with its changed settings, [`learner_label`]) and computes Step / Seed /
+/// Final on the evaluation steps all seeds share.
 pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
     let mut groups: BTreeMap<(String, String), Vec<&RunData>> = BTreeMap::new();
     for r in runs {
-        groups.entry((r.info.task.clone(), r.info.algo.to_string())).or_default().push(r);
+        groups.entry((r.info.task.clone(), learner_label(r))).or_default().push(r);
     }
     let mut out = Vec::new();
     for ((task, algo), group) in groups {
@@ -164,7 +199,7 @@ pub fn critic_table(runs: &[RunData]) -> String {
         let errors = [mean(late.iter().map(|(c, _)| c.bias).collect()), mean(late.iter().map(|(c, _)| c.abs).collect()),
                       mean(late.iter().map(|(c, _)| c.true_return).collect())];
         let theta = late.iter().map(|(_, f)| f.map(|f| f.theta)).collect::<Option<Vec<f64>>>().map(mean);
-        groups.entry((r.info.task.clone(), r.info.algo.to_string())).or_default().push((errors, theta));
+        groups.entry((r.info.task.clone(), learner_label(r))).or_default().push((errors, theta));
     }
     if groups.is_empty() {
         return String::new();
@@ -448,6 +483,40 @@ mod tests {
         assert_eq!(rows.len(), 2, "{t}");
         assert!(rows[0].starts_with("| 10000 | 100.0 | 0.250 | – |"), "{}", rows[0]);
         assert!(rows[0].contains("| 0.0123 |") && rows[1].contains("| 0.750 |"), "{t}");
+    }
+
+    #[test]
+    fn variants_of_a_learner_are_named_by_the_settings_they_changed() {
+        let d = tempfile::tempdir().unwrap();
+        let config = |dir: &Path, set: &[&str]| {
+            let set: Vec<String> = set.iter().map(|s| s.to_string()).collect();
+            let c = crate::agent::config::Config::for_task_with(crate::envs::TaskId::Hopper, &set).unwrap();
+            std::fs::write(dir.join("config.toml"), c.to_toml()).unwrap();
+        };
+        let (a, b, c) = (d.path().join("a"), d.path().join("b"), d.path().join("c"));
+        for (dir, seed) in [(&a, 0), (&b, 1), (&c, 0)] {
+            run(dir, seed, &[(10_000, 100.0)]);
+        }
+        config(&a, &["common.eval_every=5000", "telemetry.histogram_bins=20"]);
+        config(&b, &["common.eval_every=5000"]);
+        config(&c, &["fql.kl_free_bits=0.25", "fql.discriminator=mlp", "common.eval_every=5000"]);
+        let runs: Vec<RunData> = [&a, &b, &c].iter().map(|p| load_run(p).unwrap()).collect();
+        assert_eq!(learner_label(&runs[0]), "fql", "evaluation and telemetry settings change no learning");
+        assert_eq!(learner_label(&runs[2]), "fql [fql.discriminator=mlp, fql.kl_free_bits=0.25]");
+        let s = summarize(&runs).unwrap();
+        assert_eq!(s.iter().map(|m| (m.algo.as_str(), m.seeds.len())).collect::<Vec<_>>(), [("fql", 2), ("fql [fql.discriminator=mlp, fql.kl_free_bits=0.25]", 1)]);
+    }
+
+    #[test]
+    fn a_run_s_logs_kept_without_checkpoints_are_complete_to_their_last_evaluation() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("r");
+        run(&dir, 0, &[(10_000, 100.0), (30_000, 200.0)]);
+        std::fs::remove_dir_all(dir.join("checkpoint")).unwrap();
+        assert!(load_run(&dir).unwrap().complete());
+        run(&dir, 0, &[(10_000, 100.0)]);
+        std::fs::remove_dir_all(dir.join("checkpoint")).unwrap();
+        assert!(!load_run(&dir).unwrap().complete(), "short of its 30 000 steps");
     }
 
     #[test]
