@@ -331,10 +331,8 @@ pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
             }
         }
         let pad = ((y_max - y_min) * 0.05).max(1.0);
-        let root = BitMapBackend::new(&path, (960, 600)).into_drawing_area();
-        let draw = || -> Result<(), Box<dyn std::error::Error>> {
-            root.fill(&WHITE)?;
-            let mut chart = ChartBuilder::on(&root)
+        draw_png(&path, (960, 600), |root| {
+            let mut chart = ChartBuilder::on(root)
                 .caption(format!("{task}: evaluation return (mean ± std over seeds)"), ("sans-serif", 24))
                 .margin(16)
                 .x_label_area_size(44)
@@ -356,15 +354,21 @@ pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
             }
             chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
-            root.present()?;
             Ok(())
-        };
-        let drawn = draw().map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()));
-        drop(root);
-        drawn?;
+        })?;
         written.push(path);
     }
     Ok(written)
+}
+
+type Area<'a> = plotters::drawing::DrawingArea<plotters::prelude::BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// A white PNG of `size` at `path`, drawn by `draw`; its errors name the file.
+fn draw_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&Area<'_>) -> Result<(), Box<dyn std::error::Error>>) -> Result<()> {
+    use plotters::prelude::*;
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    let drawn = root.fill(&WHITE).map_err(|e| e.into()).and_then(|()| draw(&root)).and_then(|()| root.present().map_err(|e| e.into()));
+    drawn.map_err(|e: Box<dyn std::error::Error>| anyhow::anyhow!("cannot draw {}: {e}", path.display()))
 }
 
 /// The last snapshot of a run's buffer actions against their background vectors, if it logged any.
@@ -406,9 +410,7 @@ pub fn action_plots(runs: &[RunData], dir: &Path) -> Result<Vec<PathBuf>> {
         };
         let cols = dims.min(4);
         let rows = dims.div_ceil(cols);
-        let root = BitMapBackend::new(&path, (300 * cols as u32, 60 + 240 * rows as u32)).into_drawing_area();
-        let draw = || -> Result<(), Box<dyn std::error::Error>> {
-            root.fill(&WHITE)?;
+        draw_png(&path, (300 * cols as u32, 60 + 240 * rows as u32), |root| {
             let body = root.titled(&format!("{label}, step {}: {} buffer actions (blue) and their orthonormal backgrounds (orange), density per action dimension", h.step, h.samples), ("sans-serif", 16))?;
             for (d, panel) in body.split_evenly((rows, cols)).into_iter().enumerate().take(dims) {
                 let (buffer, background) = (density(&h.buffer[d]), density(&h.background[d]));
@@ -425,12 +427,8 @@ pub fn action_plots(runs: &[RunData], dir: &Path) -> Result<Vec<PathBuf>> {
                     chart.draw_series(LineSeries::new(points.iter().copied(), colour.stroke_width(2)))?;
                 }
             }
-            root.present()?;
             Ok(())
-        };
-        let drawn = draw().map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()));
-        drop(root);
-        drawn?;
+        })?;
         written.push(path);
     }
     Ok(written)
