@@ -173,14 +173,34 @@ pub fn regress(critics: &[&Mlp], x: &[f32], rows: usize, y: &[f32], scale: f32) 
     Ok((loss, means, grads))
 }
 
-/// The actor's step up the critic: `a = actor(input)` for `input`'s rows (one per state of `states`), then
-/// `-mean Q([s, a])` through the critic's frozen weights; its value and the actor's parameter gradients.
-pub fn actor_ascent(actor: &Mlp, input: Vec<f32>, critic: &Mlp, states: &[f32], obs_dim: usize, act_dim: usize) -> Result<(f32, Grads)> {
+/// BCQ's bounded actor: the sample `tilde` (one per state, `act_dim` wide) it refines and the scale `Φ`, so
+/// that the action is `clip(ã + Φ·actor(input), -1, 1)` rather than `actor(input)` itself.
+#[derive(Clone, Copy)]
+pub struct Perturbation<'a> {
+    pub tilde: &'a [f32],
+    pub phi: f32,
+}
+
+/// The actor's step up the critic: `a = actor(input)` for `input`'s rows (one per state of `states`), or with
+/// a [`Perturbation`] `a = clip(ã + Φ·actor(input), -1, 1)` (the gradient passing the clip only inside it),
+/// then `-mean Q([s, a])` through the critic's frozen weights; its value and the actor's parameter gradients.
+pub fn actor_ascent(actor: &Mlp, input: Vec<f32>, perturbation: Option<Perturbation>, critic: &Mlp, states: &[f32], obs_dim: usize, act_dim: usize) -> Result<(f32, Grads)> {
     let rows = states.len() / obs_dim.max(1);
     let trace = actor.forward_traced(input, rows)?;
-    let (loss, d_action) = ascend(critic, states, obs_dim, trace.output(), act_dim)?;
+    let out = trace.output();
+    let (loss, d_out) = match perturbation {
+        None => ascend(critic, states, obs_dim, out, act_dim)?,
+        Some(Perturbation { tilde, phi }) => {
+            let (loss, d_action) = ascend(critic, states, obs_dim, &perturb(tilde, out, phi), act_dim)?;
+            let d_out = d_action.iter().zip(tilde.iter().zip(out)).map(|(&g, (&t, &o))| {
+                let inside = (-1.0..=1.0).contains(&(t + phi * o));
+                if inside { g * phi } else { 0.0 }
+            }).collect();
+            (loss, d_out)
+        }
+    };
     let mut grads = Grads::new();
-    actor.backward_traced(&trace, d_action, Some(&mut grads), false)?;
+    actor.backward_traced(&trace, d_out, Some(&mut grads), false)?;
     Ok((loss, grads))
 }
 
@@ -188,23 +208,6 @@ pub fn actor_ascent(actor: &Mlp, input: Vec<f32>, critic: &Mlp, states: &[f32], 
 /// `tilde` it refines.
 pub fn perturb(tilde: &[f32], out: &[f32], phi: f32) -> Vec<f32> {
     tilde.iter().zip(out).map(|(&t, &o)| (t + phi * o).clamp(-1.0, 1.0)).collect()
-}
-
-/// [`actor_ascent`] for an actor that perturbs its input's sample `tilde` (one per state, `act_dim` wide):
-/// `a = clip(ã + Φ·actor(input), -1, 1)`, the gradient passing the clip only inside it.
-pub fn perturbation_ascent(actor: &Mlp, input: Vec<f32>, tilde: &[f32], phi: f32, critic: &Mlp, states: &[f32], obs_dim: usize, act_dim: usize) -> Result<(f32, Grads)> {
-    let rows = states.len() / obs_dim.max(1);
-    let trace = actor.forward_traced(input, rows)?;
-    let out = trace.output();
-    let a = perturb(tilde, out, phi);
-    let (loss, d_action) = ascend(critic, states, obs_dim, &a, act_dim)?;
-    let d_out = d_action.iter().zip(tilde.iter().zip(out)).map(|(&g, (&t, &o))| {
-        let inside = (-1.0..=1.0).contains(&(t + phi * o));
-        if inside { g * phi } else { 0.0 }
-    }).collect();
-    let mut grads = Grads::new();
-    actor.backward_traced(&trace, d_out, Some(&mut grads), false)?;
-    Ok((loss, grads))
 }
 
 /// `-mean Q([s, a])` through the critic's frozen weights, for each state's one action: its value and its
@@ -298,7 +301,7 @@ mod tests {
     /// BCQ's perturbation actor, `clip(ã + Φ·μ(s, ã), -1, 1)`, against candle's autograd, with samples near
     /// the bounds so that some rows are clipped (no gradient) and some are not.
     #[test]
-    fn perturbation_ascent_matches_candle_autograd() {
+    fn perturbed_actor_ascent_matches_candle_autograd() {
         let map = VarMap::new();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
         let mut init = ParamInit { map: &map, rng: &mut rng, device: &Device::Cpu, precision: Precision::F32 };
@@ -308,7 +311,7 @@ mod tests {
         let s = random(&mut rng, rows * obs);
         let tilde: Vec<f32> = random(&mut rng, rows * act).into_iter().map(|t| t.signum() * (0.6 + 0.4 * t.abs())).collect();
         let input = crate::agent::nets::rows_with_state(&s, obs, 1, &[(&tilde, act)]);
-        let (loss, grads) = perturbation_ascent(&actor, input.clone(), &tilde, phi, &q1, &s, obs, act).unwrap();
+        let (loss, grads) = actor_ascent(&actor, input.clone(), Some(Perturbation { tilde: &tilde, phi }), &q1, &s, obs, act).unwrap();
         let t = |v: &[f32], w: usize| Tensor::from_slice(v, (rows, w), &Device::Cpu).unwrap();
         let out = actor.forward(&t(&input, obs + act)).unwrap();
         let pre = (t(&tilde, act) + (&out * phi as f64).unwrap()).unwrap();

@@ -7,8 +7,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{Background, CommonConfig, DiscriminatorKind, FqlConfig, TcMode};
-use super::backprop::{actor_ascent, perturb, perturbation_ascent, regress};
-use super::cvae::{normal, ContrastiveVae, CvaeBatch, Discriminator};
+use super::backprop::{actor_ascent, perturb, regress, Perturbation};
+use super::cvae::{normal, ContrastiveVae, CvaeBatch, CvaeForward, Discriminator};
 use super::nets::{argmax, argmin, copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
 use super::matmul::with_threads_awake;
 use super::params::LearnerParams;
@@ -248,19 +248,22 @@ impl Fql {
         let mut batch = std::mem::take(&mut self.batch);
         buffer.sample_into(self.common.batch_size, &mut self.p.rng, &mut batch);
         let (s_b, v) = self.background_step(&batch)?;
+        let f = self.cvae_forward(&batch, &s_b, &v);
+        self.batch = batch;
+        Ok(f?.tc_pairs())
+    }
+
+    /// The cVAE's forward over a batch and its backgrounds, with fresh noise: of the salient latent, then of
+    /// the irrelevant latent's target and background rows.
+    fn cvae_forward(&mut self, batch: &Batch, s_b: &[f32], v: &[f32]) -> Result<CvaeForward> {
         let (n, nb, latent) = (batch.n, v.len() / self.act_dim, self.cvae.latent);
         let noise = [n, n, nb].map(|rows| normal(&mut self.p.rng, rows * latent));
-        let f = self.cvae.forward(CvaeBatch { s: &batch.obs, a: &batch.action, s_b: &s_b, v: &v, noise })?;
-        self.batch = batch;
-        Ok(f.tc_pairs())
+        self.cvae.forward(CvaeBatch { s: &batch.obs, a: &batch.action, s_b, v, noise })
     }
 
     /// Step 2: one cVAE update (and one discriminator update); returns the named loss terms.
     fn update_cvae(&mut self, batch: &Batch, s_b: &[f32], v: &[f32], losses: &mut Losses) -> Result<()> {
-        let (n, nb, latent) = (batch.n, v.len() / self.act_dim, self.cvae.latent);
-        // The noise of the salient latent, then of the irrelevant latent's target and background rows.
-        let noise = [n, n, nb].map(|rows| normal(&mut self.p.rng, rows * latent));
-        let mut f = self.cvae.forward(CvaeBatch { s: &batch.obs, a: &batch.action, s_b, v, noise })?;
+        let mut f = self.cvae_forward(batch, s_b, v)?;
         let beta = self.cfg.beta_at(self.p.train_steps);
         let mut terms = f.loss(&batch.action, v, beta as f32, self.cfg.kl_free_bits as f32);
         if self.cfg.beta_warmup > 0 {
@@ -331,10 +334,8 @@ impl Fql {
         let (sd, ad) = (self.obs_dim, self.act_dim);
         let tilde = self.decode_samples(&batch.obs, 1)?;
         let input = rows_with_state(&batch.obs, sd, 1, &[(&tilde, ad)]);
-        let (loss, grads) = match self.cfg.perturbation {
-            0.0 => actor_ascent(&self.actor, input, &self.critic.q1, &batch.obs, sd, ad)?,
-            phi => perturbation_ascent(&self.actor, input, &tilde, phi as f32, &self.critic.q1, &batch.obs, sd, ad)?,
-        };
+        let perturbation = (self.cfg.perturbation != 0.0).then(|| Perturbation { tilde: &tilde, phi: self.cfg.perturbation as f32 });
+        let (loss, grads) = actor_ascent(&self.actor, input, perturbation, &self.critic.q1, &batch.obs, sd, ad)?;
         self.opt_actor.step_grads(&grads)?;
         losses.push(("actor", loss));
         soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;

@@ -121,7 +121,7 @@ impl Td3 {
 
         // Delayed: the actor up the first critic, then every target towards its network.
         if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
-            let (loss, grads) = actor_ascent(&self.actor, batch.obs.clone(), &self.critics[0], &batch.obs, sd, ad)?;
+            let (loss, grads) = actor_ascent(&self.actor, batch.obs.clone(), None, &self.critics[0], &batch.obs, sd, ad)?;
             self.opt_actor.step_grads(&grads)?;
             losses.push(("actor", loss));
             for (t, c) in self.critic_targets.iter().zip(&self.critics) {

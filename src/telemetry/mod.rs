@@ -30,3 +30,26 @@ pub struct CriticError {
     pub true_return: f64,
     pub states: usize,
 }
+
+/// The paper's Figure 5 at one step: `samples` buffer actions and the background vector step 1 chose for each,
+/// counted per action dimension in `bins` equal bins over `[-1, 1]`. One line of a run's `actions.jsonl`, and
+/// what the viewer's bar charts show.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionHistograms {
+    pub step: u64,
+    pub samples: usize,
+    pub bins: usize,
+    /// `buffer[d][b]`: buffer actions whose dimension `d` falls in bin `b`.
+    pub buffer: Vec<Vec<u32>>,
+    pub background: Vec<Vec<u32>>,
+}
+
+impl ActionHistograms {
+    /// Counts `buffer` and `background`, rows of `dim` values each.
+    pub fn count(step: u64, dim: usize, buffer: &[f32], background: &[f32], bins: usize) -> ActionHistograms {
+        let per_dim = |values: &[f32]| -> Vec<Vec<u32>> {
+            (0..dim).map(|d| viewer::histogram(values.iter().skip(d).step_by(dim).copied(), bins).into_iter().map(|c| c as u32).collect()).collect()
+        };
+        ActionHistograms { step, samples: buffer.len() / dim.max(1), bins, buffer: per_dim(buffer), background: per_dim(background) }
+    }
+}

@@ -11,6 +11,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use rerun::{RecordingStream, RecordingStreamResult};
 
 use crate::envs::{Geom, GeomPose, GeomShape};
+use super::ActionHistograms;
 
 /// Where telemetry goes: `save=PATH.rrd`, or `connect[=ADDR]` to a running viewer.
 #[derive(Debug, Clone, PartialEq)]
@@ -174,17 +175,18 @@ impl Viewer {
         });
     }
 
-    /// The paper's Figure 5: per action dimension, histograms over `[-1, 1]` of buffer actions and of their
+    /// The paper's Figure 5: per action dimension, the histograms `counts` of buffer actions and of their
     /// critic-chosen background vectors, and both sets as point clouds of their first (up to) three dims.
-    pub fn action_distributions(&mut self, step: u64, dim: usize, buffer: Vec<f32>, background: Vec<f32>, bins: usize) {
-        self.log(step, move |rec| {
+    pub fn action_distributions(&mut self, counts: ActionHistograms, dim: usize, buffer: Vec<f32>, background: Vec<f32>) {
+        let bins = counts.bins;
+        self.log(counts.step, move |rec| {
             let centres: Vec<f64> = (0..bins).map(|b| -1.0 + (b as f64 + 0.5) * 2.0 / bins as f64).collect();
-            for (set, values) in [("buffer", &buffer), ("background", &background)] {
-                for d in 0..dim {
-                    let counts = histogram(values.iter().skip(d).step_by(dim).copied(), bins);
+            for (set, per_dim, values) in [("buffer", &counts.buffer, &buffer), ("background", &counts.background, &background)] {
+                for (d, c) in per_dim.iter().enumerate() {
+                    let c: Vec<f64> = c.iter().map(|&n| n as f64).collect();
                     rec.log(
                         format!("actions/{set}/dim_{d}"),
-                        &rerun::BarChart::new(counts).with_abscissa(centres.clone()).with_widths(vec![2.0 / bins as f32; bins]).with_color(set_color(set)),
+                        &rerun::BarChart::new(c).with_abscissa(centres.clone()).with_widths(vec![2.0 / bins as f32; bins]).with_color(set_color(set)),
                     )?;
                 }
                 let points: Vec<[f32; 3]> =

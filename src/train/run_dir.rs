@@ -8,6 +8,7 @@ use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::agent::Algo;
+pub use crate::telemetry::ActionHistograms;
 use crate::telemetry::{CriticError, Friction};
 
 pub const RUN_FILE: &str = "run.json";
@@ -219,18 +220,6 @@ pub struct RunLogs {
     episodes: JsonLines,
     losses: JsonLines,
     actions: JsonLines,
-}
-
-/// One line of [`ACTIONS_FILE`]: at `step`, `samples` buffer actions and the background vector step 1 chose
-/// for each, counted per action dimension in `bins` equal bins over `[-1, 1]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ActionHistograms {
-    pub step: u64,
-    pub samples: usize,
-    pub bins: usize,
-    /// `buffer[d][b]`: buffer actions whose dimension `d` falls in bin `b`.
-    pub buffer: Vec<Vec<u32>>,
-    pub background: Vec<Vec<u32>>,
 }
 
 impl RunLogs {

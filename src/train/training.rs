@@ -9,7 +9,8 @@ use anyhow::{Context, Result};
 use crate::agent::config::Config;
 use crate::envs::{Step, Task, TaskSpec, TaskState};
 use crate::msgs::{Header, Time, TrainingStatus};
-use crate::telemetry::viewer::{histogram, Viewer};
+use crate::telemetry::viewer::Viewer;
+use crate::telemetry::ActionHistograms;
 
 use super::online_agent::Decision;
 use super::run_dir::{Evaluation, Resume, RunInfo, RunLogs, RunSummary, CONFIG_FILE};
@@ -93,9 +94,10 @@ impl<'e> Training<'e> {
         }
         if let Some(snapshot) = action_snapshot(&mut self.trainer)? {
             let bins = self.trainer.config.telemetry.histogram_bins;
-            self.logs.actions(&snapshot.histograms(bins))?;
+            let counts = ActionHistograms::count(snapshot.step, snapshot.dim, &snapshot.buffer, &snapshot.background, bins);
+            self.logs.actions(&counts)?;
             if let Some(v) = &mut self.viewer {
-                v.viewer.action_distributions(snapshot.step, snapshot.dim, snapshot.buffer, snapshot.background, bins);
+                v.viewer.action_distributions(counts, snapshot.dim, snapshot.buffer, snapshot.background);
             }
         }
         if outcome.evaluation_due {
@@ -163,15 +165,6 @@ struct ActionSnapshot {
     dim: usize,
     buffer: Vec<f32>,
     background: Vec<f32>,
-}
-
-impl ActionSnapshot {
-    fn histograms(&self, bins: usize) -> super::run_dir::ActionHistograms {
-        let per_dim = |values: &[f32]| -> Vec<Vec<u32>> {
-            (0..self.dim).map(|d| histogram(values.iter().skip(d).step_by(self.dim).copied(), bins).into_iter().map(|c| c as u32).collect()).collect()
-        };
-        super::run_dir::ActionHistograms { step: self.step, samples: self.buffer.len() / self.dim.max(1), bins, buffer: per_dim(&self.buffer), background: per_dim(&self.background) }
-    }
 }
 
 /// Every `telemetry.action_sample_every` steps, for a learner with background vectors (FQL), a snapshot of
