@@ -408,16 +408,13 @@ impl Config {
         use super::Algo;
         let (section, name) = key.trim().split_once('.').unwrap_or(("", key.trim()));
         let own = algo.name();
+        if let Some(theirs) = Config::own_key(algo, key) {
+            let what = if name == "learning_starts" { "warms up for" } else { "explores with" };
+            return Some(format!("a {own} run {what} {theirs} (its reference's), not {}: set {theirs}", key.trim()));
+        }
         match (section, name) {
             ("fql" | "td3" | "ddpg" | "sac", _) if section != own => Some(format!("{key} sets the {section} learner, which a {own} run does not use")),
-            ("common", "learning_starts") if algo != Algo::Fql => {
-                Some(format!("a {own} run warms up for {own}.learning_starts (its reference's), not common.learning_starts: set {own}.learning_starts"))
-            }
-            ("common", "exploration_noise") => match algo {
-                Algo::Td3 | Algo::Ddpg => Some(format!("a {own} run explores with {own}.exploration_noise, not common.exploration_noise: set {own}.exploration_noise")),
-                Algo::Sac => Some("SAC explores by sampling its stochastic policy: it has no exploration noise to set".into()),
-                Algo::Fql => None,
-            },
+            ("common", "exploration_noise") if algo == Algo::Sac => Some("SAC explores by sampling its stochastic policy: it has no exploration noise to set".into()),
             ("telemetry", "action_sample_every" | "action_sample_size" | "histogram_bins") if algo != Algo::Fql => {
                 Some(format!("{key} shapes the viewer's buffer-against-background action snapshots, which only FQL has"))
             }

@@ -480,7 +480,7 @@ impl RobotLoop {
     }
 }
 
-/// Where a serving agent's commands go: the command topic (if any) and its action topic.
+/// Where an agent's answers go: the command topic (if any) and the action topic of the simulator it answers.
 struct Outputs<'a> {
     command: Option<&'a ros2_client::Publisher<Float64MultiArray>>,
     command_topic: &'a str,
@@ -489,24 +489,31 @@ struct Outputs<'a> {
 }
 
 impl Outputs<'_> {
+    /// What the robot loop decided: the command (or the safe one), as a command and as an action.
     fn send(&self, out: &RobotOut, recorder: &mut super::NodeRecorder, latencies: &mut super::diagnostics::Latencies) {
-        let (data, stamp, q) = match out {
-            RobotOut::Command { action, q, stamp, .. } => (action.clone(), *stamp, *q),
-            RobotOut::Safe(data) => (data.clone(), Time::now(), f64::NAN),
+        let (action, received) = match out {
+            RobotOut::Command { action, q, stamp, received } => (Action { header: Header { stamp: *stamp, frame_id: String::new() }, action: action.clone(), q: *q }, Some(*received)),
+            RobotOut::Safe(data) => (Action { header: Header { stamp: Time::now(), frame_id: String::new() }, action: data.clone(), q: f64::NAN }, None),
         };
+        self.publish(action, received, recorder, latencies);
+    }
+
+    /// One action out: as a `Float64MultiArray` command where there is a command topic, and on the action
+    /// topic, each recorded; `received` (when the observation it answers arrived) is counted in the latencies.
+    fn publish(&self, action: Action, received: Option<Instant>, recorder: &mut super::NodeRecorder, latencies: &mut super::diagnostics::Latencies) {
+        let stamp = action.header.stamp;
         if let Some(p) = self.command {
-            let command = Float64MultiArray::vector("actuators", data.clone());
+            let command = Float64MultiArray::vector("actuators", action.action.clone());
             recorder.write(self.command_topic, &command, stamp);
             if let Err(e) = p.publish(command) {
                 tracing::warn!("command not sent: {e:?}");
             }
         }
-        let action = Action { header: Header { stamp, frame_id: String::new() }, action: data, q };
         recorder.write(self.action_topic, &action, stamp);
         if let Err(e) = self.action.publish(action) {
             tracing::warn!("action not sent: {e:?}");
         }
-        if let RobotOut::Command { received, .. } = out {
+        if let Some(received) = received {
             latencies.add(received.elapsed());
         }
     }
@@ -773,19 +780,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                     // Learning runs on this thread: in lockstep the simulator waits for the answer anyway.
                     match tokio::task::block_in_place(|| crate::on_compute_threads(|| core.on_observation_from(stream, &obs))) {
                         Ok(Some(answer)) => {
-                            recorder.write(&sims[stream].action, &answer, answer.header.stamp);
                             commander.command(&answer.action);
-                            if let Some(p) = &command_pub {
-                                let command = Float64MultiArray::vector("actuators", answer.action.clone());
-                                recorder.write(opts.command_topic.as_deref().unwrap_or_default(), &command, answer.header.stamp);
-                                if let Err(e) = p.publish(command) {
-                                    tracing::warn!("command not sent: {e:?}");
-                                }
-                            }
-                            if let Err(e) = action_pubs[stream].publish(answer) {
-                                tracing::warn!("action not sent: {e:?}");
-                            }
-                            diagnosis.latencies.add(received.elapsed());
+                            let to_stream = Outputs { action: &action_pubs[stream], action_topic: &sims[stream].action, ..out };
+                            to_stream.publish(answer, Some(received), &mut recorder, &mut diagnosis.latencies);
                         }
                         Ok(None) => {}
                         Err(e) => break Err(e),
