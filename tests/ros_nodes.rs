@@ -234,8 +234,10 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     let run = dir.path().join("served");
     common::small_run(&run, 0);
     let ns = Netns::new("serve-sh");
-    // The run directory itself, as `fql_agent --checkpoint` takes it; the task is the checkpoint's own.
-    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run));
+    // The run directory itself, as `fql_agent --checkpoint` takes it; the task is the checkpoint's own. The
+    // simulator records what it publishes and takes (docs/served_video.sh renders such a recording).
+    let recording = dir.path().join("served.mcap");
+    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg("--record-sim").arg(&recording));
     std::thread::sleep(Duration::from_secs(4));
     assert!(launched.is_running());
     let pid = launched.0.as_ref().unwrap().id() as i32;
@@ -252,6 +254,13 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     let (steps, timeouts) = (number_before(" steps in "), number_before(" steps with the zero action"));
     assert!(steps > 250 && timeouts * 2 < steps, "{line}");
     assert!(out.lines().any(|l| l.starts_with("fql_agent: ") && l.contains(" observations (0 refused")), "{out}");
+    let recorded = fql::telemetry::recording::read(&recording).unwrap();
+    let rows = recorded.streams.values().flatten();
+    let (observations, actions) = rows.fold((0u64, 0u64), |(o, a), r| match r {
+        fql::telemetry::recording::Recorded1::Observation(_) => (o + 1, a),
+        fql::telemetry::recording::Recorded1::Action(_) => (o, a + 1),
+    });
+    assert!(recorded.cut_short.is_none() && observations + 1 >= steps && actions * 2 > steps, "{observations} observations, {actions} actions of {line}");
     // A normal start and stop warns of nothing: the simulator waits its action timeout before it says that
     // no action came.
     let log = String::from_utf8_lossy(&o.stderr);
