@@ -227,7 +227,8 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_networks() {
 
 /// SIGTERM (a cluster's preemption, `scontrol requeue`) stops a run at the next step with a checkpoint there,
 /// exiting 143 as a process killed by it would; the resumed run ends with the networks, buffer and logs of
-/// one never stopped.
+/// one never stopped. It comes more than once, as on Slurm (to every process of the job, and passed on by the
+/// task): a repeat must not cut the checkpoint short.
 #[test]
 fn a_run_stopped_by_sigterm_checkpoints_where_it_stands_and_resumes_bit_identically() {
     use rand::Rng;
@@ -244,7 +245,12 @@ fn a_run_stopped_by_sigterm_checkpoints_where_it_stands_and_resumes_bit_identica
     let mut child = common::fql().args(args(&stopped)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).spawn().unwrap();
     wait_for_checkpoint(&stopped.join("checkpoint/LATEST"), 200, &mut child);
     std::thread::sleep(std::time::Duration::from_millis(rand::rng().random_range(0..1000)));
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    // SIGTERM, and again every 2 ms until it ends (apart enough not to merge into one pending signal), so that a
+    // repeat lands in the step and in the checkpoint it asked for.
+    while child.try_wait().unwrap().is_none() {
+        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
     let out = child.wait_with_output().unwrap();
     let log = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(143), "{log}");

@@ -1,14 +1,17 @@
 //! Stopping a training run on SIGTERM or SIGINT at the next step boundary, with a checkpoint, so that it
 //! resumes exactly where it stopped: what a cluster's preemption (Slurm's `--signal`, `scontrol requeue`) and
-//! a Ctrl-C need. A second signal while the checkpoint is written ends the process at once.
+//! a Ctrl-C need. A second Ctrl-C (SIGINT) while the checkpoint is written ends the process at once. A repeated
+//! SIGTERM does not: Slurm signals every process of a job and its task passes the signal on too, so one stop
+//! arrives as two SIGTERMs, and ending at the second would lose the checkpoint the first asked for.
 
 use std::sync::atomic::{AtomicI32, Ordering};
 
-/// The signal received (0: none).
+/// The first signal received (0: none).
 static RECEIVED: AtomicI32 = AtomicI32::new(0);
 
 extern "C" fn on_signal(signal: libc::c_int) {
-    if RECEIVED.swap(signal, Ordering::SeqCst) != 0 {
+    let first = RECEIVED.compare_exchange(0, signal, Ordering::SeqCst, Ordering::SeqCst).is_ok();
+    if !first && signal == libc::SIGINT {
         // Only async-signal-safe calls here.
         unsafe { libc::_exit(128 + signal) };
     }
