@@ -75,6 +75,7 @@ def main():
     data = mujoco.MjData(model)
     if len(rows[0][2]) != model.nq:
         sys.exit(f"render_episode: /joint_states has {len(rows[0][2])} positions, {a.model} has nq = {model.nq}")
+    widen_floor(model, 20.0)
     renderer = mujoco.Renderer(model, height, width)
     camera = "track" if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0 else -1
     frames = []
@@ -94,6 +95,17 @@ def main():
     shown = min(len(rows), a.every * a.max_frames)
     print(f"episode {a.episode}: return {ret:.1f} over {len(rows) - 1} steps ({end}); "
           f"{len(frames)} frames of its first {shown} steps ({shown * dt:.1f} s simulated) in {a.out}")
+
+
+def widen_floor(model, k):
+    """Draws each plane `k` times wider, its texture repeated as often, so that a robot running for a whole
+    episode (HalfCheetah covers ~100 m) stays over a drawn floor. Rendering only: the physics plane is infinite,
+    and nothing is simulated here."""
+    for g in range(model.ngeom):
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+            model.geom_size[g][:2] *= k
+            if model.geom_matid[g] >= 0:
+                model.mat_texrepeat[model.geom_matid[g]] *= k
 
 
 def _frame_skip(model_path):

@@ -3,7 +3,8 @@
 # first may begin before the agent is discovered), then docs/render_episode.py draws the second with MuJoCo's
 # off-screen renderer (EGL on Mesa's software rasteriser) into a GIF and prints that episode's return.
 #   docs/served_video.sh CHECKPOINT OUT.gif [render_episode.py options]     e.g. --every 2 --size 480x320
-# DDS stays on loopback (serve.sh's default). Installs once: Mesa's EGL (Debian) and .venv-render (MuJoCo's
+# SERVED_RECORDING=FILE.mcap keeps the recording (else it goes with a temporary directory). DDS stays on
+# loopback (serve.sh's default). Installs once: Mesa's EGL (Debian) and .venv-render (MuJoCo's
 # Python bindings, the MCAP readers, imageio).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -45,11 +46,13 @@ trap 'rm -rf "$tmp"' EXIT
 # Two 1000-step episodes in real time, and a few seconds for discovery.
 seconds="$(awk -v dt="$dt" 'BEGIN { printf "%d", 2 * 1000 * dt + 8 }')"
 echo "served_video.sh: serving $checkpoint ($task) for ${seconds} s" >&2
-launch_scripts/serve.sh "$checkpoint" --record-sim "$tmp/served.mcap" > "$tmp/serve.log" 2>&1 &
+recording="${SERVED_RECORDING:-$tmp/served.mcap}"
+rm -f "$recording"
+launch_scripts/serve.sh "$checkpoint" --record-sim "$recording" > "$tmp/serve.log" 2>&1 &
 serve=$!
 sleep "$seconds"
 # A background job of a script ignores SIGINT; serve.sh stops both nodes cleanly on SIGTERM too.
 kill -TERM "$serve"
 wait "$serve" || { cat "$tmp/serve.log" >&2; echo "served_video.sh: serve.sh failed" >&2; exit 1; }
 grep -h "steps in" "$tmp/serve.log" >&2 || true
-"$venv/bin/python" docs/render_episode.py "$tmp/served.mcap" "$models/$xml" "$out" "$@"
+"$venv/bin/python" docs/render_episode.py "$recording" "$models/$xml" "$out" "$@"
