@@ -226,11 +226,12 @@ pub fn status(grid: &Grid, out: &Path) -> Result<Vec<RunStatus>> {
             let step = losses.as_ref().and_then(|v| v.get("step")?.as_u64()).unwrap_or(0).max(checkpointed_step(&r.dir).unwrap_or(0));
             let steps_per_s = losses.as_ref().and_then(|v| v.get("steps_per_s")?.as_f64()).filter(|s| *s > 0.0);
             let last_eval = last_json_line(&r.dir.join("evaluations.jsonl")).and_then(|v| Some((v.get("step")?.as_u64()?, v.get("mean")?.as_f64()?)));
-            // The progress file of a run being trained is fresher than its logs.
-            let live = super::progress::ProgressFile::load(&r.dir.join(super::progress::PROGRESS_FILE)).filter(|p| p.step >= step);
-            let running = state != RunState::Done && live.as_ref().is_some_and(|p| p.age_s() < STALE_AFTER_S);
+            // A fresh progress file is a run being trained, even just after a checkpoint or a losses line that
+            // its last rewrite (every 2 s) has not caught up with.
+            let live = super::progress::ProgressFile::load(&r.dir.join(super::progress::PROGRESS_FILE)).filter(|p| p.age_s() < STALE_AFTER_S);
+            let running = state != RunState::Done && live.is_some();
             let (step, steps_per_s) = match &live {
-                Some(p) => (p.step, Some(p.steps_per_s).filter(|s| *s > 0.0)),
+                Some(p) => (p.step.max(step), Some(p.steps_per_s).filter(|s| *s > 0.0)),
                 None => (step, steps_per_s),
             };
             let eta_s = match (state, &live) {
@@ -443,5 +444,27 @@ steps = 1000"#).unwrap();
         assert_eq!(remaining(&runs, 1000), (1, 3, Some(25.0 + 1000.0 / 15.0)));
         runs.push(at(Algo::Td3, 0, RunState::Missing, 0, None));
         assert_eq!(remaining(&runs, 1000), (1, 4, None), "no TD3 rate yet");
+    }
+
+    /// A run checkpointed at an evaluation a moment before its progress file was last rewritten is still
+    /// running, not partial; a progress file gone stale is a run no process trains.
+    #[test]
+    fn a_run_whose_checkpoint_is_ahead_of_its_fresh_progress_file_is_running() {
+        let dir = tempfile::tempdir().unwrap();
+        let g: Grid = toml::from_str("tasks = [\"Hopper-v4\"]\nalgos = [\"fql\"]\nseeds = [0]\nsteps = 1000").unwrap();
+        let run = &g.runs(dir.path()).unwrap()[0];
+        std::fs::create_dir_all(run.dir.join("checkpoint")).unwrap();
+        std::fs::write(run.dir.join("checkpoint/LATEST"), "step-0000000600").unwrap();
+        let progress = |age_s: f64| {
+            let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64();
+            let p = super::super::progress::ProgressFile { step: 590, total: Some(1000), steps_per_s: 20.0, last_return: None, last_eval: None, elapsed_s: 30.0, eta_s: Some(20.5), written: now - age_s };
+            std::fs::write(run.dir.join(super::super::progress::PROGRESS_FILE), serde_json::to_vec(&p).unwrap()).unwrap();
+        };
+        progress(1.0);
+        let s = &status(&g, dir.path()).unwrap()[0];
+        assert_eq!((s.state_name(), s.step, s.eta_s), ("running", 600, Some(20.5)));
+        progress(STALE_AFTER_S + 5.0);
+        let s = &status(&g, dir.path()).unwrap()[0];
+        assert_eq!((s.state_name(), s.step), ("partial", 600));
     }
 }
