@@ -321,7 +321,7 @@ pub fn offline_read(id: TaskId, transitions: usize, path: &Path) -> Result<Offli
     let joints = spec.joint_names.len();
     for _ in 0..=transitions {
         stamp = Time::now_after(stamp);
-        let header = Header { stamp, frame_id: String::new() };
+        let header = Header::at(stamp);
         let end = step == 1000;
         let o = Observation {
             header: header.clone(),

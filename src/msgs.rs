@@ -39,6 +39,13 @@ pub struct Header {
     pub frame_id: String,
 }
 
+impl Header {
+    /// A header without a frame, for what is not a pose: observations, actions, joint states, status.
+    pub fn at(stamp: Time) -> Self {
+        Self { stamp, frame_id: String::new() }
+    }
+}
+
 /// `fql_msgs/msg/Observation`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Observation {

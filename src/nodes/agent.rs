@@ -292,7 +292,7 @@ impl<'e> AgentCore<'e> {
         let step = self.model_step();
         match self.training_mut() {
             Some(run) => run.status(dropped),
-            None => TrainingStatus { header: Header { stamp: Time::now(), frame_id: String::new() }, step, dropped_transitions: dropped, ..Default::default() },
+            None => TrainingStatus { header: Header::at(Time::now()), step, dropped_transitions: dropped, ..Default::default() },
         }
     }
 }
@@ -491,11 +491,12 @@ struct Outputs<'a> {
 impl Outputs<'_> {
     /// What the robot loop decided: the command (or the safe one), as a command and as an action.
     fn send(&self, out: &RobotOut, recorder: &mut super::NodeRecorder, latencies: &mut super::diagnostics::Latencies) {
-        let (action, received) = match out {
-            RobotOut::Command { action, q, stamp, received } => (Action { header: Header { stamp: *stamp, frame_id: String::new() }, action: action.clone(), q: *q }, Some(*received)),
-            RobotOut::Safe(data) => (Action { header: Header { stamp: Time::now(), frame_id: String::new() }, action: data.clone(), q: f64::NAN }, None),
+        // A safe command answers no observation: it is stamped when sent, and carries no Q.
+        let (stamp, data, q, received) = match out {
+            RobotOut::Command { action, q, stamp, received } => (*stamp, action, *q, Some(*received)),
+            RobotOut::Safe(data) => (Time::now(), data, f64::NAN, None),
         };
-        self.publish(action, received, recorder, latencies);
+        self.publish(Action { header: Header::at(stamp), action: data.clone(), q }, received, recorder, latencies);
     }
 
     /// One action out: as a `Float64MultiArray` command where there is a command topic, and on the action

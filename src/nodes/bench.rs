@@ -193,7 +193,7 @@ fn round_trip_times(task: TaskId, n: usize) -> Result<Vec<f64>> {
         }
         let stamp = Time { sec: 1, nanosec: i };
         i += 1;
-        let msg = Observation { header: Header { stamp, frame_id: String::new() }, observation: obs.clone(), episode, step, session, ..Default::default() };
+        let msg = Observation { header: Header::at(stamp), observation: obs.clone(), episode, step, session, ..Default::default() };
         let sent = Instant::now();
         obs_pub.publish(msg).map_err(|e| anyhow::anyhow!("publish: {e:?}"))?;
         let answer = loop {
@@ -216,7 +216,7 @@ fn round_trip_times(task: TaskId, n: usize) -> Result<Vec<f64>> {
             // The episode's last observation, as fql_sim sends it (the agent answers none): without it the
             // next episode's reset would read as a broken stream.
             let last = Observation {
-                header: Header { stamp: Time { sec: 2, nanosec: i }, frame_id: String::new() },
+                header: Header::at(Time { sec: 2, nanosec: i }),
                 observation: obs.clone(), reward: s.reward, terminated: s.terminated, truncated: s.truncated, episode, step, session,
             };
             obs_pub.publish(last).map_err(|e| anyhow::anyhow!("publish: {e:?}"))?;

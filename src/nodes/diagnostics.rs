@@ -56,7 +56,7 @@ impl Report {
     }
 
     pub fn array(self) -> DiagnosticArray {
-        DiagnosticArray { header: Header { stamp: Time::now(), frame_id: String::new() }, status: vec![self.status()] }
+        DiagnosticArray { header: Header::at(Time::now()), status: vec![self.status()] }
     }
 }
 

@@ -138,7 +138,7 @@ impl SimCore {
 
     fn observation(&mut self, obs: Vec<f64>, reward: f64, terminated: bool, truncated: bool, step: u32) -> Observation {
         Observation {
-            header: Header { stamp: self.stamp(), frame_id: String::new() },
+            header: Header::at(self.stamp()),
             observation: obs,
             reward,
             terminated,
@@ -212,7 +212,7 @@ impl SimCore {
     pub fn joint_state(&self, stamp: Time) -> JointState {
         let r = self.task.joint_readings();
         JointState {
-            header: Header { stamp, frame_id: String::new() },
+            header: Header::at(stamp),
             name: self.task.spec().joint_names.clone(),
             position: r.position,
             velocity: r.velocity,

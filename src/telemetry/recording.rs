@@ -318,7 +318,7 @@ impl StreamRecorder {
     pub fn observation(&mut self, task: &dyn crate::envs::Task, obs: &[f64], reward: f64, terminated: bool, truncated: bool,
                        episode: u64, step: u32) -> Result<Time, RecordingError> {
         self.last_stamp = Time::now_after(self.last_stamp);
-        let header = Header { stamp: self.last_stamp, frame_id: String::new() };
+        let header = Header::at(self.last_stamp);
         let o = Observation { header: header.clone(), observation: obs.to_vec(), reward, terminated, truncated, episode, step, session: self.session };
         self.recorder.write(&self.topics.observation, &o, header.stamp.as_nanos())?;
         let r = task.joint_readings();
@@ -330,7 +330,7 @@ impl StreamRecorder {
     }
 
     pub fn action(&mut self, answers: Time, action: &[f64], q: Option<f32>) -> Result<(), RecordingError> {
-        let a = Action { header: Header { stamp: answers, frame_id: String::new() }, action: action.to_vec(), q: q.map_or(f64::NAN, f64::from) };
+        let a = Action { header: Header::at(answers), action: action.to_vec(), q: q.map_or(f64::NAN, f64::from) };
         self.recorder.write(&self.topics.action, &a, answers.as_nanos())
     }
 
@@ -626,7 +626,7 @@ mod tests {
         let t = RecordedTopics::in_namespace("");
         for i in 0..n {
             let stamp = Time { sec: 1, nanosec: i };
-            let o = Observation { header: Header { stamp, frame_id: String::new() }, observation: vec![i as f64, 0.5], step: i, ..Default::default() };
+            let o = Observation { header: Header::at(stamp), observation: vec![i as f64, 0.5], step: i, ..Default::default() };
             r.write(&t.observation, &o, stamp.as_nanos()).unwrap();
             r.write(&t.action, &Action { header: o.header.clone(), action: vec![-(i as f64)], q: 1.0 }, stamp.as_nanos()).unwrap();
             r.write(&t.joint_states, &JointState::default(), stamp.as_nanos()).unwrap();

@@ -127,7 +127,7 @@ mod tests {
 
     fn obs(session: u64, episode: u64, step: u32, ns: u32) -> Observation {
         Observation {
-            header: Header { stamp: Time { sec: step as i32, nanosec: ns }, frame_id: String::new() },
+            header: Header::at(Time { sec: step as i32, nanosec: ns }),
             observation: vec![step as f64, 1.0], reward: step as f64, terminated: step == 3, session, episode, step, ..Default::default()
         }
     }

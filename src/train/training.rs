@@ -205,7 +205,7 @@ impl StatusSink {
     fn take(&mut self, trainer: &Trainer<'_>, dropped: u64) -> TrainingStatus {
         let eval = trainer.evaluations.last();
         TrainingStatus {
-            header: Header { stamp: Time::now(), frame_id: String::new() },
+            header: Header::at(Time::now()),
             step: trainer.agent.env_steps,
             episode: trainer.episode,
             episode_returns: std::mem::take(&mut self.recent_returns),
