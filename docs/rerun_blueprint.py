@@ -1,8 +1,9 @@
 """Writes a Rerun blueprint (.rbl) laying out fql's telemetry: the robot, the paper's Figure 5 (buffer actions
-against their background vectors), and the curves, on the `step` timeline.
+against their background vectors), and the curves, on the `step` timeline. With --figure5 D, Figure 5 alone,
+every one of D action dimensions (Humanoid-v4 has 17), the buffer's histogram above its background's.
 
-    python docs/rerun_blueprint.py fql.rbl ["fql train" | fql_agent]
-    rerun run.rrd fql.rbl            # or: rerun fql.rbl, then --rerun connect
+    python docs/rerun_blueprint.py fql.rbl ["fql train" | fql_agent] [--figure5 D]
+    rerun run.rrd fql.rbl            # or: rerun fql.rbl, then --rerun connect (or fql view RUN)
 """
 import sys
 
@@ -51,8 +52,30 @@ def blueprint(dims=3):
     )
 
 
+def figure5(dims, columns=6):
+    cells = [
+        rrb.Vertical(
+            rrb.BarChartView(origin=f"/actions/buffer/dim_{d}", name=f"dim {d}: buffer"),
+            rrb.BarChartView(origin=f"/actions/background/dim_{d}", name=f"dim {d}: background"),
+        )
+        for d in range(dims)
+    ]
+    return rrb.Blueprint(
+        rrb.Grid(*cells, grid_columns=min(columns, dims)),
+        rrb.TimePanel(timeline="step", play_state="following", state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+    )
+
+
 if __name__ == "__main__":
-    path = sys.argv[1] if len(sys.argv) > 1 else "fql.rbl"
-    app = sys.argv[2] if len(sys.argv) > 2 else "fql train"
-    blueprint().save(app, path)
+    args = sys.argv[1:]
+    layout = blueprint()
+    if "--figure5" in args:
+        i = args.index("--figure5")
+        layout = figure5(int(args[i + 1]))
+        del args[i : i + 2]
+    path = args[0] if args else "fql.rbl"
+    app = args[1] if len(args) > 1 else "fql train"
+    layout.save(app, path)
     print(path)

@@ -110,6 +110,67 @@ fn a_saved_rerun_recording_opens_in_the_rerun_sdk_with_every_entity() {
     assert!(moving.len() >= 5, "{moving:?}");
     let torso = moving.iter().find(|k| k.contains("torso")).expect("the torso moves");
     assert!(rows(&by_frame, torso) >= 20, "frames of two drawn evaluation episodes");
+
+    // `fql view`: the run's logs alone give the viewer what it showed live, on the step timeline (less what
+    // the logs do not keep: the point clouds and the robot).
+    let viewed = dir.path().join("view.rrd");
+    let o = common::run_ok(common::fql().arg("view").arg(&out).arg("--rerun").arg(format!("save={}", viewed.display())));
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(said.contains("2 evaluations") && said.contains("2 action snapshots"), "{said}");
+    let replayed = reader(&["rrd", viewed.to_str().unwrap(), "step"]);
+    let kept = |k: &String| !k.starts_with("/robot") && !k.starts_with("/actions/cloud") && !k.starts_with("/__") && k.contains(':');
+    let live: Vec<&String> = by_step.as_object().unwrap().keys().filter(|k| kept(k)).collect();
+    assert!(live.len() > 40, "{live:?}");
+    for k in live {
+        assert_eq!(replayed[k]["rows"], by_step[k]["rows"], "{k}");
+        assert_eq!(replayed[k]["last"], by_step[k]["last"], "{k}");
+    }
+    for k in replayed.as_object().unwrap().keys().filter(|k| kept(k)) {
+        assert!(by_step.get(k).is_some(), "{k} was not in the live recording");
+    }
+    assert!(replayed.as_object().unwrap().keys().all(|k| !k.starts_with("/actions/cloud")), "no clouds without the actions");
+}
+
+/// `fql view` on bad input: a corrupt log line is named by file and line and nothing is sent (no file is
+/// left); a partial last line (a run killed mid-write) and a log not yet written are fine; a directory that
+/// is no run, and a viewer that is not there, are errors.
+#[test]
+fn viewing_a_run_refuses_corrupt_logs_and_says_when_nothing_arrived() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let o = train(&run, 2400, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let view = |target: &str| common::fql().arg("view").arg(&run).args(["--rerun", target]).output().unwrap();
+
+    let losses = std::fs::read_to_string(run.join("losses.jsonl")).unwrap();
+    let mut lines: Vec<&str> = losses.lines().collect();
+    assert!(lines.len() >= 3, "{losses}");
+    lines.insert(1, "{\"step\": 1500, \"steps_per_s\": \"fast\"}");
+    std::fs::write(run.join("losses.jsonl"), lines.join("\n") + "\n").unwrap();
+    let bad = dir.path().join("bad.rrd");
+    let o = view(&format!("save={}", bad.display()));
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("losses.jsonl line 2"), "{}", stderr(&o));
+    assert!(!bad.exists(), "nothing sent");
+
+    // Killed mid-write: the partial last line is dropped, the rest is sent. No actions.jsonl (a baseline's run).
+    std::fs::write(run.join("losses.jsonl"), losses.clone() + "{\"step\": 20").unwrap();
+    std::fs::remove_file(run.join("actions.jsonl")).unwrap();
+    let good = dir.path().join("good.rrd");
+    let o = view(&format!("save={}", good.display()));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains(&format!("{} loss windows", losses.lines().count())));
+    let t = reader(&["rrd", good.to_str().unwrap(), "step"]);
+    assert_eq!(rows(&t, "/eval/return_mean:Scalars:scalars"), 4);
+
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let o = view(&format!("connect=127.0.0.1:{port}"));
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not all of it reached Rerun"), "{}", stderr(&o));
+
+    let o = common::fql().arg("view").arg(dir.path()).output().unwrap();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not a run directory"), "{}", stderr(&o));
 }
 
 #[test]

@@ -129,6 +129,16 @@ enum Command {
         #[arg(long, value_name = "N", requires = "mechanism")]
         mechanism_every: Option<u64>,
     },
+    /// A run's logs in the Rerun viewer, as its live telemetry would have shown them on the `step` timeline:
+    /// learning curves, every loss, the friction diagnostic and Figure 5's histograms. For runs that trained
+    /// without a viewer (grids, Slurm) or have finished.
+    View {
+        /// A run directory written by `fql train` (or its small logs kept without checkpoints).
+        run: PathBuf,
+        /// `save=PATH.rrd`, or `connect[=HOST:PORT]` to a running viewer (`rerun`; the default).
+        #[arg(long, default_value = "connect")]
+        rerun: fql::telemetry::viewer::RerunTarget,
+    },
     /// Run episodes of a uniformly random policy and print their returns.
     Rollout {
         #[arg(long, default_value = "Hopper-v4")]
@@ -391,6 +401,17 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Report { runs, out, mechanism, mechanism_every } => report(&runs, out, mechanism.then_some(mechanism_every.unwrap_or(0))).map(drop),
+        Command::View { run, rerun } => {
+            // Read and checked first: a corrupt log sends nothing (and leaves no file).
+            let logs = fql::train::view::RunLogLines::load(&run).with_context(|| format!("cannot view {}", run.display()))?;
+            let mut viewer = fql::telemetry::viewer::Viewer::replay(&rerun, "fql train")?;
+            logs.send(&mut viewer);
+            anyhow::ensure!(viewer.finish(), "{}: not all of it reached Rerun ({rerun})", run.display());
+            let i = &logs.info;
+            println!("{} ({} {} seed {}): {} episodes, {} loss windows, {} evaluations, {} action snapshots to Rerun ({rerun})",
+                run.display(), i.task, i.algo, i.seed, logs.episodes.len(), logs.losses.len(), logs.evaluations.len(), logs.action_snapshots.len());
+            Ok(())
+        }
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
         Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
         Command::Bench { what: Bench::TrainStep { env, threads, steps, algo, precision } } if algo == "fql" => bench_train_step(env.parse()?, threads, steps, precision),
@@ -630,7 +651,7 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: Option<u64>) -> Re
         table = format!("{table}\n{critics}");
     }
     if let Some(every) = mechanism {
-        table.push_str(&report::mechanism_table(&runs, (every > 0).then_some(every)));
+        table.push_str(&report::mechanism_table(&runs, (every > 0).then_some(every))?);
     }
     print!("{table}");
     let out = out.unwrap_or_else(|| runs[0].dir.parent().map(|p| p.to_path_buf()).unwrap_or_default());

@@ -2,10 +2,11 @@
 //!
 //! Training must never wait for a viewer. Everything is logged from one thread of its own, fed through a
 //! bounded queue that the training side only ever `try_send`s to: a viewer that is absent, slow or gone fills
-//! the queue, and what does not fit is dropped and counted, with one warning.
+//! the queue, and what does not fit is dropped and counted, with one warning. A finished run's logs sent
+//! after the fact ([`Viewer::replay`], `fql view`) have nothing to hold up, so they wait for room instead.
 
 use std::path::PathBuf;
-use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{self, Receiver, SyncSender};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use rerun::{RecordingStream, RecordingStreamResult};
@@ -63,15 +64,28 @@ const QUEUE: usize = 8192;
 /// The viewer connection of one run.
 pub struct Viewer {
     tx: Option<SyncSender<Job>>,
-    done: Receiver<()>,
+    /// Whether the telemetry thread delivered everything (no job failed, the final flush finished).
+    done: Receiver<bool>,
     target: RerunTarget,
     dropped: u64,
     /// Evaluation frames drawn so far: the `eval_frame` timeline, on which the robot moves.
     frames: i64,
+    /// Live: items carry the wall time and are dropped rather than waited for.
+    live: bool,
 }
 
 impl Viewer {
+    /// Live telemetry of a run going on.
     pub fn start(target: &RerunTarget, application: &'static str) -> Result<Viewer, ViewerError> {
+        Self::open(target, application, true)
+    }
+
+    /// A finished run's logs, on the `step` timeline only (the logs hold no wall time), every item delivered.
+    pub fn replay(target: &RerunTarget, application: &'static str) -> Result<Viewer, ViewerError> {
+        Self::open(target, application, false)
+    }
+
+    fn open(target: &RerunTarget, application: &'static str, live: bool) -> Result<Viewer, ViewerError> {
         let builder = rerun::RecordingStreamBuilder::new(application);
         let rec = match target {
             RerunTarget::Save(path) => builder.save(path),
@@ -80,9 +94,11 @@ impl Viewer {
         .map_err(|source| ViewerError { target: target.to_string(), source })?;
         let (tx, rx) = mpsc::sync_channel::<Job>(QUEUE);
         let (done_tx, done) = mpsc::channel();
+        // A live run's end must not wait long for a viewer; a replay is only its delivery.
         let flush_timeout = match target {
             RerunTarget::Save(_) => Duration::from_secs(600),
-            RerunTarget::Connect(_) => Duration::from_secs(2),
+            RerunTarget::Connect(_) if live => Duration::from_secs(2),
+            RerunTarget::Connect(_) => Duration::from_secs(30),
         };
         let name = target.to_string();
         std::thread::Builder::new()
@@ -96,37 +112,41 @@ impl Viewer {
                         }
                     }
                 }
-                match rec.flush_with_timeout(flush_timeout) {
-                    Ok(()) => drop(rec),
+                let flushed = match rec.flush_with_timeout(flush_timeout) {
+                    Ok(()) => {
+                        drop(rec);
+                        true
+                    }
                     Err(e) => {
                         tracing::warn!("Rerun ({name}): telemetry not delivered at the end: {e}");
                         // Dropping the stream would wait for the viewer without a limit.
                         std::mem::forget(rec);
+                        false
                     }
-                }
-                done_tx.send(()).ok();
+                };
+                done_tx.send(flushed && !failed).ok();
             })
             .expect("spawn the telemetry thread");
         tracing::info!("Rerun telemetry: {target}");
-        Ok(Viewer { tx: Some(tx), done, target: target.clone(), dropped: 0, frames: 0 })
+        Ok(Viewer { tx: Some(tx), done, target: target.clone(), dropped: 0, frames: 0, live })
     }
 
-    /// Queues `job` at environment step `step` (and the wall time now); drops it if the queue is full.
+    /// Queues `job` at environment step `step` (live: and the wall time now, dropped if the queue is full).
     fn log(&mut self, step: u64, job: impl FnOnce(&RecordingStream) -> RecordingStreamResult<()> + Send + 'static) {
-        let wall = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().as_nanos() as i64;
+        let wall = self.live.then(|| SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().as_nanos() as i64);
         let job: Job = Box::new(move |rec| {
             rec.set_time_sequence("step", step as i64);
-            rec.set_timestamp_nanos_since_epoch("wall_time", wall);
+            if let Some(wall) = wall {
+                rec.set_timestamp_nanos_since_epoch("wall_time", wall);
+            }
             job(rec)
         });
         let Some(tx) = &self.tx else { return };
-        match tx.try_send(job) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
-                self.dropped += 1;
-                if self.dropped == 1 {
-                    tracing::warn!("Rerun ({}) is not taking telemetry; training goes on and drops what does not fit (counted)", self.target);
-                }
+        let sent = if self.live { tx.try_send(job).is_ok() } else { tx.send(job).is_ok() };
+        if !sent {
+            self.dropped += 1;
+            if self.dropped == 1 {
+                tracing::warn!("Rerun ({}) is not taking telemetry; training goes on and drops what does not fit (counted)", self.target);
             }
         }
     }
@@ -176,7 +196,8 @@ impl Viewer {
     }
 
     /// The paper's Figure 5: per action dimension, the histograms `counts` of buffer actions and of their
-    /// critic-chosen background vectors, and both sets as point clouds of their first (up to) three dims.
+    /// critic-chosen background vectors, and both sets as point clouds of their first (up to) three dims
+    /// (none without the actions themselves, which the logs do not keep).
     pub fn action_distributions(&mut self, counts: ActionHistograms, dim: usize, buffer: Vec<f32>, background: Vec<f32>) {
         let bins = counts.bins;
         self.log(counts.step, move |rec| {
@@ -188,6 +209,9 @@ impl Viewer {
                         format!("actions/{set}/dim_{d}"),
                         &rerun::BarChart::new(c).with_abscissa(centres.clone()).with_widths(vec![2.0 / bins as f32; bins]).with_color(set_color(set)),
                     )?;
+                }
+                if values.is_empty() {
+                    continue;
                 }
                 let points: Vec<[f32; 3]> =
                     values.chunks_exact(dim).map(|a| [a[0], a.get(1).copied().unwrap_or(0.0), a.get(2).copied().unwrap_or(0.0)]).collect();
@@ -261,23 +285,38 @@ impl Viewer {
     pub fn close(self) {
         drop(self)
     }
+
+    /// [`Viewer::close`], saying whether everything logged was delivered (nothing dropped or failed).
+    pub fn finish(mut self) -> bool {
+        self.deliver()
+    }
+
+    fn deliver(&mut self) -> bool {
+        if self.tx.take().is_none() {
+            return true;
+        }
+        let wait = match self.target {
+            RerunTarget::Save(_) => Duration::from_secs(600),
+            RerunTarget::Connect(_) if self.live => Duration::from_secs(5),
+            RerunTarget::Connect(_) => Duration::from_secs(35),
+        };
+        let delivered = match self.done.recv_timeout(wait) {
+            Ok(delivered) => delivered,
+            Err(_) => {
+                tracing::warn!("Rerun ({}): gave up delivering telemetry at the end", self.target);
+                false
+            }
+        };
+        if self.dropped > 0 {
+            tracing::warn!("Rerun ({}): {} telemetry items were dropped", self.target, self.dropped);
+        }
+        delivered && self.dropped == 0
+    }
 }
 
 impl Drop for Viewer {
     fn drop(&mut self) {
-        if self.tx.take().is_none() {
-            return;
-        }
-        let wait = match self.target {
-            RerunTarget::Save(_) => Duration::from_secs(600),
-            RerunTarget::Connect(_) => Duration::from_secs(5),
-        };
-        if self.done.recv_timeout(wait).is_err() {
-            tracing::warn!("Rerun ({}): gave up delivering telemetry at the end", self.target);
-        }
-        if self.dropped > 0 {
-            tracing::warn!("Rerun ({}): {} telemetry items were dropped", self.target, self.dropped);
-        }
+        self.deliver();
     }
 }
 

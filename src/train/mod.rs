@@ -1,5 +1,5 @@
 //! Driving a learner over a task: the online agent, the trainer and its sinks, the drivers of `fql train`,
-//! evaluation, checkpoints, the run directory, grids and the results report.
+//! evaluation, checkpoints, the run directory, grids, the results report and a run's logs in the viewer.
 
 pub mod checkpoint;
 pub mod config_file;
@@ -15,3 +15,4 @@ pub mod run_dir;
 pub mod slurm;
 pub mod trainer;
 pub mod training;
+pub mod view;

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use super::run_dir::{ActionHistograms, Evaluation, RunInfo, ACTIONS_FILE};
+use super::run_dir::{read_json_lines, ActionHistograms, Evaluation, LossesLine, RunInfo, ACTIONS_FILE, EVALUATIONS_FILE, LOSSES_FILE};
 use crate::telemetry::{CriticError, Friction};
 
 /// One run directory as `fql train` left it.
@@ -25,17 +25,7 @@ impl RunData {
 
 pub fn load_run(dir: &Path) -> Result<RunData> {
     let info = RunInfo::load(dir)?;
-    let evals_path = dir.join("evaluations.jsonl");
-    let text = std::fs::read_to_string(&evals_path).with_context(|| format!("cannot read {}", evals_path.display()))?;
-    let mut evaluations = Vec::new();
-    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        match serde_json::from_str::<Evaluation>(line) {
-            Ok(e) => evaluations.push(e),
-            // A run killed mid-write leaves at most a partial last line.
-            Err(_) if i + 1 == text.lines().count() => break,
-            Err(e) => bail!("{} line {}: {e}", evals_path.display(), i + 1),
-        }
-    }
+    let evaluations: Vec<Evaluation> = read_json_lines(&dir.join(EVALUATIONS_FILE))?;
     // A run's logs kept without its checkpoints (benches/results/) reached their last evaluation.
     let checkpointed = match super::grid::checkpointed_step(dir) {
         Some(step) => step,
@@ -242,20 +232,15 @@ const MECHANISM: [(&str, &str); 11] = [
 /// (chance is 2 ln 2 = 1.386 and 50 %), and the spread and choice among candidates, beside the evaluation's
 /// mean return where there is one. One table per run, named by its directory, since variants of one learner
 /// share task and algorithm. Runs with no such keys (the baselines) are skipped; a key a run did not log is `–`.
-pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> String {
+pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> Result<String> {
     let mut s = String::new();
     for r in runs {
-        let path = r.dir.join("losses.jsonl");
-        let Ok(text) = std::fs::read_to_string(&path) else { continue };
-        let mut by_step: BTreeMap<u64, serde_json::Map<String, serde_json::Value>> = BTreeMap::new();
-        for line in text.lines().filter(|l| !l.trim().is_empty()) {
-            // A run killed mid-write leaves at most a partial last line.
-            let Ok(serde_json::Value::Object(map)) = serde_json::from_str::<serde_json::Value>(line) else { continue };
-            if let Some(step) = map.get("step").and_then(|v| v.as_u64()) {
-                by_step.insert(step, map);
-            }
+        let path = r.dir.join(LOSSES_FILE);
+        if !path.exists() {
+            continue;
         }
-        if !by_step.values().any(|m| m.contains_key("kl_salient")) {
+        let by_step: BTreeMap<u64, LossesLine> = read_json_lines::<LossesLine>(&path)?.into_iter().map(|l| (l.step, l)).collect();
+        if !by_step.values().any(|l| l.means.contains_key("kl_salient")) {
             continue;
         }
         let name: Vec<String> = r.dir.iter().rev().take(2).map(|c| c.to_string_lossy().into_owned()).collect();
@@ -268,13 +253,13 @@ pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> String {
                 Some(k) => step % k.max(1) == 0,
                 None => returns.contains_key(step),
             };
-            if !wanted || !MECHANISM.iter().any(|(k, _)| line.contains_key(*k)) {
+            if !wanted || !MECHANISM.iter().any(|(k, _)| line.means.contains_key(*k)) {
                 continue;
             }
             let ret = returns.get(step).map_or(String::new(), |m| format!("{m:.1}"));
             s.push_str(&format!("| {step} | {ret} |"));
             for (key, _) in MECHANISM {
-                match line.get(key).and_then(|v| v.as_f64()) {
+                match line.means.get(key).copied().flatten() {
                     Some(v) => s.push_str(&format!(" {} |", significant(v))),
                     None => s.push_str(" – |"),
                 }
@@ -288,7 +273,7 @@ pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> String {
                     it trains on them; spreads are the mean per-dimension standard deviation over one state's candidates, in \
                     normalised action units (uniform actions: 0.577).\n");
     }
-    s
+    Ok(s)
 }
 
 /// Three significant digits; below 10⁻³ (a collapsed KL term) two, with an exponent.
@@ -374,17 +359,10 @@ fn draw_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&Area<'_>) -> Resul
 /// The last snapshot of a run's buffer actions against their background vectors, if it logged any.
 pub fn last_action_histograms(dir: &Path) -> Result<Option<ActionHistograms>> {
     let path = dir.join(ACTIONS_FILE);
-    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
-    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
-    // A run killed mid-write leaves at most a partial last line: the one before it is the last whole one.
-    for (i, line) in lines.iter().enumerate().rev() {
-        match serde_json::from_str::<ActionHistograms>(line) {
-            Ok(h) => return Ok(Some(h)),
-            Err(_) if i + 1 == lines.len() => continue,
-            Err(e) => bail!("{} line {}: {e}", path.display(), i + 1),
-        }
+    if !path.exists() {
+        return Ok(None);
     }
-    Ok(None)
+    Ok(read_json_lines::<ActionHistograms>(&path)?.pop())
 }
 
 /// The paper's Figure 5 for each run that logged action snapshots (FQL): one panel per action dimension, the
@@ -471,9 +449,9 @@ mod tests {
         std::fs::write(fql.join("losses.jsonl"), losses).unwrap();
         std::fs::write(td3.join("losses.jsonl"), "{\"step\": 10000, \"critic\": 1.0}\n").unwrap();
         let runs = [load_run(&fql).unwrap(), load_run(&td3).unwrap()];
-        let every = mechanism_table(&runs, Some(1000));
+        let every = mechanism_table(&runs, Some(1000)).unwrap();
         assert!(every.lines().any(|l| l.starts_with("| 9000 |  | 9.00 |")), "a line between evaluations, without a return: {every}");
-        let t = mechanism_table(&runs, None);
+        let t = mechanism_table(&runs, None).unwrap();
         assert!(!t.contains("| 9000 |"), "{t}");
         assert!(t.contains("free-bits/Hopper-v4-fql-s0 (Hopper-v4, 20000 steps)"), "{t}");
         assert!(!t.contains("td3"), "baselines have no mechanism: {t}");

@@ -176,6 +176,45 @@ pub struct Evaluation {
     pub critic: Option<CriticError>,
 }
 
+/// One training episode, as `episodes.jsonl` holds it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeLine {
+    pub episode: u64,
+    pub length: u64,
+    #[serde(rename = "return")]
+    pub ret: f64,
+    /// The environment step it ended at.
+    pub step: u64,
+    /// The simulator it ran on (one per stream; 0 in-process).
+    pub stream: usize,
+}
+
+/// One line of `losses.jsonl`: the loss means of a window of training steps and the window's speed (`null`
+/// where a value was not finite).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LossesLine {
+    pub step: u64,
+    pub steps_per_s: Option<f64>,
+    #[serde(flatten)]
+    pub means: std::collections::BTreeMap<String, Option<f64>>,
+}
+
+/// Every line of a JSON-lines log. A run killed mid-write leaves at most a partial last line, which is
+/// skipped; any other line that does not parse is an error naming the file and line.
+pub fn read_json_lines<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    let mut out = Vec::with_capacity(lines.len());
+    for (i, line) in lines.iter().enumerate() {
+        match serde_json::from_str::<T>(line) {
+            Ok(v) => out.push(v),
+            Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => break,
+            Err(e) => anyhow::bail!("{} line {}: {e}", path.display(), i + 1),
+        }
+    }
+    Ok(out)
+}
+
 /// What a finished run leaves.
 pub struct RunSummary {
     pub evaluations: Vec<Evaluation>,
@@ -244,15 +283,13 @@ impl RunLogs {
     }
 
     pub fn episode(&mut self, step: u64, episode: u64, ret: f64, length: u64, stream: usize) -> Result<()> {
-        self.episodes.write(&serde_json::json!({"step": step, "episode": episode, "return": ret, "length": length, "stream": stream}))
+        self.episodes.write(&EpisodeLine { episode, length, ret, step, stream })
     }
 
     /// One line of loss means over the last window, with the window's speed.
     pub fn losses(&mut self, step: u64, means: &[(String, f64)], steps_per_s: f64) -> Result<()> {
-        let mut line: serde_json::Map<String, serde_json::Value> = means.iter().map(|(n, v)| (n.clone(), serde_json::json!(v))).collect();
-        line.insert("step".into(), step.into());
-        line.insert("steps_per_s".into(), serde_json::json!(steps_per_s));
-        self.losses.write(&line)
+        let means = means.iter().map(|(n, v)| (n.clone(), v.is_finite().then_some(*v))).collect();
+        self.losses.write(&LossesLine { step, steps_per_s: steps_per_s.is_finite().then_some(steps_per_s), means })
     }
 
     pub fn evaluation(&mut self, e: &Evaluation) -> Result<()> {
@@ -267,6 +304,32 @@ impl RunLogs {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn log_lines_read_back_as_written_and_only_a_cut_off_last_line_is_forgiven() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut logs = RunLogs::create(dir.path()).unwrap();
+        logs.episode(1000, 0, -3.5, 1000, 0).unwrap();
+        logs.losses(1000, &[("critic".into(), 2.0), ("actor".into(), f64::NAN)], f64::INFINITY).unwrap();
+        drop(logs);
+        let episodes: Vec<EpisodeLine> = read_json_lines(&dir.path().join(EPISODES_FILE)).unwrap();
+        assert_eq!(episodes, [EpisodeLine { episode: 0, length: 1000, ret: -3.5, step: 1000, stream: 0 }]);
+        let path = dir.path().join(LOSSES_FILE);
+        let losses: Vec<LossesLine> = read_json_lines(&path).unwrap();
+        assert_eq!((losses[0].step, losses[0].steps_per_s), (1000, None), "not finite: null");
+        assert_eq!(losses[0].means, [("actor".to_string(), None), ("critic".to_string(), Some(2.0))].into_iter().collect());
+
+        let whole = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, format!("{whole}{{\"step\": 20")).unwrap();
+        assert_eq!(read_json_lines::<LossesLine>(&path).unwrap().len(), 1, "a run killed mid-write");
+        // A bad line that was written whole is no crash's doing, last or not.
+        for text in [format!("{whole}{{\"step\": \"x\"}}\n"), format!("{{}}\n{whole}")] {
+            std::fs::write(&path, text).unwrap();
+            let e = read_json_lines::<LossesLine>(&path).unwrap_err().to_string();
+            assert!(e.contains("losses.jsonl line"), "{e}");
+        }
+        assert!(read_json_lines::<LossesLine>(&dir.path().join("none.jsonl")).unwrap_err().to_string().contains("cannot read"));
+    }
 
     #[test]
     fn a_run_is_refused_or_moved_aside_whole_and_an_empty_directory_is_not_a_run() {
