@@ -257,6 +257,11 @@ enum Bench {
         /// print the report; exit non-zero if a run failed.
         #[arg(long, conflicts_with = "status")]
         wait: bool,
+        /// Copy the finished runs' small logs (run.json, config.toml, the JSON-lines logs; not checkpoints) to
+        /// DIR/<run>/, e.g. benches/results/<grid>, so `fql report DIR/*` rebuilds the tables from a
+        /// repository; train nothing.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["status", "wait", "slurm"])]
+        export: Option<PathBuf>,
         /// With --slurm: compute threads per run, and each task's --cpus-per-task.
         #[arg(long, default_value_t = 1)]
         threads: usize,
@@ -460,7 +465,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
-        Command::Bench { what: Bench::Learn { grid, jobs, runs, status, slurm, dry_run, wait, threads, partition, time, account, qos, mem, sbatch_args, signal_before, poll, slurm_task } } => {
+        Command::Bench { what: Bench::Learn { grid, jobs, runs, status, slurm, dry_run, wait, export, threads, partition, time, account, qos, mem, sbatch_args, signal_before, poll, slurm_task } } => {
             use fql::train::{grid, slurm as cluster};
             let (g, out) = grid::Grid::load(&grid)?;
             let out = runs.unwrap_or(out);
@@ -468,6 +473,14 @@ fn run(cli: Cli) -> Result<()> {
             let exe = std::env::current_exe().context("the fql executable")?;
             if let Some(index) = slurm_task {
                 return cluster::run_task(&exe, &g, &out, index, threads);
+            }
+            if let Some(dest) = export {
+                let e = grid::export(&g, &out, &dest)?;
+                for r in &e.runs {
+                    println!("{}", r.display());
+                }
+                println!("{} finished runs' small logs in {}; {} runs not finished, not copied", e.runs.len(), dest.display(), e.unfinished);
+                return Ok(());
             }
             if slurm {
                 let opts = cluster::SlurmOptions { jobs, threads, partition, time, account, qos, mem, extra: sbatch_args, signal_before_s: signal_before };

@@ -148,6 +148,56 @@ pub fn state(run: &GridRun, steps: u64) -> RunState {
     }
 }
 
+/// The files of a run worth keeping in a repository: what it is, its config and its logs (not its checkpoint
+/// or progress file). Enough for `fql report`, `fql view` and `fql report --mechanism`.
+pub const SMALL_LOGS: [&str; 6] = [
+    super::run_dir::RUN_FILE,
+    super::run_dir::CONFIG_FILE,
+    super::run_dir::EVALUATIONS_FILE,
+    super::run_dir::EPISODES_FILE,
+    super::run_dir::LOSSES_FILE,
+    super::run_dir::ACTIONS_FILE,
+];
+
+/// What [`export`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Exported {
+    /// The finished runs' copies, `dest/<run>`.
+    pub runs: Vec<PathBuf>,
+    /// Runs of the grid not finished yet, so not copied.
+    pub unfinished: usize,
+}
+
+/// Copies the small logs ([`SMALL_LOGS`]) of every finished run of the grid to `dest/<run>/`, so that a
+/// replaced machine loses only unfinished runs and `fql report` rebuilds the grid's tables from `dest` alone.
+/// Unfinished runs are left out (only complete results are published). A copy already in `dest` that is of
+/// another run (task, learner, seed or steps) is refused rather than overwritten.
+pub fn export(grid: &Grid, out: &Path, dest: &Path) -> Result<Exported> {
+    let mut exported = Exported { runs: Vec::new(), unfinished: 0 };
+    for r in grid.runs(out)? {
+        if state(&r, grid.steps) != RunState::Done {
+            exported.unfinished += 1;
+            continue;
+        }
+        let info = super::run_dir::RunInfo::load(&r.dir)?;
+        let to = dest.join(r.dir.file_name().expect("a run directory has a name"));
+        if let Ok(there) = super::run_dir::RunInfo::load(&to) {
+            if (there.algo, &there.task, there.seed, there.steps) != (info.algo, &info.task, info.seed, info.steps) {
+                bail!("{} already holds a {} run of {} with seed {} over {} steps, not {}'s", to.display(), there.algo, there.task, there.seed, there.steps, r.dir.display());
+            }
+        }
+        std::fs::create_dir_all(&to).with_context(|| format!("cannot create {}", to.display()))?;
+        for file in SMALL_LOGS {
+            let from = r.dir.join(file);
+            if from.exists() {
+                std::fs::copy(&from, to.join(file)).with_context(|| format!("cannot copy {} to {}", from.display(), to.display()))?;
+            }
+        }
+        exported.runs.push(to);
+    }
+    Ok(exported)
+}
+
 /// Where one run of a grid stands, from its files (whether or not a process is training it now).
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunStatus {
@@ -466,5 +516,36 @@ steps = 1000"#).unwrap();
         progress(STALE_AFTER_S + 5.0);
         let s = &status(&g, dir.path()).unwrap()[0];
         assert_eq!((s.state_name(), s.step), ("partial", 600));
+    }
+
+    /// Only finished runs are exported, with their small logs and nothing else; what `fql report` reads of the
+    /// copy is what it reads of the run; a copy of another run in the way is refused.
+    #[test]
+    fn exporting_copies_the_finished_runs_small_logs_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let (out, dest) = (dir.path().join("runs"), dir.path().join("results"));
+        let g: Grid = toml::from_str("tasks = [\"Hopper-v4\"]\nalgos = [\"fql\"]\nseeds = [0, 1]\nsteps = 1000").unwrap();
+        let runs = g.runs(&out).unwrap();
+        for (r, at) in runs.iter().zip([1000, 600]) {
+            std::fs::create_dir_all(r.dir.join("checkpoint/step-0000001000")).unwrap();
+            std::fs::write(r.dir.join("checkpoint/LATEST"), format!("step-{at:010}")).unwrap();
+            crate::train::run_dir::RunInfo::new(Algo::Fql, "Hopper-v4", r.seed, 1000, 1).save(&r.dir).unwrap();
+            std::fs::write(r.dir.join("config.toml"), Config::for_task(TaskId::Hopper).to_toml()).unwrap();
+            std::fs::write(r.dir.join("evaluations.jsonl"), "{\"step\":1000,\"mean\":12.5,\"returns\":[12.5]}\n").unwrap();
+            std::fs::write(r.dir.join("losses.jsonl"), "").unwrap();
+            std::fs::write(r.dir.join(super::super::progress::PROGRESS_FILE), "{}").unwrap();
+        }
+        let e = export(&g, &out, &dest).unwrap();
+        assert_eq!(e, Exported { runs: vec![dest.join("Hopper-v4-fql-s0")], unfinished: 1 });
+        let mut copied: Vec<String> = std::fs::read_dir(&e.runs[0]).unwrap().map(|f| f.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        copied.sort();
+        assert_eq!(copied, ["config.toml", "evaluations.jsonl", "losses.jsonl", "run.json"]);
+        let (original, copy) = (super::super::report::load_run(&runs[0].dir).unwrap(), super::super::report::load_run(&e.runs[0]).unwrap());
+        assert!(copy.complete());
+        assert_eq!((copy.evaluations, copy.info), (original.evaluations, original.info));
+        // Again: the same copy, refreshed.
+        assert_eq!(export(&g, &out, &dest).unwrap().runs.len(), 1);
+        crate::train::run_dir::RunInfo::new(Algo::Fql, "Hopper-v4", 7, 1000, 1).save(&dest.join("Hopper-v4-fql-s0")).unwrap();
+        assert!(export(&g, &out, &dest).unwrap_err().to_string().contains("with seed 7"));
     }
 }
