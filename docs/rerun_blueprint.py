@@ -18,21 +18,23 @@ def curves(origin, name, contents="$origin/**"):
     return rrb.TimeSeriesView(origin=origin, contents=contents, name=name, axis_x=WHOLE_RUN)
 
 
+def histograms(d, buffer_name, background_name):
+    """Figure 5 for action dimension d: the buffer's histogram above its background vectors'."""
+    return rrb.Vertical(
+        rrb.BarChartView(origin=f"/actions/buffer/dim_{d}", name=buffer_name),
+        rrb.BarChartView(origin=f"/actions/background/dim_{d}", name=background_name),
+    )
+
+
 def blueprint(dims=3):
-    histograms = [
-        rrb.Vertical(
-            rrb.BarChartView(origin=f"/actions/buffer/dim_{d}", name=f"buffer actions, dim {d}"),
-            rrb.BarChartView(origin=f"/actions/background/dim_{d}", name=f"background vectors, dim {d}"),
-        )
-        for d in range(dims)
-    ]
+    per_dim = [histograms(d, f"buffer actions, dim {d}", f"background vectors, dim {d}") for d in range(dims)]
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
                 # Recordings of earlier versions drew MuJoCo's floor, which dwarfs the robot: the grid shows it.
                 rrb.Spatial3DView(origin="/robot", contents=["+ /robot/**", "- /robot/floor"], name="robot (evaluation episodes, eval_frame)"),
                 rrb.Spatial3DView(origin="/actions/cloud", name="buffer (blue) vs background (orange)"),
-                *histograms,
+                *per_dim,
                 column_shares=[2, 2] + [1] * dims,
             ),
             rrb.Grid(
@@ -53,13 +55,7 @@ def blueprint(dims=3):
 
 
 def figure5(dims, columns=6):
-    cells = [
-        rrb.Vertical(
-            rrb.BarChartView(origin=f"/actions/buffer/dim_{d}", name=f"dim {d}: buffer"),
-            rrb.BarChartView(origin=f"/actions/background/dim_{d}", name=f"dim {d}: background"),
-        )
-        for d in range(dims)
-    ]
+    cells = [histograms(d, f"dim {d}: buffer", f"dim {d}: background") for d in range(dims)]
     return rrb.Blueprint(
         rrb.Grid(*cells, grid_columns=min(columns, dims)),
         rrb.TimePanel(timeline="step", play_state="following", state="collapsed"),
