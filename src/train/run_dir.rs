@@ -185,7 +185,8 @@ pub struct EpisodeLine {
     pub ret: f64,
     /// The environment step it ended at.
     pub step: u64,
-    /// The simulator it ran on (one per stream; 0 in-process).
+    /// The simulator it ran on (one per stream; 0 in-process and in logs older than several simulators).
+    #[serde(default)]
     pub stream: usize,
 }
 
