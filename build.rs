@@ -13,6 +13,7 @@ use std::path::PathBuf;
 const HEADER_DIR_DEFAULT: &str = "/usr/include";
 
 fn main() {
+    build_commit();
     let (include, header) = installed_header("MuJoCo", "MUJOCO_INCLUDE_DIR", "mujoco/mujoco.h", "libmujoco-dev");
     println!("cargo:rerun-if-env-changed=MUJOCO_LIB_DIR");
     println!("cargo:rerun-if-changed=src/mujoco/guard.c");
@@ -51,6 +52,28 @@ fn main() {
         .flag_if_supported("-std=c11")
         .warnings(true)
         .compile("fql_mujoco_guard");
+}
+
+/// `FQL_BUILD_COMMIT`: the commit the build was made from (`unknown` outside a git checkout), so that every
+/// run records which build made it. The script re-runs when HEAD moves (a commit, a checkout); edits not
+/// committed are not seen.
+fn build_commit() {
+    let git = |args: &[&str]| -> Option<String> {
+        let o = std::process::Command::new("git").args(args).output().ok()?;
+        o.status.success().then(|| String::from_utf8_lossy(&o.stdout).trim().to_string()).filter(|s| !s.is_empty())
+    };
+    let commit = git(&["rev-parse", "--short=12", "HEAD"]).unwrap_or_else(|| "unknown".into());
+    println!("cargo:rustc-env=FQL_BUILD_COMMIT={commit}");
+    if let Some(dir) = git(&["rev-parse", "--git-dir"]).map(PathBuf::from) {
+        let mut watched = vec![dir.join("HEAD"), dir.join("packed-refs")];
+        if let Some(branch) = git(&["symbolic-ref", "-q", "HEAD"]) {
+            watched.push(dir.join(branch));
+        }
+        // A path that does not exist would re-run the script at every build.
+        for path in watched.into_iter().filter(|p| p.exists()) {
+            println!("cargo:rerun-if-changed={}", path.display());
+        }
+    }
 }
 
 /// The include directory (`env_var`, default /usr/include) and the path of `relative` in it, which must

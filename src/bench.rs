@@ -13,14 +13,7 @@ use crate::envs::{GymTask, RandomPolicy, Task, TaskId, TaskOptions};
 
 const GYM_SPEED_PY: &str = include_str!("../benches/gym_speed.py");
 
-/// The CPU's model name from `/proc/cpuinfo`, with `amx` when it lists AMX-BF16 (every figure says which
-/// machine gave it).
-pub fn cpu_model() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let name = info.lines().find_map(|l| l.strip_prefix("model name")?.split_once(':').map(|(_, v)| v.trim().to_string()));
-    let amx = info.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_bf16"));
-    format!("{}{}", name.unwrap_or_else(|| "unknown".into()), if amx { " (amx_bf16)" } else { " (no amx_bf16)" })
-}
+pub use crate::provenance::cpu_model;
 
 /// Speeds of one side: environment steps/s, and MuJoCo steps/s with nothing else in the loop.
 #[derive(Debug, Clone, Copy)]

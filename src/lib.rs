@@ -12,6 +12,7 @@ pub mod msgs;
 pub mod mujoco;
 pub mod nodes;
 pub mod onednn;
+pub mod provenance;
 pub mod telemetry;
 pub mod train;
 #[cfg(test)]

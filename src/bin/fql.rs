@@ -663,6 +663,10 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: Option<u64>) -> Re
     if !critics.is_empty() {
         table = format!("{table}\n{critics}");
     }
+    let makers = report::made_by(&runs);
+    if !makers.is_empty() {
+        table = format!("{table}\n{makers}");
+    }
     if let Some(every) = mechanism {
         table.push_str(&report::mechanism_table(&runs, (every > 0).then_some(every))?);
     }

@@ -171,6 +171,43 @@ pub fn table(summaries: &[Summary]) -> String {
     s
 }
 
+/// Which builds on which machines, in which precision, made the runs: one line when a single build on a single
+/// machine made them all (a table that compares settings, not builds), else each maker with its runs, and the
+/// runs made before this was recorded. Empty when no run recorded it.
+pub fn made_by(runs: &[RunData]) -> String {
+    let mut makers: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let mut unrecorded = 0;
+    for r in runs {
+        if r.info.made_by.is_empty() {
+            unrecorded += 1;
+            continue;
+        }
+        let precision = r.info.precision.as_ref().map_or("precision not recorded".to_string(), |p| p.precision.to_string());
+        for m in &r.info.made_by {
+            let name = r.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let steps = if m.from_step == 0 { name } else { format!("{name} from step {}", m.from_step) };
+            makers.entry(format!("{m}, {precision}")).or_default().push(steps);
+        }
+    }
+    if makers.is_empty() {
+        return String::new();
+    }
+    let mut s = String::new();
+    if makers.len() == 1 && unrecorded == 0 {
+        let (maker, made) = makers.iter().next().unwrap();
+        s.push_str(&format!("Made by {maker}: all {} runs.\n", made.len()));
+        return s;
+    }
+    s.push_str("Made by more than one build or machine (compare with care):\n");
+    for (maker, made) in &makers {
+        s.push_str(&format!("- {maker}: {}\n", made.join(", ")));
+    }
+    if unrecorded > 0 {
+        s.push_str(&format!("- not recorded: {unrecorded} runs\n"));
+    }
+    s
+}
+
 /// What the critics say about themselves (algorithm §8), per task and algorithm: each seed's evaluations in the
 /// second half of its run that measured the critic, averaged, then mean ± std over seeds. Empty when no run
 /// measured it (runs shorter than `telemetry.friction_min_run_steps`).
@@ -564,6 +601,33 @@ mod tests {
         assert!(t.contains("| Walker2d-v4 | td3 | 1 | -10.0 ± 0.0 | 10.0 ± 0.0 | 100.0 ± 0.0 | – |"), "{t}");
         assert!(!t.contains("Hopper-v4"), "{t}");
         assert_eq!(critic_table(&runs[3..]), "");
+    }
+
+    #[test]
+    fn the_makers_of_a_table_s_runs_are_named_and_a_mixed_table_says_so() {
+        use crate::provenance::MadeBy;
+        let d = tempfile::tempdir().unwrap();
+        let (a, b) = (d.path().join("Hopper-v4-fql-s0"), d.path().join("Hopper-v4-fql-s1"));
+        run(&a, 0, &[(10_000, 100.0)]);
+        run(&b, 1, &[(10_000, 200.0)]);
+        let maker = |build: &str, from_step: u64| MadeBy { from_step, build: build.into(), cpu: "Some CPU (amx_bf16)".into() };
+        let set = |dir: &Path, made_by: Vec<MadeBy>| {
+            let info = RunInfo { made_by, ..RunInfo::load(dir).unwrap() };
+            info.save(dir).unwrap();
+        };
+        let load = || [load_run(&a).unwrap(), load_run(&b).unwrap()];
+        set(&a, vec![]);
+        set(&b, vec![]);
+        assert_eq!(made_by(&load()), "", "nothing recorded (runs made before it was)");
+        set(&a, vec![maker("abc", 0)]);
+        set(&b, vec![maker("abc", 0)]);
+        assert_eq!(made_by(&load()), "Made by build abc on Some CPU (amx_bf16), precision not recorded: all 2 runs.\n");
+        set(&b, vec![maker("abc", 0), maker("def", 5000)]);
+        let mixed = made_by(&load());
+        assert!(mixed.starts_with("Made by more than one build"), "{mixed}");
+        assert!(mixed.contains("build def on Some CPU (amx_bf16), precision not recorded: Hopper-v4-fql-s1 from step 5000"), "{mixed}");
+        set(&b, vec![]);
+        assert!(made_by(&load()).contains("not recorded: 1 runs"));
     }
 
     #[test]

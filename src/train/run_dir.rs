@@ -8,6 +8,7 @@ use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::agent::Algo;
+use crate::provenance::MadeBy;
 pub use crate::telemetry::ActionHistograms;
 use crate::telemetry::{CriticError, Friction};
 
@@ -41,6 +42,10 @@ pub struct RunInfo {
     /// created the run (filled in when the trainer is created).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub precision: Option<crate::agent::matmul::Resolved>,
+    /// Which build on which machine trained it, from which step: one entry from step 0, and one more for
+    /// each resume by another build or on another machine. Empty in runs made before it was recorded.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub made_by: Vec<MadeBy>,
 }
 
 impl RunInfo {
@@ -56,6 +61,7 @@ impl RunInfo {
             checkpoint_every: None,
             offline: None,
             precision: None,
+            made_by: vec![MadeBy::here(0)],
         }
     }
 
@@ -117,6 +123,12 @@ impl RunInfo {
             let old = self.checkpoint_every.map_or("evaluations only".to_string(), |e| e.to_string());
             changes.push(format!("checkpoint_every {old} -> {every}"));
             self.checkpoint_every = Some(every);
+        }
+        let here = MadeBy::here(checkpoint_step);
+        if !self.made_by.last().is_some_and(|m| m.same_maker(&here)) {
+            let before = self.made_by.last().map_or("a build not recorded".to_string(), |m| m.to_string());
+            changes.push(format!("made by {before} -> {here} from step {checkpoint_step}"));
+            self.made_by.push(here);
         }
         Ok(changes)
     }
@@ -305,6 +317,20 @@ impl RunLogs {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_resume_by_another_build_or_machine_is_recorded_from_its_step() {
+        let mut info = RunInfo::new(Algo::Fql, "Hopper-v4", 0, 1000, 1);
+        assert_eq!(info.made_by, [MadeBy::here(0)]);
+        assert!(info.apply_resume(&Resume::default(), 600).unwrap().is_empty(), "the same build here: nothing to add");
+        info.made_by[0].build = "0123456789ab".into();
+        let changes = info.apply_resume(&Resume::default(), 600).unwrap();
+        assert_eq!(changes, [format!("made by build 0123456789ab on {} -> {} from step 600", crate::provenance::cpu_model(), MadeBy::here(600))]);
+        assert_eq!(info.made_by[1], MadeBy::here(600));
+        let old = RunInfo { made_by: vec![], ..info };
+        let round: RunInfo = serde_json::from_slice(&serde_json::to_vec(&old).unwrap()).unwrap();
+        assert!(round.made_by.is_empty() && !serde_json::to_string(&old).unwrap().contains("made_by"), "older runs read and write as before");
+    }
 
     #[test]
     fn log_lines_read_back_as_written_and_only_a_cut_off_last_line_is_forgiven() {
