@@ -262,6 +262,10 @@ enum Bench {
         /// repository; train nothing.
         #[arg(long, value_name = "DIR", conflicts_with_all = ["status", "wait", "slurm"])]
         export: Option<PathBuf>,
+        /// Train or submit even though another build made some of the grid's runs (refused otherwise: a table
+        /// must compare settings, not builds).
+        #[arg(long)]
+        mixed_builds: bool,
         /// With --slurm: compute threads per run, and each task's --cpus-per-task.
         #[arg(long, default_value_t = 1)]
         threads: usize,
@@ -465,7 +469,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
-        Command::Bench { what: Bench::Learn { grid, jobs, runs, status, slurm, dry_run, wait, export, threads, partition, time, account, qos, mem, sbatch_args, signal_before, poll, slurm_task } } => {
+        Command::Bench { what: Bench::Learn { grid, jobs, runs, status, slurm, dry_run, wait, export, mixed_builds, threads, partition, time, account, qos, mem, sbatch_args, signal_before, poll, slurm_task } } => {
             use fql::train::{grid, slurm as cluster};
             let (g, out) = grid::Grid::load(&grid)?;
             let out = runs.unwrap_or(out);
@@ -483,6 +487,7 @@ fn run(cli: Cli) -> Result<()> {
                 return Ok(());
             }
             if slurm {
+                g.check_one_build(&out, mixed_builds)?;
                 let opts = cluster::SlurmOptions { jobs, threads, partition, time, account, qos, mem, extra: sbatch_args, signal_before_s: signal_before };
                 if let Some(job) = cluster::submit(&exe, &grid, &g, &out, &opts, dry_run)? {
                     println!("submitted job {job}: fql bench learn {} --runs {} --status (or --wait)", grid.display(), out.display());
@@ -512,6 +517,7 @@ fn run(cli: Cli) -> Result<()> {
                 return Ok(());
             }
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            g.check_one_build(&out, mixed_builds)?;
             grid::run(&exe, &g, &out, jobs)?;
             grid_report(&g, &out)
         }

@@ -104,6 +104,36 @@ impl Grid {
         Ok(())
     }
 
+    /// Refuses to add to a grid whose existing runs were made, in whole or in part, by another build (or by one
+    /// that did not record itself): a table must compare settings, not builds, so a grid longer than one
+    /// sitting goes on with the frozen copy of the binary that started it. `allow` (`--mixed-builds`) goes on
+    /// anyway, and `fql report` then names each build.
+    pub fn check_one_build(&self, out: &Path, allow: bool) -> Result<()> {
+        let here = crate::provenance::BUILD_COMMIT;
+        let mut others = Vec::new();
+        for r in self.runs(out)? {
+            let Ok(info) = super::run_dir::RunInfo::load(&r.dir) else { continue };
+            let name = r.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            match info.made_by.iter().find(|m| m.build != here) {
+                _ if info.made_by.is_empty() => others.push(format!("{name} (a build that did not record itself)")),
+                Some(m) => others.push(format!("{name} (build {})", m.build)),
+                None => {}
+            }
+        }
+        match (others.is_empty(), allow) {
+            (true, _) => Ok(()),
+            (false, true) => {
+                tracing::warn!("mixing builds, as --mixed-builds asks: this is build {here}; {}", others.join(", "));
+                Ok(())
+            }
+            (false, false) => bail!(
+                "this is build {here}, but the grid's runs {} were made by another: a table must compare settings, not builds. \
+                 Go on with the binary that made them (a frozen copy), or give --mixed-builds",
+                others.join(", ")
+            ),
+        }
+    }
+
     /// Every run, task by task, then algorithm, then seed; refuses unknown tasks and algorithms by name.
     pub fn runs(&self, out: &Path) -> Result<Vec<GridRun>> {
         if self.tasks.is_empty() || self.algos.is_empty() || self.seeds.is_empty() || self.steps == 0 {
@@ -516,6 +546,28 @@ steps = 1000"#).unwrap();
         progress(STALE_AFTER_S + 5.0);
         let s = &status(&g, dir.path()).unwrap()[0];
         assert_eq!((s.state_name(), s.step), ("partial", 600));
+    }
+
+    #[test]
+    fn a_grid_goes_on_only_with_the_build_that_made_its_runs() {
+        use crate::provenance::MadeBy;
+        let dir = tempfile::tempdir().unwrap();
+        let g: Grid = toml::from_str("tasks = [\"Hopper-v4\"]\nalgos = [\"fql\"]\nseeds = [0, 1]\nsteps = 1000").unwrap();
+        let runs = g.runs(dir.path()).unwrap();
+        g.check_one_build(dir.path(), false).unwrap();
+        let save = |r: &GridRun, made_by: Vec<MadeBy>| {
+            std::fs::create_dir_all(&r.dir).unwrap();
+            crate::train::run_dir::RunInfo { made_by, ..crate::train::run_dir::RunInfo::new(Algo::Fql, "Hopper-v4", r.seed, 1000, 1) }.save(&r.dir).unwrap();
+        };
+        save(&runs[0], vec![MadeBy::here(0)]);
+        g.check_one_build(dir.path(), false).unwrap();
+        save(&runs[1], vec![MadeBy::here(0), MadeBy { build: "0123456789ab".into(), ..MadeBy::here(500) }]);
+        let e = g.check_one_build(dir.path(), false).unwrap_err().to_string();
+        assert!(e.contains("Hopper-v4-fql-s1 (build 0123456789ab)") && e.contains("--mixed-builds"), "{e}");
+        g.check_one_build(dir.path(), true).unwrap();
+        save(&runs[1], vec![]);
+        let e = g.check_one_build(dir.path(), false).unwrap_err().to_string();
+        assert!(e.contains("Hopper-v4-fql-s1 (a build that did not record itself)"), "{e}");
     }
 
     /// Only finished runs are exported, with their small logs and nothing else; what `fql report` reads of the
