@@ -19,6 +19,10 @@ struct Cli {
     command: Command,
 }
 
+/// The Rerun application of `fql train`'s telemetry, and of `fql view`'s replay of it, so that one layout
+/// (docs/rerun_blueprint.py, saved for this application) opens both.
+const RERUN_APPLICATION: &str = "fql train";
+
 #[derive(Subcommand)]
 enum Command {
     /// Re-simulate an initial state and action sequence; one JSON line per environment step.
@@ -413,7 +417,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::View { run, rerun } => {
             // Read and checked first: a corrupt log sends nothing (and leaves no file).
             let logs = fql::train::view::RunLogLines::load(&run).with_context(|| format!("cannot view {}", run.display()))?;
-            let mut viewer = fql::telemetry::viewer::Viewer::replay(&rerun, "fql train")?;
+            let mut viewer = fql::telemetry::viewer::Viewer::replay(&rerun, RERUN_APPLICATION)?;
             logs.send(&mut viewer);
             anyhow::ensure!(viewer.finish(), "{}: not all of it reached Rerun ({rerun})", run.display());
             let i = &logs.info;
@@ -537,7 +541,7 @@ fn run(cli: Cli) -> Result<()> {
 /// at once.
 fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&std::path::Path>, task: Option<TaskId>) -> Result<fql::train::drive::Outputs> {
     use fql::telemetry::recording::{Recorder, RecordingInfo};
-    let viewer = rerun.map(|t| fql::telemetry::viewer::Viewer::start(t, "fql train")).transpose()?;
+    let viewer = rerun.map(|t| fql::telemetry::viewer::Viewer::start(t, RERUN_APPLICATION)).transpose()?;
     let recorder = match (record, task) {
         (Some(path), Some(id)) => {
             let info = RecordingInfo::of(GymTask::new(id, TaskOptions::default())?.spec(), "fql train");

@@ -52,4 +52,14 @@ impl ActionHistograms {
         };
         ActionHistograms { step, samples: buffer.len() / dim.max(1), bins, buffer: per_dim(buffer), background: per_dim(background) }
     }
+
+    /// A snapshot read back holds what it says: at least one dimension and bin, and `bins` counts per
+    /// dimension in both sets.
+    pub fn check(&self) -> Result<(), String> {
+        let dims = self.buffer.len();
+        if dims == 0 || self.bins == 0 || self.background.len() != dims || self.buffer.iter().chain(&self.background).any(|c| c.len() != self.bins) {
+            return Err(format!("a snapshot at step {} with {dims} dimensions does not hold {} bins per dimension for both sets", self.step, self.bins));
+        }
+        Ok(())
+    }
 }

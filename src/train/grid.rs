@@ -114,10 +114,10 @@ impl Grid {
         for r in self.runs(out)? {
             let Ok(info) = super::run_dir::RunInfo::load(&r.dir) else { continue };
             let name = r.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            match info.made_by.iter().find(|m| m.build != here) {
-                _ if info.made_by.is_empty() => others.push(format!("{name} (a build that did not record itself)")),
-                Some(m) => others.push(format!("{name} (build {})", m.build)),
-                None => {}
+            if info.made_by.is_empty() {
+                others.push(format!("{name} (a build that did not record itself)"));
+            } else if let Some(m) = info.made_by.iter().find(|m| m.build != here) {
+                others.push(format!("{name} (build {})", m.build));
             }
         }
         match (others.is_empty(), allow) {

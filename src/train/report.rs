@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use super::run_dir::{read_json_lines, ActionHistograms, Evaluation, LossesLine, RunInfo, ACTIONS_FILE, EVALUATIONS_FILE, LOSSES_FILE};
+use super::run_dir::{read_json_lines, read_json_lines_if_written, ActionHistograms, Evaluation, LossesLine, RunInfo, ACTIONS_FILE, EVALUATIONS_FILE, LOSSES_FILE};
 use crate::telemetry::{CriticError, Friction};
 
 /// One run directory as `fql train` left it.
@@ -272,11 +272,8 @@ const MECHANISM: [(&str, &str); 11] = [
 pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> Result<String> {
     let mut s = String::new();
     for r in runs {
-        let path = r.dir.join(LOSSES_FILE);
-        if !path.exists() {
-            continue;
-        }
-        let by_step: BTreeMap<u64, LossesLine> = read_json_lines::<LossesLine>(&path)?.into_iter().map(|l| (l.step, l)).collect();
+        let lines: Vec<LossesLine> = read_json_lines_if_written(&r.dir.join(LOSSES_FILE))?;
+        let by_step: BTreeMap<u64, LossesLine> = lines.into_iter().map(|l| (l.step, l)).collect();
         if !by_step.values().any(|l| l.means.contains_key("kl_salient")) {
             continue;
         }
@@ -395,11 +392,7 @@ fn draw_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&Area<'_>) -> Resul
 
 /// The last snapshot of a run's buffer actions against their background vectors, if it logged any.
 pub fn last_action_histograms(dir: &Path) -> Result<Option<ActionHistograms>> {
-    let path = dir.join(ACTIONS_FILE);
-    if !path.exists() {
-        return Ok(None);
-    }
-    Ok(read_json_lines::<ActionHistograms>(&path)?.pop())
+    Ok(read_json_lines_if_written::<ActionHistograms>(&dir.join(ACTIONS_FILE))?.pop())
 }
 
 /// The paper's Figure 5 for each run that logged action snapshots (FQL): one panel per action dimension, the
@@ -411,8 +404,8 @@ pub fn action_plots(runs: &[RunData], dir: &Path) -> Result<Vec<PathBuf>> {
     for r in runs {
         let Some(h) = last_action_histograms(&r.dir)? else { continue };
         let dims = h.buffer.len();
-        if dims == 0 || h.bins == 0 || h.background.len() != dims || h.buffer.iter().chain(&h.background).any(|c| c.len() != h.bins) {
-            bail!("{}: a snapshot at step {} with {dims} dimensions does not hold {} bins per dimension for both sets", r.dir.join(ACTIONS_FILE).display(), h.step, h.bins);
+        if let Err(e) = h.check() {
+            bail!("{}: {e}", r.dir.join(ACTIONS_FILE).display());
         }
         let name: Vec<String> = r.dir.iter().rev().take(2).map(|c| c.to_string_lossy().into_owned()).collect();
         let label = name.iter().rev().cloned().collect::<Vec<_>>().join("/");

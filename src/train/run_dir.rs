@@ -228,6 +228,12 @@ pub fn read_json_lines<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Ve
     Ok(out)
 }
 
+/// [`read_json_lines`] of a log a run may not have written (a baseline's `actions.jsonl`, a run that has not
+/// evaluated yet): none is no lines.
+pub fn read_json_lines_if_written<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
+    if path.exists() { read_json_lines(path) } else { Ok(Vec::new()) }
+}
+
 /// What a finished run leaves.
 pub struct RunSummary {
     pub evaluations: Vec<Evaluation>,

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use anyhow::Result;
 
-use super::run_dir::{read_json_lines, ActionHistograms, EpisodeLine, Evaluation, LossesLine, RunInfo};
+use super::run_dir::{read_json_lines_if_written, ActionHistograms, EpisodeLine, Evaluation, LossesLine, RunInfo};
 use super::run_dir::{ACTIONS_FILE, EPISODES_FILE, EVALUATIONS_FILE, LOSSES_FILE};
 use crate::telemetry::viewer::Viewer;
 
@@ -27,21 +27,15 @@ impl RunLogLines {
     /// (a baseline's `actions.jsonl`, a run that has not evaluated yet) is empty; a corrupt line is an error
     /// naming its file and line.
     pub fn load(dir: &Path) -> Result<RunLogLines> {
-        let info = RunInfo::load(dir)?;
-        fn lines<T: serde::de::DeserializeOwned>(dir: &Path, file: &str) -> Result<Vec<T>> {
-            let path = dir.join(file);
-            if path.exists() { read_json_lines(&path) } else { Ok(Vec::new()) }
-        }
         let logs = RunLogLines {
-            info,
-            episodes: lines(dir, EPISODES_FILE)?,
-            losses: lines(dir, LOSSES_FILE)?,
-            evaluations: lines(dir, EVALUATIONS_FILE)?,
-            action_snapshots: lines(dir, ACTIONS_FILE)?,
+            info: RunInfo::load(dir)?,
+            episodes: read_json_lines_if_written(&dir.join(EPISODES_FILE))?,
+            losses: read_json_lines_if_written(&dir.join(LOSSES_FILE))?,
+            evaluations: read_json_lines_if_written(&dir.join(EVALUATIONS_FILE))?,
+            action_snapshots: read_json_lines_if_written(&dir.join(ACTIONS_FILE))?,
         };
-        let whole = |h: &ActionHistograms| h.buffer.len() == h.background.len() && h.buffer.iter().chain(&h.background).all(|c| c.len() == h.bins);
-        if let Some(h) = logs.action_snapshots.iter().find(|h| !whole(h)) {
-            anyhow::bail!("{} step {}: a snapshot whose two sets do not both hold {} bins per dimension", dir.join(ACTIONS_FILE).display(), h.step, h.bins);
+        for h in &logs.action_snapshots {
+            h.check().map_err(|e| anyhow::anyhow!("{}: {e}", dir.join(ACTIONS_FILE).display()))?;
         }
         Ok(logs)
     }
