@@ -125,6 +125,9 @@ enum Command {
         /// Where the PNGs go (default: the directory holding the first run).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Also every evaluation of every run: one table per task, a row per evaluation step, a column per run.
+        #[arg(long)]
+        evaluations: bool,
         /// Also a table per FQL run of its mechanism at each evaluation: KL terms, the discriminator's loss and
         /// held-out accuracy, the candidates' spread, how often the argmax moves and what it gains in Q.
         #[arg(long)]
@@ -413,7 +416,9 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}: {} messages, complete and indexed (the original is {}){cut}", r.file.display(), r.messages, r.original.display());
             Ok(())
         }
-        Command::Report { runs, out, mechanism, mechanism_every } => report(&runs, out, mechanism.then_some(mechanism_every.unwrap_or(0))).map(drop),
+        Command::Report { runs, out, evaluations, mechanism, mechanism_every } => {
+            report(&runs, out, evaluations, mechanism.then_some(mechanism_every.unwrap_or(0))).map(drop)
+        }
         Command::View { run, rerun } => {
             // Read and checked first: a corrupt log sends nothing (and leaves no file).
             let logs = fql::train::view::RunLogLines::load(&run).with_context(|| format!("cannot view {}", run.display()))?;
@@ -653,7 +658,8 @@ fn eval_random(env: &str, episodes: usize, json: bool) -> Result<()> {
 
 /// Prints the table (and returns it) and writes the PNGs.
 /// `mechanism`: none, no mechanism table; 0, at each evaluation; N, every N steps.
-fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: Option<u64>) -> Result<String> {
+/// `evaluations`: also every evaluation of every run.
+fn report(paths: &[PathBuf], out: Option<PathBuf>, evaluations: bool, mechanism: Option<u64>) -> Result<String> {
     use fql::train::report;
     let runs: Vec<report::RunData> = paths
         .iter()
@@ -676,6 +682,9 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>, mechanism: Option<u64>) -> Re
     let makers = report::made_by(&runs);
     if !makers.is_empty() {
         table = format!("{table}\n{makers}");
+    }
+    if evaluations {
+        table.push_str(&report::evaluations_table(&runs));
     }
     if let Some(every) = mechanism {
         table.push_str(&report::mechanism_table(&runs, (every > 0).then_some(every))?);
@@ -758,7 +767,7 @@ fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
 /// The grid's report (report.md and the plots in its directory).
 fn grid_report(g: &fql::train::grid::Grid, out: &std::path::Path) -> Result<()> {
     let dirs: Vec<PathBuf> = g.runs(out)?.into_iter().map(|r| r.dir).collect();
-    let table = report(&dirs, Some(out.to_path_buf()), Some(0))?;
+    let table = report(&dirs, Some(out.to_path_buf()), true, Some(0))?;
     write_atomically(&out.join("report.md"), table.as_bytes())?;
     println!("table: {}", out.join("report.md").display());
     Ok(())

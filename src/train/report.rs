@@ -73,6 +73,8 @@ pub struct Summary {
     pub seed: MeanStd,
     /// Of each seed's last evaluation.
     pub final_: MeanStd,
+    /// Each seed's last evaluation, in the order of `seeds`.
+    pub finals: Vec<f64>,
     /// The runs short of their steps (`seed N at step S of T`): a partial grid's numbers, not a result.
     pub partial: Vec<String>,
 }
@@ -106,19 +108,30 @@ pub fn learner_label(r: &RunData) -> String {
     if changed.is_empty() { algo } else { format!("{algo} [{}]", changed.join(", ")) }
 }
 
+/// The runs grouped by task and learner ([`learner_label`]), in the order each group first appears among
+/// `runs`, so that a table's rows follow the command line (`fql report …-{fql,td3,sac,ddpg}-s*`).
+fn by_learner(runs: &[RunData]) -> Vec<((String, String), Vec<&RunData>)> {
+    let mut groups: Vec<((String, String), Vec<&RunData>)> = Vec::new();
+    for r in runs {
+        let key = (r.info.task.clone(), learner_label(r));
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, group)) => group.push(r),
+            None => groups.push((key, vec![r])),
+        }
+    }
+    groups
+}
+
 /// Groups runs by task and learner (with its changed settings, [`learner_label`]) and computes Step / Seed /
 /// Final on the evaluation steps all seeds share.
 pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
-    let mut groups: BTreeMap<(String, String), Vec<&RunData>> = BTreeMap::new();
-    for r in runs {
-        groups.entry((r.info.task.clone(), learner_label(r))).or_default().push(r);
-    }
     let mut out = Vec::new();
-    for ((task, algo), group) in groups {
+    for ((task, algo), group) in by_learner(runs) {
         let partial: Vec<String> = group.iter().filter(|r| !r.complete())
             .map(|r| format!("seed {} at step {} of {}", r.info.seed, r.checkpointed, r.info.steps)).collect();
         // A run that has not evaluated yet has nothing to add; it is listed as partial.
-        let group: Vec<&RunData> = group.into_iter().filter(|r| !r.evaluations.is_empty() || r.complete()).collect();
+        let mut group: Vec<&RunData> = group.into_iter().filter(|r| !r.evaluations.is_empty() || r.complete()).collect();
+        group.sort_by_key(|r| r.info.seed);
         if group.is_empty() {
             continue;
         }
@@ -141,6 +154,7 @@ pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
             step_at: steps[peak],
             seed: MeanStd::of(&best),
             final_: MeanStd::of(&last),
+            finals: last,
             steps,
             curve,
             task,
@@ -154,12 +168,13 @@ pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
 /// The summaries as a Markdown table in the layout of the paper's Table 3. A row with runs still going is
 /// marked `(partial)`, and a note under the table says where each of them stands.
 pub fn table(summaries: &[Summary]) -> String {
-    let mut s = String::from("| task | algorithm | seeds | steps | Step | Seed | Final |\n|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| task | algorithm | seeds | steps | Step | Seed | Final | final per seed |\n|---|---|---|---|---|---|---|---|\n");
     for m in summaries {
         let mark = if m.partial.is_empty() { "" } else { " (partial)" };
+        let per_seed: Vec<String> = m.seeds.iter().zip(&m.finals).map(|(seed, v)| format!("s{seed} {v:.1}")).collect();
         s.push_str(&format!(
-            "| {} | {}{mark} | {} | {} | {} (at {}) | {} | {} |\n",
-            m.task, m.algo, m.seeds.len(), m.steps.last().copied().unwrap_or(0), m.step, m.step_at, m.seed, m.final_
+            "| {} | {}{mark} | {} | {} | {} (at {}) | {} | {} | {} |\n",
+            m.task, m.algo, m.seeds.len(), m.steps.last().copied().unwrap_or(0), m.step, m.step_at, m.seed, m.final_, per_seed.join(", ")
         ));
     }
     for m in summaries.iter().filter(|m| !m.partial.is_empty()) {
@@ -213,20 +228,26 @@ pub fn made_by(runs: &[RunData]) -> String {
 /// measured it (runs shorter than `telemetry.friction_min_run_steps`).
 pub fn critic_table(runs: &[RunData]) -> String {
     // Per seed: mean bias, |error| and true return, and θ where every one of its evaluations has it.
-    let mut groups: BTreeMap<(String, String), Vec<([f64; 3], Option<f64>)>> = BTreeMap::new();
-    for r in runs {
-        let late: Vec<(&CriticError, Option<&Friction>)> = r.evaluations.iter()
-            .filter(|e| 2 * e.step > r.info.steps)
-            .filter_map(|e| Some((e.critic.as_ref()?, e.friction.as_ref())))
-            .collect();
-        if late.is_empty() {
-            continue;
+    let mut groups: Vec<((String, String), Vec<([f64; 3], Option<f64>)>)> = Vec::new();
+    for (key, group) in by_learner(runs) {
+        let mut rows = Vec::new();
+        for r in group {
+            let late: Vec<(&CriticError, Option<&Friction>)> = r.evaluations.iter()
+                .filter(|e| 2 * e.step > r.info.steps)
+                .filter_map(|e| Some((e.critic.as_ref()?, e.friction.as_ref())))
+                .collect();
+            if late.is_empty() {
+                continue;
+            }
+            let mean = |values: Vec<f64>| values.iter().sum::<f64>() / values.len() as f64;
+            let errors = [mean(late.iter().map(|(c, _)| c.bias).collect()), mean(late.iter().map(|(c, _)| c.abs).collect()),
+                          mean(late.iter().map(|(c, _)| c.true_return).collect())];
+            let theta = late.iter().map(|(_, f)| f.map(|f| f.theta)).collect::<Option<Vec<f64>>>().map(mean);
+            rows.push((errors, theta));
         }
-        let mean = |values: Vec<f64>| values.iter().sum::<f64>() / values.len() as f64;
-        let errors = [mean(late.iter().map(|(c, _)| c.bias).collect()), mean(late.iter().map(|(c, _)| c.abs).collect()),
-                      mean(late.iter().map(|(c, _)| c.true_return).collect())];
-        let theta = late.iter().map(|(_, f)| f.map(|f| f.theta)).collect::<Option<Vec<f64>>>().map(mean);
-        groups.entry((r.info.task.clone(), learner_label(r))).or_default().push((errors, theta));
+        if !rows.is_empty() {
+            groups.push((key, rows));
+        }
     }
     if groups.is_empty() {
         return String::new();
@@ -245,6 +266,42 @@ pub fn critic_table(runs: &[RunData]) -> String {
     }
     s.push_str("\nThe critic's error at evaluation states, second half of each run (algorithm §8): Q1(s, π(s)) against the true \
                 discounted return of that action and the policy after it; positive is over-estimation.\n");
+    s
+}
+
+/// Every evaluation of every run, one table per task: a row per evaluation step, a column per run (its learner
+/// as in the other tables and its seed), in the order the runs were given; `–` where a run has no evaluation
+/// at that step (still going, or evaluated on another schedule).
+pub fn evaluations_table(runs: &[RunData]) -> String {
+    let mut tasks: Vec<&str> = Vec::new();
+    for r in runs {
+        if !tasks.contains(&r.info.task.as_str()) {
+            tasks.push(&r.info.task);
+        }
+    }
+    let mut s = String::new();
+    for task in tasks {
+        let columns: Vec<&RunData> = runs.iter().filter(|r| r.info.task == task).collect();
+        let steps: std::collections::BTreeSet<u64> = columns.iter().flat_map(|r| r.evaluations.iter().map(|e| e.step)).collect();
+        if steps.is_empty() {
+            continue;
+        }
+        s.push_str(&format!("\n{task}, every evaluation (mean return over its episodes):\n\n| step |"));
+        for r in &columns {
+            s.push_str(&format!(" {} s{} |", learner_label(r), r.info.seed));
+        }
+        s.push_str(&format!("\n|---|{}\n", "---|".repeat(columns.len())));
+        for step in steps {
+            s.push_str(&format!("| {step} |"));
+            for r in &columns {
+                match r.evaluations.iter().find(|e| e.step == step) {
+                    Some(e) => s.push_str(&format!(" {:.1} |", e.mean)),
+                    None => s.push_str(" – |"),
+                }
+            }
+            s.push('\n');
+        }
+    }
     s
 }
 
@@ -562,6 +619,25 @@ mod tests {
         assert!(t.contains("seed 1 at step 20000 of 30000, seed 2 at step 0 of 30000"), "{t}");
     }
 
+    /// Every evaluation of every run, with a gap marked where a run has not reached a step or another task's
+    /// runs are in the same report.
+    #[test]
+    fn every_evaluation_is_tabled_per_task_in_the_order_given() {
+        let d = tempfile::tempdir().unwrap();
+        run(&d.path().join("b"), 1, &[(10_000, 200.0), (20_000, 100.0)]);
+        run(&d.path().join("a"), 0, &[(10_000, 100.25), (20_000, 300.0), (30_000, 200.0)]);
+        run(&d.path().join("c"), 2, &[]);
+        let runs: Vec<RunData> = ["b", "a", "c"].iter().map(|n| load_run(&d.path().join(n)).unwrap()).collect();
+        let t = evaluations_table(&runs);
+        assert!(t.contains("Hopper-v4, every evaluation"), "{t}");
+        assert!(t.contains("| step | fql s1 | fql s0 | fql s2 |\n|---|---|---|---|\n"), "{t}");
+        assert!(t.contains("| 10000 | 200.0 | 100.2 | – |\n| 20000 | 100.0 | 300.0 | – |\n| 30000 | – | 200.0 | – |\n"), "{t}");
+        assert_eq!(evaluations_table(&runs[2..]), "", "no evaluation, no table");
+        // The summary's per-seed finals go by seed, whatever the order given.
+        let s = summarize(&runs[..2]).unwrap();
+        assert!(table(&s).contains("| s0 300.0, s1 100.0 |"), "{}", table(&s));
+    }
+
     /// The critic table averages each seed's second-half evaluations, then over seeds; runs that did not
     /// measure are left out, and FQL's friction angle shows where every evaluation has it.
     #[test]
@@ -638,7 +714,7 @@ mod tests {
         assert_eq!(s.seed.mean, 350.0);
         assert_eq!(s.final_.mean, 300.0);
         let t = table(&[summarize(&runs).unwrap().remove(0)]);
-        assert!(t.contains("| Hopper-v4 | fql | 2 | 30000 | 300.0 ± 141.4 (at 30000) | 350.0 ± 70.7 | 300.0 ± 141.4 |"), "{t}");
+        assert!(t.contains("| Hopper-v4 | fql | 2 | 30000 | 300.0 ± 141.4 (at 30000) | 350.0 ± 70.7 | 300.0 ± 141.4 | s0 200.0, s1 400.0 |"), "{t}");
         let pngs = plot(&summarize(&runs).unwrap(), d.path()).unwrap();
         let bytes = std::fs::read(&pngs[0]).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
