@@ -113,7 +113,7 @@ impl Grid {
         let mut others = Vec::new();
         for r in self.runs(out)? {
             let Ok(info) = super::run_dir::RunInfo::load(&r.dir) else { continue };
-            let name = r.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = super::run_dir::run_name(&r.dir);
             if info.made_by.is_empty() {
                 others.push(format!("{name} (a build that did not record itself)"));
             } else if let Some(m) = info.made_by.iter().find(|m| m.build != here) {
@@ -249,7 +249,7 @@ pub struct RunStatus {
 impl RunStatus {
     /// The run's name (its directory's).
     pub fn name(&self) -> String {
-        self.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+        super::run_dir::run_name(&self.dir)
     }
 
     /// `done`, `running`, `partial` (stopped short of the grid's steps) or `missing`.

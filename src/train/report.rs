@@ -199,7 +199,7 @@ pub fn made_by(runs: &[RunData]) -> String {
         }
         let precision = r.info.precision.as_ref().map_or("precision not recorded".to_string(), |p| p.precision.to_string());
         for m in &r.info.made_by {
-            let name = r.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = super::run_dir::run_name(&r.dir);
             let steps = if m.from_step == 0 { name } else { format!("{name} from step {}", m.from_step) };
             makers.entry(format!("{m}, {precision}")).or_default().push(steps);
         }

@@ -158,6 +158,11 @@ pub fn refuse_existing(dir: &Path) -> Result<()> {
     )
 }
 
+/// A run's name: its directory's (`Hopper-v4-fql-s0`), empty for a path without one.
+pub fn run_name(dir: &Path) -> String {
+    dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
 /// Renames a run in `dir` to the first free `DIR.old-N` so that a new run can start there; returns where it
 /// went (none: `dir` held no run).
 pub fn move_aside(dir: &Path) -> Result<Option<PathBuf>> {
