@@ -94,12 +94,7 @@ impl Viewer {
         .map_err(|source| ViewerError { target: target.to_string(), source })?;
         let (tx, rx) = mpsc::sync_channel::<Job>(QUEUE);
         let (done_tx, done) = mpsc::channel();
-        // A live run's end must not wait long for a viewer; a replay is only its delivery.
-        let flush_timeout = match target {
-            RerunTarget::Save(_) => Duration::from_secs(600),
-            RerunTarget::Connect(_) if live => Duration::from_secs(2),
-            RerunTarget::Connect(_) => Duration::from_secs(30),
-        };
+        let flush_timeout = flush_timeout(target, live);
         let name = target.to_string();
         std::thread::Builder::new()
             .name("rerun-telemetry".into())
@@ -295,11 +290,8 @@ impl Viewer {
         if self.tx.take().is_none() {
             return true;
         }
-        let wait = match self.target {
-            RerunTarget::Save(_) => Duration::from_secs(600),
-            RerunTarget::Connect(_) if self.live => Duration::from_secs(5),
-            RerunTarget::Connect(_) => Duration::from_secs(35),
-        };
+        // The thread's last flush, and a margin for the jobs still queued before it.
+        let wait = flush_timeout(&self.target, self.live) + Duration::from_secs(5);
         let delivered = match self.done.recv_timeout(wait) {
             Ok(delivered) => delivered,
             Err(_) => {
@@ -311,6 +303,16 @@ impl Viewer {
             tracing::warn!("Rerun ({}): {} telemetry items were dropped", self.target, self.dropped);
         }
         delivered && self.dropped == 0
+    }
+}
+
+/// How long the telemetry thread's last flush may take: a live run's end must not wait long for a viewer,
+/// while a replay is only its delivery and a file is written locally.
+fn flush_timeout(target: &RerunTarget, live: bool) -> Duration {
+    match target {
+        RerunTarget::Save(_) => Duration::from_secs(600),
+        RerunTarget::Connect(_) if live => Duration::from_secs(2),
+        RerunTarget::Connect(_) => Duration::from_secs(30),
     }
 }
 
