@@ -321,30 +321,84 @@ const MECHANISM: [(&str, &str); 11] = [
     ("target_argmax_moved", "target argmax ≠ 0"),
 ];
 
+/// A run's `losses.jsonl` lines by step, if it logged FQL's mechanism (none for the baselines).
+fn mechanism_lines(r: &RunData) -> Result<Option<BTreeMap<u64, LossesLine>>> {
+    let lines: Vec<LossesLine> = read_json_lines_if_written(&r.dir.join(LOSSES_FILE))?;
+    let by_step: BTreeMap<u64, LossesLine> = lines.into_iter().map(|l| (l.step, l)).collect();
+    Ok(by_step.values().any(|l| l.means.contains_key("kl_salient")).then_some(by_step))
+}
+
+/// Whether a mechanism table has a row at `step`: every multiple of `every`, or (none) each evaluation, and
+/// only where the line has one of the mechanism's keys.
+fn mechanism_row(step: u64, line: &LossesLine, every: Option<u64>, evaluated: impl Fn(u64) -> bool) -> bool {
+    let wanted = match every {
+        Some(k) => step % k.max(1) == 0,
+        None => evaluated(step),
+    };
+    wanted && MECHANISM.iter().any(|(k, _)| line.means.contains_key(*k))
+}
+
+fn mechanism_heading(first: &str) -> String {
+    let mut s = format!("| {first} |");
+    s.push_str(&MECHANISM.iter().map(|(_, h)| format!(" {h} |")).collect::<String>());
+    s.push_str(&format!("\n|---|---|{}\n", "---|".repeat(MECHANISM.len())));
+    s
+}
+
+const MECHANISM_NOTE: &str = "\nFQL's mechanism (losses.jsonl: means over the 1 000 steps before each line). KL in nats; the \
+    discriminator's chance level is 2 ln 2 = 1.386 and 50 %, its accuracy measured on each batch's pairs before \
+    it trains on them; spreads are the mean per-dimension standard deviation over one state's candidates, in \
+    normalised action units (uniform actions: 0.577).\n";
+
 /// What FQL's mechanism did in each run: the `losses.jsonl` lines (means over the preceding 1 000 steps) at
 /// each evaluation (`every` none) or at every multiple of `every` steps, with every KL term, the discriminator
 /// (chance is 2 ln 2 = 1.386 and 50 %), and the spread and choice among candidates, beside the evaluation's
-/// mean return where there is one. One table per run, named by its directory, since variants of one learner
-/// share task and algorithm. Runs with no such keys (the baselines) are skipped; a key a run did not log is `–`.
+/// mean return where there is one. First, for each learner with more than one seed, the range over its seeds
+/// at the steps they all logged; then one table per run, named by its directory, since variants of one
+/// learner share task and algorithm. Runs with no such keys (the baselines) are skipped; a key a run did not
+/// log is `–`.
 pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> Result<String> {
-    let mut s = String::new();
+    let mut logged = Vec::new();
     for r in runs {
-        let lines: Vec<LossesLine> = read_json_lines_if_written(&r.dir.join(LOSSES_FILE))?;
-        let by_step: BTreeMap<u64, LossesLine> = lines.into_iter().map(|l| (l.step, l)).collect();
-        if !by_step.values().any(|l| l.means.contains_key("kl_salient")) {
+        if let Some(lines) = mechanism_lines(r)? {
+            logged.push((r, lines));
+        }
+    }
+    let mut s = String::new();
+    for ((task, algo), group) in by_learner(runs) {
+        let seeds: Vec<&(&RunData, BTreeMap<u64, LossesLine>)> =
+            logged.iter().filter(|(r, _)| group.iter().any(|g| std::ptr::eq(*g, *r))).collect();
+        if seeds.len() < 2 {
             continue;
         }
+        let names: Vec<String> = seeds.iter().map(|(r, _)| format!("s{}", r.info.seed)).collect();
+        s.push_str(&format!("\n{task} / {algo}, over seeds {} (lowest–highest)\n\n", names.join(", ")));
+        s.push_str(&mechanism_heading("step | returns"));
+        let lines = &seeds[0].1;
+        for (step, line) in lines {
+            let evaluated = |step: u64| seeds.iter().all(|(r, _)| r.evaluations.iter().any(|e| e.step == step));
+            if !mechanism_row(*step, line, every, evaluated) || !seeds.iter().all(|(_, l)| l.contains_key(step)) {
+                continue;
+            }
+            let returns: Option<Vec<f64>> = seeds.iter().map(|(r, _)| r.evaluations.iter().find(|e| e.step == *step).map(|e| e.mean)).collect();
+            s.push_str(&format!("| {step} | {} |", returns.map_or(String::new(), |v| range(&v, |x| format!("{x:.1}")))));
+            for (key, _) in MECHANISM {
+                let values: Option<Vec<f64>> = seeds.iter().map(|(_, l)| l[step].means.get(key).copied().flatten()).collect();
+                match values {
+                    Some(v) => s.push_str(&format!(" {} |", range(&v, significant))),
+                    None => s.push_str(" – |"),
+                }
+            }
+            s.push('\n');
+        }
+    }
+    for (r, by_step) in &logged {
         let name: Vec<String> = r.dir.iter().rev().take(2).map(|c| c.to_string_lossy().into_owned()).collect();
-        s.push_str(&format!("\n{} ({}, {} steps)\n\n| step | return |", name.iter().rev().cloned().collect::<Vec<_>>().join("/"), r.info.task, r.checkpointed));
-        s.push_str(&MECHANISM.iter().map(|(_, h)| format!(" {h} |")).collect::<String>());
-        s.push_str(&format!("\n|---|---|{}\n", "---|".repeat(MECHANISM.len())));
+        s.push_str(&format!("\n{} ({}, {} steps)\n\n", name.iter().rev().cloned().collect::<Vec<_>>().join("/"), r.info.task, r.checkpointed));
+        s.push_str(&mechanism_heading("step | return"));
         let returns: BTreeMap<u64, f64> = r.evaluations.iter().map(|e| (e.step, e.mean)).collect();
-        for (step, line) in &by_step {
-            let wanted = match every {
-                Some(k) => step % k.max(1) == 0,
-                None => returns.contains_key(step),
-            };
-            if !wanted || !MECHANISM.iter().any(|(k, _)| line.means.contains_key(*k)) {
+        for (step, line) in by_step {
+            if !mechanism_row(*step, line, every, |step| returns.contains_key(&step)) {
                 continue;
             }
             let ret = returns.get(step).map_or(String::new(), |m| format!("{m:.1}"));
@@ -359,12 +413,17 @@ pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> Result<String> {
         }
     }
     if !s.is_empty() {
-        s.push_str("\nFQL's mechanism (losses.jsonl: means over the 1 000 steps before each line). KL in nats; the \
-                    discriminator's chance level is 2 ln 2 = 1.386 and 50 %, its accuracy measured on each batch's pairs before \
-                    it trains on them; spreads are the mean per-dimension standard deviation over one state's candidates, in \
-                    normalised action units (uniform actions: 0.577).\n");
+        s.push_str(MECHANISM_NOTE);
     }
     Ok(s)
+}
+
+/// `low–high` of `values` as `format` writes them, or one value where both read the same.
+fn range(values: &[f64], format: impl Fn(f64) -> String) -> String {
+    let low = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let high = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (a, b) = (format(low), format(high));
+    if a == b { a } else { format!("{a}–{b}") }
 }
 
 /// Three significant digits; below 10⁻³ (a collapsed KL term) two, with an exponent.
@@ -546,6 +605,27 @@ mod tests {
         assert_eq!(rows.len(), 2, "{t}");
         assert!(rows[0].starts_with("| 10000 | 100.0 | 0.250 | – |"), "{}", rows[0]);
         assert!(rows[0].contains("| 0.0123 |") && rows[1].contains("| 0.750 |"), "{t}");
+    }
+
+    /// A learner's seeds are summed up as ranges at the steps they all logged, before each run's own table.
+    #[test]
+    fn the_mechanism_over_seeds_is_the_range_at_shared_steps() {
+        let d = tempfile::tempdir().unwrap();
+        let dirs = [d.path().join("Hopper-v4-fql-s0"), d.path().join("Hopper-v4-fql-s1")];
+        run(&dirs[0], 0, &[(10_000, 100.0), (20_000, 300.0)]);
+        run(&dirs[1], 1, &[(10_000, 50.0), (20_000, 300.0), (30_000, 10.0)]);
+        let line = |step: u64, kl: f64| serde_json::json!({"step": step, "kl_salient": kl, "act_spread": 0.5}).to_string() + "\n";
+        std::fs::write(dirs[0].join("losses.jsonl"), [line(10_000, 0.25), line(20_000, 2.0)].concat()).unwrap();
+        std::fs::write(dirs[1].join("losses.jsonl"), [line(10_000, 0.5), line(20_000, 2.0), line(30_000, 1.0)].concat()).unwrap();
+        let runs: Vec<RunData> = dirs.iter().map(|p| load_run(p).unwrap()).collect();
+        let t = mechanism_table(&runs, None).unwrap();
+        let (over, own) = t.split_at(t.find("Hopper-v4-fql-s0 (Hopper-v4").expect("each run's own table too"));
+        assert!(over.contains("Hopper-v4 / fql, over seeds s0, s1 (lowest–highest)"), "{t}");
+        assert!(over.contains("| 10000 | 50.0–100.0 | 0.250–0.500 | – |"), "{t}");
+        assert!(over.contains("| 20000 | 300.0 | 2.00 | – |"), "one value where the seeds agree: {t}");
+        assert!(!over.contains("| 30000 |"), "a step one seed has not logged: {t}");
+        assert!(own.contains("| 30000 | 10.0 | 1.00 |"), "{t}");
+        assert!(!mechanism_table(&runs[..1], None).unwrap().contains("over seeds"), "one seed has no range");
     }
 
     #[test]
