@@ -57,6 +57,12 @@ fn train_eval_report_round_trip_and_refusals() {
     // Environment steps and training steps (the 100 warm-up steps train nothing), each named.
     assert!(stdout(&e1).contains("mean return") && stdout(&e1).contains("after 200 environment steps and 100 training steps"), "{}", stdout(&e1));
     assert_eq!(stdout(&e1), stdout(&e2));
+    // Every action component of every step counted for the share at the bounds (Hopper: 3 per step).
+    let text = stdout(&e1);
+    let steps: usize = text.lines().filter_map(|l| l.split(" length ").nth(1)).map(|n| n.trim().parse::<usize>().unwrap()).sum();
+    let bound = text.lines().find(|l| l.starts_with("actions at the bounds")).unwrap_or_else(|| panic!("{text}"));
+    let share: f64 = bound.split(": ").nth(1).and_then(|r| r.split(" %").next()).unwrap().parse().unwrap();
+    assert!(bound.ends_with(&format!("of {} components", 3 * steps)) && (0.0..=100.0).contains(&share), "{bound}");
     // The run directory itself names its latest checkpoint, as for `--resume`.
     let by_run = fql(&["eval", "--checkpoint", a.to_str().unwrap(), "--env", "Hopper-v4", "--episodes", "2"]);
     assert_eq!(stdout(&by_run), stdout(&e1), "{}", stderr(&by_run));

@@ -600,6 +600,9 @@ fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::tr
     println!("{} episodes; checkpoint {}", summary.episodes, summary.checkpoint.display());
 }
 
+/// A normalised action component this close to ±1 is at the bound.
+const AT_BOUND: f32 = 0.999;
+
 fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, served: bool, json: bool) -> Result<()> {
     let loaded = fql::train::checkpoint::load(checkpoint)?;
     loaded.verify()?;
@@ -607,15 +610,21 @@ fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, served
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let (mut agent, _, algo) = loaded.agent(task.spec(), None)?;
     let train_steps = agent.learner.params().train_steps;
-    let played = if served {
-        fql::train::evaluate::evaluate_policy(&mut task, episodes, |obs| Ok(agent.policy(obs)?.env_action))?
-    } else {
-        fql::train::evaluate::evaluate(&mut agent, &mut task, episodes)?
-    };
+    // How many action components sit at the box's bounds: a policy pinned there (a saturated tanh, which
+    // passes no gradient) acts the same in every state.
+    let (mut components, mut at_bound) = (0usize, 0usize);
+    let played = fql::train::evaluate::evaluate_policy(&mut task, episodes, |obs| {
+        let decision = if served { agent.policy(obs)? } else { agent.act(obs, false)? };
+        components += decision.action.len();
+        at_bound += decision.action.iter().filter(|a| a.abs() >= AT_BOUND).count();
+        Ok(decision.env_action)
+    })?;
     let mean = print_episodes(&played, json);
     let how = if served { ", acting as served" } else { "" };
     println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes ({} after {} environment steps and {train_steps} training steps{how})",
              loaded.path.display(), agent.env_steps);
+    println!("actions at the bounds (|a| ≥ {AT_BOUND} in normalised units): {:.1} % of {components} components",
+             100.0 * at_bound as f64 / components.max(1) as f64);
     Ok(())
 }
 
