@@ -582,3 +582,35 @@ fn no_error_message_repeats_its_cause() {
         }
     }
 }
+
+/// Evaluating a run while it trains changes nothing of its training: FQL's evaluation draws its candidates
+/// from a stream seeded by each observation, not from the learner's, so runs evaluated at different steps
+/// (friction diagnostic included) end with the same weights; and `fql eval` of a checkpoint gives the mean
+/// return the run logged at that step, to the last digit.
+#[test]
+fn evaluation_leaves_training_alone_and_fql_eval_reproduces_the_logged_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |name: &str, eval_every: &str, friction: &str| {
+        let out = dir.path().join(name);
+        let o = fql(&[
+            "train", "--env", "Hopper-v4", "--seed", "3", "--steps", "240", "--out", out.to_str().unwrap(),
+            "--set", "common.learning_starts=100", "--set", &format!("common.eval_every={eval_every}"),
+            "--set", "common.eval_episodes=2", "--set", &format!("telemetry.friction_min_run_steps={friction}"),
+            "--set", "telemetry.friction_states=3", "--set", "telemetry.friction_horizon=20",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        out
+    };
+    // Evaluated (with the critic diagnostics) at 120, 180 and 240, against only at the end.
+    let (often, once) = (train("often", "60", "0"), train("once", "240", "1000000"));
+    let saved = |run: &Path, file: &str| std::fs::read(run.join("checkpoint/step-0000000240").join(file)).unwrap();
+    for file in ["model.safetensors", "replay_buffer.bin"] {
+        assert!(saved(&often, file) == saved(&once, file), "the evaluations changed training ({file})");
+    }
+    let logged: serde_json::Value = serde_json::from_str(std::fs::read_to_string(often.join("evaluations.jsonl")).unwrap().lines().last().unwrap()).unwrap();
+    assert_eq!(logged["step"], 240);
+    let e = fql(&["eval", "--checkpoint", often.to_str().unwrap(), "--episodes", "2", "--json"]);
+    assert!(e.status.success(), "{}", stderr(&e));
+    let mean = stdout(&e).lines().find_map(|l| l.split("mean return ").nth(1)).map(|r| r.split(' ').next().unwrap().to_string()).unwrap();
+    assert_eq!(mean, format!("{:.3}", logged["mean"].as_f64().unwrap()), "{}", stdout(&e));
+}

@@ -101,9 +101,10 @@ enum Command {
         episodes: usize,
         #[arg(long, default_value_t = 1)]
         threads: usize,
-        /// Act exactly as `fql_agent --mode serve` does (the policy's sampling seeded from each observation),
-        /// so the return predicts what a served robot gets; without it, as the training logs' evaluations.
-        #[arg(long, conflicts_with = "random")]
+        /// Kept for scripts: evaluation always acts as `fql_agent --mode serve` does (the policy's sampling
+        /// seeded from each observation), which is also how training evaluates, so the return is both the one
+        /// the run logged at this checkpoint and the one a served robot gets.
+        #[arg(long, conflicts_with = "random", hide = true)]
         served: bool,
         /// Print the episodes as one JSON line (returns in full precision) after the table.
         #[arg(long)]
@@ -407,7 +408,7 @@ fn run(cli: Cli) -> Result<()> {
             let info = RunInfo { checkpoint_every, offline, ..RunInfo::new(algo, &id.to_string(), seed.unwrap_or(0), steps.unwrap_or(100_000), threads.unwrap_or(1)) };
             train(&info, id, &out, config, &overrides, outputs)
         }
-        Command::Eval { checkpoint: Some(checkpoint), env, episodes, served, json, .. } => eval(&checkpoint, env.as_deref(), episodes, served, json),
+        Command::Eval { checkpoint: Some(checkpoint), env, episodes, json, .. } => eval(&checkpoint, env.as_deref(), episodes, json),
         Command::Eval { checkpoint: None, env, episodes, json, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes, json),
         Command::Info { path } => info(&path),
         Command::Bag { what: BagCommand::Reindex { dir } } => {
@@ -603,7 +604,7 @@ fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::tr
 /// A normalised action component this close to ±1 is at the bound.
 const AT_BOUND: f32 = 0.999;
 
-fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, served: bool, json: bool) -> Result<()> {
+fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, json: bool) -> Result<()> {
     let loaded = fql::train::checkpoint::load(checkpoint)?;
     loaded.verify()?;
     let id: TaskId = env.unwrap_or(&loaded.manifest.task).parse()?;
@@ -614,14 +615,13 @@ fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, served
     // passes no gradient) acts the same in every state.
     let (mut components, mut at_bound) = (0usize, 0usize);
     let played = fql::train::evaluate::evaluate_policy(&mut task, episodes, |obs| {
-        let decision = if served { agent.policy(obs)? } else { agent.act(obs, false)? };
+        let decision = agent.policy(obs)?;
         components += decision.action.len();
         at_bound += decision.action.iter().filter(|a| a.abs() >= AT_BOUND).count();
         Ok(decision.env_action)
     })?;
     let mean = print_episodes(&played, json);
-    let how = if served { ", acting as served" } else { "" };
-    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes ({} after {} environment steps and {train_steps} training steps{how})",
+    println!("{algo} on {id}: mean return {mean:.3} over {episodes} episodes ({} after {} environment steps and {train_steps} training steps)",
              loaded.path.display(), agent.env_steps);
     println!("actions at the bounds (|a| ≥ {AT_BOUND} in normalised units): {:.1} % of {components} components",
              100.0 * at_bound as f64 / components.max(1) as f64);

@@ -11,9 +11,10 @@ use super::online_agent::OnlineAgent;
 
 use crate::envs::seeds::EVAL_SEED_BASE;
 
-/// `episodes` evaluation episodes of the agent (return and length of each).
+/// `episodes` evaluation episodes of the agent (return and length of each), acting as
+/// [`OnlineAgent::policy`] does: as served, and without touching the learner's random stream.
 pub fn evaluate(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize) -> anyhow::Result<Vec<Episode>> {
-    evaluate_policy(env, episodes, |obs| Ok(agent.act(obs, false)?.env_action))
+    evaluate_policy(env, episodes, |obs| Ok(agent.policy(obs)?.env_action))
 }
 
 /// What an evaluation looks at besides its returns.
@@ -47,7 +48,7 @@ pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: u
                     }
                 }
             }
-            Ok(agent.act(obs, false)?.env_action)
+            Ok(agent.policy(obs)?.env_action)
         };
         let draw = i < watch.draw_episodes;
         let on_frame = &mut *watch.on_frame;
@@ -62,17 +63,16 @@ pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: u
 /// (no bootstrap past a termination). The critic's error is measured for every learner; the friction
 /// angle only for one with background vectors. None without states.
 ///
-/// The learner's random state is put back afterwards, so that the diagnostics do not change training.
+/// The policy acts as in evaluation ([`OnlineAgent::policy`]), so the diagnostics do not change training.
 pub fn critic_diagnostics(agent: &mut OnlineAgent, env: &mut dyn Task, states: &[TaskState], horizon: usize) -> anyhow::Result<(Option<CriticError>, Option<Friction>)> {
     if states.is_empty() {
         return Ok((None, None));
     }
-    let rng = agent.learner.rng_state();
     let gamma = agent.common.gamma;
     let (mut bias, mut gap_h, mut true_return, mut gap_b, mut has_background) = (0.0, 0.0, 0.0, 0.0, true);
     for st in states {
         let obs = crate::train::online_agent::to_f32(&st.obs);
-        let d = agent.act(&st.obs, false)?;
+        let d = agent.policy(&st.obs)?;
         // A learner without background vectors answers None at once (the trait's default).
         let background = agent.learner.background(&obs, &d.action)?;
         has_background &= background.is_some();
@@ -89,7 +89,6 @@ pub fn critic_diagnostics(agent: &mut OnlineAgent, env: &mut dyn Task, states: &
             gap_b += (q_v - discounted_return(agent, env, st, &v_env, horizon, gamma)?).abs();
         }
     }
-    agent.learner.restore_rng(&rng);
     let n = states.len() as f64;
     let critic = CriticError { bias: bias / n, abs: gap_h / n, true_return: true_return / n, states: states.len() };
     let (e_b, e_h) = (gap_b / n, gap_h / n);
@@ -109,14 +108,14 @@ fn discounted_return(agent: &mut OnlineAgent, env: &mut dyn Task, state: &TaskSt
         if s.terminated {
             return Ok(ret);
         }
-        let d = agent.act(&s.obs, false)?;
+        let d = agent.policy(&s.obs)?;
         if s.truncated {
             // The time limit is not the task's end: the critic values what lies beyond it.
             return Ok(ret + discount * d.q.unwrap_or(0.0) as f64);
         }
         action = d.env_action;
     }
-    let d = agent.act(&env.save_state().obs, false)?;
+    let d = agent.policy(&env.save_state().obs)?;
     Ok(ret + discount * d.q.unwrap_or(0.0) as f64)
 }
 

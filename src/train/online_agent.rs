@@ -64,13 +64,17 @@ impl OnlineAgent {
 
     /// The policy's action for `obs` without exploration, a function of the model and the observation alone:
     /// the learner's sampling (FQL's latent draws) is seeded from the observation, so that the same observation
-    /// gets the same action whoever asks, by whichever path, whatever was asked before. For serving only: it
-    /// replaces the learner's random stream.
+    /// gets the same action whoever asks, by whichever path, whatever was asked before. The learner's own
+    /// random stream is put back afterwards, so that evaluating a run while it trains changes nothing of its
+    /// training, and a checkpoint's evaluation is the one its run logged and the one a served robot gets.
     pub fn policy(&mut self, obs: &[f64]) -> candle_core::Result<Decision> {
         // FNV-1a over the values' bits.
         let seed = obs.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, x| (h ^ x.to_bits()).wrapping_mul(0x0100_0000_01b3));
+        let training = self.learner.rng_state();
         self.learner.state().0.rng = ChaCha8Rng::seed_from_u64(seed);
-        self.act(obs, false)
+        let decision = self.act(obs, false);
+        self.learner.restore_rng(&training);
+        decision
     }
 
     /// Stores one transition and, once past warm-up, trains one step on the buffer.
