@@ -11,12 +11,6 @@ use super::online_agent::OnlineAgent;
 
 use crate::envs::seeds::EVAL_SEED_BASE;
 
-/// `episodes` evaluation episodes of the agent (return and length of each), acting as
-/// [`OnlineAgent::policy`] does: as served, and without touching the learner's random stream.
-pub fn evaluate(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize) -> anyhow::Result<Vec<Episode>> {
-    evaluate_policy(env, episodes, |obs| Ok(agent.policy(obs)?.env_action))
-}
-
 /// What an evaluation looks at besides its returns.
 pub struct Watch<'a> {
     /// Called after each step of the first `draw_episodes` episodes (the viewer draws the robot).
@@ -28,8 +22,10 @@ pub struct Watch<'a> {
     pub seed: u64,
 }
 
-/// [`evaluate`], also drawing frames and keeping states as `watch` asks. The states are taken before each
-/// action, so each is a state the policy acted in.
+/// `episodes` evaluation episodes of the agent (return and length of each), acting as
+/// [`OnlineAgent::policy`] does (as served, and without touching the learner's random stream), also drawing
+/// frames and keeping states as `watch` asks. The states are taken before each action, so each is a state the
+/// policy acted in.
 pub fn evaluate_watched(agent: &mut OnlineAgent, env: &mut dyn Task, episodes: usize, watch: Watch<'_>) -> anyhow::Result<(Vec<Episode>, Vec<TaskState>)> {
     let mut rng = ChaCha8Rng::seed_from_u64(watch.seed);
     let (mut kept, mut seen) = (Vec::new(), 0usize);

@@ -108,8 +108,20 @@ pub fn learner_label(r: &RunData) -> String {
     if changed.is_empty() { algo } else { format!("{algo} [{}]", changed.join(", ")) }
 }
 
-/// The runs grouped by task and learner ([`learner_label`]), in the order each group first appears among
-/// `runs`, so that a table's rows follow the command line (`fql report …-{fql,td3,sac,ddpg}-s*`).
+/// The tasks of `runs`, each once, in the order they first appear.
+fn tasks_in_order(runs: &[RunData]) -> Vec<&str> {
+    let mut tasks: Vec<&str> = Vec::new();
+    for r in runs {
+        if !tasks.contains(&r.info.task.as_str()) {
+            tasks.push(&r.info.task);
+        }
+    }
+    tasks
+}
+
+/// The runs grouped by task and learner ([`learner_label`]): tasks in the order they first appear among
+/// `runs`, and within a task its learners in the order they first appear, so that a table's rows follow the
+/// command line (`fql report …-{fql,td3,sac,ddpg}-s*`) and each task's rows stay together.
 fn by_learner(runs: &[RunData]) -> Vec<((String, String), Vec<&RunData>)> {
     let mut groups: Vec<((String, String), Vec<&RunData>)> = Vec::new();
     for r in runs {
@@ -119,6 +131,8 @@ fn by_learner(runs: &[RunData]) -> Vec<((String, String), Vec<&RunData>)> {
             None => groups.push((key, vec![r])),
         }
     }
+    let tasks = tasks_in_order(runs);
+    groups.sort_by_key(|((task, _), _)| tasks.iter().position(|t| t == task));
     groups
 }
 
@@ -273,14 +287,8 @@ pub fn critic_table(runs: &[RunData]) -> String {
 /// as in the other tables and its seed), in the order the runs were given; `–` where a run has no evaluation
 /// at that step (still going, or evaluated on another schedule).
 pub fn evaluations_table(runs: &[RunData]) -> String {
-    let mut tasks: Vec<&str> = Vec::new();
-    for r in runs {
-        if !tasks.contains(&r.info.task.as_str()) {
-            tasks.push(&r.info.task);
-        }
-    }
     let mut s = String::new();
-    for task in tasks {
+    for task in tasks_in_order(runs) {
         let columns: Vec<&RunData> = runs.iter().filter(|r| r.info.task == task).collect();
         let steps: std::collections::BTreeSet<u64> = columns.iter().flat_map(|r| r.evaluations.iter().map(|e| e.step)).collect();
         if steps.is_empty() {
@@ -716,6 +724,25 @@ mod tests {
         // The summary's per-seed finals go by seed, whatever the order given.
         let s = summarize(&runs[..2]).unwrap();
         assert!(table(&s).contains("| s0 300.0, s1 100.0 |"), "{}", table(&s));
+    }
+
+    /// Runs given with their tasks interleaved still make one block of rows and one plot per task, learners in
+    /// the order given.
+    #[test]
+    fn each_task_s_rows_stay_together_in_the_order_given() {
+        let d = tempfile::tempdir().unwrap();
+        let made = [("hopper-td3", "Hopper-v4", Algo::Td3), ("walker-fql", "Walker2d-v4", Algo::Fql), ("hopper-fql", "Hopper-v4", Algo::Fql)];
+        for (name, task, algo) in made {
+            let dir = d.path().join(name);
+            run(&dir, 0, &[(10_000, 1.0)]);
+            RunInfo::new(algo, task, 0, 30_000, 1).save(&dir).unwrap();
+        }
+        let runs: Vec<RunData> = made.iter().map(|(n, _, _)| load_run(&d.path().join(n)).unwrap()).collect();
+        let rows: Vec<(String, String)> = summarize(&runs).unwrap().into_iter().map(|s| (s.task, s.algo)).collect();
+        let want = [("Hopper-v4", "td3"), ("Hopper-v4", "fql"), ("Walker2d-v4", "fql")];
+        assert_eq!(rows, want.map(|(t, a)| (t.to_string(), a.to_string())));
+        let pngs = plot(&summarize(&runs).unwrap(), d.path()).unwrap();
+        assert_eq!(pngs, [d.path().join("Hopper-v4.png"), d.path().join("Walker2d-v4.png")], "one plot per task");
     }
 
     /// The critic table averages each seed's second-half evaluations, then over seeds; runs that did not
