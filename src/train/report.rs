@@ -401,8 +401,7 @@ pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> Result<String> {
         }
     }
     for (r, by_step) in &logged {
-        let name: Vec<String> = r.dir.iter().rev().take(2).map(|c| c.to_string_lossy().into_owned()).collect();
-        s.push_str(&format!("\n{} ({}, {} steps)\n\n", name.iter().rev().cloned().collect::<Vec<_>>().join("/"), r.info.task, r.checkpointed));
+        s.push_str(&format!("\n{} ({}, {} steps)\n\n", grid_and_run(&r.dir), r.info.task, r.checkpointed));
         s.push_str(&mechanism_heading("step | return"));
         let returns: BTreeMap<u64, f64> = r.evaluations.iter().map(|e| (e.step, e.mean)).collect();
         for (step, line) in by_step {
@@ -424,6 +423,14 @@ pub fn mechanism_table(runs: &[RunData], every: Option<u64>) -> Result<String> {
         s.push_str(MECHANISM_NOTE);
     }
     Ok(s)
+}
+
+/// A run named with the directory holding it (`free-bits/Hopper-v4-fql-s0`), since variants of one learner
+/// share the run's own name.
+fn grid_and_run(dir: &Path) -> String {
+    let mut last_two: Vec<String> = dir.iter().rev().take(2).map(|c| c.to_string_lossy().into_owned()).collect();
+    last_two.reverse();
+    last_two.join("/")
 }
 
 /// `low–high` of `values` as `format` writes them, or one value where both read the same.
@@ -531,8 +538,7 @@ pub fn action_plots(runs: &[RunData], dir: &Path) -> Result<Vec<PathBuf>> {
         if let Err(e) = h.check() {
             bail!("{}: {e}", r.dir.join(ACTIONS_FILE).display());
         }
-        let name: Vec<String> = r.dir.iter().rev().take(2).map(|c| c.to_string_lossy().into_owned()).collect();
-        let label = name.iter().rev().cloned().collect::<Vec<_>>().join("/");
+        let label = grid_and_run(&r.dir);
         let path = dir.join(format!("{}-actions.png", label.replace('/', "-")));
         // Density: the share of samples per bin over the bin's width, so that both sets integrate to 1.
         let width = 2.0 / h.bins as f64;
