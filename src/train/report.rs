@@ -71,12 +71,17 @@ pub struct Summary {
     pub step_at: u64,
     /// Of each seed's best evaluation.
     pub seed: MeanStd,
-    /// Of each seed's last evaluation.
-    pub final_: MeanStd,
-    /// Each seed's last evaluation, in the order of `seeds`.
+    /// Each seed's last evaluation, in the order of `seeds` (the paper's Final is their mean ± std).
     pub finals: Vec<f64>,
     /// The runs short of their steps (`seed N at step S of T`): a partial grid's numbers, not a result.
     pub partial: Vec<String>,
+}
+
+impl Summary {
+    /// The paper's Final: mean ± std over seeds of each seed's last evaluation.
+    pub fn final_(&self) -> MeanStd {
+        MeanStd::of(&self.finals)
+    }
 }
 
 /// The learner's name with the settings its run changed from the task's shipped config (`fql
@@ -167,7 +172,6 @@ pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
             step: curve[peak],
             step_at: steps[peak],
             seed: MeanStd::of(&best),
-            final_: MeanStd::of(&last),
             finals: last,
             steps,
             curve,
@@ -188,7 +192,7 @@ pub fn table(summaries: &[Summary]) -> String {
         let per_seed: Vec<String> = m.seeds.iter().zip(&m.finals).map(|(seed, v)| format!("s{seed} {v:.1}")).collect();
         s.push_str(&format!(
             "| {} | {}{mark} | {} | {} | {} (at {}) | {} | {} | {} |\n",
-            m.task, m.algo, m.seeds.len(), m.steps.last().copied().unwrap_or(0), m.step, m.step_at, m.seed, m.final_, per_seed.join(", ")
+            m.task, m.algo, m.seeds.len(), m.steps.last().copied().unwrap_or(0), m.step, m.step_at, m.seed, m.final_(), per_seed.join(", ")
         ));
     }
     for m in summaries.iter().filter(|m| !m.partial.is_empty()) {
@@ -825,7 +829,7 @@ mod tests {
         assert!((s.step.std - 141.42135623730951).abs() < 1e-9, "ddof 1");
         // Each seed's best is 300 and 400.
         assert_eq!(s.seed.mean, 350.0);
-        assert_eq!(s.final_.mean, 300.0);
+        assert_eq!(s.final_().mean, 300.0);
         let t = table(&[summarize(&runs).unwrap().remove(0)]);
         assert!(t.contains("| Hopper-v4 | fql | 2 | 30000 | 300.0 ± 141.4 (at 30000) | 350.0 ± 70.7 | 300.0 ± 141.4 | s0 200.0, s1 400.0 |"), "{t}");
         let pngs = plot(&summarize(&runs).unwrap(), d.path()).unwrap();
