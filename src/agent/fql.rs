@@ -359,7 +359,7 @@ impl Fql {
         let y = self.timed(Part::Target, |f| f.critic_target(&batch.next_obs, &batch.reward, &batch.done, &mut losses))?;
         self.timed(Part::Critic, |f| f.update_critic(&batch, &y, &mut losses))?;
         // 4. Delayed actor update and soft target updates.
-        if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
+        if self.p.train_steps.is_multiple_of(self.cfg.policy_delay as u64) {
             self.timed(Part::Actor, |f| f.update_actor(&batch, &mut losses))?;
         }
         std::mem::take(&mut self.acting).report(["act_spread", "act_argmax_moved", "act_q_gain"], &mut losses);

@@ -5,7 +5,7 @@
 
 use candle_core::{Layout, Result, Tensor};
 
-use super::kernels::{add_base_act, layer_into, output_buffer, short_inner_layer, storage_f32, Act, SHORT_INNER_MAX};
+use super::kernels::{add_base_act, as_uninit, layer_into, short_inner_layer, storage_f32, Act, SHORT_INNER_MAX};
 use super::matmul::{Operand, Precision, Product, Rounded};
 
 /// A read-only view of one layer's weights, for inference without candle's graph.
@@ -72,7 +72,7 @@ pub fn infer(x: &[f32], rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p:
 fn whole_layer(y: &mut [f32], x: &[f32], l: &LayerRef, w: &Operand, p: Precision) -> Result<()> {
     let xo = Operand::new(x, p.bf16_for(l.outputs, l.inputs));
     let product = Product { a: &xo, a_rs: l.inputs, a_cs: 1, b: w, b_rs: l.outputs, b_cs: 1 };
-    layer_into(y, &product, 0, l.b, l.outputs, l.inputs, l.act)
+    layer_into(as_uninit(y), &product, 0, l.b, l.outputs, l.inputs, l.act)
 }
 
 /// [`infer`] over rows that share states ([`PerState`]): the same values as `infer` on the rows
@@ -90,7 +90,7 @@ pub fn infer_per_state(input: &PerState, layers: &[LayerRef], out: &mut Vec<f32>
         let n = dst.len() / l.outputs;
         let (first, last) = (start / k, (start + n - 1) / k);
         // The state part once per state of the block, then each row's rest on top.
-        let mut base = output_buffer((last - first + 1) * l.outputs);
+        let mut base = vec![0.0; (last - first + 1) * l.outputs];
         let block_states = &states[first * obs_dim..(last + 1) * obs_dim];
         partial_layer(&mut base, block_states, obs_dim, l, 0, bias, usize::MAX, 0, Act::Identity, p)?;
         partial_layer(dst, &rest[start * rest_dim..(start + n) * rest_dim], rest_dim, l, obs_dim, &base, k, start, l.act, p)
@@ -138,7 +138,24 @@ fn run_blocks(rows: usize, layers: &[LayerRef], out: &mut Vec<f32>, p: Precision
 #[allow(clippy::too_many_arguments)]
 fn infer_block(start: usize, n: usize, layers: &[LayerRef], weights: &[Operand], out: &mut [f32], p: Precision, first: &FirstLayer) -> Result<()> {
     let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
-    let mut bufs = [output_buffer(n * widest), output_buffer(n * widest)];
+    // The thread's two scratch buffers, kept between calls: allocating (and zeroing) them per block cost
+    // about a tenth of the critic target's time. A nested call (none today) would get fresh ones.
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<[Vec<f32>; 2]> = const { std::cell::RefCell::new([Vec::new(), Vec::new()]) };
+    }
+    SCRATCH.with(|scratch| match scratch.try_borrow_mut() {
+        Ok(mut bufs) => infer_block_in(&mut bufs, start, n, widest, layers, weights, out, p, first),
+        Err(_) => infer_block_in(&mut [Vec::new(), Vec::new()], start, n, widest, layers, weights, out, p, first),
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn infer_block_in(bufs: &mut [Vec<f32>; 2], start: usize, n: usize, widest: usize, layers: &[LayerRef], weights: &[Operand], out: &mut [f32], p: Precision, first: &FirstLayer) -> Result<()> {
+    for b in bufs.iter_mut() {
+        if b.len() < n * widest {
+            b.resize(n * widest, 0.0);
+        }
+    }
     first(start, &mut bufs[0][..n * layers[0].outputs])?;
     for (i, l) in layers.iter().enumerate().skip(1) {
         let (left, right) = bufs.split_at_mut(1);

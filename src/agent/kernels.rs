@@ -10,6 +10,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, InplaceOp1, InplaceOp2, Layout, Result, Shape, Tensor};
 
+use std::mem::MaybeUninit;
 use std::sync::OnceLock;
 
 use super::matmul::{Operand, Precision, Product, Rounded, PARALLEL_WORK};
@@ -31,46 +32,53 @@ fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     }
 }
 
-/// A buffer a product will overwrite whole: zeroing it first would be a wasted pass over memory.
-pub(super) fn output_buffer(len: usize) -> Vec<f32> {
+/// Initialised values viewed as memory to be written: sound, since only valid `f32`s are written to it.
+pub(super) fn as_uninit(y: &mut [f32]) -> &mut [MaybeUninit<f32>] {
+    // SAFETY: same layout; every write through the view is an initialised f32.
+    unsafe { std::slice::from_raw_parts_mut(y.as_mut_ptr() as *mut MaybeUninit<f32>, y.len()) }
+}
+
+/// `len` values written by `fill`, which gets them uninitialised and must write every one (products that
+/// do not accumulate, or whole passes): zeroing them first cost 5–9 % of an FQL step (docs/benchmarks.md).
+fn written(len: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>]) -> Result<()>) -> Result<Vec<f32>> {
     let mut v = Vec::with_capacity(len);
-    // SAFETY: f32 has no invalid bit patterns, and every caller writes all `len` values (gemm with
-    // `accumulate = false`, or a fill) before any is read.
+    fill(&mut v.spare_capacity_mut()[..len])?;
+    // SAFETY: `fill` wrote all `len` values (its contract, kept by every caller in this file).
     unsafe { v.set_len(len) };
-    v
+    Ok(v)
 }
 
 /// `y = act(x·W + b)` for row-major `x (rows×in)`, `W (in×out)`, `b (out)`; with several threads, blocks of
 /// rows go to different threads whole (bias, product and activation), so no step waits on a serial pass.
 #[allow(clippy::too_many_arguments)]
 fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, rows: usize, inputs: usize, outputs: usize, act: Act, p: Precision, kept: &Kept) -> Result<Vec<f32>> {
-    let mut y = output_buffer(rows * outputs);
     if outputs == 0 || rows == 0 {
-        return Ok(y);
+        return Ok(Vec::new());
     }
     let threads = super::matmul::threads().max(1);
     let block_rows = if threads > 1 && rows * inputs * outputs >= PARALLEL_WORK { rows.div_ceil(threads) } else { rows.max(1) };
     let bf16 = p.bf16_for(outputs, inputs);
     let (xo, wo) = (kept.x(x, bf16), kept.w(w, bf16));
     let product = Product { a: &xo, a_rs: inputs, a_cs: 1, b: &wo, b_rs: outputs, b_cs: 1 };
-    let run = |(k, yb): (usize, &mut [f32])| -> Result<()> {
+    let run = |(k, yb): (usize, &mut [MaybeUninit<f32>])| -> Result<()> {
         layer_into(yb, &product, k * block_rows, b, outputs, inputs, act)
     };
-    if block_rows < rows {
-        use rayon::prelude::*;
-        y.par_chunks_mut(block_rows * outputs).enumerate().try_for_each(run)?;
-    } else {
-        run((0, &mut y))?;
-    }
-    Ok(y)
+    written(rows * outputs, |y| {
+        if block_rows < rows {
+            use rayon::prelude::*;
+            y.par_chunks_mut(block_rows * outputs).enumerate().try_for_each(run)
+        } else {
+            run((0, y))
+        }
+    })
 }
 
 /// One layer on the calling thread: `y = act(a[rows a0..] · W + b)`, the bias and the activation applied in one
 /// pass after the product (the training forward and inference both run their layers through here).
 #[allow(clippy::too_many_arguments)]
-pub(super) fn layer_into(y: &mut [f32], product: &Product, a0: usize, bias: Option<&[f32]>, outputs: usize, inputs: usize, act: Act) -> Result<()> {
+pub(super) fn layer_into(y: &mut [MaybeUninit<f32>], product: &Product, a0: usize, bias: Option<&[f32]>, outputs: usize, inputs: usize, act: Act) -> Result<()> {
     let n = y.len() / outputs;
-    product.serial_from(a0, y, false, n, outputs, inputs)?;
+    let y = product.serial_from_into(a0, y, n, outputs, inputs)?;
     bias_act(y, bias, outputs, act);
     Ok(())
 }
@@ -92,7 +100,7 @@ macro_rules! wide_fn {
                 unsafe fn avx512($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
-                if is_x86_feature_detected!("avx512f") {
+                if super::matmul::avx512_here(false) {
                     // SAFETY: the CPU has the feature the function is compiled for.
                     return unsafe { avx512($($arg),*) };
                 }
@@ -302,26 +310,18 @@ impl LayerShape {
         // gz serves both products; rounded once if either runs in bf16.
         let gz_rounded = (bf16_w || bf16_x).then(|| Rounded::of(&gz));
         let gw = if want_w {
-            let mut gw = output_buffer(inputs * outputs);
-            if rows == 0 {
-                gw.fill(0.0);
-            }
-            // dW = xᵀ·gz (inner dimension: the rows).
+            // dW = xᵀ·gz (inner dimension: the rows; none gives zeros).
             let (xo, gzo) = (kept.x(x, bf16_w), Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16_w)));
-            Product { a: &xo, a_rs: 1, a_cs: inputs, b: &gzo, b_rs: outputs, b_cs: 1 }.parallel(&mut gw, false, inputs, outputs, rows)?;
-            Some(gw)
+            let product = Product { a: &xo, a_rs: 1, a_cs: inputs, b: &gzo, b_rs: outputs, b_cs: 1 };
+            Some(written(inputs * outputs, |gw| product.parallel_into(gw, inputs, outputs, rows).map(drop))?)
         } else {
             None
         };
         let gx = if want_x {
-            let mut gx = output_buffer(rows * inputs);
-            if outputs == 0 {
-                gx.fill(0.0);
-            }
-            // dx = gz·Wᵀ (inner dimension: the outputs).
+            // dx = gz·Wᵀ (inner dimension: the outputs; none gives zeros).
             let (gzo, wo) = (Operand::with(&gz, gz_rounded.as_ref().filter(|_| bf16_x)), kept.w(w, bf16_x));
-            Product { a: &gzo, a_rs: outputs, a_cs: 1, b: &wo, b_rs: 1, b_cs: outputs }.parallel(&mut gx, false, rows, inputs, outputs)?;
-            Some(gx)
+            let product = Product { a: &gzo, a_rs: outputs, a_cs: 1, b: &wo, b_rs: 1, b_cs: outputs };
+            Some(written(rows * inputs, |gx| product.parallel_into(gx, rows, inputs, outputs).map(drop))?)
         } else {
             None
         };
@@ -631,5 +631,69 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// What a CPU without AVX-512 runs is what this one runs, bit for bit: every element-wise kernel and a
+    /// whole layer's forward and backward (whose products are gemm's either way), on the baseline
+    /// compilation against the dispatched one, at sizes that leave partial vectors and chunks.
+    #[test]
+    fn the_baseline_compilation_gives_the_avx512_values() {
+        use crate::agent::matmul::on_baseline;
+        #[cfg(target_arch = "x86_64")]
+        if !crate::agent::matmul::avx512_here(false) {
+            println!("no AVX-512 here: both sides run the baseline compilation");
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut random = |n: usize| (0..n).map(|_| rng.random_range(-3.0f32..3.0)).collect::<Vec<f32>>();
+        let (rows, inner, outputs, per_base, row0) = (13, 5, 100, 4, 3);
+        let (x, w, y0, g0) = (random(rows * inner), random(inner * outputs), random(rows * outputs), random(rows * outputs));
+        let (bias, base) = (random(outputs), random(rows.div_ceil(per_base) * outputs + outputs));
+        let (p0, m0, v0) = (random(1000), random(1000), random(1000).iter().map(|v| v * v).collect::<Vec<_>>());
+        let k = [0.9, 0.999, (1.0f32 - 0.999f32.powi(7)).sqrt(), 1e-8, 3e-4 / (1.0 - 0.9f32.powi(7))];
+        for act in [Act::Identity, Act::Relu, Act::Tanh] {
+            let run = || {
+                let mut out = Vec::new();
+                let mut y = y0.clone();
+                bias_act(&mut y, Some(&bias), outputs, act);
+                out.push(bits(&y));
+                let mut y = y0.clone();
+                bias_act(&mut y, None, outputs, act);
+                out.push(bits(&y));
+                let mut y = vec![0.0; rows * outputs];
+                short_inner_layer(&mut y, &x, inner, &w, &base, per_base, row0, act);
+                out.push(bits(&y));
+                let mut y = y0.clone();
+                add_base_act(&mut y, &base, outputs, per_base, row0, act);
+                out.push(bits(&y));
+                for sums in [false, true] {
+                    let mut g = g0.clone();
+                    let total = activation_grad(&mut g, &y, act, outputs, sums);
+                    out.push(bits(&g));
+                    out.push(bits(&total.unwrap_or_default()));
+                }
+                let (mut p, mut m, mut v) = (p0.clone(), m0.clone(), v0.clone());
+                adam(&mut p, &g0[..1000], &mut m, &mut v, k);
+                out.extend([bits(&p), bits(&m), bits(&v)]);
+                let xt = Tensor::from_vec(random_layer_input(rows), (rows, 64), &Device::Cpu).unwrap();
+                let wt = Tensor::from_vec(w.iter().cycle().take(64 * 21).copied().collect::<Vec<_>>(), (64, 21), &Device::Cpu).unwrap();
+                let wv = Var::from_tensor(&wt).unwrap();
+                let bv = Var::from_tensor(&Tensor::from_vec(bias[..21].to_vec(), 21, &Device::Cpu).unwrap()).unwrap();
+                let yt = linear(&xt, wv.as_tensor(), Some(bv.as_tensor()), act, Precision::F32).unwrap();
+                let grads = yt.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+                for t in [&yt, grads.get(wv.as_tensor()).unwrap(), grads.get(bv.as_tensor()).unwrap()] {
+                    out.push(bits(&t.flatten_all().unwrap().to_vec1::<f32>().unwrap()));
+                }
+                out
+            };
+            let (dispatched, baseline) = (run(), on_baseline(run));
+            for (i, (d, b)) in dispatched.iter().zip(&baseline).enumerate() {
+                assert_eq!(d, b, "{act:?}: output {i} differs between the AVX-512 and baseline compilations");
+            }
+        }
+    }
+
+    fn random_layer_input(rows: usize) -> Vec<f32> {
+        (0..rows * 64).map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0).collect()
     }
 }

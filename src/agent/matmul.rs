@@ -5,6 +5,8 @@
 //! AMX, and products with a short inner dimension stay in f32 even then, because they gain nothing (below).
 //! Everything outside the products (weights, gradients' sums, Adam, losses, what is stored) is f32 in both.
 
+use std::mem::MaybeUninit;
+
 use candle_core::Result;
 use gemm::Parallelism;
 use serde::{Deserialize, Serialize};
@@ -77,6 +79,39 @@ pub fn f32_isa() -> &'static str {
         }
     }
     "gemm f32 generic"
+}
+
+/// Whether this thread runs the AVX-512 compilations of the element-wise loops, the narrow product and the
+/// bf16 rounding: where the CPU has AVX-512F (with `bf16`, also AVX512-BF16). Their baseline compilations
+/// are what a CPU without AVX-512 runs; tests have a thread run those here ([`on_baseline`]) to check them.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+pub(super) fn avx512_here(bf16: bool) -> bool {
+    #[cfg(test)]
+    if BASELINE_ONLY.with(std::cell::Cell::get) {
+        return false;
+    }
+    is_x86_feature_detected!("avx512f") && (!bf16 || is_x86_feature_detected!("avx512bf16"))
+}
+
+#[cfg(test)]
+thread_local! {
+    static BASELINE_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with this thread on the baseline compilations, as on a CPU without AVX-512 (other threads
+/// are untouched, so `f` must not hand its kernels to the pool).
+#[cfg(test)]
+pub(crate) fn on_baseline<R>(f: impl FnOnce() -> R) -> R {
+    struct Reset;
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            BASELINE_ONLY.with(|b| b.set(false));
+        }
+    }
+    BASELINE_ONLY.with(|b| b.set(true));
+    let _reset = Reset;
+    f()
 }
 
 /// Resolves a setting: `bf16` without AMX is refused with the reason, `auto` falls back to f32 and says why
@@ -157,22 +192,24 @@ pub struct Rounded(Vec<Line>);
 impl Rounded {
     pub fn of(values: &[f32]) -> Rounded {
         let count = values.len().div_ceil(32);
+        // Written once, by the conversion into the spare capacity (zeroing it first would be a wasted pass);
+        // only the last line's padding is zeroed.
         let mut lines: Vec<Line> = Vec::with_capacity(count);
-        // SAFETY: u16 has no invalid bit patterns; the conversion below writes every value, and the last
-        // line's padding is zeroed first (filling the whole buffer with zeros would be a wasted pass).
-        unsafe { lines.set_len(count) };
-        if let Some(last) = lines.last_mut() {
-            *last = Line([0; 32]);
+        let spare = lines.spare_capacity_mut();
+        if let Some(last) = spare.last_mut() {
+            last.write(Line([0; 32]));
         }
-        // SAFETY: `Line` is 32 plain u16 values; the view covers whole lines.
-        let out = unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr() as *mut u16, lines.len() * 32) };
+        // SAFETY: `Line` is 32 plain u16 values; the view covers the `count` lines reserved.
+        let out = unsafe { std::slice::from_raw_parts_mut(spare.as_mut_ptr() as *mut MaybeUninit<u16>, count * 32) };
         let threads = threads();
         if threads > 1 && values.len() >= 4 * CONVERT_BLOCK {
             use rayon::prelude::*;
-            out[..values.len()].par_chunks_mut(CONVERT_BLOCK).zip(values.par_chunks(CONVERT_BLOCK)).for_each(|(d, s)| to_bf16(s, d));
+            out[..values.len()].par_chunks_mut(CONVERT_BLOCK).zip(values.par_chunks(CONVERT_BLOCK)).for_each(|(d, s)| to_bf16_into(s, d));
         } else {
-            to_bf16(values, &mut out[..values.len()]);
+            to_bf16_into(values, &mut out[..values.len()]);
         }
+        // SAFETY: every value of every line is written: the conversion's, then the last line's zeros.
+        unsafe { lines.set_len(count) };
         Rounded(lines)
     }
 
@@ -250,9 +287,9 @@ impl Product<'_, '_> {
     }
 
     /// Checks that every element the product addresses, from `a_off` and `b_off`, lies inside its operand.
-    fn check(&self, dst: &[f32], m: usize, n: usize, k: usize, a_off: usize, b_off: usize) -> Result<()> {
+    fn check(&self, dst: Dst, m: usize, n: usize, k: usize, a_off: usize, b_off: usize) -> Result<()> {
         let span = |rows: usize, cols: usize, rs: usize, cs: usize| if rows == 0 || cols == 0 { 0 } else { (rows - 1) * rs + (cols - 1) * cs + 1 };
-        if a_off + span(m, k, self.a_rs, self.a_cs) > self.a.f32.len() || b_off + span(k, n, self.b_rs, self.b_cs) > self.b.f32.len() || dst.len() < m * n {
+        if a_off + span(m, k, self.a_rs, self.a_cs) > self.a.f32.len() || b_off + span(k, n, self.b_rs, self.b_cs) > self.b.f32.len() || dst.len < m * n {
             candle_core::bail!("matrix product {m}×{k} · {k}×{n}: an operand is smaller than its shape");
         }
         Ok(())
@@ -265,65 +302,117 @@ impl Product<'_, '_> {
 
     /// `dst (m×n) = [dst +] a[rows a0..a0+m] · b` on the calling thread.
     pub fn serial_from(&self, a0: usize, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
-        self.serial_at(a0 * self.a_rs, 0, dst, accumulate, m, n, k)
+        self.serial_at(a0 * self.a_rs, 0, Dst::of(dst), accumulate, m, n, k)
+    }
+
+    /// `dst = a[rows a0..a0+m] · b` on the calling thread, into memory not yet initialised (`m × n` values,
+    /// all of which it writes, so no zeroing pass comes first); returns them initialised.
+    pub fn serial_from_into<'d>(&self, a0: usize, dst: &'d mut [MaybeUninit<f32>], m: usize, n: usize, k: usize) -> Result<&'d mut [f32]> {
+        if dst.len() != m * n {
+            candle_core::bail!("matrix product {m}×{k} · {k}×{n}: a destination of {} values", dst.len());
+        }
+        self.serial_at(a0 * self.a_rs, 0, Dst::uninit(dst), false, m, n, k)?;
+        // SAFETY: the product wrote all m × n values.
+        Ok(unsafe { assume_init(dst) })
     }
 
     /// `dst (m×n) = [dst +] a · b[rows b0..b0+k]` on the calling thread: the product with a block of rows of
     /// `b`, as a layer's weights split by the parts of its input.
     pub fn serial_with_rows_of_b(&self, b0: usize, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
-        self.serial_at(0, b0 * self.b_rs, dst, accumulate, m, n, k)
+        self.serial_at(0, b0 * self.b_rs, Dst::of(dst), accumulate, m, n, k)
     }
 
+    /// Writes (or with `accumulate` adds to) `m × n` values at `dst`, which need not be initialised unless
+    /// `accumulate`.
     #[allow(clippy::too_many_arguments)]
-    fn serial_at(&self, a_off: usize, b_off: usize, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
+    fn serial_at(&self, a_off: usize, b_off: usize, dst: Dst, accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
         if m == 0 || n == 0 {
             return Ok(());
         }
+        self.check(dst, m, n, k, a_off, b_off)?;
         if k == 0 {
             if !accumulate {
-                dst[..m * n].fill(0.0);
+                // SAFETY: checked above; zero bits are 0.0.
+                unsafe { std::ptr::write_bytes(dst.ptr, 0, m * n) };
             }
             return Ok(());
         }
-        self.check(dst, m, n, k, a_off, b_off)?;
         // SAFETY: checked above.
-        unsafe { self.run(dst.as_mut_ptr(), n, accumulate, m, n, k, a_off, b_off) }
+        unsafe { self.run(dst.ptr, n, accumulate, m, n, k, a_off, b_off) }
     }
 
     /// `dst (m×n) = [dst +] a · b`, split over the thread pool into independent blocks of rows (or of columns,
     /// when there are few rows), each a serial product: gemm's own threading divides these small products too
     /// finely to pay, and blocks keep every element's arithmetic identical to the serial product's.
     pub fn parallel(&self, dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
+        self.parallel_at(Dst::of(dst), accumulate, m, n, k)
+    }
+
+    /// [`Product::parallel`] into memory not yet initialised (`m × n` values, all of which it writes);
+    /// returns them initialised.
+    pub fn parallel_into<'d>(&self, dst: &'d mut [MaybeUninit<f32>], m: usize, n: usize, k: usize) -> Result<&'d mut [f32]> {
+        if dst.len() != m * n {
+            candle_core::bail!("matrix product {m}×{k} · {k}×{n}: a destination of {} values", dst.len());
+        }
+        self.parallel_at(Dst::uninit(dst), false, m, n, k)?;
+        // SAFETY: the product wrote all m × n values.
+        Ok(unsafe { assume_init(dst) })
+    }
+
+    fn parallel_at(&self, dst: Dst, accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
         let threads = threads().max(1);
         const MIN_SPLIT: usize = 64;
         if threads == 1 || m * n * k < PARALLEL_WORK || (m < 2 * MIN_SPLIT && n < 2 * MIN_SPLIT) || k == 0 {
-            return self.serial(dst, accumulate, m, n, k);
+            return self.serial_at(0, 0, dst, accumulate, m, n, k);
         }
         self.check(dst, m, n, k, 0, 0)?;
-        /// The destination's address, shared by blocks that write disjoint parts of it.
-        #[derive(Clone, Copy)]
-        struct Dst(*mut f32);
-        // SAFETY: blocks write disjoint rows or columns of the destination.
-        unsafe impl Send for Dst {}
-        unsafe impl Sync for Dst {}
         let by_rows = m >= 2 * MIN_SPLIT;
         let len = if by_rows { m } else { n };
         let chunk = len.div_ceil(threads);
-        let d = Dst(dst.as_mut_ptr());
         use rayon::prelude::*;
         (0..len).step_by(chunk).collect::<Vec<_>>().into_par_iter().try_for_each(|start| {
             let size = chunk.min(len - start);
-            let d = d;
+            let d = dst;
             // SAFETY: the block lies inside the checked extents; blocks do not overlap.
             unsafe {
                 if by_rows {
-                    self.run(d.0.add(start * n), n, accumulate, size, n, k, start * self.a_rs, 0)
+                    self.run(d.ptr.add(start * n), n, accumulate, size, n, k, start * self.a_rs, 0)
                 } else {
-                    self.run(d.0.add(start), n, accumulate, m, size, k, 0, start * self.b_cs)
+                    self.run(d.ptr.add(start), n, accumulate, m, size, k, 0, start * self.b_cs)
                 }
             }
         })
     }
+}
+
+/// A product's destination as an address and a length: an initialised slice, or memory the product
+/// initialises (never read before it is written); blocks on several threads write disjoint parts of it.
+#[derive(Clone, Copy)]
+struct Dst {
+    ptr: *mut f32,
+    len: usize,
+}
+
+// SAFETY: the blocks that share a destination write disjoint rows or columns of it.
+unsafe impl Send for Dst {}
+unsafe impl Sync for Dst {}
+
+impl Dst {
+    fn of(dst: &mut [f32]) -> Dst {
+        Dst { ptr: dst.as_mut_ptr(), len: dst.len() }
+    }
+
+    fn uninit(dst: &mut [MaybeUninit<f32>]) -> Dst {
+        Dst { ptr: dst.as_mut_ptr() as *mut f32, len: dst.len() }
+    }
+}
+
+/// The values as initialised.
+///
+/// # Safety
+/// Every value must have been written.
+pub(super) unsafe fn assume_init(dst: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len())
 }
 
 /// Outputs up to which [`narrow`] runs a product instead of gemm, whose kernels leave most of their registers
@@ -349,7 +438,7 @@ unsafe fn narrow(dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: usize
     }
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512f") {
+        if avx512_here(false) {
             return narrow_avx512(dst, ldd, accumulate, m, n, k, a, a_rs, a_cs, &bt);
         }
     }
@@ -424,10 +513,17 @@ unsafe fn narrow_body(dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: 
 
 /// Rounds f32 values to bf16 (to nearest, ties to even; NaN stays NaN), with AVX512-BF16 where the CPU has it.
 pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
+    // SAFETY: an initialised slice viewed as maybe-uninitialised; only valid u16 values are written to it.
+    let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut MaybeUninit<u16>, dst.len()) };
+    to_bf16_into(src, dst)
+}
+
+/// [`to_bf16`] into memory not yet initialised, which it initialises whole.
+fn to_bf16_into(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
     assert_eq!(src.len(), dst.len(), "to_bf16: lengths differ");
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512bf16") && is_x86_feature_detected!("avx512f") {
+        if avx512_here(true) {
             // SAFETY: the CPU has the features the function is compiled for.
             return unsafe { to_bf16_avx512(src, dst) };
         }
@@ -435,9 +531,9 @@ pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
     to_bf16_scalar(src, dst)
 }
 
-fn to_bf16_scalar(src: &[f32], dst: &mut [u16]) {
+fn to_bf16_scalar(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
     for (d, &x) in dst.iter_mut().zip(src) {
-        *d = bf16_round(x);
+        d.write(bf16_round(x));
     }
 }
 
@@ -461,7 +557,7 @@ pub fn bf16_value(h: u16) -> f32 {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512bf16,avx512f")]
-unsafe fn to_bf16_avx512(src: &[f32], dst: &mut [u16]) {
+unsafe fn to_bf16_avx512(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
     use std::arch::x86_64::*;
     let n = src.len() / 32 * 32;
     for i in (0..n).step_by(32) {
@@ -606,5 +702,34 @@ mod tests {
                 assert!(auto.fallback.is_some());
             }
         }
+    }
+
+    /// The narrow product and the bf16 rounding on the baseline compilation (a CPU without AVX-512) give
+    /// the dispatched compilation's values bit for bit, for both layouts the narrow product takes.
+    #[test]
+    fn the_baseline_compilation_gives_the_avx512_values() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        for &(m, k, n) in &[(37, 300, 1), (5, 14, 8), (70, 129, 3)] {
+            for ta in [false, true] {
+                let (a, b, init) = (random(&mut rng, m * k), random(&mut rng, k * n), random(&mut rng, m * n));
+                let (a_rs, a_cs) = if ta { (1, m) } else { (k, 1) };
+                let (ao, bo) = (Operand::new(&a, false), Operand::new(&b, false));
+                let product = Product { a: &ao, a_rs, a_cs, b: &bo, b_rs: n, b_cs: 1 };
+                let run = || {
+                    let mut dst = init.clone();
+                    product.serial(&mut dst, true, m, n, k).unwrap();
+                    dst.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                };
+                assert_eq!(run(), on_baseline(run), "{m}x{k}x{n} ta={ta}");
+            }
+        }
+        // NaN payloads may differ between the paths (the test above checks NaN stays NaN).
+        let values: Vec<f32> = (0..1000).map(|_| f32::from_bits(rng.random())).filter(|v| !v.is_nan()).collect();
+        let round = || {
+            let mut h = vec![0u16; values.len()];
+            to_bf16(&values, &mut h);
+            h
+        };
+        assert_eq!(round(), on_baseline(round));
     }
 }

@@ -13,7 +13,7 @@ pub fn complement(a: &[f32], out: &mut [f32]) {
     let d = a.len();
     assert_eq!(out.len(), d.saturating_sub(1) * d, "output must hold (D-1)·D values");
     let norm = a.iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt();
-    if !(norm >= MIN_NORM) {
+    if norm.is_nan() || norm < MIN_NORM {
         out.fill(0.0);
         for i in 1..d {
             out[(i - 1) * d + i] = 1.0;

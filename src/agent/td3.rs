@@ -120,7 +120,7 @@ impl Td3 {
         }
 
         // Delayed: the actor up the first critic, then every target towards its network.
-        if self.p.train_steps % self.cfg.policy_delay as u64 == 0 {
+        if self.p.train_steps.is_multiple_of(self.cfg.policy_delay as u64) {
             let (loss, grads) = actor_ascent(&self.actor, batch.obs.clone(), None, &self.critics[0], &batch.obs, sd, ad)?;
             self.opt_actor.step_grads(&grads)?;
             losses.push(("actor", loss));

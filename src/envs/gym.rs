@@ -136,7 +136,6 @@ enum Progress {
 }
 
 /// One of the five Gymnasium v4 tasks on its own simulation.
-
 pub struct GymTask {
     id: TaskId,
     options: TaskOptions,

@@ -76,7 +76,6 @@ where
         use_contact_forces: case.use_contact_forces,
         // Replay is physics, not episodes: the time limit does not cut a case short.
         max_episode_steps: usize::MAX,
-        ..TaskOptions::default()
     };
     let mut task = GymTask::new(id, options).map_err(ReplayError::from)?;
     case.validate(&task)?;

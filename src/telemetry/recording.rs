@@ -524,8 +524,8 @@ pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<Recorded, RecordingError>
         }
     }
     let mut out = reader.out;
-    if out.messages == 0 && out.cut_short.is_some() {
-        return Err(invalid(format!("is not an MCAP file, or holds no complete chunk: {}", out.cut_short.unwrap())));
+    if let (0, Some(why)) = (out.messages, &out.cut_short) {
+        return Err(invalid(format!("is not an MCAP file, or holds no complete chunk: {why}")));
     }
     let decode_errors = std::mem::take(&mut reader.decode_error);
     if let Some(e) = decode_errors {

@@ -131,7 +131,7 @@ fn step_task(mut run: Training<'_>, env: &mut dyn Task, mut obs: Vec<f64>, mut r
             s.obs
         };
         if let Some(r) = &mut recorder {
-            if run.trainer.progress.evaluated || run.trainer.agent.env_steps % LOSS_WINDOW == 0 {
+            if run.trainer.progress.evaluated || run.trainer.agent.env_steps.is_multiple_of(LOSS_WINDOW) {
                 r.status(&run.status(0))?;
             }
         }

@@ -124,7 +124,7 @@ impl Reporter {
         }
         match &self.bar {
             Some(bar) => {
-                if p.step % 100 == 0 || Some(p.step) == self.total || p.evaluated {
+                if p.step.is_multiple_of(100) || Some(p.step) == self.total || p.evaluated {
                     bar.set_position(p.step);
                     bar.set_message(format!("{:.0} steps/s | episode return {} | eval {}", rate, fmt(p.last_return), fmt(p.last_eval)));
                     bar.set_prefix(self.eta_text(p, now));

@@ -344,7 +344,7 @@ fn mechanism_lines(r: &RunData) -> Result<Option<BTreeMap<u64, LossesLine>>> {
 /// only where the line has one of the mechanism's keys.
 fn mechanism_row(step: u64, line: &LossesLine, every: Option<u64>, evaluated: impl Fn(u64) -> bool) -> bool {
     let wanted = match every {
-        Some(k) => step % k.max(1) == 0,
+        Some(k) => step.is_multiple_of(k.max(1)),
         None => evaluated(step),
     };
     wanted && MECHANISM.iter().any(|(k, _)| line.means.contains_key(*k))
@@ -826,7 +826,7 @@ mod tests {
         // The mean curve is 150, 200, 300: it peaks at the last step.
         assert_eq!(s.step_at, 30_000);
         assert_eq!(s.step.mean, 300.0);
-        assert!((s.step.std - 141.42135623730951).abs() < 1e-9, "ddof 1");
+        assert!((s.step.std - 141.421_356_237_309_5).abs() < 1e-9, "ddof 1");
         // Each seed's best is 300 and 400.
         assert_eq!(s.seed.mean, 350.0);
         assert_eq!(s.final_().mean, 300.0);

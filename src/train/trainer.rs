@@ -204,12 +204,12 @@ impl<'e> Trainer<'e> {
         let n = self.agent.env_steps;
         let mut outcome = Outcome::default();
         // The last window of a run whose length is not a multiple of it is logged too, shorter.
-        if n % LOSS_WINDOW == 0 || n == self.progress.total {
+        if n.is_multiple_of(LOSS_WINDOW) || n == self.progress.total {
             let steps_per_s = (n - self.window_start.1) as f64 / self.window_start.0.elapsed().as_secs_f64();
             self.window_start = (Instant::now(), n);
             outcome.losses = Some(LossMeans { step: n, means: self.window.take(), steps_per_s });
         }
-        outcome.evaluation_due = n % self.config.common.eval_every as u64 == 0;
+        outcome.evaluation_due = n.is_multiple_of(self.config.common.eval_every as u64);
         self.progress.evaluated = false;
         self.progress.step = n;
         self.progress.steps_per_s = n as f64 / self.start.elapsed().as_secs_f64();
@@ -241,7 +241,7 @@ impl<'e> Trainer<'e> {
 
     /// Whether the step just fed wants a checkpoint: after every evaluation, and every `checkpoint_every` steps.
     pub fn checkpoint_due(&self) -> bool {
-        self.progress.evaluated || self.info.checkpoint_every.is_some_and(|k| k > 0 && self.agent.env_steps % k == 0)
+        self.progress.evaluated || self.info.checkpoint_every.is_some_and(|k| k > 0 && self.agent.env_steps.is_multiple_of(k))
     }
 
     /// Drops the episode under way (its stream broke): the next step starts a new one.

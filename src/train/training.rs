@@ -176,7 +176,7 @@ fn action_snapshot(trainer: &mut Trainer<'_>) -> Result<Option<ActionSnapshot>> 
     let (every, size) = (t.action_sample_every as u64, t.action_sample_size);
     let agent = &mut trainer.agent;
     let step = agent.env_steps;
-    if step % every != 0 || agent.buffer.is_empty() {
+    if !step.is_multiple_of(every) || agent.buffer.is_empty() {
         return Ok(None);
     }
     let mut rng: rand_chacha::ChaCha8Rng = rand::SeedableRng::seed_from_u64(trainer.info.seed ^ step.rotate_left(32) ^ 0xF165);
