@@ -110,7 +110,7 @@ fn checkpoint_files() {
     for file in ["manifest.json", "model.safetensors", "replay_buffer.bin", "trainer.json", "../LATEST"] {
         let path = gen.join(file);
         let original = std::fs::read(&path).unwrap();
-        fuzz(file, &[original.clone()], |b| {
+        fuzz(file, std::slice::from_ref(&original), |b| {
             std::fs::write(&path, b).unwrap();
             drop(fql::train::checkpoint::restore_agent(&run.join("checkpoint"), &spec));
             if let Ok(loaded) = fql::train::checkpoint::load(&run.join("checkpoint")) {

@@ -54,8 +54,8 @@ impl Task for PointReach {
 
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
         check_vector("action", action, 2)?;
-        for i in 0..2 {
-            let a = action[i].clamp(-1.0, 1.0);
+        for (i, a) in action.iter().enumerate() {
+            let a = a.clamp(-1.0, 1.0);
             self.vel[i] = SPEED * a / self.spec.dt;
             self.pos[i] = (self.pos[i] + SPEED * a).clamp(-BOUND, BOUND);
         }
