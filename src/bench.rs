@@ -107,20 +107,19 @@ impl TrainStepBench {
 /// The machine's f32 matrix-multiply rate through candle (the same gemm kernels the learner uses), on the
 /// step's dominant shape: 4096 × 512 by 512 × 512.
 pub fn matmul_peak_gflops(reps: usize, precision: Precision) -> Result<f64> {
-    Ok(matmul_gflops(4096, 512, 512, false, reps, precision)?.0)
+    Ok(matmul_gflops(4096, 512, 512, false, reps, precision.bf16_for(512, 512))?.0)
 }
 
 /// GFLOP/s of `(m×k)·(k×n)` (`transposed`: `aᵀ` of a `k×m` matrix, as in a weight gradient) through the
-/// learners' own product path, best of `reps`: the product alone (inputs already rounded to the precision),
-/// and with the rounding of both inputs counted.
-pub fn matmul_gflops(m: usize, k: usize, n: usize, transposed: bool, reps: usize, precision: Precision) -> Result<(f64, f64)> {
+/// learners' own product path, in bf16 (whatever the learners' thresholds say of the shape) or f32, best of
+/// `reps`: the product alone (inputs already rounded), and with the rounding of both inputs counted.
+pub fn matmul_gflops(m: usize, k: usize, n: usize, transposed: bool, reps: usize, bf16: bool) -> Result<(f64, f64)> {
     use crate::agent::matmul::{Operand, Product};
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let a: Vec<f32> = (0..m * k).map(|_| rng.random::<f32>()).collect();
     let b: Vec<f32> = (0..k * n).map(|_| rng.random::<f32>()).collect();
     let mut c = vec![0f32; m * n];
     let (a_rs, a_cs) = if transposed { (1, m) } else { (k, 1) };
-    let bf16 = precision.bf16_for(n, k);
     let (ao, bo) = (Operand::new(&a, bf16), Operand::new(&b, bf16));
     let product = Product { a: &ao, a_rs, a_cs, b: &bo, b_rs: n, b_cs: 1 };
     product.parallel(&mut c, false, m, n, k)?;

@@ -132,7 +132,8 @@ pub fn resolve(setting: PrecisionSetting) -> std::result::Result<Resolved, Preci
 
 /// Inner dimensions below which a bf16 product stays f32. On an AMX Xeon a first layer over a state and an
 /// action (k = 14) ran at about 100 GFLOP/s in bf16 against 122 in f32; from k = 64 bf16 gains 2.3× and
-/// more (`fql bench matmul`). Between the two was not measured, so the bound is cautious.
+/// more (`fql bench matmul`). Between them bf16 gains up to 1.6×, unevenly (docs/precision.md), on
+/// products that are a few per cent of a step; lowering the bound would change every run's arithmetic.
 pub const BF16_MIN_INNER: usize = 64;
 
 /// Output widths below which a bf16 product stays f32: a critic's single output or an actor's few actions

@@ -751,20 +751,22 @@ fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
     }
     println!("{:>24} {:>10} {:>12} {:>16} {:>8}", "m x k x n", "f32 GF/s", "bf16 GF/s", "bf16+round GF/s", "ratio");
     // The learners' shapes: batch rows (256), target and background candidates (4096), first layers over a
-    // state and action (k = 14 at Hopper), latent heads, hidden 256 and 750, and weight gradients (Aᵀ·B).
-    let shapes: [(usize, usize, usize, bool); 17] = [
+    // state and action (k = 14 at Hopper, 23 at Walker2d and HalfCheetah, 35 at Ant) and their gradients'
+    // neighbours, latent heads, hidden 256 and 750, and weight gradients (Aᵀ·B).
+    let shapes: [(usize, usize, usize, bool); 21] = [
         (4096, 512, 512, false), (256, 512, 512, false), (4096, 256, 256, false), (256, 256, 256, false),
         (4096, 750, 750, false), (512, 750, 750, false), (750, 512, 750, true), (256, 4096, 256, true),
         (256, 512, 3, false), (256, 256, 1, false), (512, 512, 6, false), (512, 512, 6, true), (128, 750, 750, false),
-        (4096, 14, 256, false), (4096, 32, 750, false), (4096, 64, 750, false), (512, 128, 750, false),
+        (4096, 14, 256, false), (4096, 23, 256, false), (4096, 23, 750, false), (4096, 32, 750, false),
+        (4096, 35, 750, false), (4096, 48, 750, false), (4096, 64, 750, false), (512, 128, 750, false),
     ];
     for (m, k, n, t) in shapes {
-        let (f, _) = fql::bench::matmul_gflops(m, k, n, t, reps, Precision::F32)?;
+        let (f, _) = fql::bench::matmul_gflops(m, k, n, t, reps, false)?;
         let label = format!("{m}x{k}x{n}{}", if t { " (AT B)" } else { "" });
         match &bf16 {
             Ok(_) => {
-                let (b, bw) = fql::bench::matmul_gflops(m, k, n, t, reps, Precision::Bf16)?;
-                let note = if !Precision::Bf16.bf16_for(n, k) { "  (below the bf16 thresholds: runs f32)" } else { "" };
+                let (b, bw) = fql::bench::matmul_gflops(m, k, n, t, reps, true)?;
+                let note = if !Precision::Bf16.bf16_for(n, k) { "  (below the bf16 thresholds: the learners run it in f32)" } else { "" };
                 println!("{label:>24} {f:>10.1} {b:>12.1} {bw:>16.1} {:>7.2}x{note}", bw / f);
             }
             Err(_) => println!("{label:>24} {f:>10.1} {:>12} {:>16} {:>8}", "-", "-", "-"),
