@@ -664,6 +664,17 @@ mod tests {
         let mut dst = vec![0.0f32; 9];
         let err = Product { a: &ao, a_rs: 4, a_cs: 1, b: &bo, b_rs: 3, b_cs: 1 }.serial(&mut dst, false, 3, 3, 4).unwrap_err();
         assert!(err.to_string().contains("smaller than its shape"), "{err}");
+        // A destination to be written whole must be exactly the product's size, and is then written whole.
+        let (a, b) = (vec![1.0f32; 12], vec![1.0f32; 12]);
+        let (ao, bo) = (Operand::new(&a, false), Operand::new(&b, false));
+        let product = Product { a: &ao, a_rs: 4, a_cs: 1, b: &bo, b_rs: 3, b_cs: 1 };
+        let mut spare = vec![std::mem::MaybeUninit::<f32>::uninit(); 10];
+        let err = product.serial_from_into(0, &mut spare, 3, 3, 4).unwrap_err();
+        assert!(err.to_string().contains("a destination of 10 values"), "{err}");
+        assert!(product.parallel_into(&mut spare[..8], 3, 3, 4).is_err());
+        assert_eq!(product.serial_from_into(0, &mut spare[..9], 3, 3, 4).unwrap(), &[4.0; 9]);
+        assert_eq!(product.parallel_into(&mut spare[1..], 3, 3, 4).unwrap(), &[4.0; 9]);
+        assert_eq!(product.parallel_into(&mut spare[..9], 3, 3, 0).unwrap(), &[0.0; 9], "no inner dimension: zeros");
     }
 
     /// The vector conversion and the scalar one agree bit for bit, including ties, NaN, infinities, the
