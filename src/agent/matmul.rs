@@ -196,7 +196,8 @@ impl Rounded {
         // Written once, by the conversion into the spare capacity (zeroing it first would be a wasted pass);
         // only the last line's padding is zeroed.
         let mut lines: Vec<Line> = Vec::with_capacity(count);
-        let spare = lines.spare_capacity_mut();
+        // The first `count` lines of the spare capacity (which may hold more).
+        let spare = &mut lines.spare_capacity_mut()[..count];
         if let Some(last) = spare.last_mut() {
             last.write(Line([0; 32]));
         }
