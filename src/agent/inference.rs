@@ -5,8 +5,8 @@
 
 use candle_core::{Layout, Result, Tensor};
 
-use super::kernels::{add_base_act, as_uninit, layer_into, short_inner_layer, storage_f32, Act, SHORT_INNER_MAX};
-use super::matmul::{Operand, Precision, Product, Rounded};
+use super::kernels::{add_base_act, layer_into, short_inner_layer, storage_f32, Act, SHORT_INNER_MAX};
+use super::matmul::{as_uninit, Operand, Precision, Product, Rounded};
 
 /// A read-only view of one layer's weights, for inference without candle's graph.
 pub struct LayerRef<'a> {

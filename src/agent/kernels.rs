@@ -32,12 +32,6 @@ fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     }
 }
 
-/// Initialised values viewed as memory to be written: sound, since only valid `f32`s are written to it.
-pub(super) fn as_uninit(y: &mut [f32]) -> &mut [MaybeUninit<f32>] {
-    // SAFETY: same layout; every write through the view is an initialised f32.
-    unsafe { std::slice::from_raw_parts_mut(y.as_mut_ptr() as *mut MaybeUninit<f32>, y.len()) }
-}
-
 /// `len` values written by `fill`, which gets them uninitialised and must write every one (products that
 /// do not accumulate, or whole passes): zeroing them first cost 5–9 % of an FQL step (docs/benchmarks.md).
 fn written(len: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>]) -> Result<()>) -> Result<Vec<f32>> {

@@ -310,12 +310,7 @@ impl Product<'_, '_> {
     /// `dst = a[rows a0..a0+m] · b` on the calling thread, into memory not yet initialised (`m × n` values,
     /// all of which it writes, so no zeroing pass comes first); returns them initialised.
     pub fn serial_from_into<'d>(&self, a0: usize, dst: &'d mut [MaybeUninit<f32>], m: usize, n: usize, k: usize) -> Result<&'d mut [f32]> {
-        if dst.len() != m * n {
-            candle_core::bail!("matrix product {m}×{k} · {k}×{n}: a destination of {} values", dst.len());
-        }
-        self.serial_at(a0 * self.a_rs, 0, Dst::uninit(dst), false, m, n, k)?;
-        // SAFETY: the product wrote all m × n values.
-        Ok(unsafe { assume_init(dst) })
+        written_whole(dst, m, n, k, |d| self.serial_at(a0 * self.a_rs, 0, d, false, m, n, k))
     }
 
     /// `dst (m×n) = [dst +] a · b[rows b0..b0+k]` on the calling thread: the product with a block of rows of
@@ -353,12 +348,7 @@ impl Product<'_, '_> {
     /// [`Product::parallel`] into memory not yet initialised (`m × n` values, all of which it writes);
     /// returns them initialised.
     pub fn parallel_into<'d>(&self, dst: &'d mut [MaybeUninit<f32>], m: usize, n: usize, k: usize) -> Result<&'d mut [f32]> {
-        if dst.len() != m * n {
-            candle_core::bail!("matrix product {m}×{k} · {k}×{n}: a destination of {} values", dst.len());
-        }
-        self.parallel_at(Dst::uninit(dst), false, m, n, k)?;
-        // SAFETY: the product wrote all m × n values.
-        Ok(unsafe { assume_init(dst) })
+        written_whole(dst, m, n, k, |d| self.parallel_at(d, false, m, n, k))
     }
 
     fn parallel_at(&self, dst: Dst, accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
@@ -409,12 +399,21 @@ impl Dst {
     }
 }
 
-/// The values as initialised.
-///
-/// # Safety
-/// Every value must have been written.
-pub(super) unsafe fn assume_init(dst: &mut [MaybeUninit<f32>]) -> &mut [f32] {
-    std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len())
+/// `dst`, exactly the `m × n` values of a product, written whole by `product` (one that does not accumulate)
+/// and returned initialised.
+fn written_whole(dst: &mut [MaybeUninit<f32>], m: usize, n: usize, k: usize, product: impl FnOnce(Dst) -> Result<()>) -> Result<&mut [f32]> {
+    if dst.len() != m * n {
+        candle_core::bail!("matrix product {m}×{k} · {k}×{n}: a destination of {} values", dst.len());
+    }
+    product(Dst::uninit(dst))?;
+    // SAFETY: the product wrote all m × n values.
+    Ok(unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut f32, dst.len()) })
+}
+
+/// Initialised values viewed as memory to be written: sound, since only valid values are written through it.
+pub(super) fn as_uninit<T: Copy>(v: &mut [T]) -> &mut [MaybeUninit<T>] {
+    // SAFETY: `MaybeUninit<T>` has `T`'s layout; every write through the view is an initialised `T`.
+    unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut MaybeUninit<T>, v.len()) }
 }
 
 /// Outputs up to which [`narrow`] runs a product instead of gemm, whose kernels leave most of their registers
@@ -515,9 +514,7 @@ unsafe fn narrow_body(dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: 
 
 /// Rounds f32 values to bf16 (to nearest, ties to even; NaN stays NaN), with AVX512-BF16 where the CPU has it.
 pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
-    // SAFETY: an initialised slice viewed as maybe-uninitialised; only valid u16 values are written to it.
-    let dst = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut MaybeUninit<u16>, dst.len()) };
-    to_bf16_into(src, dst)
+    to_bf16_into(src, as_uninit(dst))
 }
 
 /// [`to_bf16`] into memory not yet initialised, which it initialises whole.
