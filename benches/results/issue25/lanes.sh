@@ -6,6 +6,13 @@
 # perturbation variant and the rest of paper-100k.
 set -u
 cd "$(dirname "$0")"
+# One run per grid: a one-task, one-seed copy of its grid with the same `out`, so that the run is the grid's own.
+mkdir -p lanes
+one() { sed -e "s/^tasks = .*/tasks = [\"$3\"]/" -e "s/^seeds = .*/seeds = [$4]/" "$2.toml" > "lanes/$1.toml"; }
+for s in 0 1 2; do
+  one "wH$s" 100k-working Hopper-v4 "$s"; one "wW$s" 100k-working Walker2d-v4 "$s"
+  one "tH$s" td3-fql-starts-hopper-100k Hopper-v4 "$s"; one "tW$s" td3-fql-starts-walker2d-100k Walker2d-v4 "$s"
+done
 lane() { for g in "$@"; do
   while pgrep -f "fql bench learn lanes/$g.toml" > /dev/null; do sleep 20; done
   echo "== lane $g $(date -u)" >> log
