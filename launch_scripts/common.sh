@@ -3,7 +3,11 @@
 # Loopback only unless the caller chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 bin=./target/release
-[ -x "$bin/fql" ] && [ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins
+ensure_built() { [ -x "$bin/fql" ] && [ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins; }
+
+# fql_agent's options that take no value; every other --option takes one (--opt VALUE or --opt=VALUE). The
+# scripts read their own options and the task from anywhere on the line, and pass the rest on in order.
+is_flag() { case "$1" in --move-aside | --follow | --json | --help | -h | --version | -V | --standard-topics) return 0 ;; *) return 1 ;; esac; }
 
 # A signal interrupts `wait`; wait again until the process has really gone, then return its status.
 reap() { while kill -0 "$1" 2>/dev/null; do wait "$1" || true; done; wait "$1"; }

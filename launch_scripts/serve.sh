@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Serves a trained policy: fql_sim in real time and fql_agent serving CHECKPOINT (no noise, no learning).
 #   launch_scripts/serve.sh CHECKPOINT [TASK] [--standard-topics] [--record-sim FILE] [fql_agent options...]
-#   e.g. serve.sh runs/ros-Hopper-v4-s0
+#   e.g. serve.sh runs/ros-Hopper-v4-s0 (the options, TASK among them, may come in any order after CHECKPOINT)
 # CHECKPOINT is a run directory, its checkpoint/, or one step-N/ in it; the task is the checkpoint's own (a
 # TASK given must be it).
 # --standard-topics: the loop runs on standard messages only, as on a robot: the agent builds observations
@@ -14,35 +14,59 @@
 # other is stopped and the script exits non-zero.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ $# -lt 1 ]; then
-  echo "usage: $0 CHECKPOINT [TASK] [fql_agent options...]" >&2
-  exit 2
-fi
-checkpoint="$1"
-shift
 . launch_scripts/common.sh
+usage="usage: $0 CHECKPOINT [TASK] [--standard-topics] [--record-sim FILE] [fql_agent options...]"
+checkpoint=""
+given_task=""
+standard=0
+record=""
+agent_args=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --standard-topics) standard=1 ;;
+    --record-sim=*) record="${1#*=}" ;;
+    --record-sim)
+      [ $# -ge 2 ] || { echo "serve.sh: --record-sim needs a FILE; $usage" >&2; exit 2; }
+      record="$2"
+      shift ;;
+    --env=*) given_task="${1#*=}" ;;
+    --env)
+      [ $# -ge 2 ] || { echo "serve.sh: --env needs a task; $usage" >&2; exit 2; }
+      given_task="$2"
+      shift ;;
+    --*=*) agent_args+=("$1") ;;
+    -*)
+      if is_flag "$1"; then
+        agent_args+=("$1")
+      else
+        [ $# -ge 2 ] || { echo "serve.sh: $1 needs a value; $usage" >&2; exit 2; }
+        agent_args+=("$1" "$2")
+        shift
+      fi ;;
+    *)
+      if [ -z "$checkpoint" ]; then checkpoint="$1"
+      elif [ -z "$given_task" ]; then given_task="$1"
+      else echo "serve.sh: one CHECKPOINT and one TASK at most, not also $1; $usage" >&2; exit 2
+      fi ;;
+  esac
+  shift
+done
+[ -n "$checkpoint" ] || { echo "serve.sh: no checkpoint given; $usage" >&2; exit 2; }
+ensure_built
 task="$("$bin/fql" info "$checkpoint" | awk '$1 == "task" { print $2 }')"
 [ -n "$task" ] || { echo "serve.sh: cannot tell the task of $checkpoint" >&2; exit 1; }
-if [ $# -gt 0 ] && [ "${1#-}" = "$1" ]; then
-  [ "$1" = "$task" ] || { echo "serve.sh: $checkpoint was trained on $task, not $1" >&2; exit 2; }
-  shift
-fi
+[ -z "$given_task" ] || [ "$given_task" = "$task" ] || { echo "serve.sh: $checkpoint was trained on $task, not $given_task" >&2; exit 2; }
 
-agent_args=()
 sim_args=()
-if [ $# -gt 0 ] && [ "$1" = "--standard-topics" ]; then
-  shift
+if [ $standard = 1 ]; then
   commands=/forward_effort_controller/commands
-  agent_args=(--joint-states /joint_states --command-topic "$commands")
+  agent_args+=(--joint-states /joint_states --command-topic "$commands")
   case "$task" in Ant-v4) agent_args+=(--odometry /odom) ;; esac
-  sim_args=(--command-topic "$commands")
+  sim_args+=(--command-topic "$commands")
 fi
-if [ $# -gt 1 ] && [ "$1" = "--record-sim" ]; then
-  sim_args+=(--record "$2")
-  shift 2
-fi
+[ -z "$record" ] || sim_args+=(--record "$record")
 
-"$bin/fql_agent" --env "$task" --mode serve --checkpoint "$checkpoint" "${agent_args[@]}" "$@" &
+"$bin/fql_agent" --env "$task" --mode serve --checkpoint "$checkpoint" "${agent_args[@]}" &
 agent=$!
 "$bin/fql_sim" --env "$task" --mode realtime "${sim_args[@]}" &
 sim=$!

@@ -1,30 +1,56 @@
 #!/usr/bin/env bash
 # Trains FQL online over ROS 2: fql_sim (lockstep) and fql_agent (train) on this host.
-#   launch_scripts/train.sh [TASK] [fql_agent options...]     e.g. train.sh Hopper-v4 --steps 50000 --seed 1
+#   launch_scripts/train.sh TASK [fql_agent options...]     e.g. train.sh Hopper-v4 --steps 50000 --seed 1
+# TASK and the options may come in any order; with --resume DIR the task is the run's own and may be left out.
 # Loopback-only unless ROS_AUTOMATIC_DISCOVERY_RANGE is already set. The run directory is runs/ros-TASK-sSEED
-# (override with --out). A run directory that already holds a checkpoint is resumed from it (its task, seed
-# and config are the run's own; --move-aside starts anew instead, keeping the old run as DIR.old-N). Ctrl-C
-# stops both nodes cleanly; the agent checkpoints on the way out. Exits non-zero if either node dies.
+# (override with --out). A run directory that already holds a checkpoint is resumed from it by the same
+# command: its task, seed and config are the run's own, and --algo, --config, --set given again must equal them
+# (--move-aside starts anew instead, keeping the old run as DIR.old-N). Ctrl-C stops both nodes cleanly; the
+# agent checkpoints on the way out. Exits non-zero if either node dies.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-task="${1:-Hopper-v4}"
-[ $# -gt 0 ] && shift
-seed=0
-out=""
-resume=0
-move_aside=0
-args=("$@")
-for ((i = 0; i < ${#args[@]}; i++)); do
-  case "${args[$i]}" in
-    --seed) seed="${args[$((i + 1))]}" ;;
-    --out) out="${args[$((i + 1))]}" ;;
-    --resume) resume=1 ;;
-    --move-aside) move_aside=1 ;;
-  esac
-done
 . launch_scripts/common.sh
+usage="usage: $0 TASK [fql_agent options...], e.g. $0 Hopper-v4 --steps 50000"
+task=""
+seed=""
+out=""
+resume=""
+move_aside=0
+args=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --*=*)
+      case "$1" in --seed=*) seed="${1#*=}" ;; --out=*) out="${1#*=}" ;; --resume=*) resume="${1#*=}" ;; --env=*) task="${1#*=}"; shift; continue ;; esac
+      args+=("$1") ;;
+    -*)
+      if is_flag "$1"; then
+        [ "$1" = --move-aside ] && move_aside=1
+        args+=("$1")
+      else
+        [ $# -ge 2 ] || { echo "train.sh: $1 needs a value; $usage" >&2; exit 2; }
+        case "$1" in --seed) seed="$2" ;; --out) out="$2" ;; --resume) resume="$2" ;; --env) task="$2"; shift 2; continue ;; esac
+        args+=("$1" "$2")
+        shift
+      fi ;;
+    *)
+      [ -z "$task" ] || { echo "train.sh: two tasks given, $task and $1; $usage" >&2; exit 2; }
+      task="$1" ;;
+  esac
+  shift
+done
+ensure_built
+if [ -n "$resume" ]; then
+  # The simulator steps the run's own task with the run's own seed.
+  own="$("$bin/fql" info "$resume")" || { echo "train.sh: --resume $resume: not a run with a checkpoint" >&2; exit 2; }
+  own_task="$(awk '$1 == "task" { print $2 }' <<< "$own")"
+  [ -z "$task" ] || [ "$task" = "$own_task" ] || { echo "train.sh: $resume is a run on $own_task, not $task" >&2; exit 2; }
+  task="$own_task"
+  seed="${seed:-$(awk '$1 == "seed" { print $2 }' <<< "$own")}"
+fi
+[ -n "$task" ] || { echo "train.sh: no task given; $usage" >&2; exit 2; }
+seed="${seed:-0}"
 
-if [ -z "$out" ] && [ $resume = 0 ]; then
+if [ -z "$out" ] && [ -z "$resume" ]; then
   out="runs/ros-$task-s$seed"
   if [ $move_aside = 0 ] && [ -f "$out/checkpoint/LATEST" ]; then
     echo "train.sh: $out holds a run checkpointed at $(cat "$out/checkpoint/LATEST"): resuming it (--move-aside starts anew)" >&2

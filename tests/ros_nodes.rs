@@ -320,6 +320,108 @@ fn a_restarted_training_agent_resumes_from_its_checkpoint_and_the_waiting_simula
     assert!(stats["steps"].as_u64().unwrap() >= 450, "{stats}");
 }
 
+/// A resumed run keeps its own budget and the command that started it resumes it, through `train.sh` over
+/// DDS: a TD3 run of 400 steps whose newest checkpoint is damaged is refused naming the older generation that
+/// is intact; `train.sh`, its options in another order and the task left to the run, resumes from that one
+/// with the run's own `--algo`/`--set` given again and, with no `--steps`, stops by itself exactly at the
+/// run's 400; a `--set` that differs from the run's own is refused by name and nothing trains.
+#[test]
+fn a_resumed_run_keeps_its_budget_and_the_same_command_resumes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("td3");
+    let run = out.to_str().unwrap();
+    let ns = Netns::new("budget");
+    let settings = ["--algo", "td3", "--set", "td3.learning_starts=200", "--set", "common.eval_every=1000000", "--set", "common.eval_episodes=1"];
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--seed", "1"]));
+    let first = Child::spawn(ns.command(bin("fql_agent")).args(["--json", "--env", "Hopper-v4", "--seed", "1", "--steps", "400", "--checkpoint-every", "100", "--out", run]).args(settings)).wait(120);
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    drop(sim.interrupt(10));
+    let latest = out.join("checkpoint/step-0000000400/model.safetensors");
+    let bytes = std::fs::read(&latest).unwrap();
+    std::fs::write(&latest, &bytes[..bytes.len() / 2]).unwrap();
+
+    let script = common::repo().join("launch_scripts/train.sh");
+    let o = ns.command(&script).args(["--resume", run, "--json"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("the older generation step-0000000300 (step 300) is intact") && err.contains("--from-generation step-0000000300"), "{err}");
+
+    // The task comes from the run, the options in any order, the run's own settings given again.
+    let o = Child::spawn(ns.command(&script).args(["--json", "--from-generation", "step-0000000300"]).args(settings).args(["--resume", run])).wait(120);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let agent = String::from_utf8_lossy(&o.stdout).lines().find(|l| l.contains("\"transitions\"")).map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).unwrap_or_else(|| panic!("{err}"));
+    assert_eq!(agent["transitions"], 100, "{agent}");
+    assert_eq!(std::fs::read_to_string(out.join("checkpoint/LATEST")).unwrap().trim(), "step-0000000400");
+    assert!(out.join("checkpoint/abandoned-step-0000000400").is_dir());
+    assert!(err.contains("from the older generation step-0000000300 (step 300)"), "{err}");
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["steps"], 400, "{info}");
+
+    let o = ns.command(&script).args(["Hopper-v4", "--resume", run, "--algo", "td3", "--set", "td3.learning_starts=300"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("td3.learning_starts 200 -> 300") && err.contains("keeps what it was made with"), "{err}");
+    assert_eq!(std::fs::read_to_string(out.join("checkpoint/LATEST")).unwrap().trim(), "step-0000000400");
+    // A missing task is named as such, not taken for a flag's missing value.
+    let o = std::process::Command::new(&script).args(["--steps", "100"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("no task given"), "{err}");
+}
+
+/// On a stack's topics with one command per state (`--control-rate 0`) and no `--state-timeout`, a stack
+/// slower than the task's control rate (10 Hz here, Hopper-v4's is 125 Hz) gets exactly one command per
+/// state, none before its first, and the safe command only once, after its states stop (it used to get the
+/// zero command 24 ms after every state: "go to zero" on a position controller).
+#[test]
+fn a_policy_server_commands_only_what_it_was_asked() {
+    use fql::msgs::{DiagnosticArray, Float64MultiArray, JointState};
+    if !enter_netns("a_policy_server_commands_only_what_it_was_asked") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let mut agent = Child::spawn(std::process::Command::new(bin("fql_agent")).args(["--json", "--mode", "serve", "--checkpoint"]).arg(&run)
+        .args(["--joint-states", "/robot/joint_states", "--control-rate", "0", "--command-topic", "/robot/commands"]));
+    let context = dds::context().unwrap();
+    let mut node = dds::node(&context, "", "robot_stack", ros2_client::NodeOptions::new()).unwrap();
+    let joints_pub = dds::publisher::<JointState>(&mut node, "/robot/joint_states").unwrap();
+    let commands = dds::subscription::<Float64MultiArray>(&mut node, "/robot/commands").unwrap();
+    let actions = dds::subscription::<Action>(&mut node, "/fql/action").unwrap();
+    let diagnostics = dds::subscription::<DiagnosticArray>(&mut node, "/diagnostics").unwrap();
+    wait_for(&diagnostics, 30, |d| d.status.iter().any(|s| s.hardware_id == "/fql_agent"));
+    // Everything from before the first state is recorded: nothing may come.
+    std::thread::sleep(Duration::from_millis(1500));
+    let drain = |sub: &ros2_client::Subscription<Float64MultiArray>| -> Vec<Vec<f64>> {
+        std::iter::from_fn(|| sub.take().unwrap().map(|(m, _)| m.data)).collect()
+    };
+    assert!(drain(&commands).is_empty(), "a command before any state");
+
+    let names: Vec<String> = ["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"].map(String::from).to_vec();
+    let mut got = Vec::new();
+    let mut answers = Vec::new();
+    for i in 0..10 {
+        let q = 0.02 * i as f64;
+        joints_pub.publish(JointState { name: names.clone(), position: vec![0.0, 1.25, q, -q, q, -q], velocity: vec![0.1; 6], ..Default::default() }).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        got.extend(drain(&commands));
+        answers.extend(std::iter::from_fn(|| actions.take().unwrap().map(|(m, _)| m.action)));
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    got.extend(drain(&commands));
+    answers.extend(std::iter::from_fn(|| actions.take().unwrap().map(|(m, _)| m.action)));
+    let zero = vec![0.0; 3];
+    // One answer per state, each the policy's (what /fql/action carried), then the safe command once.
+    assert_eq!(got.len(), 11, "{got:?}");
+    assert_eq!(&got[10], &zero, "{got:?}");
+    assert!(got[..10].iter().all(|c| *c != zero), "{got:?}");
+    assert_eq!(&got[..10], &answers[..10], "the commands are the answers");
+    drop((joints_pub, commands, actions, diagnostics));
+    let out = agent.interrupt(10);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stats = stats_json(&out);
+    assert_eq!((stats["robot"]["commands"].as_u64(), stats["robot"]["stale_stops"].as_u64(), stats["robot"]["safe_commands"].as_u64()), (Some(10), Some(1), Some(1)), "{stats}");
+}
+
 #[test]
 fn a_simulator_killed_mid_episode_and_restarted_costs_one_transition() {
     let dir = tempfile::tempdir().unwrap();
@@ -600,7 +702,11 @@ fn bad_joint_states_and_commands_are_refused_and_counted() {
     // Hopper's root is joints: odometry is not subscribed to, so the bad one is not even seen.
     assert_eq!((stats["robot"]["states_refused"].as_u64(), stats["robot"]["commands"].as_u64(), stats["robot"]["joint_states"].as_u64()), (Some(4), Some(1), Some(5)), "{stats}");
     let log = String::from_utf8_lossy(&out.stderr);
-    assert!(log.contains("refused a joint state: the joint state has 6 names but 5 positions"), "{log}");
+    // Each kind of fault is logged once, a later one of another kind too (not only the first of all).
+    for fault in ["the joint state has 6 names but 5 positions", "lacks joint \"rootx\"", "has velocity NaN", "carries no velocities"] {
+        assert_eq!(log.matches(fault).count(), 1, "{fault}: {log}");
+    }
+    assert!(log.contains("refused a message on /robot/joint_states: "), "{log}");
     let out = sim.interrupt(10);
     let stats = stats_json(&out);
     assert_eq!((stats["steps"].as_u64(), stats["refused"].as_u64(), stats["clipped"].as_u64()), (Some(1), Some(3), Some(1)), "{stats}");
@@ -615,7 +721,9 @@ fn the_serve_script_runs_a_floating_base_on_standard_topics() {
     let run = dir.path().join("ant");
     common::run_ok(common::fql().args(["train", "--env", "Ant-v4", "--steps", "300", "--out"]).arg(&run).args(TRAIN_ARGS));
     let ns = Netns::new("serve-std");
-    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg("--standard-topics"));
+    // The script's options in either order: --record-sim before --standard-topics.
+    let recording = dir.path().join("ant.mcap");
+    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg("--record-sim").arg(&recording).arg("--standard-topics"));
     std::thread::sleep(Duration::from_secs(5));
     assert!(launched.is_running());
     let pid = launched.0.as_ref().unwrap().id() as i32;
@@ -628,10 +736,11 @@ fn the_serve_script_runs_a_floating_base_on_standard_topics() {
     // Ant runs at 20 Hz: about 5 s of states and commands, none refused.
     let (states, odometry, commands) = (number_before(agent, " joint states"), number_before(agent, " odometry"), number_before(agent, " commands"));
     assert!(states > 60 && odometry > 60 && commands > 60, "{agent}");
-    assert!(agent.contains("(0 refused)"), "{agent}");
+    assert!(agent.contains("odometry messages received, 0 of them refused"), "{agent}");
     let sim = out.lines().find(|l| l.starts_with("fql_sim: ")).unwrap_or_else(|| panic!("{out}"));
     let (steps, timeouts) = (number_before(sim, " steps in "), number_before(sim, " steps with the zero action"));
     assert!(steps > 60 && timeouts * 3 < steps, "{sim}");
+    assert!(recording.metadata().is_ok_and(|m| m.len() > 0), "the simulator recorded nothing");
     assert!(sim.contains("0 refused"), "{sim}");
     let log = String::from_utf8_lossy(&o.stderr);
     assert!(!log.contains(" ERROR "), "{log}");
@@ -655,6 +764,9 @@ fn robot_topic_options_that_cannot_work_are_refused() {
     refused(&["--mode", "train", "--safe-command", "hold"], "--safe-command");
     refused(&["--mode", "serve", "--checkpoint", ck, "--control-rate", "50"], "go with --joint-states");
     refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--control-rate=-1"], "--control-rate");
+    // A negative number is a value to refuse by range, not an unknown flag.
+    refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--control-rate", "-5"], "--control-rate is commands per second (0: one per joint state), not -5");
+    refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--state-timeout", "-1"], "--state-timeout is a positive number of seconds, not -1");
     refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--state-timeout", "0"], "--state-timeout");
     refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--odometry", "/odom"], "takes no --odometry");
     refused(&["--mode", "serve", "--env", "Ant-v4", "--checkpoint", ck, "--joint-states", "/js"], "needs --odometry");

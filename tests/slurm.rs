@@ -179,7 +179,8 @@ fn a_requeued_task_resumes_and_ends_bit_identical_to_an_uninterrupted_run() {
     let refused = cluster.fql().args(["bench", "learn"]).arg(&grid).args(["--slurm", "--partition", "nosuch"]).output().unwrap();
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(!refused.status.success() && err.contains("sbatch refused the grid's 1 runs") && err.contains("partition"), "{err}");
-    assert!(!out.join("slurm/submissions.jsonl").exists());
+    // Nothing recorded: no batch script, no grid copy, no slurm directory (this was the first submission).
+    assert!(!out.join("slurm").exists(), "{:?}", std::fs::read_dir(out.join("slurm")).map(|d| d.filter_map(|e| e.ok()).map(|e| e.file_name()).collect::<Vec<_>>()));
 
     let printed = ok(cluster.fql().args(["bench", "learn"]).arg(&grid).arg("--slurm").output().unwrap());
     let job = printed.split("submitted job ").nth(1).unwrap().split(':').next().unwrap().trim().to_string();

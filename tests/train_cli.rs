@@ -166,10 +166,12 @@ fn bad_configs_are_refused_naming_the_key() {
         // A setting the chosen learner would not read is refused, naming the one it reads.
         (&["--algo", "td3", "--set", "common.learning_starts=10"][..], "td3.learning_starts"),
         (&["--set", "sac.tau=0.1"][..], "sac learner"),
+        // A value of the wrong type is the override's fault, not the shipped file's.
+        (&["--set", "common.batch_size=-1"][..], "--set common.batch_size=-1: "),
     ] {
         let o = train(extra);
         assert!(!o.status.success(), "accepted {extra:?}");
-        assert!(stderr(&o).contains(needle), "{extra:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(needle) && !stderr(&o).contains("shipped for"), "{extra:?}: {}", stderr(&o));
     }
     let missing = train(&["--config", dir.path().join("absent.toml").to_str().unwrap()]);
     assert!(!missing.status.success());
@@ -269,6 +271,41 @@ fn a_run_stopped_by_sigterm_checkpoints_where_it_stands_and_resumes_bit_identica
     for f in ["checkpoint/step-0000000500/model.safetensors", "checkpoint/step-0000000500/replay_buffer.bin", "evaluations.jsonl", "episodes.jsonl"] {
         assert!(read(&whole, f) == read(&stopped, f), "{f} differs after SIGTERM at {at} and a resume");
     }
+}
+
+/// A damaged newest checkpoint is never passed over silently: resuming is refused naming the older
+/// generation that is intact and how to use it, and `--from-generation` resumes from it to the very networks
+/// and logs of the run as it was (the newer one kept aside). The command that made the run, given again,
+/// resumes it; a setting that differs is refused by name.
+#[test]
+fn a_damaged_newest_checkpoint_names_the_intact_older_one_which_resumes_to_the_same_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let r = run.to_str().unwrap();
+    let settings = ["--set", "common.learning_starts=150", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1", "--set", "fql.hidden=64", "--set", "fql.cvae_hidden=64"];
+    let o = common::fql().args(["train", "--env", "Hopper-v4", "--seed", "3", "--steps", "400", "--checkpoint-every", "100", "--out", r]).args(settings).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let newest = run.join("checkpoint/step-0000000400");
+    let read = |f: &str| std::fs::read(run.join(f)).unwrap();
+    let (weights, buffer, evaluations, episodes) = (read("checkpoint/step-0000000400/model.safetensors"), read("checkpoint/step-0000000400/replay_buffer.bin"), read("evaluations.jsonl"), read("episodes.jsonl"));
+    std::fs::write(newest.join("replay_buffer.bin"), &buffer[..buffer.len() / 3]).unwrap();
+    for args in [&["train", "--resume", r, "--steps", "500"][..], &["eval", "--checkpoint", r][..]] {
+        let o = fql(args);
+        let e = stderr(&o);
+        assert!(!o.status.success() && e.contains("replay_buffer.bin") && e.contains("the older generation step-0000000300 (step 300) is intact")
+            && e.contains("--from-generation step-0000000300") && e.contains("--checkpoint "), "{args:?}: {e}");
+    }
+    let o = fql(&["train", "--resume", r, "--from-generation", "step-9"]);
+    assert!(!o.status.success() && stderr(&o).contains("no such generation (it has step-0000000400, step-0000000300)"), "{}", stderr(&o));
+    let o = common::fql().args(["train", "--resume", r, "--env", "Hopper-v4", "--set", "fql.hidden=32"]).output().unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("fql.hidden 64 -> 32"), "{}", stderr(&o));
+    // The same settings again, and the older generation: the run ends as it was.
+    let o = common::fql().args(["train", "--resume", r, "--from-generation", "step-0000000300", "--env", "Hopper-v4", "--algo", "fql", "--seed", "3"]).args(settings).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("from the older generation step-0000000300 (step 300), newer ones set aside as abandoned-step-0000000400"), "{}", stderr(&o));
+    assert!(read("checkpoint/step-0000000400/model.safetensors") == weights && read("checkpoint/step-0000000400/replay_buffer.bin") == buffer);
+    assert!(read("evaluations.jsonl") == evaluations && read("episodes.jsonl") == episodes);
+    assert!(run.join("checkpoint/abandoned-step-0000000400/replay_buffer.bin").is_file());
 }
 
 /// `fql bench learn`: a grid of two algorithms × two seeds, one already under way; the grid resumes that one,

@@ -13,6 +13,8 @@ pub enum ConfigError {
     Parse { origin: String, message: String },
     #[error("config key `{key}`: {message}")]
     Invalid { key: String, message: String },
+    #[error("--set {setting}: {message}")]
+    Override { setting: String, message: String },
     #[error("override {0:?} is not of the form section.key=value")]
     BadOverride(String),
     #[error("--set {key}: {why}")]
@@ -338,14 +340,18 @@ impl Config {
         Config::parse(default_text(task), &format!("shipped for {task}"), overrides)
     }
 
-    /// Parses TOML text, applies `section.key=value` overrides, and checks every value.
+    /// Parses TOML text, applies `section.key=value` overrides, and checks every value. A value of the wrong
+    /// type is blamed on where it came from: the file, or the override that set it.
     pub fn parse(text: &str, origin: &str, overrides: &[String]) -> Result<Config, ConfigError> {
-        let parse_err = |e: toml::de::Error| ConfigError::Parse { origin: origin.to_string(), message: e.to_string() };
+        let parse_err = |e: toml::de::Error| ConfigError::Parse { origin: origin.to_string(), message: e.to_string().trim().to_string() };
         let mut table: toml::Table = text.parse().map_err(parse_err)?;
+        let typed = |t: &toml::Table| toml::Value::Table(t.clone()).try_into::<Config>();
+        typed(&table).map_err(parse_err)?;
         for o in overrides {
             apply_override(&mut table, o)?;
+            typed(&table).map_err(|e| ConfigError::Override { setting: o.trim().to_string(), message: e.to_string().trim().to_string() })?;
         }
-        let config: Config = toml::Value::Table(table).try_into().map_err(parse_err)?;
+        let config: Config = typed(&table).map_err(parse_err)?;
         config.validate()?;
         Ok(config)
     }
@@ -559,6 +565,11 @@ mod tests {
         assert!(error_of(&missing, &[]).contains("beta"));
         assert!(error_of("task = [", &[]).contains("config t"));
         assert!(error_of(&hopper.replace("\"Hopper-v4\"", "\"\""), &[]).contains("task"));
+        // A value of the wrong type is the override's fault, not the shipped file's.
+        let e = Config::for_task_with(TaskId::Hopper, &["fql.beta=2".into(), "common.batch_size=-1".into()]).unwrap_err().to_string();
+        assert!(e.starts_with("--set common.batch_size=-1: ") && !e.contains("shipped"), "{e}");
+        let e = Config::for_task_with(TaskId::Hopper, &["fql.candidates=\"many\"".into()]).unwrap_err().to_string();
+        assert!(e.starts_with("--set fql.candidates=\"many\": "), "{e}");
     }
 
     #[test]

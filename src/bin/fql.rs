@@ -40,11 +40,11 @@ enum Command {
         #[arg(long, required_unless_present = "resume")]
         env: Option<String>,
         /// The run's seed (default 0; with --resume: the run's own, and only it is accepted).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         seed: Option<u64>,
         /// Environment steps in all, or gradient steps with --offline (default 100000; with --resume: the run's
         /// own length, or a new one not below its latest checkpoint).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         steps: Option<u64>,
         /// The run directory to create; one that already holds a run is refused (see --move-aside, --resume).
         #[arg(long, value_name = "DIR", required_unless_present = "resume", conflicts_with = "resume")]
@@ -53,15 +53,22 @@ enum Command {
         #[arg(long, requires = "out")]
         move_aside: bool,
         /// Continue the run in DIR from its latest checkpoint, exactly as if it had never stopped (its task,
-        /// algorithm, seed and config are the run's own; --steps, --threads and --checkpoint-every may change).
-        #[arg(long, value_name = "DIR", conflicts_with_all = ["env", "config", "overrides", "algo"])]
+        /// algorithm, seed and config are the run's own: --env, --algo, --seed, --config and --set given again
+        /// must equal them; --steps, --threads and --checkpoint-every may change).
+        #[arg(long, value_name = "DIR")]
         resume: Option<PathBuf>,
+        /// With --resume: continue from this older generation of the run's checkpoint (step-N, as the refusal
+        /// of a damaged newest one names it) instead of the newest; newer ones are kept aside as
+        /// abandoned-step-N, and what the run logged after step N is dropped.
+        #[arg(long, value_name = "step-N", requires = "resume")]
+        from_generation: Option<String>,
         /// Checkpoint every N steps besides every evaluation (default: at evaluations only; with --resume: the
         /// run's own).
-        #[arg(long, value_name = "N")]
+        #[arg(long, allow_negative_numbers = true, value_name = "N")]
         checkpoint_every: Option<u64>,
-        #[arg(long, value_enum, default_value_t = fql::agent::Algo::Fql)]
-        algo: fql::agent::Algo,
+        /// The learner (default fql).
+        #[arg(long, value_enum)]
+        algo: Option<fql::agent::Algo>,
         /// A config file (default: the shipped config/<task>.toml).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -71,7 +78,7 @@ enum Command {
         overrides: Vec<String>,
         /// Threads for the matrix multiplies (default 1; with --resume: the run's own). Products split into
         /// blocks of whole rows or columns, so the arithmetic, and the run, is the same for every count.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         threads: Option<usize>,
         /// Telemetry to Rerun: save=PATH.rrd (a file), or connect[=HOST:PORT] (a running viewer, default
         /// 127.0.0.1:9876). A viewer that is absent or goes away never stops or slows training.
@@ -97,9 +104,9 @@ enum Command {
         /// The task (default: the checkpoint's own; another one is refused). Required with --random.
         #[arg(long, required_if_eq("random", "true"))]
         env: Option<String>,
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 10)]
         episodes: usize,
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 1)]
         threads: usize,
         /// Kept for scripts: evaluation always acts as `fql_agent --mode serve` does (the policy's sampling
         /// seeded from each observation), which is also how training evaluates, so the return is both the one
@@ -134,7 +141,7 @@ enum Command {
         #[arg(long)]
         mechanism: bool,
         /// With --mechanism: every N steps instead (a multiple of 1 000, the loss window).
-        #[arg(long, value_name = "N", requires = "mechanism")]
+        #[arg(long, allow_negative_numbers = true, value_name = "N", requires = "mechanism")]
         mechanism_every: Option<u64>,
     },
     /// A run's logs in the Rerun viewer, as its live telemetry would have shown them on the `step` timeline:
@@ -151,9 +158,9 @@ enum Command {
     Rollout {
         #[arg(long, default_value = "Hopper-v4")]
         env: String,
-        #[arg(long, default_value_t = 3)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 3)]
         episodes: usize,
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 0)]
         seed: u64,
     },
     /// rosbag2 bag directories, as `--record DIR` writes them.
@@ -186,7 +193,7 @@ enum Bench {
         /// Tasks to measure (default: all five).
         #[arg(long = "env")]
         envs: Vec<String>,
-        #[arg(long, default_value_t = 20_000)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 20_000)]
         steps: usize,
         /// Python interpreter with gymnasium installed (default: $FQL_PYTHON, else .venv/bin/python).
         #[arg(long)]
@@ -197,12 +204,12 @@ enum Bench {
     Ros {
         #[arg(long, default_value = "Hopper-v4")]
         env: String,
-        #[arg(long, default_value_t = 2000)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 2000)]
         round_trips: usize,
         /// Lockstep run: uniform warm-up steps, then training steps.
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 1000)]
         warmup: u64,
-        #[arg(long, default_value_t = 500)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 500)]
         train: u64,
     },
     /// Environment steps/s one agent collects from 1, 2, 4 lockstep simulators over DDS (warm-up actions).
@@ -213,7 +220,7 @@ enum Bench {
         /// Simulator counts to measure, comma-separated [default: 1,2,4].
         #[arg(long, value_delimiter = ',', default_values_t = [1, 2, 4], hide_default_value = true)]
         sims: Vec<usize>,
-        #[arg(long, default_value_t = 20_000)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 20_000)]
         steps: u64,
     },
     /// Which total-correlation discriminator can tell a run's own latent pairs apart: each shape (the spec's
@@ -226,17 +233,17 @@ enum Bench {
         #[arg(long, value_delimiter = ',', default_value = "0.0003,0.001,0.003")]
         lr: Vec<f64>,
         /// Training batches (one Adam step each).
-        #[arg(long, default_value_t = 2000)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 2000)]
         batches: usize,
         /// Held-out batches it is measured on.
-        #[arg(long, default_value_t = 50)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 50)]
         held_out: usize,
     },
     /// Size, save time and load time of a checkpoint whose replay buffer is full.
     Checkpoint {
         #[arg(long, default_value = "Hopper-v4")]
         env: String,
-        #[arg(long, default_value_t = 1_000_000)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 1_000_000)]
         transitions: usize,
     },
     /// A declared grid of training runs (TOML: tasks, algos, seeds, steps, out, set), one `fql train` per run
@@ -245,7 +252,7 @@ enum Bench {
     Learn {
         grid: PathBuf,
         /// Runs at once (default: the machine's cores).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         jobs: Option<usize>,
         /// Where the grid's runs live (default: the grid's `out`, else ~/.cache/fql/runs/<grid name>).
         #[arg(long, value_name = "DIR")]
@@ -275,7 +282,7 @@ enum Bench {
         #[arg(long)]
         mixed_builds: bool,
         /// With --slurm: compute threads per run, and each task's --cpus-per-task.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 1)]
         threads: usize,
         /// With --slurm: sbatch --partition.
         #[arg(long, requires = "slurm")]
@@ -298,13 +305,13 @@ enum Bench {
         #[arg(long = "sbatch-arg", value_name = "OPTION", requires = "slurm", allow_hyphen_values = true)]
         sbatch_args: Vec<String>,
         /// With --slurm: seconds before the time limit a task is told to checkpoint (--signal=B:TERM@S).
-        #[arg(long, default_value_t = 120, requires = "slurm")]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 120, requires = "slurm")]
         signal_before: u64,
         /// Seconds between looks at the runs while --wait waits.
-        #[arg(long, default_value_t = 30.0, hide = true)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 30.0, hide = true)]
         poll: f64,
         /// The body of one Slurm array task (the batch script calls it): train run INDEX of the grid.
-        #[arg(long, value_name = "INDEX", hide = true)]
+        #[arg(long, allow_negative_numbers = true, value_name = "INDEX", hide = true)]
         slurm_task: Option<usize>,
     },
     /// Seconds to read the transitions of a recording into the replay buffer, for a synthetic recording of
@@ -312,7 +319,7 @@ enum Bench {
     OfflineRead {
         #[arg(long, default_value = "Hopper-v4")]
         env: String,
-        #[arg(long, default_value_t = 1_000_000)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 1_000_000)]
         transitions: usize,
     },
     /// Milliseconds per environment step of learning (act + one training step). FQL (the default) also shows
@@ -321,9 +328,9 @@ enum Bench {
     TrainStep {
         #[arg(long, default_value = "Hopper-v4")]
         env: String,
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 1)]
         threads: usize,
-        #[arg(long, default_value_t = 30)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 30)]
         steps: usize,
         /// fql, td3, sac, ddpg, or all.
         #[arg(long, default_value = "fql")]
@@ -335,9 +342,9 @@ enum Bench {
     /// GFLOP/s of the learners' matrix products per shape, in f32 and bf16 side by side (bf16 with and
     /// without rounding the inputs), and the inner dimension from which bf16 pays.
     Matmul {
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 1)]
         threads: usize,
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, allow_negative_numbers = true, default_value_t = 20)]
         reps: usize,
     },
 }
@@ -390,8 +397,11 @@ fn run(cli: Cli) -> Result<()> {
             tracing::debug!("replayed {steps} steps of {id}");
             Ok(())
         }
-        Command::Train { resume: Some(dir), steps, seed, threads, checkpoint_every, rerun, record, offline, .. } => {
-            let changes = Resume { steps, threads, checkpoint_every, seed, offline };
+        Command::Train { resume: Some(dir), env, steps, seed, threads, checkpoint_every, rerun, record, offline, algo, config, overrides, from_generation, .. } => {
+            let task = env.as_deref().map(str::parse::<TaskId>).transpose()?;
+            let given = fql::train::config_file::GivenAgain { task, algo, file: config.as_deref(), overrides: &overrides, precision: None };
+            fql::train::config_file::check_given_again(&dir, &given)?;
+            let changes = Resume { steps, threads, checkpoint_every, seed, offline, from_generation };
             resume(&dir, &changes, outputs(rerun.as_ref(), record.as_deref(), None)?)
         }
         Command::Train { env, seed, steps, out, move_aside, algo, config, overrides, threads, checkpoint_every, rerun, record, offline, .. } => {
@@ -405,6 +415,7 @@ fn run(cli: Cli) -> Result<()> {
                 fql::train::run_dir::refuse_existing(&out)?;
             }
             let outputs = outputs(rerun.as_ref(), record.as_deref(), Some(id))?;
+            let algo = algo.unwrap_or(fql::agent::Algo::Fql);
             let info = RunInfo { checkpoint_every, offline, ..RunInfo::new(algo, &id.to_string(), seed.unwrap_or(0), steps.unwrap_or(100_000), threads.unwrap_or(1)) };
             train(&info, id, &out, config, &overrides, outputs)
         }
@@ -605,8 +616,7 @@ fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::tr
 const AT_BOUND: f32 = 0.999;
 
 fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, json: bool) -> Result<()> {
-    let loaded = fql::train::checkpoint::load(checkpoint)?;
-    loaded.verify()?;
+    let loaded = fql::train::checkpoint::load_verified(checkpoint)?;
     let id: TaskId = env.unwrap_or(&loaded.manifest.task).parse()?;
     let mut task = GymTask::new(id, TaskOptions::default())?;
     let (mut agent, _, algo) = loaded.agent(task.spec(), None)?;
@@ -684,6 +694,10 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>, evaluations: bool, mechanism:
     anyhow::ensure!(!runs.is_empty(), "no run directories among {paths:?}");
     let summaries = report::summarize(&runs)?;
     let mut table = report::table(&summaries);
+    let comparisons = report::comparison_table(&summaries);
+    if !comparisons.is_empty() {
+        table = format!("{table}\n{comparisons}");
+    }
     let critics = report::critic_table(&runs);
     if !critics.is_empty() {
         table = format!("{table}\n{critics}");

@@ -32,7 +32,7 @@ struct Cli {
     #[arg(long, conflicts_with = "resume")]
     move_aside: bool,
     /// train: the run's seed (default 0; with --resume: the run's own, and only it is accepted).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     seed: Option<u64>,
     #[arg(long)]
     config: Option<PathBuf>,
@@ -47,20 +47,27 @@ struct Cli {
     #[arg(long, default_value = "")]
     namespace: String,
     /// train: stop (with a checkpoint) after this many environment steps.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     steps: Option<u64>,
     /// Threads for the matrix multiplies (default 1; with --resume: the run's own).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     threads: Option<usize>,
     /// train: continue the run in DIR (as --out wrote it) from its latest checkpoint (its task, algorithm,
-    /// seed and config are the run's own; --steps, --threads and --checkpoint-every may change).
-    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "overrides", "algo", "out"])]
+    /// seed and config are the run's own: --env, --algo, --seed, --config, --set and --precision given again
+    /// must equal them, so the command that started a run resumes it; --steps, --threads and
+    /// --checkpoint-every may change).
+    #[arg(long, value_name = "DIR", conflicts_with = "out")]
     resume: Option<PathBuf>,
+    /// train, with --resume: continue from this older generation of the run's checkpoint (step-N, as the
+    /// refusal of a damaged newest one names it); newer ones are kept aside as abandoned-step-N, and what the
+    /// run logged after step N is dropped.
+    #[arg(long, value_name = "step-N", requires = "resume")]
+    from_generation: Option<String>,
     /// Namespaces of the simulators to learn from or serve, e.g. --sims /sim0,/sim1 (default: --namespace).
     #[arg(long, value_delimiter = ',')]
     sims: Vec<String>,
     /// train: checkpoint every N steps besides every evaluation (and on SIGINT/SIGTERM).
-    #[arg(long, value_name = "N")]
+    #[arg(long, allow_negative_numbers = true, value_name = "N")]
     checkpoint_every: Option<u64>,
     /// train: telemetry to Rerun, save=PATH.rrd or connect[=HOST:PORT] (default 127.0.0.1:9876). An absent
     /// or vanished viewer never stops or slows training.
@@ -90,11 +97,13 @@ struct Cli {
     odometry: Option<String>,
     /// With --joint-states: commands per second on a timer, from the newest state (default: the task's
     /// control rate, Hopper-v4 125); 0: one command per joint state received (a lockstep simulator, a test).
-    #[arg(long, value_name = "HZ")]
+    #[arg(long, allow_negative_numbers = true, value_name = "HZ")]
     control_rate: Option<f64>,
     /// With --joint-states: seconds after which the newest state is too old to act on; commanding then stops
-    /// with the safe command (once) until a fresh state comes (default: three control periods).
-    #[arg(long, value_name = "SECONDS")]
+    /// with the safe command (once) until a fresh state comes (default: three control periods; with
+    /// --control-rate 0, three of the intervals the states have been coming at, at least three control
+    /// periods, and 1 s until a second state has come).
+    #[arg(long, allow_negative_numbers = true, value_name = "SECONDS")]
     state_timeout: Option<f64>,
     /// serve: managed starts unconfigured and waits for the lifecycle services (ros2 lifecycle set
     /// /fql_agent configure, then activate); auto configures and activates itself at start.
@@ -148,6 +157,7 @@ fn run(cli: Cli) -> Result<()> {
         steps: cli.steps,
         threads: cli.threads,
         resume: cli.resume,
+        from_generation: cli.from_generation,
         checkpoint_every: cli.checkpoint_every,
         sims: cli.sims,
         rerun: cli.rerun,

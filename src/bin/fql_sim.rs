@@ -12,23 +12,23 @@ struct Cli {
     env: String,
     #[arg(long, value_enum, default_value_t = Mode::Lockstep)]
     mode: Mode,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0)]
     seed: u64,
     /// Realtime steps per second (default: the task's control rate).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     rate: Option<f64>,
     /// Realtime: seconds without an action before the zero action is applied (and said; before the first
     /// action the zero action is applied, quietly until this long after start-up).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.5)]
     action_timeout: f64,
     /// Lockstep: seconds between re-publications of an unanswered observation.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.5)]
     republish: f64,
     /// Namespace of the node and its topics, e.g. /sim0 (default: none, so topics are /fql/...).
     #[arg(long, default_value = "")]
     namespace: String,
     /// Stop after this many environment steps.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     max_steps: Option<u64>,
     /// Record every joint state and observation published and every action received: PATH.mcap (one MCAP
     /// file) or a directory (a rosbag2 bag: metadata.yaml and its MCAP file).

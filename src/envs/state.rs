@@ -27,6 +27,23 @@ pub enum StateError {
     NoBase(String),
 }
 
+impl StateError {
+    /// The kind of fault, one per variant: a node logs each kind the first time it comes, so that a later
+    /// fault of another kind is not hidden behind the first.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            StateError::Unobservable { .. } => "unobservable",
+            StateError::Lengths { .. } => "lengths",
+            StateError::NoVelocities => "no velocities",
+            StateError::MissingJoint(_) => "missing joint",
+            StateError::NonFinite { .. } => "not finite",
+            StateError::BaseNonFinite { .. } => "odometry not finite",
+            StateError::NotUnit(_) => "not a unit quaternion",
+            StateError::NoBase(_) => "no base",
+        }
+    }
+}
+
 /// A floating base's state in odometry's frames: position and orientation (w, x, y, z) of the base body in the
 /// world (odometry's `odom` frame), linear and angular velocity in the base body's own frame.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -65,7 +65,7 @@ impl std::fmt::Display for AgentStats {
             write!(f, ", {} model switches", self.model_switches)?;
         }
         if let Some(r) = &self.robot {
-            write!(f, "; robot: {} joint states, {} odometry ({} refused), {} commands, {} stale stops, {} safe commands",
+            write!(f, "; robot: {} joint states and {} odometry messages received, {} of them refused; {} commands, {} stale stops, {} safe commands",
                 r.joint_states, r.odometry, r.states_refused, r.commands, r.stale_stops, r.safe_commands)?;
         }
         Ok(())
@@ -325,6 +325,8 @@ pub struct AgentOptions {
     pub threads: Option<usize>,
     /// Train: continue the run in this directory from its latest checkpoint.
     pub resume: Option<PathBuf>,
+    /// Train, with `resume`: from this older generation instead.
+    pub from_generation: Option<String>,
     /// Train: checkpoint every this many steps besides every evaluation.
     pub checkpoint_every: Option<u64>,
     /// Namespaces of the simulators to learn from or serve (none: the agent's own namespace).
@@ -399,7 +401,7 @@ impl Diagnosis {
             let st = &robot.input.stats;
             let (refused, stops) = (self.states_refused.since_last(st.states_refused), self.stale_stops.since_last(st.stale_stops));
             r.warn_if(refused > 0, || format!("{refused} state messages refused: {}", robot.input.last_refusal.as_deref().unwrap_or("")));
-            r.warn_if(robot.stale && lifecycle == Some(LifecycleState::Active), || format!("stale state: nothing newer than {:.3} s, commanding stopped (safe command sent)", robot.timeout.as_secs_f64()));
+            r.warn_if(robot.stale && lifecycle == Some(LifecycleState::Active), || format!("stale state: nothing newer than {:.3} s, commanding stopped (safe command sent)", robot.timeout().as_secs_f64()));
             r.warn_if(stops > 0 && !robot.stale, || format!("the state went stale {stops} times (safe command sent each time)"));
             for (key, v) in [("joint_states", st.joint_states), ("odometry", st.odometry), ("states_refused", st.states_refused), ("commands", st.commands),
                              ("stale_stops", st.stale_stops), ("safe_commands", st.safe_commands)] {
@@ -431,6 +433,10 @@ struct RobotLoop {
     period: Duration,
     /// `--control-rate 0`: one command per joint state; the timer only watches for a stale state.
     event_driven: bool,
+    /// Event-driven without `--state-timeout`: the timeout follows the states' own pace.
+    pace: Option<super::robot::Pace>,
+    /// When the newest state was answered (event-driven: acting takes time the stack is not to blame for).
+    answered_at: Option<Instant>,
 }
 
 /// What goes out on the command topic.
@@ -442,8 +448,20 @@ enum RobotOut {
 impl RobotLoop {
     /// The command for the newest state, or the safe command once if it is stale (nothing while waiting for
     /// a first state, or without a model).
+    /// The state timeout now: `--state-timeout`, three control periods, or the states' own pace.
+    fn timeout(&self) -> Duration {
+        self.pace.as_ref().map_or(self.timeout, |p| p.timeout())
+    }
+
+    /// A joint state was taken (event-driven: it sets the pace).
+    fn arrived(&mut self, at: Instant) {
+        if let Some(p) = &mut self.pace {
+            p.arrived(at);
+        }
+    }
+
     fn act(&mut self, core: &mut AgentCore<'_>, commander: &mut Commander, now: Instant) -> Result<Option<RobotOut>> {
-        match self.input.newest(now, self.timeout) {
+        match self.input.newest(now, self.timeout()) {
             Newest::Fresh { observation, received, stamp } => {
                 let Some(d) = core.act_on_state(&observation)? else { return Ok(None) };
                 if self.stale {
@@ -452,6 +470,7 @@ impl RobotLoop {
                 }
                 commander.command(&d.env_action);
                 self.input.stats.commands += 1;
+                self.answered_at = Some(Instant::now());
                 Ok(Some(RobotOut::Command { action: d.env_action, q: d.q.map_or(f64::NAN, f64::from), stamp, received }))
             }
             Newest::Stale(age) => Ok(self.stop_stale(commander, age)),
@@ -459,12 +478,12 @@ impl RobotLoop {
         }
     }
 
-    /// Event-driven: the safe command once if the state has gone stale.
+    /// Event-driven: the safe command once if no state has come for the timeout since the newest was
+    /// answered (its age, less the time its answer took).
     fn check_stale(&mut self, commander: &mut Commander, now: Instant) -> Option<RobotOut> {
-        match self.input.newest(now, self.timeout) {
-            Newest::Stale(age) => self.stop_stale(commander, age),
-            _ => None,
-        }
+        let age = self.input.age(now)?;
+        let since_answer = self.answered_at.map_or(age, |at| age.min(now.saturating_duration_since(at)));
+        (since_answer > self.timeout()).then(|| self.stop_stale(commander, age)).flatten()
     }
 
     fn stop_stale(&mut self, commander: &mut Commander, age: Duration) -> Option<RobotOut> {
@@ -475,7 +494,7 @@ impl RobotLoop {
         let safe = commander.stop()?;
         self.input.stats.stale_stops += 1;
         self.input.stats.safe_commands += 1;
-        tracing::warn!("stale state: nothing new for {:.3} s (timeout {:.3} s); commanding stopped with the safe command", age.as_secs_f64(), self.timeout.as_secs_f64());
+        tracing::warn!("stale state: nothing new for {:.3} s (timeout {:.3} s); commanding stopped with the safe command", age.as_secs_f64(), self.timeout().as_secs_f64());
         Some(RobotOut::Safe(safe))
     }
 }
@@ -543,7 +562,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         // What only training reads is refused, not dropped.
         let given: Vec<&str> = [("--steps", opts.steps.is_some()), ("--resume", opts.resume.is_some()), ("--seed", opts.seed.is_some()),
                                 ("--config", opts.config.is_some()), ("--set", !opts.overrides.is_empty()), ("--checkpoint-every", opts.checkpoint_every.is_some()),
-                                ("--move-aside", opts.move_aside)]
+                                ("--move-aside", opts.move_aside), ("--from-generation", opts.from_generation.is_some())]
             .into_iter().filter(|(_, g)| *g).map(|(n, _)| n).collect();
         anyhow::ensure!(given.is_empty(), "{} configure training: a serving agent acts with its checkpoint as it is", given.join(", "));
     } else {
@@ -569,7 +588,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             }
             None => 3 * period,
         };
-        Some(RobotLoop { input: RobotInput::new(observer), stale: false, timeout, period, event_driven: rate == 0.0 })
+        let pace = (rate == 0.0 && opts.state_timeout.is_none()).then(|| super::robot::Pace::new(timeout));
+        Some(RobotLoop { input: RobotInput::new(observer), stale: false, timeout, period, event_driven: rate == 0.0, pace, answered_at: None })
     } else {
         None
     };
@@ -585,7 +605,12 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             let run = match &opts.resume {
                 // The simulator's side of the episode is not ours to restore: the agent rejoins the stream.
                 Some(dir) => {
-                    let changes = Resume { steps: opts.steps, threads: opts.threads, checkpoint_every: opts.checkpoint_every, seed: opts.seed, offline: None };
+                    // The same command that started the run resumes it: what it gives again must be the run's own.
+                    let given = crate::train::config_file::GivenAgain {
+                        task: Some(opts.task), algo: opts.algo, file: opts.config.as_deref(), overrides: &opts.overrides, precision: opts.precision,
+                    };
+                    crate::train::config_file::check_given_again(dir, &given)?;
+                    let changes = Resume { steps: opts.steps, threads: opts.threads, checkpoint_every: opts.checkpoint_every, seed: opts.seed, offline: None, from_generation: opts.from_generation.clone() };
                     Training::resume(dir, &spec, &mut eval_env, &changes)?.0
                 }
                 None => {
@@ -644,7 +669,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         Declared::fixed("joint_states", P::String(opts.joint_states.clone().unwrap_or_default()), "serve: the sensor_msgs/msg/JointState topic observations are built from (empty: fql_msgs/msg/Observation on /fql/observation)"),
         Declared::fixed("odometry", P::String(opts.odometry.clone().unwrap_or_default()), "serve: the floating base's nav_msgs/msg/Odometry topic (pose in odom, twist in the base frame)"),
         Declared::fixed("control_rate", P::Double(robot.as_ref().map_or(0.0, |r| if r.event_driven { 0.0 } else { 1.0 / r.period.as_secs_f64() })), "serve with joint_states: commands per second on a timer (0: one per joint state)"),
-        Declared::fixed("state_timeout", P::Double(robot.as_ref().map_or(0.0, |r| r.timeout.as_secs_f64())), "serve with joint_states: seconds after which the state is too old to act on (commanding stops with the safe command)"),
+        Declared::fixed("state_timeout", P::Double(robot.as_ref().filter(|r| r.pace.is_none()).map_or(0.0, |r| r.timeout.as_secs_f64())), "serve with joint_states: seconds after which the state is too old to act on (commanding stops with the safe command); 0 with control_rate 0 and none given: three of the intervals the states come at"),
         Declared::fixed("lifecycle", P::String(format!("{:?}", opts.lifecycle).to_lowercase()), "auto: configures and activates itself; managed: starts unconfigured, driven by the lifecycle services"),
         Declared::fixed("safe_command", P::String(format!("{:?}", opts.safe_command.unwrap_or(super::robot::SafeCommand::Zero)).to_lowercase()), "what deactivation and a stale state send on the command topic: zero (zero effort) or hold (the last command)"),
     ];
@@ -711,7 +736,11 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     }
     if let (Some(t), Some(r)) = (&opts.joint_states, &robot) {
         let pace = if r.event_driven { "one command per joint state".to_string() } else { format!("commands at {:.1} Hz", 1.0 / r.period.as_secs_f64()) };
-        tracing::info!("observations from {t}{}; {pace}; states older than {:.3} s are not acted on", opts.odometry.as_ref().map(|o| format!(" and {o}")).unwrap_or_default(), r.timeout.as_secs_f64());
+        let stale = match &r.pace {
+            Some(_) => format!("a state is stale after three of the intervals the states come at (at least {:.3} s; {:.3} s until the pace is known)", r.timeout.as_secs_f64(), super::robot::Pace::FIRST.max(r.timeout).as_secs_f64()),
+            None => format!("states older than {:.3} s are not acted on", r.timeout.as_secs_f64()),
+        };
+        tracing::info!("observations from {t}{}; {pace}; {stale}", opts.odometry.as_ref().map(|o| format!(" and {o}")).unwrap_or_default());
     }
     if opts.lifecycle == LifecycleMode::Managed {
         tracing::info!("unconfigured: configure loads {}, activate starts commanding", opts.checkpoint.as_ref().map_or(String::new(), |p| p.display().to_string()));
@@ -743,6 +772,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let out = Outputs { command: command_pub.as_ref(), command_topic: &command_topic, action: &action_pubs[0], action_topic: &sims[0].action };
     let mut stop = std::pin::pin!(stop);
     let mut decode_errors = 0u64;
+    let mut refusals = super::robot::Refusals::new(Duration::from_secs(10));
     let mut last_status = Instant::now();
     let mut status_every = tokio::time::interval(Duration::from_secs(1));
     let mut diagnostics_every = tokio::time::interval(super::diagnostics::PERIOD);
@@ -759,12 +789,15 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         stale_stops: Default::default(),
     };
     let run_dir = run_dir_of(&opts);
-    let mut progress = crate::train::progress::Reporter::new(opts.steps);
+    // The run's own length: `--steps` for a new run, the resumed run's (or a longer one `--steps` gave), none
+    // for a run without one (it trains until stopped).
+    let budget = core.training().map(|r| r.trainer.info.steps).filter(|&n| n > 0);
+    let mut progress = crate::train::progress::Reporter::new(budget);
     if !serving {
         progress = progress.with_file(run_dir.join(crate::train::progress::PROGRESS_FILE));
     }
     let outcome: Result<()> = loop {
-        let done = opts.steps.is_some_and(|n| core.training().is_some_and(|r| r.trainer.agent.env_steps >= n));
+        let done = budget.is_some_and(|n| core.training().is_some_and(|r| r.trainer.agent.env_steps >= n));
         if done {
             break Ok(());
         }
@@ -853,8 +886,14 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 (Some(Ok((js, _))), Some(r)) => {
                     let now = Instant::now();
                     recorder.write(opts.joint_states.as_deref().unwrap_or_default(), &js, js.header.stamp);
-                    match r.input.on_joint_state(&js, now) {
-                        Err(e) => warn_once(&mut core.warned, "joint_state", format_args!("refused a joint state: {e}")),
+                    let taken = r.input.on_joint_state(&js, now);
+                    if taken.is_ok() {
+                        r.arrived(now);
+                    }
+                    match taken {
+                        Err(e) => if let Some(line) = refusals.note(opts.joint_states.as_deref().unwrap_or_default(), &e) {
+                            tracing::warn!("{line}");
+                        },
                         Ok(()) if r.event_driven && active => {
                             if let Some(o) = tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(&mut core, &mut commander, now)))? {
                                 out.send(&o, &mut recorder, &mut diagnosis.latencies);
@@ -873,7 +912,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 (Some(Ok((odom, _))), Some(r)) => {
                     recorder.write(opts.odometry.as_deref().unwrap_or_default(), &odom, odom.header.stamp);
                     if let Err(e) = r.input.on_odometry(&odom, Instant::now()) {
-                        warn_once(&mut core.warned, "odometry", format_args!("refused odometry: {e}"));
+                        if let Some(line) = refusals.note(opts.odometry.as_deref().unwrap_or_default(), &e) {
+                            tracing::warn!("{line}");
+                        }
                     }
                 }
                 (Some(Err(e)), _) => {
@@ -960,6 +1001,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 services.answer_change(id, outcome == Outcome::Success);
             },
             _ = diagnostics_every.tick() => {
+                if let Some(line) = refusals.summary(Instant::now()) {
+                    tracing::warn!("{line}");
+                }
                 let report = diagnosis.report(&core, opts.mode, robot.as_ref(), serving.then(|| lifecycle.state()));
                 recorder.write(super::diagnostics::TOPIC, &report, report.header.stamp);
                 let _ = diagnostics_pub.publish(report);

@@ -35,7 +35,8 @@ impl ModelRules {
     /// fit the task, the sizes or the algorithm being served.
     pub fn load(&self, path: &Path) -> Result<Model> {
         let generation = checkpoint::resolve(path)?;
-        let (agent, _, algo) = crate::train::checkpoint::restore_agent_in(&generation, &self.spec, self.precision)?;
+        let loaded = checkpoint::load(&generation).map_err(|e| checkpoint::explain_damage(&generation, e))?;
+        let (agent, _, algo) = loaded.agent(&self.spec, self.precision)?;
         if let Some(serving) = self.algo {
             anyhow::ensure!(algo == serving, "{} holds a {algo} model; this node serves {serving}", generation.display());
         }

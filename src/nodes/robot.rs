@@ -83,24 +83,104 @@ impl RobotInput {
         Ok(())
     }
 
+    /// How long ago the older part of the newest complete state (joints, and the base if floating) arrived;
+    /// none until a complete state has.
+    pub fn age(&self, now: Instant) -> Option<Duration> {
+        let (_, received, _) = self.joints.as_ref()?;
+        let oldest = match (&self.base, self.observer.floating_base()) {
+            (_, false) => *received,
+            (None, true) => return None,
+            (Some((_, at)), true) => (*at).min(*received),
+        };
+        Some(now.saturating_duration_since(oldest))
+    }
+
     /// The observation of the newest state if every part of it is younger than `timeout`.
     pub fn newest(&self, now: Instant, timeout: Duration) -> Newest {
-        let Some((joints, received, stamp)) = &self.joints else { return Newest::Waiting };
-        let base = match (&self.base, self.observer.floating_base()) {
-            (_, false) => None,
-            (None, true) => return Newest::Waiting,
-            (Some((b, at)), true) => Some((b, *at)),
-        };
-        let oldest = base.map_or(*received, |(_, at)| at.min(*received));
-        let age = now.saturating_duration_since(oldest);
+        let Some(age) = self.age(now) else { return Newest::Waiting };
         if age > timeout {
             return Newest::Stale(age);
         }
-        match self.observer.observe(joints, base.map(|(b, _)| b)) {
+        let Some((joints, received, stamp)) = &self.joints else { return Newest::Waiting };
+        let base = self.base.as_ref().filter(|_| self.observer.floating_base()).map(|(b, _)| b);
+        match self.observer.observe(joints, base) {
             Ok(observation) => Newest::Fresh { observation, received: *received, stamp: *stamp },
             // Both parts were checked when they came: nothing is left to fail.
             Err(_) => Newest::Waiting,
         }
+    }
+}
+
+/// Commanding once per state (`--control-rate 0`) without a `--state-timeout`: the stack sets the pace, so
+/// a state is stale only when no new one has come for three of the intervals the states have been coming at
+/// (the longest of the last few), never sooner than `floor`; before a second state has shown the pace, after
+/// [`Pace::FIRST`]. (Three of the task's control periods would call every state of a slower stack stale and
+/// send the safe command between any two of them.)
+pub struct Pace {
+    floor: Duration,
+    last: Option<Instant>,
+    recent: std::collections::VecDeque<Duration>,
+}
+
+impl Pace {
+    pub const FIRST: Duration = Duration::from_secs(1);
+    const KEPT: usize = 8;
+
+    pub fn new(floor: Duration) -> Pace {
+        Pace { floor, last: None, recent: Default::default() }
+    }
+
+    /// A state was taken at `at`.
+    pub fn arrived(&mut self, at: Instant) {
+        if let Some(last) = self.last.replace(at) {
+            if self.recent.len() == Self::KEPT {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(at.saturating_duration_since(last));
+        }
+    }
+
+    /// The state timeout the pace gives now.
+    pub fn timeout(&self) -> Duration {
+        match self.recent.iter().max() {
+            None => Self::FIRST.max(self.floor),
+            Some(&longest) => (3 * longest).max(self.floor),
+        }
+    }
+}
+
+/// How refused state messages reach the log: each kind of fault (a length mismatch, a missing joint, NaN, …)
+/// is logged in full the first time it comes, whatever came before it, and then only counted; every
+/// `every`, a line counts what was refused since the last one, by kind.
+pub struct Refusals {
+    every: Duration,
+    logged: std::collections::BTreeSet<&'static str>,
+    since: std::collections::BTreeMap<&'static str, u64>,
+    last_summary: Option<Instant>,
+}
+
+impl Refusals {
+    pub fn new(every: Duration) -> Refusals {
+        Refusals { every, logged: Default::default(), since: Default::default(), last_summary: None }
+    }
+
+    /// A refused message of `topic`: the line to log if its kind is new.
+    pub fn note(&mut self, topic: &str, e: &StateError) -> Option<String> {
+        *self.since.entry(e.kind()).or_default() += 1;
+        self.logged.insert(e.kind()).then(|| format!("refused a message on {topic}: {e} (further ones of this kind are counted, not logged)"))
+    }
+
+    /// The count line, when one is due and something was refused since the last.
+    pub fn summary(&mut self, now: Instant) -> Option<String> {
+        let start = *self.last_summary.get_or_insert(now);
+        if self.since.is_empty() || now.duration_since(start) < self.every {
+            return None;
+        }
+        let total: u64 = self.since.values().sum();
+        let kinds: Vec<String> = self.since.iter().map(|(k, n)| format!("{n} {k}")).collect();
+        self.since.clear();
+        self.last_summary = Some(now);
+        Some(format!("{total} state messages refused in the last {:.0} s ({})", now.duration_since(start).as_secs_f64(), kinds.join(", ")))
     }
 }
 
@@ -217,6 +297,49 @@ mod tests {
         // The good state from before is still the newest, until it is too old.
         let later = t0 + Duration::from_millis(100);
         assert!(matches!(robot.newest(later, Duration::from_millis(50)), Newest::Stale(age) if age >= Duration::from_millis(100)));
+    }
+
+    #[test]
+    fn a_stacks_own_pace_sets_when_its_state_is_stale() {
+        let floor = Duration::from_millis(24);
+        let mut p = Pace::new(floor);
+        let t0 = Instant::now();
+        assert_eq!(p.timeout(), Pace::FIRST, "before the pace is known");
+        p.arrived(t0);
+        assert_eq!(p.timeout(), Pace::FIRST);
+        // A 10 Hz stack: three of its intervals, not three of Hopper's 8 ms control periods.
+        p.arrived(t0 + Duration::from_millis(100));
+        assert_eq!(p.timeout(), Duration::from_millis(300));
+        // A fast stack is held to the floor.
+        let mut q = Pace::new(floor);
+        for i in 0..20 {
+            q.arrived(t0 + Duration::from_millis(i));
+        }
+        assert_eq!(q.timeout(), floor);
+        // The longest of the recent intervals counts, and old ones are forgotten.
+        q.arrived(t0 + Duration::from_millis(119));
+        assert_eq!(q.timeout(), Duration::from_millis(300));
+        for i in 1..=8 {
+            q.arrived(t0 + Duration::from_millis(119 + 2 * i));
+        }
+        assert_eq!(q.timeout(), floor);
+    }
+
+    #[test]
+    fn each_kind_of_refusal_is_logged_once_and_all_are_counted() {
+        let mut r = Refusals::new(Duration::from_secs(10));
+        let t0 = Instant::now();
+        let nan = StateError::NonFinite { joint: "thigh_joint".into(), what: "velocity", value: f64::NAN };
+        assert!(r.note("/joint_states", &nan).unwrap().contains("thigh_joint"));
+        assert_eq!(r.note("/joint_states", &nan), None, "the same kind again is counted only");
+        assert_eq!(r.summary(t0), None, "the first summary is due a period on");
+        // A later fault of another kind is logged although one was logged before.
+        let missing = StateError::MissingJoint("foot_joint".into());
+        assert!(r.note("/joint_states", &missing).unwrap().contains("lacks joint \"foot_joint\""));
+        assert_eq!(r.summary(t0 + Duration::from_secs(5)), None);
+        let line = r.summary(t0 + Duration::from_secs(10)).unwrap();
+        assert!(line.starts_with("3 state messages refused in the last 10 s") && line.contains("1 missing joint") && line.contains("2 not finite"), "{line}");
+        assert_eq!(r.summary(t0 + Duration::from_secs(30)), None, "nothing refused since");
     }
 
     #[test]

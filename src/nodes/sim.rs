@@ -272,9 +272,9 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     let control_rate = task.spec().control_rate_hz;
     anyhow::ensure!(opts.mode == Mode::Realtime || opts.rate_hz.is_none(), "--rate sets a realtime simulator's stepping rate: a lockstep one steps once per answering action");
     let rate = opts.rate_hz.unwrap_or(control_rate);
-    anyhow::ensure!(rate.is_finite() && rate > 0.0, "rate_hz must be a positive number, not {rate}");
-    anyhow::ensure!(opts.action_timeout.is_finite() && opts.action_timeout > 0.0, "action_timeout must be positive");
-    anyhow::ensure!(opts.republish.is_finite() && opts.republish > 0.0, "republish must be positive");
+    anyhow::ensure!(rate.is_finite() && rate > 0.0, "--rate is steps per second, a positive number, not {rate}");
+    anyhow::ensure!(opts.action_timeout.is_finite() && opts.action_timeout > 0.0, "--action-timeout is a positive number of seconds, not {}", opts.action_timeout);
+    anyhow::ensure!(opts.republish.is_finite() && opts.republish > 0.0, "--republish is a positive number of seconds, not {}", opts.republish);
     let session = rand::random::<u64>();
     let mut recorder = super::NodeRecorder::open(opts.record.as_deref(), task.spec(), "fql_sim")?;
     let mut core = SimCore::new(task, opts.seed, session)?;

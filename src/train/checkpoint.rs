@@ -167,6 +167,75 @@ pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
     Ok(path.join(name))
 }
 
+/// The generations of a checkpoint directory, newest first (names `step-N`, zero-padded, so that their
+/// order is their steps').
+pub fn generations(dir: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    let mut names: Vec<String> = entries.filter_map(|e| e.ok()?.file_name().into_string().ok()).filter(|n| n.starts_with("step-")).collect();
+    names.sort_unstable_by(|a, b| b.cmp(a));
+    names.into_iter().map(|n| dir.join(n)).collect()
+}
+
+/// Every file of a generation read and checked, as a resume needs it.
+fn intact(generation: &Path) -> bool {
+    load(generation).and_then(|l| l.verify()).is_ok()
+}
+
+/// `e`, the reason `generation` cannot be used, with what can be done instead: the newest older generation
+/// of its checkpoint directory that is intact, and how to resume from it or serve it (none is ever picked
+/// silently: a run resumed from an older generation loses the steps after it).
+pub fn explain_damage(generation: &Path, e: CheckpointError) -> CheckpointError {
+    let (path, reason) = match e {
+        CheckpointError::Corrupt { path, reason } => (path, reason),
+        CheckpointError::Read { path, source } => (generation.to_path_buf(), format!("cannot read {}: {source}", path.display())),
+        CheckpointError::Missing(path) => (generation.to_path_buf(), format!("{} holds no {MANIFEST}", path.display())),
+        other => return other,
+    };
+    let Some(dir) = generation.parent() else { return CheckpointError::Corrupt { path, reason } };
+    let name = generation.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let older = generations(dir).into_iter().filter(|g| g.file_name().is_some_and(|n| *n.to_string_lossy() < *name)).find(|g| intact(g));
+    let hint = match older {
+        Some(g) => {
+            let gen = g.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            let step = manifest(&g).map_or(String::from("?"), |m| m.env_steps.to_string());
+            format!("; the older generation {gen} (step {step}) is intact: resume the run from it with --from-generation {gen} \
+                     (what the run logged after step {step} is dropped), or serve it with --checkpoint {}", g.display())
+        }
+        None => "; no older generation of it is intact".to_string(),
+    };
+    CheckpointError::Corrupt { path, reason: reason + &hint }
+}
+
+/// Makes the older generation `name` of `dir` the latest (`--from-generation`): each newer one is renamed
+/// `abandoned-step-N` (kept, not deleted: it may still be worth a look; pruning leaves it alone), so that
+/// the next save at those steps has the names free. Returns the new names.
+pub fn go_back_to(dir: &Path, name: &str) -> Result<Vec<String>, CheckpointError> {
+    let mut aside = Vec::new();
+    for g in generations(dir) {
+        let Some(n) = g.file_name().map(|n| n.to_string_lossy().into_owned()) else { continue };
+        if n.as_str() <= name {
+            continue;
+        }
+        let mut to = format!("abandoned-{n}");
+        let mut k = 1;
+        while dir.join(&to).exists() {
+            k += 1;
+            to = format!("abandoned-{n}-{k}");
+        }
+        std::fs::rename(&g, dir.join(&to)).map_err(write_err(&g))?;
+        aside.push(to);
+    }
+    write_atomically(&dir.join(LATEST), name.as_bytes()).map_err(write_err(dir))?;
+    Ok(aside)
+}
+
+/// [`load`] and [`Loaded::verify`]: every file of the generation `path` names checked, a damage explained
+/// with [`explain_damage`].
+pub fn load_verified(path: &Path) -> Result<Loaded, CheckpointError> {
+    let generation = resolve(path)?;
+    load(&generation).and_then(|l| l.verify().map(|_| l)).map_err(|e| explain_damage(&generation, e))
+}
+
 /// The manifest of the generation a path names (see [`resolve`]), without reading its tensors: what a
 /// checkpoint is, for a caller that only needs to know its task or algorithm.
 pub fn manifest(path: &Path) -> Result<Manifest, CheckpointError> {
@@ -331,12 +400,26 @@ pub fn save_training(dir: &Path, algo: Algo, config: &Config, agent: &mut Online
     Ok(save(dir, algo, config, agent, &extras)?)
 }
 
-/// What [`save_training`] wrote, for a task: the agent with its buffer, its config and the trainer's state.
-pub fn restore_training(dir: &Path, spec: &TaskSpec) -> anyhow::Result<(OnlineAgent, Config, TrainerState)> {
-    let loaded = load(dir)?;
+/// What [`save_training`] wrote, for a task: the agent with its buffer, its config and the trainer's state;
+/// from the generation `LATEST` names, or the named one (`--from-generation`). A damaged generation is
+/// refused naming an older one that is intact.
+pub fn restore_training(dir: &Path, spec: &TaskSpec, generation: Option<&str>) -> anyhow::Result<(OnlineAgent, Config, TrainerState)> {
+    let path = match generation {
+        Some(name) => {
+            let g = dir.join(name);
+            if !name.starts_with("step-") || name.contains('/') || !g.is_dir() {
+                let there: Vec<String> = generations(dir).iter().filter_map(|g| Some(g.file_name()?.to_string_lossy().into_owned())).collect();
+                anyhow::bail!("--from-generation {name}: {} has no such generation (it has {})", dir.display(), if there.is_empty() { "none".into() } else { there.join(", ") });
+            }
+            g
+        }
+        None => resolve(dir)?,
+    };
+    let damaged = |e: CheckpointError| explain_damage(&path, e);
+    let loaded = load(&path).map_err(damaged)?;
     let (mut agent, config, _) = loaded.agent(spec, None)?;
-    agent.buffer = loaded.buffer(spec.obs_dim, spec.action_dim, config.common.buffer_size)?;
-    let state = loaded.trainer_state()?;
+    agent.buffer = loaded.buffer(spec.obs_dim, spec.action_dim, config.common.buffer_size).map_err(damaged)?;
+    let state = loaded.trainer_state().map_err(damaged)?;
     Ok((agent, config, state))
 }
 

@@ -24,6 +24,78 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Config, ConfigError> {
     Config::parse(&text, &path.display().to_string(), overrides)
 }
 
+/// What a resume was given that a new run takes, each compared with the run's own: the task, the learner,
+/// the config file and overrides, the precision. Giving them again is how "the same command resumes"
+/// (`launch_scripts/train.sh TASK --algo td3 --set ...` a second time) works; each that differs is refused by
+/// name, since a resumed run keeps what it was made with.
+#[derive(Debug, Clone, Default)]
+pub struct GivenAgain<'a> {
+    pub task: Option<TaskId>,
+    pub algo: Option<Algo>,
+    pub file: Option<&'a Path>,
+    pub overrides: &'a [String],
+    pub precision: Option<crate::agent::matmul::PrecisionSetting>,
+}
+
+/// Accepts `given` for the run in `dir` where it equals the run's own settings, else refuses naming each
+/// difference (`fql.beta 5.0 -> 2.0`).
+pub fn check_given_again(dir: &Path, given: &GivenAgain<'_>) -> anyhow::Result<()> {
+    let info = super::run_dir::RunInfo::load(dir)?;
+    let task: TaskId = info.task.parse()?;
+    let refuse = |what: String| anyhow::anyhow!("{what}: {} keeps what it was made with (start a new run for another: --move-aside, or another --out)", dir.display());
+    if let Some(t) = given.task.filter(|&t| t != task) {
+        return Err(refuse(format!("--env {t}: the run is on {task}")));
+    }
+    if let Some(a) = given.algo.filter(|&a| a != info.algo) {
+        return Err(refuse(format!("--algo {a}: the run is a {} run", info.algo)));
+    }
+    if given.file.is_none() && given.overrides.is_empty() && given.precision.is_none() {
+        return Ok(());
+    }
+    let path = dir.join(super::run_dir::CONFIG_FILE);
+    let own = load(&path, &[])?;
+    // Without a file or overrides given again, what the run was made with stands but for the precision.
+    let mut asked = if given.file.is_none() && given.overrides.is_empty() { own.clone() } else { run_config(task, info.algo, given.file, given.overrides)? };
+    match given.precision {
+        Some(p) => asked.common.precision = p,
+        // `--precision` not given again: the run's own stands, whatever the file says.
+        None => asked.common.precision = own.common.precision,
+    }
+    let changed = differences(&own, &asked);
+    if changed.is_empty() {
+        return Ok(());
+    }
+    Err(refuse(format!("--config/--set/--precision would change {}", changed.join(", "))))
+}
+
+/// Every `section.key` whose value differs between two configs, as `key old -> new`.
+pub fn differences(a: &Config, b: &Config) -> Vec<String> {
+    fn leaves(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
+        match v {
+            toml::Value::Table(t) => {
+                for (k, v) in t {
+                    leaves(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out);
+                }
+            }
+            other => {
+                out.insert(prefix.to_string(), other.to_string());
+            }
+        }
+    }
+    let flat = |c: &Config| {
+        let mut m = std::collections::BTreeMap::new();
+        leaves("", &toml::Value::try_from(c).expect("a config always serialises"), &mut m);
+        m
+    };
+    let (x, y) = (flat(a), flat(b));
+    let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+    let none = "(none)".to_string();
+    keys.into_iter()
+        .filter(|k| x.get(*k) != y.get(*k))
+        .map(|k| format!("{k} {} -> {}", x.get(k).unwrap_or(&none), y.get(k).unwrap_or(&none)))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -62,5 +134,34 @@ mod tests {
         assert_eq!((td3.common_for(Algo::Td3).learning_starts, td3.common.gamma), (1000, 0.98));
         let fql = run_config(TaskId::Hopper, Algo::Fql, None, &["common.learning_starts=1000".into(), "fql.beta=2".into()]).unwrap();
         assert_eq!((fql.common_for(Algo::Fql).learning_starts, fql.fql.beta), (1000, 2.0));
+    }
+
+    #[test]
+    fn settings_given_again_on_resume_are_taken_when_they_are_the_runs_own_and_refused_by_name_otherwise() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path();
+        let overrides = vec!["td3.learning_starts=1000".to_string()];
+        let own = run_config(TaskId::Hopper, Algo::Td3, None, &overrides).unwrap();
+        std::fs::write(run.join(super::super::run_dir::CONFIG_FILE), own.to_toml()).unwrap();
+        super::super::run_dir::RunInfo::new(Algo::Td3, "Hopper-v4", 0, 3000, 1).save(run).unwrap();
+        let again = |g: GivenAgain<'_>| check_given_again(run, &g);
+        // Nothing, or exactly what the run was made with: accepted.
+        again(GivenAgain::default()).unwrap();
+        again(GivenAgain { task: Some(TaskId::Hopper), algo: Some(Algo::Td3), overrides: &overrides, ..Default::default() }).unwrap();
+        let file = run.join("same.toml");
+        std::fs::write(&file, own.to_toml()).unwrap();
+        again(GivenAgain { file: Some(&file), ..Default::default() }).unwrap();
+        // Anything else: refused, naming what would change.
+        let e = again(GivenAgain { overrides: &["td3.learning_starts=2000".to_string()], ..Default::default() }).unwrap_err().to_string();
+        assert!(e.contains("td3.learning_starts 1000 -> 2000") && e.contains("keeps what it was made with"), "{e}");
+        let e = again(GivenAgain { algo: Some(Algo::Sac), ..Default::default() }).unwrap_err().to_string();
+        assert!(e.contains("--algo sac: the run is a td3 run"), "{e}");
+        let e = again(GivenAgain { task: Some(TaskId::Walker2d), ..Default::default() }).unwrap_err().to_string();
+        assert!(e.contains("--env Walker2d-v4: the run is on Hopper-v4"), "{e}");
+        let e = again(GivenAgain { precision: Some(crate::agent::matmul::PrecisionSetting::F32), ..Default::default() }).unwrap_err().to_string();
+        assert!(e.contains("common.precision \"auto\" -> \"f32\"") && !e.contains("learning_starts"), "{e}");
+        // The shipped config without the run's override is another config.
+        let e = again(GivenAgain { overrides: &["common.gamma=0.99".to_string()], ..Default::default() }).unwrap_err().to_string();
+        assert!(e.contains("td3.learning_starts 1000 -> 25000") && !e.contains("gamma"), "{e}");
     }
 }

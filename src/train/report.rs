@@ -73,6 +73,8 @@ pub struct Summary {
     pub seed: MeanStd,
     /// Each seed's last evaluation, in the order of `seeds` (the paper's Final is their mean ± std).
     pub finals: Vec<f64>,
+    /// Each seed's mean over the shared evaluation steps (the whole curve), in the order of `seeds`.
+    pub run_means: Vec<f64>,
     /// The runs short of their steps (`seed N at step S of T`): a partial grid's numbers, not a result.
     pub partial: Vec<String>,
 }
@@ -164,15 +166,18 @@ pub fn summarize(runs: &[RunData]) -> Result<Vec<Summary>> {
         }
         let at = |r: &RunData, s: u64| r.evaluations.iter().find(|e| e.step == s).map(|e| e.mean).expect("shared step");
         let curve: Vec<MeanStd> = steps.iter().map(|&s| MeanStd::of(&group.iter().map(|r| at(r, s)).collect::<Vec<_>>())).collect();
+        // `max_by` keeps the last of equal elements: a tie (a saturated policy's flat curve) picks the latest step.
         let peak = (0..curve.len()).max_by(|&a, &b| curve[a].mean.total_cmp(&curve[b].mean)).expect("non-empty");
         let best: Vec<f64> = group.iter().map(|r| steps.iter().map(|&s| at(r, s)).fold(f64::NEG_INFINITY, f64::max)).collect();
         let last: Vec<f64> = group.iter().map(|r| at(r, *steps.last().expect("non-empty"))).collect();
+        let run_means: Vec<f64> = group.iter().map(|r| steps.iter().map(|&s| at(r, s)).sum::<f64>() / steps.len() as f64).collect();
         out.push(Summary {
             seeds: group.iter().map(|r| r.info.seed).collect(),
             step: curve[peak],
             step_at: steps[peak],
             seed: MeanStd::of(&best),
             finals: last,
+            run_means,
             steps,
             curve,
             task,
@@ -200,6 +205,115 @@ pub fn table(summaries: &[Summary]) -> String {
     }
     if summaries.iter().any(|m| !m.partial.is_empty()) {
         s.push('\n');
+    }
+    s
+}
+
+/// The one test behind every "better / worse / level" this project publishes: Welch's two-sided t-test on the
+/// per-seed values of a measure, at α = 0.05. With 3 seeds a side it tells only large differences apart;
+/// "level" means no difference was shown, not that the learners are equal.
+pub const ALPHA: f64 = 0.05;
+
+/// Welch's two-sided t-test of two samples: the statistic (positive when `a`'s mean is higher), its degrees of
+/// freedom (Welch–Satterthwaite) and the p-value. Both spreads zero: p is 1 for equal means, 0 otherwise.
+pub fn welch(a: &[f64], b: &[f64]) -> (f64, f64, f64) {
+    let (x, y) = (MeanStd::of(a), MeanStd::of(b));
+    let (va, vb) = (x.std * x.std / a.len() as f64, y.std * y.std / b.len() as f64);
+    let se = (va + vb).sqrt();
+    if se == 0.0 {
+        return if x.mean == y.mean { (0.0, f64::NAN, 1.0) } else { ((x.mean - y.mean).signum() * f64::INFINITY, f64::NAN, 0.0) };
+    }
+    let t = (x.mean - y.mean) / se;
+    let df = (va + vb).powi(2) / (va * va / (a.len() as f64 - 1.0) + vb * vb / (b.len() as f64 - 1.0));
+    // P(|T| ≥ |t|) for Student's t with df degrees of freedom: I_{df/(df+t²)}(df/2, 1/2).
+    let p = regularized_beta(df / (df + t * t), df / 2.0, 0.5);
+    (t, df, p)
+}
+
+/// The verdict of [`welch`] for `a` against `b`.
+pub fn verdict(a: &[f64], b: &[f64]) -> &'static str {
+    let (t, _, p) = welch(a, b);
+    match (p < ALPHA, t > 0.0) {
+        (false, _) => "level",
+        (true, true) => "better",
+        (true, false) => "worse",
+    }
+}
+
+/// ln Γ(x) for x > 0 (Lanczos, g = 7, 9 terms: about 15 significant digits).
+fn ln_gamma(x: f64) -> f64 {
+    const C: [f64; 9] = [0.999_999_999_999_809_9, 676.520_368_121_885_1, -1_259.139_216_722_402_8, 771.323_428_777_653_1,
+                         -176.615_029_162_140_6, 12.507_343_278_686_905, -0.138_571_095_265_720_12, 9.984_369_578_019_572e-6, 1.505_632_735_149_311_6e-7];
+    if x < 0.5 {
+        return (std::f64::consts::PI / (std::f64::consts::PI * x).sin()).ln() - ln_gamma(1.0 - x);
+    }
+    let x = x - 1.0;
+    let t = x + 7.5;
+    let sum = C[1..].iter().enumerate().fold(C[0], |acc, (i, c)| acc + c / (x + i as f64 + 1.0));
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + sum.ln()
+}
+
+/// The regularized incomplete beta function I_x(a, b), by its continued fraction (modified Lentz).
+fn regularized_beta(x: f64, a: f64, b: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    // The fraction converges fast for x below (a + 1) / (a + b + 2); above it, the symmetry I_x(a, b) = 1 − I_{1−x}(b, a).
+    if x > (a + 1.0) / (a + b + 2.0) {
+        return 1.0 - regularized_beta(1.0 - x, b, a);
+    }
+    let front = (ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln()).exp() / a;
+    let tiny = 1e-300;
+    let (mut c, mut d) = (1.0, 1.0 - (a + b) * x / (a + 1.0));
+    d = 1.0 / if d.abs() < tiny { tiny } else { d };
+    let mut f = d;
+    for m in 1..300 {
+        let m = m as f64;
+        for numerator in [m * (b - m) * x / ((a + 2.0 * m - 1.0) * (a + 2.0 * m)), -(a + m) * (a + b + m) * x / ((a + 2.0 * m) * (a + 2.0 * m + 1.0))] {
+            d = 1.0 + numerator * d;
+            d = 1.0 / if d.abs() < tiny { tiny } else { d };
+            c = 1.0 + numerator / c;
+            c = if c.abs() < tiny { tiny } else { c };
+            f *= c * d;
+        }
+        if (c * d - 1.0).abs() < 1e-15 {
+            break;
+        }
+    }
+    front * f
+}
+
+/// Each learner of a task against the task's first row (as the runs were given), by [`welch`] on two
+/// measures: Final (each seed's last evaluation) and the run's mean (each seed's mean over all its shared
+/// evaluations, the whole curve). The table every comparison in the docs is read from.
+pub fn comparison_table(summaries: &[Summary]) -> String {
+    let mut s = String::new();
+    let mut tasks: Vec<&str> = summaries.iter().map(|m| m.task.as_str()).collect();
+    tasks.dedup();
+    for task in tasks {
+        let group: Vec<&Summary> = summaries.iter().filter(|m| m.task == task).collect();
+        if group.len() < 2 || group.iter().any(|m| m.seeds.len() < 2) {
+            continue;
+        }
+        let first = group[0];
+        if s.is_empty() {
+            s.push_str("| task | algorithm | against | Final: difference, Welch t (df), p | | run's mean: difference, Welch t (df), p | |\n|---|---|---|---|---|---|---|\n");
+        }
+        for m in &group[1..] {
+            let cell = |a: &[f64], b: &[f64]| {
+                let (t, df, p) = welch(a, b);
+                let diff = MeanStd::of(a).mean - MeanStd::of(b).mean;
+                format!("{diff:+.1}, t = {t:.2} ({df:.1}), p = {p:.3} | {}", verdict(a, b))
+            };
+            s.push_str(&format!("| {task} | {} | {} | {} | {} |\n", m.algo, first.algo, cell(&m.finals, &first.finals), cell(&m.run_means, &first.run_means)));
+        }
+    }
+    if !s.is_empty() {
+        s.push_str(&format!("\nBetter / worse / level: Welch's two-sided t-test on the per-seed values, α = {ALPHA} (level: no difference shown); \
+                             ± is the sample standard deviation over seeds (n − 1); Step is at the evaluation where the mean curve is highest (of tied ones, the last).\n"));
     }
     s
 }
@@ -457,13 +571,39 @@ fn significant(v: f64) -> String {
     format!("{v:.digits$}")
 }
 
-const COLOURS: [plotters::style::RGBColor; 6] = [
+/// A learner's colour, the same in every figure: FQL blue, TD3 red, SAC green, DDPG orange; a variant of a
+/// learner (settings in brackets) takes the next free colour of the rest, in the order the rows come.
+fn colours_of(labels: &[&str]) -> Vec<plotters::style::RGBColor> {
+    let base = |label: &str| match label {
+        "fql" => Some(0),
+        "td3" => Some(1),
+        "sac" => Some(2),
+        "ddpg" => Some(3),
+        _ => None,
+    };
+    let mut used: Vec<usize> = labels.iter().filter_map(|l| base(l)).collect();
+    labels
+        .iter()
+        .map(|l| {
+            let i = base(l).unwrap_or_else(|| {
+                let free = (4..COLOURS.len()).chain(0..4).find(|i| !used.contains(i)).unwrap_or(used.len() % COLOURS.len());
+                used.push(free);
+                free
+            });
+            COLOURS[i]
+        })
+        .collect()
+}
+
+const COLOURS: [plotters::style::RGBColor; 8] = [
     plotters::style::RGBColor(31, 119, 180),
     plotters::style::RGBColor(214, 39, 40),
     plotters::style::RGBColor(44, 160, 44),
     plotters::style::RGBColor(255, 127, 14),
     plotters::style::RGBColor(148, 103, 189),
     plotters::style::RGBColor(140, 86, 75),
+    plotters::style::RGBColor(227, 119, 194),
+    plotters::style::RGBColor(23, 190, 207),
 ];
 
 /// One PNG per task in `dir`, `<task>.png`: every algorithm's mean curve with a ± std band.
@@ -485,16 +625,20 @@ pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
             }
         }
         let pad = ((y_max - y_min) * 0.05).max(1.0);
-        draw_png(&path, (960, 600), |root| {
-            let mut chart = ChartBuilder::on(root)
+        let colours = colours_of(&group.iter().map(|s| s.algo.as_str()).collect::<Vec<_>>());
+        // The legend goes in a strip under the chart, one learner per line, so that it never covers a curve.
+        let legend_height = 28 * group.len() as u32 + 12;
+        draw_png(&path, (960, 600 + legend_height), |root| {
+            let (plot_area, legend_area) = root.split_vertically(600);
+            let mut chart = ChartBuilder::on(&plot_area)
                 .caption(format!("{task}: evaluation return (mean ± std over seeds)"), ("sans-serif", 24))
                 .margin(16)
                 .x_label_area_size(44)
                 .y_label_area_size(64)
                 .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
-            chart.configure_mesh().x_desc("environment steps").y_desc("return").draw()?;
+            chart.configure_mesh().x_desc("environment steps").y_desc("return").x_label_formatter(&|x| format!("{x:.0}")).draw()?;
             for (i, s) in group.iter().enumerate() {
-                let colour = COLOURS[i % COLOURS.len()];
+                let colour = colours[i];
                 let xs: Vec<f64> = s.steps.iter().map(|&x| x as f64).collect();
                 let band: Vec<(f64, f64)> = xs.iter().zip(&s.curve).map(|(&x, c)| (x, c.mean + c.std))
                     .chain(xs.iter().zip(&s.curve).rev().map(|(&x, c)| (x, c.mean - c.std)))
@@ -502,12 +646,11 @@ pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
                 chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2))))?;
                 // A marker at every evaluation: a learner evaluated once is a point, which a line alone never draws.
                 chart.draw_series(xs.iter().zip(&s.curve).map(|(&x, c)| Circle::new((x, c.mean), 3, colour.filled())))?;
-                chart
-                    .draw_series(LineSeries::new(xs.iter().zip(&s.curve).map(|(&x, c)| (x, c.mean)), colour.stroke_width(2)))?
-                    .label(format!("{} ({} seeds)", s.algo, s.seeds.len()))
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                chart.draw_series(LineSeries::new(xs.iter().zip(&s.curve).map(|(&x, c)| (x, c.mean)), colour.stroke_width(2)))?;
+                let y = 6 + 28 * i as i32 + 14;
+                legend_area.draw(&PathElement::new(vec![(80, y), (120, y)], colour.stroke_width(3)))?;
+                legend_area.draw(&Text::new(format!("{} ({} seeds)", s.algo, s.seeds.len()), (130, y - 9), ("sans-serif", 18)))?;
             }
-            chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
             Ok(())
         })?;
         written.push(path);
@@ -594,6 +737,27 @@ mod tests {
         let last = means.last().map_or(0, |m| m.0);
         std::fs::create_dir_all(dir.join("checkpoint")).unwrap();
         std::fs::write(dir.join("checkpoint/LATEST"), format!("step-{last:010}")).unwrap();
+    }
+
+    #[test]
+    fn welchs_test_matches_students_t_tables() {
+        // Known quantiles of Student's t: two-sided p at t_{0.975, df} is 0.05, at t_{0.995, df} 0.01.
+        for (t, df, p) in [(2.776_445, 4.0, 0.05), (2.228_139, 10.0, 0.05), (4.604_095, 4.0, 0.01), (12.706_205, 1.0, 0.05), (1.959_964, 1e6, 0.05)] {
+            let got = regularized_beta(df / (df + t * t), df / 2.0, 0.5);
+            assert!((got - p).abs() < 1e-5, "t {t} df {df}: p {got}, not {p}");
+        }
+        // Equal variances and sizes: Welch's df is 2n − 2 and t the pooled one.
+        let (a, b) = ([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]);
+        let (t, df, p) = welch(&a, &b);
+        assert!((t + 3.674_235).abs() < 1e-5 && (df - 4.0).abs() < 1e-12 && (p - 0.021_312).abs() < 1e-5, "{t} {df} {p}");
+        assert_eq!((verdict(&a, &b), verdict(&b, &a)), ("worse", "better"));
+        // Unequal spreads: t −1.560846, df 2.139580 (Welch–Satterthwaite by hand), p 0.250973 (the t density
+        // integrated numerically).
+        let (t, df, p) = welch(&[1.0, 2.0, 3.0, 4.0], &[2.0, 8.0, 14.0]);
+        assert!((t + 1.560_846).abs() < 1e-5 && (df - 2.139_580).abs() < 1e-5 && (p - 0.250_973).abs() < 1e-5, "{t} {df} {p}");
+        assert_eq!(verdict(&[1.0, 2.0, 3.0, 4.0], &[2.0, 8.0, 14.0]), "level");
+        assert_eq!(welch(&[5.0, 5.0], &[5.0, 5.0]).2, 1.0);
+        assert_eq!(verdict(&[6.0, 6.0], &[5.0, 5.0]), "better");
     }
 
     #[test]

@@ -87,6 +87,9 @@ pub struct Resume {
     pub checkpoint_every: Option<u64>,
     pub seed: Option<u64>,
     pub offline: Option<PathBuf>,
+    /// Resume from this older generation (`step-N`) instead of the newest: the newer ones are set aside,
+    /// and what the run logged after step N is dropped.
+    pub from_generation: Option<String>,
 }
 
 impl RunInfo {

@@ -163,18 +163,37 @@ pub fn submit(exe: &Path, grid_file: &Path, g: &Grid, out: &Path, opts: &SlurmOp
         println!("nothing to submit: every run of {} is done or queued", grid_file.display());
         return Ok(None);
     }
-    std::fs::create_dir_all(dir(out).join("logs")).with_context(|| format!("cannot create {}", dir(out).display()))?;
-    // The tasks read the grid as it was submitted, whatever becomes of the file it came from.
-    std::fs::copy(grid_file, dir(out).join("grid.toml")).with_context(|| format!("cannot copy {}", grid_file.display()))?;
+    // What a refused submission must leave as it was: the slurm directory (absent before a first one) and the
+    // grid copy of the submissions before it.
+    let (slurm_dir, grid_copy) = (dir(out), dir(out).join("grid.toml"));
+    let (had_dir, old_grid) = (slurm_dir.exists(), std::fs::read(&grid_copy).ok());
+    std::fs::create_dir_all(slurm_dir.join("logs")).with_context(|| format!("cannot create {}", slurm_dir.display()))?;
     let n = submissions(out).len();
-    let path = dir(out).join(format!("submit-{n}.sbatch"));
-    crate::atomic_file::write_atomically(&path, script.as_bytes())?;
-    let o = Command::new("sbatch").arg("--parsable").arg(&path).output().context(NO_SLURM)?;
-    if !o.status.success() {
-        bail!("sbatch refused the grid's {} runs ({}): {}", indices.len(), path.display(), String::from_utf8_lossy(&o.stderr).trim());
-    }
-    let job = String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap_or_default().to_string();
-    anyhow::ensure!(!job.is_empty(), "sbatch gave no job id for {}", path.display());
+    let path = slurm_dir.join(format!("submit-{n}.sbatch"));
+    let undo = || {
+        let _ = std::fs::remove_file(&path);
+        match &old_grid {
+            Some(bytes) => drop(crate::atomic_file::write_atomically(&grid_copy, bytes)),
+            None => drop(std::fs::remove_file(&grid_copy)),
+        }
+        if !had_dir {
+            let _ = std::fs::remove_dir(slurm_dir.join("logs"));
+            let _ = std::fs::remove_dir(&slurm_dir);
+        }
+    };
+    let submitted = (|| -> Result<String> {
+        // The tasks read the grid as it was submitted, whatever becomes of the file it came from.
+        std::fs::copy(grid_file, &grid_copy).with_context(|| format!("cannot copy {}", grid_file.display()))?;
+        crate::atomic_file::write_atomically(&path, script.as_bytes())?;
+        let o = Command::new("sbatch").arg("--parsable").arg(&path).output().context(NO_SLURM)?;
+        if !o.status.success() {
+            bail!("sbatch refused the grid's {} runs, nothing was recorded: {}", indices.len(), String::from_utf8_lossy(&o.stderr).trim());
+        }
+        let job = String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap_or_default().to_string();
+        anyhow::ensure!(!job.is_empty(), "sbatch gave no job id for {}", path.display());
+        Ok(job)
+    })();
+    let job = submitted.inspect_err(|_| undo())?;
     let line = serde_json::to_string(&Submission { job: job.clone(), indices: indices.clone() })? + "\n";
     use std::io::Write;
     std::fs::OpenOptions::new().create(true).append(true).open(dir(out).join("submissions.jsonl"))?.write_all(line.as_bytes())?;

@@ -129,8 +129,8 @@ impl<'e> Trainer<'e> {
 
     /// The trainer of the run directory `out` at its latest checkpoint: learner, buffer, counters, RNGs and
     /// schedule. Returns the training task's saved state beside it.
-    pub fn restore(info: RunInfo, out: &Path, spec: &TaskSpec, eval_env: &'e mut dyn Task) -> Result<(Trainer<'e>, Option<TaskState>)> {
-        let (agent, config, state) = checkpoint::restore_training(&out.join(CHECKPOINT_DIR), spec)?;
+    pub fn restore(info: RunInfo, out: &Path, spec: &TaskSpec, eval_env: &'e mut dyn Task, generation: Option<&str>) -> Result<(Trainer<'e>, Option<TaskState>)> {
+        let (agent, config, state) = checkpoint::restore_training(&out.join(CHECKPOINT_DIR), spec, generation)?;
         let now = &agent.learner.params().precision;
         if let Some(before) = info.precision.as_ref().filter(|b| b.precision != now.precision) {
             tracing::warn!("{} ran its products in {} ({}) and resumes in {} ({}): it will not continue bit-identically",

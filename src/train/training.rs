@@ -40,9 +40,13 @@ impl<'e> Training<'e> {
     /// beside it.
     pub fn resume(out: &Path, spec: &TaskSpec, eval_env: &'e mut dyn Task, resume: &Resume) -> Result<(Training<'e>, Option<TaskState>)> {
         let info = RunInfo::load(out)?;
-        let (mut trainer, task) = Trainer::restore(info, out, spec, eval_env)?;
+        let (mut trainer, task) = Trainer::restore(info, out, spec, eval_env, resume.from_generation.as_deref())?;
         let step = trainer.agent.env_steps;
-        let changes = trainer.info.apply_resume(resume, step)?;
+        let mut changes = trainer.info.apply_resume(resume, step)?;
+        if let Some(generation) = &resume.from_generation {
+            let aside = crate::train::checkpoint::go_back_to(&out.join(crate::train::run_dir::CHECKPOINT_DIR), generation)?;
+            changes.push(format!("from the older generation {generation} (step {step}){}", if aside.is_empty() { String::new() } else { format!(", newer ones set aside as {}", aside.join(", ")) }));
+        }
         if !changes.is_empty() {
             trainer.info.save(out)?;
             trainer.progress.total = trainer.info.steps;
