@@ -240,11 +240,13 @@ impl<'e> AgentCore<'e> {
             }
             (Some(p), false) => {
                 self.stats.dropped += 1;
-                warn_once(&mut self.warned, "break", format_args!(
-                    "the observation stream broke: answered session {} episode {} step {}, then got session {} episode {} step {}; dropping that transition",
-                    p.session, p.episode, p.step, msg.session, msg.episode, msg.step));
+                // Only a learner loses something by a gap; a server just answers the newest observation (a
+                // real-time simulator outpacing a loaded machine skips steps by design).
                 if let Some(run) = self.training_mut() {
                     run.trainer.abandon_episode(stream);
+                    warn_once(&mut self.warned, "break", format_args!(
+                        "the observation stream broke: answered session {} episode {} step {}, then got session {} episode {} step {}; dropping that transition",
+                        p.session, p.episode, p.step, msg.session, msg.episode, msg.step));
                 }
             }
             (None, _) if msg.step != 0 && !first_of_stream => {
@@ -389,7 +391,7 @@ impl Diagnosis {
             (self.refused.since_last(s.refused), self.dropped.since_last(s.dropped), self.requests_refused.since_last(s.requests_refused));
         r.warn_if(refused > 0, || format!("{refused} observations refused (wrong size, NaN or inf)"));
         r.warn_if(bad_requests > 0, || format!("{bad_requests} get_action requests refused"));
-        r.warn_if(dropped > 0, || format!("{dropped} transitions dropped (the observation stream broke)"));
+        r.warn_if(dropped > 0 && mode == AgentMode::Train, || format!("{dropped} transitions dropped (the observation stream broke)"));
         let latency = self.latencies.take();
         if let Some((_, p99)) = latency {
             r.warn_if(p99 > self.dt_ms, || format!("latency p99 {p99:.2} ms exceeds the control period {:.2} ms", self.dt_ms));

@@ -286,9 +286,9 @@ fn regularized_beta(x: f64, a: f64, b: f64) -> f64 {
     front * f
 }
 
-/// Each learner of a task against the task's first row (as the runs were given), by [`welch`] on two
-/// measures: Final (each seed's last evaluation) and the run's mean (each seed's mean over all its shared
-/// evaluations, the whole curve). The table every comparison in the docs is read from.
+/// Every pair of a task's learners (each row against every row above it, in the order the runs were given),
+/// by [`welch`] on two measures: Final (each seed's last evaluation) and the run's mean (each seed's mean over
+/// all its shared evaluations, the whole curve). The table every comparison in the docs is read from.
 pub fn comparison_table(summaries: &[Summary]) -> String {
     let mut s = String::new();
     let mut tasks: Vec<&str> = summaries.iter().map(|m| m.task.as_str()).collect();
@@ -298,17 +298,20 @@ pub fn comparison_table(summaries: &[Summary]) -> String {
         if group.len() < 2 || group.iter().any(|m| m.seeds.len() < 2) {
             continue;
         }
-        let first = group[0];
         if s.is_empty() {
-            s.push_str("| task | algorithm | against | Final: difference, Welch t (df), p | | run's mean: difference, Welch t (df), p | |\n|---|---|---|---|---|---|---|\n");
+            s.push_str("| task | algorithm | against | Final: difference, Welch t (df), p | Final | run's mean: difference, Welch t (df), p | run's mean |\n|---|---|---|---|---|---|---|\n");
         }
-        for m in &group[1..] {
-            let cell = |a: &[f64], b: &[f64]| {
-                let (t, df, p) = welch(a, b);
-                let diff = MeanStd::of(a).mean - MeanStd::of(b).mean;
-                format!("{diff:+.1}, t = {t:.2} ({df:.1}), p = {p:.3} | {}", verdict(a, b))
-            };
-            s.push_str(&format!("| {task} | {} | {} | {} | {} |\n", m.algo, first.algo, cell(&m.finals, &first.finals), cell(&m.run_means, &first.run_means)));
+        let cell = |a: &[f64], b: &[f64]| {
+            let (t, df, p) = welch(a, b);
+            let diff = MeanStd::of(a).mean - MeanStd::of(b).mean;
+            let p = if p < 0.001 { "p < 0.001".to_string() } else { format!("p = {p:.3}") };
+            let df = if df.is_finite() { format!(" ({df:.1})") } else { String::new() };
+            format!("{diff:+.1}, t = {t:.2}{df}, {p} | {}", verdict(a, b))
+        };
+        for (j, m) in group.iter().enumerate().skip(1) {
+            for first in &group[..j] {
+                s.push_str(&format!("| {task} | {} | {} | {} | {} |\n", m.algo, first.algo, cell(&m.finals, &first.finals), cell(&m.run_means, &first.run_means)));
+            }
         }
     }
     if !s.is_empty() {
@@ -571,25 +574,34 @@ fn significant(v: f64) -> String {
     format!("{v:.digits$}")
 }
 
-/// A learner's colour, the same in every figure: FQL blue, TD3 red, SAC green, DDPG orange; a variant of a
-/// learner (settings in brackets) takes the next free colour of the rest, in the order the rows come.
+/// A learner's colour, the same in every figure: FQL blue, TD3 red, SAC green, DDPG orange. A variant of a
+/// learner (settings in brackets) has its learner's colour where the figure does not show that learner itself,
+/// else the next free colour of the rest, in the order the rows come.
 fn colours_of(labels: &[&str]) -> Vec<plotters::style::RGBColor> {
-    let base = |label: &str| match label {
+    let own = |label: &str| match label.split_whitespace().next().unwrap_or_default() {
         "fql" => Some(0),
         "td3" => Some(1),
         "sac" => Some(2),
         "ddpg" => Some(3),
         _ => None,
     };
-    let mut used: Vec<usize> = labels.iter().filter_map(|l| base(l)).collect();
+    let plain = |label: &str| !label.contains('[');
+    let mut used: Vec<usize> = labels.iter().filter(|l| plain(l)).filter_map(|l| own(l)).collect();
     labels
         .iter()
         .map(|l| {
-            let i = base(l).unwrap_or_else(|| {
-                let free = (4..COLOURS.len()).chain(0..4).find(|i| !used.contains(i)).unwrap_or(used.len() % COLOURS.len());
-                used.push(free);
-                free
-            });
+            let i = match own(l) {
+                Some(i) if plain(l) => i,
+                Some(i) if !used.contains(&i) => {
+                    used.push(i);
+                    i
+                }
+                _ => {
+                    let free = (4..COLOURS.len()).chain(0..4).find(|i| !used.contains(i)).unwrap_or(used.len() % COLOURS.len());
+                    used.push(free);
+                    free
+                }
+            };
             COLOURS[i]
         })
         .collect()
@@ -633,17 +645,23 @@ pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
             let mut chart = ChartBuilder::on(&plot_area)
                 .caption(format!("{task}: evaluation return (mean ± std over seeds)"), ("sans-serif", 24))
                 .margin(16)
+                .margin_right(40)
                 .x_label_area_size(44)
                 .y_label_area_size(64)
                 .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
-            chart.configure_mesh().x_desc("environment steps").y_desc("return").x_label_formatter(&|x| format!("{x:.0}")).draw()?;
+            chart.configure_mesh().x_desc("environment steps").y_desc("return")
+                .x_label_formatter(&|x| format!("{x:.0}")).y_label_formatter(&|y| format!("{y:.0}")).draw()?;
+            // Every band first, then every curve over them, so that no band hides another learner's line.
             for (i, s) in group.iter().enumerate() {
-                let colour = colours[i];
                 let xs: Vec<f64> = s.steps.iter().map(|&x| x as f64).collect();
                 let band: Vec<(f64, f64)> = xs.iter().zip(&s.curve).map(|(&x, c)| (x, c.mean + c.std))
                     .chain(xs.iter().zip(&s.curve).rev().map(|(&x, c)| (x, c.mean - c.std)))
                     .collect();
-                chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2))))?;
+                chart.draw_series(std::iter::once(Polygon::new(band, colours[i].mix(0.15))))?;
+            }
+            for (i, s) in group.iter().enumerate() {
+                let colour = colours[i];
+                let xs: Vec<f64> = s.steps.iter().map(|&x| x as f64).collect();
                 // A marker at every evaluation: a learner evaluated once is a point, which a line alone never draws.
                 chart.draw_series(xs.iter().zip(&s.curve).map(|(&x, c)| Circle::new((x, c.mean), 3, colour.filled())))?;
                 chart.draw_series(LineSeries::new(xs.iter().zip(&s.curve).map(|(&x, c)| (x, c.mean)), colour.stroke_width(2)))?;
@@ -737,6 +755,17 @@ mod tests {
         let last = means.last().map_or(0, |m| m.0);
         std::fs::create_dir_all(dir.join("checkpoint")).unwrap();
         std::fs::write(dir.join("checkpoint/LATEST"), format!("step-{last:010}")).unwrap();
+    }
+
+    #[test]
+    fn each_learner_keeps_its_colour_across_figures() {
+        let c = colours_of(&["fql", "td3", "sac", "ddpg"]);
+        assert_eq!(c, COLOURS[..4].to_vec());
+        // A figure without plain TD3: its variant is red; FQL's variant beside FQL takes a colour of its own.
+        let c = colours_of(&["fql", "fql [fql.kl_free_bits=0.25]", "td3 [td3.learning_starts=5000]"]);
+        assert_eq!((c[0], c[2]), (COLOURS[0], COLOURS[1]));
+        assert!(!COLOURS[..4].contains(&c[1]));
+        assert_eq!(colours_of(&["ddpg", "sac"]), vec![COLOURS[3], COLOURS[2]]);
     }
 
     #[test]
