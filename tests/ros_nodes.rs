@@ -367,6 +367,19 @@ fn a_resumed_run_keeps_its_budget_and_the_same_command_resumes_it() {
     assert!(!o.status.success() && err.contains("no task given"), "{err}");
 }
 
+/// A small Hopper-v4 run in `dir` served (in this namespace) on `/robot/joint_states`, one command per state.
+fn serving_on_robot_topics(dir: &Path, extra: &[&str]) -> Child {
+    let run = dir.join("run");
+    common::small_run(&run, 0);
+    Child::spawn(std::process::Command::new(bin("fql_agent")).args(["--json", "--mode", "serve", "--checkpoint"]).arg(&run)
+        .args(["--joint-states", "/robot/joint_states", "--control-rate", "0"]).args(extra))
+}
+
+/// Hopper-v4's joints, as a robot stack names them in its `JointState`s.
+fn hopper_joint_names() -> Vec<String> {
+    ["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"].map(String::from).to_vec()
+}
+
 /// On a stack's topics with one command per state (`--control-rate 0`) and no `--state-timeout`, a stack
 /// slower than the task's control rate (10 Hz here, Hopper-v4's is 125 Hz) gets exactly one command per
 /// state, none before its first, and the safe command only once, after its states stop (it used to get the
@@ -378,10 +391,7 @@ fn a_policy_server_commands_only_what_it_was_asked() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    common::small_run(&run, 0);
-    let mut agent = Child::spawn(std::process::Command::new(bin("fql_agent")).args(["--json", "--mode", "serve", "--checkpoint"]).arg(&run)
-        .args(["--joint-states", "/robot/joint_states", "--control-rate", "0", "--command-topic", "/robot/commands"]));
+    let mut agent = serving_on_robot_topics(dir.path(), &["--command-topic", "/robot/commands"]);
     let context = dds::context().unwrap();
     let mut node = dds::node(&context, "", "robot_stack", ros2_client::NodeOptions::new()).unwrap();
     let joints_pub = dds::publisher::<JointState>(&mut node, "/robot/joint_states").unwrap();
@@ -396,7 +406,7 @@ fn a_policy_server_commands_only_what_it_was_asked() {
     };
     assert!(drain(&commands).is_empty(), "a command before any state");
 
-    let names: Vec<String> = ["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"].map(String::from).to_vec();
+    let names = hopper_joint_names();
     let mut got = Vec::new();
     let mut answers = Vec::new();
     for i in 0..10 {
@@ -645,10 +655,7 @@ fn bad_joint_states_and_commands_are_refused_and_counted() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    common::small_run(&run, 0);
-    let mut agent = Child::spawn(std::process::Command::new(bin("fql_agent")).args(["--json", "--mode", "serve", "--checkpoint"]).arg(&run)
-        .args(["--joint-states", "/robot/joint_states", "--control-rate", "0", "--state-timeout", "30", "--command-topic", "/agent_commands"]));
+    let mut agent = serving_on_robot_topics(dir.path(), &["--state-timeout", "30", "--command-topic", "/agent_commands"]);
     let mut sim = Child::spawn(std::process::Command::new(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--command-topic", "/sim_commands"]));
     let context = dds::context().unwrap();
     let mut node = dds::node(&context, "", "robot_stack", ros2_client::NodeOptions::new()).unwrap();
@@ -663,7 +670,7 @@ fn bad_joint_states_and_commands_are_refused_and_counted() {
     wait_for(&diagnostics, 30, |d| d.status.iter().any(|s| s.hardware_id == "/fql_agent"));
     let first = wait_for(&observations, 30, |o| o.step == 0);
 
-    let names: Vec<String> = ["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"].map(String::from).to_vec();
+    let names = hopper_joint_names();
     let good = JointState { name: names.clone(), position: vec![0.0, 1.25, 0.0, 0.0, 0.0, 0.0], velocity: vec![0.0; 6], ..Default::default() };
     let mut bad = Vec::new();
     bad.push(JointState { position: vec![0.0; 5], ..good.clone() });

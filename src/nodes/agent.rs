@@ -448,8 +448,6 @@ enum RobotOut {
 }
 
 impl RobotLoop {
-    /// The command for the newest state, or the safe command once if it is stale (nothing while waiting for
-    /// a first state, or without a model).
     /// The state timeout now: `--state-timeout`, three control periods, or the states' own pace.
     fn timeout(&self) -> Duration {
         self.pace.as_ref().map_or(self.timeout, |p| p.timeout())
@@ -462,6 +460,8 @@ impl RobotLoop {
         }
     }
 
+    /// The command for the newest state, or the safe command once if it is stale (nothing while waiting for
+    /// a first state, or without a model).
     fn act(&mut self, core: &mut AgentCore<'_>, commander: &mut Commander, now: Instant) -> Result<Option<RobotOut>> {
         match self.input.newest(now, self.timeout()) {
             Newest::Fresh { observation, received, stamp } => {
