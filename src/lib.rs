@@ -1,17 +1,19 @@
 //! Frictional Q-learning over MuJoCo and ROS 2.
 //!
-//! Layers, each using only those before it: [`mujoco`] and [`onednn`] (FFI) → [`envs`] (Gymnasium v4 tasks) → [`agent`]
-//! (learning, no I/O) → [`msgs`] (the ROS 2 message types and their CDR) → [`telemetry`] (Rerun viewer, MCAP
-//! recordings) → [`train`] (driving a learner over a task, run files) → [`nodes`] (ROS 2 over DDS).
+//! Floors, each using only those below it (docs/house.md): [`mujoco`] (FFI) → [`envs`] (Gymnasium v4 tasks)
+//! and [`nn`] (the arithmetic, with oneDNN's FFI) → [`agent`] (the learners and the served policy, no I/O) →
+//! [`msgs`] (the ROS 2 message types and their CDR) → [`telemetry`] (Rerun viewer, MCAP recordings) →
+//! [`train`] (one run: trainer, checkpoints, run files) → [`experiments`] (grids, Slurm, report, benchmarks)
+//! and [`nodes`] (ROS 2 over DDS) → the binaries.
 
 pub mod agent;
 pub mod atomic_file;
-pub mod bench;
 pub mod envs;
+pub mod experiments;
 pub mod msgs;
 pub mod mujoco;
+pub mod nn;
 pub mod nodes;
-pub mod onednn;
 pub mod provenance;
 pub mod telemetry;
 pub mod train;
@@ -47,7 +49,7 @@ pub fn set_compute_threads(threads: usize) {
 pub fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
     let pool = POOL.get_or_init(|| {
-        let threads = agent::matmul::threads();
+        let threads = nn::matmul::threads();
         (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("fql-compute-{i}")).build().ok()).flatten()
     });
     match pool {

@@ -3,6 +3,10 @@
 
 use serde::{Deserialize, Serialize};
 
+/// The ROS 2 distribution whose interfaces these types are (ros2-client's `jazzy` feature): recordings say so,
+/// and the nodes set it for ros2-client where the environment does not.
+pub const ROS_DISTRO: &str = "jazzy";
+
 /// `builtin_interfaces/msg/Time`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct Time {

@@ -5,7 +5,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::agent::config::Config;
-use crate::agent::nets::{Linear, Mlp, OutputActivation};
+use crate::nn::nets::{Linear, Mlp, OutputActivation};
 use crate::agent::replay_buffer::{ReplayBuffer, Transition};
 use crate::envs::TaskId;
 
@@ -80,8 +80,8 @@ pub fn assert_matches_reference(got: &[f32], want: &candle_core::Tensor, toleran
 }
 
 /// The precisions products can run in here: f32, and bf16 where the CPU has AMX (told when it is not tested).
-pub fn precisions_here() -> Vec<crate::agent::matmul::Precision> {
-    use crate::agent::matmul::{resolve, Precision, PrecisionSetting};
+pub fn precisions_here() -> Vec<crate::nn::matmul::Precision> {
+    use crate::nn::matmul::{resolve, Precision, PrecisionSetting};
     let mut precisions = vec![Precision::F32];
     match resolve(PrecisionSetting::Bf16) {
         Ok(r) => precisions.push(r.precision),

@@ -80,7 +80,7 @@ pub struct CommonConfig {
     pub eval_episodes: usize,
     /// The matrix products' precision: `auto` (bf16 where the CPU has AMX), `f32` or `bf16`.
     #[serde(default)]
-    pub precision: super::matmul::PrecisionSetting,
+    pub precision: crate::nn::matmul::PrecisionSetting,
 }
 
 /// FQL's own hyperparameters (algorithm §3–§6).
@@ -397,12 +397,12 @@ impl Config {
 
     /// The shared settings as `algo` uses them: each learner starts training after its own reference's
     /// number of random steps (FQL: `common.learning_starts`, algorithm §6's per-task value).
-    pub fn common_for(&self, algo: super::Algo) -> CommonConfig {
+    pub fn common_for(&self, algo: super::learner::Algo) -> CommonConfig {
         let learning_starts = match algo {
-            super::Algo::Fql => self.common.learning_starts,
-            super::Algo::Td3 => self.td3.learning_starts,
-            super::Algo::Ddpg => self.ddpg.learning_starts,
-            super::Algo::Sac => self.sac.learning_starts,
+            super::learner::Algo::Fql => self.common.learning_starts,
+            super::learner::Algo::Td3 => self.td3.learning_starts,
+            super::learner::Algo::Ddpg => self.ddpg.learning_starts,
+            super::learner::Algo::Sac => self.sac.learning_starts,
         };
         CommonConfig { learning_starts, ..self.common.clone() }
     }
@@ -410,8 +410,8 @@ impl Config {
     /// Why an override of `key` (`section.key`) would not reach a run of `algo`, naming what does; none where
     /// it does. Each learner reads `[common]` (but its own warm-up, and its own or no exploration noise), its
     /// own section and `[telemetry]` (whose buffer-against-background snapshots only FQL has).
-    pub fn ignored_by(algo: super::Algo, key: &str) -> Option<String> {
-        use super::Algo;
+    pub fn ignored_by(algo: super::learner::Algo, key: &str) -> Option<String> {
+        use super::learner::Algo;
         let (section, name) = key.trim().split_once('.').unwrap_or(("", key.trim()));
         let own = algo.name();
         if let Some(theirs) = Config::own_key(algo, key) {
@@ -430,8 +430,8 @@ impl Config {
 
     /// The key a run of `algo` reads in place of the shared `key` it ignores (`td3.learning_starts` for
     /// `common.learning_starts`); none where it reads `key` itself or has no such setting.
-    pub fn own_key(algo: super::Algo, key: &str) -> Option<String> {
-        use super::Algo;
+    pub fn own_key(algo: super::learner::Algo, key: &str) -> Option<String> {
+        use super::learner::Algo;
         match (key.trim(), algo) {
             ("common.learning_starts", Algo::Td3 | Algo::Ddpg | Algo::Sac) | ("common.exploration_noise", Algo::Td3 | Algo::Ddpg) => {
                 Some(format!("{}.{}", algo.name(), key.trim().trim_start_matches("common.")))
@@ -441,7 +441,7 @@ impl Config {
     }
 
     /// Refuses the first override that a run of `algo` would not read, with [`Config::ignored_by`]'s reason.
-    pub fn check_overrides_for(algo: super::Algo, overrides: &[String]) -> Result<(), ConfigError> {
+    pub fn check_overrides_for(algo: super::learner::Algo, overrides: &[String]) -> Result<(), ConfigError> {
         for o in overrides {
             let key = override_key(o);
             if let Some(why) = Config::ignored_by(algo, key) {

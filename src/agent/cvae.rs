@@ -9,9 +9,10 @@ use candle_core::Result;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::backprop::{Grads, LayerTrace, MlpTrace};
-use super::kernels::Act;
-use super::nets::{rows_with_state, Linear, Mlp, OutputActivation, ParamInit};
+use crate::nn::backprop::{LayerTrace, MlpTrace};
+use crate::nn::grads::Grads;
+use crate::nn::kernels::Act;
+use crate::nn::nets::{rows_with_state, Linear, Mlp, OutputActivation, ParamInit};
 
 /// log-std heads are clamped to this range.
 pub const LOG_STD_RANGE: (f32, f32) = (-5.0, 2.0);
@@ -355,7 +356,7 @@ impl CvaeForward {
 /// `a` and `b` on two threads when the pool has them, else one after the other (each computes the same
 /// either way).
 fn side_by_side<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
-    if super::matmul::threads() > 1 {
+    if crate::nn::matmul::threads() > 1 {
         rayon::join(a, b)
     } else {
         (a(), b())
@@ -456,7 +457,7 @@ impl Discriminator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agent::matmul::Precision;
+    use crate::nn::matmul::Precision;
     use candle_core::{Device, Tensor};
     use candle_nn::VarMap;
     use rand::SeedableRng;
@@ -601,7 +602,7 @@ mod tests {
         };
         let mut results = Vec::new();
         for disc in [&linear, &mlp] {
-            let mut opt = crate::agent::nets::Adam::new(disc.vars(), 1e-3).unwrap();
+            let mut opt = crate::nn::nets::Adam::new(disc.vars(), 1e-3).unwrap();
             for _ in 0..1500 {
                 let (pos, neg) = pairs(&mut rng, 128);
                 opt.step_grads(&disc.loss(&pos, &neg).unwrap().grads).unwrap();

@@ -7,15 +7,15 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::config::{Background, CommonConfig, DiscriminatorKind, FqlConfig, TcMode};
-use super::backprop::{actor_ascent, perturb, regress, Perturbation};
+use super::losses::{actor_ascent, perturb, regress, Perturbation};
 use super::cvae::{normal, ContrastiveVae, CvaeBatch, CvaeForward, Discriminator};
-use super::nets::{argmax, argmin, copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
-use super::matmul::with_threads_awake;
+use crate::nn::nets::{argmax, argmin, copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use crate::nn::matmul::with_threads_awake;
 use super::params::LearnerParams;
 use super::profile::{Part, PartTimes};
 use super::orthonormal;
 use super::replay_buffer::{Batch, ReplayBuffer};
-use super::{ActOutput, Learner, Losses};
+use super::learner::{ActOutput, Learner, Losses};
 
 /// The spread of one state's candidates (`k × d`, row-major): the mean over action dimensions of their
 /// standard deviation across the candidates. Near zero when the decoder ignores its latents (all candidates one
@@ -404,7 +404,7 @@ mod tests {
     use rand::SeedableRng;
     use crate::agent::config::Config;
     use crate::envs::TaskId;
-    use crate::agent::RngState;
+    use crate::agent::params::RngState;
 
     #[test]
     fn networks_have_the_spec_shapes_and_the_cvae_no_bias() {

@@ -8,9 +8,29 @@ use candle_nn::VarMap;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::matmul::{self, PrecisionSetting, Resolved};
-use super::nets::{Adam, ParamInit};
-use super::RngState;
+use crate::nn::matmul::{self, PrecisionSetting, Resolved};
+use crate::nn::nets::{Adam, ParamInit};
+
+/// Where a ChaCha8 generator stands, so that a restored learner draws the same numbers.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    pub word_pos: u128,
+}
+
+impl RngState {
+    pub fn of(rng: &ChaCha8Rng) -> RngState {
+        RngState { seed: rng.get_seed(), stream: rng.get_stream(), word_pos: rng.get_word_pos() }
+    }
+
+    pub fn restore(&self) -> ChaCha8Rng {
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos);
+        rng
+    }
+}
 
 pub struct LearnerParams {
     pub map: VarMap,
@@ -81,7 +101,7 @@ impl LearnerParams {
                 var.set(&tensors[name].to_dtype(DType::F32)?)?;
             }
         }
-        super::nets::parameters_written();
+        crate::nn::nets::parameters_written();
         self.train_steps = train_steps;
         self.rng = rng.restore();
         Ok(())

@@ -6,13 +6,13 @@ use candle_core::{Result, Tensor, Var, D};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::backprop::regress;
+use super::losses::regress;
 use super::config::{CommonConfig, SacConfig};
-use super::nets::{cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
-use super::matmul::with_threads_awake;
+use crate::nn::nets::{cat, copy_into, rows_with_state, scalar, soft_update, Adam, Mlp, OutputActivation, TwinCritic};
+use crate::nn::matmul::with_threads_awake;
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
-use super::{ActOutput, Learner, Losses};
+use super::learner::{ActOutput, Learner, Losses};
 
 /// SB3's bounds on the actor's log standard deviation.
 const LOG_STD_MIN: f64 = -20.0;

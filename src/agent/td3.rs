@@ -6,13 +6,13 @@ use candle_core::Result;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::backprop::{actor_ascent, regress};
+use super::losses::{actor_ascent, regress};
 use super::config::{CommonConfig, Td3Config};
-use super::nets::{copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation};
-use super::matmul::with_threads_awake;
+use crate::nn::nets::{copy_into, rows_with_state, soft_update, Adam, Mlp, OutputActivation};
+use crate::nn::matmul::with_threads_awake;
 use super::params::LearnerParams;
 use super::replay_buffer::{Batch, ReplayBuffer};
-use super::{ActOutput, Learner, Losses};
+use super::learner::{ActOutput, Learner, Losses};
 
 pub struct Td3 {
     pub cfg: Td3Config,

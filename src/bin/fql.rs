@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand};
 use fql::envs::replay::{replay, Case};
 use fql::atomic_file::write_atomically;
 use fql::envs::RandomPolicy;
-use fql::agent::matmul::{resolve, Precision, PrecisionSetting};
+use fql::nn::matmul::{resolve, Precision, PrecisionSetting};
 use fql::envs::{GymTask, Task, TaskId, TaskOptions};
 use fql::train::run_dir::{Resume, RunInfo};
 
@@ -383,20 +383,7 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Replay { env, case, out } => {
-            let id: TaskId = env.parse()?;
-            let case = Case::load(&case)?;
-            // Buffered and renamed into place at the end, so a failed replay never leaves a partial OUT.
-            let mut lines = Vec::new();
-            let steps = replay(id, &case, |step| -> Result<()> {
-                serde_json::to_writer(&mut lines, step)?;
-                lines.push(b'\n');
-                Ok(())
-            })?;
-            write_atomically(&out, &lines).with_context(|| format!("cannot write {}", out.display()))?;
-            tracing::debug!("replayed {steps} steps of {id}");
-            Ok(())
-        }
+        Command::Replay { env, case, out } => replay_case(env.parse()?, &case, &out),
         Command::Train { resume: Some(dir), env, steps, seed, threads, checkpoint_every, rerun, record, offline, algo, config, overrides, from_generation, .. } => {
             let task = env.as_deref().map(str::parse::<TaskId>).transpose()?;
             let given = fql::train::config_file::GivenAgain { task, algo, file: config.as_deref(), overrides: &overrides, precision: None };
@@ -422,136 +409,194 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval { checkpoint: Some(checkpoint), env, episodes, json, .. } => eval(&checkpoint, env.as_deref(), episodes, json),
         Command::Eval { checkpoint: None, env, episodes, json, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes, json),
         Command::Info { path } => info(&path),
-        Command::Bag { what: BagCommand::Reindex { dir } } => {
-            let r = fql::telemetry::recording::reindex(&dir)?;
-            let cut = r.cut_short.map_or(String::new(), |e| format!("; the original ended early ({e}), what followed its last complete chunk is lost"));
-            println!("{}: {} messages, complete and indexed (the original is {}){cut}", r.file.display(), r.messages, r.original.display());
-            Ok(())
-        }
+        Command::Bag { what: BagCommand::Reindex { dir } } => reindex(&dir),
         Command::Report { runs, out, evaluations, mechanism, mechanism_every } => {
             report(&runs, out, evaluations, mechanism.then_some(mechanism_every.unwrap_or(0))).map(drop)
         }
-        Command::View { run, rerun } => {
-            // Read and checked first: a corrupt log sends nothing (and leaves no file).
-            let logs = fql::train::view::RunLogLines::load(&run).with_context(|| format!("cannot view {}", run.display()))?;
-            let mut viewer = fql::telemetry::viewer::Viewer::replay(&rerun, RERUN_APPLICATION)?;
-            logs.send(&mut viewer);
-            anyhow::ensure!(viewer.finish(), "{}: not all of it reached Rerun ({rerun})", run.display());
-            let i = &logs.info;
-            println!("{} ({} {} seed {}): {} episodes, {} loss windows, {} evaluations, {} action snapshots to Rerun ({rerun})",
-                run.display(), i.task, i.algo, i.seed, logs.episodes.len(), logs.losses.len(), logs.evaluations.len(), logs.action_snapshots.len());
-            Ok(())
-        }
+        Command::View { run, rerun } => view(&run, &rerun),
         Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
-        Command::Bench { what: Bench::Env { envs, steps, python } } => bench_env(envs, steps, python),
-        Command::Bench { what: Bench::TrainStep { env, threads, steps, algo, precision } } if algo == "fql" => bench_train_step(env.parse()?, threads, steps, precision),
-        Command::Bench { what: Bench::TrainStep { env, threads, steps, algo, precision } } => {
-            let id: TaskId = env.parse()?;
-            let algos: Vec<fql::agent::Algo> = if algo == "all" { fql::agent::Algo::ALL.to_vec() } else { vec![algo.parse().map_err(anyhow::Error::msg)?] };
-            let resolved = resolve(precision)?;
-            println!("act + one training step, {id}, {threads} thread(s), median of {steps} steps taken in turn, shipped config");
-            println!("precision {} ({}), CPU {}", resolved.precision, resolved.isa, fql::bench::cpu_model());
-            let ms = fql::bench::learner_step_ms(id, &algos, steps, precision)?;
-            for (a, m) in algos.iter().zip(&ms) {
-                println!("{a:<5} {m:>9.2} ms/step  {:>6.3}x the first", m / ms[0]);
-            }
-            Ok(())
+        Command::Bench { what } => bench(what),
+    }
+}
+
+fn bench(what: Bench) -> Result<()> {
+    match what {
+        Bench::Env { envs, steps, python } => bench_env(envs, steps, python),
+        Bench::TrainStep { env, threads, steps, algo, precision } if algo == "fql" => bench_train_step(env.parse()?, threads, steps, precision),
+        Bench::TrainStep { env, threads, steps, algo, precision } => bench_learners(env.parse()?, threads, steps, &algo, precision),
+        Bench::Matmul { threads, reps } => bench_matmul(threads, reps),
+        Bench::Sims { env, sims, steps } => bench_sims(env.parse()?, &sims, steps),
+        Bench::Discriminator { checkpoint, lr, batches, held_out } => bench_discriminator(&checkpoint, &lr, batches, held_out),
+        Bench::Checkpoint { env, transitions } => bench_checkpoint(&env, transitions),
+        Bench::Ros { env, round_trips, warmup, train } => bench_ros(env.parse()?, round_trips, warmup, train),
+        Bench::Learn { grid, jobs, runs, status, slurm, dry_run, wait, export, mixed_builds, threads, partition, time, account, qos, mem, sbatch_args, signal_before, poll, slurm_task } => {
+            let slurm = slurm.then_some(fql::experiments::slurm::SlurmOptions { jobs, threads, partition, time, account, qos, mem, extra: sbatch_args, signal_before_s: signal_before });
+            bench_learn(&grid, LearnAction { jobs, runs, status, slurm, dry_run, wait, export, mixed_builds, threads, poll, slurm_task })
         }
-        Command::Bench { what: Bench::Matmul { threads, reps } } => bench_matmul(threads, reps),
-        Command::Bench { what: Bench::Sims { env, sims, steps } } => {
-            let Some(exe) = fql::nodes::bench::in_private_netns()? else { return Ok(()) };
-            let id: TaskId = env.parse()?;
-            println!("fql bench sims, {id}: one fql_agent collecting {steps} lockstep steps (uniform warm-up actions) over DDS");
-            let rows = fql::nodes::bench::sims(&exe, id, &sims, steps)?;
-            let one = rows.first().map(|r| r.1).unwrap_or(f64::NAN);
-            for (n, sps) in &rows {
-                println!("{n} simulator(s): {sps:.0} env steps/s ({:.2}x one)", sps / one);
-            }
-            Ok(())
+        Bench::OfflineRead { env, transitions } => bench_offline_read(&env, transitions),
+    }
+}
+
+fn replay_case(id: TaskId, case: &std::path::Path, out: &std::path::Path) -> Result<()> {
+    let case = Case::load(case)?;
+    // Buffered and renamed into place at the end, so a failed replay never leaves a partial OUT.
+    let mut lines = Vec::new();
+    let steps = replay(id, &case, |step| -> Result<()> {
+        serde_json::to_writer(&mut lines, step)?;
+        lines.push(b'\n');
+        Ok(())
+    })?;
+    write_atomically(out, &lines).with_context(|| format!("cannot write {}", out.display()))?;
+    tracing::debug!("replayed {steps} steps of {id}");
+    Ok(())
+}
+
+fn reindex(dir: &std::path::Path) -> Result<()> {
+    let r = fql::telemetry::recording::reindex(dir)?;
+    let cut = r.cut_short.map_or(String::new(), |e| format!("; the original ended early ({e}), what followed its last complete chunk is lost"));
+    println!("{}: {} messages, complete and indexed (the original is {}){cut}", r.file.display(), r.messages, r.original.display());
+    Ok(())
+}
+
+fn view(run: &std::path::Path, rerun: &fql::telemetry::viewer::RerunTarget) -> Result<()> {
+    // Read and checked first: a corrupt log sends nothing (and leaves no file).
+    let logs = fql::train::view::RunLogLines::load(run).with_context(|| format!("cannot view {}", run.display()))?;
+    let mut viewer = fql::telemetry::viewer::Viewer::replay(rerun, RERUN_APPLICATION)?;
+    logs.send(&mut viewer);
+    anyhow::ensure!(viewer.finish(), "{}: not all of it reached Rerun ({rerun})", run.display());
+    let i = &logs.info;
+    println!("{} ({} {} seed {}): {} episodes, {} loss windows, {} evaluations, {} action snapshots to Rerun ({rerun})",
+        run.display(), i.task, i.algo, i.seed, logs.episodes.len(), logs.losses.len(), logs.evaluations.len(), logs.action_snapshots.len());
+    Ok(())
+}
+
+fn bench_learners(id: TaskId, threads: usize, steps: usize, algo: &str, precision: PrecisionSetting) -> Result<()> {
+    let algos: Vec<fql::agent::Algo> = if algo == "all" { fql::agent::Algo::ALL.to_vec() } else { vec![algo.parse().map_err(anyhow::Error::msg)?] };
+    let resolved = resolve(precision)?;
+    println!("act + one training step, {id}, {threads} thread(s), median of {steps} steps taken in turn, shipped config");
+    println!("precision {} ({}), CPU {}", resolved.precision, resolved.isa, fql::experiments::bench::cpu_model());
+    let ms = fql::experiments::bench::learner_step_ms(id, &algos, steps, precision)?;
+    for (a, m) in algos.iter().zip(&ms) {
+        println!("{a:<5} {m:>9.2} ms/step  {:>6.3}x the first", m / ms[0]);
+    }
+    Ok(())
+}
+
+fn bench_sims(id: TaskId, sims: &[usize], steps: u64) -> Result<()> {
+    let Some(exe) = fql::nodes::bench::in_private_netns()? else { return Ok(()) };
+    println!("fql bench sims, {id}: one fql_agent collecting {steps} lockstep steps (uniform warm-up actions) over DDS");
+    let rows = fql::nodes::bench::sims(&exe, id, sims, steps)?;
+    let one = rows.first().map(|r| r.1).unwrap_or(f64::NAN);
+    for (n, sps) in &rows {
+        println!("{n} simulator(s): {sps:.0} env steps/s ({:.2}x one)", sps / one);
+    }
+    Ok(())
+}
+
+fn bench_discriminator(checkpoint: &std::path::Path, lr: &[f64], batches: usize, held_out: usize) -> Result<()> {
+    anyhow::ensure!(batches > 0 && held_out > 0 && !lr.is_empty(), "--batches, --held-out and --lr need at least one each");
+    let fits = fql::experiments::bench::discriminator_sweep(checkpoint, lr, batches, held_out)
+        .with_context(|| format!("measuring discriminators on {}", checkpoint.display()))?;
+    println!("discriminators fitted to {}'s latent pairs ({batches} batches, one Adam step each), measured on {held_out} held-out batches; CPU {}", checkpoint.display(), fql::experiments::bench::cpu_model());
+    println!("| shape | lr | held-out loss (chance 1.386) | held-out accuracy |\n|---|---|---|---|");
+    for f in fits {
+        println!("| {} | {} | {:.3} | {:.1} % |", f.shape, f.lr, f.loss, 100.0 * f.accuracy);
+    }
+    Ok(())
+}
+
+fn bench_checkpoint(env: &str, transitions: usize) -> Result<()> {
+    let dir = tempfile_dir("fql-bench-checkpoint")?;
+    let b = fql::experiments::bench::checkpoint(env.parse()?, transitions, &dir);
+    let _ = std::fs::remove_dir_all(&dir);
+    let b = b?;
+    println!("checkpoint of {env} with {} transitions in the buffer: {:.1} MB, saved in {:.2} s, loaded and verified in {:.2} s",
+             b.transitions, b.bytes as f64 / 1e6, b.save_s, b.load_s);
+    Ok(())
+}
+
+fn bench_offline_read(env: &str, transitions: usize) -> Result<()> {
+    let dir = tempfile_dir("fql-bench-offline")?;
+    let b = fql::experiments::bench::offline_read(env.parse()?, transitions, &dir.join("bench.mcap"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let b = b?;
+    println!("recording of {env} with {} transitions: {:.1} MB, written in {:.2} s; read into transitions in {:.2} s ({:.2} M transitions/s)",
+             b.transitions, b.bytes as f64 / 1e6, b.write_s, b.read_s, b.transitions as f64 / b.read_s / 1e6);
+    Ok(())
+}
+
+/// What `fql bench learn` was asked to do with its grid.
+struct LearnAction {
+    jobs: Option<usize>,
+    runs: Option<std::path::PathBuf>,
+    status: bool,
+    slurm: Option<fql::experiments::slurm::SlurmOptions>,
+    dry_run: bool,
+    wait: bool,
+    export: Option<std::path::PathBuf>,
+    mixed_builds: bool,
+    threads: usize,
+    poll: f64,
+    slurm_task: Option<usize>,
+}
+
+fn bench_learn(grid: &std::path::Path, a: LearnAction) -> Result<()> {
+    use fql::experiments::{grid, slurm as cluster};
+    let grid_file = grid;
+    let (g, out) = grid::Grid::load(grid_file)?;
+    let out = a.runs.unwrap_or(out);
+    anyhow::ensure!(a.threads > 0, "--threads takes a positive number");
+    let exe = std::env::current_exe().context("the fql executable")?;
+    if let Some(index) = a.slurm_task {
+        return cluster::run_task(&exe, &g, &out, index, a.threads);
+    }
+    if let Some(dest) = a.export {
+        let e = grid::export(&g, &out, &dest)?;
+        for r in &e.runs {
+            println!("{}", r.display());
         }
-        Command::Bench { what: Bench::Discriminator { checkpoint, lr, batches, held_out } } => {
-            anyhow::ensure!(batches > 0 && held_out > 0 && !lr.is_empty(), "--batches, --held-out and --lr need at least one each");
-            let fits = fql::bench::discriminator_sweep(&checkpoint, &lr, batches, held_out)
-                .with_context(|| format!("measuring discriminators on {}", checkpoint.display()))?;
-            println!("discriminators fitted to {}'s latent pairs ({batches} batches, one Adam step each), measured on {held_out} held-out batches; CPU {}", checkpoint.display(), fql::bench::cpu_model());
-            println!("| shape | lr | held-out loss (chance 1.386) | held-out accuracy |\n|---|---|---|---|");
-            for f in fits {
-                println!("| {} | {} | {:.3} | {:.1} % |", f.shape, f.lr, f.loss, 100.0 * f.accuracy);
-            }
-            Ok(())
+        println!("{} finished runs' small logs in {}; {} runs not finished, not copied", e.runs.len(), dest.display(), e.unfinished);
+        return Ok(());
+    }
+    if let Some(opts) = &a.slurm {
+        g.check_one_build(&out, a.mixed_builds)?;
+        if let Some(job) = cluster::submit(&exe, grid_file, &g, &out, opts, a.dry_run)? {
+            println!("submitted job {job}: fql bench learn {} --runs {} --status (or --wait)", grid_file.display(), out.display());
         }
-        Command::Bench { what: Bench::Checkpoint { env, transitions } } => {
-            let dir = tempfile_dir("fql-bench-checkpoint")?;
-            let b = fql::bench::checkpoint(env.parse()?, transitions, &dir);
-            let _ = std::fs::remove_dir_all(&dir);
-            let b = b?;
-            println!("checkpoint of {env} with {} transitions in the buffer: {:.1} MB, saved in {:.2} s, loaded and verified in {:.2} s",
-                     b.transitions, b.bytes as f64 / 1e6, b.save_s, b.load_s);
-            Ok(())
-        }
-        Command::Bench { what: Bench::Ros { env, round_trips, warmup, train } } => bench_ros(env.parse()?, round_trips, warmup, train),
-        Command::Bench { what: Bench::Learn { grid, jobs, runs, status, slurm, dry_run, wait, export, mixed_builds, threads, partition, time, account, qos, mem, sbatch_args, signal_before, poll, slurm_task } } => {
-            use fql::train::{grid, slurm as cluster};
-            let (g, out) = grid::Grid::load(&grid)?;
-            let out = runs.unwrap_or(out);
-            anyhow::ensure!(threads > 0, "--threads takes a positive number");
-            let exe = std::env::current_exe().context("the fql executable")?;
-            if let Some(index) = slurm_task {
-                return cluster::run_task(&exe, &g, &out, index, threads);
-            }
-            if let Some(dest) = export {
-                let e = grid::export(&g, &out, &dest)?;
-                for r in &e.runs {
-                    println!("{}", r.display());
-                }
-                println!("{} finished runs' small logs in {}; {} runs not finished, not copied", e.runs.len(), dest.display(), e.unfinished);
-                return Ok(());
-            }
-            if slurm {
-                g.check_one_build(&out, mixed_builds)?;
-                let opts = cluster::SlurmOptions { jobs, threads, partition, time, account, qos, mem, extra: sbatch_args, signal_before_s: signal_before };
-                if let Some(job) = cluster::submit(&exe, &grid, &g, &out, &opts, dry_run)? {
-                    println!("submitted job {job}: fql bench learn {} --runs {} --status (or --wait)", grid.display(), out.display());
-                }
-                if !wait || dry_run {
-                    return Ok(());
-                }
-            }
-            if wait {
-                return wait_for_grid(&g, &out, std::time::Duration::from_secs_f64(poll.max(0.1)));
-            }
-            if status {
-                println!("{} ({} steps per run)", out.display(), g.steps);
-                let statuses = grid::status(&g, &out)?;
-                for (s, standing) in statuses.iter().zip(cluster::standings(&out, &statuses)?) {
-                    let line = s.line(g.steps).replacen(s.state_name(), &format!("{:>8}", standing.state), 1);
-                    match standing.detail {
-                        Some(r) => println!("{line}  {r}"),
-                        None => println!("{line}"),
-                    }
-                }
-                let (done, all, left) = grid::remaining(&statuses, g.steps);
-                let left = left.map_or("unknown until every task and algorithm has a rate".into(), |s| {
-                    format!("{} of one core at the runs' rates", fql::train::progress::clock(std::time::Duration::from_secs_f64(s)))
-                });
-                println!("{done} of {all} runs done; left: {left}");
-                return Ok(());
-            }
-            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            g.check_one_build(&out, mixed_builds)?;
-            grid::run(&exe, &g, &out, jobs)?;
-            grid_report(&g, &out)
-        }
-        Command::Bench { what: Bench::OfflineRead { env, transitions } } => {
-            let dir = tempfile_dir("fql-bench-offline")?;
-            let b = fql::bench::offline_read(env.parse()?, transitions, &dir.join("bench.mcap"));
-            let _ = std::fs::remove_dir_all(&dir);
-            let b = b?;
-            println!("recording of {env} with {} transitions: {:.1} MB, written in {:.2} s; read into transitions in {:.2} s ({:.2} M transitions/s)",
-                     b.transitions, b.bytes as f64 / 1e6, b.write_s, b.read_s, b.transitions as f64 / b.read_s / 1e6);
-            Ok(())
+        if !a.wait || a.dry_run {
+            return Ok(());
         }
     }
+    if a.wait {
+        return wait_for_grid(&g, &out, std::time::Duration::from_secs_f64(a.poll.max(0.1)));
+    }
+    if a.status {
+        return print_grid_status(&g, &out);
+    }
+    let jobs = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    g.check_one_build(&out, a.mixed_builds)?;
+    grid::run(&exe, &g, &out, jobs)?;
+    grid_report(&g, &out)
+}
+
+/// `fql bench learn --status`: each run's state (the scheduler's word where it has one) and what is left.
+fn print_grid_status(g: &fql::experiments::grid::Grid, out: &std::path::Path) -> Result<()> {
+    use fql::experiments::{grid, slurm as cluster};
+    println!("{} ({} steps per run)", out.display(), g.steps);
+    let statuses = grid::status(g, out)?;
+    for (s, standing) in statuses.iter().zip(cluster::standings(out, &statuses)?) {
+        let line = s.line(g.steps).replacen(s.state_name(), &format!("{:>8}", standing.state), 1);
+        match standing.detail {
+            Some(r) => println!("{line}  {r}"),
+            None => println!("{line}"),
+        }
+    }
+    let (done, all, left) = grid::remaining(&statuses, g.steps);
+    let left = left.map_or("unknown until every task and algorithm has a rate".into(), |s| {
+        format!("{} of one core at the runs' rates", fql::train::progress::clock(std::time::Duration::from_secs_f64(s)))
+    });
+    println!("{done} of {all} runs done; left: {left}");
+    Ok(())
 }
 
 /// The viewer and recorder a training run asked for, started before the run so that a bad target fails
@@ -679,7 +724,7 @@ fn eval_random(env: &str, episodes: usize, json: bool) -> Result<()> {
 /// `mechanism`: none, no mechanism table; 0, at each evaluation; N, every N steps.
 /// `evaluations`: also every evaluation of every run.
 fn report(paths: &[PathBuf], out: Option<PathBuf>, evaluations: bool, mechanism: Option<u64>) -> Result<String> {
-    use fql::train::report;
+    use fql::experiments::report;
     let runs: Vec<report::RunData> = paths
         .iter()
         .filter(|p| {
@@ -740,9 +785,9 @@ fn rollout(id: TaskId, episodes: usize, seed: u64) -> Result<()> {
 }
 
 fn bench_train_step(id: TaskId, threads: usize, steps: usize, precision: PrecisionSetting) -> Result<()> {
-    let b = fql::bench::train_step(id, steps, threads, precision)?;
+    let b = fql::experiments::bench::train_step(id, steps, threads, precision)?;
     println!("FQL act + train step, {id}, {} thread(s), {} steps", b.threads, b.steps);
-    println!("precision {} ({}), CPU {}", b.precision.precision, b.precision.isa, fql::bench::cpu_model());
+    println!("precision {} ({}), CPU {}", b.precision.precision, b.precision.isa, fql::experiments::bench::cpu_model());
     println!("{:<26} {:>10} {:>10} {:>12} {:>10}", "part", "ms/step", "GFLOP", "floor ms", "share");
     for (name, ms, gflop) in &b.parts {
         let floor = gflop / b.peak_gflops * 1e3;
@@ -758,10 +803,10 @@ fn bench_train_step(id: TaskId, threads: usize, steps: usize, precision: Precisi
 
 fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
     let bf16 = resolve(PrecisionSetting::Bf16);
-    println!("matrix products through the learners' kernels, {threads} thread(s), best of {reps}, CPU {}", fql::bench::cpu_model());
+    println!("matrix products through the learners' kernels, {threads} thread(s), best of {reps}, CPU {}", fql::experiments::bench::cpu_model());
     match &bf16 {
-        Ok(r) => println!("f32: {}; bf16: {}", fql::agent::matmul::f32_isa(), r.isa),
-        Err(e) => println!("f32: {}; bf16 not measured: {e}", fql::agent::matmul::f32_isa()),
+        Ok(r) => println!("f32: {}; bf16: {}", fql::nn::matmul::f32_isa(), r.isa),
+        Err(e) => println!("f32: {}; bf16 not measured: {e}", fql::nn::matmul::f32_isa()),
     }
     println!("{:>24} {:>10} {:>12} {:>16} {:>8}", "m x k x n", "f32 GF/s", "bf16 GF/s", "bf16+round GF/s", "ratio");
     // The learners' shapes: batch rows (256), target and background candidates (4096), first layers over a
@@ -775,11 +820,11 @@ fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
         (4096, 35, 750, false), (4096, 48, 750, false), (4096, 64, 750, false), (512, 128, 750, false),
     ];
     for (m, k, n, t) in shapes {
-        let (f, _) = fql::bench::matmul_gflops(m, k, n, t, reps, false)?;
+        let (f, _) = fql::experiments::bench::matmul_gflops(m, k, n, t, reps, false)?;
         let label = format!("{m}x{k}x{n}{}", if t { " (AT B)" } else { "" });
         match &bf16 {
             Ok(_) => {
-                let (b, bw) = fql::bench::matmul_gflops(m, k, n, t, reps, true)?;
+                let (b, bw) = fql::experiments::bench::matmul_gflops(m, k, n, t, reps, true)?;
                 let note = if !Precision::Bf16.bf16_for(n, k) { "  (below the bf16 thresholds: the learners run it in f32)" } else { "" };
                 println!("{label:>24} {f:>10.1} {b:>12.1} {bw:>16.1} {:>7.2}x{note}", bw / f);
             }
@@ -790,7 +835,7 @@ fn bench_matmul(threads: usize, reps: usize) -> Result<()> {
 }
 
 /// The grid's report (report.md and the plots in its directory).
-fn grid_report(g: &fql::train::grid::Grid, out: &std::path::Path) -> Result<()> {
+fn grid_report(g: &fql::experiments::grid::Grid, out: &std::path::Path) -> Result<()> {
     let dirs: Vec<PathBuf> = g.runs(out)?.into_iter().map(|r| r.dir).collect();
     let table = report(&dirs, Some(out.to_path_buf()), true, Some(0))?;
     write_atomically(&out.join("report.md"), table.as_bytes())?;
@@ -800,8 +845,8 @@ fn grid_report(g: &fql::train::grid::Grid, out: &std::path::Path) -> Result<()> 
 
 /// `--wait`: until no run of the grid is running or queued; then the report, and an error if some run did
 /// not finish.
-fn wait_for_grid(g: &fql::train::grid::Grid, out: &std::path::Path, poll: std::time::Duration) -> Result<()> {
-    let runs = fql::train::slurm::wait_until_settled(g, out, poll)?;
+fn wait_for_grid(g: &fql::experiments::grid::Grid, out: &std::path::Path, poll: std::time::Duration) -> Result<()> {
+    let runs = fql::experiments::slurm::wait_until_settled(g, out, poll)?;
     let unfinished: Vec<String> = runs.iter().filter(|(_, s)| s.state != "done")
         .map(|(st, s)| format!("{} {}{}", st.name(), s.state, s.detail.as_ref().map(|r| format!(": {r}")).unwrap_or_default())).collect();
     if unfinished.is_empty() {
@@ -838,13 +883,13 @@ fn bench_env(envs: Vec<String>, steps: usize, python: Option<PathBuf>) -> Result
     } else {
         envs.iter().map(|e| e.parse()).collect::<Result<_, _>>()?
     };
-    let python = python.unwrap_or_else(fql::bench::reference_python);
+    let python = python.unwrap_or_else(fql::experiments::bench::reference_python);
     // The engine columns time mj_step alone on each side: Debian's libmujoco against the PyPI wheel's.
     println!(
         "{:<16} {:>12} {:>12} {:>7}   {:>14} {:>14} {:>7}",
         "task", "fql env/s", "gym env/s", "ratio", "fql mj_step/s", "gym mj_step/s", "ratio"
     );
-    for row in fql::bench::env_speed(&tasks, steps, &python)? {
+    for row in fql::experiments::bench::env_speed(&tasks, steps, &python)? {
         let f = row.fql;
         match row.gymnasium {
             Ok(g) => println!(

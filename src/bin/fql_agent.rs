@@ -42,7 +42,7 @@ struct Cli {
     /// The matrix products' precision: auto (bf16 where the CPU has AMX), f32 or bf16 (train: as
     /// `--set common.precision`; serve: instead of the checkpoint's setting).
     #[arg(long, value_enum)]
-    precision: Option<fql::agent::matmul::PrecisionSetting>,
+    precision: Option<fql::nn::matmul::PrecisionSetting>,
     /// Namespace of the node and its topics, e.g. /sim0.
     #[arg(long, default_value = "")]
     namespace: String,

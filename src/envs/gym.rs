@@ -305,17 +305,17 @@ impl GymTask {
 
     /// The floating base's state as odometry reports it (none for planar robots, whose root is joints):
     /// `qvel`'s linear part is in the world frame, odometry's twist in the body frame.
-    pub fn base_state(&self) -> Option<super::state::BaseState> {
+    pub fn base_state(&self) -> Option<super::frames::BaseState> {
         let m = self.data.model();
         if m.njnt() == 0 || m.joint_is_scalar(0) {
             return None;
         }
         let (q, v) = (self.data.qpos(), self.data.qvel());
         let orientation = [q[3], q[4], q[5], q[6]];
-        Some(super::state::BaseState {
+        Some(super::frames::BaseState {
             position: [q[0], q[1], q[2]],
             orientation,
-            linear_velocity: super::state::rotate(super::state::conjugate(orientation), [v[0], v[1], v[2]]),
+            linear_velocity: super::frames::rotate(super::frames::conjugate(orientation), [v[0], v[1], v[2]]),
             angular_velocity: [v[3], v[4], v[5]],
         })
     }

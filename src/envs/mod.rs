@@ -1,5 +1,6 @@
 //! Tasks: what the agent and the ROS nodes drive. The five Gymnasium v4 locomotion tasks live in [`gym`].
 
+pub mod frames;
 pub mod gym;
 pub mod models;
 pub mod point;

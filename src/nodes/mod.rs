@@ -12,14 +12,11 @@ pub mod parameters;
 pub mod robot;
 pub mod sim;
 
-/// The ROS 2 distribution whose interfaces the nodes speak (ros2-client's `jazzy` feature).
-pub const ROS_DISTRO: &str = "jazzy";
-
-/// Sets `ROS_DISTRO` to [`ROS_DISTRO`] when the environment leaves it unset, as it is outside a sourced ROS
+/// Sets `ROS_DISTRO` to [`crate::msgs::ROS_DISTRO`] when the environment leaves it unset, as it is outside a sourced ROS
 /// workspace (ros2-client warns at every start otherwise). Call before any thread starts.
 pub fn default_ros_distro() {
     if std::env::var_os("ROS_DISTRO").is_none_or(|v| v.is_empty()) {
-        std::env::set_var("ROS_DISTRO", ROS_DISTRO);
+        std::env::set_var("ROS_DISTRO", crate::msgs::ROS_DISTRO);
     }
 }
 

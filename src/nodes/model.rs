@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 
-use crate::agent::matmul::PrecisionSetting;
+use crate::nn::matmul::PrecisionSetting;
 use crate::agent::Algo;
 use crate::envs::TaskSpec;
-use crate::train::online_agent::OnlineAgent;
+use crate::agent::online_agent::OnlineAgent;
 use crate::train::checkpoint;
 
 /// A loaded model and the generation it came from.

@@ -5,7 +5,8 @@
 
 use std::time::{Duration, Instant};
 
-use crate::envs::state::{BaseState, Joints, StateError, StateObserver};
+use crate::envs::frames::{BaseState, StateError};
+use crate::envs::state::{Joints, StateObserver};
 use crate::msgs::{JointState, Odometry, Time};
 
 /// What deactivation and a stale state send.

@@ -265,24 +265,79 @@ pub struct SimOptions {
     pub command_topic: Option<String>,
 }
 
-/// Runs the simulator node until `stop` resolves (or `max_steps`), then returns what happened.
-pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) -> Result<SimStats> {
-    let topics = Topics::new(&opts.namespace)?;
-    let task = GymTask::new(opts.task, TaskOptions::default())?;
-    let control_rate = task.spec().control_rate_hz;
-    anyhow::ensure!(opts.mode == Mode::Realtime || opts.rate_hz.is_none(), "--rate sets a realtime simulator's stepping rate: a lockstep one steps once per answering action");
-    let rate = opts.rate_hz.unwrap_or(control_rate);
-    anyhow::ensure!(rate.is_finite() && rate > 0.0, "--rate is steps per second, a positive number, not {rate}");
-    anyhow::ensure!(opts.action_timeout.is_finite() && opts.action_timeout > 0.0, "--action-timeout is a positive number of seconds, not {}", opts.action_timeout);
-    anyhow::ensure!(opts.republish.is_finite() && opts.republish > 0.0, "--republish is a positive number of seconds, not {}", opts.republish);
-    let session = rand::random::<u64>();
-    let mut recorder = super::NodeRecorder::open(opts.record.as_deref(), task.spec(), "fql_sim")?;
-    let mut core = SimCore::new(task, opts.seed, session)?;
+/// The simulator node's DDS endpoints and the names they are on.
+struct SimPorts {
+    topics: Topics,
+    observation: ros2_client::Publisher<Observation>,
+    joint_states: ros2_client::Publisher<JointState>,
+    /// For a floating base only.
+    odometry: Option<ros2_client::Publisher<Odometry>>,
+    diagnostics: ros2_client::Publisher<crate::msgs::DiagnosticArray>,
+    action: ros2_client::Subscription<Action>,
+    command: Option<ros2_client::Subscription<Float64MultiArray>>,
+    command_topic: String,
+}
 
-    let context = dds::context()?;
-    use ros2_client::ParameterValue as P;
+impl SimPorts {
+    fn open(node: &mut ros2_client::Node, opts: &SimOptions, topics: Topics, floating_base: bool) -> Result<SimPorts> {
+        Ok(SimPorts {
+            observation: dds::publisher::<Observation>(node, &topics.observation)?,
+            joint_states: dds::publisher::<JointState>(node, &topics.joint_states)?,
+            action: dds::subscription::<Action>(node, &topics.action)?,
+            odometry: if floating_base { Some(dds::publisher::<Odometry>(node, &topics.odometry)?) } else { None },
+            command: opts.command_topic.as_deref().map(|t| dds::subscription::<Float64MultiArray>(node, t)).transpose()?,
+            command_topic: opts.command_topic.clone().unwrap_or_default(),
+            diagnostics: dds::publisher::<crate::msgs::DiagnosticArray>(node, super::diagnostics::TOPIC)?,
+            topics,
+        })
+    }
+
+    /// One state out: odometry (a floating base), the joint state, then the observation, each recorded.
+    fn publish(&self, core: &SimCore, obs: &Observation, recorder: &mut super::NodeRecorder) {
+        if let (Some(p), Some(odom)) = (&self.odometry, core.odometry(obs.header.stamp)) {
+            recorder.write(&self.topics.odometry, &odom, obs.header.stamp);
+            if let Err(e) = p.publish(odom) {
+                tracing::debug!("odometry not sent: {e:?}");
+            }
+        }
+        let joints = core.joint_state(obs.header.stamp);
+        recorder.write(&self.topics.joint_states, &joints, obs.header.stamp);
+        if let Err(e) = self.joint_states.publish(joints) {
+            tracing::debug!("joint_states not sent: {e:?}");
+        }
+        recorder.write(&self.topics.observation, obs, obs.header.stamp);
+        if let Err(e) = self.observation.publish(obs.clone()) {
+            tracing::warn!("observation not sent: {e:?}");
+        }
+    }
+}
+
+/// An action on `/fql/action` (`Ok`) or a command on the command topic (`Err`): one stream, since a command
+/// is the action for the current state.
+type ActionOrCommand = std::result::Result<Action, Float64MultiArray>;
+
+/// What the simulator node keeps between messages.
+struct Sim {
+    opts: SimOptions,
+    core: SimCore,
+    recorder: super::NodeRecorder,
+    diagnosis: Diagnosis,
+    /// Lockstep: how often an unanswered observation is sent again; realtime: the step period.
+    period: Duration,
+    /// Realtime: the newest good action and when it came. Before the first one the zero action is applied,
+    /// quietly until `action_timeout` has passed since start-up (the agent may still be starting).
+    held: Option<(Vec<f64>, Instant)>,
+    started: Instant,
+    timed_out: bool,
+    last_answer: Instant,
+    decode_errors: u64,
+}
+
+/// The node's parameters: the settings it was started with, read-only.
+fn sim_parameters(opts: &SimOptions, rate: f64) -> std::sync::Arc<super::parameters::NodeParameters> {
     use super::parameters::{Declared, NodeParameters};
-    let parameters = NodeParameters::new("fql_sim", vec![
+    use ros2_client::ParameterValue as P;
+    NodeParameters::new("fql_sim", vec![
         Declared::fixed("env", P::String(opts.task.to_string()), "the Gymnasium v4 task simulated (MuJoCo)"),
         Declared::fixed("mode", P::String(opts.mode.name().into()), "lockstep: one step per answering action (training); realtime: steps at rate_hz holding the last action (serving)"),
         Declared::fixed("seed", P::Integer(opts.seed as i64), "seeds the episodes' resets as fql train does"),
@@ -290,167 +345,182 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
         Declared::fixed("action_timeout", P::Double(opts.action_timeout), "realtime: seconds without an action before the zero action is applied"),
         Declared::fixed("republish", P::Double(opts.republish), "lockstep: seconds between re-sends of an unanswered observation"),
         Declared::fixed("command_topic", P::String(opts.command_topic.clone().unwrap_or_default()), "where std_msgs/msg/Float64MultiArray commands (one per actuator, actuator units) are taken instead of /fql/action (empty: /fql/action)"),
-    ]);
-    let mut node = dds::node(&context, &opts.namespace, "fql_sim", ros2_client::NodeOptions::new())?;
-    let parameter_services = tokio::spawn(parameters.serve(&mut node)?);
-    let obs_pub = dds::publisher::<Observation>(&mut node, &topics.observation)?;
-    let joints_pub = dds::publisher::<JointState>(&mut node, &topics.joint_states)?;
-    let action_sub = dds::subscription::<Action>(&mut node, &topics.action)?;
-    let odom_pub = if core.task().base_body().is_some() { Some(dds::publisher::<Odometry>(&mut node, &topics.odometry)?) } else { None };
-    let command_sub = opts.command_topic.as_deref().map(|t| dds::subscription::<Float64MultiArray>(&mut node, t)).transpose()?;
-    let diagnostics_pub = dds::publisher::<crate::msgs::DiagnosticArray>(&mut node, super::diagnostics::TOPIC)?;
-    let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
-    tracing::info!(task = %opts.task, mode = opts.mode.name(), seed = opts.seed, session, rate, "fql_sim up: {} <- {}", topics.observation, topics.action);
-    ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_sim up: {} in {} mode", opts.task, opts.mode.name());
+    ])
+}
 
+impl SimOptions {
+    /// The realtime stepping rate (default: the task's control rate), after refusing settings that do not
+    /// go together or are out of range.
+    fn checked_rate(&self, control_rate: f64) -> Result<f64> {
+        anyhow::ensure!(self.mode == Mode::Realtime || self.rate_hz.is_none(), "--rate sets a realtime simulator's stepping rate: a lockstep one steps once per answering action");
+        let rate = self.rate_hz.unwrap_or(control_rate);
+        anyhow::ensure!(rate.is_finite() && rate > 0.0, "--rate is steps per second, a positive number, not {rate}");
+        anyhow::ensure!(self.action_timeout.is_finite() && self.action_timeout > 0.0, "--action-timeout is a positive number of seconds, not {}", self.action_timeout);
+        anyhow::ensure!(self.republish.is_finite() && self.republish > 0.0, "--republish is a positive number of seconds, not {}", self.republish);
+        Ok(rate)
+    }
+}
+
+/// Runs the simulator node until `stop` resolves (or `max_steps`), then returns what happened.
+pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) -> Result<SimStats> {
+    let topics = Topics::new(&opts.namespace)?;
+    let task = GymTask::new(opts.task, TaskOptions::default())?;
+    let rate = opts.checked_rate(task.spec().control_rate_hz)?;
+    let session = rand::random::<u64>();
+    let recorder = super::NodeRecorder::open(opts.record.as_deref(), task.spec(), "fql_sim")?;
+    let core = SimCore::new(task, opts.seed, session)?;
+    let context = dds::context()?;
+    let mut node = dds::node(&context, &opts.namespace, "fql_sim", ros2_client::NodeOptions::new())?;
+    let parameter_services = tokio::spawn(sim_parameters(&opts, rate).serve(&mut node)?);
+    let ports = SimPorts::open(&mut node, &opts, topics, core.task().base_body().is_some())?;
+    let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
+    tracing::info!(task = %opts.task, mode = opts.mode.name(), seed = opts.seed, session, rate, "fql_sim up: {} <- {}", ports.topics.observation, ports.topics.action);
+    ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_sim up: {} in {} mode", opts.task, opts.mode.name());
     if let Some(t) = &opts.command_topic {
         tracing::info!("commands as std_msgs/msg/Float64MultiArray on {t}, actuators {:?}", core.task().spec().actuator_names);
     }
-    let publish = |core: &SimCore, obs: &Observation, recorder: &mut super::NodeRecorder| {
-        if let (Some(p), Some(odom)) = (&odom_pub, core.odometry(obs.header.stamp)) {
-            recorder.write(&topics.odometry, &odom, obs.header.stamp);
-            if let Err(e) = p.publish(odom) {
-                tracing::debug!("odometry not sent: {e:?}");
-            }
-        }
-        let joints = core.joint_state(obs.header.stamp);
-        recorder.write(&topics.joint_states, &joints, obs.header.stamp);
-        if let Err(e) = joints_pub.publish(joints) {
-            tracing::debug!("joint_states not sent: {e:?}");
-        }
-        recorder.write(&topics.observation, obs, obs.header.stamp);
-        if let Err(e) = obs_pub.publish(obs.clone()) {
-            tracing::warn!("observation not sent: {e:?}");
-        }
-    };
-    publish(&core, &core.current().clone(), &mut recorder);
+    let mut sim = Sim::new(opts, core, recorder, rate)?;
+    ports.publish(&sim.core, &sim.core.current().clone(), &mut sim.recorder);
 
-    let period = match opts.mode {
-        Mode::Lockstep => Duration::from_secs_f64(opts.republish),
-        Mode::Realtime => Duration::from_secs_f64(1.0 / rate),
-    };
-    let mut ticker = tokio::time::interval(period);
+    let mut ticker = tokio::time::interval(sim.period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut stop = std::pin::pin!(stop);
-    // Realtime: the newest good action and when it came. Before the first one the zero action is applied,
-    // quietly until `action_timeout` has passed since start-up (the agent may still be starting).
-    let mut held: Option<(Vec<f64>, Instant)> = None;
-    let started = Instant::now();
-    let mut timed_out = false;
-    let mut decode_errors = 0u64;
-    let timeout = Duration::from_secs_f64(opts.action_timeout);
-    let mut last_answer = Instant::now();
-    // Actions and commands are one stream: a command is the action for the current state.
-    let commands = match &command_sub {
+    let commands = match &ports.command {
         Some(sub) => sub.async_stream().map(|m| m.map(|(c, _)| Err(c))).boxed(),
         None => futures::stream::pending().boxed(),
     };
     // With a command topic, it alone drives the simulator (an agent also echoing its commands as actions on
     // /fql/action would apply each twice).
-    let own_actions = match &command_sub {
+    let own_actions = match &ports.command {
         Some(_) => futures::stream::pending().boxed(),
-        None => action_sub.async_stream().map(|m| m.map(|(a, _)| Ok(a))).boxed(),
+        None => ports.action.async_stream().map(|m| m.map(|(a, _)| Ok(a))).boxed(),
     };
     let mut actions = futures::stream::select(own_actions, commands);
-    let command_topic = opts.command_topic.clone().unwrap_or_default();
     let mut diagnostics_every = tokio::time::interval(super::diagnostics::PERIOD);
-    let mut diagnosis = Diagnosis {
-        name: format!("{}/fql_sim", dds::normalise_namespace(&opts.namespace)?),
-        mode: opts.mode,
-        action_timeout: opts.action_timeout,
-        refused: Default::default(),
-        clipped: Default::default(),
-        timeouts: Default::default(),
-    };
-    while opts.max_steps.is_none_or(|m| core.stats.steps < m) {
-        tokio::select! {
-            _ = &mut stop => break,
+    let outcome: Result<()> = loop {
+        if sim.opts.max_steps.is_some_and(|m| sim.core.stats.steps >= m) {
+            break Ok(());
+        }
+        let handled = tokio::select! {
+            _ = &mut stop => break Ok(()),
             msg = actions.next() => match msg {
-                Some(Ok(received)) => {
-                    let action = match received {
-                        Ok(action) => {
-                            recorder.write(&topics.action, &action, action.header.stamp);
-                            action
-                        }
-                        Err(command) => {
-                            recorder.write(&command_topic, &command, Time::now());
-                            core.command_as_action(&command)
-                        }
-                    };
-                    match opts.mode {
-                        Mode::Lockstep => if let Ok(out) = core.answer(&action) {
-                            last_answer = Instant::now();
-                            for o in &out {
-                                publish(&core, o, &mut recorder);
-                            }
-                        },
-                        Mode::Realtime => if let Ok(a) = core.check(&action.action) {
-                            held = Some((a, Instant::now()));
-                        },
-                    }
+                Some(msg) => {
+                    sim.on_action(&ports, msg);
+                    Ok(())
                 }
-                Some(Err(e)) => {
-                    decode_errors += 1;
-                    if decode_errors == 1 {
-                        tracing::warn!("an undecodable action or command: {e:?} (further ones are counted)");
-                    }
-                }
-                None => break,
+                None => break Ok(()),
             },
             _ = diagnostics_every.tick() => {
-                let report = diagnosis.report(&core.stats, last_answer.elapsed());
-                recorder.write(super::diagnostics::TOPIC, &report, report.header.stamp);
-                let _ = diagnostics_pub.publish(report);
+                sim.on_diagnostics_tick(&ports);
+                Ok(())
             },
-            _ = ticker.tick() => match opts.mode {
-                Mode::Lockstep => if last_answer.elapsed() >= period {
-                    publish(&core, &core.current().clone(), &mut recorder);
-                },
-                Mode::Realtime => {
-                    let since = held.as_ref().map_or(started, |(_, at)| *at).elapsed();
-                    let fresh = (since < timeout).then(|| held.as_ref().map_or_else(|| vec![0.0; core.task().spec().action_dim], |(a, _)| a.clone()));
-                    let action = match fresh {
-                        Some(a) => {
-                            if timed_out {
-                                tracing::info!("actions are arriving again");
-                                timed_out = false;
-                            }
-                            a
-                        }
-                        None => {
-                            if !timed_out {
-                                tracing::warn!("no action for {:.3} s: applying the zero action", opts.action_timeout);
-                                ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Warn, "no action for {} s: zero action", opts.action_timeout);
-                                timed_out = true;
-                            }
-                            core.stats.timeout_steps += 1;
-                            vec![0.0; core.task().spec().action_dim]
-                        }
-                    };
-                    for o in &core.step(&action)? {
-                        publish(&core, o, &mut recorder);
-                    }
-                }
-            },
+            _ = ticker.tick() => sim.on_tick(&ports, &node),
+        };
+        if let Err(e) = handled {
+            break Err(e);
         }
-    }
-    tracing::info!(decode_errors, "fql_sim stopping: {}", core.stats);
-    recorder.finish();
+    };
+    tracing::info!(decode_errors = sim.decode_errors, "fql_sim stopping: {}", sim.core.stats);
+    sim.recorder.finish();
     drop(actions);
-    drop(action_sub);
-    drop(command_sub);
-    drop(odom_pub);
-    drop(obs_pub);
-    drop(joints_pub);
-    drop(diagnostics_pub);
-    // The services' readers and writers go before the node they belong to (dropped after it, each would log
-    // an error that it could not be removed).
+    // The endpoints and the services' readers and writers go before the node they belong to (dropped after
+    // it, each would log an error that it could not be removed).
+    drop(ports);
     parameter_services.abort();
     let _ = parameter_services.await;
     // Dropping the node stops its spinner.
     drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
-    Ok(core.stats)
+    outcome.map(|_| sim.core.stats)
+}
+
+impl Sim {
+    fn new(opts: SimOptions, core: SimCore, recorder: super::NodeRecorder, rate: f64) -> Result<Sim> {
+        let period = match opts.mode {
+            Mode::Lockstep => Duration::from_secs_f64(opts.republish),
+            Mode::Realtime => Duration::from_secs_f64(1.0 / rate),
+        };
+        let diagnosis = Diagnosis {
+            name: format!("{}/fql_sim", dds::normalise_namespace(&opts.namespace)?),
+            mode: opts.mode,
+            action_timeout: opts.action_timeout,
+            refused: Default::default(),
+            clipped: Default::default(),
+            timeouts: Default::default(),
+        };
+        Ok(Sim { opts, core, recorder, diagnosis, period, held: None, started: Instant::now(), timed_out: false, last_answer: Instant::now(), decode_errors: 0 })
+    }
+
+    /// An action or command: in lockstep the step it answers (and the states it brings out), in realtime the
+    /// action held from now on; a bad one is refused by the core and counted.
+    fn on_action(&mut self, ports: &SimPorts, msg: ros2_client::ReadResult<ActionOrCommand>) {
+        let action = match msg {
+            Ok(Ok(action)) => {
+                self.recorder.write(&ports.topics.action, &action, action.header.stamp);
+                action
+            }
+            Ok(Err(command)) => {
+                self.recorder.write(&ports.command_topic, &command, Time::now());
+                self.core.command_as_action(&command)
+            }
+            Err(e) => {
+                self.decode_errors += 1;
+                if self.decode_errors == 1 {
+                    tracing::warn!("an undecodable action or command: {e:?} (further ones are counted)");
+                }
+                return;
+            }
+        };
+        match self.opts.mode {
+            Mode::Lockstep => if let Ok(out) = self.core.answer(&action) {
+                self.last_answer = Instant::now();
+                for o in &out {
+                    ports.publish(&self.core, o, &mut self.recorder);
+                }
+            },
+            Mode::Realtime => if let Ok(a) = self.core.check(&action.action) {
+                self.held = Some((a, Instant::now()));
+            },
+        }
+    }
+
+    fn on_diagnostics_tick(&mut self, ports: &SimPorts) {
+        let report = self.diagnosis.report(&self.core.stats, self.last_answer.elapsed());
+        self.recorder.write(super::diagnostics::TOPIC, &report, report.header.stamp);
+        let _ = ports.diagnostics.publish(report);
+    }
+
+    /// The timer: lockstep re-sends an unanswered observation; realtime steps with the held action (the
+    /// zero action once none has come for `action_timeout`, said once).
+    fn on_tick(&mut self, ports: &SimPorts, node: &ros2_client::Node) -> Result<()> {
+        if self.opts.mode == Mode::Lockstep {
+            if self.last_answer.elapsed() >= self.period {
+                ports.publish(&self.core, &self.core.current().clone(), &mut self.recorder);
+            }
+            return Ok(());
+        }
+        let dim = self.core.task().spec().action_dim;
+        let since = self.held.as_ref().map_or(self.started, |(_, at)| *at).elapsed();
+        let action = if since < Duration::from_secs_f64(self.opts.action_timeout) {
+            if self.timed_out {
+                tracing::info!("actions are arriving again");
+                self.timed_out = false;
+            }
+            self.held.as_ref().map_or_else(|| vec![0.0; dim], |(a, _)| a.clone())
+        } else {
+            if !self.timed_out {
+                tracing::warn!("no action for {:.3} s: applying the zero action", self.opts.action_timeout);
+                ros2_client::rosout!(*node, ros2_client::ros2::LogLevel::Warn, "no action for {} s: zero action", self.opts.action_timeout);
+                self.timed_out = true;
+            }
+            self.core.stats.timeout_steps += 1;
+            vec![0.0; dim]
+        };
+        for o in &self.core.step(&action)? {
+            ports.publish(&self.core, o, &mut self.recorder);
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

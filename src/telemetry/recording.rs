@@ -128,7 +128,7 @@ impl Bag {
         y += "  compression_format: \"\"\n  compression_mode: \"\"\n";
         y += &format!("  relative_file_paths:\n    - \"{}\"\n", self.file_name);
         y += &format!("  files:\n    - path: \"{}\"\n      starting_time:\n        nanoseconds_since_epoch: {start}\n      duration:\n        nanoseconds: {duration}\n      message_count: {count}\n", self.file_name);
-        y += &format!("  custom_data: ~\n  ros_distro: {}\n", crate::nodes::ROS_DISTRO);
+        y += &format!("  custom_data: ~\n  ros_distro: {}\n", crate::msgs::ROS_DISTRO);
         y
     }
 

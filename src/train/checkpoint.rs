@@ -13,13 +13,13 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::agent::config::Config;
-use crate::agent::matmul::PrecisionSetting;
+use crate::nn::matmul::PrecisionSetting;
 use crate::agent::replay_buffer::ReplayBuffer;
 use crate::agent::{build_learner, Algo, Learner, RngState};
 use crate::atomic_file::write_atomically;
 use crate::envs::{TaskSpec, TaskState};
 
-use super::online_agent::OnlineAgent;
+use crate::agent::online_agent::OnlineAgent;
 use super::run_dir::Evaluation;
 
 pub const FORMAT: u32 = 1;
@@ -63,7 +63,7 @@ pub struct Manifest {
     pub files: std::collections::BTreeMap<String, String>,
     /// The precision the learner's products ran in and their kernels (absent in checkpoints before bf16).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub precision: Option<crate::agent::matmul::Resolved>,
+    pub precision: Option<crate::nn::matmul::Resolved>,
 }
 
 impl Manifest {
@@ -349,7 +349,7 @@ impl Loaded {
             Some(p) => config.common.precision = p,
             // A checkpoint made with `precision = "bf16"` still loads where bf16 cannot run: its weights are f32.
             None if config.common.precision == PrecisionSetting::Bf16 => {
-                if let Err(e) = crate::agent::matmul::resolve(PrecisionSetting::Bf16) {
+                if let Err(e) = crate::nn::matmul::resolve(PrecisionSetting::Bf16) {
                     tracing::warn!("{}: made in bf16, loaded in f32 ({e})", self.path.display());
                     config.common.precision = PrecisionSetting::F32;
                 }
@@ -430,7 +430,7 @@ mod tests {
     use crate::agent::fql::Fql;
     use crate::envs::point::PointReach;
     use crate::envs::Task;
-    use crate::train::online_agent::OnlineAgent;
+    use crate::agent::online_agent::OnlineAgent;
 
     fn config() -> Config {
         let mut c = crate::test_support::point_config(16);

@@ -34,7 +34,7 @@ pub struct GivenAgain<'a> {
     pub algo: Option<Algo>,
     pub file: Option<&'a Path>,
     pub overrides: &'a [String],
-    pub precision: Option<crate::agent::matmul::PrecisionSetting>,
+    pub precision: Option<crate::nn::matmul::PrecisionSetting>,
 }
 
 /// Accepts `given` for the run in `dir` where it equals the run's own settings, else refuses naming each
@@ -158,7 +158,7 @@ mod tests {
         assert!(e.contains("--algo sac: the run is a td3 run"), "{e}");
         let e = again(GivenAgain { task: Some(TaskId::Walker2d), ..Default::default() }).unwrap_err().to_string();
         assert!(e.contains("--env Walker2d-v4: the run is on Hopper-v4"), "{e}");
-        let e = again(GivenAgain { precision: Some(crate::agent::matmul::PrecisionSetting::F32), ..Default::default() }).unwrap_err().to_string();
+        let e = again(GivenAgain { precision: Some(crate::nn::matmul::PrecisionSetting::F32), ..Default::default() }).unwrap_err().to_string();
         assert!(e.contains("common.precision \"auto\" -> \"f32\"") && !e.contains("learning_starts"), "{e}");
         // The shipped config without the run's override is another config.
         let e = again(GivenAgain { overrides: &["common.gamma=0.99".to_string()], ..Default::default() }).unwrap_err().to_string();

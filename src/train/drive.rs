@@ -303,7 +303,7 @@ mod tests {
     /// with the reason and `auto` runs f32 (said in the test's output).
     #[test]
     fn fql_learns_to_reach_in_f32_and_bf16() {
-        use crate::agent::matmul::{resolve, Precision, PrecisionSetting};
+        use crate::nn::matmul::{resolve, Precision, PrecisionSetting};
         let random = random_policy_return();
         let bf16 = resolve(PrecisionSetting::Bf16);
         for setting in [PrecisionSetting::F32, PrecisionSetting::Bf16] {

@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::envs::{play_episode, Episode, Task, TaskState};
 use crate::telemetry::{CriticError, Friction};
 
-use super::online_agent::OnlineAgent;
+use crate::agent::online_agent::OnlineAgent;
 
 use crate::envs::seeds::EVAL_SEED_BASE;
 
@@ -67,7 +67,7 @@ pub fn critic_diagnostics(agent: &mut OnlineAgent, env: &mut dyn Task, states: &
     let gamma = agent.common.gamma;
     let (mut bias, mut gap_h, mut true_return, mut gap_b, mut has_background) = (0.0, 0.0, 0.0, 0.0, true);
     for st in states {
-        let obs = crate::train::online_agent::to_f32(&st.obs);
+        let obs = crate::agent::online_agent::to_f32(&st.obs);
         let d = agent.policy(&st.obs)?;
         // A learner without background vectors answers None at once (the trait's default).
         let background = agent.learner.background(&obs, &d.action)?;

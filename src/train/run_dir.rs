@@ -41,7 +41,7 @@ pub struct RunInfo {
     /// The precision the learner's products ran in and their kernels, as resolved on the machine that
     /// created the run (filled in when the trainer is created).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub precision: Option<crate::agent::matmul::Resolved>,
+    pub precision: Option<crate::nn::matmul::Resolved>,
     /// Which build on which machine trained it, from which step: one entry from step 0, and one more for
     /// each resume by another build or on another machine. Empty in runs made before it was recorded.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]

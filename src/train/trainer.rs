@@ -15,7 +15,7 @@ use crate::agent::replay_buffer::Transition;
 use crate::agent::{build_learner, Losses};
 use crate::envs::{Step, Task, TaskSpec, TaskState};
 
-use super::online_agent::{to_f32, Decision, OnlineAgent};
+use crate::agent::online_agent::{to_f32, Decision, OnlineAgent};
 use super::checkpoint::{self, TrainerState};
 use super::evaluate::{critic_diagnostics, evaluate_watched, Watch};
 use super::run_dir::{Evaluation, RunInfo, CHECKPOINT_DIR};

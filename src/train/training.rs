@@ -12,7 +12,7 @@ use crate::msgs::{Header, Time, TrainingStatus};
 use crate::telemetry::viewer::Viewer;
 use crate::telemetry::ActionHistograms;
 
-use super::online_agent::Decision;
+use crate::agent::online_agent::Decision;
 use super::run_dir::{Evaluation, Resume, RunInfo, RunLogs, RunSummary, CONFIG_FILE};
 use super::trainer::{EpisodeEnd, LossMeans, Outcome, Trainer};
 

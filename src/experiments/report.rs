@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use super::run_dir::{read_json_lines, read_json_lines_if_written, ActionHistograms, Evaluation, LossesLine, RunInfo, ACTIONS_FILE, EVALUATIONS_FILE, LOSSES_FILE};
+use crate::train::run_dir::{read_json_lines, read_json_lines_if_written, ActionHistograms, Evaluation, LossesLine, RunInfo, ACTIONS_FILE, EVALUATIONS_FILE, LOSSES_FILE};
 use crate::telemetry::{CriticError, Friction};
 
 /// One run directory as `fql train` left it.
@@ -29,7 +29,7 @@ pub fn load_run(dir: &Path) -> Result<RunData> {
     // A run's logs kept without its checkpoints (benches/results/) reached their last evaluation.
     let checkpointed = match super::grid::checkpointed_step(dir) {
         Some(step) => step,
-        None if !dir.join(super::run_dir::CHECKPOINT_DIR).exists() => evaluations.last().map_or(0, |e| e.step),
+        None if !dir.join(crate::train::run_dir::CHECKPOINT_DIR).exists() => evaluations.last().map_or(0, |e| e.step),
         None => 0,
     };
     Ok(RunData { dir: dir.to_path_buf(), info, evaluations, checkpointed })
@@ -104,7 +104,7 @@ pub fn learner_label(r: &RunData) -> String {
         }
         out
     };
-    let (Ok(task), Ok(text)) = (r.info.task.parse::<crate::envs::TaskId>(), std::fs::read_to_string(r.dir.join(super::run_dir::CONFIG_FILE))) else { return algo };
+    let (Ok(task), Ok(text)) = (r.info.task.parse::<crate::envs::TaskId>(), std::fs::read_to_string(r.dir.join(crate::train::run_dir::CONFIG_FILE))) else { return algo };
     let (ours, shipped) = (flat(&text), flat(crate::agent::config::default_text(task)));
     let own = [format!("{algo}."), "common.".to_string()];
     let changed: Vec<String> = ours
@@ -334,7 +334,7 @@ pub fn made_by(runs: &[RunData]) -> String {
         }
         let precision = r.info.precision.as_ref().map_or("precision not recorded".to_string(), |p| p.precision.to_string());
         for m in &r.info.made_by {
-            let name = super::run_dir::run_name(&r.dir);
+            let name = crate::train::run_dir::run_name(&r.dir);
             let steps = if m.from_step == 0 { name } else { format!("{name} from step {}", m.from_step) };
             makers.entry(format!("{m}, {precision}")).or_default().push(steps);
         }

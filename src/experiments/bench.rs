@@ -8,10 +8,10 @@ use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::agent::matmul::{Precision, PrecisionSetting, Resolved};
+use crate::nn::matmul::{Precision, PrecisionSetting, Resolved};
 use crate::envs::{GymTask, RandomPolicy, Task, TaskId, TaskOptions};
 
-const GYM_SPEED_PY: &str = include_str!("../benches/gym_speed.py");
+const GYM_SPEED_PY: &str = include_str!("../../benches/gym_speed.py");
 
 pub use crate::provenance::cpu_model;
 
@@ -114,7 +114,7 @@ pub fn matmul_peak_gflops(reps: usize, precision: Precision) -> Result<f64> {
 /// learners' own product path, in bf16 (whatever the learners' thresholds say of the shape) or f32, best of
 /// `reps`: the product alone (inputs already rounded), and with the rounding of both inputs counted.
 pub fn matmul_gflops(m: usize, k: usize, n: usize, transposed: bool, reps: usize, bf16: bool) -> Result<(f64, f64)> {
-    use crate::agent::matmul::{Operand, Product};
+    use crate::nn::matmul::{Operand, Product};
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let a: Vec<f32> = (0..m * k).map(|_| rng.random::<f32>()).collect();
     let b: Vec<f32> = (0..k * n).map(|_| rng.random::<f32>()).collect();
@@ -272,7 +272,7 @@ pub fn checkpoint(id: TaskId, transitions: usize, dir: &Path) -> Result<Checkpoi
     let task = GymTask::new(id, TaskOptions::default())?;
     let spec = task.spec().clone();
     let learner = crate::agent::build_learner(crate::agent::Algo::Fql, &config, spec.obs_dim, spec.action_dim, 0)?;
-    let mut agent = crate::train::online_agent::OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
+    let mut agent = crate::agent::online_agent::OnlineAgent::new(learner, config.common.clone(), spec.obs_dim, &spec.action_low, &spec.action_high, 0);
     agent.buffer = random_buffer(spec.obs_dim, spec.action_dim, transitions, config.common.buffer_size, &mut ChaCha8Rng::seed_from_u64(3));
     let start = Instant::now();
     let extras = [(crate::train::checkpoint::BUFFER_FILE, agent.buffer.to_bytes())];
@@ -367,7 +367,7 @@ pub const DISCRIMINATOR_SHAPES: [&[usize]; 7] = [&[], &[32], &[64], &[128], &[32
 pub fn discriminator_sweep(checkpoint: &Path, lrs: &[f64], train_batches: usize, held_out: usize) -> Result<Vec<DiscriminatorFit>> {
     use crate::agent::cvae::Discriminator;
     use crate::agent::fql::Fql;
-    use crate::agent::nets::{Adam, ParamInit};
+    use crate::nn::nets::{Adam, ParamInit};
 
     let loaded = crate::train::checkpoint::load(checkpoint)?;
     anyhow::ensure!(loaded.manifest.algo == "fql", "{}: a {} checkpoint; the discriminator is FQL's", loaded.path.display(), loaded.manifest.algo);

@@ -89,12 +89,12 @@ impl Grid {
     /// task, learner, seed or config, such as one of another grid sharing the directory): resuming it would
     /// silently train what the grid did not ask for.
     pub fn check_run(&self, r: &GridRun) -> Result<()> {
-        let Ok(info) = super::run_dir::RunInfo::load(&r.dir) else { return Ok(()) };
+        let Ok(info) = crate::train::run_dir::RunInfo::load(&r.dir) else { return Ok(()) };
         let name = r.dir.display();
         if (info.algo, info.task.as_str(), info.seed) != (r.algo, r.task.to_string().as_str(), r.seed) {
             bail!("{name} holds a {} run of {} with seed {}, not the grid's {} run of {} with seed {}", info.algo, info.task, info.seed, r.algo, r.task, r.seed);
         }
-        let path = r.dir.join(super::run_dir::CONFIG_FILE);
+        let path = r.dir.join(crate::train::run_dir::CONFIG_FILE);
         let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
         let theirs = Config::parse(&text, &path.display().to_string(), &[])?;
         let ours = Config::for_task_with(r.task, &self.overrides_for(r.algo))?;
@@ -112,8 +112,8 @@ impl Grid {
         let here = crate::provenance::BUILD_COMMIT;
         let mut others = Vec::new();
         for r in self.runs(out)? {
-            let Ok(info) = super::run_dir::RunInfo::load(&r.dir) else { continue };
-            let name = super::run_dir::run_name(&r.dir);
+            let Ok(info) = crate::train::run_dir::RunInfo::load(&r.dir) else { continue };
+            let name = crate::train::run_dir::run_name(&r.dir);
             if info.made_by.is_empty() {
                 others.push(format!("{name} (a build that did not record itself)"));
             } else if let Some(m) = info.made_by.iter().find(|m| m.build != here) {
@@ -181,12 +181,12 @@ pub fn state(run: &GridRun, steps: u64) -> RunState {
 /// The files of a run worth keeping in a repository: what it is, its config and its logs (not its checkpoint
 /// or progress file). Enough for `fql report`, `fql view` and `fql report --mechanism`.
 pub const SMALL_LOGS: [&str; 6] = [
-    super::run_dir::RUN_FILE,
-    super::run_dir::CONFIG_FILE,
-    super::run_dir::EVALUATIONS_FILE,
-    super::run_dir::EPISODES_FILE,
-    super::run_dir::LOSSES_FILE,
-    super::run_dir::ACTIONS_FILE,
+    crate::train::run_dir::RUN_FILE,
+    crate::train::run_dir::CONFIG_FILE,
+    crate::train::run_dir::EVALUATIONS_FILE,
+    crate::train::run_dir::EPISODES_FILE,
+    crate::train::run_dir::LOSSES_FILE,
+    crate::train::run_dir::ACTIONS_FILE,
 ];
 
 /// What [`export`] did.
@@ -209,9 +209,9 @@ pub fn export(grid: &Grid, out: &Path, dest: &Path) -> Result<Exported> {
             exported.unfinished += 1;
             continue;
         }
-        let info = super::run_dir::RunInfo::load(&r.dir)?;
+        let info = crate::train::run_dir::RunInfo::load(&r.dir)?;
         let to = dest.join(r.dir.file_name().expect("a run directory has a name"));
-        if let Ok(there) = super::run_dir::RunInfo::load(&to) {
+        if let Ok(there) = crate::train::run_dir::RunInfo::load(&to) {
             if (there.algo, &there.task, there.seed, there.steps) != (info.algo, &info.task, info.seed, info.steps) {
                 bail!("{} already holds a {} run of {} with seed {} over {} steps, not {}'s", to.display(), there.algo, there.task, there.seed, there.steps, r.dir.display());
             }
@@ -249,7 +249,7 @@ pub struct RunStatus {
 impl RunStatus {
     /// The run's name (its directory's).
     pub fn name(&self) -> String {
-        super::run_dir::run_name(&self.dir)
+        crate::train::run_dir::run_name(&self.dir)
     }
 
     /// `done`, `running`, `partial` (stopped short of the grid's steps) or `missing`.
@@ -266,7 +266,7 @@ impl RunStatus {
     pub fn line(&self, total: u64) -> String {
         let sps = self.steps_per_s.map_or("-".into(), |v| format!("{v:.1}"));
         let eval = self.last_eval.map_or("-".into(), |(st, m)| format!("{m:.1} at {st}"));
-        let eta = self.eta_s.map_or("-".into(), |e| super::progress::clock(Duration::from_secs_f64(e)));
+        let eta = self.eta_s.map_or("-".into(), |e| crate::train::progress::clock(Duration::from_secs_f64(e)));
         format!("{:<28} {:>8} {:>8}/{total} {sps:>7} steps/s  eval {eval:<18} ETA {eta}", self.name(), self.state_name(), self.step)
     }
 }
@@ -308,7 +308,7 @@ pub fn status(grid: &Grid, out: &Path) -> Result<Vec<RunStatus>> {
             let last_eval = last_json_line(&r.dir.join("evaluations.jsonl")).and_then(|v| Some((v.get("step")?.as_u64()?, v.get("mean")?.as_f64()?)));
             // A fresh progress file is a run being trained, even just after a checkpoint or a losses line that
             // its last rewrite (every 2 s) has not caught up with.
-            let live = super::progress::ProgressFile::load(&r.dir.join(super::progress::PROGRESS_FILE)).filter(|p| p.age_s() < STALE_AFTER_S);
+            let live = crate::train::progress::ProgressFile::load(&r.dir.join(crate::train::progress::PROGRESS_FILE)).filter(|p| p.age_s() < STALE_AFTER_S);
             let running = state != RunState::Done && live.is_some();
             let (step, steps_per_s) = match &live {
                 Some(p) => (p.step.max(step), Some(p.steps_per_s).filter(|s| *s > 0.0)),
@@ -357,7 +357,7 @@ pub fn run(exe: &Path, grid: &Grid, out: &Path, jobs: usize) -> Result<()> {
                     let (r, _) = running.remove(i);
                     if status.success() {
                         tracing::info!("{}: finished", r.dir.display());
-                    } else if super::interrupt::stopped_with_checkpoint(&status) {
+                    } else if crate::train::interrupt::stopped_with_checkpoint(&status) {
                         let step = checkpointed_step(&r.dir).unwrap_or(0);
                         tracing::warn!("{}: stopped by a signal, checkpointed at step {step} ({status})", r.dir.display());
                         stopped.push(r.dir);
@@ -442,7 +442,7 @@ pub(crate) fn start(exe: &Path, grid: &Grid, r: &GridRun, threads: Option<usize>
             cmd.args(["--threads", &t.to_string()]);
         }
         // A start that never reached a checkpoint has nothing to resume; it is kept beside the new one.
-        if !super::run_dir::run_contents(&r.dir).is_empty() {
+        if !crate::train::run_dir::run_contents(&r.dir).is_empty() {
             cmd.arg("--move-aside");
         }
         for s in grid.overrides_for(r.algo) {
@@ -537,8 +537,8 @@ steps = 1000"#).unwrap();
         std::fs::write(run.dir.join("checkpoint/LATEST"), "step-0000000600").unwrap();
         let progress = |age_s: f64| {
             let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64();
-            let p = super::super::progress::ProgressFile { step: 590, total: Some(1000), steps_per_s: 20.0, last_return: None, last_eval: None, elapsed_s: 30.0, eta_s: Some(20.5), written: now - age_s };
-            std::fs::write(run.dir.join(super::super::progress::PROGRESS_FILE), serde_json::to_vec(&p).unwrap()).unwrap();
+            let p = crate::train::progress::ProgressFile { step: 590, total: Some(1000), steps_per_s: 20.0, last_return: None, last_eval: None, elapsed_s: 30.0, eta_s: Some(20.5), written: now - age_s };
+            std::fs::write(run.dir.join(crate::train::progress::PROGRESS_FILE), serde_json::to_vec(&p).unwrap()).unwrap();
         };
         progress(1.0);
         let s = &status(&g, dir.path()).unwrap()[0];
@@ -585,7 +585,7 @@ steps = 1000"#).unwrap();
             std::fs::write(r.dir.join("config.toml"), Config::for_task(TaskId::Hopper).to_toml()).unwrap();
             std::fs::write(r.dir.join("evaluations.jsonl"), "{\"step\":1000,\"mean\":12.5,\"returns\":[12.5]}\n").unwrap();
             std::fs::write(r.dir.join("losses.jsonl"), "").unwrap();
-            std::fs::write(r.dir.join(super::super::progress::PROGRESS_FILE), "{}").unwrap();
+            std::fs::write(r.dir.join(crate::train::progress::PROGRESS_FILE), "{}").unwrap();
         }
         let e = export(&g, &out, &dest).unwrap();
         assert_eq!(e, Exported { runs: vec![dest.join("Hopper-v4-fql-s0")], unfinished: 1 });

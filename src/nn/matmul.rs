@@ -11,7 +11,7 @@ use candle_core::Result;
 use gemm::Parallelism;
 use serde::{Deserialize, Serialize};
 
-use crate::onednn;
+use crate::nn::onednn;
 
 /// What `[common] precision` asks for.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

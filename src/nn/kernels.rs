@@ -526,7 +526,7 @@ mod tests {
     /// the error that rounding to bf16 implies (below), f32's a few hundred times less.
     #[test]
     fn gradients_match_finite_differences_in_both_precisions() {
-        use crate::agent::matmul::{resolve, PrecisionSetting, BF16_MIN_INNER, BF16_MIN_OUTPUTS};
+        use crate::nn::matmul::{resolve, PrecisionSetting, BF16_MIN_INNER, BF16_MIN_OUTPUTS};
         let (rows, inputs, hidden, outputs) = (80, 64, 96, 16);
         assert!(rows.min(inputs).min(hidden) >= BF16_MIN_INNER && outputs >= BF16_MIN_OUTPUTS);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
@@ -632,9 +632,9 @@ mod tests {
     /// compilation against the dispatched one, at sizes that leave partial vectors and chunks.
     #[test]
     fn the_baseline_compilation_gives_the_avx512_values() {
-        use crate::agent::matmul::on_baseline;
+        use crate::nn::matmul::on_baseline;
         #[cfg(target_arch = "x86_64")]
-        if !crate::agent::matmul::avx512_here(false) {
+        if !crate::nn::matmul::avx512_here(false) {
             println!("no AVX-512 here: both sides run the baseline compilation");
         }
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();

@@ -4,10 +4,11 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::agent::action_scale::ActionScale;
-use crate::agent::config::CommonConfig;
-use crate::agent::replay_buffer::{ReplayBuffer, Transition};
-use crate::agent::{Learner, Losses, RngState};
+use super::action_scale::ActionScale;
+use super::config::CommonConfig;
+use super::learner::{Learner, Losses};
+use super::params::RngState;
+use super::replay_buffer::{ReplayBuffer, Transition};
 
 /// An action chosen by the agent.
 #[derive(Debug, Clone, PartialEq)]

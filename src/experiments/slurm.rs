@@ -207,7 +207,7 @@ pub fn submit(exe: &Path, grid_file: &Path, g: &Grid, out: &Path, opts: &SlurmOp
 /// SIGTERM on to it; once it has checkpointed, the task requeues itself unless Slurm already is requeueing or
 /// cancelling it.
 pub fn run_task(exe: &Path, g: &Grid, out: &Path, index: usize, threads: usize) -> Result<()> {
-    super::interrupt::install();
+    crate::train::interrupt::install();
     let runs = g.runs(out)?;
     let r: &GridRun = runs.get(index).with_context(|| format!("the grid has {} runs, not a run {index}", runs.len()))?;
     g.check_run(r)?;
@@ -223,7 +223,7 @@ pub fn run_task(exe: &Path, g: &Grid, out: &Path, index: usize, threads: usize) 
         if let Some(status) = child.try_wait()? {
             break status;
         }
-        if let (Some(signal), false) = (super::interrupt::requested(), forwarded) {
+        if let (Some(signal), false) = (crate::train::interrupt::requested(), forwarded) {
             tracing::info!("signal {signal}: stopping {} at its next step with a checkpoint", r.dir.display());
             unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
             forwarded = true;
@@ -232,7 +232,7 @@ pub fn run_task(exe: &Path, g: &Grid, out: &Path, index: usize, threads: usize) 
     };
     // Slurm signals every process of the job, so fql train may have been told before this task passed it
     // on: stopped by a signal is stopped with a checkpoint either way.
-    if forwarded || super::interrupt::stopped_with_checkpoint(&status) {
+    if forwarded || crate::train::interrupt::stopped_with_checkpoint(&status) {
         let step = grid::checkpointed_step(&r.dir).unwrap_or(0);
         tracing::info!("{}: checkpointed at step {step} ({status})", r.dir.display());
         requeue_unless_slurm_does();

@@ -5,7 +5,7 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 use rand::Rng;
 
-use super::backprop::Grads;
+use super::grads::Grads;
 use super::inference::{self, LayerRef, PerState, Pinned};
 use super::kernels::{self, Act, AdamUpdate, SoftUpdate};
 use super::matmul::{Precision, Rounded};
@@ -41,7 +41,7 @@ impl<R: Rng> ParamInit<'_, R> {
 static PARAMETER_WRITES: AtomicU64 = AtomicU64::new(0);
 
 /// Called after every write to a parameter's values.
-pub(super) fn parameters_written() {
+pub(crate) fn parameters_written() {
     PARAMETER_WRITES.fetch_add(1, Ordering::SeqCst);
 }
 

@@ -170,7 +170,7 @@ fn infer_block_in(bufs: &mut [Vec<f32>; 2], start: usize, n: usize, widest: usiz
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agent::nets::{rows_with_state, Mlp, OutputActivation, ParamInit};
+    use crate::nn::nets::{rows_with_state, Mlp, OutputActivation, ParamInit};
     use candle_core::Device;
     use candle_nn::VarMap;
     use rand::{Rng, SeedableRng};
