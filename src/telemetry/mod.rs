@@ -48,7 +48,7 @@ impl ActionHistograms {
     /// Counts `buffer` and `background`, rows of `dim` values each.
     pub fn count(step: u64, dim: usize, buffer: &[f32], background: &[f32], bins: usize) -> ActionHistograms {
         let per_dim = |values: &[f32]| -> Vec<Vec<u32>> {
-            (0..dim).map(|d| viewer::histogram(values.iter().skip(d).step_by(dim).copied(), bins).into_iter().map(|c| c as u32).collect()).collect()
+            (0..dim).map(|d| histogram(values.iter().skip(d).step_by(dim).copied(), bins).into_iter().map(|c| c as u32).collect()).collect()
         };
         ActionHistograms { step, samples: buffer.len() / dim.max(1), bins, buffer: per_dim(buffer), background: per_dim(background) }
     }
@@ -61,5 +61,26 @@ impl ActionHistograms {
             return Err(format!("a snapshot at step {} with {dims} dimensions does not hold {} bins per dimension for both sets", self.step, self.bins));
         }
         Ok(())
+    }
+}
+
+/// Counts of `values` in `bins` equal bins over `[-1, 1]` (values outside fall in the end bins).
+pub fn histogram(values: impl Iterator<Item = f32>, bins: usize) -> Vec<f64> {
+    let mut counts = vec![0.0; bins];
+    for v in values.filter(|v| v.is_finite()) {
+        let b = (((v + 1.0) / 2.0 * bins as f32).floor() as isize).clamp(0, bins as isize - 1);
+        counts[b as usize] += 1.0;
+    }
+    counts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histograms_count_every_finite_value_once() {
+        let h = histogram([-1.0, -0.99, 0.0, 0.49, 0.5, 1.0, 7.0, f32::NAN].into_iter(), 4);
+        assert_eq!(h, vec![2.0, 0.0, 2.0, 3.0]);
     }
 }

@@ -331,16 +331,6 @@ fn set_color(set: &str) -> rerun::Color {
     if set == "buffer" { rerun::Color::from_rgb(66, 133, 244) } else { rerun::Color::from_rgb(244, 140, 40) }
 }
 
-/// Counts of `values` in `bins` equal bins over `[-1, 1]` (values outside fall in the end bins).
-pub fn histogram(values: impl Iterator<Item = f32>, bins: usize) -> Vec<f64> {
-    let mut counts = vec![0.0; bins];
-    for v in values.filter(|v| v.is_finite()) {
-        let b = (((v + 1.0) / 2.0 * bins as f32).floor() as isize).clamp(0, bins as isize - 1);
-        counts[b as usize] += 1.0;
-    }
-    counts
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -354,12 +344,6 @@ mod tests {
         for bad in ["save", "save=", "view", "connect="] {
             assert!(bad.parse::<RerunTarget>().unwrap_err().contains("save=PATH.rrd"), "{bad}");
         }
-    }
-
-    #[test]
-    fn histograms_count_every_finite_value_once() {
-        let h = histogram([-1.0, -0.99, 0.0, 0.49, 0.5, 1.0, 7.0, f32::NAN].into_iter(), 4);
-        assert_eq!(h, vec![2.0, 0.0, 2.0, 3.0]);
     }
 
     /// A viewer that is not there costs the trainer nothing: every call returns at once, the overflow is
