@@ -42,22 +42,6 @@ pub fn set_compute_threads(threads: usize) {
     std::env::set_var("CANDLE_NUM_THREADS", "1");
 }
 
-/// Runs `f` on the compute pool of [`set_compute_threads`]' size. With several threads the caller's own
-/// work runs on one of the pool's threads: a caller outside the pool, waiting at every split while the pool's
-/// threads work, would make one runnable thread more than the cores asked for, and between splits the
-/// pool's idle threads would spin against it.
-pub fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
-    let pool = POOL.get_or_init(|| {
-        let threads = nn::matmul::threads();
-        (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("fql-compute-{i}")).build().ok()).flatten()
-    });
-    match pool {
-        Some(pool) => pool.install(f),
-        None => f(),
-    }
-}
-
 /// An error and its causes on one line, each cause once: a cause whose text an outer message already holds
 /// (a message that embeds its source, as many `thiserror` messages do) is not repeated.
 pub fn error_line(e: &anyhow::Error) -> String {

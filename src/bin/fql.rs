@@ -371,7 +371,7 @@ fn main() {
         // A signal stops training at the next step with a checkpoint (cluster preemption, Ctrl-C).
         fql::train::interrupt::install();
     }
-    if let Err(e) = fql::on_compute_threads(|| run(cli)) {
+    if let Err(e) = fql::nn::matmul::on_compute_threads(|| run(cli)) {
         if let Some(stopped) = e.downcast_ref::<fql::train::interrupt::Interrupted>() {
             eprintln!("fql: {stopped}");
             std::process::exit(stopped.exit_code());

@@ -151,6 +151,22 @@ pub fn threads() -> usize {
     *THREADS.get_or_init(|| candle_core::utils::get_num_threads().max(1))
 }
 
+/// Runs `f` on the compute pool of `crate::set_compute_threads`' size. With several threads the caller's own
+/// work runs on one of the pool's threads: a caller outside the pool, waiting at every split while the pool's
+/// threads work, would make one runnable thread more than the cores asked for, and between splits the
+/// pool's idle threads would spin against it.
+pub fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
+    let pool = POOL.get_or_init(|| {
+        let threads = threads();
+        (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("fql-compute-{i}")).build().ok()).flatten()
+    });
+    match pool {
+        Some(pool) => pool.install(f),
+        None => f(),
+    }
+}
+
 /// Runs `f` (a training step) with the compute pool's other threads kept awake: each spins, running the pool's
 /// jobs as they come, until `f` returns. A step splits its work a few dozen times; on a virtual machine
 /// waking an idle thread for each split costs about as much as the split saves, so without this two threads

@@ -267,7 +267,7 @@ impl<'e> Agent<'e> {
         }
         let before = self.core.training().map(|r| r.trainer.evaluations.len());
         let core = &mut self.core;
-        if let Some(answer) = tokio::task::block_in_place(|| crate::on_compute_threads(|| core.on_observation_from(stream, &obs)))? {
+        if let Some(answer) = tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| core.on_observation_from(stream, &obs)))? {
             self.commander.command(&answer.action);
             ports.outputs(stream).publish(answer, Some(received), &mut self.recorder, &mut self.diagnosis.latencies);
         }
@@ -287,7 +287,7 @@ impl<'e> Agent<'e> {
             (Some(Ok((id, request))), Some(server)) => {
                 let core = &mut self.core;
                 let response = if self.active {
-                    tokio::task::block_in_place(|| crate::on_compute_threads(|| core.get_action(&request)))
+                    tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| core.get_action(&request)))
                 } else {
                     core.refuse_request(format!("the node is {}: it acts only when active", self.lifecycle.state().label()))
                 };
@@ -365,7 +365,7 @@ impl<'e> Agent<'e> {
         let (r, now) = r;
         if r.event_driven && self.active {
             let (core, commander) = (&mut self.core, &mut self.commander);
-            if let Some(o) = tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(core, commander, now)))? {
+            if let Some(o) = tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| r.act(core, commander, now)))? {
                 ports.outputs(0).send(&o, &mut self.recorder, &mut self.diagnosis.latencies);
             }
         }
@@ -397,7 +397,7 @@ impl<'e> Agent<'e> {
         let r = self.robot.as_mut().expect("guarded");
         let now = Instant::now();
         let (core, commander) = (&mut self.core, &mut self.commander);
-        let o = if r.event_driven { r.check_stale(commander, now) } else { tokio::task::block_in_place(|| crate::on_compute_threads(|| r.act(core, commander, now)))? };
+        let o = if r.event_driven { r.check_stale(commander, now) } else { tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| r.act(core, commander, now)))? };
         if let Some(o) = o {
             ports.outputs(0).send(&o, &mut self.recorder, &mut self.diagnosis.latencies);
         }
