@@ -173,7 +173,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
         }
     };
     drop((observations, requests, joint_states, odometry, lifecycle_requests));
-    let stats = agent.finish()?;
+    // A loop that failed still checkpoints on the way out; its own error is the one reported.
+    let finished = agent.finish();
     // The endpoints go before the node they belong to (dropped after it, each would log an error that it
     // could not be removed), the parameter services' readers and writers too.
     drop(ports);
@@ -182,7 +183,10 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     // Dropping the node stops its spinner.
     drop(node);
     let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
-    outcome.map(|_| stats)
+    if let (Err(_), Err(e)) = (&outcome, &finished) {
+        tracing::error!("on the way out after that: {}", crate::error_line(e));
+    }
+    outcome.and(finished)
 }
 
 impl<'e> Agent<'e> {
