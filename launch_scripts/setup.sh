@@ -3,8 +3,8 @@
 #   launch_scripts/setup.sh          system packages, Gymnasium's model files, release build
 #   launch_scripts/setup.sh --test   the same, plus Slurm (slurm-wlm, for the cluster tests) and the Python
 #                                    venvs the reference tests compare against: .venv (Gymnasium),
-#                                    .venv-readers (Rerun SDK, mcap, rosbags) and .venv-ros (rclpy, with
-#                                    fql_msgs built from msg/)
+#                                    .venv-readers (Rerun SDK, mcap, rosbags), .venv-ros (rclpy, with
+#                                    fql_msgs built from msg/) and .venv-colcon (colcon, cargo-ament-build)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -77,6 +77,13 @@ if [ $want_test = 1 ]; then
   tests/reference/ros_setup.sh .venv-ros >/dev/null
 fi
 
-# 6. The build: one release profile serves binaries, tests and benchmarks.
+# 6. colcon with its Rust extensions, which build this checkout as a ROS 2 package in the package tests.
+if [ $want_test = 1 ] && ! .venv-colcon/bin/python -c "import colcon_ros_cargo, yaml" 2>/dev/null; then
+  say "creating .venv-colcon with $(grep -v '^#' tests/reference/colcon-requirements.txt | tr '\n' ' ')"
+  python3 -m venv .venv-colcon
+  .venv-colcon/bin/pip install --quiet --disable-pip-version-check -r tests/reference/colcon-requirements.txt
+fi
+
+# 7. The build: one release profile serves binaries, tests and benchmarks.
 say "building (release)"
 cargo build --release --bins

@@ -64,9 +64,21 @@ pub fn error_line(e: &anyhow::Error) -> String {
 /// that carries its id in the sample identity rather than the related one (as ros2-client's own clients do)
 /// and then use it correctly: one line per request, which the default filter also drops.
 pub fn init_logging() {
-    let default = "info,rustdds=error,rustdds::network::udp_listener=off,ros2_client=warn,ros2_client::service::wrappers=error";
+    init_logging_as(None);
+}
+
+/// The log filter when neither `RUST_LOG` nor `--log-level` says otherwise; its first directive is the base
+/// level.
+pub const LOG_FILTER: &str = "info,rustdds=error,rustdds::network::udp_listener=off,ros2_client=warn,ros2_client::service::wrappers=error";
+
+/// Logging to stderr through `filter` (a node's `--log-level`), else `RUST_LOG`, else [`LOG_FILTER`].
+pub fn init_logging_as(filter: Option<String>) {
+    let filter = match filter {
+        Some(f) => tracing_subscriber::EnvFilter::new(f),
+        None => tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| LOG_FILTER.into()),
+    };
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into()))
+        .with_env_filter(filter)
         .with_writer(std::io::stderr)
         // Colour codes only for a terminal, not in log files.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))

@@ -349,3 +349,86 @@ fn rclpy_drives_a_managed_server_through_its_lifecycle() {
     let want: Vec<(u64, String, String)> = want.into_iter().map(|(i, a, b)| (i, a.to_string(), b.to_string())).collect();
     assert_eq!(events, want, "{seen}");
 }
+
+/// Started as launch_ros starts a node (`--ros-args -r __node:= -r __ns:= --params-file … -p … -r from:=to`),
+/// each node takes its name and namespace, its settings from two parameters files and `-p` (the later file
+/// winning for the same node key), and its topics and services relative to the namespace and remapped, as
+/// rclpy's graph API and `GetParameters` see them; the served policy then acts on the remapped joint states at
+/// the rate the file sets.
+#[test]
+fn the_nodes_take_the_rcl_command_line_as_a_launch_file_gives_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    ros_env();
+    let first = dir.path().join("robot.yaml");
+    std::fs::write(&first, format!(
+        "/**:\n  ros__parameters:\n    use_sim_time: false\n/r1/pilot:\n  ros__parameters:\n    checkpoint: {}\n    joint_states: joints\n    control_rate: 40.0\n    state_timeout: 0.5\n",
+        run.display())).unwrap();
+    let second = dir.path().join("override.yaml");
+    std::fs::write(&second, "r1:\n  pilot:\n    ros__parameters:\n      control_rate: 25\n").unwrap();
+
+    let ns = Netns::new("rclargs");
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "realtime", "--ros-args", "-r", "__node:=hopper", "-r", "__ns:=/r1",
+        "-p", "command_topic:=cmd", "-r", "joint_states:=/hw/joint_states"]));
+    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--mode", "serve", "--ros-args", "-r", "__node:=pilot", "-r", "__ns:=/r1", "--params-file"])
+        .arg(&first).args(["-p", "command_topic:=cmd", "--params-file"]).arg(&second).args(["-r", "joints:=/hw/joint_states", "-r", "fql/get_action:=policy/get_action", "--"]));
+    let seen = peer(&ns, &["graph", "3", "/r1/pilot", "/r1/cmd", "control_rate", "joint_states", "command_topic", "state_timeout", "mode", "namespace"]);
+    assert!(agent.is_running() && sim.is_running(), "{seen}");
+    agent.interrupt(10);
+    sim.interrupt(10);
+
+    let nodes = seen["nodes"].as_array().unwrap();
+    assert!(nodes.contains(&"/r1/pilot".into()) && nodes.contains(&"/r1/hopper".into()), "{seen}");
+    assert!(!nodes.contains(&"/fql_agent".into()) && !nodes.contains(&"/fql_sim".into()), "{seen}");
+    let has = |k: &str, t: &str| seen[k].as_array().unwrap().contains(&t.into());
+    assert!(has("subscribes", "/hw/joint_states"), "{seen}");
+    assert!(has("publishes", "/r1/cmd") && has("publishes", "/r1/fql/status") && has("publishes", "/diagnostics"), "{seen}");
+    assert!(has("services", "/r1/policy/get_action") && has("services", "/r1/pilot/get_parameters"), "{seen}");
+    let p = &seen["parameters"];
+    assert_eq!(p["control_rate"], 25.0, "{seen}");
+    assert_eq!(p["state_timeout"], 0.5, "{seen}");
+    assert_eq!((&p["joint_states"], &p["command_topic"], &p["mode"], &p["namespace"]), (&"joints".into(), &"cmd".into(), &"serve".into(), &"/r1".into()), "{seen}");
+    // 25 commands a second from the file, not the task's 125 (within 20 %: a function check on a shared
+    // machine, not a benchmark).
+    let rate = seen["commands_per_second"].as_f64().unwrap();
+    assert!((rate - 25.0).abs() <= 5.0, "{rate} commands/s: {seen}");
+}
+
+/// What the rcl command line gives that the node cannot take is refused before DDS starts, with exit code 2
+/// (a usage error), naming the parameter and where it came from; rcl's options the nodes do not implement
+/// are refused by name, never ignored.
+#[test]
+fn a_ros_command_line_the_nodes_cannot_take_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad_type = dir.path().join("bad_type.yaml");
+    std::fs::write(&bad_type, "fql_agent:\n  ros__parameters:\n    control_rate: fast\n").unwrap();
+    let mixed = dir.path().join("mixed.yaml");
+    std::fs::write(&mixed, "/**:\n  ros__parameters:\n    sims: [/a, 2]\n").unwrap();
+    let missing = dir.path().join("missing.yaml");
+    let ns = Netns::new("rclrefuse");
+    let path = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let cases: Vec<(&str, Vec<String>, Vec<String>)> = vec![
+        ("fql_agent", vec!["--ros-args".into(), "-p".into(), "speed:=1".into()], vec!["fql_agent has no parameter speed".into(), "control_rate".into()]),
+        ("fql_agent", vec!["--ros-args".into(), "--params-file".into(), path(&bad_type)], vec!["parameter control_rate".into(), path(&bad_type), "a double, not string".into()]),
+        ("fql_agent", vec!["--ros-args".into(), "--params-file".into(), path(&mixed)], vec![path(&mixed), "one type".into()]),
+        ("fql_agent", vec!["--ros-args".into(), "--params-file".into(), path(&missing)], vec!["cannot read the parameters file".into(), path(&missing)]),
+        ("fql_agent", vec!["--mode".into(), "serve".into(), "--control-rate".into(), "5".into(), "--ros-args".into(), "-p".into(), "control_rate:=6.0".into()], vec!["--control-rate on the command line and the parameter control_rate".into()]),
+        ("fql_agent", vec!["--ros-args".into(), "-e".into(), "/enclave".into()], vec!["-e is not supported".into()]),
+        ("fql_sim", vec!["--ros-args".into(), "--disable-rosout-logs".into()], vec!["--disable-rosout-logs is not supported".into()]),
+        ("fql_sim", vec!["--ros-args".into(), "--unknown".into()], vec!["unknown ROS argument".into()]),
+        ("fql_sim", vec!["--ros-args".into(), "-p".into(), "seed:=1.5".into()], vec!["parameter seed".into(), "an integer, not double 1.5".into()]),
+        ("fql_sim", vec!["--ros-args".into(), "-r".into(), "__ns:=relative".into()], vec!["__ns takes an absolute namespace".into()]),
+        ("fql_sim", vec!["--namespace".into(), "/a".into(), "--ros-args".into(), "-r".into(), "__ns:=/b".into()], vec!["give one".into()]),
+        ("fql_sim", vec!["__ns:=/a".into()], vec!["--ros-args -r __ns:=/a".into()]),
+    ];
+    for (node, args, wanted) in cases {
+        let out = ns.command(bin(node)).args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{node} {args:?}: {err}");
+        for w in &wanted {
+            assert!(err.contains(w.as_str()), "{node} {args:?}: {w:?} not in {err}");
+        }
+        assert!(!err.contains("DDS participant up"), "{node} {args:?} started DDS: {err}");
+    }
+}

@@ -5,11 +5,14 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Parser;
 
+use fql::nodes::command_line;
+use fql::nodes::ros_args::NodeNames;
+
 use fql::nodes::agent::{AgentMode, AgentOptions, LifecycleMode};
 use fql::nodes::robot::SafeCommand;
 
 #[derive(Parser)]
-#[command(name = "fql_agent", version, about = "FQL as a ROS 2 node: learns online from fql_sim, or serves a checkpoint")]
+#[command(name = "fql_agent", version, after_help = "ROS 2 arguments, after the flags above: --ros-args [-r FROM:=TO] [-r __ns:=/NS] [-r __node:=NAME] [-p NAME:=VALUE] [--params-file FILE] [--log-level [LOGGER:=]LEVEL] [--]. Every flag is also a parameter of the same name with _ for - (-p control_rate:=50); a flag and a parameter for one setting are refused together. See docs/ros2.md, \"In a ROS 2 workspace\".", about = "FQL as a ROS 2 node: learns online from fql_sim, or serves a checkpoint")]
 struct Cli {
     /// The task (default: Hopper-v4 for a new training run; a resumed run's or a served checkpoint's own, and
     /// another one is refused).
@@ -43,7 +46,7 @@ struct Cli {
     /// `--set common.precision`; serve: instead of the checkpoint's setting).
     #[arg(long, value_enum)]
     precision: Option<fql::nn::matmul::PrecisionSetting>,
-    /// Namespace of the node and its topics, e.g. /sim0.
+    /// Namespace of the node and its topics, e.g. /sim0 (the same as --ros-args -r __ns:=/sim0; give one).
     #[arg(long, default_value = "")]
     namespace: String,
     /// train: stop (with a checkpoint) after this many environment steps.
@@ -120,19 +123,19 @@ struct Cli {
 
 fn main() {
     fql::tune_allocator();
-    let cli = Cli::parse();
+    let line = command_line::parse::<Cli>("fql_agent", std::env::args_os(), |c| &c.namespace).unwrap_or_else(|e| e.exit());
     fql::nodes::default_ros_distro();
     // A resumed run keeps its own thread count unless told another.
-    let run_threads = cli.resume.as_deref().and_then(|dir| fql::train::run_dir::RunInfo::load(dir).ok()).map(|i| i.threads);
-    fql::set_compute_threads(cli.threads.or(run_threads).unwrap_or(1));
-    fql::init_logging();
-    if let Err(e) = run(cli) {
+    let run_threads = line.cli.resume.as_deref().and_then(|dir| fql::train::run_dir::RunInfo::load(dir).ok()).map(|i| i.threads);
+    fql::set_compute_threads(line.cli.threads.or(run_threads).unwrap_or(1));
+    fql::init_logging_as((!line.ros.log_levels.is_empty()).then(|| command_line::log_filter(&line.ros, &line.names, fql::LOG_FILTER)));
+    if let Err(e) = run(line.cli, line.names) {
         eprintln!("fql_agent: error: {}", fql::error_line(&e));
         std::process::exit(1);
     }
 }
 
-fn run(cli: Cli) -> Result<()> {
+fn run(cli: Cli, names: NodeNames) -> Result<()> {
     let json = cli.json;
     let task = match (&cli.env, &cli.resume, cli.mode, &cli.checkpoint) {
         (Some(env), ..) => env.parse()?,
@@ -153,7 +156,7 @@ fn run(cli: Cli) -> Result<()> {
         config: cli.config,
         overrides: cli.overrides,
         precision: cli.precision,
-        namespace: cli.namespace,
+        names,
         steps: cli.steps,
         threads: cli.threads,
         resume: cli.resume,

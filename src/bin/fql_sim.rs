@@ -3,10 +3,13 @@
 use anyhow::Result;
 use clap::Parser;
 
+use fql::nodes::command_line;
+use fql::nodes::ros_args::NodeNames;
+
 use fql::nodes::sim::{Mode, SimOptions};
 
 #[derive(Parser)]
-#[command(name = "fql_sim", version, about = "A Gymnasium v4 MuJoCo task as a ROS 2 node")]
+#[command(name = "fql_sim", version, after_help = "ROS 2 arguments, after the flags above: --ros-args [-r FROM:=TO] [-r __ns:=/NS] [-r __node:=NAME] [-p NAME:=VALUE] [--params-file FILE] [--log-level [LOGGER:=]LEVEL] [--]. Every flag is also a parameter of the same name with _ for - (-p control_rate:=50); a flag and a parameter for one setting are refused together. See docs/ros2.md, \"In a ROS 2 workspace\".", about = "A Gymnasium v4 MuJoCo task as a ROS 2 node")]
 struct Cli {
     #[arg(long, default_value = "Hopper-v4")]
     env: String,
@@ -24,7 +27,8 @@ struct Cli {
     /// Lockstep: seconds between re-publications of an unanswered observation.
     #[arg(long, allow_negative_numbers = true, default_value_t = 0.5)]
     republish: f64,
-    /// Namespace of the node and its topics, e.g. /sim0 (default: none, so topics are /fql/...).
+    /// Namespace of the node and its topics, e.g. /sim0 (default: none, so topics are /fql/...; the same as
+    /// --ros-args -r __ns:=/sim0, give one).
     #[arg(long, default_value = "")]
     namespace: String,
     /// Stop after this many environment steps.
@@ -46,15 +50,16 @@ struct Cli {
 }
 
 fn main() {
+    let line = command_line::parse::<Cli>("fql_sim", std::env::args_os(), |c| &c.namespace).unwrap_or_else(|e| e.exit());
     fql::nodes::default_ros_distro();
-    fql::init_logging();
-    if let Err(e) = run(Cli::parse()) {
+    fql::init_logging_as((!line.ros.log_levels.is_empty()).then(|| command_line::log_filter(&line.ros, &line.names, fql::LOG_FILTER)));
+    if let Err(e) = run(line.cli, line.names) {
         eprintln!("fql_sim: error: {}", fql::error_line(&e));
         std::process::exit(1);
     }
 }
 
-fn run(cli: Cli) -> Result<()> {
+fn run(cli: Cli, names: NodeNames) -> Result<()> {
     let json = cli.json;
     let opts = SimOptions {
         task: cli.env.parse()?,
@@ -63,7 +68,7 @@ fn run(cli: Cli) -> Result<()> {
         rate_hz: cli.rate,
         action_timeout: cli.action_timeout,
         republish: cli.republish,
-        namespace: cli.namespace,
+        names,
         max_steps: cli.max_steps,
         record: cli.record,
         command_topic: cli.command_topic,

@@ -1,5 +1,5 @@
 //! The DDS side of both nodes: a ROS 2 context that honours the ROS environment variables, ROS 2's default
-//! QoS, and topic names under a namespace.
+//! QoS, and the nodes' topic names, relative to the node's namespace and remapped as `--ros-args` says.
 
 use std::net::{IpAddr, Ipv4Addr};
 
@@ -9,14 +9,15 @@ use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, Q
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
+use super::ros_args::{NodeNames, RosArgsError};
 use crate::msgs::RosType;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RosError {
     #[error("ROS_DOMAIN_ID={0:?} is not a domain id (0-232)")]
     DomainId(String),
-    #[error("namespace {0:?} is not a ROS namespace (absolute, like /sim0)")]
-    Namespace(String),
+    #[error(transparent)]
+    Name(#[from] RosArgsError),
     #[error("cannot start DDS: {0}")]
     Dds(String),
 }
@@ -73,18 +74,18 @@ pub fn ros_default_qos() -> QosProfile {
         .history(History::KeepLast { depth: 10 })
 }
 
-/// `namespace` checked: empty or `/` for none, else absolute without a trailing slash.
-pub fn normalise_namespace(namespace: &str) -> Result<String, RosError> {
-    let ns = namespace.trim_end_matches('/');
-    if ns.is_empty() {
-        return Ok(String::new());
-    }
-    let valid = ns.starts_with('/')
-        && ns[1..].split('/').all(|p| !p.is_empty() && p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') && !p.starts_with(|c: char| c.is_ascii_digit()));
-    if valid { Ok(ns.to_string()) } else { Err(RosError::Namespace(namespace.to_string())) }
+/// The names the nodes use by default, relative to the node's namespace: in the root namespace they are
+/// `/fql/...`, `/joint_states` and `/odom`; under `__ns:=/robot1`, `/robot1/fql/...` and so on.
+pub mod default_names {
+    pub const OBSERVATION: &str = "fql/observation";
+    pub const ACTION: &str = "fql/action";
+    pub const STATUS: &str = "fql/status";
+    pub const JOINT_STATES: &str = "joint_states";
+    pub const ODOMETRY: &str = "odom";
+    pub const GET_ACTION: &str = "fql/get_action";
 }
 
-/// The topic names of one simulator/agent pair under a namespace (`""` gives `/fql/...`, `/joint_states`).
+/// The topic names of one simulator/agent pair, resolved.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Topics {
     pub observation: String,
@@ -96,28 +97,41 @@ pub struct Topics {
 }
 
 impl Topics {
+    /// The default names under `namespace` (`""` or `/` for the root), with no remapping.
     pub fn new(namespace: &str) -> Result<Topics, RosError> {
-        let ns = normalise_namespace(namespace)?;
-        Ok(Topics {
-            observation: format!("{ns}/fql/observation"),
-            action: format!("{ns}/fql/action"),
-            status: format!("{ns}/fql/status"),
-            joint_states: format!("{ns}/joint_states"),
-            odometry: format!("{ns}/odom"),
-            get_action: format!("{ns}/fql/get_action"),
-        })
+        Topics::resolved(&NodeNames::plain("fql", namespace)?)
+    }
+
+    /// The default names as the node `names` resolves them (its namespace, its remap rules).
+    pub fn resolved(names: &NodeNames) -> Result<Topics, RosError> {
+        use default_names::*;
+        let r = |n: &str| names.resolve(n);
+        Ok(Topics { observation: r(OBSERVATION)?, action: r(ACTION)?, status: r(STATUS)?, joint_states: r(JOINT_STATES)?, odometry: r(ODOMETRY)?, get_action: r(GET_ACTION)? })
+    }
+
+    /// The names of the simulator in namespace `sim` (resolved by `names` first, so it may be relative), as
+    /// the node `names` remaps them.
+    pub fn of_sim(names: &NodeNames, sim: &str) -> Result<Topics, RosError> {
+        let ns = names.resolve(sim)?;
+        let under = NodeNames::plain("fql", &ns)?;
+        let r = |n: &str| -> Result<String, RosError> { Ok(names.resolve(&under.resolve(n)?)?) };
+        use default_names::*;
+        Ok(Topics { observation: r(OBSERVATION)?, action: r(ACTION)?, status: r(STATUS)?, joint_states: r(JOINT_STATES)?, odometry: r(ODOMETRY)?, get_action: r(GET_ACTION)? })
     }
 }
 
-/// A node named `name` in `namespace`, with rosout; its parameters are served by `parameters::NodeParameters`,
-/// not by ros2-client.
-pub fn node(context: &Context, namespace: &str, name: &str, options: NodeOptions) -> Result<Node, RosError> {
-    let ns = normalise_namespace(namespace)?;
-    let ns = if ns.is_empty() { "/".to_string() } else { ns };
-    let node_name = NodeName::new(&ns, name).map_err(|e| RosError::Dds(format!("node name {ns}/{name}: {e:?}")))?;
+/// The node `names` names, with rosout; its parameters are served by `parameters::NodeParameters`, not by
+/// ros2-client.
+pub fn named_node(context: &Context, names: &NodeNames, options: NodeOptions) -> Result<Node, RosError> {
+    let node_name = NodeName::new(&names.namespace, &names.node).map_err(|e| RosError::Dds(format!("node name {}: {e:?}", names.fqn())))?;
     context
         .new_node(node_name, options.enable_rosout(true).start_parameter_services(false))
-        .map_err(|e| RosError::Dds(format!("cannot create node {name}: {e:?}")))
+        .map_err(|e| RosError::Dds(format!("cannot create node {}: {e:?}", names.fqn())))
+}
+
+/// A node named `name` in `namespace` (`""` for the root), with no remapping.
+pub fn node(context: &Context, namespace: &str, name: &str, options: NodeOptions) -> Result<Node, RosError> {
+    named_node(context, &NodeNames::plain(name, namespace)?, options)
 }
 
 /// A service's name and type, checked.
@@ -177,5 +191,16 @@ mod tests {
         for bad in ["sim0", "/sim 0", "//x", "/0sim", "/a-b"] {
             assert!(Topics::new(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn a_simulators_topics_follow_the_agents_remap_rules() {
+        let args = ["n", "--ros-args", "-r", "__ns:=/r1", "-r", "/sim0/fql/action:=/hw/act"].map(std::ffi::OsString::from);
+        let (_, ros) = crate::nodes::ros_args::RosArgs::split(args).unwrap();
+        let names = ros.names("fql_agent", "").unwrap();
+        let t = Topics::of_sim(&names, "/sim0").unwrap();
+        assert_eq!((t.observation.as_str(), t.action.as_str()), ("/sim0/fql/observation", "/hw/act"));
+        assert_eq!(Topics::of_sim(&names, "sim1").unwrap().action, "/r1/sim1/fql/action");
+        assert_eq!(Topics::resolved(&names).unwrap().joint_states, "/r1/joint_states");
     }
 }

@@ -4,12 +4,14 @@
 
 pub mod agent;
 pub mod bench;
+pub mod command_line;
 pub mod dds;
 pub mod diagnostics;
 pub mod lifecycle;
 pub mod model;
 pub mod parameters;
 pub mod robot;
+pub mod ros_args;
 pub mod sim;
 
 /// Sets `ROS_DISTRO` to [`crate::msgs::ROS_DISTRO`] when the environment leaves it unset, as it is outside a sourced ROS

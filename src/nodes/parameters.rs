@@ -38,13 +38,14 @@ impl Declared {
 
 /// A node's parameters: their values, descriptions and checks.
 pub struct NodeParameters {
-    node: &'static str,
+    /// The node's fully qualified name, for messages.
+    node: String,
     declared: Mutex<Vec<Declared>>,
 }
 
 impl NodeParameters {
-    pub fn new(node: &'static str, declared: Vec<Declared>) -> Arc<NodeParameters> {
-        Arc::new(NodeParameters { node, declared: Mutex::new(declared) })
+    pub fn new(node: &str, declared: Vec<Declared>) -> Arc<NodeParameters> {
+        Arc::new(NodeParameters { node: node.to_string(), declared: Mutex::new(declared) })
     }
 
     fn with<R>(&self, f: impl FnOnce(&mut Vec<Declared>) -> R) -> R {

@@ -255,7 +255,8 @@ pub struct SimOptions {
     pub action_timeout: f64,
     /// Lockstep: seconds between re-publications of an unanswered observation.
     pub republish: f64,
-    pub namespace: String,
+    /// The node's name, namespace and remap rules (`--ros-args`, or `--namespace`).
+    pub names: super::ros_args::NodeNames,
     /// Stop after this many environment steps (none: run until stopped).
     pub max_steps: Option<u64>,
     /// Record the joint states and observations published and the actions received, as MCAP.
@@ -280,14 +281,15 @@ struct SimPorts {
 
 impl SimPorts {
     fn open(node: &mut ros2_client::Node, opts: &SimOptions, topics: Topics, floating_base: bool) -> Result<SimPorts> {
+        let command_topic = opts.command_topic.as_deref().map(|t| opts.names.resolve(t)).transpose()?;
         Ok(SimPorts {
             observation: dds::publisher::<Observation>(node, &topics.observation)?,
             joint_states: dds::publisher::<JointState>(node, &topics.joint_states)?,
             action: dds::subscription::<Action>(node, &topics.action)?,
             odometry: if floating_base { Some(dds::publisher::<Odometry>(node, &topics.odometry)?) } else { None },
-            command: opts.command_topic.as_deref().map(|t| dds::subscription::<Float64MultiArray>(node, t)).transpose()?,
-            command_topic: opts.command_topic.clone().unwrap_or_default(),
-            diagnostics: dds::publisher::<crate::msgs::DiagnosticArray>(node, super::diagnostics::TOPIC)?,
+            command: command_topic.as_deref().map(|t| dds::subscription::<Float64MultiArray>(node, t)).transpose()?,
+            command_topic: command_topic.unwrap_or_default(),
+            diagnostics: dds::publisher::<crate::msgs::DiagnosticArray>(node, &opts.names.resolve(super::diagnostics::TOPIC)?)?,
             topics,
         })
     }
@@ -337,7 +339,7 @@ struct Sim {
 fn sim_parameters(opts: &SimOptions, rate: f64) -> std::sync::Arc<super::parameters::NodeParameters> {
     use super::parameters::{Declared, NodeParameters};
     use ros2_client::ParameterValue as P;
-    NodeParameters::new("fql_sim", vec![
+    NodeParameters::new(&opts.names.fqn(), vec![
         Declared::fixed("env", P::String(opts.task.to_string()), "the Gymnasium v4 task simulated (MuJoCo)"),
         Declared::fixed("mode", P::String(opts.mode.name().into()), "lockstep: one step per answering action (training); realtime: steps at rate_hz holding the last action (serving)"),
         Declared::fixed("seed", P::Integer(opts.seed as i64), "seeds the episodes' resets as fql train does"),
@@ -345,6 +347,10 @@ fn sim_parameters(opts: &SimOptions, rate: f64) -> std::sync::Arc<super::paramet
         Declared::fixed("action_timeout", P::Double(opts.action_timeout), "realtime: seconds without an action before the zero action is applied"),
         Declared::fixed("republish", P::Double(opts.republish), "lockstep: seconds between re-sends of an unanswered observation"),
         Declared::fixed("command_topic", P::String(opts.command_topic.clone().unwrap_or_default()), "where std_msgs/msg/Float64MultiArray commands (one per actuator, actuator units) are taken instead of /fql/action (empty: /fql/action)"),
+        Declared::fixed("rate", P::Double(rate), "realtime: environment steps per second (the same as rate_hz; default: the task's control rate)"),
+        Declared::fixed("namespace", P::String(opts.names.namespace.clone()), "the node's namespace (--namespace, or __ns:= in --ros-args)"),
+        Declared::fixed("max_steps", P::Integer(opts.max_steps.unwrap_or(0) as i64), "environment steps to stop after (0: none, runs until stopped)"),
+        Declared::fixed("record", P::String(opts.record.as_ref().map(|p| p.display().to_string()).unwrap_or_default()), "the MCAP file or rosbag2 directory the node records to (empty: none)"),
     ])
 }
 
@@ -363,14 +369,14 @@ impl SimOptions {
 
 /// Runs the simulator node until `stop` resolves (or `max_steps`), then returns what happened.
 pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) -> Result<SimStats> {
-    let topics = Topics::new(&opts.namespace)?;
+    let topics = Topics::resolved(&opts.names)?;
     let task = GymTask::new(opts.task, TaskOptions::default())?;
     let rate = opts.checked_rate(task.spec().control_rate_hz)?;
     let session = rand::random::<u64>();
     let recorder = super::NodeRecorder::open(opts.record.as_deref(), task.spec(), "fql_sim")?;
     let core = SimCore::new(task, opts.seed, session)?;
     let context = dds::context()?;
-    let mut node = dds::node(&context, &opts.namespace, "fql_sim", ros2_client::NodeOptions::new())?;
+    let mut node = dds::named_node(&context, &opts.names, ros2_client::NodeOptions::new())?;
     let parameter_services = tokio::spawn(sim_parameters(&opts, rate).serve(&mut node)?);
     let ports = SimPorts::open(&mut node, &opts, topics, core.task().base_body().is_some())?;
     let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
@@ -441,7 +447,7 @@ impl Sim {
             Mode::Realtime => Duration::from_secs_f64(1.0 / rate),
         };
         let diagnosis = Diagnosis {
-            name: format!("{}/fql_sim", dds::normalise_namespace(&opts.namespace)?),
+            name: opts.names.fqn(),
             mode: opts.mode,
             action_timeout: opts.action_timeout,
             refused: Default::default(),

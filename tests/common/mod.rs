@@ -30,6 +30,16 @@ pub fn readers_python() -> &'static Path {
     PYTHON.get_or_init(|| venv_python(".venv-readers", "readers-requirements.txt", "import rerun, mcap_ros2, rosbags"))
 }
 
+/// colcon with its Rust extensions and cargo-ament-build (`tests/reference/colcon-requirements.txt`): the
+/// repository's `.venv-colcon`, created here if it is missing.
+pub fn colcon_venv() -> &'static Path {
+    static VENV: OnceLock<PathBuf> = OnceLock::new();
+    VENV.get_or_init(|| {
+        let python = venv_python(".venv-colcon", "colcon-requirements.txt", "import colcon_ros_cargo, yaml");
+        python.parent().unwrap().parent().unwrap().to_path_buf()
+    })
+}
+
 fn venv_python(dir: &str, requirements: &str, probe: &str) -> PathBuf {
     let venv = repo().join(dir);
     let python = venv.join("bin/python");

@@ -16,6 +16,9 @@
   ros_peer.py lifecycle GOOD_CHECKPOINT JOINTS_JSON COMMAND_TOPIC
                               drive a managed /fql_agent as `ros2 lifecycle` does, from a corrupt checkpoint
                               to a good one, through activate, deactivate, cleanup and shutdown
+  ros_peer.py graph SECONDS NODE_FQN COMMAND_TOPIC PARAM...
+                              what `ros2 node list`, `ros2 node info NODE_FQN` and `ros2 param get` show, and
+                              how many Float64MultiArray commands arrive on COMMAND_TOPIC in SECONDS
 """
 import json
 import sys
@@ -382,10 +385,50 @@ def lifecycle(good_checkpoint, joints_file, command_topic):
     print(json.dumps(out))
 
 
+def graph(seconds, fqn, command_topic, params):
+    from std_msgs.msg import Float64MultiArray
+    from rcl_interfaces.srv import GetParameters
+    node = Node("fql_graph_reader")
+    ns, name = fqn.rsplit("/", 1)
+    ns = ns or "/"
+    commands = []
+    node.create_subscription(Float64MultiArray, command_topic, lambda m: commands.append(time.time()), QOS)
+    # Discovery first, then the count.
+    end = time.time() + 10.0
+    while time.time() < end and (name, ns) not in node.get_node_names_and_namespaces():
+        rclpy.spin_once(node, timeout_sec=0.1)
+    spin_end = time.time() + 2.0
+    while time.time() < spin_end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    commands.clear()
+    end = time.time() + seconds
+    while time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.01)
+    counted = len(commands)
+    values = {}
+    client = node.create_client(GetParameters, fqn + "/get_parameters")
+    if client.wait_for_service(timeout_sec=5.0):
+        request = GetParameters.Request()
+        request.names = params
+        r = call(node, client, request)
+        for p, v in zip(params, r.values if r else []):
+            values[p] = {1: v.bool_value, 2: v.integer_value, 3: v.double_value, 4: v.string_value, 9: list(v.string_array_value)}.get(v.type, None)
+    by_node = lambda f: sorted(t for t, _ in f(name, ns))
+    print(json.dumps({
+        "nodes": sorted(f"{n_ns.rstrip('/')}/{n}" for n, n_ns in node.get_node_names_and_namespaces()),
+        "subscribes": by_node(node.get_subscriber_names_and_types_by_node),
+        "publishes": by_node(node.get_publisher_names_and_types_by_node),
+        "services": by_node(node.get_service_names_and_types_by_node),
+        "commands_per_second": counted / seconds,
+        "parameters": values,
+    }))
+
+
 if __name__ == "__main__":
     rclpy.init()
     modes = {"echo": lambda a: echo(float(a[0])), "drive": lambda a: drive(int(a[0])), "use": lambda a: use(float(a[0]), a[1]),
              "set-checkpoint": lambda a: set_checkpoint(a[0]), "robot": lambda a: robot(a[0], a[1], a[2], a[3]),
-             "rate": lambda a: rate(float(a[0]), a[1], a[2]), "lifecycle": lambda a: lifecycle(a[0], a[1], a[2])}
+             "rate": lambda a: rate(float(a[0]), a[1], a[2]), "lifecycle": lambda a: lifecycle(a[0], a[1], a[2]),
+             "graph": lambda a: graph(float(a[0]), a[1], a[2], a[3:])}
     modes[sys.argv[1]](sys.argv[2:])
     rclpy.shutdown()

@@ -51,7 +51,9 @@ impl Ports {
     fn open(node: &mut Node, opts: &AgentOptions, topics: Topics) -> Result<Ports> {
         let serving = opts.serving();
         let robot_mode = opts.joint_states.is_some();
-        let sims: Vec<Topics> = if opts.sims.is_empty() { vec![topics.clone()] } else { opts.sims.iter().map(|ns| Topics::new(ns)).collect::<Result<_, _>>()? };
+        let sims: Vec<Topics> = if opts.sims.is_empty() { vec![topics.clone()] } else { opts.sims.iter().map(|ns| Topics::of_sim(&opts.names, ns)).collect::<Result<_, _>>()? };
+        let resolve = |t: &Option<String>| t.as_deref().map(|t| opts.names.resolve(t)).transpose();
+        let (joint_states, odometry, command_topic) = (resolve(&opts.joint_states)?, resolve(&opts.odometry)?, resolve(&opts.command_topic)?);
         let (mut obs_subs, mut action_pubs) = (Vec::new(), Vec::new());
         for t in &sims {
             // On a robot's own state topics, fql_msgs observations are not acted on (two sources would fight).
@@ -63,14 +65,14 @@ impl Ports {
         Ok(Ports {
             // Serving nodes are managed nodes (an `auto` one walks itself to active).
             lifecycle: if serving { Some(LifecycleServices::new(node)?) } else { None },
-            joint_states: opts.joint_states.as_deref().map(|t| dds::subscription::<JointState>(node, t)).transpose()?,
-            joint_states_topic: opts.joint_states.clone().unwrap_or_default(),
-            odometry: opts.odometry.as_deref().map(|t| dds::subscription::<Odometry>(node, t)).transpose()?,
-            odometry_topic: opts.odometry.clone().unwrap_or_default(),
+            joint_states: joint_states.as_deref().map(|t| dds::subscription::<JointState>(node, t)).transpose()?,
+            joint_states_topic: joint_states.unwrap_or_default(),
+            odometry: odometry.as_deref().map(|t| dds::subscription::<Odometry>(node, t)).transpose()?,
+            odometry_topic: odometry.unwrap_or_default(),
             status: dds::publisher::<TrainingStatus>(node, &topics.status)?,
-            diagnostics: dds::publisher::<DiagnosticArray>(node, diagnostics::TOPIC)?,
-            command: opts.command_topic.as_deref().map(|t| dds::publisher::<Float64MultiArray>(node, t)).transpose()?,
-            command_topic: opts.command_topic.clone().unwrap_or_default(),
+            diagnostics: dds::publisher::<DiagnosticArray>(node, &opts.names.resolve(diagnostics::TOPIC)?)?,
+            command: command_topic.as_deref().map(|t| dds::publisher::<Float64MultiArray>(node, t)).transpose()?,
+            command_topic: command_topic.unwrap_or_default(),
             server: if serving { Some(dds::server::<GetActionRequest, GetActionResponse>(node, &topics.get_action, "fql_msgs", "GetAction")?) } else { None },
             topics,
             sims,
@@ -116,7 +118,7 @@ struct Agent<'e> {
 /// out.
 pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>) -> Result<AgentStats> {
     opts.check()?;
-    let topics = Topics::new(&opts.namespace)?;
+    let topics = Topics::resolved(&opts.names)?;
     // The evaluation task also tells the sizes and bounds; serving never evaluates.
     let mut eval_env = GymTask::new(opts.task, Default::default())?;
     let spec = eval_env.spec().clone();
@@ -127,8 +129,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let context = dds::context()?;
     let (loaded_tx, mut loaded_rx) = tokio::sync::mpsc::unbounded_channel::<Loaded>();
     let declared = parameters::declared(&opts, &rules, &core, robot.as_ref(), &spec, loaded_tx.clone());
-    let mut node = dds::node(&context, &opts.namespace, "fql_agent", ros2_client::NodeOptions::new())?;
-    let parameters = NodeParameters::new("fql_agent", declared);
+    let mut node = dds::named_node(&context, &opts.names, ros2_client::NodeOptions::new())?;
+    let parameters = NodeParameters::new(&opts.names.fqn(), declared);
     let parameter_services = tokio::spawn(parameters.clone().serve(&mut node)?);
     let ports = Ports::open(&mut node, &opts, topics)?;
     let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
@@ -199,7 +201,7 @@ impl<'e> Agent<'e> {
             progress = progress.with_file(opts.run_dir().join(PROGRESS_FILE));
         }
         Ok(Agent {
-            diagnosis: Diagnosis::new(format!("{}/fql_agent", dds::normalise_namespace(&opts.namespace)?), spec.dt),
+            diagnosis: Diagnosis::new(opts.names.fqn(), spec.dt),
             commander: Commander::new(opts.safe_command.unwrap_or(SafeCommand::Zero), spec.action_dim),
             active: !opts.serving(),
             opts,

@@ -11,6 +11,7 @@ use crate::envs::{GymTask, TaskId, TaskSpec};
 use crate::nn::matmul::PrecisionSetting;
 use crate::nodes::model::{Follow, ModelRules};
 use crate::nodes::robot::SafeCommand;
+use crate::nodes::ros_args::NodeNames;
 use crate::telemetry::viewer::{RerunTarget, Viewer};
 use crate::train::config_file::{check_given_again, run_config, GivenAgain};
 use crate::train::run_dir::{move_aside, Resume, RunInfo};
@@ -43,7 +44,8 @@ pub struct AgentOptions {
     /// The matrix products' precision (train: instead of `[common] precision`; serve: instead of the
     /// checkpoint's).
     pub precision: Option<PrecisionSetting>,
-    pub namespace: String,
+    /// The node's name, namespace and remap rules (`--ros-args`, or `--namespace`).
+    pub names: NodeNames,
     /// Train: stop after this many environment steps (none: until stopped).
     pub steps: Option<u64>,
     /// Train: the compute threads recorded in `run.json` (none: 1, or a resumed run's own).

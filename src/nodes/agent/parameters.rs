@@ -13,7 +13,11 @@ use crate::nodes::model::ModelRules;
 use crate::nodes::parameters::Declared;
 use crate::nodes::robot::SafeCommand;
 
-/// The parameters the node declares; a serving node's `checkpoint` sends each model it accepts on `loaded`.
+fn text(path: &Option<std::path::PathBuf>) -> String {
+    path.as_ref().map(|p| p.display().to_string()).unwrap_or_default()
+}
+
+/// The parameters the node declares (each setting under its flag's name, `_` for `-`); a serving node's `checkpoint` sends each model it accepts on `loaded`.
 pub(super) fn declared(opts: &AgentOptions, rules: &ModelRules, core: &AgentCore<'_>, robot: Option<&RobotLoop>, spec: &TaskSpec,
                        loaded: tokio::sync::mpsc::UnboundedSender<Loaded>) -> Vec<Declared> {
     let algo = rules.algo.or(core.training().map(|r| r.trainer.info.algo)).unwrap_or(Algo::Fql);
@@ -36,8 +40,20 @@ pub(super) fn declared(opts: &AgentOptions, rules: &ModelRules, core: &AgentCore
         Declared::fixed("state_timeout", P::Double(state_timeout), "serve with joint_states: seconds after which the state is too old to act on (commanding stops with the safe command); 0 with control_rate 0 and none given: three of the intervals the states come at"),
         Declared::fixed("lifecycle", P::String(format!("{:?}", opts.lifecycle).to_lowercase()), "auto: configures and activates itself; managed: starts unconfigured, driven by the lifecycle services"),
         Declared::fixed("safe_command", P::String(format!("{:?}", opts.safe_command.unwrap_or(SafeCommand::Zero)).to_lowercase()), "what deactivation and a stale state send on the command topic: zero (zero effort) or hold (the last command)"),
+        Declared::fixed("namespace", P::String(opts.names.namespace.clone()), "the node's namespace (--namespace, or __ns:= in --ros-args)"),
+        Declared::fixed("config", P::String(text(&opts.config)), "train: the config file the run started from (empty: the one shipped for the task)"),
+        Declared::fixed("set", P::StringArray(opts.overrides.clone()), "train: config values overridden, SECTION.KEY=VALUE"),
+        Declared::fixed("precision", P::String(opts.precision.map(|p| format!("{p:?}").to_lowercase()).unwrap_or_default()), "the matrix products' precision asked for: auto, f32 or bf16 (empty: the config's, or the checkpoint's)"),
+        Declared::fixed("steps", P::Integer(opts.steps.unwrap_or(0) as i64), "train: environment steps to stop at (0: the resumed run's own, or until stopped)"),
+        Declared::fixed("threads", P::Integer(opts.threads.unwrap_or(0) as i64), "threads for the matrix products (0: 1, or a resumed run's own)"),
+        Declared::fixed("resume", P::String(text(&opts.resume)), "train: the run continued from its latest checkpoint (empty: a new run)"),
+        Declared::fixed("from_generation", P::String(opts.from_generation.clone().unwrap_or_default()), "train, with resume: the older checkpoint generation continued from (step-N)"),
+        Declared::fixed("move_aside", P::Boolean(opts.move_aside), "train: a run already in out was renamed out.old-N"),
+        Declared::fixed("checkpoint_every", P::Integer(opts.checkpoint_every.unwrap_or(0) as i64), "train: steps between checkpoints besides every evaluation (0: only at evaluations)"),
+        Declared::fixed("rerun", P::String(opts.rerun.as_ref().map(|r| r.to_string()).unwrap_or_default()), "train: where telemetry goes, save=PATH.rrd or connect=ADDR (empty: nowhere)"),
+        Declared::fixed("record", P::String(text(&opts.record)), "the MCAP file or rosbag2 directory the node records to (empty: none)"),
     ];
-    let checkpoint = P::String(opts.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default());
+    let checkpoint = P::String(text(&opts.checkpoint));
     if !opts.serving() {
         declared.push(Declared::fixed("checkpoint", checkpoint, "serve: the checkpoint served (empty in training)"));
         return declared;
