@@ -63,7 +63,7 @@ pub fn parse<T: clap::Parser>(node: &str, args: impl IntoIterator<Item = OsStrin
             }
         }
         let flag = flag_args(&cmd, &names.node, p).map_err(|msg| usage(&mut cmd, msg))?;
-        let id = cmd.get_arguments().find(|a| a.get_long() == Some(&long(&p.name))).map(|a| a.get_id().clone()).expect("found by flag_args");
+        let id = cmd.get_arguments().find(|a| a.get_long() == Some(long(&p.name).as_str())).map(|a| a.get_id().clone()).expect("found by flag_args");
         if matches.value_source(id.as_str()) == Some(ValueSource::CommandLine) {
             return Err(usage(&mut cmd, format!("--{} on the command line and the parameter {} (from {}) both set it: give it once (a later -p overrides a parameters file)", long(&p.name), p.name, p.origin)));
         }
@@ -89,7 +89,7 @@ fn long(param: &str) -> String {
 /// The flag a parameter stands for, with its value, after checking the value's type.
 fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<Vec<OsString>, String> {
     let flag = long(&p.name);
-    let Some(arg) = cmd.get_arguments().find(|a| a.get_long() == Some(&flag) && !["help", "version"].contains(&a.get_id().as_str())) else {
+    let Some(arg) = cmd.get_arguments().find(|a| a.get_long() == Some(flag.as_str()) && !["help", "version"].contains(&a.get_id().as_str())) else {
         let mut names: Vec<String> = cmd.get_arguments().filter_map(|a| a.get_long()).filter(|l| !["help", "version"].contains(l)).map(|l| l.replace('-', "_")).collect();
         names.push(USE_SIM_TIME.into());
         return Err(format!("{node} has no parameter {} (from {}); its parameters are {}", p.name, p.origin, names.join(", ")));
@@ -113,7 +113,7 @@ fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<Vec<OsString>
     let flag = OsString::from(format!("--{flag}"));
     let with = |v: String| vec![flag.clone(), OsString::from(v)];
     Ok(match (kind, &p.value) {
-        (Kind::Bool, ParamValue::Bool(true)) => vec![flag],
+        (Kind::Bool, ParamValue::Bool(true)) => vec![flag.clone()],
         (Kind::Bool, ParamValue::Bool(false)) => Vec::new(),
         (Kind::Int, ParamValue::Int(i)) => with(i.to_string()),
         // An integer is a double without loss; rclcpp would refuse it, but 50 for 50.0 is what a file says.
