@@ -118,21 +118,32 @@ fn the_launch_files_start_the_installed_nodes_as_launch_ros_would() {
     let run = dir.path().join("run");
     common::small_run(&run, 0);
 
-    let train = launched(&install, "train.launch.py", dir.path(), &["namespace:=/t1".into(), "steps:=300".into(), format!("out:={}", dir.path().join("ros-run").display())]);
+    let train = launched(&install, "train.launch.py", dir.path(), &["namespace:=/t1".into(), "steps:=100000".into(), format!("out:={}", dir.path().join("ros-run").display())]);
     assert_eq!(train["nodes"].as_array().unwrap().len(), 2, "{train}");
     let serve = launched(&install, "serve.launch.py", dir.path(), &[format!("checkpoint:={}", run.display()), "namespace:=/robot9".into()]);
     assert_eq!(serve["nodes"][0]["namespace"], "/robot9", "{serve}");
     let two = launched(&install, "two_robots.launch.py", dir.path(), &[format!("checkpoint1:={}", run.display()), format!("checkpoint2:={}", run.display())]);
     assert_eq!(two["nodes"].as_array().unwrap().len(), 4, "{two}");
 
+    // Shut down as ros2 launch does, mid-run: SIGINT to every node (SIGTERM to whichever is still up 5 s
+    // later); the training agent checkpoints where it stands.
     let ns = Netns::new("launch");
     let nodes = train["nodes"].as_array().unwrap();
     let mut sim = spawn(&ns, &nodes[0]);
     let mut agent = spawn(&ns, &nodes[1]);
-    let agent_stats = stats(&agent.wait(120));
-    sim.interrupt(10);
-    assert_eq!(agent_stats["transitions"], 300, "{agent_stats}");
-    assert!(dir.path().join("ros-run/checkpoint").is_dir());
+    let progress = dir.path().join("ros-run/progress.json");
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while !std::fs::read_to_string(&progress).is_ok_and(|p| p.contains("\"step\"")) && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    let agent_stats = stats(&agent.interrupt(5));
+    let sim_stats = stats(&sim.terminate(5));
+    let transitions = agent_stats["transitions"].as_u64().unwrap();
+    assert!(transitions > 0 && transitions < 100_000, "{agent_stats}");
+    assert!(sim_stats["steps"].as_u64().unwrap() >= transitions, "{sim_stats}");
+    let latest = std::fs::read_to_string(dir.path().join("ros-run/checkpoint/LATEST")).unwrap();
+    assert!(latest.trim().starts_with("step-"), "{latest}");
 
     let ns = Netns::new("robots");
     let mut children: Vec<Child> = two["nodes"].as_array().unwrap().iter().map(|n| spawn(&ns, n)).collect();

@@ -126,6 +126,13 @@ impl Child {
         self.finish(secs, "stop within {secs} s of SIGINT")
     }
 
+    /// Sends SIGTERM and waits up to `secs` for a clean exit; returns its output.
+    pub fn terminate(&mut self, secs: u64) -> Output {
+        let pid = self.0.as_ref().expect("running").id() as i32;
+        unsafe { libc::kill(pid, libc::SIGTERM) };
+        self.finish(secs, "stop within {secs} s of SIGTERM")
+    }
+
     /// Waits up to `secs` for the process to end by itself; returns its output.
     pub fn wait(&mut self, secs: u64) -> Output {
         self.finish(secs, "finish within {secs} s")
