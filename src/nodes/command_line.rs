@@ -8,9 +8,9 @@
 use std::any::TypeId;
 use std::ffi::OsString;
 
-use clap::builder::ValueSource;
+use clap::parser::ValueSource;
 use clap::error::ErrorKind;
-use clap::{ArgAction, CommandFactory, FromArgMatches};
+use clap::ArgAction;
 
 use super::ros_args::{NodeNames, Param, ParamValue, RosArgs};
 
