@@ -15,6 +15,7 @@ use clap::ArgAction;
 use super::ros_args::{NodeNames, Param, ParamValue, RosArgs};
 
 /// What a node was started with.
+#[derive(Debug)]
 pub struct NodeCommandLine<T> {
     pub cli: T,
     pub ros: RosArgs,
