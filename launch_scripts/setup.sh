@@ -78,7 +78,7 @@ if [ $want_test = 1 ]; then
 fi
 
 # 6. colcon with its Rust extensions, which build this checkout as a ROS 2 package in the package tests.
-if [ $want_test = 1 ] && ! .venv-colcon/bin/python -c "import colcon_ros_cargo, colcon_package_selection, yaml" 2>/dev/null; then
+if [ $want_test = 1 ] && ! .venv-colcon/bin/python -c "import colcon_ros_cargo, colcon_package_selection, colcon_bash, yaml" 2>/dev/null; then
   say "creating .venv-colcon with $(grep -v '^#' tests/reference/colcon-requirements.txt | tr '\n' ' ')"
   python3 -m venv .venv-colcon
   .venv-colcon/bin/pip install --quiet --disable-pip-version-check -r tests/reference/colcon-requirements.txt

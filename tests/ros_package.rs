@@ -63,12 +63,21 @@ fn colcon_builds_the_checkout_into_the_layout_ros2_run_finds() {
     ] {
         assert!(install.join(file).is_file(), "{file} is not in the install space");
     }
-    assert!(ws.path().join("install/setup.bash").is_file());
     assert_eq!(std::fs::read(install.join("share/fql/package.xml")).unwrap(), std::fs::read(common::repo().join("package.xml")).unwrap());
+
+    // `source install/setup.bash`, then find the executable as `ros2 run fql fql_sim` does: the first prefix
+    // on AMENT_PREFIX_PATH whose ament index lists fql, then its lib/fql/.
+    let setup = ws.path().join("install/setup.bash");
+    let env = Command::new("bash").arg("-c").arg(format!("source {} && echo \"$AMENT_PREFIX_PATH\"", setup.display())).output().unwrap();
+    assert!(env.status.success(), "{}", String::from_utf8_lossy(&env.stderr));
+    let prefixes = String::from_utf8(env.stdout).unwrap();
+    let prefix = prefixes.trim().split(':').map(PathBuf::from).find(|p| p.join("share/ament_index/resource_index/packages/fql").is_file())
+        .unwrap_or_else(|| panic!("no prefix on AMENT_PREFIX_PATH={prefixes} holds fql"));
+    assert_eq!(prefix.canonicalize().unwrap(), install.canonicalize().unwrap());
 
     // The installed simulator, started as `ros2 run fql fql_sim --ros-args ...` starts it.
     let ns = Netns::new("colcon");
-    let out = ns.command(install.join("lib/fql/fql_sim"))
+    let out = ns.command(prefix.join("lib/fql/fql_sim"))
         .args(["--env", "Hopper-v4", "--mode", "realtime", "--json", "--ros-args", "-r", "__ns:=/r1", "-r", "__node:=hopper", "-p", "max_steps:=25"])
         .output()
         .unwrap();

@@ -35,7 +35,7 @@ pub fn readers_python() -> &'static Path {
 pub fn colcon_venv() -> &'static Path {
     static VENV: OnceLock<PathBuf> = OnceLock::new();
     VENV.get_or_init(|| {
-        let python = venv_python(".venv-colcon", "colcon-requirements.txt", "import colcon_ros_cargo, colcon_package_selection, yaml");
+        let python = venv_python(".venv-colcon", "colcon-requirements.txt", "import colcon_ros_cargo, colcon_package_selection, colcon_bash, yaml");
         python.parent().unwrap().parent().unwrap().to_path_buf()
     })
 }
