@@ -28,10 +28,13 @@ fn built_workspace() -> (tempfile::TempDir, PathBuf) {
     std::fs::create_dir_all(ws.path().join("build")).unwrap();
     std::os::unix::fs::symlink(target_dir(), ws.path().join("build/fql")).unwrap();
     let path = format!("{}:{}", venv.join("bin").display(), std::env::var("PATH").unwrap_or_default());
+    // `--tests` besides the documented `--release`: cargo then resolves the features `cargo test` built with
+    // (dev-dependencies unify a few), so nothing is rebuilt, and the binaries the other tests are running
+    // are not replaced under them.
     let out = Command::new(venv.join("bin/colcon"))
         .current_dir(ws.path())
         .env("PATH", path)
-        .args(["build", "--packages-select", "fql", "--cargo-args", "--release"])
+        .args(["build", "--packages-select", "fql", "--cargo-args", "--release", "--tests"])
         .output()
         .unwrap();
     let log = format!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
