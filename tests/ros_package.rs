@@ -31,12 +31,20 @@ fn built_workspace() -> (tempfile::TempDir, PathBuf) {
     // `--tests` besides the documented `--release`: cargo then resolves the features `cargo test` built with
     // (dev-dependencies unify a few), so nothing is rebuilt, and the binaries the other tests are running
     // are not replaced under them.
-    let out = Command::new(venv.join("bin/colcon"))
-        .current_dir(ws.path())
-        .env("PATH", path)
-        .args(["build", "--packages-select", "fql", "--cargo-args", "--release", "--tests"])
-        .output()
-        .unwrap();
+    let mut colcon = Command::new(venv.join("bin/colcon"));
+    colcon.current_dir(ws.path()).env("PATH", path).args(["build", "--packages-select", "fql", "--cargo-args", "--release", "--tests"]);
+    // What cargo set for this test process (CARGO_MANIFEST_DIR, CARGO_PKG_*, OUT_DIR, its LD_LIBRARY_PATH) is
+    // not the workspace's: build scripts that watch those variables would make colcon's cargo rebuild.
+    for (k, _) in std::env::vars_os() {
+        let k = k.to_string_lossy().into_owned();
+        if (k.starts_with("CARGO_") && k != "CARGO_HOME") || k == "CARGO" || k == "OUT_DIR" {
+            colcon.env_remove(&k);
+        }
+    }
+    let target = target_dir();
+    let library_path: Vec<String> = std::env::var("LD_LIBRARY_PATH").unwrap_or_default().split(':').filter(|p| !p.is_empty() && !Path::new(p).starts_with(&target) && !p.contains("/.rustup/")).map(str::to_string).collect();
+    if library_path.is_empty() { colcon.env_remove("LD_LIBRARY_PATH") } else { colcon.env("LD_LIBRARY_PATH", library_path.join(":")) };
+    let out = colcon.output().unwrap();
     let log = format!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "colcon build failed:\n{log}");
     let install = ws.path().join("install/fql");
