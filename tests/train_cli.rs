@@ -268,7 +268,8 @@ fn a_run_stopped_by_sigterm_checkpoints_where_it_stands_and_resumes_bit_identica
     let o = common::fql().args(["train", "--resume", stopped.to_str().unwrap()]).output().unwrap();
     assert!(o.status.success(), "resume after SIGTERM at {at}: {}", String::from_utf8_lossy(&o.stderr));
     let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap_or_else(|e| panic!("{}/{f}: {e}", d.display()));
-    for f in ["checkpoint/step-0000000500/model.safetensors", "checkpoint/step-0000000500/replay_buffer.bin", "evaluations.jsonl", "episodes.jsonl"] {
+    // The manifest too, byte for byte: its counters are written in name order.
+    for f in ["checkpoint/step-0000000500/model.safetensors", "checkpoint/step-0000000500/replay_buffer.bin", "checkpoint/step-0000000500/manifest.json", "evaluations.jsonl", "episodes.jsonl"] {
         assert!(read(&whole, f) == read(&stopped, f), "{f} differs after SIGTERM at {at} and a resume");
     }
 }

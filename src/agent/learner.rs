@@ -1,7 +1,7 @@
 //! What every learner is to its callers: the [`Learner`] trait (acting, one training step, its state for
 //! checkpoints) in normalised action units, its outputs, and which learners there are ([`Algo`]).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{Result, Tensor};
 
@@ -55,7 +55,7 @@ pub trait Learner: Send {
     }
     /// Restores what [`Learner::tensors`], [`Learner::counters`] and [`Learner::rng_state`] gave, checking
     /// every name and shape first.
-    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()> {
+    fn load(&mut self, tensors: &HashMap<String, Tensor>, counters: &BTreeMap<String, u64>, rng: &RngState) -> Result<()> {
         let (p, mut optimisers) = self.state();
         p.load(&mut optimisers, tensors, counters, rng)
     }

@@ -1,7 +1,7 @@
 //! What every learner holds and checkpoints the same way: its parameters by name in one [`VarMap`], its
 //! Adam optimisers' moments and step counts, its training-step counter and its random generator.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarMap;
@@ -83,7 +83,7 @@ impl LearnerParams {
 
     /// Restores what [`LearnerParams::tensors`] and [`LearnerParams::counters`] gave, checking every name and
     /// shape before changing anything.
-    pub fn load(&mut self, optimisers: &mut [(&'static str, &mut Adam)], tensors: &HashMap<String, Tensor>, counters: &HashMap<String, u64>, rng: &RngState) -> Result<()> {
+    pub fn load(&mut self, optimisers: &mut [(&'static str, &mut Adam)], tensors: &HashMap<String, Tensor>, counters: &BTreeMap<String, u64>, rng: &RngState) -> Result<()> {
         for (name, current) in self.named() {
             let t = tensors.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("missing parameter {name}")))?;
             if t.shape() != current.shape() {

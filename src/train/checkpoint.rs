@@ -5,7 +5,7 @@
 //! atomically after it, so a crash at any moment leaves the previous checkpoint loadable. The manifest records
 //! the SHA-256 of the tensor file, so a truncated or altered file is refused on load.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
@@ -54,7 +54,8 @@ pub struct Manifest {
     /// The full config the learner was built from, as TOML.
     pub config: String,
     pub env_steps: u64,
-    pub counters: HashMap<String, u64>,
+    /// In name order, so that a manifest is the same bytes for the same state.
+    pub counters: BTreeMap<String, u64>,
     pub learner_rng: RngState,
     pub agent_rng: RngState,
     pub tensors_sha256: String,
