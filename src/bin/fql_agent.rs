@@ -12,7 +12,7 @@ use fql::nodes::agent::{AgentMode, AgentOptions, LifecycleMode};
 use fql::nodes::robot::SafeCommand;
 
 #[derive(Parser)]
-#[command(name = "fql_agent", version, after_help = "ROS 2 arguments, after the flags above: --ros-args [-r FROM:=TO] [-r __ns:=/NS] [-r __node:=NAME] [-p NAME:=VALUE] [--params-file FILE] [--log-level [LOGGER:=]LEVEL] [--]. Every flag is also a parameter of the same name with _ for - (-p control_rate:=50); a flag and a parameter for one setting are refused together. See docs/ros2.md, \"In a ROS 2 workspace\".", about = "FQL as a ROS 2 node: learns online from fql_sim, or serves a checkpoint")]
+#[command(name = "fql_agent", version, after_help = command_line::ROS_ARGS_HELP, about = "FQL as a ROS 2 node: learns online from fql_sim, or serves a checkpoint")]
 struct Cli {
     /// The task (default: Hopper-v4 for a new training run; a resumed run's or a served checkpoint's own, and
     /// another one is refused).
@@ -128,7 +128,7 @@ fn main() {
     // A resumed run keeps its own thread count unless told another.
     let run_threads = line.cli.resume.as_deref().and_then(|dir| fql::train::run_dir::RunInfo::load(dir).ok()).map(|i| i.threads);
     fql::set_compute_threads(line.cli.threads.or(run_threads).unwrap_or(1));
-    fql::init_logging_as((!line.ros.log_levels.is_empty()).then(|| command_line::log_filter(&line.ros, &line.names, fql::LOG_FILTER)));
+    fql::init_logging_as(line.log_filter());
     if let Err(e) = run(line.cli, line.names) {
         eprintln!("fql_agent: error: {}", fql::error_line(&e));
         std::process::exit(1);

@@ -9,7 +9,7 @@ use fql::nodes::ros_args::NodeNames;
 use fql::nodes::sim::{Mode, SimOptions};
 
 #[derive(Parser)]
-#[command(name = "fql_sim", version, after_help = "ROS 2 arguments, after the flags above: --ros-args [-r FROM:=TO] [-r __ns:=/NS] [-r __node:=NAME] [-p NAME:=VALUE] [--params-file FILE] [--log-level [LOGGER:=]LEVEL] [--]. Every flag is also a parameter of the same name with _ for - (-p control_rate:=50); a flag and a parameter for one setting are refused together. See docs/ros2.md, \"In a ROS 2 workspace\".", about = "A Gymnasium v4 MuJoCo task as a ROS 2 node")]
+#[command(name = "fql_sim", version, after_help = command_line::ROS_ARGS_HELP, about = "A Gymnasium v4 MuJoCo task as a ROS 2 node")]
 struct Cli {
     #[arg(long, default_value = "Hopper-v4")]
     env: String,
@@ -52,7 +52,7 @@ struct Cli {
 fn main() {
     let line = command_line::parse::<Cli>("fql_sim", std::env::args_os(), |c| &c.namespace).unwrap_or_else(|e| e.exit());
     fql::nodes::default_ros_distro();
-    fql::init_logging_as((!line.ros.log_levels.is_empty()).then(|| command_line::log_filter(&line.ros, &line.names, fql::LOG_FILTER)));
+    fql::init_logging_as(line.log_filter());
     if let Err(e) = run(line.cli, line.names) {
         eprintln!("fql_sim: error: {}", fql::error_line(&e));
         std::process::exit(1);

@@ -20,9 +20,19 @@ pub struct NodeCommandLine<T> {
     pub cli: T,
     pub ros: RosArgs,
     pub names: NodeNames,
-    /// The parameters that set flags, as given.
-    pub parameters: Vec<Param>,
 }
+
+impl<T> NodeCommandLine<T> {
+    /// The tracing filter `--log-level` gives over [`crate::LOG_FILTER`], if it gave one.
+    pub fn log_filter(&self) -> Option<String> {
+        (!self.ros.log_levels.is_empty()).then(|| log_filter(&self.ros, &self.names, crate::LOG_FILTER))
+    }
+}
+
+/// What `--help` of each node says of the ROS arguments.
+pub const ROS_ARGS_HELP: &str = "ROS 2 arguments, after the flags above: --ros-args [-r FROM:=TO] [-r __ns:=/NS] [-r __node:=NAME] \
+[-p NAME:=VALUE] [--params-file FILE] [--log-level [LOGGER:=]LEVEL] [--]. Every flag is also a parameter of the same name with _ for - \
+(-p control_rate:=50); a flag and a parameter for one setting are refused together. See docs/ros2.md, \"In a ROS 2 workspace\".";
 
 /// rcl's standard parameter that every node has.
 const USE_SIM_TIME: &str = "use_sim_time";
@@ -54,7 +64,6 @@ pub fn parse<T: clap::Parser>(node: &str, args: impl IntoIterator<Item = OsStrin
     let names = ros.names(node, flag_namespace).map_err(|e| usage(&mut cmd, e.to_string()))?;
     let parameters = ros.parameters(&names.fqn());
     let mut args = ours;
-    let mut used = Vec::new();
     for p in &parameters {
         if p.name == USE_SIM_TIME {
             match p.value {
@@ -63,8 +72,7 @@ pub fn parse<T: clap::Parser>(node: &str, args: impl IntoIterator<Item = OsStrin
                 _ => return Err(usage(&mut cmd, format!("parameter {USE_SIM_TIME} (from {}) is a bool, not {} {}", p.origin, p.value.type_name(), p.value))),
             }
         }
-        let flag = flag_args(&cmd, &names.node, p).map_err(|msg| usage(&mut cmd, msg))?;
-        let id = cmd.get_arguments().find(|a| a.get_long() == Some(long(&p.name).as_str())).map(|a| a.get_id().clone()).expect("found by flag_args");
+        let (id, flag) = flag_args(&cmd, &names.node, p).map_err(|msg| usage(&mut cmd, msg))?;
         if matches.value_source(id.as_str()) == Some(ValueSource::CommandLine) {
             return Err(usage(&mut cmd, format!("--{} on the command line and the parameter {} (from {}) both set it: give it once (a later -p overrides a parameters file)", long(&p.name), p.name, p.origin)));
         }
@@ -76,19 +84,19 @@ pub fn parse<T: clap::Parser>(node: &str, args: impl IntoIterator<Item = OsStrin
                 return Err(usage(&mut cmd, format!("parameter {}:={} (from {}): {why}", p.name, p.value, p.origin)));
             }
         }
-        used.push(p.clone());
         args.extend(flag);
     }
     let cli = T::try_parse_from(args)?;
-    Ok(NodeCommandLine { cli, ros, names, parameters: used })
+    Ok(NodeCommandLine { cli, ros, names })
 }
 
 fn long(param: &str) -> String {
     param.replace('_', "-")
 }
 
-/// The flag a parameter stands for, with its value, after checking the value's type.
-fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<Vec<OsString>, String> {
+/// The flag a parameter stands for (its clap id) and the arguments that give it the parameter's value, after
+/// checking the value's type.
+fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<(clap::Id, Vec<OsString>), String> {
     let flag = long(&p.name);
     let Some(arg) = cmd.get_arguments().find(|a| a.get_long() == Some(flag.as_str()) && !["help", "version"].contains(&a.get_id().as_str())) else {
         let mut names: Vec<String> = cmd.get_arguments().filter_map(|a| a.get_long()).filter(|l| !["help", "version"].contains(l)).map(|l| l.replace('-', "_")).collect();
@@ -113,7 +121,7 @@ fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<Vec<OsString>
     let wrong = || format!("parameter {} (from {}) is {}, not {} {}", p.name, p.origin, kind_name(kind), p.value.type_name(), p.value);
     let flag = OsString::from(format!("--{flag}"));
     let with = |v: String| vec![flag.clone(), OsString::from(v)];
-    Ok(match (kind, &p.value) {
+    let args = match (kind, &p.value) {
         (Kind::Bool, ParamValue::Bool(true)) => vec![flag.clone()],
         (Kind::Bool, ParamValue::Bool(false)) => Vec::new(),
         (Kind::Int, ParamValue::Int(i)) => with(i.to_string()),
@@ -124,7 +132,8 @@ fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<Vec<OsString>
         (Kind::StrList, ParamValue::Str(s)) => with(s.clone()),
         (Kind::StrList, ParamValue::StrArray(v)) => v.iter().flat_map(|s| with(s.clone())).collect(),
         _ => return Err(wrong()),
-    })
+    };
+    Ok((arg.get_id().clone(), args))
 }
 
 fn kind_name(kind: Kind) -> &'static str {
