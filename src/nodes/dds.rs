@@ -104,19 +104,27 @@ impl Topics {
 
     /// The default names as the node `names` resolves them (its namespace, its remap rules).
     pub fn resolved(names: &NodeNames) -> Result<Topics, RosError> {
-        use default_names::*;
-        let r = |n: &str| names.resolve(n);
-        Ok(Topics { observation: r(OBSERVATION)?, action: r(ACTION)?, status: r(STATUS)?, joint_states: r(JOINT_STATES)?, odometry: r(ODOMETRY)?, get_action: r(GET_ACTION)? })
+        Topics::each(|n| Ok(names.resolve(n)?))
     }
 
     /// The names of the simulator in namespace `sim` (resolved by `names` first, so it may be relative), as
     /// the node `names` remaps them.
     pub fn of_sim(names: &NodeNames, sim: &str) -> Result<Topics, RosError> {
-        let ns = names.resolve(sim)?;
-        let under = NodeNames::plain("fql", &ns)?;
-        let r = |n: &str| -> Result<String, RosError> { Ok(names.resolve(&under.resolve(n)?)?) };
+        let under = NodeNames::plain("fql", &names.resolve(sim)?)?;
+        Topics::each(|n| Ok(names.resolve(&under.resolve(n)?)?))
+    }
+
+    /// Each default name through `resolve`.
+    fn each(resolve: impl Fn(&str) -> Result<String, RosError>) -> Result<Topics, RosError> {
         use default_names::*;
-        Ok(Topics { observation: r(OBSERVATION)?, action: r(ACTION)?, status: r(STATUS)?, joint_states: r(JOINT_STATES)?, odometry: r(ODOMETRY)?, get_action: r(GET_ACTION)? })
+        Ok(Topics {
+            observation: resolve(OBSERVATION)?,
+            action: resolve(ACTION)?,
+            status: resolve(STATUS)?,
+            joint_states: resolve(JOINT_STATES)?,
+            odometry: resolve(ODOMETRY)?,
+            get_action: resolve(GET_ACTION)?,
+        })
     }
 }
 

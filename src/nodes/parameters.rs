@@ -20,6 +20,11 @@ use super::dds::RosError;
 /// refused with.
 pub type ParameterCheck = Box<dyn Fn(&ParameterValue) -> Result<(), String> + Send + Sync>;
 
+/// An optional path as a string parameter (empty: none).
+pub fn path_value(path: &Option<std::path::PathBuf>) -> ParameterValue {
+    ParameterValue::String(path.as_ref().map(|p| p.display().to_string()).unwrap_or_default())
+}
+
 /// One declared parameter.
 pub struct Declared {
     pub name: &'static str,

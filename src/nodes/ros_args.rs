@@ -121,6 +121,13 @@ struct Remap {
     rule: Rule,
 }
 
+impl Remap {
+    /// Whether the rule is for the node called `node`: it names no node, or that one.
+    fn applies_to(&self, node: &str) -> bool {
+        self.node.as_deref().is_none_or(|n| n == node)
+    }
+}
+
 /// One level for one logger (`None`: the default level).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LogLevel {
@@ -186,7 +193,7 @@ impl RosArgs {
     /// The node's name: the first `__node` rule for it (or for any node), else `default`.
     pub fn node_name(&self, default: &str) -> String {
         self.remaps.iter().find_map(|r| match &r.rule {
-            Rule::NodeName(n) if r.node.as_deref().is_none_or(|x| x == default) => Some(n.clone()),
+            Rule::NodeName(n) if r.applies_to(default) => Some(n.clone()),
             _ => None,
         }).unwrap_or_else(|| default.to_string())
     }
@@ -194,7 +201,7 @@ impl RosArgs {
     /// The namespace the first `__ns` rule for the node `name` (already renamed) gives, if any.
     pub fn namespace(&self, name: &str) -> Option<String> {
         self.remaps.iter().find_map(|r| match &r.rule {
-            Rule::Namespace(ns) if r.node.as_deref().is_none_or(|x| x == name) => Some(ns.clone()),
+            Rule::Namespace(ns) if r.applies_to(name) => Some(ns.clone()),
             _ => None,
         })
     }
@@ -206,7 +213,7 @@ impl RosArgs {
         let namespace = self.namespace(&node).unwrap_or_else(|| namespace.to_string());
         let namespace = normalise_namespace(&namespace)?;
         let rules = self.remaps.iter().filter_map(|r| match &r.rule {
-            Rule::Name { from, to } if r.node.as_deref().is_none_or(|x| x == node) => Some((from.clone(), to.clone())),
+            Rule::Name { from, to } if r.applies_to(&node) => Some((from.clone(), to.clone())),
             _ => None,
         }).collect();
         Ok(NodeNames { node, namespace, rules })
@@ -328,6 +335,11 @@ impl NodeNames {
             }
         }
         Ok(expanded)
+    }
+
+    /// [`NodeNames::resolve`] of a name given as an option, if one was given.
+    pub fn resolve_given(&self, name: Option<&str>) -> Result<Option<String>, RosArgsError> {
+        name.map(|n| self.resolve(n)).transpose()
     }
 
     fn expand(&self, name: &str) -> Result<String, RosArgsError> {

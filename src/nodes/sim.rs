@@ -281,7 +281,7 @@ struct SimPorts {
 
 impl SimPorts {
     fn open(node: &mut ros2_client::Node, opts: &SimOptions, topics: Topics, floating_base: bool) -> Result<SimPorts> {
-        let command_topic = opts.command_topic.as_deref().map(|t| opts.names.resolve(t)).transpose()?;
+        let command_topic = opts.names.resolve_given(opts.command_topic.as_deref())?;
         Ok(SimPorts {
             observation: dds::publisher::<Observation>(node, &topics.observation)?,
             joint_states: dds::publisher::<JointState>(node, &topics.joint_states)?,
@@ -350,7 +350,7 @@ fn sim_parameters(opts: &SimOptions, rate: f64) -> std::sync::Arc<super::paramet
         Declared::fixed("rate", P::Double(rate), "realtime: environment steps per second (the same as rate_hz; default: the task's control rate)"),
         Declared::fixed("namespace", P::String(opts.names.namespace.clone()), "the node's namespace (--namespace, or __ns:= in --ros-args)"),
         Declared::fixed("max_steps", P::Integer(opts.max_steps.unwrap_or(0) as i64), "environment steps to stop after (0: none, runs until stopped)"),
-        Declared::fixed("record", P::String(opts.record.as_ref().map(|p| p.display().to_string()).unwrap_or_default()), "the MCAP file or rosbag2 directory the node records to (empty: none)"),
+        Declared::fixed("record", super::parameters::path_value(&opts.record), "the MCAP file or rosbag2 directory the node records to (empty: none)"),
     ])
 }
 

@@ -52,7 +52,7 @@ impl Ports {
         let serving = opts.serving();
         let robot_mode = opts.joint_states.is_some();
         let sims: Vec<Topics> = if opts.sims.is_empty() { vec![topics.clone()] } else { opts.sims.iter().map(|ns| Topics::of_sim(&opts.names, ns)).collect::<Result<_, _>>()? };
-        let resolve = |t: &Option<String>| t.as_deref().map(|t| opts.names.resolve(t)).transpose();
+        let resolve = |t: &Option<String>| opts.names.resolve_given(t.as_deref());
         let (joint_states, odometry, command_topic) = (resolve(&opts.joint_states)?, resolve(&opts.odometry)?, resolve(&opts.command_topic)?);
         let (mut obs_subs, mut action_pubs) = (Vec::new(), Vec::new());
         for t in &sims {

@@ -10,12 +10,8 @@ use super::Loaded;
 use crate::agent::Algo;
 use crate::envs::TaskSpec;
 use crate::nodes::model::ModelRules;
-use crate::nodes::parameters::Declared;
+use crate::nodes::parameters::{path_value, Declared};
 use crate::nodes::robot::SafeCommand;
-
-fn text(path: &Option<std::path::PathBuf>) -> String {
-    path.as_ref().map(|p| p.display().to_string()).unwrap_or_default()
-}
 
 /// The parameters the node declares (each setting under its flag's name, `_` for `-`); a serving node's `checkpoint` sends each model it accepts on `loaded`.
 pub(super) fn declared(opts: &AgentOptions, rules: &ModelRules, core: &AgentCore<'_>, robot: Option<&RobotLoop>, spec: &TaskSpec,
@@ -41,19 +37,19 @@ pub(super) fn declared(opts: &AgentOptions, rules: &ModelRules, core: &AgentCore
         Declared::fixed("lifecycle", P::String(format!("{:?}", opts.lifecycle).to_lowercase()), "auto: configures and activates itself; managed: starts unconfigured, driven by the lifecycle services"),
         Declared::fixed("safe_command", P::String(format!("{:?}", opts.safe_command.unwrap_or(SafeCommand::Zero)).to_lowercase()), "what deactivation and a stale state send on the command topic: zero (zero effort) or hold (the last command)"),
         Declared::fixed("namespace", P::String(opts.names.namespace.clone()), "the node's namespace (--namespace, or __ns:= in --ros-args)"),
-        Declared::fixed("config", P::String(text(&opts.config)), "train: the config file the run started from (empty: the one shipped for the task)"),
+        Declared::fixed("config", path_value(&opts.config), "train: the config file the run started from (empty: the one shipped for the task)"),
         Declared::fixed("set", P::StringArray(opts.overrides.clone()), "train: config values overridden, SECTION.KEY=VALUE"),
         Declared::fixed("precision", P::String(opts.precision.map(|p| format!("{p:?}").to_lowercase()).unwrap_or_default()), "the matrix products' precision asked for: auto, f32 or bf16 (empty: the config's, or the checkpoint's)"),
         Declared::fixed("steps", P::Integer(opts.steps.unwrap_or(0) as i64), "train: environment steps to stop at (0: the resumed run's own, or until stopped)"),
         Declared::fixed("threads", P::Integer(opts.threads.unwrap_or(0) as i64), "threads for the matrix products (0: 1, or a resumed run's own)"),
-        Declared::fixed("resume", P::String(text(&opts.resume)), "train: the run continued from its latest checkpoint (empty: a new run)"),
+        Declared::fixed("resume", path_value(&opts.resume), "train: the run continued from its latest checkpoint (empty: a new run)"),
         Declared::fixed("from_generation", P::String(opts.from_generation.clone().unwrap_or_default()), "train, with resume: the older checkpoint generation continued from (step-N)"),
         Declared::fixed("move_aside", P::Boolean(opts.move_aside), "train: a run already in out was renamed out.old-N"),
         Declared::fixed("checkpoint_every", P::Integer(opts.checkpoint_every.unwrap_or(0) as i64), "train: steps between checkpoints besides every evaluation (0: only at evaluations)"),
         Declared::fixed("rerun", P::String(opts.rerun.as_ref().map(|r| r.to_string()).unwrap_or_default()), "train: where telemetry goes, save=PATH.rrd or connect=ADDR (empty: nowhere)"),
-        Declared::fixed("record", P::String(text(&opts.record)), "the MCAP file or rosbag2 directory the node records to (empty: none)"),
+        Declared::fixed("record", path_value(&opts.record), "the MCAP file or rosbag2 directory the node records to (empty: none)"),
     ];
-    let checkpoint = P::String(text(&opts.checkpoint));
+    let checkpoint = path_value(&opts.checkpoint);
     if !opts.serving() {
         declared.push(Declared::fixed("checkpoint", checkpoint, "serve: the checkpoint served (empty in training)"));
         return declared;
