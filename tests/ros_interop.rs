@@ -98,7 +98,7 @@ fn rclpy_drives_the_lockstep_simulator() {
     let report = peer(&ns, &["drive", "200"]);
     assert_eq!(report["sent"], 200, "{report}");
     let out = sim.interrupt(10);
-    let stats: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    let stats = common::stats_json(&out);
     // Each of rclpy's 200 answers stepped the simulator exactly once.
     assert_eq!(stats["steps"], 200, "{stats}");
     assert_eq!(stats["refused"], 0, "{stats}");
@@ -243,7 +243,7 @@ fn rclpy_plays_the_robot_and_gets_the_return_fql_eval_served_predicts() {
     // One command per joint state, three values each; nothing else was sent.
     assert_eq!(played["commands"], played["length"], "{played}");
     assert_eq!(played["command_sizes"], serde_json::json!([3]), "{played}");
-    let stats: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    let stats = common::stats_json(&out);
     assert_eq!(stats["robot"]["states_refused"], 0, "{stats}");
     assert_eq!(stats["robot"]["commands"], played["commands"], "{stats}");
 }
@@ -284,7 +284,7 @@ fn commands_come_at_the_control_rate_and_stop_with_one_safe_command() {
     assert_eq!(after.last(), Some(&&zero), "{seen}");
     assert_eq!(after.iter().filter(|c| ***c == zero).count(), 1, "{seen}");
     assert!(after.len() <= 16, "{seen}");
-    let stats: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    let stats = common::stats_json(&out);
     assert_eq!(stats["robot"]["stale_stops"], 1, "{stats}");
     let log = String::from_utf8_lossy(&out.stderr);
     assert!(log.contains("stale state"), "{log}");

@@ -12,12 +12,8 @@ use common::{bin, enter_netns, Child, Netns};
 use fql::nodes::dds;
 use fql::msgs::{Action, Observation, RosType};
 
+use common::stats_json;
 use common::SMALL_RUN_SETTINGS as TRAIN_ARGS;
-
-fn stats_json(out: &std::process::Output) -> serde_json::Value {
-    let text = String::from_utf8_lossy(&out.stdout);
-    serde_json::from_str(text.lines().last().unwrap_or("")).unwrap_or_else(|e| panic!("{e}: stdout {text:?}, stderr {}", String::from_utf8_lossy(&out.stderr)))
-}
 
 fn same_files(a: &Path, b: &Path, names: &[&str]) {
     for n in names {

@@ -92,8 +92,7 @@ fn colcon_builds_the_checkout_into_the_layout_ros2_run_finds() {
         .args(["--env", "Hopper-v4", "--mode", "realtime", "--json", "--ros-args", "-r", "__ns:=/r1", "-r", "__node:=hopper", "-p", "max_steps:=25"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let stats: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    let stats = stats(&out);
     assert_eq!(stats["steps"], 25, "{stats}");
 }
 
@@ -122,9 +121,10 @@ fn spawn(ns: &Netns, node: &serde_json::Value) -> Child {
     Child::spawn(ns.command(&cmd[0]).args(&cmd[1..]).arg("--").arg("--json"))
 }
 
+/// A node's `--json` counts, after a clean exit.
 fn stats(out: &std::process::Output) -> serde_json::Value {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap()
+    common::stats_json(out)
 }
 
 /// train.launch.py starts a lockstep simulator and a training agent in one namespace that learn together
