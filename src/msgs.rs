@@ -23,11 +23,19 @@ impl Time {
     /// Now, or a nanosecond after `last` if the clock has not passed it: stamps that tell each
     /// observation apart by the stamp alone.
     pub fn now_after(last: Time) -> Time {
-        let t = Time::now();
-        if (t.sec, t.nanosec) > (last.sec, last.nanosec) {
-            return t;
+        Time::now().later_than(last)
+    }
+
+    /// This time, or a nanosecond after `last` if it is not later.
+    pub fn later_than(self, last: Time) -> Time {
+        if (self.sec, self.nanosec) > (last.sec, last.nanosec) {
+            return self;
         }
         if last.nanosec + 1 >= 1_000_000_000 { Time { sec: last.sec + 1, nanosec: 0 } } else { Time { nanosec: last.nanosec + 1, ..last } }
+    }
+
+    pub fn from_nanos(nanos: u64) -> Time {
+        Time { sec: (nanos / 1_000_000_000) as i32, nanosec: (nanos % 1_000_000_000) as u32 }
     }
 
     /// Nanoseconds since the epoch.
@@ -163,6 +171,33 @@ pub struct Pose {
 pub struct Twist {
     pub linear: Vector3,
     pub angular: Vector3,
+}
+
+/// `rosgraph_msgs/msg/Clock`: simulated time, as simulators publish it on `/clock`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Clock {
+    pub clock: Time,
+}
+
+/// `geometry_msgs/msg/Transform`: a child frame's origin and orientation in its parent's frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Transform {
+    pub translation: Vector3,
+    pub rotation: Quaternion,
+}
+
+/// `geometry_msgs/msg/TransformStamped`: `header.frame_id` is the parent frame.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TransformStamped {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub transform: Transform,
+}
+
+/// `tf2_msgs/msg/TFMessage`, what `/tf` carries.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TFMessage {
+    pub transforms: Vec<TransformStamped>,
 }
 
 /// A `float64[36]` row-major 6×6 covariance: a fixed array, so CDR carries its 36 values without a length.
@@ -426,6 +461,22 @@ impl RosType for Odometry {
         &[HEADER, TIME, POSE_WITH_COVARIANCE, POSE, POINT, QUATERNION, TWIST_WITH_COVARIANCE, TWIST, VECTOR3];
 }
 
+impl RosType for Clock {
+    const PACKAGE: &'static str = "rosgraph_msgs";
+    const NAME: &'static str = "Clock";
+    const DEFINITION: &'static str = "builtin_interfaces/Time clock\n";
+    const DEPENDENCIES: &'static [(&'static str, &'static str)] = &[TIME];
+}
+
+const TRANSFORM_STAMPED: (&str, &str) = ("geometry_msgs/TransformStamped", "std_msgs/Header header\nstring child_frame_id\nTransform transform\n");
+const TRANSFORM: (&str, &str) = ("geometry_msgs/Transform", "Vector3 translation\nQuaternion rotation\n");
+impl RosType for TFMessage {
+    const PACKAGE: &'static str = "tf2_msgs";
+    const NAME: &'static str = "TFMessage";
+    const DEFINITION: &'static str = "geometry_msgs/TransformStamped[] transforms\n";
+    const DEPENDENCIES: &'static [(&'static str, &'static str)] = &[TRANSFORM_STAMPED, HEADER, TIME, TRANSFORM, VECTOR3, QUATERNION];
+}
+
 const LIFECYCLE_TRANSITION: (&str, &str) = ("lifecycle_msgs/Transition", "uint8 id\nstring label\n");
 const LIFECYCLE_STATE: (&str, &str) = ("lifecycle_msgs/State", "uint8 id\nstring label\n");
 impl RosType for TransitionEvent {
@@ -550,6 +601,29 @@ mod tests {
         assert!(Odometry::ros2msg_schema().contains("MSG: geometry_msgs/Quaternion"));
         let e = EmptyRequest::default();
         assert_eq!(cdr_encoding::to_vec::<_, LittleEndian>(&e).unwrap(), [0]);
+    }
+
+    /// A TFMessage is a sequence of transforms, each a header, the child frame and seven float64s aligned to 8;
+    /// a Clock is a bare Time.
+    #[test]
+    fn tf_and_clock_encode_as_tf2_and_rosgraph_define_them() {
+        let t = TransformStamped {
+            header: Header { stamp: Time { sec: 1, nanosec: 2 }, frame_id: "odom".into() },
+            child_frame_id: "torso".into(),
+            transform: Transform { translation: Vector3 { x: 0.5, y: 0.0, z: 1.25 }, rotation: Quaternion::default() },
+        };
+        let bytes = cdr_encoding::to_vec::<_, LittleEndian>(&TFMessage { transforms: vec![t.clone(), t.clone()] }).unwrap();
+        // 4 (length) + stamp 8 + "odom" 4 + 5 = 21, pad to 24; "torso" 4 + 6 = 34, pad to 40; 7 float64s = 96.
+        assert_eq!(&bytes[..4], &2u32.to_le_bytes());
+        assert_eq!(bytes[40..48], 0.5f64.to_le_bytes());
+        assert_eq!(bytes[88..96], 1.0f64.to_le_bytes(), "w last");
+        let (back, _) = cdr_encoding::from_bytes::<TFMessage, LittleEndian>(&bytes).unwrap();
+        assert_eq!(back.transforms, vec![t.clone(), t]);
+        assert!(TFMessage::ros2msg_schema().starts_with("geometry_msgs/TransformStamped[] transforms\n"));
+        assert!(TFMessage::ros2msg_schema().contains("MSG: geometry_msgs/Transform\nVector3 translation"));
+        let c = Clock { clock: Time { sec: 3, nanosec: 8_000_000 } };
+        assert_eq!(cdr_encoding::to_vec::<_, LittleEndian>(&c).unwrap(), cdr_encoding::to_vec::<_, LittleEndian>(&c.clock).unwrap());
+        assert_eq!(Clock::type_name(), "rosgraph_msgs/msg/Clock");
     }
 
     #[test]

@@ -104,6 +104,92 @@ fn rclpy_drives_the_lockstep_simulator() {
     assert_eq!(stats["refused"], 0, "{stats}");
 }
 
+/// The rclpy peer, started in the background (for a peer that must listen before the nodes start).
+fn peer_in_background(ns: &Netns, args: &[&str]) -> Child {
+    let env = ros_env();
+    let python = &env.iter().find(|(k, _)| k == "ROS_PYTHON").unwrap().1;
+    let mut cmd = ns.command(python);
+    cmd.arg(common::repo().join("tests/reference/ros_peer.py")).args(args);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    Child::spawn(&mut cmd)
+}
+
+/// What simulators publish for RViz2 and every node with `use_sim_time`: `/clock` in simulated time (steps
+/// × dt, with rosgraph_msgs' type alone on the topic), `/tf` with every body in its parent's frame under the
+/// namespace's prefix, poses that compose to MuJoCo's own; with `use_sim_time` both nodes stamp from it.
+#[test]
+fn clock_and_frames_as_rviz_and_sim_time_nodes_take_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let ns = Netns::new("frames");
+    let mut seen = peer_in_background(&ns, &["time-and-frames", "12", "/r1"]);
+    std::thread::sleep(Duration::from_secs(3));
+    let ros = ["--ros-args", "-r", "__ns:=/r1", "-p", "use_sim_time:=true"];
+    let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--mode", "lockstep", "--max-steps", "300"]).args(ros));
+    let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--mode", "serve", "--checkpoint", run.join("checkpoint").to_str().unwrap()]).args(ros));
+    let stats = common::stats_json(&sim.wait(60));
+    assert_eq!(stats["steps"], 300, "{stats}");
+    let out = seen.wait(30);
+    agent.interrupt(10);
+    let seen: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+
+    // `ros2 topic list -t`: one type per topic (ros2-client's own /clock subscription would add a second).
+    assert_eq!(seen["types"]["/clock"], serde_json::json!(["rosgraph_msgs/msg/Clock"]), "{}", seen["types"]);
+    assert_eq!(seen["types"]["/tf"], serde_json::json!(["tf2_msgs/msg/TFMessage"]), "{}", seen["types"]);
+    // Every step's time, once and in order, ending at 300 steps of Hopper's dt (4 frames of 2 ms).
+    let dt = 8_000_000u64;
+    let clocks: Vec<u64> = seen["clocks"].as_array().unwrap().iter().map(|c| c.as_u64().unwrap()).collect();
+    assert!(clocks.len() > 250, "{} clocks", clocks.len());
+    assert!(clocks.windows(2).all(|w| w[1] > w[0]) && clocks.iter().all(|c| c % dt == 0), "not rising by whole steps: {:?}", &clocks[..10.min(clocks.len())]);
+    assert_eq!(*clocks.last().unwrap(), 300 * dt);
+    assert!(seen["best_effort_clocks"].as_u64().unwrap() > 0, "rclcpp's ClockQoS hears nothing");
+    // use_sim_time: the states are stamped in simulated time (an episode's first state a nanosecond after
+    // the last one before it), the agent's and the simulator's diagnostics too.
+    let observations = seen["observations"].as_array().unwrap();
+    assert!(observations.len() >= clocks.len(), "{} observations", observations.len());
+    for o in observations {
+        let (stamp, step) = (o[0].as_u64().unwrap(), o[2].as_u64().unwrap());
+        assert!(stamp % dt == 0 || (step == 0 && stamp % dt == 1), "observation at step {step} stamped {stamp}");
+        assert!(stamp <= 300 * dt + 1);
+    }
+    for node in ["/r1/fql_sim", "/r1/fql_agent"] {
+        let stamps = seen["diagnostics"][node].as_array().unwrap_or_else(|| panic!("no diagnostics from {node}: {}", seen["diagnostics"]));
+        assert!(stamps.iter().all(|s| s.as_u64().unwrap() <= 300 * dt + 1), "{node} stamps from the wall clock: {stamps:?}");
+    }
+
+    // /tf: Hopper's bodies, each in its parent, prefixed by the namespace; composed from odom they are
+    // where MuJoCo's forward kinematics puts the joint state of the same stamp.
+    let model = fql::envs::GymTask::new(fql::envs::TaskId::Hopper, Default::default()).unwrap().data().model().clone();
+    let names = ["world", "torso", "thigh", "leg", "foot"];
+    let tf = seen["tf"].as_object().unwrap();
+    let mut compared = 0;
+    for (stamp, joints) in seen["joints"].as_object().unwrap() {
+        let Some(transforms) = tf.get(stamp) else { continue };
+        let edges: Vec<(String, String)> = transforms.as_array().unwrap().iter().map(|t| (t[0].as_str().unwrap().into(), t[1].as_str().unwrap().into())).collect();
+        assert_eq!(edges, [("odom", "torso"), ("torso", "thigh"), ("thigh", "leg"), ("leg", "foot")].map(|(a, b)| (format!("r1/{a}"), format!("r1/{b}"))));
+        let mut data = fql::mujoco::Data::new(&model).unwrap();
+        let qpos: Vec<f64> = joints.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        data.qpos_mut().copy_from_slice(&qpos);
+        data.forward().unwrap();
+        let mut world = vec![([0.0; 3], [1.0, 0.0, 0.0, 0.0])];
+        for t in transforms.as_array().unwrap() {
+            let v: Vec<f64> = t[2].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            let (pp, pq) = world[names.iter().position(|n| format!("r1/{n}") == t[0].as_str().unwrap().replace("r1/odom", "r1/world")).unwrap()];
+            let r = fql::envs::frames::rotate(pq, [v[0], v[1], v[2]]);
+            world.push(([pp[0] + r[0], pp[1] + r[1], pp[2] + r[2]], fql::envs::frames::multiply(pq, [v[6], v[3], v[4], v[5]])));
+        }
+        for (b, (x, q)) in world.iter().enumerate().skip(1) {
+            let dot: f64 = (0..4).map(|k| q[k] * data.xquat()[4 * b + k]).sum();
+            assert!((0..3).all(|k| (x[k] - data.xpos()[3 * b + k]).abs() < 1e-9) && (dot.abs() - 1.0).abs() < 1e-9, "{} at {stamp}", names[b]);
+        }
+        compared += 1;
+    }
+    assert!(compared > 250, "{compared} states compared");
+}
+
 #[test]
 fn the_nodes_honour_ros_domain_id() {
     ros_env();

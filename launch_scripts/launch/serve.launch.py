@@ -18,7 +18,7 @@ def generate_launch_description():
         DeclareLaunchArgument("namespace", default_value="", description="the robot's namespace (its topics are relative to it)"),
         DeclareLaunchArgument("params_file", default_value=PathJoinSubstitution([FindPackageShare("fql"), "config", "ros", "serve.yaml"]),
                               description="the server's parameters, in rcl's layout (topics, control rate, lifecycle, ...)"),
-        DeclareLaunchArgument("use_sim_time", default_value="false", description="fql's nodes keep wall-clock time (true is refused)"),
+        DeclareLaunchArgument("use_sim_time", default_value="false", description="stamp from /clock (simulated time) instead of the wall clock"),
         Node(package="fql", executable="fql_agent", name="fql_agent", namespace=namespace, output="screen",
              parameters=[LaunchConfiguration("params_file"),
                          {"checkpoint": LaunchConfiguration("checkpoint"),

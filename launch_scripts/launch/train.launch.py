@@ -22,7 +22,7 @@ def generate_launch_description():
         DeclareLaunchArgument("out", default_value="runs/ros-train", description="the run directory to create (one that already holds a run is refused)"),
         DeclareLaunchArgument("params_file", default_value=PathJoinSubstitution([FindPackageShare("fql"), "config", "ros", "train.yaml"]),
                               description="parameters of both nodes, in rcl's layout"),
-        DeclareLaunchArgument("use_sim_time", default_value="false", description="fql's nodes keep wall-clock time (true is refused)"),
+        DeclareLaunchArgument("use_sim_time", default_value="false", description="stamp from /clock (simulated time) instead of the wall clock"),
         Node(package="fql", executable="fql_sim", name="fql_sim", namespace=namespace, output="screen",
              parameters=[params_file, {"env": task, "use_sim_time": ParameterValue(use_sim_time, value_type=bool)}]),
         Node(package="fql", executable="fql_agent", name="fql_agent", namespace=namespace, output="screen",

@@ -129,13 +129,13 @@ fn main() {
     let run_threads = line.cli.resume.as_deref().and_then(|dir| fql::train::run_dir::RunInfo::load(dir).ok()).map(|i| i.threads);
     fql::set_compute_threads(line.cli.threads.or(run_threads).unwrap_or(1));
     fql::init_logging_as(line.log_filter());
-    if let Err(e) = run(line.cli, line.names) {
+    if let Err(e) = run(line.cli, line.names, line.use_sim_time) {
         eprintln!("fql_agent: error: {}", fql::error_line(&e));
         std::process::exit(1);
     }
 }
 
-fn run(cli: Cli, names: NodeNames) -> Result<()> {
+fn run(cli: Cli, names: NodeNames, use_sim_time: bool) -> Result<()> {
     let json = cli.json;
     let task = match (&cli.env, &cli.resume, cli.mode, &cli.checkpoint) {
         (Some(env), ..) => env.parse()?,
@@ -157,6 +157,7 @@ fn run(cli: Cli, names: NodeNames) -> Result<()> {
         overrides: cli.overrides,
         precision: cli.precision,
         names,
+        use_sim_time,
         steps: cli.steps,
         threads: cli.threads,
         resume: cli.resume,

@@ -44,6 +44,17 @@ struct Cli {
     /// action; lockstep: each answers the current state.
     #[arg(long, value_name = "TOPIC")]
     command_topic: Option<String>,
+    /// Publish simulated time on /clock (rosgraph_msgs/msg/Clock): steps × the task's dt. Switch it off
+    /// where another simulator in the same graph publishes /clock.
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = true, value_name = "BOOL")]
+    publish_clock: bool,
+    /// Publish every body's pose in its parent's frame on /tf (tf2_msgs/msg/TFMessage), the world as odom.
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = true, value_name = "BOOL")]
+    publish_tf: bool,
+    /// Put PREFIX before every frame name on /tf and /odom (default: the namespace's, robot1/ under /robot1;
+    /// none in the root namespace).
+    #[arg(long, value_name = "PREFIX")]
+    frame_prefix: Option<String>,
     /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
     #[arg(long)]
     json: bool,
@@ -53,13 +64,13 @@ fn main() {
     let line = command_line::parse::<Cli>("fql_sim", std::env::args_os(), |c| &c.namespace).unwrap_or_else(|e| e.exit());
     fql::nodes::default_ros_distro();
     fql::init_logging_as(line.log_filter());
-    if let Err(e) = run(line.cli, line.names) {
+    if let Err(e) = run(line.cli, line.names, line.use_sim_time) {
         eprintln!("fql_sim: error: {}", fql::error_line(&e));
         std::process::exit(1);
     }
 }
 
-fn run(cli: Cli, names: NodeNames) -> Result<()> {
+fn run(cli: Cli, names: NodeNames, use_sim_time: bool) -> Result<()> {
     let json = cli.json;
     let opts = SimOptions {
         task: cli.env.parse()?,
@@ -72,6 +83,10 @@ fn run(cli: Cli, names: NodeNames) -> Result<()> {
         max_steps: cli.max_steps,
         record: cli.record,
         command_topic: cli.command_topic,
+        use_sim_time,
+        publish_clock: cli.publish_clock,
+        publish_tf: cli.publish_tf,
+        frame_prefix: cli.frame_prefix,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::sim::run(opts, fql::nodes::shutdown_signal()))?;

@@ -50,6 +50,8 @@ int fql_step(const mjModel* m, mjData* d, int nstep) {
 
 int fql_forward(const mjModel* m, mjData* d) { GUARDED(mj_forward(m, d)) }
 
+int fql_kinematics(const mjModel* m, mjData* d) { GUARDED(mj_kinematics(m, d)) }
+
 int fql_rne_post_constraint(const mjModel* m, mjData* d) { GUARDED(mj_rnePostConstraint(m, d)) }
 
 int fql_reset_data(const mjModel* m, mjData* d) { GUARDED(mj_resetData(m, d)) }

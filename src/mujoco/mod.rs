@@ -20,6 +20,7 @@ extern "C" {
     fn fql_last_error() -> *const c_char;
     fn fql_step(m: *const ffi::mjModel, d: *mut ffi::mjData, nstep: c_int) -> c_int;
     fn fql_forward(m: *const ffi::mjModel, d: *mut ffi::mjData) -> c_int;
+    fn fql_kinematics(m: *const ffi::mjModel, d: *mut ffi::mjData) -> c_int;
     fn fql_rne_post_constraint(m: *const ffi::mjModel, d: *mut ffi::mjData) -> c_int;
     fn fql_reset_data(m: *const ffi::mjModel, d: *mut ffi::mjData) -> c_int;
     fn fql_make_data(m: *const ffi::mjModel, out: *mut *mut ffi::mjData) -> c_int;
@@ -183,6 +184,8 @@ impl Model {
         t == ffi::mjJNT_HINGE || t == ffi::mjJNT_SLIDE
     }
     pub fn jnt_qposadr(&self) -> &[c_int] { unsafe { view(self.raw().jnt_qposadr, self.njnt()) } }
+    /// Each body's parent (the world, body 0, is its own).
+    pub fn body_parentid(&self) -> &[c_int] { unsafe { view(self.raw().body_parentid, self.nbody()) } }
     pub fn jnt_bodyid(&self) -> &[c_int] { unsafe { view(self.raw().jnt_bodyid, self.njnt()) } }
     pub fn jnt_dofadr(&self) -> &[c_int] { unsafe { view(self.raw().jnt_dofadr, self.njnt()) } }
     pub fn geom_type(&self) -> &[c_int] { unsafe { view(self.raw().geom_type, self.ngeom()) } }
@@ -294,6 +297,14 @@ impl Data {
     pub fn forward(&mut self) -> Result<(), MjError> {
         self.usable()?;
         let rc = unsafe { fql_forward(self.model.ptr.as_ptr(), self.ptr.as_ptr()) };
+        self.guard(rc)
+    }
+
+    /// `mj_kinematics`: body and geom frames (`xpos`, `xquat`, ...) from `qpos` alone; unlike
+    /// [`Data::forward`] it leaves the solver's warm-start as it was.
+    pub fn kinematics(&mut self) -> Result<(), MjError> {
+        self.usable()?;
+        let rc = unsafe { fql_kinematics(self.model.ptr.as_ptr(), self.ptr.as_ptr()) };
         self.guard(rc)
     }
 

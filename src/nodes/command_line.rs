@@ -20,6 +20,8 @@ pub struct NodeCommandLine<T> {
     pub cli: T,
     pub ros: RosArgs,
     pub names: NodeNames,
+    /// rcl's `use_sim_time` (a parameter only, as in every ROS 2 node): stamp from `/clock`.
+    pub use_sim_time: bool,
 }
 
 impl<T> NodeCommandLine<T> {
@@ -35,12 +37,15 @@ pub const ROS_ARGS_HELP: &str = "ROS 2 arguments, after the flags above: --ros-a
 (-p control_rate:=50); a flag and a parameter for one setting are refused together. See docs/ros2.md, \"In a ROS 2 workspace\".";
 
 /// rcl's standard parameter that every node has.
-const USE_SIM_TIME: &str = "use_sim_time";
+pub const USE_SIM_TIME: &str = "use_sim_time";
 
 /// The kind of value a flag takes, from its clap definition.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Kind {
+    /// A switch (`--follow`): true gives it, false leaves it out.
     Bool,
+    /// A flag that takes true or false (`--publish-clock false`).
+    BoolValue,
     Int,
     Double,
     Str,
@@ -64,13 +69,14 @@ pub fn parse<T: clap::Parser>(node: &str, args: impl IntoIterator<Item = OsStrin
     let names = ros.names(node, flag_namespace).map_err(|e| usage(&mut cmd, e.to_string()))?;
     let parameters = ros.parameters(&names.fqn());
     let mut args = ours;
+    let mut use_sim_time = false;
     for p in &parameters {
         if p.name == USE_SIM_TIME {
             match p.value {
-                ParamValue::Bool(false) => continue,
-                ParamValue::Bool(true) => return Err(usage(&mut cmd, format!("{USE_SIM_TIME}: true (from {}): {} keeps the wall clock's time; there is no /clock to follow", p.origin, names.node))),
+                ParamValue::Bool(b) => use_sim_time = b,
                 _ => return Err(usage(&mut cmd, format!("parameter {USE_SIM_TIME} (from {}) is a bool, not {} {}", p.origin, p.value.type_name(), p.value))),
             }
+            continue;
         }
         let (id, flag) = flag_args(&cmd, &names.node, p).map_err(|msg| usage(&mut cmd, msg))?;
         if matches.value_source(id.as_str()) == Some(ValueSource::CommandLine) {
@@ -87,7 +93,7 @@ pub fn parse<T: clap::Parser>(node: &str, args: impl IntoIterator<Item = OsStrin
         args.extend(flag);
     }
     let cli = T::try_parse_from(args)?;
-    Ok(NodeCommandLine { cli, ros, names })
+    Ok(NodeCommandLine { cli, ros, names, use_sim_time })
 }
 
 fn long(param: &str) -> String {
@@ -109,7 +115,9 @@ fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<(clap::Id, Ve
         _ if arg.get_value_delimiter().is_some() => Kind::StrList,
         _ => {
             let t = arg.get_value_parser().type_id();
-            if [TypeId::of::<u64>(), TypeId::of::<usize>(), TypeId::of::<i64>(), TypeId::of::<u32>()].iter().any(|i| t == *i) {
+            if t == TypeId::of::<bool>() {
+                Kind::BoolValue
+            } else if [TypeId::of::<u64>(), TypeId::of::<usize>(), TypeId::of::<i64>(), TypeId::of::<u32>()].iter().any(|i| t == *i) {
                 Kind::Int
             } else if t == TypeId::of::<f64>() {
                 Kind::Double
@@ -124,6 +132,7 @@ fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<(clap::Id, Ve
     let args = match (kind, &p.value) {
         (Kind::Bool, ParamValue::Bool(true)) => vec![flag.clone()],
         (Kind::Bool, ParamValue::Bool(false)) => Vec::new(),
+        (Kind::BoolValue, ParamValue::Bool(b)) => with(b.to_string()),
         (Kind::Int, ParamValue::Int(i)) => with(i.to_string()),
         // An integer is a double without loss; rclcpp would refuse it, but 50 for 50.0 is what a file says.
         (Kind::Double, ParamValue::Int(i)) => with(i.to_string()),
@@ -138,7 +147,7 @@ fn flag_args(cmd: &clap::Command, node: &str, p: &Param) -> Result<(clap::Id, Ve
 
 fn kind_name(kind: Kind) -> &'static str {
     match kind {
-        Kind::Bool => "a bool",
+        Kind::Bool | Kind::BoolValue => "a bool",
         Kind::Int => "an integer",
         Kind::Double => "a double",
         Kind::Str => "a string",
@@ -187,6 +196,8 @@ mod tests {
         mode: Mode,
         #[arg(long, default_value = "")]
         namespace: String,
+        #[arg(long, action = clap::ArgAction::Set, default_value_t = true)]
+        publish_clock: bool,
     }
 
     #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
@@ -202,8 +213,14 @@ mod tests {
     #[test]
     fn parameters_set_the_flags_of_the_same_name() {
         let c = run(&["--steps", "5", "--ros-args", "-p", "control_rate:=50", "-p", "follow:=true", "-p", "sims:=[/a, /b]", "-p", "set:=[fql.beta=2.0]", "-p", "mode:=serve", "-p", "use_sim_time:=false"]).unwrap();
-        assert_eq!(c.cli, Cli { env: "Hopper-v4".into(), control_rate: Some(50.0), steps: Some(5), follow: true, sims: vec!["/a".into(), "/b".into()], overrides: vec!["fql.beta=2.0".into()], mode: Mode::Serve, namespace: String::new() });
+        assert_eq!(c.cli, Cli { env: "Hopper-v4".into(), control_rate: Some(50.0), steps: Some(5), follow: true, sims: vec!["/a".into(), "/b".into()], overrides: vec!["fql.beta=2.0".into()], mode: Mode::Serve, namespace: String::new(), publish_clock: true });
         assert_eq!(c.names.fqn(), "/fql_agent");
+        assert!(!c.use_sim_time);
+        let c = run(&["--ros-args", "-p", "publish_clock:=false", "-p", "use_sim_time:=true"]).unwrap();
+        assert!(!c.cli.publish_clock && c.use_sim_time);
+        assert!(run(&["--publish-clock", "false"]).is_ok_and(|c| !c.cli.publish_clock));
+        let e = run(&["--ros-args", "-p", "publish_clock:=1"]).unwrap_err();
+        assert!(e.contains("parameter publish_clock") && e.contains("a bool, not integer 1"), "{e}");
         let c = run(&["--namespace", "/r1", "--ros-args", "-r", "__node:=pilot"]).unwrap();
         assert_eq!(c.names.fqn(), "/r1/pilot");
     }
@@ -222,8 +239,8 @@ mod tests {
         assert!(e.contains("--steps on the command line and the parameter steps") && e.contains("give it once"), "{e}");
         let e = run(&["--namespace", "/a", "--ros-args", "-r", "__ns:=/b"]).unwrap_err();
         assert!(e.contains("give one"), "{e}");
-        let e = run(&["--ros-args", "-p", "use_sim_time:=true"]).unwrap_err();
-        assert!(e.contains("use_sim_time"), "{e}");
+        let e = run(&["--ros-args", "-p", "use_sim_time:=yes please"]).unwrap_err();
+        assert!(e.contains("use_sim_time") && e.contains("is a bool"), "{e}");
         let e = run(&["--ros-args", "--enclave", "/x"]).unwrap_err();
         assert!(e.contains("--enclave is not supported"), "{e}");
     }

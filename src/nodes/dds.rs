@@ -177,13 +177,21 @@ fn topic<T: RosType>(node: &mut Node, name: &str) -> Result<ros2_client::dds::ru
 }
 
 pub fn publisher<T: RosType + Serialize>(node: &mut Node, name: &str) -> Result<ros2_client::Publisher<T>, RosError> {
+    publisher_with_qos(node, name, ros_default_qos())
+}
+
+pub fn publisher_with_qos<T: RosType + Serialize>(node: &mut Node, name: &str, qos: QosProfile) -> Result<ros2_client::Publisher<T>, RosError> {
     let t = topic::<T>(node, name)?;
-    node.create_publisher(&t, Some(ros_default_qos())).map_err(|e| RosError::Dds(format!("publisher {name}: {e:?}")))
+    node.create_publisher(&t, Some(qos)).map_err(|e| RosError::Dds(format!("publisher {name}: {e:?}")))
 }
 
 pub fn subscription<T: RosType + DeserializeOwned + 'static>(node: &mut Node, name: &str) -> Result<ros2_client::Subscription<T>, RosError> {
+    subscription_with_qos(node, name, ros_default_qos())
+}
+
+pub fn subscription_with_qos<T: RosType + DeserializeOwned + 'static>(node: &mut Node, name: &str, qos: QosProfile) -> Result<ros2_client::Subscription<T>, RosError> {
     let t = topic::<T>(node, name)?;
-    node.create_subscription(&t, Some(ros_default_qos())).map_err(|e| RosError::Dds(format!("subscription {name}: {e:?}")))
+    node.create_subscription(&t, Some(qos)).map_err(|e| RosError::Dds(format!("subscription {name}: {e:?}")))
 }
 
 #[cfg(test)]

@@ -263,7 +263,9 @@ impl LifecycleServices {
         ])
     }
 
-    pub fn publish(&self, event: TransitionEvent) {
+    /// Sends `event`, stamped `now` by the node's clock.
+    pub fn publish(&self, mut event: TransitionEvent, now: crate::msgs::Time) {
+        event.timestamp = now.as_nanos();
         if let Err(e) = self.events.publish(event) {
             tracing::debug!("transition_event not sent: {e:?}");
         }

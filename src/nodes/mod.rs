@@ -4,6 +4,7 @@
 
 pub mod agent;
 pub mod bench;
+pub mod clock;
 pub mod command_line;
 pub mod dds;
 pub mod diagnostics;

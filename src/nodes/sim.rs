@@ -8,16 +8,23 @@
 //! Realtime (serving): steps at the task's control rate, holding the last action, and goes to the zero action
 //! when none has arrived for `action_timeout` (before the first action it applies the zero action, and says
 //! so only once `action_timeout` has passed since start-up).
+//!
+//! Time and frames, as simulators publish them: `/clock` carries simulated time (steps × the task's `dt`,
+//! from zero at start-up, over all episodes), and `/tf` each body's pose in its parent's frame, the world
+//! being `odom`, every frame under the namespace's prefix (`robot1/odom`, `robot1/torso`) so that two
+//! robots' trees stay apart on the one global `/tf`.
 
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use futures::StreamExt;
 use serde::Serialize;
 
+use super::clock::NodeClock;
 use super::dds::{self, Topics};
-use crate::msgs::{Action, Float64MultiArray, Header, JointState, Observation, Odometry, Time};
+use crate::envs::frames::BodyFrames;
+use crate::msgs::{Action, Clock, Float64MultiArray, Header, JointState, Observation, Odometry, TFMessage, Time, Transform, TransformStamped};
 use super::warn_once;
 use crate::envs::{GymTask, Step, Task, TaskId, TaskOptions};
 use crate::envs::seeds::episode_seed;
@@ -101,7 +108,17 @@ pub enum Refused {
     Simulation(String),
 }
 
-/// The simulator's protocol, without DDS: the task, the episode and step counters, and checks on actions.
+/// What the simulator stamps its states with.
+#[derive(Debug, Clone)]
+pub enum Stamps {
+    /// Its own simulated time, the time `/clock` carries (`use_sim_time` in the simulator that publishes it).
+    Simulated,
+    /// The wall clock, or a `/clock` another simulator publishes.
+    Clock(NodeClock),
+}
+
+/// The simulator's protocol, without DDS: the task, the episode and step counters, checks on actions, and
+/// the messages that describe the state.
 pub struct SimCore {
     task: GymTask,
     seed: u64,
@@ -109,16 +126,45 @@ pub struct SimCore {
     episode: u64,
     current: Observation,
     last_stamp: Time,
+    stamps: Stamps,
+    /// Simulated nanoseconds per environment step.
+    dt_nanos: u64,
+    frames: BodyFrames,
+    /// Put before every frame name: the namespace's (`robot1/`), `""` in the root namespace.
+    frame_prefix: String,
     pub stats: SimStats,
     warned: HashSet<&'static str>,
 }
 
 impl SimCore {
     /// Starts episode 0, reset from `episode_seed(seed, 0)`; `session` tells this start from any other.
+    /// Stamps from the wall clock, frames without a prefix.
     pub fn new(task: GymTask, seed: u64, session: u64) -> Result<SimCore> {
-        let mut core = SimCore { task, seed, session, episode: 0, current: Observation::default(), last_stamp: Time::default(), stats: SimStats::default(), warned: HashSet::new() };
+        SimCore::with_stamps(task, seed, session, Stamps::Clock(NodeClock::Wall), String::new())
+    }
+
+    pub fn with_stamps(task: GymTask, seed: u64, session: u64, stamps: Stamps, frame_prefix: String) -> Result<SimCore> {
+        let frames = BodyFrames::new(task.data().model())?;
+        let dt_nanos = (task.spec().dt * 1e9).round() as u64;
+        let mut core = SimCore {
+            task, seed, session, episode: 0, current: Observation::default(), last_stamp: Time::default(), stamps, dt_nanos, frames, frame_prefix,
+            stats: SimStats::default(), warned: HashSet::new(),
+        };
         core.reset()?;
         Ok(core)
+    }
+
+    /// The time the simulator stamps with now (its simulated time, the wall clock, or another's `/clock`).
+    pub fn now(&self) -> Time {
+        match &self.stamps {
+            Stamps::Simulated => self.sim_time(),
+            Stamps::Clock(c) => c.now(),
+        }
+    }
+
+    /// Simulated time since start-up: every step of every episode advances it by the task's `dt`.
+    pub fn sim_time(&self) -> Time {
+        Time::from_nanos(self.stats.steps * self.dt_nanos)
     }
 
     pub fn task(&self) -> &GymTask {
@@ -130,9 +176,10 @@ impl SimCore {
         &self.current
     }
 
-    /// A stamp later than every earlier one, so that each observation is told apart by its stamp alone.
+    /// A stamp later than every earlier one, so that each observation is told apart by its stamp alone (in
+    /// simulated time, the first state of an episode is a nanosecond after the last state of the one before).
     fn stamp(&mut self) -> Time {
-        self.last_stamp = Time::now_after(self.last_stamp);
+        self.last_stamp = self.now().later_than(self.last_stamp);
         self.last_stamp
     }
 
@@ -225,22 +272,58 @@ impl SimCore {
     /// The floating base's odometry (none for planar robots): the pose in `odom`, the twist in the base body's
     /// frame, as REP 105 and `nav_msgs/Odometry` have them; stamped like the observation of the same state.
     pub fn odometry(&self, stamp: Time) -> Option<Odometry> {
-        use crate::msgs::{Quaternion, Vector3};
         let b = self.task.base_state()?;
-        let v = |a: [f64; 3]| Vector3 { x: a[0], y: a[1], z: a[2] };
-        let mut o = Odometry { header: Header { stamp, frame_id: "odom".into() }, child_frame_id: self.task.base_body()?, ..Default::default() };
-        o.pose.pose.position = v(b.position);
-        let [w, x, y, z] = b.orientation;
-        o.pose.pose.orientation = Quaternion { x, y, z, w };
-        o.twist.twist.linear = v(b.linear_velocity);
-        o.twist.twist.angular = v(b.angular_velocity);
+        let mut o = Odometry { header: Header { stamp, frame_id: self.frame(WORLD_FRAME) }, child_frame_id: self.frame(&self.task.base_body()?), ..Default::default() };
+        o.pose.pose.position = vector(b.position);
+        o.pose.pose.orientation = quaternion(b.orientation);
+        o.twist.twist.linear = vector(b.linear_velocity);
+        o.twist.twist.angular = vector(b.angular_velocity);
         Some(o)
+    }
+
+    /// Every body's pose in its parent's frame (the world is `odom`), stamped like the observation of the
+    /// same state, as `/tf` carries it.
+    pub fn transforms(&mut self, stamp: Time) -> Result<TFMessage> {
+        let poses = self.frames.poses(self.task.qpos())?;
+        let names = self.frames.names();
+        let name = |b: usize| if b == 0 { format!("{}{WORLD_FRAME}", self.frame_prefix) } else { format!("{}{}", self.frame_prefix, names[b]) };
+        let transforms = poses
+            .iter()
+            .map(|p| TransformStamped {
+                header: Header { stamp, frame_id: name(p.parent) },
+                child_frame_id: name(p.body),
+                transform: Transform { translation: vector(p.position), rotation: quaternion(p.orientation) },
+            })
+            .collect();
+        Ok(TFMessage { transforms })
+    }
+
+    fn frame(&self, name: &str) -> String {
+        format!("{}{name}", self.frame_prefix)
     }
 
     /// A command (actuator units, no stamp) as the action answering the current observation.
     pub fn command_as_action(&self, command: &Float64MultiArray) -> Action {
         Action { header: self.current.header.clone(), action: command.data.clone(), q: f64::NAN }
     }
+}
+
+/// The world's frame: REP 105's `odom`, the fixed frame a simulated robot's odometry is exact in.
+pub const WORLD_FRAME: &str = "odom";
+
+fn vector(a: [f64; 3]) -> crate::msgs::Vector3 {
+    crate::msgs::Vector3 { x: a[0], y: a[1], z: a[2] }
+}
+
+/// MuJoCo's (w, x, y, z) as ROS's x, y, z, w.
+fn quaternion([w, x, y, z]: [f64; 4]) -> crate::msgs::Quaternion {
+    crate::msgs::Quaternion { x, y, z, w }
+}
+
+/// The frame prefix a namespace gives: `robot1/` for `/robot1`, `a/b/` for `/a/b`, none in the root.
+pub fn namespace_frame_prefix(namespace: &str) -> String {
+    let ns = namespace.trim_matches('/');
+    if ns.is_empty() { String::new() } else { format!("{ns}/") }
 }
 
 /// `fql_sim`'s settings; each is also a ROS parameter of the node.
@@ -264,6 +347,20 @@ pub struct SimOptions {
     /// Take commands here as `std_msgs/msg/Float64MultiArray` (a forward command controller's `commands`)
     /// instead of actions on `/fql/action`: held in realtime; in lockstep each answers the current state.
     pub command_topic: Option<String>,
+    /// Stamp from simulated time: its own when it publishes `/clock`, else the `/clock` it hears.
+    pub use_sim_time: bool,
+    /// Publish `/clock` (off: another simulator in the graph publishes it).
+    pub publish_clock: bool,
+    /// Publish `/tf`.
+    pub publish_tf: bool,
+    /// Put before every frame name (none: the namespace's, `robot1/` for `/robot1`).
+    pub frame_prefix: Option<String>,
+}
+
+impl SimOptions {
+    pub fn frame_prefix(&self) -> String {
+        self.frame_prefix.clone().unwrap_or_else(|| namespace_frame_prefix(&self.names.namespace))
+    }
 }
 
 /// The simulator node's DDS endpoints and the names they are on.
@@ -273,6 +370,9 @@ struct SimPorts {
     joint_states: ros2_client::Publisher<JointState>,
     /// For a floating base only.
     odometry: Option<ros2_client::Publisher<Odometry>>,
+    /// `/clock`, its name, and the last time sent (a re-sent state is not a new time).
+    clock: Option<(ros2_client::Publisher<Clock>, String, std::cell::Cell<Option<Time>>)>,
+    tf: Option<(ros2_client::Publisher<TFMessage>, String)>,
     diagnostics: ros2_client::Publisher<crate::msgs::DiagnosticArray>,
     action: ros2_client::Subscription<Action>,
     command: Option<ros2_client::Subscription<Float64MultiArray>>,
@@ -282,7 +382,23 @@ struct SimPorts {
 impl SimPorts {
     fn open(node: &mut ros2_client::Node, opts: &SimOptions, topics: Topics, floating_base: bool) -> Result<SimPorts> {
         let command_topic = opts.names.resolve_given(opts.command_topic.as_deref())?;
+        let clock = match opts.publish_clock {
+            true => {
+                let name = opts.names.resolve(super::clock::TOPIC)?;
+                Some((dds::publisher_with_qos::<Clock>(node, &name, super::clock::publisher_qos())?, name, Default::default()))
+            }
+            false => None,
+        };
+        let tf = match opts.publish_tf {
+            true => {
+                let name = opts.names.resolve(TF_TOPIC)?;
+                Some((dds::publisher_with_qos::<TFMessage>(node, &name, tf_qos())?, name))
+            }
+            false => None,
+        };
         Ok(SimPorts {
+            clock,
+            tf,
             observation: dds::publisher::<Observation>(node, &topics.observation)?,
             joint_states: dds::publisher::<JointState>(node, &topics.joint_states)?,
             action: dds::subscription::<Action>(node, &topics.action)?,
@@ -294,8 +410,30 @@ impl SimPorts {
         })
     }
 
-    /// One state out: odometry (a floating base), the joint state, then the observation, each recorded.
-    fn publish(&self, core: &SimCore, obs: &Observation, recorder: &mut super::NodeRecorder) {
+    /// One state out: the clock (when it moved), the frames, odometry (a floating base), the joint state, then
+    /// the observation, each recorded.
+    fn publish(&self, core: &mut SimCore, obs: &Observation, recorder: &mut super::NodeRecorder) {
+        if let Some((p, name, last)) = &self.clock {
+            let clock = Clock { clock: core.sim_time() };
+            if last.get() != Some(clock.clock) {
+                last.set(Some(clock.clock));
+                recorder.write(name, &clock, obs.header.stamp);
+                if let Err(e) = p.publish(clock) {
+                    tracing::debug!("clock not sent: {e:?}");
+                }
+            }
+        }
+        if let Some((p, name)) = &self.tf {
+            match core.transforms(obs.header.stamp) {
+                Ok(tf) => {
+                    recorder.write(name, &tf, obs.header.stamp);
+                    if let Err(e) = p.publish(tf) {
+                        tracing::debug!("tf not sent: {e:?}");
+                    }
+                }
+                Err(e) => tracing::warn!("no frames for this state: {e:#}"),
+            }
+        }
         if let (Some(p), Some(odom)) = (&self.odometry, core.odometry(obs.header.stamp)) {
             recorder.write(&self.topics.odometry, &odom, obs.header.stamp);
             if let Err(e) = p.publish(odom) {
@@ -312,6 +450,14 @@ impl SimPorts {
             tracing::warn!("observation not sent: {e:?}");
         }
     }
+}
+
+/// tf2's topic for frames that move.
+pub const TF_TOPIC: &str = "/tf";
+
+/// tf2's `/tf` QoS: reliable, volatile, keep last 100.
+fn tf_qos() -> ros2_client::QosProfile {
+    dds::ros_default_qos().history(ros2_client::qos::History::KeepLast { depth: 100 })
 }
 
 /// An action on `/fql/action` (`Ok`) or a command on the command topic (`Err`): one stream, since a command
@@ -351,6 +497,10 @@ fn sim_parameters(opts: &SimOptions, rate: f64) -> std::sync::Arc<super::paramet
         Declared::fixed("namespace", P::String(opts.names.namespace.clone()), "the node's namespace (--namespace, or __ns:= in --ros-args)"),
         Declared::fixed("max_steps", P::Integer(opts.max_steps.unwrap_or(0) as i64), "environment steps to stop after (0: none, runs until stopped)"),
         Declared::fixed("record", super::parameters::path_value(&opts.record), "the MCAP file or rosbag2 directory the node records to (empty: none)"),
+        Declared::fixed("use_sim_time", P::Boolean(opts.use_sim_time), "stamp from simulated time: its own when publishing /clock, else the /clock it hears"),
+        Declared::fixed("publish_clock", P::Boolean(opts.publish_clock), "publish simulated time on /clock (false: another simulator in the graph does)"),
+        Declared::fixed("publish_tf", P::Boolean(opts.publish_tf), "publish every body's pose in its parent's frame on /tf"),
+        Declared::fixed("frame_prefix", P::String(opts.frame_prefix()), "put before every frame name on /tf and /odom (default: the namespace's, robot1/ for /robot1)"),
     ])
 }
 
@@ -374,19 +524,26 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     let rate = opts.checked_rate(task.spec().control_rate_hz)?;
     let session = rand::random::<u64>();
     let recorder = super::NodeRecorder::open(opts.record.as_deref(), task.spec(), "fql_sim")?;
-    let core = SimCore::new(task, opts.seed, session)?;
     let context = dds::context()?;
     let mut node = dds::named_node(&context, &opts.names, ros2_client::NodeOptions::new())?;
+    let (stamps, follow_clock) = match (opts.use_sim_time, opts.publish_clock) {
+        (true, true) => (Stamps::Simulated, None),
+        (use_sim_time, _) => {
+            let (clock, follow) = super::clock::node_clock(&mut node, &opts.names, use_sim_time)?;
+            (Stamps::Clock(clock), follow.map(tokio::spawn))
+        }
+    };
+    let core = SimCore::with_stamps(task, opts.seed, session, stamps, opts.frame_prefix())?;
     let parameter_services = tokio::spawn(sim_parameters(&opts, rate).serve(&mut node)?);
     let ports = SimPorts::open(&mut node, &opts, topics, core.task().base_body().is_some())?;
-    let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
     tracing::info!(task = %opts.task, mode = opts.mode.name(), seed = opts.seed, session, rate, "fql_sim up: {} <- {}", ports.topics.observation, ports.topics.action);
     ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_sim up: {} in {} mode", opts.task, opts.mode.name());
     if let Some(t) = &opts.command_topic {
         tracing::info!("commands as std_msgs/msg/Float64MultiArray on {t}, actuators {:?}", core.task().spec().actuator_names);
     }
     let mut sim = Sim::new(opts, core, recorder, rate)?;
-    ports.publish(&sim.core, &sim.core.current().clone(), &mut sim.recorder);
+    let first = sim.core.current().clone();
+    ports.publish(&mut sim.core, &first, &mut sim.recorder);
 
     let mut ticker = tokio::time::interval(sim.period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -434,9 +591,11 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     drop(ports);
     parameter_services.abort();
     let _ = parameter_services.await;
-    // Dropping the node stops its spinner.
+    if let Some(f) = follow_clock {
+        f.abort();
+        let _ = f.await;
+    }
     drop(node);
-    let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
     outcome.map(|_| sim.core.stats)
 }
 
@@ -481,7 +640,7 @@ impl Sim {
             Mode::Lockstep => if let Ok(out) = self.core.answer(&action) {
                 self.last_answer = Instant::now();
                 for o in &out {
-                    ports.publish(&self.core, o, &mut self.recorder);
+                    ports.publish(&mut self.core, o, &mut self.recorder);
                 }
             },
             Mode::Realtime => if let Ok(a) = self.core.check(&action.action) {
@@ -491,7 +650,8 @@ impl Sim {
     }
 
     fn on_diagnostics_tick(&mut self, ports: &SimPorts) {
-        let report = self.diagnosis.report(&self.core.stats, self.last_answer.elapsed());
+        let mut report = self.diagnosis.report(&self.core.stats, self.last_answer.elapsed());
+        report.header.stamp = self.core.now();
         self.recorder.write(super::diagnostics::TOPIC, &report, report.header.stamp);
         let _ = ports.diagnostics.publish(report);
     }
@@ -501,7 +661,8 @@ impl Sim {
     fn on_tick(&mut self, ports: &SimPorts, node: &ros2_client::Node) -> Result<()> {
         if self.opts.mode == Mode::Lockstep {
             if self.last_answer.elapsed() >= self.period {
-                ports.publish(&self.core, &self.core.current().clone(), &mut self.recorder);
+                let current = self.core.current().clone();
+                ports.publish(&mut self.core, &current, &mut self.recorder);
             }
             return Ok(());
         }
@@ -523,7 +684,7 @@ impl Sim {
             vec![0.0; dim]
         };
         for o in &self.core.step(&action)? {
-            ports.publish(&self.core, o, &mut self.recorder);
+            ports.publish(&mut self.core, o, &mut self.recorder);
         }
         Ok(())
     }
@@ -570,6 +731,52 @@ mod tests {
         let clipped = twin.answer(&answer_to(&twin, vec![1.0, -1.0, 0.5])).unwrap();
         assert_eq!(out[0].observation, clipped[0].observation);
         assert_eq!(c.stats.clipped, 1);
+    }
+
+    #[test]
+    fn simulated_time_is_steps_times_dt_and_stamps_stay_distinct() {
+        let task = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
+        let mut c = SimCore::with_stamps(task, 7, 42, Stamps::Simulated, "r1/".into()).unwrap();
+        assert_eq!((c.current().header.stamp, c.sim_time()), (Time::default(), Time::default()));
+        let dt = 8_000_000;
+        loop {
+            let out = c.answer(&answer_to(&c, vec![1.0, -1.0, 1.0])).unwrap();
+            assert_eq!(c.sim_time(), Time::from_nanos(c.stats.steps * dt));
+            assert_eq!(out[0].header.stamp, c.sim_time());
+            if out.len() == 2 {
+                // No time passes at a reset, but the next episode's first state has a stamp of its own.
+                assert_eq!(out[1].header.stamp.as_nanos(), c.stats.steps * dt + 1);
+                break;
+            }
+        }
+        let tf = c.transforms(c.current().header.stamp).unwrap();
+        let edges: Vec<(&str, &str)> = tf.transforms.iter().map(|t| (t.header.frame_id.as_str(), t.child_frame_id.as_str())).collect();
+        assert_eq!(edges, [("r1/odom", "r1/torso"), ("r1/torso", "r1/thigh"), ("r1/thigh", "r1/leg"), ("r1/leg", "r1/foot")]);
+        assert!(tf.transforms.iter().all(|t| t.header.stamp == c.current().header.stamp));
+        // Hopper's torso slides and turns in the x-z plane: the pose in odom is its root joints'.
+        let q = c.task().qpos().to_vec();
+        let torso = tf.transforms[0].transform;
+        assert!((torso.translation.x - q[0]).abs() < 1e-12 && (torso.translation.y).abs() < 1e-12);
+        assert!((torso.rotation.w - (q[2] / 2.0).cos()).abs() < 1e-9 && (torso.rotation.y - (q[2] / 2.0).sin()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_floating_base_has_its_odometry_in_the_prefixed_frames() {
+        let task = GymTask::new(TaskId::Ant, TaskOptions::default()).unwrap();
+        let mut c = SimCore::with_stamps(task, 1, 2, Stamps::Clock(NodeClock::Wall), "robot1/".into()).unwrap();
+        let stamp = c.current().header.stamp;
+        let odom = c.odometry(stamp).unwrap();
+        assert_eq!((odom.header.frame_id.as_str(), odom.child_frame_id.as_str()), ("robot1/odom", "robot1/torso"));
+        let tf = c.transforms(stamp).unwrap();
+        assert_eq!(tf.transforms.len(), 13);
+        let base = &tf.transforms[0];
+        assert_eq!((base.header.frame_id.as_str(), base.child_frame_id.as_str()), ("robot1/odom", "robot1/torso"));
+        assert_eq!(base.transform.translation.z, odom.pose.pose.position.z);
+        assert_eq!(base.transform.rotation, odom.pose.pose.orientation);
+        assert_eq!(tf.transforms[3].child_frame_id, "robot1/body4", "an unnamed foot");
+        assert_eq!(namespace_frame_prefix("/"), "");
+        assert_eq!(namespace_frame_prefix("/a/b"), "a/b/");
+        assert_eq!(SimCore::new(GymTask::new(TaskId::Ant, TaskOptions::default()).unwrap(), 1, 2).unwrap().odometry(stamp).unwrap().header.frame_id, "odom");
     }
 
     #[test]

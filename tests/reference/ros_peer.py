@@ -16,6 +16,10 @@
   ros_peer.py lifecycle GOOD_CHECKPOINT JOINTS_JSON COMMAND_TOPIC
                               drive a managed /fql_agent as `ros2 lifecycle` does, from a corrupt checkpoint
                               to a good one, through activate, deactivate, cleanup and shutdown
+  ros_peer.py time-and-frames SECONDS NAMESPACE
+                              what RViz2 and `ros2 topic echo` get from a simulator: every /clock (reliably,
+                              and as rclcpp's best-effort ClockQoS takes it), every /tf, NAMESPACE's joint
+                              states, observations and both nodes' /diagnostics stamps, and the topics' types
   ros_peer.py graph SECONDS NODE_FQN COMMAND_TOPIC PARAM...
                               what `ros2 node list`, `ros2 node info NODE_FQN` and `ros2 param get` show, and
                               how many Float64MultiArray commands arrive on COMMAND_TOPIC in SECONDS
@@ -424,11 +428,47 @@ def graph(seconds, fqn, command_topic, params):
     }))
 
 
+def time_and_frames(seconds, namespace):
+    from rosgraph_msgs.msg import Clock
+    from tf2_msgs.msg import TFMessage
+    from diagnostic_msgs.msg import DiagnosticArray
+    node = Node("fql_frames")
+    nanos = lambda t: t.sec * 1_000_000_000 + t.nanosec
+    clocks, loose, tf, joints, observations, diagnostics = [], [], {}, {}, [], {}
+    all_of = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL)
+    clock_qos = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST, depth=1)
+    node.create_subscription(Clock, "/clock", lambda m: clocks.append(nanos(m.clock)), all_of)
+    node.create_subscription(Clock, "/clock", lambda m: loose.append(nanos(m.clock)), clock_qos)
+
+    def on_tf(m):
+        # A state sent again (lockstep re-sends an unanswered one) brings the same frames again: keep one.
+        frames = {}
+        for t in m.transforms:
+            r, q = t.transform.translation, t.transform.rotation
+            frames.setdefault(nanos(t.header.stamp), []).append([t.header.frame_id, t.child_frame_id, [r.x, r.y, r.z, q.x, q.y, q.z, q.w]])
+        tf.update(frames)
+    node.create_subscription(TFMessage, "/tf", on_tf, all_of)
+    ns = namespace.rstrip("/")
+    node.create_subscription(JointState, f"{ns}/joint_states", lambda m: joints.__setitem__(nanos(m.header.stamp), list(m.position)), all_of)
+    node.create_subscription(Observation, f"{ns}/fql/observation", lambda m: observations.append([nanos(m.header.stamp), m.episode, m.step]), all_of)
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: diagnostics.setdefault(m.status[0].hardware_id if m.status else "", []).append(nanos(m.header.stamp)), all_of)
+    end = time.time() + seconds
+    while time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.02)
+    print(json.dumps({
+        "types": {t: types for t, types in node.get_topic_names_and_types() if t in ("/clock", "/tf")},
+        "clocks": clocks, "best_effort_clocks": len(loose), "tf": tf, "joints": joints,
+        "observations": observations, "diagnostics": diagnostics,
+    }))
+
+
 if __name__ == "__main__":
     rclpy.init()
     modes = {"echo": lambda a: echo(float(a[0])), "drive": lambda a: drive(int(a[0])), "use": lambda a: use(float(a[0]), a[1]),
              "set-checkpoint": lambda a: set_checkpoint(a[0]), "robot": lambda a: robot(a[0], a[1], a[2], a[3]),
              "rate": lambda a: rate(float(a[0]), a[1], a[2]), "lifecycle": lambda a: lifecycle(a[0], a[1], a[2]),
-             "graph": lambda a: graph(float(a[0]), a[1], a[2], a[3:])}
+             "graph": lambda a: graph(float(a[0]), a[1], a[2], a[3:]),
+             "time-and-frames": lambda a: time_and_frames(float(a[0]), a[1])}
     modes[sys.argv[1]](sys.argv[2:])
     rclpy.shutdown()

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Builds the interop tests' ROS 2 peer: a venv (default .venv-ros) with rclpy from PyPI, and fql_msgs built
-# from msg/ with the ament/rosidl wheels, installed into VENV/fql_msgs. Prints the environment to use it:
+# Builds the interop tests' ROS 2 peer: a venv (default .venv-ros) with rclpy from PyPI, and fql_msgs (from
+# msg/) and tf2_msgs (tests/reference/tf2_msgs) built with the ament/rosidl wheels, installed into VENV/fql_msgs. Prints the environment to use it:
 #   eval "$(tests/reference/ros_setup.sh)"      then  python tests/reference/ros_peer.py echo 3
 # Safe to run again: it does only what is missing.
 set -euo pipefail
@@ -20,16 +20,23 @@ if ! "$venv/bin/python" -c "import rclpy, diagnostic_msgs, nav_msgs, lifecycle_m
   done
 fi
 install="$venv/fql_msgs"
-stamp="$install/.built-from"
-want="$(cat msg/package.xml msg/CMakeLists.txt msg/msg/*.msg msg/srv/*.srv | sha256sum | cut -d' ' -f1)"
-if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-  say "building fql_msgs into $install"
+# Each interface package the peer needs beyond the wheels: fql_msgs from msg/, and tf2_msgs (no wheel).
+build_interfaces() {
+  local name="$1" src="$2"
+  local stamp="$install/.built-from-$name"
+  local want
+  want="$(cat "$src/package.xml" "$src/CMakeLists.txt" "$src"/msg/*.msg $(ls "$src"/srv/*.srv 2>/dev/null) | sha256sum | cut -d' ' -f1)"
+  [ "$(cat "$stamp" 2>/dev/null)" = "$want" ] && return 0
+  say "building $name into $install"
+  local build
   build="$(mktemp -d)"
-  trap 'rm -rf "$build"' EXIT
-  (cd "$build" && PATH="$venv/bin:$PATH" AMENT_PREFIX_PATH="$venv" CMAKE_PREFIX_PATH="$venv" \
-    cmake "$OLDPWD/msg" -DBUILD_TESTING=OFF -DPython3_EXECUTABLE="$venv/bin/python" -DCMAKE_INSTALL_PREFIX="$install" >cmake.log 2>&1 \
-    && PATH="$venv/bin:$PATH" make -j2 install >make.log 2>&1) || { cat "$build"/*.log >&2; exit 1; }
+  (cd "$build" && PATH="$venv/bin:$PATH" AMENT_PREFIX_PATH="$install:$venv" CMAKE_PREFIX_PATH="$install:$venv" \
+    cmake "$src" -DBUILD_TESTING=OFF -DPython3_EXECUTABLE="$venv/bin/python" -DCMAKE_INSTALL_PREFIX="$install" >cmake.log 2>&1 \
+    && PATH="$venv/bin:$PATH" make -j2 install >make.log 2>&1) || { cat "$build"/*.log >&2; rm -rf "$build"; exit 1; }
+  rm -rf "$build"
   echo "$want" > "$stamp"
-fi
+}
+build_interfaces fql_msgs "$PWD/msg"
+build_interfaces tf2_msgs "$PWD/tests/reference/tf2_msgs"
 site="$(echo "$install"/lib/python3*/site-packages)"
 echo "export AMENT_PREFIX_PATH='$install:$venv' PYTHONPATH='$site' LD_LIBRARY_PATH='$install/lib' ROS_PYTHON='$venv/bin/python'"

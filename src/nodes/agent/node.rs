@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use futures::StreamExt;
 use ros2_client::{Node, ParameterValue};
 
@@ -16,6 +16,7 @@ use super::robot_loop::{RobotLoop, RobotOut};
 use super::{parameters, Loaded};
 use crate::envs::{GymTask, Task, TaskSpec};
 use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, GetActionResponse, JointState, Observation, Odometry, TrainingStatus};
+use crate::nodes::clock::NodeClock;
 use crate::nodes::dds::{self, Topics};
 use crate::nodes::lifecycle::{Lifecycle, LifecycleServices, Outcome, Request, State as LifecycleState, Transition};
 use crate::nodes::model::{Follow, ModelRules};
@@ -82,8 +83,8 @@ impl Ports {
     }
 
     /// Where an answer to simulator `stream` goes (and the robot loop's commands, on stream 0).
-    fn outputs(&self, stream: usize) -> Outputs<'_> {
-        Outputs { command: self.command.as_ref(), command_topic: &self.command_topic, action: &self.action_pubs[stream], action_topic: &self.sims[stream].action }
+    fn outputs<'a>(&'a self, stream: usize, clock: &'a NodeClock) -> Outputs<'a> {
+        Outputs { command: self.command.as_ref(), command_topic: &self.command_topic, action: &self.action_pubs[stream], action_topic: &self.sims[stream].action, clock }
     }
 }
 
@@ -112,6 +113,8 @@ struct Agent<'e> {
     budget: Option<u64>,
     last_status: Instant,
     decode_errors: u64,
+    /// What the node stamps with (`use_sim_time`: `/clock`).
+    clock: NodeClock,
 }
 
 /// Runs the agent node until `stop` resolves (or `steps` are learned); a training run checkpoints on the way
@@ -133,8 +136,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let parameters = NodeParameters::new(&opts.names.fqn(), declared);
     let parameter_services = tokio::spawn(parameters.clone().serve(&mut node)?);
     let ports = Ports::open(&mut node, &opts, topics)?;
-    let spinner = tokio::spawn(node.spinner().context("ROS spinner")?.spin());
-    let mut agent = Agent::new(opts, core, robot, rules, follow, loaded_tx, parameters, recorder, &spec)?;
+    let (clock, follow_clock) = crate::nodes::clock::node_clock(&mut node, &opts.names, opts.use_sim_time)?;
+    let follow_clock = follow_clock.map(tokio::spawn);
+    let mut agent = Agent::new(opts, core, robot, rules, follow, loaded_tx, parameters, recorder, &spec, clock)?;
     agent.start(&ports, &spec);
     ros2_client::rosout!(node, ros2_client::ros2::LogLevel::Info, "fql_agent up: {} ({:?})", agent.opts.task, agent.opts.mode);
 
@@ -182,9 +186,11 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     drop(ports);
     parameter_services.abort();
     let _ = parameter_services.await;
-    // Dropping the node stops its spinner.
+    if let Some(f) = follow_clock {
+        f.abort();
+        let _ = f.await;
+    }
     drop(node);
-    let _ = tokio::time::timeout(Duration::from_secs(2), spinner).await;
     if let (Err(_), Err(e)) = (&outcome, &finished) {
         tracing::error!("on the way out after that: {}", crate::error_line(e));
     }
@@ -194,7 +200,8 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
 impl<'e> Agent<'e> {
     #[allow(clippy::too_many_arguments)]
     fn new(opts: AgentOptions, core: AgentCore<'e>, robot: Option<RobotLoop>, rules: ModelRules, follow: Option<Follow>,
-           loaded: tokio::sync::mpsc::UnboundedSender<Loaded>, parameters: std::sync::Arc<NodeParameters>, recorder: NodeRecorder, spec: &TaskSpec) -> Result<Agent<'e>> {
+           loaded: tokio::sync::mpsc::UnboundedSender<Loaded>, parameters: std::sync::Arc<NodeParameters>, recorder: NodeRecorder, spec: &TaskSpec,
+           clock: NodeClock) -> Result<Agent<'e>> {
         let budget = core.training().map(|r| r.trainer.info.steps).filter(|&n| n > 0);
         let mut progress = Reporter::new(budget);
         if !opts.serving() {
@@ -212,6 +219,7 @@ impl<'e> Agent<'e> {
             loaded,
             parameters,
             lifecycle: Lifecycle::new(),
+            clock,
             recorder,
             refusals: Refusals::new(Duration::from_secs(10)),
             progress,
@@ -225,8 +233,8 @@ impl<'e> Agent<'e> {
     fn start(&mut self, ports: &Ports, spec: &TaskSpec) {
         if let (Some(services), LifecycleMode::Auto) = (&ports.lifecycle, self.opts.lifecycle) {
             for t in [Transition::Configure, Transition::Activate] {
-                services.publish(self.lifecycle.begin(t));
-                services.publish(self.lifecycle.finish(t, &Outcome::Success));
+                services.publish(self.lifecycle.begin(t), self.clock.now());
+                services.publish(self.lifecycle.finish(t, &Outcome::Success), self.clock.now());
             }
         }
         self.active = !self.opts.serving() || self.lifecycle.state() == LifecycleState::Active;
@@ -275,7 +283,7 @@ impl<'e> Agent<'e> {
         let core = &mut self.core;
         if let Some(answer) = tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| core.on_observation_from(stream, &obs)))? {
             self.commander.command(&answer.action);
-            ports.outputs(stream).publish(answer, Some(received), &mut self.recorder, &mut self.diagnosis.latencies);
+            ports.outputs(stream, &self.clock).publish(answer, Some(received), &mut self.recorder, &mut self.diagnosis.latencies);
         }
         if let Some(run) = self.core.training() {
             self.progress.update(&run.trainer.progress);
@@ -372,7 +380,7 @@ impl<'e> Agent<'e> {
         if r.event_driven && self.active {
             let (core, commander) = (&mut self.core, &mut self.commander);
             if let Some(o) = tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| r.act(core, commander, now)))? {
-                ports.outputs(0).send(&o, &mut self.recorder, &mut self.diagnosis.latencies);
+                ports.outputs(0, &self.clock).send(&o, &mut self.recorder, &mut self.diagnosis.latencies);
             }
         }
         Ok(())
@@ -405,7 +413,7 @@ impl<'e> Agent<'e> {
         let (core, commander) = (&mut self.core, &mut self.commander);
         let o = if r.event_driven { r.check_stale(commander, now) } else { tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| r.act(core, commander, now)))? };
         if let Some(o) = o {
-            ports.outputs(0).send(&o, &mut self.recorder, &mut self.diagnosis.latencies);
+            ports.outputs(0, &self.clock).send(&o, &mut self.recorder, &mut self.diagnosis.latencies);
         }
         Ok(())
     }
@@ -428,7 +436,7 @@ impl<'e> Agent<'e> {
                 return Ok(());
             }
         };
-        services.publish(self.lifecycle.begin(transition));
+        services.publish(self.lifecycle.begin(transition), self.clock.now());
         let outcome = match transition {
             Transition::Configure => self.configure()?,
             Transition::Activate => {
@@ -437,7 +445,7 @@ impl<'e> Agent<'e> {
             }
             Transition::Deactivate | Transition::ActiveShutdown => {
                 self.active = false;
-                ports.outputs(0).send(&RobotOut::Safe(self.commander.safe_now()), &mut self.recorder, &mut self.diagnosis.latencies);
+                ports.outputs(0, &self.clock).send(&RobotOut::Safe(self.commander.safe_now()), &mut self.recorder, &mut self.diagnosis.latencies);
                 if let Some(r) = self.robot.as_mut() {
                     r.input.stats.safe_commands += 1;
                 }
@@ -453,7 +461,7 @@ impl<'e> Agent<'e> {
         };
         let event = self.lifecycle.finish(transition, &outcome);
         tracing::info!("lifecycle: {} -> {}", event.start_state.label, event.goal_state.label);
-        services.publish(event);
+        services.publish(event, self.clock.now());
         services.answer_change(id, outcome == Outcome::Success);
         Ok(())
     }
@@ -495,7 +503,8 @@ impl<'e> Agent<'e> {
             tracing::warn!("{line}");
         }
         let lifecycle = self.opts.serving().then(|| self.lifecycle.state());
-        let report = self.diagnosis.report(&self.core, self.opts.mode, self.robot.as_ref(), lifecycle);
+        let mut report = self.diagnosis.report(&self.core, self.opts.mode, self.robot.as_ref(), lifecycle);
+        report.header.stamp = self.clock.now();
         self.recorder.write(diagnostics::TOPIC, &report, report.header.stamp);
         let _ = ports.diagnostics.publish(report);
         Ok(())
@@ -510,7 +519,8 @@ impl<'e> Agent<'e> {
     }
 
     fn send_status(&mut self, ports: &Ports) {
-        let status = self.core.status();
+        let mut status = self.core.status();
+        status.header.stamp = self.clock.now();
         self.recorder.write(&ports.topics.status, &status, status.header.stamp);
         let _ = ports.status.publish(status);
         self.last_status = Instant::now();

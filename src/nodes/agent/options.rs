@@ -46,6 +46,9 @@ pub struct AgentOptions {
     pub precision: Option<PrecisionSetting>,
     /// The node's name, namespace and remap rules (`--ros-args`, or `--namespace`).
     pub names: NodeNames,
+    /// Stamp from `/clock` (rcl's `use_sim_time`): statuses, diagnostics, safe commands, lifecycle events
+    /// (actions always carry the stamp of the state they answer).
+    pub use_sim_time: bool,
     /// Train: stop after this many environment steps (none: until stopped).
     pub steps: Option<u64>,
     /// Train: the compute threads recorded in `run.json` (none: 1, or a resumed run's own).

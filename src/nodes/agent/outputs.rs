@@ -3,7 +3,8 @@
 use std::time::Instant;
 
 use super::robot_loop::RobotOut;
-use crate::msgs::{Action, Float64MultiArray, Header, Time};
+use crate::msgs::{Action, Float64MultiArray, Header};
+use crate::nodes::clock::NodeClock;
 use crate::nodes::diagnostics::Latencies;
 use crate::nodes::NodeRecorder;
 
@@ -13,6 +14,7 @@ pub(super) struct Outputs<'a> {
     pub(super) command_topic: &'a str,
     pub(super) action: &'a ros2_client::Publisher<Action>,
     pub(super) action_topic: &'a str,
+    pub(super) clock: &'a NodeClock,
 }
 
 impl Outputs<'_> {
@@ -21,7 +23,7 @@ impl Outputs<'_> {
         // A safe command answers no observation: it is stamped when sent, and carries no Q.
         let (stamp, data, q, received) = match out {
             RobotOut::Command { action, q, stamp, received } => (*stamp, action, *q, Some(*received)),
-            RobotOut::Safe(data) => (Time::now(), data, f64::NAN, None),
+            RobotOut::Safe(data) => (self.clock.now(), data, f64::NAN, None),
         };
         self.publish(Action { header: Header::at(stamp), action: data.clone(), q }, received, recorder, latencies);
     }

@@ -44,6 +44,7 @@ pub(super) fn declared(opts: &AgentOptions, rules: &ModelRules, core: &AgentCore
         Declared::fixed("threads", P::Integer(opts.threads.unwrap_or(0) as i64), "threads for the matrix products (0: 1, or a resumed run's own)"),
         Declared::fixed("resume", path_value(&opts.resume), "train: the run continued from its latest checkpoint (empty: a new run)"),
         Declared::fixed("from_generation", P::String(opts.from_generation.clone().unwrap_or_default()), "train, with resume: the older checkpoint generation continued from (step-N)"),
+        Declared::fixed("use_sim_time", P::Boolean(opts.use_sim_time), "stamp statuses, diagnostics, safe commands and lifecycle events from /clock"),
         Declared::fixed("move_aside", P::Boolean(opts.move_aside), "train: a run already in out was renamed out.old-N"),
         Declared::fixed("checkpoint_every", P::Integer(opts.checkpoint_every.unwrap_or(0) as i64), "train: steps between checkpoints besides every evaluation (0: only at evaluations)"),
         Declared::fixed("rerun", P::String(opts.rerun.as_ref().map(|r| r.to_string()).unwrap_or_default()), "train: where telemetry goes, save=PATH.rrd or connect=ADDR (empty: nowhere)"),
