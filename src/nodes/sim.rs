@@ -125,7 +125,7 @@ pub struct SimCore {
     session: u64,
     episode: u64,
     current: Observation,
-    last_stamp: Time,
+    last_stamp: Option<Time>,
     stamps: Stamps,
     /// Simulated nanoseconds per environment step.
     dt_nanos: u64,
@@ -147,7 +147,7 @@ impl SimCore {
         let frames = BodyFrames::new(task.data().model())?;
         let dt_nanos = (task.spec().dt * 1e9).round() as u64;
         let mut core = SimCore {
-            task, seed, session, episode: 0, current: Observation::default(), last_stamp: Time::default(), stamps, dt_nanos, frames, frame_prefix,
+            task, seed, session, episode: 0, current: Observation::default(), last_stamp: None, stamps, dt_nanos, frames, frame_prefix,
             stats: SimStats::default(), warned: HashSet::new(),
         };
         core.reset()?;
@@ -179,8 +179,10 @@ impl SimCore {
     /// A stamp later than every earlier one, so that each observation is told apart by its stamp alone (in
     /// simulated time, the first state of an episode is a nanosecond after the last state of the one before).
     fn stamp(&mut self) -> Time {
-        self.last_stamp = self.now().later_than(self.last_stamp);
-        self.last_stamp
+        let now = self.now();
+        let stamp = self.last_stamp.map_or(now, |last| now.later_than(last));
+        self.last_stamp = Some(stamp);
+        stamp
     }
 
     fn observation(&mut self, obs: Vec<f64>, reward: f64, terminated: bool, truncated: bool, step: u32) -> Observation {

@@ -1,0 +1,764 @@
+//! Gymnasium's v4 MuJoCo locomotion tasks, step for step, as one generic task read from a task file
+//! (`task_file.rs`): the five are the shipped files `config/tasks/*.toml`.
+//!
+//! Each shipped file follows `gymnasium/envs/mujoco/<task>_v4.py` (gymnasium 1.4.0) and `mujoco_env.py`: the
+//! same model file, frame skip, observation, reward terms in the same order, health checks and reset noise.
+//! Only the random numbers of the reset noise differ (ChaCha8 instead of NumPy's PCG64): the distributions
+//! are Gymnasium's, the draws are not.
+
+use std::str::FromStr;
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use super::task_file::{HealthRange, ObsPart, Position, RewardTerm, StateVector, TaskDef, VelocityNoise};
+use super::{check_vector, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
+use crate::mujoco::{ffi, Data, Model, ObjKind};
+
+/// Gymnasium's `max_episode_steps` for all five tasks.
+pub const MAX_EPISODE_STEPS: usize = 1000;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum TaskId {
+    Hopper,
+    HalfCheetah,
+    Walker2d,
+    Ant,
+    Humanoid,
+}
+
+impl TaskId {
+    pub const ALL: [TaskId; 5] = [TaskId::Hopper, TaskId::HalfCheetah, TaskId::Walker2d, TaskId::Ant, TaskId::Humanoid];
+
+    pub fn gym_id(self) -> &'static str {
+        match self {
+            TaskId::Hopper => "Hopper-v4",
+            TaskId::HalfCheetah => "HalfCheetah-v4",
+            TaskId::Walker2d => "Walker2d-v4",
+            TaskId::Ant => "Ant-v4",
+            TaskId::Humanoid => "Humanoid-v4",
+        }
+    }
+
+    /// The shipped task file of this task.
+    pub fn def(self) -> TaskDef {
+        TaskDef::shipped(self.gym_id()).expect("every TaskId has a shipped task file")
+    }
+
+    /// MuJoCo steps per environment step.
+    pub fn frame_skip(self) -> usize {
+        self.def().model.frame_skip
+    }
+}
+
+impl FromStr for TaskId {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        TaskId::ALL.into_iter().find(|t| t.gym_id() == s).ok_or_else(|| EnvError::UnknownTask(s.to_string()))
+    }
+}
+
+impl std::fmt::Display for TaskId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.gym_id())
+    }
+}
+
+/// Reset noise as Gymnasium draws it: `qpos0 + U(±s)` and `0 + U(±s)`, or `qpos0 + U(±s)` and `s·N(0, 1)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ResetNoise {
+    Uniform(f64),
+    UniformPosNormalVel(f64),
+}
+
+/// Gymnasium's constructor arguments that change the task's semantics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskOptions {
+    pub terminate_when_unhealthy: bool,
+    /// Adds the clipped external contact forces to the observation and their cost to the reward (a task
+    /// whose file has `[contact_forces]`: Ant-v4).
+    pub use_contact_forces: bool,
+    pub max_episode_steps: usize,
+}
+
+impl Default for TaskOptions {
+    fn default() -> Self {
+        TaskOptions { terminate_when_unhealthy: true, use_contact_forces: false, max_episode_steps: MAX_EPISODE_STEPS }
+    }
+}
+
+/// How a task measures forward progress, resolved on its model.
+#[derive(Debug, Clone, Copy)]
+enum Progress {
+    RootX,
+    BodyXy(usize),
+    MassCenter,
+}
+
+/// One health range, resolved: entries `from..to` of a state vector, each within its bounds.
+#[derive(Debug, Clone, Copy)]
+struct Bounds {
+    of: StateVector,
+    from: usize,
+    to: Option<usize>,
+    above: Option<f64>,
+    below: Option<f64>,
+    min: Option<f64>,
+    max: Option<f64>,
+}
+
+impl Bounds {
+    fn resolve(r: &HealthRange, model: &Model) -> Result<Bounds, EnvError> {
+        let (from, to) = match (r.index, &r.joint, r.skip) {
+            (Some(i), _, _) => (i, Some(i + 1)),
+            (_, Some(j), _) => {
+                let id = model.id(ObjKind::Joint, j)?;
+                let adr = match r.of {
+                    StateVector::Qvel => model.jnt_dofadr()[id],
+                    StateVector::Qpos | StateVector::State => model.jnt_qposadr()[id],
+                } as usize;
+                (adr, Some(adr + 1))
+            }
+            (_, _, Some(k)) => (k, None),
+            _ => unreachable!("a range names one of index, joint, skip (checked when parsed)"),
+        };
+        Ok(Bounds { of: r.of, from, to, above: r.above, below: r.below, min: r.min, max: r.max })
+    }
+
+    fn holds(&self, qpos: &[f64], qvel: &[f64]) -> bool {
+        let ok = |v: f64| {
+            self.above.is_none_or(|a| a < v) && self.below.is_none_or(|b| v < b) && self.min.is_none_or(|m| m <= v) && self.max.is_none_or(|m| v <= m)
+        };
+        let state: Box<dyn Iterator<Item = &f64>> = match self.of {
+            StateVector::Qpos => Box::new(qpos.iter()),
+            StateVector::Qvel => Box::new(qvel.iter()),
+            StateVector::State => Box::new(qpos.iter().chain(qvel)),
+        };
+        let mut entries = state.skip(self.from);
+        match self.to {
+            Some(to) => entries.take(to - self.from).all(|&v| ok(v)),
+            None => entries.all(|&v| ok(v)),
+        }
+    }
+}
+
+/// The reward's terms, resolved: weights, where progress is measured, the contact cost if on.
+#[derive(Debug, Clone)]
+struct Reward {
+    forward: Option<(f64, Progress)>,
+    healthy: Option<f64>,
+    control: Option<f64>,
+    /// `(clip, weight)`.
+    contact: Option<(f64, f64)>,
+}
+
+/// A task on its own simulation, from a task file (the five Gymnasium v4 tasks from their shipped files).
+pub struct GymTask {
+    id: TaskId,
+    def: TaskDef,
+    options: TaskOptions,
+    spec: TaskSpec,
+    data: Data,
+    init_qpos: Vec<f64>,
+    init_qvel: Vec<f64>,
+    observation: Vec<ObsPart>,
+    reward: Reward,
+    health: Vec<Bounds>,
+    /// Whether observation or reward read `cfrc_ext`, which only `mj_rnePostConstraint` fills.
+    needs_contact_forces: bool,
+    x_before: [f64; 2],
+    obs: Vec<f64>,
+    elapsed_steps: usize,
+}
+
+/// Each actuator's name, or, for an unnamed one (Gymnasium's models name none), the joint it drives: the
+/// names a ros2_control controller lists its joints by.
+fn actuator_names(model: &crate::mujoco::Model) -> Vec<String> {
+    let joints = model.actuator_joint();
+    model.names(ObjKind::Actuator).into_iter().zip(joints).map(|(name, j)| if name.is_empty() { model.name(ObjKind::Joint, j) } else { name }).collect()
+}
+
+impl GymTask {
+    /// Builds a shipped task on the verified model file from the model folder.
+    pub fn new(id: TaskId, options: TaskOptions) -> Result<GymTask, EnvError> {
+        let def = id.def();
+        let path = def.model_path(None)?;
+        GymTask::with_model(id, options, Model::load_xml(&path)?)
+    }
+
+    /// Builds a shipped task on an already loaded model (several tasks may share one).
+    pub fn with_model(id: TaskId, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
+        GymTask::from_def(id, id.def(), options, model)
+    }
+
+    fn from_def(id: TaskId, mut def: TaskDef, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
+        def.check(&model).map_err(|e| EnvError::Unsupported(format!("task {}: {e}", def.name)))?;
+        if !options.terminate_when_unhealthy {
+            def.health.terminate_when_unhealthy = false;
+        }
+        let contact = match (&mut def.contact_forces, options.use_contact_forces) {
+            (Some(c), true) => {
+                c.enabled = true;
+                Some((c.clip, c.cost_weight))
+            }
+            (Some(c), false) => c.enabled.then_some((c.clip, c.cost_weight)),
+            (None, true) => return Err(EnvError::Unsupported(format!("use_contact_forces needs a task with [contact_forces] (Ant-v4), not {}", def.name))),
+            (None, false) => None,
+        };
+        let mut observation = def.observation.clone();
+        if contact.is_some() {
+            observation.push(ObsPart::CfrcExt);
+        }
+        let mut reward = Reward { forward: None, healthy: None, control: None, contact };
+        for term in &def.reward {
+            match term {
+                RewardTerm::ForwardVelocity { weight, position, body } => {
+                    let progress = match position {
+                        Position::RootJoint => Progress::RootX,
+                        Position::MassCenter => Progress::MassCenter,
+                        Position::Body => Progress::BodyXy(model.id(ObjKind::Body, body.as_deref().unwrap_or_default())?),
+                    };
+                    if reward.forward.replace((*weight, progress)).is_some() {
+                        return Err(EnvError::Unsupported(format!("task {}: more than one forward_velocity term", def.name)));
+                    }
+                }
+                RewardTerm::Healthy { weight } => reward.healthy = Some(reward.healthy.unwrap_or(0.0) + weight),
+                RewardTerm::ControlCost { weight } => reward.control = Some(reward.control.unwrap_or(0.0) + weight),
+            }
+        }
+        let health = def.health.ranges.iter().map(|r| Bounds::resolve(r, &model)).collect::<Result<Vec<_>, _>>()?;
+        let needs_contact_forces = observation.contains(&ObsPart::CfrcExt);
+        let data = Data::new(&model)?;
+        let dt = model.timestep() * def.model.frame_skip as f64;
+        let (action_low, action_high) = model.actuator_ctrlrange().into_iter().unzip();
+        let joint_names = (0..model.njnt())
+            .filter(|&j| model.joint_is_scalar(j))
+            .map(|j| model.name(ObjKind::Joint, j))
+            .collect();
+        let mut task = GymTask {
+            id,
+            spec: TaskSpec {
+                name: def.name.clone(),
+                obs_dim: 0,
+                action_dim: model.nu(),
+                action_low,
+                action_high,
+                control_rate_hz: 1.0 / dt,
+                dt,
+                max_episode_steps: options.max_episode_steps,
+                joint_names,
+                actuator_names: actuator_names(&model),
+            },
+            def,
+            options,
+            init_qpos: data.qpos().to_vec(),
+            init_qvel: data.qvel().to_vec(),
+            data,
+            observation,
+            reward,
+            health,
+            needs_contact_forces,
+            x_before: [0.0; 2],
+            obs: Vec::new(),
+            elapsed_steps: 0,
+        };
+        let (qpos, qvel) = (task.init_qpos.clone(), task.init_qvel.clone());
+        task.set_state(&qpos, &qvel)?;
+        task.spec.obs_dim = task.obs.len();
+        Ok(task)
+    }
+
+    pub fn id(&self) -> TaskId {
+        self.id
+    }
+
+    /// The task file the task was built from, with the options applied.
+    pub fn def(&self) -> &TaskDef {
+        &self.def
+    }
+
+    pub fn options(&self) -> &TaskOptions {
+        &self.options
+    }
+
+    /// The observation's parts, in order (the contact forces last where they are on).
+    pub fn observation_parts(&self) -> &[ObsPart] {
+        &self.observation
+    }
+
+    /// The simulation, read-only (body poses for telemetry, joint states for ROS).
+    pub fn data(&self) -> &Data {
+        &self.data
+    }
+
+    /// Runs MuJoCo alone for `frames` steps with the current controls (for benchmarks).
+    pub fn step_physics(&mut self, frames: usize) -> Result<(), EnvError> {
+        Ok(self.data.step(frames)?)
+    }
+
+    pub fn reset_noise(&self) -> ResetNoise {
+        match self.def.reset.velocity {
+            VelocityNoise::Uniform => ResetNoise::Uniform(self.def.reset.noise),
+            VelocityNoise::Normal => ResetNoise::UniformPosNormalVel(self.def.reset.noise),
+        }
+    }
+
+    fn position(&self) -> [f64; 2] {
+        let d = &self.data;
+        match self.reward.forward.map_or(Progress::RootX, |(_, p)| p) {
+            Progress::RootX => [d.qpos().first().copied().unwrap_or(0.0), 0.0],
+            Progress::BodyXy(b) => [d.xpos()[3 * b], d.xpos()[3 * b + 1]],
+            Progress::MassCenter => {
+                let mass = d.model().body_mass();
+                let mut num = [0.0; 2];
+                for (m, x) in mass.iter().zip(d.xipos().chunks_exact(3)) {
+                    num[0] += m * x[0];
+                    num[1] += m * x[1];
+                }
+                let denom: f64 = mass.iter().sum();
+                [num[0] / denom, num[1] / denom]
+            }
+        }
+    }
+
+    fn is_healthy(&self) -> bool {
+        let (qpos, qvel) = (self.data.qpos(), self.data.qvel());
+        (!self.def.health.finite || qpos.iter().chain(qvel).all(|v| v.is_finite())) && self.health.iter().all(|b| b.holds(qpos, qvel))
+    }
+
+    /// Gymnasium v4 pays the healthy reward when healthy *or* when unhealthy states terminate (so the
+    /// terminating step is paid too).
+    fn healthy_reward(&self, weight: f64) -> f64 {
+        if self.def.health.terminate_when_unhealthy || self.is_healthy() { weight } else { 0.0 }
+    }
+
+    fn terminated(&self) -> bool {
+        self.def.health.terminate_when_unhealthy && !self.is_healthy()
+    }
+
+    fn observe(&mut self) {
+        let d = &self.data;
+        let obs = &mut self.obs;
+        obs.clear();
+        for part in &self.observation {
+            match part {
+                ObsPart::Qpos { .. } | ObsPart::Qvel { .. } => kinematic_part(part, d.qpos(), d.qvel(), obs),
+                ObsPart::Cinert => obs.extend_from_slice(d.cinert()),
+                ObsPart::Cvel => obs.extend_from_slice(d.cvel()),
+                ObsPart::QfrcActuator => obs.extend_from_slice(d.qfrc_actuator()),
+                ObsPart::CfrcExt => match self.reward.contact {
+                    Some((clip, _)) => obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-clip, clip))),
+                    None => obs.extend_from_slice(d.cfrc_ext()),
+                },
+            }
+        }
+    }
+
+    /// The floating base's state as odometry reports it (none for planar robots, whose root is joints):
+    /// `qvel`'s linear part is in the world frame, odometry's twist in the body frame.
+    pub fn base_state(&self) -> Option<super::frames::BaseState> {
+        let m = self.data.model();
+        if m.njnt() == 0 || m.joint_is_scalar(0) {
+            return None;
+        }
+        let (q, v) = (self.data.qpos(), self.data.qvel());
+        let orientation = [q[3], q[4], q[5], q[6]];
+        Some(super::frames::BaseState {
+            position: [q[0], q[1], q[2]],
+            orientation,
+            linear_velocity: super::frames::rotate(super::frames::conjugate(orientation), [v[0], v[1], v[2]]),
+            angular_velocity: [v[3], v[4], v[5]],
+        })
+    }
+
+    /// The body the floating base's joint moves (odometry's `child_frame_id`), if there is one.
+    pub fn base_body(&self) -> Option<String> {
+        let m = self.data.model();
+        (m.njnt() > 0 && !m.joint_is_scalar(0)).then(|| m.name(ObjKind::Body, m.jnt_bodyid()[0] as usize))
+    }
+
+    fn draw_reset_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let s = self.def.reset.noise;
+        let normal_vel = self.def.reset.velocity == VelocityNoise::Normal;
+        // NumPy's uniform(low, high) is low + (high - low) * U[0, 1).
+        let uniform = |rng: &mut ChaCha8Rng| -s + (s - -s) * rng.random::<f64>();
+        let qpos = self.init_qpos.iter().map(|q| q + uniform(&mut rng)).collect();
+        let qvel = self
+            .init_qvel
+            .iter()
+            .map(|v| if normal_vel { v + s * rng.sample::<f64, _>(StandardNormal) } else { v + uniform(&mut rng) })
+            .collect();
+        (qpos, qvel)
+    }
+}
+
+impl Task for GymTask {
+    fn spec(&self) -> &TaskSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64) -> Result<Vec<f64>, EnvError> {
+        let (qpos, qvel) = self.draw_reset_state(seed);
+        self.set_state(&qpos, &qvel)
+    }
+
+    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        check_vector("action", action, self.spec.action_dim)?;
+        // Gymnasium does not clip: MuJoCo clamps ctrl to ctrlrange inside mj_step, and the cost is paid on
+        // the action as given.
+        self.data.ctrl_mut().copy_from_slice(action);
+        self.data.step(self.def.model.frame_skip)?;
+        if self.needs_contact_forces {
+            self.data.rne_post_constraint()?;
+        }
+        let x_after = self.position();
+        let velocity = (x_after[0] - self.x_before[0]) / self.spec.dt;
+        self.x_before = x_after;
+
+        // Gymnasium's order: (forward + healthy) - (control + contact), each term weight × its measure.
+        let r = self.reward.clone();
+        let forward = r.forward.map(|(w, _)| w * velocity);
+        let healthy = r.healthy.map(|w| self.healthy_reward(w));
+        let control = r.control.map(|w| w * action.iter().map(|a| a * a).sum::<f64>());
+        let contact = r.contact.map(|(clip, w)| w * self.data.cfrc_ext().iter().map(|f| f.clamp(-clip, clip).powi(2)).sum::<f64>());
+        let rewards = sum(forward, healthy);
+        let costs = sum(control, contact);
+        let reward = match costs {
+            Some(c) => rewards.unwrap_or(0.0) - c,
+            None => rewards.unwrap_or(0.0),
+        };
+        self.observe();
+        self.elapsed_steps += 1;
+        Ok(Step {
+            obs: self.obs.clone(),
+            reward,
+            terminated: self.terminated(),
+            truncated: self.elapsed_steps >= self.options.max_episode_steps,
+        })
+    }
+
+    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>, EnvError> {
+        check_vector("qpos", qpos, self.init_qpos.len())?;
+        check_vector("qvel", qvel, self.init_qvel.len())?;
+        // Exactly one mj_forward after mj_resetData: it writes the solver warm-start the next step starts from.
+        self.data.reset()?;
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.forward()?;
+        self.x_before = self.position();
+        self.elapsed_steps = 0;
+        self.observe();
+        Ok(self.obs.clone())
+    }
+
+    fn save_state(&self) -> TaskState {
+        let d = &self.data;
+        TaskState {
+            qpos: d.qpos().to_vec(),
+            qvel: d.qvel().to_vec(),
+            act: d.act().to_vec(),
+            time: d.time(),
+            qacc_warmstart: d.qacc_warmstart().to_vec(),
+            obs: self.obs.clone(),
+            x_before: self.x_before,
+            elapsed_steps: self.elapsed_steps,
+        }
+    }
+
+    fn restore_state(&mut self, s: &TaskState) -> Result<(), EnvError> {
+        check_vector("qpos", &s.qpos, self.init_qpos.len())?;
+        check_vector("qvel", &s.qvel, self.init_qvel.len())?;
+        check_vector("act", &s.act, self.data.act().len())?;
+        check_vector("qacc_warmstart", &s.qacc_warmstart, self.init_qvel.len())?;
+        check_vector("obs", &s.obs, self.spec.obs_dim)?;
+        self.data.reset()?;
+        self.data.qpos_mut().copy_from_slice(&s.qpos);
+        self.data.qvel_mut().copy_from_slice(&s.qvel);
+        self.data.act_mut().copy_from_slice(&s.act);
+        self.data.set_time(s.time);
+        self.data.forward()?;
+        self.data.qacc_warmstart_mut().copy_from_slice(&s.qacc_warmstart);
+        self.obs.clone_from(&s.obs);
+        self.x_before = s.x_before;
+        self.elapsed_steps = s.elapsed_steps;
+        Ok(())
+    }
+
+    fn qpos(&self) -> &[f64] {
+        self.data.qpos()
+    }
+
+    fn qvel(&self) -> &[f64] {
+        self.data.qvel()
+    }
+
+    /// Position, velocity and actuator force of each joint of `spec().joint_names` (hinge and slide joints;
+    /// free joints have no scalar reading), as a `sensor_msgs/JointState` carries them.
+    fn joint_readings(&self) -> JointReadings {
+        let m = self.data.model();
+        let (qpos, qvel, force) = (self.data.qpos(), self.data.qvel(), self.data.qfrc_actuator());
+        let mut r = JointReadings::default();
+        for j in (0..m.njnt()).filter(|&j| m.joint_is_scalar(j)) {
+            let (q, v) = (m.jnt_qposadr()[j] as usize, m.jnt_dofadr()[j] as usize);
+            r.position.push(qpos[q]);
+            r.velocity.push(qvel[v]);
+            r.effort.push(force[v]);
+        }
+        r
+    }
+
+    fn geoms(&self) -> Vec<Geom> {
+        let m = self.data.model();
+        let rgba = m.geom_rgba();
+        (0..m.ngeom())
+            .filter_map(|g| {
+                let shape = geom_shape(m, g)?;
+                let body = m.name(ObjKind::Body, m.geom_bodyid()[g] as usize);
+                let rgba = [rgba[4 * g], rgba[4 * g + 1], rgba[4 * g + 2], rgba[4 * g + 3]];
+                Some(Geom { name: m.name(ObjKind::Geom, g), body, shape, rgba })
+            })
+            .collect()
+    }
+
+    fn geom_poses(&self) -> Vec<GeomPose> {
+        let m = self.data.model();
+        let (pos, mat) = (self.data.geom_xpos(), self.data.geom_xmat());
+        (0..m.ngeom())
+            .filter(|&g| geom_shape(m, g).is_some())
+            .map(|g| GeomPose { pos: pos[3 * g..3 * g + 3].try_into().unwrap(), mat: mat[9 * g..9 * g + 9].try_into().unwrap() })
+            .collect()
+    }
+}
+
+/// `a + b`, or whichever is there: a missing term adds nothing (not even a 0.0 that would turn −0 into +0).
+fn sum(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a + b),
+        (a, b) => a.or(b),
+    }
+}
+
+/// One observation part that reads only `qpos` and `qvel`, in Gymnasium v4's order and clipping.
+fn kinematic_part(part: &ObsPart, qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
+    match part {
+        ObsPart::Qpos { skip } => obs.extend_from_slice(&qpos[*skip..]),
+        ObsPart::Qvel { clip: Some(c) } => obs.extend(qvel.iter().map(|v| v.clamp(-c, *c))),
+        ObsPart::Qvel { clip: None } => obs.extend_from_slice(qvel),
+        _ => {}
+    }
+}
+
+/// The observation of `qpos` and `qvel` for parts that read nothing else (checked by the caller: see
+/// [`unobservable`]). The state topics' observer builds observations through these same lines.
+pub(crate) fn kinematic_observation(parts: &[ObsPart], qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
+    for part in parts {
+        kinematic_part(part, qpos, qvel, obs);
+    }
+}
+
+/// What of an observation no joint state or odometry carries, if anything.
+pub(crate) fn unobservable(parts: &[ObsPart]) -> Option<String> {
+    let what: Vec<&str> = parts
+        .iter()
+        .filter_map(|p| match p {
+            ObsPart::Qpos { .. } | ObsPart::Qvel { .. } => None,
+            ObsPart::Cinert => Some("the bodies' inertias"),
+            ObsPart::Cvel => Some("the bodies' velocities"),
+            ObsPart::QfrcActuator => Some("actuator forces"),
+            ObsPart::CfrcExt => Some("external contact forces"),
+        })
+        .collect();
+    (!what.is_empty()).then(|| what.join(", "))
+}
+
+/// The shape of geom `g` (none for meshes and height fields, which are not drawn).
+fn geom_shape(m: &Model, g: usize) -> Option<GeomShape> {
+    let s = &m.geom_size()[3 * g..3 * g + 3];
+    Some(match m.geom_type()[g] as u32 {
+        ffi::mjGEOM_PLANE => GeomShape::Plane { half: [s[0], s[1]] },
+        ffi::mjGEOM_SPHERE => GeomShape::Sphere { radius: s[0] },
+        ffi::mjGEOM_CAPSULE => GeomShape::Capsule { radius: s[0], half_length: s[1] },
+        ffi::mjGEOM_ELLIPSOID => GeomShape::Ellipsoid { radii: [s[0], s[1], s[2]] },
+        ffi::mjGEOM_CYLINDER => GeomShape::Cylinder { radius: s[0], half_length: s[1] },
+        ffi::mjGEOM_BOX => GeomShape::Box { half: [s[0], s[1], s[2]] },
+        _ => return None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn task(id: TaskId) -> GymTask {
+        GymTask::new(id, TaskOptions::default()).expect("model files installed by launch_scripts/setup.sh")
+    }
+
+    #[test]
+    fn joint_readings_follow_the_joint_names() {
+        let mut t = task(TaskId::Hopper);
+        t.reset(3).unwrap();
+        t.step(&[0.5, -0.5, 1.0]).unwrap();
+        let r = t.joint_readings();
+        assert_eq!(r.position.len(), t.spec().joint_names.len());
+        // Hopper's joints are all scalar, so positions and velocities are qpos and qvel themselves.
+        assert_eq!(r.position, t.qpos());
+        assert_eq!(r.velocity, t.qvel());
+        // Only the three actuated joints carry actuator force.
+        assert!(r.effort[..3].iter().all(|&e| e == 0.0) && r.effort[3..].iter().all(|&e| e != 0.0), "{:?}", r.effort);
+        // Ant's free root joint has no scalar reading: 8 hinge joints remain.
+        let ant = task(TaskId::Ant);
+        assert_eq!(ant.joint_readings().position.len(), 8);
+        assert_eq!(ant.spec().joint_names.len(), 8);
+    }
+
+    #[test]
+    fn sizes_match_gymnasium_v4() {
+        let expected = [(TaskId::Hopper, 11, 3), (TaskId::HalfCheetah, 17, 6), (TaskId::Walker2d, 17, 6),
+                        (TaskId::Ant, 27, 8), (TaskId::Humanoid, 376, 17)];
+        for (id, obs, act) in expected {
+            let t = task(id);
+            assert_eq!((t.spec().obs_dim, t.spec().action_dim), (obs, act), "{id}");
+            let bound = if id == TaskId::Humanoid { 0.4 } else { 1.0 };
+            assert!(t.spec().action_low.iter().all(|&l| l == -bound), "{id}");
+            assert!(t.spec().action_high.iter().all(|&h| h == bound), "{id}");
+            assert_eq!(t.spec().max_episode_steps, 1000);
+        }
+        let ant = GymTask::new(TaskId::Ant, TaskOptions { use_contact_forces: true, ..TaskOptions::default() }).unwrap();
+        assert_eq!(ant.spec().obs_dim, 27 + 84);
+        assert!(GymTask::new(TaskId::Hopper, TaskOptions { use_contact_forces: true, ..TaskOptions::default() }).is_err());
+        assert_eq!(task(TaskId::Hopper).spec().joint_names, ["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"]);
+        assert_eq!(task(TaskId::Hopper).spec().actuator_names, ["thigh_joint", "leg_joint", "foot_joint"]);
+        assert_eq!(task(TaskId::Humanoid).spec().actuator_names.len(), 17);
+        assert!((task(TaskId::Hopper).spec().control_rate_hz - 125.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn same_seed_same_state_other_seed_other_state() {
+        for id in TaskId::ALL {
+            let mut t = task(id);
+            let a = t.reset(42).unwrap();
+            let qa = (t.qpos().to_vec(), t.qvel().to_vec());
+            let b = t.reset(42).unwrap();
+            assert_eq!(a, b, "{id}");
+            assert_eq!(qa, (t.qpos().to_vec(), t.qvel().to_vec()), "{id}");
+            let c = t.reset(43).unwrap();
+            assert_ne!(a, c, "{id}");
+        }
+    }
+
+    /// Mean and variance of the reset offsets from the model's default state, over many seeds.
+    fn reset_offsets(t: &mut GymTask, seeds: u64) -> (Vec<f64>, Vec<f64>) {
+        let (q0, v0) = (t.init_qpos.clone(), t.init_qvel.clone());
+        // mj_forward normalises a free joint's quaternion (qpos[3..7]) in place, in Gymnasium as here.
+        let quaternion = if matches!(t.id, TaskId::Ant | TaskId::Humanoid) { 3..7 } else { 0..0 };
+        let (mut dq, mut dv) = (Vec::new(), Vec::new());
+        for seed in 0..seeds {
+            t.reset(seed).unwrap();
+            let free = t.qpos().iter().zip(&q0).enumerate().filter(|(i, _)| !quaternion.contains(i));
+            dq.extend(free.map(|(_, (q, q0))| q - q0));
+            dv.extend(t.qvel().iter().zip(&v0).map(|(v, v0)| v - v0));
+        }
+        (dq, dv)
+    }
+
+    fn moments(x: &[f64]) -> (f64, f64) {
+        let mean = x.iter().sum::<f64>() / x.len() as f64;
+        (mean, x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / x.len() as f64)
+    }
+
+    #[test]
+    fn reset_noise_has_gymnasium_distribution() {
+        for id in TaskId::ALL {
+            let mut t = task(id);
+            let (dq, dv) = reset_offsets(&mut t, 400);
+            let (uniform_scale, normal_vel) = match id.reset_noise() {
+                ResetNoise::Uniform(s) => (s, false),
+                ResetNoise::UniformPosNormalVel(s) => (s, true),
+            };
+            let check_uniform = |x: &[f64], what: &str| {
+                let worst = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                assert!(worst <= uniform_scale + 1e-12, "{id} {what} outside ±{uniform_scale}: {worst}");
+                let (m, var) = moments(x);
+                let expected = uniform_scale * uniform_scale / 3.0;
+                assert!(m.abs() < 0.05 * uniform_scale, "{id} {what} mean {m}");
+                assert!((var / expected - 1.0).abs() < 0.05, "{id} {what} var {var} vs {expected}");
+            };
+            check_uniform(&dq, "qpos");
+            if normal_vel {
+                let (m, var) = moments(&dv);
+                assert!(m.abs() < 0.01, "{id} qvel mean {m}");
+                assert!((var / (uniform_scale * uniform_scale) - 1.0).abs() < 0.05, "{id} qvel var {var}");
+                assert!(dv.iter().any(|v| v.abs() > uniform_scale), "{id}: normal noise has tails");
+            } else {
+                check_uniform(&dv, "qvel");
+            }
+        }
+    }
+
+    #[test]
+    fn restored_state_resimulates_exactly() {
+        for id in TaskId::ALL {
+            let mut t = GymTask::new(id, TaskOptions { terminate_when_unhealthy: false, ..TaskOptions::default() }).unwrap();
+            t.reset(7).unwrap();
+            let mut policy = crate::envs::RandomPolicy::new(&t, 1);
+            for _ in 0..40 {
+                t.step(&policy.act()).unwrap();
+            }
+            let saved = t.save_state();
+            let actions: Vec<Vec<f64>> = (0..60).map(|_| policy.act()).collect();
+            let first: Vec<Step> = actions.iter().map(|a| t.step(a).unwrap()).collect();
+            let end = t.save_state();
+            // Disturb the simulation completely before restoring.
+            t.reset(99).unwrap();
+            t.step(&policy.act()).unwrap();
+            t.restore_state(&saved).unwrap();
+            assert_eq!(t.save_state(), saved, "{id}");
+            let second: Vec<Step> = actions.iter().map(|a| t.step(a).unwrap()).collect();
+            assert_eq!(first, second, "{id}: bit-identical steps after restore");
+            assert_eq!(t.save_state(), end, "{id}");
+        }
+    }
+
+    #[test]
+    fn bad_actions_are_refused_without_stepping() {
+        let mut t = task(TaskId::Hopper);
+        t.reset(0).unwrap();
+        let before = t.save_state();
+        let err = t.step(&[0.0, 0.0]).unwrap_err();
+        assert!(matches!(err, EnvError::WrongSize { expected: 3, got: 2, .. }), "{err}");
+        let err = t.step(&[0.0, f64::NAN, 0.0]).unwrap_err();
+        assert!(matches!(err, EnvError::NonFinite { index: 1, .. }), "{err}");
+        assert!(t.step(&[f64::INFINITY, 0.0, 0.0]).is_err());
+        assert_eq!(t.save_state(), before);
+    }
+
+    #[test]
+    fn time_limit_truncates_without_terminating() {
+        let mut t = GymTask::new(TaskId::HalfCheetah, TaskOptions { max_episode_steps: 5, ..TaskOptions::default() }).unwrap();
+        t.reset(0).unwrap();
+        let steps: Vec<Step> = (0..5).map(|_| t.step(&[0.0; 6]).unwrap()).collect();
+        assert!(steps[..4].iter().all(|s| !s.truncated && !s.terminated));
+        assert!(steps[4].truncated && !steps[4].terminated);
+    }
+
+    #[test]
+    fn unhealthy_hopper_terminates_and_is_still_paid() {
+        let mut t = task(TaskId::Hopper);
+        let mut qpos = t.init_qpos.clone();
+        qpos[1] = 0.5; // rootz below the healthy 0.7
+        t.set_state(&qpos, &t.init_qvel.clone()).unwrap();
+        let s = t.step(&[0.0; 3]).unwrap();
+        assert!(s.terminated);
+        // Gymnasium v4: the healthy reward is paid whenever terminate_when_unhealthy is on.
+        let velocity_part = s.reward - 1.0;
+        assert!(velocity_part.abs() < 5.0, "{}", s.reward);
+        let mut lenient = GymTask::new(TaskId::Hopper, TaskOptions { terminate_when_unhealthy: false, ..TaskOptions::default() }).unwrap();
+        lenient.set_state(&qpos, &lenient.init_qvel.clone()).unwrap();
+        let l = lenient.step(&[0.0; 3]).unwrap();
+        assert!(!l.terminated);
+        assert!((s.reward - l.reward - 1.0).abs() < 1e-12, "unhealthy and lenient: no healthy reward");
+    }
+}

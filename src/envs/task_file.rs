@@ -1,0 +1,347 @@
+//! A task as data: the model, the observation's parts in order, the reward's weighted terms, when an
+//! episode ends and how it starts, read from a TOML task file (schema: docs/tasks.md). The five Gymnasium v4
+//! tasks are shipped task files (`config/tasks/`) on this one generic task (`gym.rs`), and a robot's own
+//! MJCF with a file of its own is a task like them.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::mujoco::{Model, ObjKind};
+
+/// Why a task file cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum TaskFileError {
+    #[error("cannot read task file {path}: {source}")]
+    Unreadable { path: PathBuf, source: std::io::Error },
+    #[error("task file {path}: {message}")]
+    Invalid { path: String, message: String },
+}
+
+/// A task file's content, as written (checked against its model by [`TaskDef::check`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskDef {
+    /// The task's name in runs, checkpoints and logs (`Hopper-v4`).
+    pub name: String,
+    /// Environment steps after which an episode is cut off (truncated, not terminated).
+    #[serde(default = "default_max_episode_steps")]
+    pub max_episode_steps: usize,
+    pub model: ModelDef,
+    /// The observation: these parts, concatenated in this order.
+    pub observation: Vec<ObsPart>,
+    /// The reward: the sum of the reward terms minus the sum of the costs, each group in file order.
+    pub reward: Vec<RewardTerm>,
+    #[serde(default)]
+    pub health: Health,
+    pub reset: ResetDef,
+    /// External contact forces in the observation and their cost in the reward (Gymnasium's
+    /// `use_contact_forces`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub contact_forces: Option<ContactForces>,
+}
+
+fn default_max_episode_steps() -> usize {
+    1000
+}
+
+/// The MuJoCo model and how many of its steps make one environment step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelDef {
+    /// An MJCF file relative to the task file, or `gymnasium:NAME` for a pinned Gymnasium model file.
+    pub file: String,
+    pub frame_skip: usize,
+}
+
+/// One part of the observation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "part", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ObsPart {
+    /// `qpos`, without its first `skip` entries (a free or planar root's x (and y): Gymnasium's
+    /// `exclude_current_positions_from_observation`).
+    Qpos {
+        #[serde(default)]
+        skip: usize,
+    },
+    /// `qvel`, each entry clipped to ±`clip` if given.
+    Qvel {
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        clip: Option<f64>,
+    },
+    /// Each body's com-based inertia (`cinert`, 10 per body).
+    Cinert,
+    /// Each body's com-based velocity (`cvel`, 6 per body).
+    Cvel,
+    /// The actuators' force on each degree of freedom (`qfrc_actuator`).
+    QfrcActuator,
+    /// Each body's external contact force (`cfrc_ext`, 6 per body).
+    CfrcExt,
+}
+
+/// Where a body's forward progress is measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Position {
+    /// `qpos[0]`, the root's slide joint along x (planar robots).
+    RootJoint,
+    /// The frame of the body named in `body`.
+    Body,
+    /// The mass-weighted centre of all bodies.
+    MassCenter,
+}
+
+/// One weighted term of the reward.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "term", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RewardTerm {
+    /// `weight` × the velocity along x of `position`, from its change over the step (m/s).
+    ForwardVelocity {
+        weight: f64,
+        position: Position,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        body: Option<String>,
+    },
+    /// `weight` for each step the state is healthy, or while unhealthy states end the episode (so the
+    /// ending step is paid too, as in Gymnasium v4).
+    Healthy { weight: f64 },
+    /// A cost: `weight` × the sum of the squared actions, as given (before MuJoCo clamps them).
+    ControlCost { weight: f64 },
+}
+
+/// What makes a state healthy: every listed range holds (and, with `finite`, every position and velocity is a
+/// number).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Health {
+    #[serde(default = "yes")]
+    pub terminate_when_unhealthy: bool,
+    #[serde(default)]
+    pub finite: bool,
+    #[serde(default, rename = "range")]
+    pub ranges: Vec<HealthRange>,
+}
+
+impl Default for Health {
+    fn default() -> Self {
+        Health { terminate_when_unhealthy: true, finite: false, ranges: Vec::new() }
+    }
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// The state vector a health range reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StateVector {
+    Qpos,
+    Qvel,
+    /// `qpos` then `qvel` (Gymnasium's `state_vector()`).
+    State,
+}
+
+/// Bounds on one entry of a state vector (`index`, or the position of the joint named `joint`), or on every
+/// entry from `skip` on. `above`/`below` are strict, `min`/`max` inclusive.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HealthRange {
+    pub of: StateVector,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub index: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joint: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skip: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub above: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub below: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max: Option<f64>,
+}
+
+/// How an episode starts: the model's initial state plus noise of scale `noise`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResetDef {
+    pub noise: f64,
+    /// The velocities' noise: `uniform` in ±noise (as the positions'), or `normal`, noise × N(0, 1).
+    #[serde(default = "uniform")]
+    pub velocity: VelocityNoise,
+}
+
+fn uniform() -> VelocityNoise {
+    VelocityNoise::Uniform
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VelocityNoise {
+    Uniform,
+    Normal,
+}
+
+/// External contact forces, clipped to ±`clip`, appended to the observation, and `cost_weight` × their
+/// squared sum as a cost.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ContactForces {
+    #[serde(default)]
+    pub enabled: bool,
+    pub clip: f64,
+    pub cost_weight: f64,
+}
+
+/// The shipped task files, by name.
+pub const SHIPPED: [(&str, &str); 5] = [
+    ("Hopper-v4", include_str!("../../config/tasks/hopper-v4.toml")),
+    ("HalfCheetah-v4", include_str!("../../config/tasks/half_cheetah-v4.toml")),
+    ("Walker2d-v4", include_str!("../../config/tasks/walker2d-v4.toml")),
+    ("Ant-v4", include_str!("../../config/tasks/ant-v4.toml")),
+    ("Humanoid-v4", include_str!("../../config/tasks/humanoid-v4.toml")),
+];
+
+impl TaskDef {
+    /// Parses a task file's text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<TaskDef, TaskFileError> {
+        let def: TaskDef = toml::from_str(text).map_err(|e| TaskFileError::Invalid { path: origin.to_string(), message: e.to_string() })?;
+        def.check_values().map_err(|message| TaskFileError::Invalid { path: origin.to_string(), message })?;
+        Ok(def)
+    }
+
+    /// Reads and parses a task file.
+    pub fn load(path: &Path) -> Result<TaskDef, TaskFileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| TaskFileError::Unreadable { path: path.to_path_buf(), source })?;
+        TaskDef::parse(&text, &path.display().to_string())
+    }
+
+    /// A shipped task by its name.
+    pub fn shipped(name: &str) -> Option<TaskDef> {
+        let (_, text) = SHIPPED.iter().find(|(n, _)| *n == name)?;
+        Some(TaskDef::parse(text, &format!("config/tasks (shipped {name})")).expect("the shipped task files parse"))
+    }
+
+    /// What can be checked without the model.
+    fn check_values(&self) -> Result<(), String> {
+        let positive = |what: &str, v: f64| if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("{what} must be a positive number, not {v}")) };
+        let finite = |what: &str, v: f64| if v.is_finite() { Ok(()) } else { Err(format!("{what} must be a finite number, not {v}")) };
+        if self.name.trim().is_empty() {
+            return Err("name must not be empty".into());
+        }
+        if self.model.frame_skip == 0 {
+            return Err("model.frame_skip must be at least 1".into());
+        }
+        if self.max_episode_steps == 0 {
+            return Err("max_episode_steps must be at least 1".into());
+        }
+        if self.observation.is_empty() {
+            return Err("observation lists no parts".into());
+        }
+        for p in &self.observation {
+            if let ObsPart::Qvel { clip: Some(c) } = p {
+                positive("observation qvel clip", *c)?;
+            }
+        }
+        for t in &self.reward {
+            match t {
+                RewardTerm::ForwardVelocity { weight, position, body } => {
+                    finite("reward forward_velocity weight", *weight)?;
+                    match (position, body) {
+                        (Position::Body, None) => return Err("reward forward_velocity with position = \"body\" needs body = \"NAME\"".into()),
+                        (Position::RootJoint | Position::MassCenter, Some(b)) => return Err(format!("reward forward_velocity: body = {b:?} is only for position = \"body\"")),
+                        _ => {}
+                    }
+                }
+                RewardTerm::Healthy { weight } => finite("reward healthy weight", *weight)?,
+                RewardTerm::ControlCost { weight } => finite("reward control_cost weight", *weight)?,
+            }
+        }
+        for (i, r) in self.health.ranges.iter().enumerate() {
+            let which = [r.index.is_some(), r.joint.is_some(), r.skip.is_some()].iter().filter(|b| **b).count();
+            if which != 1 {
+                return Err(format!("health.range[{i}] needs exactly one of index, joint and skip"));
+            }
+            if r.above.is_some() && r.min.is_some() || r.below.is_some() && r.max.is_some() {
+                return Err(format!("health.range[{i}]: give above or min (strict or inclusive), and below or max, not both"));
+            }
+            if [r.above, r.below, r.min, r.max].iter().all(Option::is_none) {
+                return Err(format!("health.range[{i}] bounds nothing: give above/min and/or below/max"));
+            }
+            for (k, v) in [("above", r.above), ("below", r.below), ("min", r.min), ("max", r.max)] {
+                if v.is_some_and(f64::is_nan) {
+                    return Err(format!("health.range[{i}].{k} is NaN"));
+                }
+            }
+        }
+        if !(self.reset.noise.is_finite() && self.reset.noise >= 0.0) {
+            return Err(format!("reset.noise must be a number ≥ 0, not {}", self.reset.noise));
+        }
+        if let Some(c) = &self.contact_forces {
+            positive("contact_forces.clip", c.clip)?;
+            finite("contact_forces.cost_weight", c.cost_weight)?;
+        }
+        Ok(())
+    }
+
+    /// The model file's path: `gymnasium:NAME` from the verified model folder, anything else relative to
+    /// `base` (the task file's folder).
+    pub fn model_path(&self, base: Option<&Path>) -> Result<PathBuf, super::EnvError> {
+        match self.model.file.strip_prefix("gymnasium:") {
+            Some(name) => Ok(super::models::verified_path(name)?),
+            None => {
+                let p = Path::new(&self.model.file);
+                Ok(match base {
+                    Some(b) if p.is_relative() => b.join(p),
+                    _ => p.to_path_buf(),
+                })
+            }
+        }
+    }
+
+    /// What needs the model: the names the file gives exist, the sizes fit.
+    pub fn check(&self, model: &Model) -> Result<(), String> {
+        if model.nu() == 0 {
+            return Err(format!("model {} has no actuators: there is nothing to control", self.model.file));
+        }
+        for t in &self.reward {
+            if let RewardTerm::ForwardVelocity { body: Some(b), .. } = t {
+                model.id(ObjKind::Body, b).map_err(|_| format!("reward forward_velocity: the model has no body {b:?} (its bodies: {})", model.names(ObjKind::Body).join(", ")))?;
+            }
+            if let RewardTerm::ForwardVelocity { position: Position::RootJoint, .. } = t {
+                if model.njnt() == 0 || !model.joint_is_scalar(0) {
+                    return Err("reward forward_velocity: position = \"root_joint\" reads qpos[0], the root's slide joint, but the model's first joint is not one (use body or mass_center)".into());
+                }
+            }
+        }
+        for p in &self.observation {
+            if let ObsPart::Qpos { skip } = p {
+                if *skip > model.nq() {
+                    return Err(format!("observation qpos skip = {skip}, but the model has {} positions", model.nq()));
+                }
+            }
+        }
+        for (i, r) in self.health.ranges.iter().enumerate() {
+            let len = match r.of {
+                StateVector::Qpos => model.nq(),
+                StateVector::Qvel => model.nv(),
+                StateVector::State => model.nq() + model.nv(),
+            };
+            if let Some(j) = &r.joint {
+                let id = model.id(ObjKind::Joint, j).map_err(|_| format!("health.range[{i}]: the model has no joint {j:?} (its joints: {})", model.names(ObjKind::Joint).join(", ")))?;
+                if !model.joint_is_scalar(id) {
+                    return Err(format!("health.range[{i}]: joint {j:?} is not a hinge or slide joint (use index)"));
+                }
+            }
+            if let Some(k) = r.index.or(r.skip) {
+                if k >= len {
+                    return Err(format!("health.range[{i}]: index {k} is past the {len} entries of {:?}", r.of));
+                }
+            }
+        }
+        Ok(())
+    }
+}
