@@ -11,7 +11,7 @@ use crate::mujoco::{Data, MjError, Model, ObjKind};
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum StateError {
     #[error("{task}'s observation holds {what}, which no standard state topic carries")]
-    Unobservable { task: String, what: &'static str },
+    Unobservable { task: String, what: String },
     #[error("the joint state has {names} names but {positions} positions and {velocities} velocities")]
     Lengths { names: usize, positions: usize, velocities: usize },
     #[error("the joint state carries no velocities, and the observation needs them")]

@@ -1,9 +1,10 @@
-//! Gymnasium's v4 MuJoCo locomotion tasks, step for step.
+//! Gymnasium's v4 MuJoCo locomotion tasks, step for step, as one generic task read from a task file
+//! (`task_file.rs`): the five are the shipped files `config/tasks/*.toml`.
 //!
-//! Each task follows `gymnasium/envs/mujoco/<task>_v4.py` (gymnasium 1.4.0) and `mujoco_env.py`: the same
-//! model file, frame skip, observation, reward terms in the same order, health checks and reset noise. Only
-//! the random numbers of the reset noise differ (ChaCha8 instead of NumPy's PCG64): the distributions are
-//! Gymnasium's, the draws are not.
+//! Each shipped file follows `gymnasium/envs/mujoco/<task>_v4.py` (gymnasium 1.4.0) and `mujoco_env.py`: the
+//! same model file, frame skip, observation, reward terms in the same order, health checks and reset noise.
+//! Only the random numbers of the reset noise differ (ChaCha8 instead of NumPy's PCG64): the distributions
+//! are Gymnasium's, the draws are not.
 
 use std::str::FromStr;
 use std::sync::Arc;
@@ -12,7 +13,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::{check_vector, models, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
+use super::task_file::{HealthRange, ObsPart, Position, RewardTerm, StateVector, TaskDef, VelocityNoise};
+use super::{check_vector, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
 use crate::mujoco::{ffi, Data, Model, ObjKind};
 
 /// Gymnasium's `max_episode_steps` for all five tasks.
@@ -40,52 +42,14 @@ impl TaskId {
         }
     }
 
-    pub fn model_file(self) -> &'static str {
-        match self {
-            TaskId::Hopper => "hopper.xml",
-            TaskId::HalfCheetah => "half_cheetah.xml",
-            TaskId::Walker2d => "walker2d.xml",
-            TaskId::Ant => "ant.xml",
-            TaskId::Humanoid => "humanoid.xml",
-        }
+    /// The shipped task file of this task.
+    pub fn def(self) -> TaskDef {
+        TaskDef::shipped(self.gym_id()).expect("every TaskId has a shipped task file")
     }
 
     /// MuJoCo steps per environment step.
     pub fn frame_skip(self) -> usize {
-        match self {
-            TaskId::Hopper | TaskId::Walker2d => 4,
-            TaskId::HalfCheetah | TaskId::Ant | TaskId::Humanoid => 5,
-        }
-    }
-
-    fn ctrl_cost_weight(self) -> f64 {
-        match self {
-            TaskId::Hopper | TaskId::Walker2d => 1e-3,
-            TaskId::HalfCheetah | TaskId::Humanoid => 0.1,
-            TaskId::Ant => 0.5,
-        }
-    }
-
-    fn forward_reward_weight(self) -> f64 {
-        match self {
-            TaskId::Humanoid => 1.25,
-            _ => 1.0,
-        }
-    }
-
-    fn healthy_reward(self) -> f64 {
-        match self {
-            TaskId::Humanoid => 5.0,
-            _ => 1.0,
-        }
-    }
-
-    fn reset_noise(self) -> ResetNoise {
-        match self {
-            TaskId::Hopper | TaskId::Walker2d => ResetNoise::Uniform(5e-3),
-            TaskId::Humanoid => ResetNoise::Uniform(1e-2),
-            TaskId::HalfCheetah | TaskId::Ant => ResetNoise::UniformPosNormalVel(0.1),
-        }
+        self.def().model.frame_skip
     }
 }
 
@@ -113,7 +77,8 @@ pub enum ResetNoise {
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskOptions {
     pub terminate_when_unhealthy: bool,
-    /// Ant only: adds the clipped external contact forces to the observation and their cost to the reward.
+    /// Adds the clipped external contact forces to the observation and their cost to the reward (a task
+    /// whose file has `[contact_forces]`: Ant-v4).
     pub use_contact_forces: bool,
     pub max_episode_steps: usize,
 }
@@ -124,26 +89,83 @@ impl Default for TaskOptions {
     }
 }
 
-/// How a task measures forward progress.
+/// How a task measures forward progress, resolved on its model.
 #[derive(Debug, Clone, Copy)]
 enum Progress {
-    /// `qpos[0]`, the root slide joint (planar robots).
     RootX,
-    /// `xpos` of a body (Ant's torso).
     BodyXy(usize),
-    /// Mass-weighted centre of the bodies' `xipos` (Humanoid).
     MassCenter,
 }
 
-/// One of the five Gymnasium v4 tasks on its own simulation.
+/// One health range, resolved: entries `from..to` of a state vector, each within its bounds.
+#[derive(Debug, Clone, Copy)]
+struct Bounds {
+    of: StateVector,
+    from: usize,
+    to: Option<usize>,
+    above: Option<f64>,
+    below: Option<f64>,
+    min: Option<f64>,
+    max: Option<f64>,
+}
+
+impl Bounds {
+    fn resolve(r: &HealthRange, model: &Model) -> Result<Bounds, EnvError> {
+        let (from, to) = match (r.index, &r.joint, r.skip) {
+            (Some(i), _, _) => (i, Some(i + 1)),
+            (_, Some(j), _) => {
+                let id = model.id(ObjKind::Joint, j)?;
+                let adr = match r.of {
+                    StateVector::Qvel => model.jnt_dofadr()[id],
+                    StateVector::Qpos | StateVector::State => model.jnt_qposadr()[id],
+                } as usize;
+                (adr, Some(adr + 1))
+            }
+            (_, _, Some(k)) => (k, None),
+            _ => unreachable!("a range names one of index, joint, skip (checked when parsed)"),
+        };
+        Ok(Bounds { of: r.of, from, to, above: r.above, below: r.below, min: r.min, max: r.max })
+    }
+
+    fn holds(&self, qpos: &[f64], qvel: &[f64]) -> bool {
+        let ok = |v: f64| {
+            self.above.is_none_or(|a| a < v) && self.below.is_none_or(|b| v < b) && self.min.is_none_or(|m| m <= v) && self.max.is_none_or(|m| v <= m)
+        };
+        let state: Box<dyn Iterator<Item = &f64> + '_> = match self.of {
+            StateVector::Qpos => Box::new(qpos.iter()),
+            StateVector::Qvel => Box::new(qvel.iter()),
+            StateVector::State => Box::new(qpos.iter().chain(qvel)),
+        };
+        let mut entries = state.skip(self.from);
+        match self.to {
+            Some(to) => entries.take(to - self.from).all(|&v| ok(v)),
+            None => entries.all(|&v| ok(v)),
+        }
+    }
+}
+
+/// The reward's terms, resolved: weights, where progress is measured, the contact cost if on.
+#[derive(Debug, Clone)]
+struct Reward {
+    forward: Option<(f64, Progress)>,
+    healthy: Option<f64>,
+    control: Option<f64>,
+    /// `(clip, weight)`.
+    contact: Option<(f64, f64)>,
+}
+
+/// A task on its own simulation, from a task file (the five Gymnasium v4 tasks from their shipped files).
 pub struct GymTask {
     id: TaskId,
+    def: TaskDef,
     options: TaskOptions,
     spec: TaskSpec,
     data: Data,
     init_qpos: Vec<f64>,
     init_qvel: Vec<f64>,
-    progress: Progress,
+    observation: Vec<ObsPart>,
+    reward: Reward,
+    health: Vec<Bounds>,
     /// Whether observation or reward read `cfrc_ext`, which only `mj_rnePostConstraint` fills.
     needs_contact_forces: bool,
     x_before: [f64; 2],
@@ -159,25 +181,57 @@ fn actuator_names(model: &crate::mujoco::Model) -> Vec<String> {
 }
 
 impl GymTask {
-    /// Builds a task on the verified model file from the model folder.
+    /// Builds a shipped task on the verified model file from the model folder.
     pub fn new(id: TaskId, options: TaskOptions) -> Result<GymTask, EnvError> {
-        let path = models::verified_path(id.model_file())?;
+        let def = id.def();
+        let path = def.model_path(None)?;
         GymTask::with_model(id, options, Model::load_xml(&path)?)
     }
 
-    /// Builds a task on an already loaded model (several tasks may share one).
+    /// Builds a shipped task on an already loaded model (several tasks may share one).
     pub fn with_model(id: TaskId, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
-        if options.use_contact_forces && id != TaskId::Ant {
-            return Err(EnvError::Unsupported(format!("use_contact_forces is an Ant-v4 option, not one of {id}")));
+        GymTask::from_def(id, id.def(), options, model)
+    }
+
+    fn from_def(id: TaskId, mut def: TaskDef, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
+        def.check(&model).map_err(|e| EnvError::Unsupported(format!("task {}: {e}", def.name)))?;
+        if !options.terminate_when_unhealthy {
+            def.health.terminate_when_unhealthy = false;
         }
-        let data = Data::new(&model)?;
-        let progress = match id {
-            TaskId::Ant => Progress::BodyXy(model.id(ObjKind::Body, "torso")?),
-            TaskId::Humanoid => Progress::MassCenter,
-            _ => Progress::RootX,
+        let contact = match (&mut def.contact_forces, options.use_contact_forces) {
+            (Some(c), true) => {
+                c.enabled = true;
+                Some((c.clip, c.cost_weight))
+            }
+            (Some(c), false) => c.enabled.then_some((c.clip, c.cost_weight)),
+            (None, true) => return Err(EnvError::Unsupported(format!("use_contact_forces needs a task with [contact_forces] (Ant-v4), not {}", def.name))),
+            (None, false) => None,
         };
-        let needs_contact_forces = id == TaskId::Humanoid || options.use_contact_forces;
-        let dt = model.timestep() * id.frame_skip() as f64;
+        let mut observation = def.observation.clone();
+        if contact.is_some() {
+            observation.push(ObsPart::CfrcExt);
+        }
+        let mut reward = Reward { forward: None, healthy: None, control: None, contact };
+        for term in &def.reward {
+            match term {
+                RewardTerm::ForwardVelocity { weight, position, body } => {
+                    let progress = match position {
+                        Position::RootJoint => Progress::RootX,
+                        Position::MassCenter => Progress::MassCenter,
+                        Position::Body => Progress::BodyXy(model.id(ObjKind::Body, body.as_deref().unwrap_or_default())?),
+                    };
+                    if reward.forward.replace((*weight, progress)).is_some() {
+                        return Err(EnvError::Unsupported(format!("task {}: more than one forward_velocity term", def.name)));
+                    }
+                }
+                RewardTerm::Healthy { weight } => reward.healthy = Some(reward.healthy.unwrap_or(0.0) + weight),
+                RewardTerm::ControlCost { weight } => reward.control = Some(reward.control.unwrap_or(0.0) + weight),
+            }
+        }
+        let health = def.health.ranges.iter().map(|r| Bounds::resolve(r, &model)).collect::<Result<Vec<_>, _>>()?;
+        let needs_contact_forces = observation.contains(&ObsPart::CfrcExt);
+        let data = Data::new(&model)?;
+        let dt = model.timestep() * def.model.frame_skip as f64;
         let (action_low, action_high) = model.actuator_ctrlrange().into_iter().unzip();
         let joint_names = (0..model.njnt())
             .filter(|&j| model.joint_is_scalar(j))
@@ -186,7 +240,7 @@ impl GymTask {
         let mut task = GymTask {
             id,
             spec: TaskSpec {
-                name: id.gym_id().to_string(),
+                name: def.name.clone(),
                 obs_dim: 0,
                 action_dim: model.nu(),
                 action_low,
@@ -197,11 +251,14 @@ impl GymTask {
                 joint_names,
                 actuator_names: actuator_names(&model),
             },
+            def,
             options,
             init_qpos: data.qpos().to_vec(),
             init_qvel: data.qvel().to_vec(),
             data,
-            progress,
+            observation,
+            reward,
+            health,
             needs_contact_forces,
             x_before: [0.0; 2],
             obs: Vec::new(),
@@ -217,8 +274,18 @@ impl GymTask {
         self.id
     }
 
+    /// The task file the task was built from, with the options applied.
+    pub fn def(&self) -> &TaskDef {
+        &self.def
+    }
+
     pub fn options(&self) -> &TaskOptions {
         &self.options
+    }
+
+    /// The observation's parts, in order (the contact forces last where they are on).
+    pub fn observation_parts(&self) -> &[ObsPart] {
+        &self.observation
     }
 
     /// The simulation, read-only (body poses for telemetry, joint states for ROS).
@@ -232,13 +299,16 @@ impl GymTask {
     }
 
     pub fn reset_noise(&self) -> ResetNoise {
-        self.id.reset_noise()
+        match self.def.reset.velocity {
+            VelocityNoise::Uniform => ResetNoise::Uniform(self.def.reset.noise),
+            VelocityNoise::Normal => ResetNoise::UniformPosNormalVel(self.def.reset.noise),
+        }
     }
 
     fn position(&self) -> [f64; 2] {
         let d = &self.data;
-        match self.progress {
-            Progress::RootX => [d.qpos()[0], 0.0],
+        match self.reward.forward.map_or(Progress::RootX, |(_, p)| p) {
+            Progress::RootX => [d.qpos().first().copied().unwrap_or(0.0), 0.0],
             Progress::BodyXy(b) => [d.xpos()[3 * b], d.xpos()[3 * b + 1]],
             Progress::MassCenter => {
                 let mass = d.model().body_mass();
@@ -255,51 +325,34 @@ impl GymTask {
 
     fn is_healthy(&self) -> bool {
         let (qpos, qvel) = (self.data.qpos(), self.data.qvel());
-        match self.id {
-            TaskId::Hopper => {
-                let (z, angle) = (qpos[1], qpos[2]);
-                let state_ok = qpos[2..].iter().chain(qvel).all(|&v| -100.0 < v && v < 100.0);
-                state_ok && 0.7 < z && z < f64::INFINITY && -0.2 < angle && angle < 0.2
-            }
-            TaskId::Walker2d => {
-                let (z, angle) = (qpos[1], qpos[2]);
-                0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0
-            }
-            TaskId::Ant => {
-                qpos.iter().chain(qvel).all(|v| v.is_finite()) && 0.2 <= qpos[2] && qpos[2] <= 1.0
-            }
-            TaskId::Humanoid => 1.0 < qpos[2] && qpos[2] < 2.0,
-            TaskId::HalfCheetah => true,
-        }
+        (!self.def.health.finite || qpos.iter().chain(qvel).all(|v| v.is_finite())) && self.health.iter().all(|b| b.holds(qpos, qvel))
     }
 
     /// Gymnasium v4 pays the healthy reward when healthy *or* when unhealthy states terminate (so the
     /// terminating step is paid too).
-    fn healthy_reward(&self) -> f64 {
-        if self.is_healthy() || self.options.terminate_when_unhealthy { self.id.healthy_reward() } else { 0.0 }
+    fn healthy_reward(&self, weight: f64) -> f64 {
+        if self.def.health.terminate_when_unhealthy || self.is_healthy() { weight } else { 0.0 }
     }
 
     fn terminated(&self) -> bool {
-        self.id != TaskId::HalfCheetah && self.options.terminate_when_unhealthy && !self.is_healthy()
+        self.def.health.terminate_when_unhealthy && !self.is_healthy()
     }
 
     fn observe(&mut self) {
         let d = &self.data;
         let obs = &mut self.obs;
         obs.clear();
-        match self.id {
-            TaskId::Ant if self.options.use_contact_forces => {
-                kinematic_observation(self.id, d.qpos(), d.qvel(), obs);
-                obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-1.0, 1.0)));
+        for part in &self.observation {
+            match part {
+                ObsPart::Qpos { .. } | ObsPart::Qvel { .. } => kinematic_part(part, d.qpos(), d.qvel(), obs),
+                ObsPart::Cinert => obs.extend_from_slice(d.cinert()),
+                ObsPart::Cvel => obs.extend_from_slice(d.cvel()),
+                ObsPart::QfrcActuator => obs.extend_from_slice(d.qfrc_actuator()),
+                ObsPart::CfrcExt => match self.reward.contact {
+                    Some((clip, _)) => obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-clip, clip))),
+                    None => obs.extend_from_slice(d.cfrc_ext()),
+                },
             }
-            TaskId::Humanoid => {
-                kinematic_observation(self.id, d.qpos(), d.qvel(), obs);
-                obs.extend_from_slice(d.cinert());
-                obs.extend_from_slice(d.cvel());
-                obs.extend_from_slice(d.qfrc_actuator());
-                obs.extend_from_slice(d.cfrc_ext());
-            }
-            _ => kinematic_observation(self.id, d.qpos(), d.qvel(), obs),
         }
     }
 
@@ -328,10 +381,8 @@ impl GymTask {
 
     fn draw_reset_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (s, normal_vel) = match self.id.reset_noise() {
-            ResetNoise::Uniform(s) => (s, false),
-            ResetNoise::UniformPosNormalVel(s) => (s, true),
-        };
+        let s = self.def.reset.noise;
+        let normal_vel = self.def.reset.velocity == VelocityNoise::Normal;
         // NumPy's uniform(low, high) is low + (high - low) * U[0, 1).
         let uniform = |rng: &mut ChaCha8Rng| -s + (s - -s) * rng.random::<f64>();
         let qpos = self.init_qpos.iter().map(|q| q + uniform(&mut rng)).collect();
@@ -359,7 +410,7 @@ impl Task for GymTask {
         // Gymnasium does not clip: MuJoCo clamps ctrl to ctrlrange inside mj_step, and the cost is paid on
         // the action as given.
         self.data.ctrl_mut().copy_from_slice(action);
-        self.data.step(self.id.frame_skip())?;
+        self.data.step(self.def.model.frame_skip)?;
         if self.needs_contact_forces {
             self.data.rne_post_constraint()?;
         }
@@ -367,15 +418,17 @@ impl Task for GymTask {
         let velocity = (x_after[0] - self.x_before[0]) / self.spec.dt;
         self.x_before = x_after;
 
-        let ctrl_cost = self.id.ctrl_cost_weight() * action.iter().map(|a| a * a).sum::<f64>();
-        let forward_reward = self.id.forward_reward_weight() * velocity;
-        let reward = match self.id {
-            TaskId::HalfCheetah => forward_reward - ctrl_cost,
-            TaskId::Ant if self.options.use_contact_forces => {
-                let contact: f64 = self.data.cfrc_ext().iter().map(|f| f.clamp(-1.0, 1.0).powi(2)).sum();
-                (forward_reward + self.healthy_reward()) - (ctrl_cost + 5e-4 * contact)
-            }
-            _ => (forward_reward + self.healthy_reward()) - ctrl_cost,
+        // Gymnasium's order: (forward + healthy) - (control + contact), each term weight × its measure.
+        let r = self.reward.clone();
+        let forward = r.forward.map(|(w, _)| w * velocity);
+        let healthy = r.healthy.map(|w| self.healthy_reward(w));
+        let control = r.control.map(|w| w * action.iter().map(|a| a * a).sum::<f64>());
+        let contact = r.contact.map(|(clip, w)| w * self.data.cfrc_ext().iter().map(|f| f.clamp(-clip, clip).powi(2)).sum::<f64>());
+        let rewards = sum(forward, healthy);
+        let costs = sum(control, contact);
+        let reward = match costs {
+            Some(c) => rewards.unwrap_or(0.0) - c,
+            None => rewards.unwrap_or(0.0),
         };
         self.observe();
         self.elapsed_steps += 1;
@@ -480,24 +533,45 @@ impl Task for GymTask {
     }
 }
 
-/// The part of a task's observation that reads only `qpos` and `qvel` (all of it but for Humanoid-v4 and Ant-v4
-/// with contact forces), in Gymnasium v4's order and clipping. The state topics' observer builds observations
-/// through these same lines.
-pub(crate) fn kinematic_observation(id: TaskId, qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
-    match id {
-        TaskId::Hopper | TaskId::Walker2d => {
-            obs.extend_from_slice(&qpos[1..]);
-            obs.extend(qvel.iter().map(|v| v.clamp(-10.0, 10.0)));
-        }
-        TaskId::HalfCheetah => {
-            obs.extend_from_slice(&qpos[1..]);
-            obs.extend_from_slice(qvel);
-        }
-        TaskId::Ant | TaskId::Humanoid => {
-            obs.extend_from_slice(&qpos[2..]);
-            obs.extend_from_slice(qvel);
-        }
+/// `a + b`, or whichever is there: a missing term adds nothing (not even a 0.0 that would turn −0 into +0).
+fn sum(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a + b),
+        (a, b) => a.or(b),
     }
+}
+
+/// One observation part that reads only `qpos` and `qvel`, in Gymnasium v4's order and clipping.
+fn kinematic_part(part: &ObsPart, qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
+    match part {
+        ObsPart::Qpos { skip } => obs.extend_from_slice(&qpos[*skip..]),
+        ObsPart::Qvel { clip: Some(c) } => obs.extend(qvel.iter().map(|v| v.clamp(-c, *c))),
+        ObsPart::Qvel { clip: None } => obs.extend_from_slice(qvel),
+        _ => {}
+    }
+}
+
+/// The observation of `qpos` and `qvel` for parts that read nothing else (checked by the caller: see
+/// [`unobservable`]). The state topics' observer builds observations through these same lines.
+pub(crate) fn kinematic_observation(parts: &[ObsPart], qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
+    for part in parts {
+        kinematic_part(part, qpos, qvel, obs);
+    }
+}
+
+/// What of an observation no joint state or odometry carries, if anything.
+pub(crate) fn unobservable(parts: &[ObsPart]) -> Option<String> {
+    let what: Vec<&str> = parts
+        .iter()
+        .filter_map(|p| match p {
+            ObsPart::Qpos { .. } | ObsPart::Qvel { .. } => None,
+            ObsPart::Cinert => Some("the bodies' inertias"),
+            ObsPart::Cvel => Some("the bodies' velocities"),
+            ObsPart::QfrcActuator => Some("actuator forces"),
+            ObsPart::CfrcExt => Some("external contact forces"),
+        })
+        .collect();
+    (!what.is_empty()).then(|| what.join(", "))
 }
 
 /// The shape of geom `g` (none for meshes and height fields, which are not drawn).
@@ -600,7 +674,7 @@ mod tests {
         for id in TaskId::ALL {
             let mut t = task(id);
             let (dq, dv) = reset_offsets(&mut t, 400);
-            let (uniform_scale, normal_vel) = match id.reset_noise() {
+            let (uniform_scale, normal_vel) = match t.reset_noise() {
                 ResetNoise::Uniform(s) => (s, false),
                 ResetNoise::UniformPosNormalVel(s) => (s, true),
             };

@@ -7,6 +7,7 @@ pub mod point;
 pub mod replay;
 pub mod seeds;
 pub mod state;
+pub mod task_file;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

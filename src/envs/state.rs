@@ -4,7 +4,8 @@
 //! `qvel` are put back together and passed through the task's own observation code.
 
 use super::frames::{rotate, BaseState, StateError};
-use super::gym::{kinematic_observation, GymTask, TaskId};
+use super::gym::{kinematic_observation, unobservable, GymTask};
+use super::task_file::ObsPart;
 use super::Task;
 
 /// One joint state's positions and velocities, in the task's joint order.
@@ -17,23 +18,23 @@ pub struct Joints {
 /// Builds a task's observation from its joints (and base), or says why it cannot.
 #[derive(Debug, Clone)]
 pub struct StateObserver {
-    task: TaskId,
+    task: String,
+    /// The observation's parts, each of which reads only positions and velocities.
+    parts: Vec<ObsPart>,
     /// The hinge and slide joints, in `qpos` order.
     joints: Vec<String>,
     floating_base: bool,
 }
 
 impl StateObserver {
-    /// The observer of `task`'s observation; Humanoid-v4 and Ant-v4 with contact forces are refused.
+    /// The observer of `task`'s observation; one with parts no state topic carries (Humanoid-v4's inertias,
+    /// Ant-v4's contact forces) is refused, naming them.
     pub fn new(task: &GymTask) -> Result<StateObserver, StateError> {
         let name = task.spec().name.clone();
-        if task.id() == TaskId::Humanoid {
-            return Err(StateError::Unobservable { task: name, what: "the bodies' inertias and velocities, actuator forces and external contact forces" });
+        if let Some(what) = unobservable(task.observation_parts()) {
+            return Err(StateError::Unobservable { task: name, what });
         }
-        if task.options().use_contact_forces {
-            return Err(StateError::Unobservable { task: name, what: "external contact forces" });
-        }
-        Ok(StateObserver { task: task.id(), joints: task.spec().joint_names.clone(), floating_base: task.base_body().is_some() })
+        Ok(StateObserver { task: name, parts: task.observation_parts().to_vec(), joints: task.spec().joint_names.clone(), floating_base: task.base_body().is_some() })
     }
 
     /// Whether the observation needs a base state (a free joint's pose and twist).
@@ -71,7 +72,7 @@ impl StateObserver {
     pub fn observe(&self, joints: &Joints, base: Option<&BaseState>) -> Result<Vec<f64>, StateError> {
         let (mut qpos, mut qvel) = (Vec::with_capacity(joints.position.len() + 7), Vec::with_capacity(joints.velocity.len() + 6));
         if self.floating_base {
-            let b = base.ok_or_else(|| StateError::NoBase(self.task.to_string()))?;
+            let b = base.ok_or_else(|| StateError::NoBase(self.task.clone()))?;
             b.check()?;
             qpos.extend_from_slice(&b.position);
             qpos.extend_from_slice(&b.orientation);
@@ -81,7 +82,7 @@ impl StateObserver {
         qpos.extend_from_slice(&joints.position);
         qvel.extend_from_slice(&joints.velocity);
         let mut obs = Vec::new();
-        kinematic_observation(self.task, &qpos, &qvel, &mut obs);
+        kinematic_observation(&self.parts, &qpos, &qvel, &mut obs);
         Ok(obs)
     }
 }
@@ -89,7 +90,7 @@ impl StateObserver {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::envs::{RandomPolicy, TaskOptions};
+    use crate::envs::{RandomPolicy, TaskId, TaskOptions};
 
     fn task(id: TaskId) -> GymTask {
         GymTask::new(id, TaskOptions::default()).unwrap()

@@ -345,3 +345,84 @@ impl TaskDef {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    fn hopper_text() -> &'static str {
+        SHIPPED[0].1
+    }
+
+    fn refused(text: &str) -> String {
+        TaskDef::parse(text, "robot.toml").unwrap_err().to_string()
+    }
+
+    #[test]
+    fn the_shipped_files_parse_and_name_themselves() {
+        for (name, _) in SHIPPED {
+            let def = TaskDef::shipped(name).unwrap();
+            assert_eq!(def.name, name);
+            assert!(def.model.file.starts_with("gymnasium:"), "{name}");
+        }
+        let ant = TaskDef::shipped("Ant-v4").unwrap();
+        assert_eq!(ant.contact_forces, Some(ContactForces { enabled: false, clip: 1.0, cost_weight: 5e-4 }));
+        assert_eq!(TaskDef::shipped("Hopper-v4").unwrap().health.ranges[1].below, Some(f64::INFINITY));
+        assert!(TaskDef::shipped("Swimmer-v4").is_none());
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_refused_by_name_and_file() {
+        let e = refused(&hopper_text().replace("frame_skip = 4", "frame_skip = 4\nframeskip = 4"));
+        assert!(e.contains("robot.toml") && e.contains("frameskip"), "{e}");
+        let e = refused(&hopper_text().replace("part = \"qvel\"", "part = \"qacc\""));
+        assert!(e.contains("qacc"), "{e}");
+        let e = refused(&hopper_text().replace("clip = 10.0", "clip = -1.0"));
+        assert!(e.contains("clip must be a positive number"), "{e}");
+        let e = refused(&hopper_text().replace("frame_skip = 4", "frame_skip = 0"));
+        assert!(e.contains("model.frame_skip"), "{e}");
+        let e = refused(&hopper_text().replace("position = \"root_joint\"", "position = \"body\""));
+        assert!(e.contains("needs body"), "{e}");
+        let e = refused(&hopper_text().replace("index = 2\nabove = -0.2", "index = 2\nskip = 3\nabove = -0.2"));
+        assert!(e.contains("health.range[2] needs exactly one of index, joint and skip"), "{e}");
+        let e = refused(&hopper_text().replace("above = 0.7", "above = 0.7\nmin = 0.7"));
+        assert!(e.contains("health.range[1]") && e.contains("not both"), "{e}");
+        let e = refused(&hopper_text().replace("noise = 5e-3", "noise = nan"));
+        assert!(e.contains("reset.noise"), "{e}");
+        let e = refused(&hopper_text().replace("term = \"healthy\"", "term = \"alive\""));
+        assert!(e.contains("alive"), "{e}");
+    }
+
+    fn model(text: &str) -> (tempfile::NamedTempFile, std::sync::Arc<Model>) {
+        let mut f = tempfile::Builder::new().suffix(".xml").tempfile().unwrap();
+        f.write_all(text.as_bytes()).unwrap();
+        let m = Model::load_xml(f.path()).unwrap();
+        (f, m)
+    }
+
+    const ARM: &str = r#"<mujoco><worldbody><body name="upper"><joint name="shoulder" type="hinge" axis="0 0 1"/>
+        <geom type="capsule" size="0.05" fromto="0 0 0 0.5 0 0"/></body></worldbody>
+        <actuator><motor joint="shoulder" ctrlrange="-1 1" ctrllimited="true"/></actuator></mujoco>"#;
+
+    const ARM_TASK: &str = "name = \"arm\"\n[model]\nfile = \"arm.xml\"\nframe_skip = 2\n[[observation]]\npart = \"qpos\"\n\
+        [[observation]]\npart = \"qvel\"\n[[reward]]\nterm = \"control_cost\"\nweight = 0.1\n[reset]\nnoise = 0.01\n";
+
+    #[test]
+    fn names_the_model_does_not_have_are_refused_with_the_ones_it_has() {
+        let (_f, arm) = model(ARM);
+        let check = |extra: &str| TaskDef::parse(&format!("{ARM_TASK}{extra}"), "arm.toml").unwrap().check(&arm);
+        assert_eq!(check(""), Ok(()));
+        let e = check("[[reward]]\nterm = \"forward_velocity\"\nweight = 1.0\nposition = \"body\"\nbody = \"torso\"\n").unwrap_err();
+        assert!(e.contains("no body \"torso\"") && e.contains("upper"), "{e}");
+        let e = check("[[health.range]]\nof = \"qpos\"\njoint = \"elbow\"\nabove = 0.0\n").unwrap_err();
+        assert!(e.contains("no joint \"elbow\"") && e.contains("shoulder"), "{e}");
+        let e = check("[[health.range]]\nof = \"qpos\"\nindex = 1\nabove = 0.0\n").unwrap_err();
+        assert!(e.contains("index 1 is past the 1 entries"), "{e}");
+        let e = TaskDef::parse(&ARM_TASK.replace("part = \"qpos\"", "part = \"qpos\"\nskip = 2"), "arm.toml").unwrap().check(&arm).unwrap_err();
+        assert!(e.contains("skip = 2"), "{e}");
+        let (_g, inert) = model(r#"<mujoco><worldbody><body><joint type="hinge"/><geom size="0.1"/></body></worldbody></mujoco>"#);
+        let e = TaskDef::parse(ARM_TASK, "inert.toml").unwrap().check(&inert).unwrap_err();
+        assert!(e.contains("no actuators"), "{e}");
+    }
+}
