@@ -64,3 +64,49 @@ fn replay_matches_gymnasium_on_all_five_tasks() {
     }
     assert_eq!(full_length.len(), 5, "every task compared over 1000 steps: {full_length:?}");
 }
+
+/// Task files this test writes for v4 tasks the project does not ship, on the Gymnasium wheel's own model
+/// files, replayed step for step against Gymnasium: the schema is general, not the five in disguise.
+#[test]
+fn task_files_of_tasks_not_shipped_match_gymnasium() {
+    let dir = tempfile::tempdir().unwrap();
+    let python = common::reference_python();
+    let where_ = "import gymnasium, os; print(os.path.join(os.path.dirname(gymnasium.__file__), 'envs', 'mujoco', 'assets'))";
+    let assets = common::run_ok(std::process::Command::new(python).args(["-c", where_]));
+    let assets = String::from_utf8(assets.stdout).unwrap().trim().to_string();
+    let pendulum = format!(
+        "name = \"InvertedPendulum-v4\"\n[model]\nfile = \"{assets}/inverted_pendulum.xml\"\nframe_skip = 2\n\
+         [[observation]]\npart = \"qpos\"\n[[observation]]\npart = \"qvel\"\n\
+         [[reward]]\nterm = \"healthy\"\nweight = 1.0\n\
+         [health]\nfinite = true\n[[health.range]]\nof = \"qpos\"\nindex = 1\nmin = -0.2\nmax = 0.2\n\
+         [reset]\nnoise = 0.01\n"
+    );
+    let swimmer = format!(
+        "name = \"Swimmer-v4\"\n[model]\nfile = \"{assets}/swimmer.xml\"\nframe_skip = 4\n\
+         [[observation]]\npart = \"qpos\"\nskip = 2\n[[observation]]\npart = \"qvel\"\n\
+         [[reward]]\nterm = \"forward_velocity\"\nweight = 1.0\nposition = \"root_joint\"\n\
+         [[reward]]\nterm = \"control_cost\"\nweight = 1e-4\n\
+         [reset]\nnoise = 0.1\n"
+    );
+    for (name, text) in [("InvertedPendulum-v4", &pendulum), ("Swimmer-v4", &swimmer)] {
+        std::fs::write(dir.path().join(format!("{name}.toml")), text).unwrap();
+    }
+    let script = common::repo().join("tests/reference/gym_reference.py");
+    common::run_ok(std::process::Command::new(python).arg(&script).arg(dir.path()).args(["20261223", "1000", "InvertedPendulum-v4", "Swimmer-v4"]));
+    let mut lengths = std::collections::BTreeMap::new();
+    for task in ["InvertedPendulum-v4", "Swimmer-v4"] {
+        for k in 0..2 {
+            let name = format!("{task}-{k}");
+            let case = dir.path().join(format!("{name}.case.json"));
+            let out = dir.path().join(format!("{name}.fql.jsonl"));
+            common::run_ok(common::fql().args(["replay", "--env"]).arg(dir.path().join(format!("{task}.toml"))).arg("--case").arg(&case).arg("--out").arg(&out));
+            let gym = read_lines(&dir.path().join(format!("{name}.expected.jsonl")));
+            let worst = compare(&name, &read_lines(&out), &gym);
+            eprintln!("{name}: {} steps, largest difference {worst:e}", gym.len());
+            lengths.entry(task).or_insert_with(Vec::new).push(gym.len());
+        }
+    }
+    // The swimmer never ends; the pendulum falls past 0.2 rad and ends where Gymnasium ends it.
+    assert_eq!(lengths["Swimmer-v4"], [1000, 1000]);
+    assert!(lengths["InvertedPendulum-v4"].iter().any(|&n| n < 1000), "{lengths:?}");
+}

@@ -108,3 +108,30 @@ fn missing_model_files_say_how_to_install_them() {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("hopper.xml not found") && stderr.contains("setup.sh"), "{stderr}");
 }
+
+/// A task file that cannot be used is refused before anything is simulated, naming the file and the key (or
+/// what MuJoCo said of its model).
+#[test]
+fn bad_task_files_are_refused_by_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = std::fs::read_to_string(common::repo().join("config/tasks/hopper-v4.toml")).unwrap();
+    let case = hopper_case(6, "[[0, 0, 0]]");
+    let write = |name: &str, text: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p.display().to_string()
+    };
+    let typo = write("typo.toml", &shipped.replace("frame_skip = 4", "frame_skip = 4\nframe_skips = 4"));
+    refused(&typo, &case, "unknown field `frame_skips`");
+    refused(&typo, &case, "typo.toml");
+    let body = write("body.toml", &shipped.replace("position = \"root_joint\"", "position = \"body\"\nbody = \"pelvis\""));
+    refused(&body, &case, "no body \"pelvis\"");
+    std::fs::write(dir.path().join("broken.xml"), "<mujoco><worldbody><geom type=\"nonsense\"/></worldbody></mujoco>").unwrap();
+    let broken = write("broken.toml", &shipped.replace("gymnasium:hopper.xml", "broken.xml"));
+    refused(&broken, &case, "broken.xml");
+    refused(&dir.path().join("absent.toml").display().to_string(), &case, "cannot read task file");
+    // The shipped file itself, named by its path, is Hopper-v4.
+    let out = dir.path().join("out.jsonl");
+    let (ok, stderr) = replay(&common::repo().join("config/tasks/hopper-v4.toml").display().to_string(), &dir.path().join("none.json"), &out);
+    assert!(!ok && stderr.contains("cannot read case file"), "{stderr}");
+}

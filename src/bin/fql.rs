@@ -27,6 +27,7 @@ const RERUN_APPLICATION: &str = "fql train";
 enum Command {
     /// Re-simulate an initial state and action sequence; one JSON line per environment step.
     Replay {
+        /// A shipped task (Hopper-v4, ...) or a task file (PATH.toml, docs/tasks.md).
         #[arg(long)]
         env: String,
         #[arg(long)]
@@ -437,11 +438,11 @@ fn bench(what: Bench) -> Result<()> {
     }
 }
 
-fn replay_case(id: TaskId, case: &std::path::Path, out: &std::path::Path) -> Result<()> {
+fn replay_case(id: fql::envs::TaskChoice, case: &std::path::Path, out: &std::path::Path) -> Result<()> {
     let case = Case::load(case)?;
     // Buffered and renamed into place at the end, so a failed replay never leaves a partial OUT.
     let mut lines = Vec::new();
-    let steps = replay(id, &case, |step| -> Result<()> {
+    let steps = replay(&id, &case, |step| -> Result<()> {
         serde_json::to_writer(&mut lines, step)?;
         lines.push(b'\n');
         Ok(())

@@ -6,6 +6,7 @@
 //! Only the random numbers of the reset noise differ (ChaCha8 instead of NumPy's PCG64): the distributions
 //! are Gymnasium's, the draws are not.
 
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
 
@@ -63,6 +64,43 @@ impl FromStr for TaskId {
 impl std::fmt::Display for TaskId {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.pad(self.gym_id())
+    }
+}
+
+/// A task as a command names it: a shipped one by its name (`Hopper-v4`), or a task file by its path
+/// (`robot.toml`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TaskChoice {
+    Shipped(TaskId),
+    File(PathBuf),
+}
+
+impl FromStr for TaskChoice {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        match s.parse::<TaskId>() {
+            Ok(id) => Ok(TaskChoice::Shipped(id)),
+            Err(_) if s.ends_with(".toml") => Ok(TaskChoice::File(PathBuf::from(s))),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+impl std::fmt::Display for TaskChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TaskChoice::Shipped(id) => write!(f, "{id}"),
+            TaskChoice::File(p) => write!(f, "{}", p.display()),
+        }
+    }
+}
+
+impl TaskChoice {
+    pub fn open(&self, options: TaskOptions) -> Result<GymTask, EnvError> {
+        match self {
+            TaskChoice::Shipped(id) => GymTask::new(*id, options),
+            TaskChoice::File(path) => GymTask::from_file(path, options),
+        }
     }
 }
 
@@ -156,7 +194,8 @@ struct Reward {
 
 /// A task on its own simulation, from a task file (the five Gymnasium v4 tasks from their shipped files).
 pub struct GymTask {
-    id: TaskId,
+    /// The shipped task it is, if it is one.
+    id: Option<TaskId>,
     def: TaskDef,
     options: TaskOptions,
     spec: TaskSpec,
@@ -190,10 +229,26 @@ impl GymTask {
 
     /// Builds a shipped task on an already loaded model (several tasks may share one).
     pub fn with_model(id: TaskId, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
-        GymTask::from_def(id, id.def(), options, model)
+        GymTask::from_def(Some(id), id.def(), options, model)
     }
 
-    fn from_def(id: TaskId, mut def: TaskDef, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
+    /// Builds the task a task file describes, its model file found relative to it.
+    pub fn from_file(path: &Path, options: TaskOptions) -> Result<GymTask, EnvError> {
+        let def = TaskDef::load(path)?;
+        let model_path = def.model_path(path.parent())?;
+        let model = Model::load_xml(&model_path).map_err(|e| {
+            // MuJoCo's own message, on one line (it puts the element and line number on a second).
+            let mujoco = e.to_string().lines().map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join(", ");
+            EnvError::Unsupported(format!("task file {}: model {}: {mujoco}", path.display(), def.model.file))
+        })?;
+        let shown = path.display().to_string();
+        GymTask::from_def(None, def, options, model).map_err(|e| match e {
+            EnvError::Unsupported(m) => EnvError::Unsupported(format!("{shown}: {m}")),
+            e => e,
+        })
+    }
+
+    fn from_def(id: Option<TaskId>, mut def: TaskDef, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
         def.check(&model).map_err(|e| EnvError::Unsupported(format!("task {}: {e}", def.name)))?;
         if !options.terminate_when_unhealthy {
             def.health.terminate_when_unhealthy = false;
@@ -204,7 +259,7 @@ impl GymTask {
                 Some((c.clip, c.cost_weight))
             }
             (Some(c), false) => c.enabled.then_some((c.clip, c.cost_weight)),
-            (None, true) => return Err(EnvError::Unsupported(format!("use_contact_forces needs a task with [contact_forces] (Ant-v4), not {}", def.name))),
+            (None, true) => return Err(EnvError::Unsupported(format!("use_contact_forces is an Ant-v4 option (a task file's [contact_forces]), not one of {}", def.name))),
             (None, false) => None,
         };
         let mut observation = def.observation.clone();
@@ -270,7 +325,8 @@ impl GymTask {
         Ok(task)
     }
 
-    pub fn id(&self) -> TaskId {
+    /// The shipped task this is (none for a task file of one's own).
+    pub fn id(&self) -> Option<TaskId> {
         self.id
     }
 
@@ -653,7 +709,7 @@ mod tests {
     fn reset_offsets(t: &mut GymTask, seeds: u64) -> (Vec<f64>, Vec<f64>) {
         let (q0, v0) = (t.init_qpos.clone(), t.init_qvel.clone());
         // mj_forward normalises a free joint's quaternion (qpos[3..7]) in place, in Gymnasium as here.
-        let quaternion = if matches!(t.id, TaskId::Ant | TaskId::Humanoid) { 3..7 } else { 0..0 };
+        let quaternion = if t.base_body().is_some() { 3..7 } else { 0..0 };
         let (mut dq, mut dv) = (Vec::new(), Vec::new());
         for seed in 0..seeds {
             t.reset(seed).unwrap();

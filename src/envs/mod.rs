@@ -13,7 +13,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-pub use gym::{GymTask, TaskId, TaskOptions};
+pub use gym::{GymTask, TaskChoice, TaskId, TaskOptions};
 
 use crate::mujoco::MjError;
 
@@ -25,6 +25,8 @@ pub enum EnvError {
     ModelFile(#[from] models::ModelFileError),
     #[error(transparent)]
     Mujoco(#[from] MjError),
+    #[error(transparent)]
+    TaskFile(#[from] task_file::TaskFileError),
     #[error("{what} has {got} values, but this task needs {expected}")]
     WrongSize { what: &'static str, expected: usize, got: usize },
     #[error("{what}[{index}] is {value}, not a finite number")]

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::{check_vector, EnvError, GymTask, Task, TaskId, TaskOptions};
+use super::{check_vector, EnvError, GymTask, Task, TaskChoice, TaskOptions};
 
 /// A replay case: `{"qpos": [..], "qvel": [..], "actions": [[..], ..], "terminate_when_unhealthy": bool}`,
 /// the last field optional (default true); Ant-v4 also takes an optional `"use_contact_forces": bool`.
@@ -56,8 +56,8 @@ impl Case {
     fn validate(&self, task: &GymTask) -> Result<(), ReplayError> {
         let invalid = |context: String| move |source| ReplayError::Invalid { context, source };
         let (nq, nv) = (task.qpos().len(), task.qvel().len());
-        check_vector("qpos", &self.qpos, nq).map_err(invalid(format!("{} qpos", task.id())))?;
-        check_vector("qvel", &self.qvel, nv).map_err(invalid(format!("{} qvel", task.id())))?;
+        check_vector("qpos", &self.qpos, nq).map_err(invalid(format!("{} qpos", task.spec().name)))?;
+        check_vector("qvel", &self.qvel, nv).map_err(invalid(format!("{} qvel", task.spec().name)))?;
         for (i, a) in self.actions.iter().enumerate() {
             check_vector("action", a, task.spec().action_dim).map_err(invalid(format!("actions[{i}]")))?;
         }
@@ -67,7 +67,7 @@ impl Case {
 
 /// Sets the case's initial state, applies each action as one environment step and hands each step to `emit`,
 /// stopping after a termination. Returns the number of steps taken.
-pub fn replay<E>(id: TaskId, case: &Case, mut emit: impl FnMut(&ReplayStep) -> Result<(), E>) -> Result<usize, E>
+pub fn replay<E>(task: &TaskChoice, case: &Case, mut emit: impl FnMut(&ReplayStep) -> Result<(), E>) -> Result<usize, E>
 where
     E: From<ReplayError>,
 {
@@ -77,7 +77,7 @@ where
         // Replay is physics, not episodes: the time limit does not cut a case short.
         max_episode_steps: usize::MAX,
     };
-    let mut task = GymTask::new(id, options).map_err(ReplayError::from)?;
+    let mut task = task.open(options).map_err(ReplayError::from)?;
     case.validate(&task)?;
     task.set_state(&case.qpos, &case.qvel).map_err(ReplayError::from)?;
     let mut steps = 0;

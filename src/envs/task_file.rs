@@ -196,6 +196,20 @@ pub struct ContactForces {
     pub cost_weight: f64,
 }
 
+/// A TOML error as one line: where it is, then what (toml's own rendering quotes the file over several lines).
+fn one_line(text: &str, e: &toml::de::Error) -> String {
+    let message = e.message().trim().replace('\n', " ");
+    match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+            format!("line {line}, column {column}: {message}")
+        }
+        None => message,
+    }
+}
+
 /// The shipped task files, by name.
 pub const SHIPPED: [(&str, &str); 5] = [
     ("Hopper-v4", include_str!("../../config/tasks/hopper-v4.toml")),
@@ -208,7 +222,7 @@ pub const SHIPPED: [(&str, &str); 5] = [
 impl TaskDef {
     /// Parses a task file's text; `origin` names it in errors.
     pub fn parse(text: &str, origin: &str) -> Result<TaskDef, TaskFileError> {
-        let def: TaskDef = toml::from_str(text).map_err(|e| TaskFileError::Invalid { path: origin.to_string(), message: e.to_string() })?;
+        let def: TaskDef = toml::from_str(text).map_err(|e| TaskFileError::Invalid { path: origin.to_string(), message: one_line(text, &e) })?;
         def.check_values().map_err(|message| TaskFileError::Invalid { path: origin.to_string(), message })?;
         Ok(def)
     }

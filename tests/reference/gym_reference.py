@@ -1,6 +1,6 @@
 """Writes replay cases and Gymnasium's own trajectories for them, for tests/gymnasium_reference.rs.
 
-Usage: python gym_reference.py OUT_DIR SEED STEPS
+Usage: python gym_reference.py OUT_DIR SEED STEPS [TASK ...]   (default: the five the project ships)
 For each task it writes OUT_DIR/<task>-<k>.case.json (the `fql replay` input) and OUT_DIR/<task>-<k>.expected.jsonl
 (what Gymnasium gives, one line per step, in `fql replay`'s output format).
 
@@ -18,10 +18,12 @@ import mujoco
 import numpy as np
 
 TASKS = ["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4"]
+# The tasks whose constructor takes terminate_when_unhealthy (the others always or never terminate).
+HEALTH_OPTION = {"Hopper-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4"}
 
 
 def run_case(task, qpos, qvel, actions, terminate_when_unhealthy, use_contact_forces=False):
-    kwargs = {} if task == "HalfCheetah-v4" else {"terminate_when_unhealthy": terminate_when_unhealthy}
+    kwargs = {"terminate_when_unhealthy": terminate_when_unhealthy} if task in HEALTH_OPTION else {}
     if use_contact_forces:
         kwargs["use_contact_forces"] = True
     env = gym.make(task, **kwargs)
@@ -47,14 +49,18 @@ def run_case(task, qpos, qvel, actions, terminate_when_unhealthy, use_contact_fo
 
 def main():
     out, seed, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    tasks = sys.argv[4:] or TASKS
     os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(seed)
-    for t, task in enumerate(TASKS):
+    for t, task in enumerate(tasks):
         env = gym.make(task)
         env.reset(seed=seed + t)
         u = env.unwrapped
         low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
         variants = [(False, False), (True, False)] + ([(False, True)] if task == "Ant-v4" else [])
+        if task not in TASKS and task not in HEALTH_OPTION:
+            # Without the option a task terminates as it always does: both cases say so.
+            variants = [(True, False), (True, False)]
         for k, (terminate, contact) in enumerate(variants):
             env.reset(seed=seed + 100 * t + k)
             qpos = u.data.qpos.copy() + rng.uniform(-0.05, 0.05, u.model.nq)
