@@ -89,7 +89,7 @@ fn config_toml_and_replay_cases() {
     fuzz("replay case", &[case], |b| {
         std::fs::write(&path, b).unwrap();
         if let Ok(c) = fql::envs::replay::Case::load(&path) {
-            drop(fql::envs::replay::replay(fql::envs::TaskId::Hopper, &c, |_| Ok::<(), anyhow::Error>(())));
+            drop(fql::envs::replay::replay(&fql::envs::TaskChoice::Shipped(fql::envs::TaskId::Hopper), &c, |_| Ok::<(), anyhow::Error>(())));
         }
     });
 }

@@ -33,7 +33,8 @@ fn peer(ns: &Netns, args: &[&str]) -> serde_json::Value {
     peer_on(ns, args, None)
 }
 
-fn peer_on(ns: &Netns, args: &[&str], domain: Option<&str>) -> serde_json::Value {
+/// The rclpy peer's command line, in the ROS venv's environment.
+fn peer_command(ns: &Netns, args: &[&str]) -> Command {
     let env = ros_env();
     let python = &env.iter().find(|(k, _)| k == "ROS_PYTHON").unwrap().1;
     let mut cmd = ns.command(python);
@@ -41,6 +42,11 @@ fn peer_on(ns: &Netns, args: &[&str], domain: Option<&str>) -> serde_json::Value
     for (k, v) in env {
         cmd.env(k, v);
     }
+    cmd
+}
+
+fn peer_on(ns: &Netns, args: &[&str], domain: Option<&str>) -> serde_json::Value {
+    let mut cmd = peer_command(ns, args);
     if let Some(d) = domain {
         cmd.env("ROS_DOMAIN_ID", d);
     }
@@ -107,14 +113,7 @@ fn rclpy_drives_the_lockstep_simulator() {
 /// The rclpy peer, started in the background (for a peer that must listen before the nodes start), its
 /// findings going to `out` (a pipe would fill up and stall it before it is read).
 fn peer_in_background(ns: &Netns, args: &[&str], out: &std::path::Path) -> std::process::Child {
-    let env = ros_env();
-    let python = &env.iter().find(|(k, _)| k == "ROS_PYTHON").unwrap().1;
-    let mut cmd = ns.command(python);
-    cmd.arg(common::repo().join("tests/reference/ros_peer.py")).args(args).stdout(std::fs::File::create(out).unwrap());
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    cmd.spawn().unwrap()
+    peer_command(ns, args).stdout(std::fs::File::create(out).unwrap()).spawn().unwrap()
 }
 
 /// What simulators publish for RViz2 and every node with `use_sim_time`: `/clock` in simulated time (steps
