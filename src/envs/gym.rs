@@ -192,6 +192,30 @@ struct Reward {
     contact: Option<(f64, f64)>,
 }
 
+impl Reward {
+    fn resolve(def: &TaskDef, contact: Option<(f64, f64)>, model: &Model) -> Result<Reward, EnvError> {
+        let mut reward = Reward { forward: None, healthy: None, control: None, contact };
+        for term in &def.reward {
+            match term {
+                RewardTerm::ForwardVelocity { weight, position, body } => {
+                    let progress = match position {
+                        Position::RootJoint => Progress::RootX,
+                        Position::MassCenter => Progress::MassCenter,
+                        Position::Body => Progress::BodyXy(model.id(ObjKind::Body, body.as_deref().unwrap_or_default())?),
+                    };
+                    if reward.forward.replace((*weight, progress)).is_some() {
+                        return Err(EnvError::Unsupported(format!("task {}: more than one forward_velocity term", def.name)));
+                    }
+                }
+                // Two terms of a kind add their weights: the same as one term of the summed weight.
+                RewardTerm::Healthy { weight } => reward.healthy = Some(reward.healthy.unwrap_or(0.0) + weight),
+                RewardTerm::ControlCost { weight } => reward.control = Some(reward.control.unwrap_or(0.0) + weight),
+            }
+        }
+        Ok(reward)
+    }
+}
+
 /// A task on its own simulation, from a task file (the five Gymnasium v4 tasks from their shipped files).
 pub struct GymTask {
     /// The shipped task it is, if it is one.
@@ -266,23 +290,7 @@ impl GymTask {
         if contact.is_some() {
             observation.push(ObsPart::CfrcExt);
         }
-        let mut reward = Reward { forward: None, healthy: None, control: None, contact };
-        for term in &def.reward {
-            match term {
-                RewardTerm::ForwardVelocity { weight, position, body } => {
-                    let progress = match position {
-                        Position::RootJoint => Progress::RootX,
-                        Position::MassCenter => Progress::MassCenter,
-                        Position::Body => Progress::BodyXy(model.id(ObjKind::Body, body.as_deref().unwrap_or_default())?),
-                    };
-                    if reward.forward.replace((*weight, progress)).is_some() {
-                        return Err(EnvError::Unsupported(format!("task {}: more than one forward_velocity term", def.name)));
-                    }
-                }
-                RewardTerm::Healthy { weight } => reward.healthy = Some(reward.healthy.unwrap_or(0.0) + weight),
-                RewardTerm::ControlCost { weight } => reward.control = Some(reward.control.unwrap_or(0.0) + weight),
-            }
-        }
+        let reward = Reward::resolve(&def, contact, &model)?;
         let health = def.health.ranges.iter().map(|r| Bounds::resolve(r, &model)).collect::<Result<Vec<_>, _>>()?;
         let needs_contact_forces = observation.contains(&ObsPart::CfrcExt);
         let data = Data::new(&model)?;

@@ -359,12 +359,6 @@ pub struct SimOptions {
     pub frame_prefix: Option<String>,
 }
 
-impl SimOptions {
-    pub fn frame_prefix(&self) -> String {
-        self.frame_prefix.clone().unwrap_or_else(|| namespace_frame_prefix(&self.names.namespace))
-    }
-}
-
 /// The simulator node's DDS endpoints and the names they are on.
 struct SimPorts {
     topics: Topics,
@@ -507,6 +501,10 @@ fn sim_parameters(opts: &SimOptions, rate: f64) -> std::sync::Arc<super::paramet
 }
 
 impl SimOptions {
+    pub fn frame_prefix(&self) -> String {
+        self.frame_prefix.clone().unwrap_or_else(|| namespace_frame_prefix(&self.names.namespace))
+    }
+
     /// The realtime stepping rate (default: the task's control rate), after refusing settings that do not
     /// go together or are out of range.
     fn checked_rate(&self, control_rate: f64) -> Result<f64> {
