@@ -434,7 +434,7 @@ fn both_nodes_record_rosbag2_bags_that_an_independent_reader_decodes() {
     assert!(s.status.success() && a.status.success(), "{}{}", stderr(&s), stderr(&a));
     for (bag, topics) in [
         (&sim_bag, &[("/fql/observation", "fql_msgs/msg/Observation"), ("/joint_states", "sensor_msgs/msg/JointState"), ("/fql/action", "fql_msgs/msg/Action"),
-                     ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")][..]),
+                     ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"), ("/clock", "rosgraph_msgs/msg/Clock"), ("/tf", "tf2_msgs/msg/TFMessage")][..]),
         (&agent_bag, &[("/fql/observation", "fql_msgs/msg/Observation"), ("/fql/action", "fql_msgs/msg/Action"), ("/fql/status", "fql_msgs/msg/TrainingStatus"),
                        ("/effort_controller/commands", "std_msgs/msg/Float64MultiArray"), ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")][..]),
     ] {
