@@ -169,11 +169,15 @@ impl Bounds {
         let ok = |v: f64| {
             self.above.is_none_or(|a| a < v) && self.below.is_none_or(|b| v < b) && self.min.is_none_or(|m| m <= v) && self.max.is_none_or(|m| v <= m)
         };
-        let state: Box<dyn Iterator<Item = &f64> + '_> = match self.of {
-            StateVector::Qpos => Box::new(qpos.iter()),
-            StateVector::Qvel => Box::new(qvel.iter()),
-            StateVector::State => Box::new(qpos.iter().chain(qvel)),
-        };
+        match self.of {
+            StateVector::Qpos => self.entries_hold(qpos.iter(), ok),
+            StateVector::Qvel => self.entries_hold(qvel.iter(), ok),
+            StateVector::State => self.entries_hold(qpos.iter().chain(qvel), ok),
+        }
+    }
+
+    /// Whether `ok` holds for the entries `from..to` of `state` (a step's health check allocates nothing).
+    fn entries_hold<'a>(&self, state: impl Iterator<Item = &'a f64>, ok: impl Fn(f64) -> bool) -> bool {
         let mut entries = state.skip(self.from);
         match self.to {
             Some(to) => entries.take(to - self.from).all(|&v| ok(v)),
@@ -183,7 +187,7 @@ impl Bounds {
 }
 
 /// The reward's terms, resolved: weights, where progress is measured, the contact cost if on.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Copy)]
 struct Reward {
     forward: Option<(f64, Progress)>,
     healthy: Option<f64>,
@@ -247,8 +251,8 @@ impl GymTask {
     /// Builds a shipped task on the verified model file from the model folder.
     pub fn new(id: TaskId, options: TaskOptions) -> Result<GymTask, EnvError> {
         let def = id.def();
-        let path = def.model_path(None)?;
-        GymTask::with_model(id, options, Model::load_xml(&path)?)
+        let model = Model::load_xml(&def.model_path(None)?)?;
+        GymTask::from_def(Some(id), def, options, model)
     }
 
     /// Builds a shipped task on an already loaded model (several tasks may share one).
@@ -394,12 +398,12 @@ impl GymTask {
 
     /// Gymnasium v4 pays the healthy reward when healthy *or* when unhealthy states terminate (so the
     /// terminating step is paid too).
-    fn healthy_reward(&self, weight: f64) -> f64 {
-        if self.def.health.terminate_when_unhealthy || self.is_healthy() { weight } else { 0.0 }
+    fn healthy_reward(&self, weight: f64, healthy: bool) -> f64 {
+        if self.def.health.terminate_when_unhealthy || healthy { weight } else { 0.0 }
     }
 
-    fn terminated(&self) -> bool {
-        self.def.health.terminate_when_unhealthy && !self.is_healthy()
+    fn terminated(&self, healthy: bool) -> bool {
+        self.def.health.terminate_when_unhealthy && !healthy
     }
 
     fn observe(&mut self) {
@@ -483,9 +487,10 @@ impl Task for GymTask {
         self.x_before = x_after;
 
         // Gymnasium's order: (forward + healthy) - (control + contact), each term weight × its measure.
-        let r = self.reward.clone();
+        let r = self.reward;
+        let is_healthy = self.is_healthy();
         let forward = r.forward.map(|(w, _)| w * velocity);
-        let healthy = r.healthy.map(|w| self.healthy_reward(w));
+        let healthy = r.healthy.map(|w| self.healthy_reward(w, is_healthy));
         let control = r.control.map(|w| w * action.iter().map(|a| a * a).sum::<f64>());
         let contact = r.contact.map(|(clip, w)| w * self.data.cfrc_ext().iter().map(|f| f.clamp(-clip, clip).powi(2)).sum::<f64>());
         let rewards = sum(forward, healthy);
@@ -499,7 +504,7 @@ impl Task for GymTask {
         Ok(Step {
             obs: self.obs.clone(),
             reward,
-            terminated: self.terminated(),
+            terminated: self.terminated(is_healthy),
             truncated: self.elapsed_steps >= self.options.max_episode_steps,
         })
     }
