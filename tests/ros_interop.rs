@@ -351,11 +351,12 @@ fn hopper_joints(dir: &std::path::Path) -> std::path::PathBuf {
 }
 
 /// On a timer at the task's control rate (125 Hz for Hopper-v4), the commands arrive at that rate, not at the
-/// states' 250 Hz (within 10 %: this is a function check on a shared machine whose other tests
-/// run beside it, not a timing benchmark; `fql bench ros` measures the rate); when the states stop, commanding goes on from the newest state until it is
-/// `--state-timeout` old, then stops with one safe (zero) command.
+/// states' 250 Hz (within 10 %, measured with the machine to this test alone: beside the binary's other
+/// tests a 2-core machine gave 72 Hz; `fql bench ros` measures the rate); when the states stop, commanding
+/// goes on from the newest state until it is `--state-timeout` old, then stops with one safe (zero) command.
 #[test]
 fn commands_come_at_the_control_rate_and_stop_with_one_safe_command() {
+    let _alone = common::alone();
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     common::small_run(&run, 0);

@@ -443,8 +443,13 @@ impl GymTask {
 
     /// The body the floating base's joint moves (odometry's `child_frame_id`), if there is one.
     pub fn base_body(&self) -> Option<String> {
+        self.base_body_index().map(|b| self.data.model().name(ObjKind::Body, b))
+    }
+
+    /// The index of that body in the model.
+    pub fn base_body_index(&self) -> Option<usize> {
         let m = self.data.model();
-        (m.njnt() > 0 && !m.joint_is_scalar(0)).then(|| m.name(ObjKind::Body, m.jnt_bodyid()[0] as usize))
+        (m.njnt() > 0 && !m.joint_is_scalar(0)).then(|| m.jnt_bodyid()[0] as usize)
     }
 
     fn draw_reset_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {

@@ -61,10 +61,6 @@ impl NodeClock {
             NodeClock::Sim(t) => t.get(),
         }
     }
-
-    pub fn is_sim(&self) -> bool {
-        matches!(self, NodeClock::Sim(_))
-    }
 }
 
 /// The clock of a node started with `use_sim_time` (`Sim`, following `/clock` as `names` remaps it) or

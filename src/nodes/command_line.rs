@@ -37,7 +37,7 @@ pub const ROS_ARGS_HELP: &str = "ROS 2 arguments, after the flags above: --ros-a
 (-p control_rate:=50); a flag and a parameter for one setting are refused together. See docs/ros2.md, \"In a ROS 2 workspace\".";
 
 /// rcl's standard parameter that every node has.
-pub const USE_SIM_TIME: &str = "use_sim_time";
+const USE_SIM_TIME: &str = "use_sim_time";
 
 /// The kind of value a flag takes, from its clap definition.
 #[derive(Debug, Clone, Copy, PartialEq)]

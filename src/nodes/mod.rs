@@ -59,6 +59,12 @@ impl NodeRecorder {
     }
 }
 
+/// Stops a node's background task and waits until it has, so that its endpoints are gone before the node.
+pub(crate) async fn stop_task(task: tokio::task::JoinHandle<()>) {
+    task.abort();
+    let _ = task.await;
+}
+
 /// Resolves on SIGINT (Ctrl-C) or SIGTERM, so that a node stops cleanly and says goodbye on DDS.
 pub async fn shutdown_signal() {
     use tokio::signal::unix::{signal, SignalKind};

@@ -130,8 +130,8 @@ pub struct SimCore {
     /// Simulated nanoseconds per environment step.
     dt_nanos: u64,
     frames: BodyFrames,
-    /// Put before every frame name: the namespace's (`robot1/`), `""` in the root namespace.
-    frame_prefix: String,
+    /// Each body's frame name, the world's `odom`, all under the prefix (the namespace's, `robot1/`).
+    frame_names: Vec<String>,
     pub stats: SimStats,
     warned: HashSet<&'static str>,
 }
@@ -145,9 +145,10 @@ impl SimCore {
 
     pub fn with_stamps(task: GymTask, seed: u64, session: u64, stamps: Stamps, frame_prefix: String) -> Result<SimCore> {
         let frames = BodyFrames::new(task.data().model())?;
+        let frame_names = frames.names().iter().enumerate().map(|(b, n)| format!("{frame_prefix}{}", if b == 0 { WORLD_FRAME } else { n })).collect();
         let dt_nanos = (task.spec().dt * 1e9).round() as u64;
         let mut core = SimCore {
-            task, seed, session, episode: 0, current: Observation::default(), last_stamp: None, stamps, dt_nanos, frames, frame_prefix,
+            task, seed, session, episode: 0, current: Observation::default(), last_stamp: None, stamps, dt_nanos, frames, frame_names,
             stats: SimStats::default(), warned: HashSet::new(),
         };
         core.reset()?;
@@ -275,7 +276,7 @@ impl SimCore {
     /// frame, as REP 105 and `nav_msgs/Odometry` have them; stamped like the observation of the same state.
     pub fn odometry(&self, stamp: Time) -> Option<Odometry> {
         let b = self.task.base_state()?;
-        let mut o = Odometry { header: Header { stamp, frame_id: self.frame(WORLD_FRAME) }, child_frame_id: self.frame(&self.task.base_body()?), ..Default::default() };
+        let mut o = Odometry { header: Header { stamp, frame_id: self.frame_names[0].clone() }, child_frame_id: self.frame_names[self.task.base_body_index()?].clone(), ..Default::default() };
         o.pose.pose.position = vector(b.position);
         o.pose.pose.orientation = quaternion(b.orientation);
         o.twist.twist.linear = vector(b.linear_velocity);
@@ -287,21 +288,15 @@ impl SimCore {
     /// same state, as `/tf` carries it.
     pub fn transforms(&mut self, stamp: Time) -> Result<TFMessage> {
         let poses = self.frames.poses(self.task.qpos())?;
-        let names = self.frames.names();
-        let name = |b: usize| if b == 0 { format!("{}{WORLD_FRAME}", self.frame_prefix) } else { format!("{}{}", self.frame_prefix, names[b]) };
         let transforms = poses
             .iter()
             .map(|p| TransformStamped {
-                header: Header { stamp, frame_id: name(p.parent) },
-                child_frame_id: name(p.body),
+                header: Header { stamp, frame_id: self.frame_names[p.parent].clone() },
+                child_frame_id: self.frame_names[p.body].clone(),
                 transform: Transform { translation: vector(p.position), rotation: quaternion(p.orientation) },
             })
             .collect();
         Ok(TFMessage { transforms })
-    }
-
-    fn frame(&self, name: &str) -> String {
-        format!("{}{name}", self.frame_prefix)
     }
 
     /// A command (actuator units, no stamp) as the action answering the current observation.
@@ -589,11 +584,9 @@ pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) 
     // The endpoints and the services' readers and writers go before the node they belong to (dropped after
     // it, each would log an error that it could not be removed).
     drop(ports);
-    parameter_services.abort();
-    let _ = parameter_services.await;
+    super::stop_task(parameter_services).await;
     if let Some(f) = follow_clock {
-        f.abort();
-        let _ = f.await;
+        super::stop_task(f).await;
     }
     drop(node);
     outcome.map(|_| sim.core.stats)

@@ -65,16 +65,78 @@ pub fn run_ok(cmd: &mut Command) -> Output {
 
 /// A private network namespace holding only `lo` (up, multicast on), removed on drop. Every test that starts
 /// DDS runs inside one: discovery multicasts on every interface, and no packet may leave the machine.
+/// It holds a [`Share`] of the machine while it lives.
 pub struct Netns {
     pub name: String,
+    _share: Share,
+}
+
+/// A test's hold on this 2-core machine. The tests of one binary run side by side, each with its nodes,
+/// training runs and Python peers, and a test that checks a rate (commands per second at a timer's pace)
+/// would measure the others' load: [`alone`] waits until no other test holds a share and keeps them out
+/// until it is dropped; [`Netns::new`] and [`small_run`] take a shared one. A test thread's later holds
+/// nest in its first.
+pub struct Share(());
+
+static MACHINE: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+enum Hold {
+    Shared(#[allow(dead_code)] std::sync::RwLockReadGuard<'static, ()>),
+    Alone(#[allow(dead_code)] std::sync::RwLockWriteGuard<'static, ()>),
+}
+
+thread_local! {
+    /// This thread's hold and how many shares it has alive: taking the lock again on the same thread
+    /// could deadlock behind a waiting writer.
+    static HOLD: std::cell::RefCell<(Option<Hold>, usize)> = const { std::cell::RefCell::new((None, 0)) };
+}
+
+/// The machine to this test alone, from now until the share is dropped (take it first in the test).
+pub fn alone() -> Share {
+    take(true)
+}
+
+/// A share of the machine beside the binary's other tests.
+pub fn shared() -> Share {
+    take(false)
+}
+
+fn take(alone: bool) -> Share {
+    HOLD.with(|h| {
+        let mut h = h.borrow_mut();
+        if h.1 == 0 {
+            h.0 = Some(if alone {
+                Hold::Alone(MACHINE.write().unwrap_or_else(|e| e.into_inner()))
+            } else {
+                Hold::Shared(MACHINE.read().unwrap_or_else(|e| e.into_inner()))
+            });
+        } else {
+            assert!(!alone || matches!(h.0, Some(Hold::Alone(_))), "common::alone() must be a test's first hold");
+        }
+        h.1 += 1;
+    });
+    Share(())
+}
+
+impl Drop for Share {
+    fn drop(&mut self) {
+        HOLD.with(|h| {
+            let mut h = h.borrow_mut();
+            h.1 -= 1;
+            if h.1 == 0 {
+                h.0 = None;
+            }
+        });
+    }
 }
 
 impl Netns {
     pub fn new(tag: &str) -> Netns {
+        let share = shared();
         static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
         let name = format!("fql-{tag}-{}-{}", std::process::id(), N.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
         run_ok(Command::new("ip").args(["netns", "add", &name]));
-        let ns = Netns { name };
+        let ns = Netns { name, _share: share };
         run_ok(Command::new("ip").args(["-n", &ns.name, "link", "set", "lo", "up"]));
         run_ok(Command::new("ip").args(["-n", &ns.name, "link", "set", "lo", "multicast", "on"]));
         ns
@@ -182,6 +244,7 @@ pub fn bin(name: &str) -> PathBuf {
 
 /// A short Hopper-v4 run of `fql train` into `out` (200 warm-up steps, an evaluation of one episode at 300).
 pub fn small_run(out: &Path, seed: u64) {
+    let _share = shared();
     let o = fql()
         .args(["train", "--env", "Hopper-v4", "--seed", &seed.to_string(), "--steps", "300", "--out"])
         .arg(out)

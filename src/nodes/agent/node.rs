@@ -184,11 +184,9 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     // The endpoints go before the node they belong to (dropped after it, each would log an error that it
     // could not be removed), the parameter services' readers and writers too.
     drop(ports);
-    parameter_services.abort();
-    let _ = parameter_services.await;
+    crate::nodes::stop_task(parameter_services).await;
     if let Some(f) = follow_clock {
-        f.abort();
-        let _ = f.await;
+        crate::nodes::stop_task(f).await;
     }
     drop(node);
     if let (Err(_), Err(e)) = (&outcome, &finished) {
