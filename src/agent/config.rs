@@ -340,6 +340,18 @@ impl Config {
         Config::parse(default_text(task), &format!("shipped for {task}"), overrides)
     }
 
+    /// The defaults for the task named `name`: a shipped task's own file, and for any other (a task file of
+    /// one's own) FQL's defaults as `config/hopper.toml` has them (docs/algorithm.md §6), for that task.
+    pub fn for_task_named(name: &str, overrides: &[String]) -> Result<Config, ConfigError> {
+        if let Ok(id) = name.parse::<TaskId>() {
+            return Config::for_task_with(id, overrides);
+        }
+        let mut table: toml::Table = default_text(TaskId::Hopper).parse().expect("the shipped config parses");
+        table.insert("task".into(), toml::Value::String(name.to_string()));
+        let text = toml::to_string(&table).expect("a TOML table serialises");
+        Config::parse(&text, &format!("FQL's defaults (config/hopper.toml) for {name}"), overrides)
+    }
+
     /// Parses TOML text, applies `section.key=value` overrides, and checks every value. A value of the wrong
     /// type is blamed on where it came from: the file, or the override that set it.
     pub fn parse(text: &str, origin: &str, overrides: &[String]) -> Result<Config, ConfigError> {

@@ -9,7 +9,7 @@ use fql::envs::replay::{replay, Case};
 use fql::atomic_file::write_atomically;
 use fql::envs::RandomPolicy;
 use fql::nn::matmul::{resolve, Precision, PrecisionSetting};
-use fql::envs::{GymTask, Task, TaskId, TaskOptions};
+use fql::envs::{GymTask, Task, TaskChoice, TaskId, TaskOptions};
 use fql::train::run_dir::{Resume, RunInfo};
 
 #[derive(Parser)]
@@ -37,7 +37,8 @@ enum Command {
     },
     /// Train a learner in-process: act, step, train and evaluate (algorithm §7), writing everything to --out.
     Train {
-        /// The task, e.g. Hopper-v4 (with --resume: the run's own).
+        /// The task: a shipped one (Hopper-v4, ...) or a task file (PATH.toml, docs/tasks.md); with --resume:
+        /// the run's own (another is refused, naming the difference).
         #[arg(long, required_unless_present = "resume")]
         env: Option<String>,
         /// The run's seed (default 0; with --resume: the run's own, and only it is accepted).
@@ -102,7 +103,8 @@ enum Command {
         checkpoint: Option<PathBuf>,
         #[arg(long)]
         random: bool,
-        /// The task (default: the checkpoint's own; another one is refused). Required with --random.
+        /// The task: a shipped one or a task file (default: the checkpoint's own; another one is refused,
+        /// naming the difference). Required with --random.
         #[arg(long, required_if_eq("random", "true"))]
         env: Option<String>,
         #[arg(long, allow_negative_numbers = true, default_value_t = 10)]
@@ -119,10 +121,11 @@ enum Command {
         json: bool,
     },
     /// What a run or checkpoint directory holds, one `key value` line each (task, algo, env_steps,
-    /// train_steps, generation; for a run also seed, steps and threads), for scripts such as
-    /// launch_scripts/serve.sh.
+    /// train_steps, generation, and a task file's task_file and model_sha256; for a run also seed, steps and
+    /// threads), for scripts such as launch_scripts/serve.sh. Given a task (a shipped name or a task file):
+    /// what the task is, its sizes, rate, joints and actuators.
     Info {
-        /// A run directory, its checkpoint/, or one step-N/ in it.
+        /// A run directory, its checkpoint/, or one step-N/ in it; or a task.
         path: PathBuf,
     },
     /// The paper's Step / Seed / Final (algorithm §7) per task and algorithm over run directories, as a table,
@@ -386,7 +389,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Replay { env, case, out } => replay_case(env.parse()?, &case, &out),
         Command::Train { resume: Some(dir), env, steps, seed, threads, checkpoint_every, rerun, record, offline, algo, config, overrides, from_generation, .. } => {
-            let task = env.as_deref().map(str::parse::<TaskId>).transpose()?;
+            let task = env.as_deref().map(|e| e.parse::<TaskChoice>()?.record()).transpose()?;
             let given = fql::train::config_file::GivenAgain { task, algo, file: config.as_deref(), overrides: &overrides, precision: None };
             fql::train::config_file::check_given_again(&dir, &given)?;
             let changes = Resume { steps, threads, checkpoint_every, seed, offline, from_generation };
@@ -394,7 +397,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Train { env, seed, steps, out, move_aside, algo, config, overrides, threads, checkpoint_every, rerun, record, offline, .. } => {
             let (env, out) = (env.expect("clap requires --env"), out.expect("clap requires --out"));
-            let id: TaskId = env.parse()?;
+            let choice: TaskChoice = env.parse()?;
             anyhow::ensure!(threads != Some(0) && checkpoint_every != Some(0) && steps != Some(0), "--steps, --threads and --checkpoint-every take a positive number");
             // Before the viewer and recorder start, so that a refusal leaves nothing behind.
             if move_aside {
@@ -402,10 +405,11 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 fql::train::run_dir::refuse_existing(&out)?;
             }
-            let outputs = outputs(rerun.as_ref(), record.as_deref(), Some(id))?;
+            let task = choice.open(TaskOptions::default())?;
+            let outputs = outputs(rerun.as_ref(), record.as_deref(), Some(task.spec()))?;
             let algo = algo.unwrap_or(fql::agent::Algo::Fql);
-            let info = RunInfo { checkpoint_every, offline, ..RunInfo::new(algo, &id.to_string(), seed.unwrap_or(0), steps.unwrap_or(100_000), threads.unwrap_or(1)) };
-            train(&info, id, &out, config, &overrides, outputs)
+            let info = RunInfo { checkpoint_every, offline, ..RunInfo::on_task(algo, task.record(), seed.unwrap_or(0), steps.unwrap_or(100_000), threads.unwrap_or(1)) };
+            train(&info, task, &out, config, &overrides, outputs)
         }
         Command::Eval { checkpoint: Some(checkpoint), env, episodes, json, .. } => eval(&checkpoint, env.as_deref(), episodes, json),
         Command::Eval { checkpoint: None, env, episodes, json, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes, json),
@@ -415,7 +419,7 @@ fn run(cli: Cli) -> Result<()> {
             report(&runs, out, evaluations, mechanism.then_some(mechanism_every.unwrap_or(0))).map(drop)
         }
         Command::View { run, rerun } => view(&run, &rerun),
-        Command::Rollout { env, episodes, seed } => rollout(env.parse()?, episodes, seed),
+        Command::Rollout { env, episodes, seed } => rollout(&env.parse()?, episodes, seed),
         Command::Bench { what } => bench(what),
     }
 }
@@ -602,28 +606,24 @@ fn print_grid_status(g: &fql::experiments::grid::Grid, out: &std::path::Path) ->
 
 /// The viewer and recorder a training run asked for, started before the run so that a bad target fails
 /// at once.
-fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&std::path::Path>, task: Option<TaskId>) -> Result<fql::train::drive::Outputs> {
+fn outputs(rerun: Option<&fql::telemetry::viewer::RerunTarget>, record: Option<&std::path::Path>, task: Option<&fql::envs::TaskSpec>) -> Result<fql::train::drive::Outputs> {
     use fql::telemetry::recording::{Recorder, RecordingInfo};
     let viewer = rerun.map(|t| fql::telemetry::viewer::Viewer::start(t, RERUN_APPLICATION)).transpose()?;
     let recorder = match (record, task) {
-        (Some(path), Some(id)) => {
-            let info = RecordingInfo::of(GymTask::new(id, TaskOptions::default())?.spec(), "fql train");
-            Some(Recorder::create(path, info)?)
-        }
+        (Some(path), Some(spec)) => Some(Recorder::create(path, RecordingInfo::of(spec, "fql train"))?),
         (Some(_), None) => anyhow::bail!("--record with --resume: give --record to the run's first start"),
         (None, _) => None,
     };
     Ok(fql::train::drive::Outputs { viewer, recorder })
 }
 
-fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathBuf>, overrides: &[String], outputs: fql::train::drive::Outputs) -> Result<()> {
-    let config = fql::train::config_file::run_config(id, info.algo, config.as_deref(), overrides)?;
-    let mut eval_task = GymTask::new(id, TaskOptions::default())?;
+fn train(info: &RunInfo, mut task: GymTask, out: &std::path::Path, config: Option<PathBuf>, overrides: &[String], outputs: fql::train::drive::Outputs) -> Result<()> {
+    let config = fql::train::config_file::run_config(&info.task, info.algo, config.as_deref(), overrides)?;
+    let mut eval_task = info.task_record()?.open(TaskOptions::default())?;
     let mut progress = fql::train::progress::Reporter::new(Some(info.steps)).with_file(out.join(fql::train::progress::PROGRESS_FILE));
     let summary = match &info.offline {
         Some(recording) => fql::train::drive::offline(info, &config, recording, &mut eval_task, out, outputs.viewer, &mut |p| progress.update(p))?,
         None => {
-            let mut task = GymTask::new(id, TaskOptions::default())?;
             fql::train::drive::online(info, &config, &mut task, &mut eval_task, out, outputs, &mut |p| progress.update(p))?
         }
     };
@@ -633,9 +633,9 @@ fn train(info: &RunInfo, id: TaskId, out: &std::path::Path, config: Option<PathB
 
 fn resume(dir: &std::path::Path, changes: &Resume, outputs: fql::train::drive::Outputs) -> Result<()> {
     let info = RunInfo::load(dir)?;
-    let id: TaskId = info.task.parse()?;
-    let mut task = GymTask::new(id, TaskOptions::default())?;
-    let mut eval_task = GymTask::new(id, TaskOptions::default())?;
+    let record = info.task_record()?;
+    let mut task = record.open(TaskOptions::default())?;
+    let mut eval_task = record.open(TaskOptions::default())?;
     let mut progress = fql::train::progress::Reporter::new(Some(changes.steps.unwrap_or(info.steps))).with_file(dir.join(fql::train::progress::PROGRESS_FILE));
     let summary = fql::train::drive::resumed(dir, &mut task, &mut eval_task, changes, outputs, &mut |p| progress.update(p))?;
     print_summary(progress, &summary);
@@ -663,8 +663,12 @@ const AT_BOUND: f32 = 0.999;
 
 fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, json: bool) -> Result<()> {
     let loaded = fql::train::checkpoint::load_verified(checkpoint)?;
-    let id: TaskId = env.unwrap_or(&loaded.manifest.task).parse()?;
-    let mut task = GymTask::new(id, TaskOptions::default())?;
+    let mut task = match env {
+        Some(env) => env.parse::<TaskChoice>()?.open(TaskOptions::default())?,
+        None => loaded.manifest.task_record()?.open(TaskOptions::default())?,
+    };
+    loaded.check_task(task.record())?;
+    let id = task.spec().name.clone();
     let (mut agent, _, algo) = loaded.agent(task.spec(), None)?;
     let train_steps = agent.learner.params().train_steps;
     // How many action components sit at the box's bounds: a policy pinned there (a saturated tanh, which
@@ -685,9 +689,19 @@ fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, json: 
 }
 
 fn info(path: &std::path::Path) -> Result<()> {
+    let named = path.to_str().filter(|p| p.parse::<TaskId>().is_ok() || (p.ends_with(".toml") && path.is_file()));
+    if let Some(task) = named {
+        return task_info(&task.parse()?);
+    }
     let generation = fql::train::checkpoint::resolve(path)?;
     let m = fql::train::checkpoint::manifest(&generation)?;
     println!("task {}\nalgo {}\nenv_steps {}\ntrain_steps {}", m.task, m.algo, m.env_steps, m.counters.get("train_steps").copied().unwrap_or(0));
+    if let Some(r) = &m.task_record {
+        if let Some(file) = &r.file {
+            println!("task_file {}", file.display());
+        }
+        println!("model_sha256 {}", r.model_sha256);
+    }
     println!("generation {}", generation.display());
     // A run directory, or a checkpoint directory inside one, says what the run is.
     let run = [path, generation.as_path()].into_iter().flat_map(|p| p.ancestors().take(3)).find(|d| d.join(fql::train::run_dir::RUN_FILE).is_file());
@@ -695,6 +709,24 @@ fn info(path: &std::path::Path) -> Result<()> {
         let r = RunInfo::load(dir)?;
         println!("run {}\nseed {}\nsteps {}\nthreads {}", dir.display(), r.seed, r.steps, r.threads);
     }
+    Ok(())
+}
+
+/// What a task is, as the learners and a robot stack see it: one `key value` line each.
+fn task_info(choice: &TaskChoice) -> Result<()> {
+    let task = choice.open(TaskOptions::default())?;
+    let (spec, record) = (task.spec(), task.record());
+    println!("task {}", spec.name);
+    if let Some(file) = &record.file {
+        println!("task_file {}", file.display());
+    }
+    println!("model_sha256 {}", record.model_sha256);
+    println!("obs_dim {}\naction_dim {}\ncontrol_rate_hz {}\ndt {}\nmax_episode_steps {}", spec.obs_dim, spec.action_dim, spec.control_rate_hz, spec.dt, spec.max_episode_steps);
+    let parts: Vec<String> = task.observation_layout().iter().map(|(part, n)| format!("{part}:{n}")).collect();
+    println!("observation {}", parts.join(" "));
+    println!("joints {}\nactuators {}", spec.joint_names.join(" "), spec.actuator_names.join(" "));
+    let bounds: Vec<String> = spec.action_low.iter().zip(&spec.action_high).map(|(l, h)| format!("[{l}, {h}]")).collect();
+    println!("action_bounds {}", bounds.join(" "));
     Ok(())
 }
 
@@ -712,8 +744,8 @@ fn print_episodes(played: &[fql::envs::Episode], json: bool) -> f64 {
 }
 
 fn eval_random(env: &str, episodes: usize, json: bool) -> Result<()> {
-    let id: TaskId = env.parse()?;
-    let mut task = GymTask::new(id, TaskOptions::default())?;
+    let mut task = env.parse::<TaskChoice>()?.open(TaskOptions::default())?;
+    let id = task.spec().name.clone();
     let mut policy = RandomPolicy::new(&task, 0);
     let played = fql::train::evaluate::evaluate_policy(&mut task, episodes, |_| Ok(policy.act()))?;
     let mean = print_episodes(&played, json);
@@ -770,8 +802,8 @@ fn report(paths: &[PathBuf], out: Option<PathBuf>, evaluations: bool, mechanism:
     Ok(table)
 }
 
-fn rollout(id: TaskId, episodes: usize, seed: u64) -> Result<()> {
-    let mut task = GymTask::new(id, TaskOptions::default())?;
+fn rollout(choice: &TaskChoice, episodes: usize, seed: u64) -> Result<()> {
+    let mut task = choice.open(TaskOptions::default())?;
     let mut policy = RandomPolicy::new(&task, seed);
     let start = std::time::Instant::now();
     let mut total_steps = 0;

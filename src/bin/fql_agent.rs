@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Parser;
 
+use fql::envs::TaskChoice;
 use fql::nodes::command_line;
 use fql::nodes::ros_args::NodeNames;
 
@@ -14,8 +15,9 @@ use fql::nodes::robot::SafeCommand;
 #[derive(Parser)]
 #[command(name = "fql_agent", version, after_help = command_line::ROS_ARGS_HELP, about = "FQL as a ROS 2 node: learns online from fql_sim, or serves a checkpoint")]
 struct Cli {
-    /// The task (default: Hopper-v4 for a new training run; a resumed run's or a served checkpoint's own, and
-    /// another one is refused).
+    /// The task: a shipped one (Hopper-v4, ...) or a task file (PATH.toml, docs/tasks.md) (default: Hopper-v4
+    /// for a new training run; a resumed run's or a served checkpoint's own, and another one is refused,
+    /// naming the difference).
     #[arg(long)]
     env: Option<String>,
     #[arg(long, value_enum, default_value_t = AgentMode::Train)]
@@ -138,10 +140,10 @@ fn main() {
 fn run(cli: Cli, names: NodeNames, use_sim_time: bool) -> Result<()> {
     let json = cli.json;
     let task = match (&cli.env, &cli.resume, cli.mode, &cli.checkpoint) {
-        (Some(env), ..) => env.parse()?,
-        (None, Some(dir), ..) => fql::train::run_dir::RunInfo::load(dir)?.task.parse()?,
-        (None, None, AgentMode::Serve, Some(path)) => fql::train::checkpoint::manifest(path)?.task.parse()?,
-        _ => fql::envs::TaskId::Hopper,
+        (Some(env), ..) => env.parse::<TaskChoice>()?.record()?,
+        (None, Some(dir), ..) => fql::train::run_dir::RunInfo::load(dir)?.task_record()?,
+        (None, None, AgentMode::Serve, Some(path)) => fql::train::checkpoint::manifest(path)?.task_record()?,
+        _ => TaskChoice::Shipped(fql::envs::TaskId::Hopper).record()?,
     };
     anyhow::ensure!(cli.threads != Some(0), "--threads takes a positive number");
     anyhow::ensure!(cli.mode == AgentMode::Train || cli.out.is_none(), "--out names a training run's directory: a serving agent writes none");

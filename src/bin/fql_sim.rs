@@ -9,8 +9,9 @@ use fql::nodes::ros_args::NodeNames;
 use fql::nodes::sim::{Mode, SimOptions};
 
 #[derive(Parser)]
-#[command(name = "fql_sim", version, after_help = command_line::ROS_ARGS_HELP, about = "A Gymnasium v4 MuJoCo task as a ROS 2 node")]
+#[command(name = "fql_sim", version, after_help = command_line::ROS_ARGS_HELP, about = "A MuJoCo task (a shipped Gymnasium v4 one or a task file) as a ROS 2 node")]
 struct Cli {
+    /// The task: a shipped one (Hopper-v4, ...) or a task file (PATH.toml, docs/tasks.md).
     #[arg(long, default_value = "Hopper-v4")]
     env: String,
     #[arg(long, value_enum, default_value_t = Mode::Lockstep)]

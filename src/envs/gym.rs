@@ -14,7 +14,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::task_file::{HealthRange, ObsPart, Position, RewardTerm, StateVector, TaskDef, VelocityNoise};
+use super::task_file::{TaskFileError, HealthRange, ObsPart, Position, RewardTerm, StateVector, TaskDef, VelocityNoise};
+use super::task_source::{model_sha256, TaskRecord};
 use super::{check_vector, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
 use crate::mujoco::{ffi, Data, Model, ObjKind};
 
@@ -67,43 +68,6 @@ impl std::fmt::Display for TaskId {
     }
 }
 
-/// A task as a command names it: a shipped one by its name (`Hopper-v4`), or a task file by its path
-/// (`robot.toml`).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum TaskChoice {
-    Shipped(TaskId),
-    File(PathBuf),
-}
-
-impl FromStr for TaskChoice {
-    type Err = EnvError;
-    fn from_str(s: &str) -> Result<Self, EnvError> {
-        match s.parse::<TaskId>() {
-            Ok(id) => Ok(TaskChoice::Shipped(id)),
-            Err(_) if s.ends_with(".toml") => Ok(TaskChoice::File(PathBuf::from(s))),
-            Err(e) => Err(e),
-        }
-    }
-}
-
-impl std::fmt::Display for TaskChoice {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            TaskChoice::Shipped(id) => write!(f, "{id}"),
-            TaskChoice::File(p) => write!(f, "{}", p.display()),
-        }
-    }
-}
-
-impl TaskChoice {
-    pub fn open(&self, options: TaskOptions) -> Result<GymTask, EnvError> {
-        match self {
-            TaskChoice::Shipped(id) => GymTask::new(*id, options),
-            TaskChoice::File(path) => GymTask::from_file(path, options),
-        }
-    }
-}
-
 /// Reset noise as Gymnasium draws it: `qpos0 + U(±s)` and `0 + U(±s)`, or `qpos0 + U(±s)` and `s·N(0, 1)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ResetNoise {
@@ -118,12 +82,13 @@ pub struct TaskOptions {
     /// Adds the clipped external contact forces to the observation and their cost to the reward (a task
     /// whose file has `[contact_forces]`: Ant-v4).
     pub use_contact_forces: bool,
-    pub max_episode_steps: usize,
+    /// Instead of the task file's `max_episode_steps`.
+    pub max_episode_steps: Option<usize>,
 }
 
 impl Default for TaskOptions {
     fn default() -> Self {
-        TaskOptions { terminate_when_unhealthy: true, use_contact_forces: false, max_episode_steps: MAX_EPISODE_STEPS }
+        TaskOptions { terminate_when_unhealthy: true, use_contact_forces: false, max_episode_steps: None }
     }
 }
 
@@ -224,6 +189,7 @@ impl Reward {
 pub struct GymTask {
     /// The shipped task it is, if it is one.
     id: Option<TaskId>,
+    record: TaskRecord,
     def: TaskDef,
     options: TaskOptions,
     spec: TaskSpec,
@@ -252,31 +218,38 @@ impl GymTask {
     pub fn new(id: TaskId, options: TaskOptions) -> Result<GymTask, EnvError> {
         let def = id.def();
         let model = Model::load_xml(&def.model_path(None)?)?;
-        GymTask::from_def(Some(id), def, options, model)
+        GymTask::from_def(Some(id), def, options, model, None)
     }
 
     /// Builds a shipped task on an already loaded model (several tasks may share one).
     pub fn with_model(id: TaskId, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
-        GymTask::from_def(Some(id), id.def(), options, model)
+        GymTask::from_def(Some(id), id.def(), options, model, None)
     }
 
     /// Builds the task a task file describes, its model file found relative to it.
     pub fn from_file(path: &Path, options: TaskOptions) -> Result<GymTask, EnvError> {
-        let def = TaskDef::load(path)?;
+        let text = std::fs::read_to_string(path).map_err(|source| TaskFileError::Unreadable { path: path.to_path_buf(), source })?;
+        GymTask::from_text(&text, path, options)
+    }
+
+    /// Builds the task of a task file's `text`, read from `path` (its model file is found relative to it).
+    pub fn from_text(text: &str, path: &Path, options: TaskOptions) -> Result<GymTask, EnvError> {
+        let shown = path.display().to_string();
+        let def = TaskDef::parse(text, &shown)?;
+        let path = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
         let model_path = def.model_path(path.parent())?;
         let model = Model::load_xml(&model_path).map_err(|e| {
             // MuJoCo's own message, on one line (it puts the element and line number on a second).
             let mujoco = e.to_string().lines().map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join(", ");
-            EnvError::Unsupported(format!("task file {}: model {}: {mujoco}", path.display(), def.model.file))
+            EnvError::Unsupported(format!("task file {shown}: model {}: {mujoco}", def.model.file))
         })?;
-        let shown = path.display().to_string();
-        GymTask::from_def(None, def, options, model).map_err(|e| match e {
+        GymTask::from_def(None, def, options, model, Some((path, text.to_string()))).map_err(|e| match e {
             EnvError::Unsupported(m) => EnvError::Unsupported(format!("{shown}: {m}")),
             e => e,
         })
     }
 
-    fn from_def(id: Option<TaskId>, mut def: TaskDef, options: TaskOptions, model: Arc<Model>) -> Result<GymTask, EnvError> {
+    fn from_def(id: Option<TaskId>, mut def: TaskDef, options: TaskOptions, model: Arc<Model>, file: Option<(PathBuf, String)>) -> Result<GymTask, EnvError> {
         def.check(&model).map_err(|e| EnvError::Unsupported(format!("task {}: {e}", def.name)))?;
         if !options.terminate_when_unhealthy {
             def.health.terminate_when_unhealthy = false;
@@ -304,8 +277,11 @@ impl GymTask {
             .filter(|&j| model.joint_is_scalar(j))
             .map(|j| model.name(ObjKind::Joint, j))
             .collect();
+        let (file, text) = file.unzip();
+        let record = TaskRecord { name: def.name.clone(), file, text, model_sha256: model_sha256(&model) };
         let mut task = GymTask {
             id,
+            record,
             spec: TaskSpec {
                 name: def.name.clone(),
                 obs_dim: 0,
@@ -314,7 +290,7 @@ impl GymTask {
                 action_high,
                 control_rate_hz: 1.0 / dt,
                 dt,
-                max_episode_steps: options.max_episode_steps,
+                max_episode_steps: options.max_episode_steps.unwrap_or(def.max_episode_steps),
                 joint_names,
                 actuator_names: actuator_names(&model),
             },
@@ -340,6 +316,11 @@ impl GymTask {
     /// The shipped task this is (none for a task file of one's own).
     pub fn id(&self) -> Option<TaskId> {
         self.id
+    }
+
+    /// Where the task came from, as a run records it.
+    pub fn record(&self) -> &TaskRecord {
+        &self.record
     }
 
     /// The task file the task was built from, with the options applied.
@@ -407,21 +388,20 @@ impl GymTask {
     }
 
     fn observe(&mut self) {
-        let d = &self.data;
-        let obs = &mut self.obs;
-        obs.clear();
+        self.obs.clear();
         for part in &self.observation {
-            match part {
-                ObsPart::Qpos { .. } | ObsPart::Qvel { .. } => kinematic_part(part, d.qpos(), d.qvel(), obs),
-                ObsPart::Cinert => obs.extend_from_slice(d.cinert()),
-                ObsPart::Cvel => obs.extend_from_slice(d.cvel()),
-                ObsPart::QfrcActuator => obs.extend_from_slice(d.qfrc_actuator()),
-                ObsPart::CfrcExt => match self.reward.contact {
-                    Some((clip, _)) => obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-clip, clip))),
-                    None => obs.extend_from_slice(d.cfrc_ext()),
-                },
-            }
+            observe_part(part, &self.data, self.reward.contact, &mut self.obs);
         }
+    }
+
+    /// The observation's parts in order, each with its name (as the task file writes it) and size.
+    pub fn observation_layout(&self) -> Vec<(&'static str, usize)> {
+        let mut scratch = Vec::new();
+        self.observation.iter().map(|part| {
+            scratch.clear();
+            observe_part(part, &self.data, self.reward.contact, &mut scratch);
+            (part.name(), scratch.len())
+        }).collect()
     }
 
     /// The floating base's state as odometry reports it (none for planar robots, whose root is joints):
@@ -510,7 +490,7 @@ impl Task for GymTask {
             obs: self.obs.clone(),
             reward,
             terminated: self.terminated(is_healthy),
-            truncated: self.elapsed_steps >= self.options.max_episode_steps,
+            truncated: self.elapsed_steps >= self.spec.max_episode_steps,
         })
     }
 
@@ -612,6 +592,20 @@ fn sum(a: Option<f64>, b: Option<f64>) -> Option<f64> {
     match (a, b) {
         (Some(a), Some(b)) => Some(a + b),
         (a, b) => a.or(b),
+    }
+}
+
+/// Appends one part of the observation; `contact` clips the external contact forces.
+fn observe_part(part: &ObsPart, d: &Data, contact: Option<(f64, f64)>, obs: &mut Vec<f64>) {
+    match part {
+        ObsPart::Qpos { .. } | ObsPart::Qvel { .. } => kinematic_part(part, d.qpos(), d.qvel(), obs),
+        ObsPart::Cinert => obs.extend_from_slice(d.cinert()),
+        ObsPart::Cvel => obs.extend_from_slice(d.cvel()),
+        ObsPart::QfrcActuator => obs.extend_from_slice(d.qfrc_actuator()),
+        ObsPart::CfrcExt => match contact {
+            Some((clip, _)) => obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-clip, clip))),
+            None => obs.extend_from_slice(d.cfrc_ext()),
+        },
     }
 }
 
@@ -811,7 +805,7 @@ mod tests {
 
     #[test]
     fn time_limit_truncates_without_terminating() {
-        let mut t = GymTask::new(TaskId::HalfCheetah, TaskOptions { max_episode_steps: 5, ..TaskOptions::default() }).unwrap();
+        let mut t = GymTask::new(TaskId::HalfCheetah, TaskOptions { max_episode_steps: Some(5), ..TaskOptions::default() }).unwrap();
         t.reset(0).unwrap();
         let steps: Vec<Step> = (0..5).map(|_| t.step(&[0.0; 6]).unwrap()).collect();
         assert!(steps[..4].iter().all(|s| !s.truncated && !s.terminated));

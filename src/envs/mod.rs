@@ -8,12 +8,14 @@ pub mod replay;
 pub mod seeds;
 pub mod state;
 pub mod task_file;
+pub mod task_source;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-pub use gym::{GymTask, TaskChoice, TaskId, TaskOptions};
+pub use gym::{GymTask, TaskId, TaskOptions};
+pub use task_source::{TaskChoice, TaskRecord};
 
 use crate::mujoco::MjError;
 

@@ -75,7 +75,7 @@ where
         terminate_when_unhealthy: case.terminate_when_unhealthy,
         use_contact_forces: case.use_contact_forces,
         // Replay is physics, not episodes: the time limit does not cut a case short.
-        max_episode_steps: usize::MAX,
+        max_episode_steps: Some(usize::MAX),
     };
     let mut task = task.open(options).map_err(ReplayError::from)?;
     case.validate(&task)?;

@@ -79,6 +79,20 @@ pub enum ObsPart {
     CfrcExt,
 }
 
+impl ObsPart {
+    /// The part's name as a task file writes it (`part = "qpos"`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            ObsPart::Qpos { .. } => "qpos",
+            ObsPart::Qvel { .. } => "qvel",
+            ObsPart::Cinert => "cinert",
+            ObsPart::Cvel => "cvel",
+            ObsPart::QfrcActuator => "qfrc_actuator",
+            ObsPart::CfrcExt => "cfrc_ext",
+        }
+    }
+}
+
 /// Where a body's forward progress is measured.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -235,8 +249,13 @@ impl TaskDef {
 
     /// A shipped task by its name.
     pub fn shipped(name: &str) -> Option<TaskDef> {
-        let (_, text) = SHIPPED.iter().find(|(n, _)| *n == name)?;
+        let text = TaskDef::shipped_text(name)?;
         Some(TaskDef::parse(text, &format!("config/tasks (shipped {name})")).expect("the shipped task files parse"))
+    }
+
+    /// A shipped task file's text, by the task's name.
+    pub fn shipped_text(name: &str) -> Option<&'static str> {
+        SHIPPED.iter().find(|(n, _)| *n == name).map(|(_, text)| *text)
     }
 
     /// What can be checked without the model.

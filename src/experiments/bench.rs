@@ -276,7 +276,7 @@ pub fn checkpoint(id: TaskId, transitions: usize, dir: &Path) -> Result<Checkpoi
     agent.buffer = random_buffer(spec.obs_dim, spec.action_dim, transitions, config.common.buffer_size, &mut ChaCha8Rng::seed_from_u64(3));
     let start = Instant::now();
     let extras = [(crate::train::checkpoint::BUFFER_FILE, agent.buffer.to_bytes())];
-    let path = crate::train::checkpoint::save(dir, crate::agent::Algo::Fql, &config, &mut agent, &extras)?;
+    let path = crate::train::checkpoint::save(dir, crate::agent::Algo::Fql, &config, None, &mut agent, &extras)?;
     let save_s = start.elapsed().as_secs_f64();
     let bytes = std::fs::read_dir(&path)?.filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum();
     let start = Instant::now();

@@ -11,7 +11,7 @@ use serde::Deserialize;
 
 use crate::agent::config::{override_key, Config};
 use crate::agent::Algo;
-use crate::envs::TaskId;
+use crate::envs::TaskChoice;
 
 /// A grid file.
 #[derive(Debug, Clone, Deserialize)]
@@ -29,12 +29,18 @@ pub struct Grid {
     /// `section.key=value` overrides given to every run.
     #[serde(default)]
     pub set: Vec<String>,
+    /// The grid file's folder, against which a task file named relatively is found.
+    #[serde(skip)]
+    pub base: PathBuf,
 }
 
 /// One run of a grid.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GridRun {
-    pub task: TaskId,
+    /// A shipped task, or a task file (its path made absolute).
+    pub task: TaskChoice,
+    /// The task's name, which names the run's directory.
+    pub task_name: String,
     pub algo: Algo,
     pub seed: u64,
     pub dir: PathBuf,
@@ -52,7 +58,8 @@ pub enum RunState {
 impl Grid {
     pub fn load(path: &Path) -> Result<(Grid, PathBuf)> {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read grid {}", path.display()))?;
-        let grid: Grid = toml::from_str(&text).with_context(|| format!("grid {}", path.display()))?;
+        let mut grid: Grid = toml::from_str(&text).with_context(|| format!("grid {}", path.display()))?;
+        grid.base = std::path::absolute(path)?.parent().map(Path::to_path_buf).unwrap_or_default();
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "grid".into());
         let out = runs_root().join(grid.out.clone().unwrap_or_else(|| PathBuf::from(stem)));
         grid.runs(&out)?;
@@ -91,13 +98,13 @@ impl Grid {
     pub fn check_run(&self, r: &GridRun) -> Result<()> {
         let Ok(info) = crate::train::run_dir::RunInfo::load(&r.dir) else { return Ok(()) };
         let name = r.dir.display();
-        if (info.algo, info.task.as_str(), info.seed) != (r.algo, r.task.to_string().as_str(), r.seed) {
-            bail!("{name} holds a {} run of {} with seed {}, not the grid's {} run of {} with seed {}", info.algo, info.task, info.seed, r.algo, r.task, r.seed);
+        if (info.algo, info.task.as_str(), info.seed) != (r.algo, r.task_name.as_str(), r.seed) {
+            bail!("{name} holds a {} run of {} with seed {}, not the grid's {} run of {} with seed {}", info.algo, info.task, info.seed, r.algo, r.task_name, r.seed);
         }
         let path = r.dir.join(crate::train::run_dir::CONFIG_FILE);
         let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
         let theirs = Config::parse(&text, &path.display().to_string(), &[])?;
-        let ours = Config::for_task_with(r.task, &self.overrides_for(r.algo))?;
+        let ours = Config::for_task_named(&r.task_name, &self.overrides_for(r.algo))?;
         if theirs != ours {
             bail!("{name} holds a run made with another config than the grid's (set = {:?}): give the grid its own `out`, or move the run aside", self.set);
         }
@@ -141,15 +148,45 @@ impl Grid {
         }
         let mut runs = Vec::new();
         for t in &self.tasks {
-            let task: TaskId = t.parse().with_context(|| format!("grid task {t:?}"))?;
+            let (task, task_name) = self.task(t).with_context(|| format!("grid task {t:?}"))?;
             for a in &self.algos {
                 let algo: Algo = a.parse().map_err(anyhow::Error::msg)?;
                 for &seed in &self.seeds {
-                    runs.push(GridRun { task, algo, seed, dir: out.join(format!("{task}-{algo}-s{seed}")) });
+                    runs.push(GridRun { task: task.clone(), task_name: task_name.clone(), algo, seed, dir: out.join(format!("{task_name}-{algo}-s{seed}")) });
                 }
             }
         }
         Ok(runs)
+    }
+}
+
+impl Grid {
+    /// A task as the grid names it: a shipped name, or a task file relative to the grid file, with its name.
+    fn task(&self, t: &str) -> Result<(TaskChoice, String)> {
+        Ok(match t.parse::<TaskChoice>()? {
+            TaskChoice::Shipped(id) => (TaskChoice::Shipped(id), id.to_string()),
+            TaskChoice::File(p) => {
+                let p = self.base.join(p);
+                let name = crate::envs::task_file::TaskDef::load(&p)?.name;
+                (TaskChoice::File(p), name)
+            }
+        })
+    }
+
+    /// The grid file's text with each task file's path made absolute, for a copy read from elsewhere (the
+    /// cluster's `RUNS/slurm/grid.toml`).
+    pub fn text_with_absolute_tasks(path: &Path) -> Result<String> {
+        let (grid, _) = Grid::load(path)?;
+        let text = std::fs::read_to_string(path)?;
+        let mut table: toml::Table = text.parse()?;
+        let tasks: Vec<toml::Value> = grid.tasks.iter().map(|t| -> Result<toml::Value> {
+            Ok(toml::Value::String(match grid.task(t)?.0 {
+                TaskChoice::Shipped(id) => id.to_string(),
+                TaskChoice::File(p) => p.display().to_string(),
+            }))
+        }).collect::<Result<_>>()?;
+        table.insert("tasks".into(), toml::Value::Array(tasks));
+        Ok(toml::to_string(&table)?)
     }
 }
 
@@ -232,7 +269,8 @@ pub fn export(grid: &Grid, out: &Path, dest: &Path) -> Result<Exported> {
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunStatus {
     pub dir: PathBuf,
-    pub task: TaskId,
+    /// The task's name.
+    pub task: String,
     pub algo: Algo,
     pub state: RunState,
     /// The last step its losses log reached, and the steps/s it logged there.
@@ -276,12 +314,12 @@ impl RunStatus {
 /// task and algorithm has no rate yet).
 pub fn remaining(statuses: &[RunStatus], steps: u64) -> (usize, usize, Option<f64>) {
     let done = statuses.iter().filter(|s| s.state == RunState::Done).count();
-    let rate_of = |task: TaskId, algo: Algo| {
+    let rate_of = |task: &str, algo: Algo| {
         let rates: Vec<f64> = statuses.iter().filter(|s| s.task == task && s.algo == algo).filter_map(|s| s.steps_per_s).collect();
         (!rates.is_empty()).then(|| rates.iter().sum::<f64>() / rates.len() as f64)
     };
     let left = statuses.iter().filter(|s| s.state != RunState::Done).map(|s| {
-        s.eta_s.or_else(|| rate_of(s.task, s.algo).map(|r| steps.saturating_sub(s.step) as f64 / r))
+        s.eta_s.or_else(|| rate_of(&s.task, s.algo).map(|r| steps.saturating_sub(s.step) as f64 / r))
     });
     let total: Option<f64> = left.sum();
     (done, statuses.len(), total)
@@ -320,7 +358,7 @@ pub fn status(grid: &Grid, out: &Path) -> Result<Vec<RunStatus>> {
                 (_, Some(p)) if running => p.eta_s,
                 _ => steps_per_s.map(|s| grid.steps.saturating_sub(step) as f64 / s),
             };
-            RunStatus { dir: r.dir, task: r.task, algo: r.algo, state, step, steps_per_s, last_eval, eta_s, running }
+            RunStatus { dir: r.dir, task: r.task_name, algo: r.algo, state, step, steps_per_s, last_eval, eta_s, running }
         })
         .collect())
 }
@@ -456,6 +494,7 @@ pub(crate) fn start(exe: &Path, grid: &Grid, r: &GridRun, threads: Option<usize>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::envs::TaskId;
 
     #[test]
     fn a_grid_lists_its_runs_and_refuses_unknown_names() {
@@ -478,7 +517,7 @@ steps = 1000"#).unwrap();
     fn each_run_gets_the_overrides_its_learner_reads_and_nothing_is_dropped_silently() {
         let grid = |algos: &[&str], set: &[&str]| Grid {
             tasks: vec!["Hopper-v4".into()], algos: algos.iter().map(|a| a.to_string()).collect(), seeds: vec![0], steps: 10, out: None,
-            set: set.iter().map(|s| s.to_string()).collect(),
+            set: set.iter().map(|s| s.to_string()).collect(), base: PathBuf::new(),
         };
         let g = grid(&["fql", "td3"], &["common.eval_every=5000", "common.learning_starts=5000", "td3.learning_starts=5000", "fql.beta=1"]);
         g.check_overrides().unwrap();
@@ -494,7 +533,7 @@ steps = 1000"#).unwrap();
     #[test]
     fn a_run_directory_holding_another_run_is_refused() {
         let dir = tempfile::tempdir().unwrap();
-        let g = Grid { tasks: vec!["Hopper-v4".into()], algos: vec!["fql".into()], seeds: vec![0], steps: 10, out: None, set: vec!["fql.beta=1".into()] };
+        let g = Grid { tasks: vec!["Hopper-v4".into()], algos: vec!["fql".into()], seeds: vec![0], steps: 10, out: None, set: vec!["fql.beta=1".into()], base: PathBuf::new() };
         let r = &g.runs(dir.path()).unwrap()[0];
         g.check_run(r).unwrap();
         std::fs::create_dir_all(&r.dir).unwrap();
@@ -512,7 +551,7 @@ steps = 1000"#).unwrap();
     #[test]
     fn what_is_left_counts_missing_runs_at_their_siblings_rate() {
         let at = |algo: Algo, seed: u64, state: RunState, step: u64, rate: Option<f64>| RunStatus {
-            dir: PathBuf::from(format!("Hopper-v4-{algo}-s{seed}")), task: TaskId::Hopper, algo, state, step,
+            dir: PathBuf::from(format!("Hopper-v4-{algo}-s{seed}")), task: "Hopper-v4".into(), algo, state, step,
             steps_per_s: rate, last_eval: None, eta_s: rate.map(|r| (1000 - step) as f64 / r).filter(|_| state != RunState::Done), running: false,
         };
         let mut runs = vec![

@@ -183,7 +183,8 @@ pub fn submit(exe: &Path, grid_file: &Path, g: &Grid, out: &Path, opts: &SlurmOp
     };
     let submitted = (|| -> Result<String> {
         // The tasks read the grid as it was submitted, whatever becomes of the file it came from.
-        std::fs::copy(grid_file, &grid_copy).with_context(|| format!("cannot copy {}", grid_file.display()))?;
+        let text = crate::experiments::grid::Grid::text_with_absolute_tasks(grid_file).with_context(|| format!("cannot copy {}", grid_file.display()))?;
+        crate::atomic_file::write_atomically(&grid_copy, text.as_bytes())?;
         crate::atomic_file::write_atomically(&path, script.as_bytes())?;
         let o = Command::new("sbatch").arg("--parsable").arg(&path).output().context(NO_SLURM)?;
         if !o.status.success() {

@@ -150,6 +150,16 @@ impl Model {
         }
     }
 
+    /// The compiled model in MuJoCo's binary MJB format: the same bytes for the same model compiled by the
+    /// same MuJoCo, so its hash tells whether a model file still compiles to what a policy was trained on.
+    pub fn to_mjb(&self) -> Vec<u8> {
+        // SAFETY: `mj_sizeModel` is the size `mj_saveModel` writes; a null file name writes to the buffer.
+        let size = unsafe { ffi::mj_sizeModel(self.ptr.as_ptr()) };
+        let mut bytes = vec![0u8; size.max(0) as usize];
+        unsafe { ffi::mj_saveModel(self.ptr.as_ptr(), std::ptr::null(), bytes.as_mut_ptr().cast(), size) };
+        bytes
+    }
+
     pub(crate) fn raw(&self) -> &ffi::mjModel {
         unsafe { self.ptr.as_ref() }
     }

@@ -9,7 +9,7 @@ use anyhow::Result;
 
 use crate::nn::matmul::PrecisionSetting;
 use crate::agent::Algo;
-use crate::envs::TaskSpec;
+use crate::envs::{TaskRecord, TaskSpec};
 use crate::agent::online_agent::OnlineAgent;
 use crate::train::checkpoint;
 
@@ -25,6 +25,9 @@ pub struct Model {
 #[derive(Debug, Clone)]
 pub struct ModelRules {
     pub spec: TaskSpec,
+    /// The task served: a model trained on another task file or model is refused (none: by the spec's name
+    /// only, for a task that is not a task file).
+    pub task: Option<TaskRecord>,
     /// The algorithm being served (none: whichever the first model holds).
     pub algo: Option<Algo>,
     pub precision: Option<PrecisionSetting>,
@@ -36,6 +39,9 @@ impl ModelRules {
     pub fn load(&self, path: &Path) -> Result<Model> {
         let generation = checkpoint::resolve(path)?;
         let loaded = checkpoint::load(&generation).map_err(|e| checkpoint::explain_damage(&generation, e))?;
+        if let Some(task) = &self.task {
+            loaded.check_task(task)?;
+        }
         let (agent, _, algo) = loaded.agent(&self.spec, self.precision)?;
         if let Some(serving) = self.algo {
             anyhow::ensure!(algo == serving, "{} holds a {algo} model; this node serves {serving}", generation.display());
@@ -86,7 +92,7 @@ mod tests {
         let spec = PointReach::new(20).spec().clone();
         let learner = crate::agent::build_learner(algo, &c, spec.obs_dim, spec.action_dim, 1).unwrap();
         let mut agent = OnlineAgent::new(learner, c.common_for(algo), spec.obs_dim, &spec.action_low, &spec.action_high, 1);
-        checkpoint::save(dir, algo, &c, &mut agent, &[]).unwrap();
+        checkpoint::save(dir, algo, &c, None, &mut agent, &[]).unwrap();
     }
 
     #[test]
@@ -96,7 +102,7 @@ mod tests {
         saved(&fql, Algo::Fql);
         saved(&td3, Algo::Td3);
         let spec = PointReach::new(20).spec().clone();
-        let serving_fql = ModelRules { spec: spec.clone(), algo: Some(Algo::Fql), precision: None };
+        let serving_fql = ModelRules { spec: spec.clone(), task: None, algo: Some(Algo::Fql), precision: None };
         let model = serving_fql.load(&fql).unwrap();
         assert_eq!(model.algo, Algo::Fql);
         assert!(model.generation.starts_with(&fql));

@@ -26,7 +26,7 @@ use super::dds::{self, Topics};
 use crate::envs::frames::BodyFrames;
 use crate::msgs::{Action, Clock, Float64MultiArray, Header, JointState, Observation, Odometry, TFMessage, Time, Transform, TransformStamped};
 use super::warn_once;
-use crate::envs::{GymTask, Step, Task, TaskId, TaskOptions};
+use crate::envs::{GymTask, Step, Task, TaskChoice, TaskOptions};
 use crate::envs::seeds::episode_seed;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -326,7 +326,8 @@ pub fn namespace_frame_prefix(namespace: &str) -> String {
 /// `fql_sim`'s settings; each is also a ROS parameter of the node.
 #[derive(Debug, Clone)]
 pub struct SimOptions {
-    pub task: TaskId,
+    /// A shipped task or a task file.
+    pub task: TaskChoice,
     pub mode: Mode,
     pub seed: u64,
     /// Realtime steps per second (default: the task's control rate).
@@ -477,7 +478,7 @@ fn sim_parameters(opts: &SimOptions, rate: f64) -> std::sync::Arc<super::paramet
     use super::parameters::{Declared, NodeParameters};
     use ros2_client::ParameterValue as P;
     NodeParameters::new(&opts.names.fqn(), vec![
-        Declared::fixed("env", P::String(opts.task.to_string()), "the Gymnasium v4 task simulated (MuJoCo)"),
+        Declared::fixed("env", P::String(opts.task.to_string()), "the task simulated (MuJoCo): a shipped task's name or a task file"),
         Declared::fixed("mode", P::String(opts.mode.name().into()), "lockstep: one step per answering action (training); realtime: steps at rate_hz holding the last action (serving)"),
         Declared::fixed("seed", P::Integer(opts.seed as i64), "seeds the episodes' resets as fql train does"),
         Declared::fixed("rate_hz", P::Double(rate), "realtime: environment steps per second (default: the task's control rate)"),
@@ -515,7 +516,7 @@ impl SimOptions {
 /// Runs the simulator node until `stop` resolves (or `max_steps`), then returns what happened.
 pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) -> Result<SimStats> {
     let topics = Topics::resolved(&opts.names)?;
-    let task = GymTask::new(opts.task, TaskOptions::default())?;
+    let task = opts.task.open(TaskOptions::default())?;
     let rate = opts.checked_rate(task.spec().control_rate_hz)?;
     let session = rand::random::<u64>();
     let recorder = super::NodeRecorder::open(opts.record.as_deref(), task.spec(), "fql_sim")?;
@@ -686,6 +687,7 @@ impl Sim {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::envs::TaskId;
 
     fn core() -> SimCore {
         SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 7, 42).unwrap()

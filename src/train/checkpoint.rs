@@ -49,6 +49,9 @@ pub struct Manifest {
     pub format: u32,
     pub algo: String,
     pub task: String,
+    /// The task trained on, to serve it again and to refuse another (absent before task files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_record: Option<crate::envs::TaskRecord>,
     pub obs_dim: usize,
     pub action_dim: usize,
     /// The full config the learner was built from, as TOML.
@@ -71,6 +74,14 @@ impl Manifest {
     pub fn config(&self) -> Result<Config, crate::agent::config::ConfigError> {
         Config::parse(&self.config, "checkpoint manifest", &[])
     }
+
+    /// The task trained on, as recorded (a checkpoint made before task files: the shipped task it names).
+    pub fn task_record(&self) -> Result<crate::envs::TaskRecord, crate::envs::EnvError> {
+        match &self.task_record {
+            Some(r) => Ok(r.clone()),
+            None => crate::envs::TaskChoice::Shipped(self.task.parse()?).record(),
+        }
+    }
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
@@ -87,7 +98,7 @@ fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_
 
 /// Writes the agent's learner into `dir` as a new generation and makes it the latest; returns its path.
 /// `extras` are further files of the generation, checksummed in the manifest like the tensors.
-pub fn save(dir: &Path, algo: Algo, config: &Config, agent: &mut OnlineAgent, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, CheckpointError> {
+pub fn save(dir: &Path, algo: Algo, config: &Config, task: Option<&crate::envs::TaskRecord>, agent: &mut OnlineAgent, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, CheckpointError> {
     std::fs::create_dir_all(dir).map_err(write_err(dir))?;
     let agent_rng = agent.rng_state();
     let learner = agent.learner.as_mut();
@@ -99,6 +110,7 @@ pub fn save(dir: &Path, algo: Algo, config: &Config, agent: &mut OnlineAgent, ex
         format: FORMAT,
         algo: algo.name().to_string(),
         task: config.task.clone(),
+        task_record: task.cloned(),
         obs_dim: agent.buffer.obs_dim(),
         action_dim: agent.scale.dim(),
         config: config.to_toml(),
@@ -295,6 +307,17 @@ impl Loaded {
         Ok(())
     }
 
+    /// Refuses a task that is not the one trained on (another task file's content or a model that compiles
+    /// differently), naming each difference; a checkpoint made before task files is checked by name only.
+    pub fn check_task(&self, given: &crate::envs::TaskRecord) -> Result<(), CheckpointError> {
+        let mismatch = |reason: String| CheckpointError::Mismatch { path: self.path.clone(), reason };
+        match &self.manifest.task_record {
+            Some(trained) => trained.check_same(given).map_err(mismatch),
+            None if self.manifest.task != given.name => Err(mismatch(format!("it was trained on {}, not {}", self.manifest.task, given.name))),
+            None => Ok(()),
+        }
+    }
+
     /// A further file of the generation, verified against the manifest's checksum; `None` if it has none.
     pub fn extra(&self, name: &str) -> Result<Option<Vec<u8>>, CheckpointError> {
         let Some(want) = self.manifest.files.get(name) else { return Ok(None) };
@@ -396,9 +419,9 @@ pub struct TrainerState {
 }
 
 /// A training checkpoint: the learner, its replay buffer and where the trainer stands.
-pub fn save_training(dir: &Path, algo: Algo, config: &Config, agent: &mut OnlineAgent, state: &TrainerState) -> anyhow::Result<PathBuf> {
+pub fn save_training(dir: &Path, algo: Algo, config: &Config, task: Option<&crate::envs::TaskRecord>, agent: &mut OnlineAgent, state: &TrainerState) -> anyhow::Result<PathBuf> {
     let extras = [(BUFFER_FILE, agent.buffer.to_bytes()), (TRAINER_FILE, serde_json::to_vec(state)?)];
-    Ok(save(dir, algo, config, agent, &extras)?)
+    Ok(save(dir, algo, config, task, agent, &extras)?)
 }
 
 /// What [`save_training`] wrote, for a task: the agent with its buffer, its config and the trainer's state;
@@ -458,7 +481,7 @@ mod tests {
             }).unwrap();
             obs = s.obs;
         }
-        save(dir, crate::agent::Algo::Fql, &c, &mut agent, &[]).unwrap();
+        save(dir, crate::agent::Algo::Fql, &c, None, &mut agent, &[]).unwrap();
         agent
     }
 

@@ -6,15 +6,15 @@ use std::path::Path;
 
 use crate::agent::config::{Config, ConfigError};
 use crate::agent::Algo;
-use crate::envs::TaskId;
+use crate::envs::TaskRecord;
 
 /// The config a run of `algo` on `task` uses: `file` if given, else the shipped one, then the overrides; an
 /// override the learner would not read is refused.
-pub fn run_config(task: TaskId, algo: Algo, file: Option<&Path>, overrides: &[String]) -> Result<Config, ConfigError> {
+pub fn run_config(task: &str, algo: Algo, file: Option<&Path>, overrides: &[String]) -> Result<Config, ConfigError> {
     Config::check_overrides_for(algo, overrides)?;
     match file {
         Some(path) => load(path, overrides),
-        None => Config::for_task_with(task, overrides),
+        None => Config::for_task_named(task, overrides),
     }
 }
 
@@ -30,7 +30,8 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Config, ConfigError> {
 /// name, since a resumed run keeps what it was made with.
 #[derive(Debug, Clone, Default)]
 pub struct GivenAgain<'a> {
-    pub task: Option<TaskId>,
+    /// The task given again, opened (its record compared with the run's).
+    pub task: Option<TaskRecord>,
     pub algo: Option<Algo>,
     pub file: Option<&'a Path>,
     pub overrides: &'a [String],
@@ -41,11 +42,17 @@ pub struct GivenAgain<'a> {
 /// difference (`fql.beta 5.0 -> 2.0`).
 pub fn check_given_again(dir: &Path, given: &GivenAgain<'_>) -> anyhow::Result<()> {
     let info = super::run_dir::RunInfo::load(dir)?;
-    let task: TaskId = info.task.parse()?;
     let refuse = |what: String| anyhow::anyhow!("{what}: {} keeps what it was made with (start a new run for another: --move-aside, or another --out)", dir.display());
-    if let Some(t) = given.task.filter(|&t| t != task) {
-        return Err(refuse(format!("--env {t}: the run is on {task}")));
+    if let Some(t) = &given.task {
+        let own = info.task_record()?;
+        if own.name != t.name {
+            return Err(refuse(format!("--env {t}: the run is on {}", own.name)));
+        }
+        if let Err(d) = own.check_same(t) {
+            return Err(refuse(format!("--env {t}: {d}")));
+        }
     }
+    let task = info.task.as_str();
     if let Some(a) = given.algo.filter(|&a| a != info.algo) {
         return Err(refuse(format!("--algo {a}: the run is a {} run", info.algo)));
     }
@@ -99,6 +106,7 @@ pub fn differences(a: &Config, b: &Config) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::envs::{TaskChoice, TaskId};
 
     #[test]
     fn a_named_file_replaces_the_shipped_config_and_a_missing_one_is_named() {
@@ -108,12 +116,12 @@ mod tests {
         let mut mine = shipped.clone();
         mine.fql.beta = 0.5;
         std::fs::write(&path, mine.to_toml()).unwrap();
-        let read = run_config(TaskId::Hopper, Algo::Fql, Some(&path), &[]).unwrap();
+        let read = run_config("Hopper-v4", Algo::Fql, Some(&path), &[]).unwrap();
         assert_eq!(read, mine);
-        let overridden = run_config(TaskId::Hopper, Algo::Fql, None, &["fql.beta=0.5".into()]).unwrap();
+        let overridden = run_config("Hopper-v4", Algo::Fql, None, &["fql.beta=0.5".into()]).unwrap();
         assert_eq!(overridden, mine);
-        assert_eq!(run_config(TaskId::Hopper, Algo::Fql, None, &[]).unwrap(), shipped);
-        let e = run_config(TaskId::Hopper, Algo::Fql, Some(Path::new("/nonexistent.toml")), &[]).unwrap_err().to_string();
+        assert_eq!(run_config("Hopper-v4", Algo::Fql, None, &[]).unwrap(), shipped);
+        let e = run_config("Hopper-v4", Algo::Fql, Some(Path::new("/nonexistent.toml")), &[]).unwrap_err().to_string();
         assert!(e.contains("cannot read config /nonexistent.toml"), "{e}");
         std::fs::write(&path, "[common\n").unwrap();
         assert!(load(&path, &[]).unwrap_err().to_string().contains("mine.toml"));
@@ -121,7 +129,7 @@ mod tests {
 
     #[test]
     fn an_override_the_learner_does_not_read_is_refused_naming_the_one_it_does() {
-        let refused = |algo: Algo, o: &str| run_config(TaskId::Hopper, algo, None, &[o.to_string()]).unwrap_err().to_string();
+        let refused = |algo: Algo, o: &str| run_config("Hopper-v4", algo, None, &[o.to_string()]).unwrap_err().to_string();
         let e = refused(Algo::Td3, "common.learning_starts=1000");
         assert!(e.contains("td3.learning_starts"), "{e}");
         assert!(refused(Algo::Ddpg, "common.exploration_noise=0.2").contains("ddpg.exploration_noise"));
@@ -130,9 +138,9 @@ mod tests {
         assert!(refused(Algo::Sac, "fql.beta=2").contains("fql learner"));
         assert!(refused(Algo::Td3, "telemetry.histogram_bins=10").contains("only FQL"));
         // What each learner reads is taken, and takes effect.
-        let td3 = run_config(TaskId::Hopper, Algo::Td3, None, &["td3.learning_starts=1000".into(), "common.gamma=0.98".into()]).unwrap();
+        let td3 = run_config("Hopper-v4", Algo::Td3, None, &["td3.learning_starts=1000".into(), "common.gamma=0.98".into()]).unwrap();
         assert_eq!((td3.common_for(Algo::Td3).learning_starts, td3.common.gamma), (1000, 0.98));
-        let fql = run_config(TaskId::Hopper, Algo::Fql, None, &["common.learning_starts=1000".into(), "fql.beta=2".into()]).unwrap();
+        let fql = run_config("Hopper-v4", Algo::Fql, None, &["common.learning_starts=1000".into(), "fql.beta=2".into()]).unwrap();
         assert_eq!((fql.common_for(Algo::Fql).learning_starts, fql.fql.beta), (1000, 2.0));
     }
 
@@ -141,13 +149,14 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let run = dir.path();
         let overrides = vec!["td3.learning_starts=1000".to_string()];
-        let own = run_config(TaskId::Hopper, Algo::Td3, None, &overrides).unwrap();
+        let own = run_config("Hopper-v4", Algo::Td3, None, &overrides).unwrap();
         std::fs::write(run.join(super::super::run_dir::CONFIG_FILE), own.to_toml()).unwrap();
         super::super::run_dir::RunInfo::new(Algo::Td3, "Hopper-v4", 0, 3000, 1).save(run).unwrap();
         let again = |g: GivenAgain<'_>| check_given_again(run, &g);
+        let hopper = TaskChoice::Shipped(TaskId::Hopper).record().unwrap();
         // Nothing, or exactly what the run was made with: accepted.
         again(GivenAgain::default()).unwrap();
-        again(GivenAgain { task: Some(TaskId::Hopper), algo: Some(Algo::Td3), overrides: &overrides, ..Default::default() }).unwrap();
+        again(GivenAgain { task: Some(hopper.clone()), algo: Some(Algo::Td3), overrides: &overrides, ..Default::default() }).unwrap();
         let file = run.join("same.toml");
         std::fs::write(&file, own.to_toml()).unwrap();
         again(GivenAgain { file: Some(&file), ..Default::default() }).unwrap();
@@ -156,7 +165,7 @@ mod tests {
         assert!(e.contains("td3.learning_starts 1000 -> 2000") && e.contains("keeps what it was made with"), "{e}");
         let e = again(GivenAgain { algo: Some(Algo::Sac), ..Default::default() }).unwrap_err().to_string();
         assert!(e.contains("--algo sac: the run is a td3 run"), "{e}");
-        let e = again(GivenAgain { task: Some(TaskId::Walker2d), ..Default::default() }).unwrap_err().to_string();
+        let e = again(GivenAgain { task: Some(TaskChoice::Shipped(TaskId::Walker2d).record().unwrap()), ..Default::default() }).unwrap_err().to_string();
         assert!(e.contains("--env Walker2d-v4: the run is on Hopper-v4"), "{e}");
         let e = again(GivenAgain { precision: Some(crate::nn::matmul::PrecisionSetting::F32), ..Default::default() }).unwrap_err().to_string();
         assert!(e.contains("common.precision \"auto\" -> \"f32\"") && !e.contains("learning_starts"), "{e}");

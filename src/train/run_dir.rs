@@ -27,7 +27,12 @@ pub const CHECKPOINT_DIR: &str = "checkpoint";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunInfo {
     pub algo: Algo,
+    /// The task's name.
     pub task: String,
+    /// The task as the run opens it again: a task file's text and path, the compiled model's hash (absent in
+    /// runs made before task files, which name a shipped task).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_record: Option<crate::envs::TaskRecord>,
     pub seed: u64,
     pub steps: u64,
     pub threads: usize,
@@ -54,6 +59,7 @@ impl RunInfo {
         RunInfo {
             algo,
             task: task.to_string(),
+            task_record: None,
             seed,
             steps,
             threads,
@@ -62,6 +68,19 @@ impl RunInfo {
             offline: None,
             precision: None,
             made_by: vec![MadeBy::here(0)],
+        }
+    }
+
+    /// A run on the task `record` names (its name and the record kept).
+    pub fn on_task(algo: Algo, record: &crate::envs::TaskRecord, seed: u64, steps: u64, threads: usize) -> RunInfo {
+        RunInfo { task_record: Some(record.clone()), ..RunInfo::new(algo, &record.name, seed, steps, threads) }
+    }
+
+    /// The run's task as recorded (a run made before task files: the shipped task it names, opened).
+    pub fn task_record(&self) -> Result<crate::envs::TaskRecord> {
+        match &self.task_record {
+            Some(r) => Ok(r.clone()),
+            None => Ok(crate::envs::TaskChoice::Shipped(self.task.parse()?).record()?),
         }
     }
 

@@ -259,6 +259,6 @@ impl<'e> Trainer<'e> {
     pub fn checkpoint(&mut self, task: Option<TaskState>) -> Result<PathBuf> {
         let in_progress = self.in_progress.iter().map(|(&k, &(r, l))| (k, r, l)).collect();
         let state = TrainerState { episode: self.episode, in_progress, evaluations: self.evaluations.clone(), task };
-        checkpoint::save_training(&self.checkpoint_dir, self.info.algo, &self.config, &mut self.agent, &state)
+        checkpoint::save_training(&self.checkpoint_dir, self.info.algo, &self.config, self.info.task_record.as_ref(), &mut self.agent, &state)
     }
 }

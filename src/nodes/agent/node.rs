@@ -14,7 +14,7 @@ use super::outputs::Outputs;
 use super::protocol::{AgentCore, AgentStats};
 use super::robot_loop::{RobotLoop, RobotOut};
 use super::{parameters, Loaded};
-use crate::envs::{GymTask, Task, TaskSpec};
+use crate::envs::{Task, TaskSpec};
 use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, GetActionResponse, JointState, Observation, Odometry, TrainingStatus};
 use crate::nodes::clock::NodeClock;
 use crate::nodes::dds::{self, Topics};
@@ -123,10 +123,10 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     opts.check()?;
     let topics = Topics::resolved(&opts.names)?;
     // The evaluation task also tells the sizes and bounds; serving never evaluates.
-    let mut eval_env = GymTask::new(opts.task, Default::default())?;
+    let mut eval_env = opts.task.open(Default::default())?;
     let spec = eval_env.spec().clone();
     let robot = RobotLoop::from_options(&opts, &eval_env, &spec)?;
-    let mut rules = ModelRules { spec: spec.clone(), algo: if opts.serving() { opts.algo } else { None }, precision: opts.precision };
+    let mut rules = ModelRules { spec: spec.clone(), task: Some(eval_env.record().clone()), algo: if opts.serving() { opts.algo } else { None }, precision: opts.precision };
     let (core, follow) = if opts.serving() { opts.start_serving(&spec, &mut rules)? } else { (opts.start_training(&spec, &mut eval_env)?, None) };
     let recorder = NodeRecorder::open(opts.record.as_deref(), &spec, "fql_agent")?;
     let context = dds::context()?;

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 
 use super::protocol::AgentCore;
 use crate::agent::Algo;
-use crate::envs::{GymTask, TaskId, TaskSpec};
+use crate::envs::{GymTask, TaskRecord, TaskSpec};
 use crate::nn::matmul::PrecisionSetting;
 use crate::nodes::model::{Follow, ModelRules};
 use crate::nodes::robot::SafeCommand;
@@ -26,7 +26,8 @@ pub enum AgentMode {
 /// `fql_agent`'s settings; each is also a ROS parameter of the node.
 #[derive(Debug, Clone)]
 pub struct AgentOptions {
-    pub task: TaskId,
+    /// The task: `--env`'s, else the resumed run's or the served checkpoint's own.
+    pub task: TaskRecord,
     pub mode: AgentMode,
     /// Train: the learner (none: FQL); serve: the only learner served (none: the checkpoint's).
     pub algo: Option<Algo>,
@@ -137,7 +138,7 @@ impl AgentOptions {
         let mut run = match &self.resume {
             // The simulator's side of the episode is not ours to restore: the agent rejoins the stream.
             Some(dir) => {
-                let given = GivenAgain { task: Some(self.task), algo: self.algo, file: self.config.as_deref(), overrides: &self.overrides, precision: self.precision };
+                let given = GivenAgain { task: Some(self.task.clone()), algo: self.algo, file: self.config.as_deref(), overrides: &self.overrides, precision: self.precision };
                 check_given_again(dir, &given)?;
                 let changes = Resume { steps: self.steps, threads: self.threads, checkpoint_every: self.checkpoint_every, seed: self.seed, offline: None, from_generation: self.from_generation.clone() };
                 Training::resume(dir, spec, eval_env, &changes)?.0
@@ -147,13 +148,13 @@ impl AgentOptions {
                     move_aside(&self.out)?;
                 }
                 let algo = self.algo.unwrap_or(Algo::Fql);
-                let mut config = run_config(self.task, algo, self.config.as_deref(), &self.overrides)?;
+                let mut config = run_config(&self.task.name, algo, self.config.as_deref(), &self.overrides)?;
                 if let Some(p) = self.precision {
                     config.common.precision = p;
                 }
                 let info = RunInfo {
                     checkpoint_every: self.checkpoint_every,
-                    ..RunInfo::new(algo, &self.task.to_string(), self.seed.unwrap_or(0), self.steps.unwrap_or(0), self.threads.unwrap_or(1))
+                    ..RunInfo::on_task(algo, &self.task, self.seed.unwrap_or(0), self.steps.unwrap_or(0), self.threads.unwrap_or(1))
                 };
                 Training::create(&info, &config, spec, eval_env, &self.out)?
             }

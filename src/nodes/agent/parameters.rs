@@ -21,7 +21,7 @@ pub(super) fn declared(opts: &AgentOptions, rules: &ModelRules, core: &AgentCore
     let control_rate = robot.map_or(0.0, |r| if r.event_driven { 0.0 } else { 1.0 / r.period.as_secs_f64() });
     let state_timeout = robot.filter(|r| r.pace.is_none()).map_or(0.0, |r| r.timeout.as_secs_f64());
     let mut declared = vec![
-        Declared::fixed("env", P::String(opts.task.to_string()), "the Gymnasium v4 task the policy acts in"),
+        Declared::fixed("env", P::String(opts.task.to_string()), "the task the policy acts in: a shipped task's name or a task file"),
         Declared::fixed("mode", P::String(format!("{:?}", opts.mode).to_lowercase()), "train: learns online from the simulators; serve: acts with a checkpoint, without noise or learning"),
         Declared::fixed("algo", P::String(algo.to_string()), "the learner: fql, td3, sac or ddpg"),
         Declared::fixed("seed", P::Integer(seed as i64), "train: the run's seed"),
