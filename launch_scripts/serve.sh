@@ -3,7 +3,7 @@
 #   launch_scripts/serve.sh CHECKPOINT [TASK] [--standard-topics] [--record-sim FILE] [fql_agent options...]
 #   e.g. serve.sh runs/ros-Hopper-v4-s0 (the options, TASK among them, may come in any order after CHECKPOINT)
 # CHECKPOINT is a run directory, its checkpoint/, or one step-N/ in it; the task is the checkpoint's own (a
-# TASK given must be it).
+# TASK given, a shipped name or a task file, must be it: the agent names any difference).
 # --standard-topics: the loop runs on standard messages only, as on a robot: the agent builds observations
 # from /joint_states (and /odom for a floating base) and commands the simulator with
 # std_msgs/msg/Float64MultiArray on /forward_effort_controller/commands at the task's control rate.
@@ -13,6 +13,7 @@
 # ROS_AUTOMATIC_DISCOVERY_RANGE is already set. Ctrl-C stops both nodes cleanly; if either node dies, the
 # other is stopped and the script exits non-zero.
 set -euo pipefail
+caller="$PWD"
 cd "$(dirname "$0")/.."
 . launch_scripts/common.sh
 usage="usage: $0 CHECKPOINT [TASK] [--standard-topics] [--record-sim FILE] [fql_agent options...]"
@@ -53,15 +54,21 @@ while [ $# -gt 0 ]; do
 done
 [ -n "$checkpoint" ] || { echo "serve.sh: no checkpoint given; $usage" >&2; exit 2; }
 ensure_built
-task="$("$bin/fql" info "$checkpoint" | awk '$1 == "task" { print $2 }')"
-[ -n "$task" ] || { echo "serve.sh: cannot tell the task of $checkpoint" >&2; exit 1; }
-[ -z "$given_task" ] || [ "$given_task" = "$task" ] || { echo "serve.sh: $checkpoint was trained on $task, not $given_task" >&2; exit 2; }
+own="$("$bin/fql" info "$checkpoint")" || { echo "serve.sh: cannot tell the task of $checkpoint" >&2; exit 1; }
+name="$(awk '$1 == "task" { print $2 }' <<< "$own")"
+task="$(awk '$1 == "env" { print $2 }' <<< "$own")"
+case "$given_task" in
+  "") ;;
+  *.toml) [[ "$given_task" = /* ]] || given_task="$caller/$given_task"; task="$given_task" ;;
+  *) [ "$given_task" = "$name" ] || { echo "serve.sh: $checkpoint was trained on $name, not $given_task" >&2; exit 2; } ;;
+esac
 
 sim_args=()
 if [ $standard = 1 ]; then
   commands=/forward_effort_controller/commands
   agent_args+=(--joint-states /joint_states --command-topic "$commands")
-  case "$task" in Ant-v4) agent_args+=(--odometry /odom) ;; esac
+  # A floating base's pose and velocity are not joints: they come on /odom.
+  if "$bin/fql" info "$task" | grep -qx 'floating_base true'; then agent_args+=(--odometry /odom); fi
   sim_args+=(--command-topic "$commands")
 fi
 [ -z "$record" ] || sim_args+=(--record "$record")

@@ -775,3 +775,41 @@ fn robot_topic_options_that_cannot_work_are_refused() {
     refused(&["--mode", "serve", "--env", "Ant-v4", "--checkpoint", ck, "--joint-states", "/js"], "needs --odometry");
     refused(&["--mode", "serve", "--env", "Humanoid-v4", "--checkpoint", ck, "--joint-states", "/js"], "no standard state topic carries");
 }
+
+/// A robot of one's own end to end on standard messages: a task file (a model the test writes) trained by
+/// `fql train`, then `serve.sh RUN TASK.toml --standard-topics`: the simulator publishes the model's own
+/// joints on `/joint_states`, the agent rebuilds the task file's observation from them and commands the
+/// simulator on the forward command controller's topic. A served checkpoint given another task file is
+/// refused before anything is published, naming the difference.
+#[test]
+fn a_task_file_robot_is_trained_and_served_on_its_own_joint_states() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = common::cart_task(dir.path(), "cart", &["qpos", "qvel"]);
+    let run = dir.path().join("cart-run");
+    common::run_ok(common::fql().args(["train", "--env"]).arg(&task).args(["--steps", "300", "--out"]).arg(&run).args(TRAIN_ARGS));
+    let ns = Netns::new("own-robot");
+    let fewer = common::cart_task(dir.path(), "fewer", &["qvel"]);
+    let o = ns.command(bin("fql_agent")).args(["--mode", "serve", "--checkpoint"]).arg(&run).arg("--env").arg(&fewer).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("observation[0].part \"qpos\" -> \"qvel\"") && e.contains("fewer.toml"), "{e}");
+
+    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg(&task).arg("--standard-topics"));
+    std::thread::sleep(Duration::from_secs(5));
+    assert!(launched.is_running());
+    let pid = launched.0.as_ref().unwrap().id() as i32;
+    unsafe { libc::kill(pid, libc::SIGTERM) };
+    let o = launched.wait(30);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = String::from_utf8_lossy(&o.stdout);
+    let agent = out.lines().find(|l| l.starts_with("fql_agent: ")).unwrap_or_else(|| panic!("{out}"));
+    let number_before = |line: &str, what: &str| -> u64 { line.split(what).next().unwrap().split_whitespace().last().unwrap().parse().unwrap() };
+    // The cart runs at 50 Hz: a few seconds of states and commands, none refused, no odometry (its root is a joint).
+    let (states, commands) = (number_before(agent, " joint states"), number_before(agent, " commands"));
+    assert!(states > 60 && commands > 60, "{agent}");
+    assert!(agent.contains("joint states and 0 odometry messages received, 0 of them refused"), "{agent}");
+    let sim = out.lines().find(|l| l.starts_with("fql_sim: ")).unwrap_or_else(|| panic!("{out}"));
+    let (steps, timeouts) = (number_before(sim, " steps in "), number_before(sim, " steps with the zero action"));
+    assert!(steps > 60 && timeouts * 3 < steps, "{sim}");
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(!log.contains(" ERROR "), "{log}");
+}

@@ -652,3 +652,79 @@ fn evaluation_leaves_training_alone_and_fql_eval_reproduces_the_logged_one() {
     let mean = stdout(&e).lines().find_map(|l| l.split("mean return ").nth(1)).map(|r| r.split(' ').next().unwrap().to_string()).unwrap();
     assert_eq!(mean, format!("{:.3}", logged["mean"].as_f64().unwrap()), "{}", stdout(&e));
 }
+
+/// A robot of one's own from a task file (a model the test writes): `fql info` says what the task is, `fql
+/// train` trains it and keeps the task in the run and its checkpoint, `fql eval` serves it again from the
+/// checkpoint alone once the task file is gone, and a task file with another observation, an edited model or
+/// a changed reward is refused by eval and by resume, naming the difference.
+#[test]
+fn a_task_file_of_ones_own_trains_evaluates_and_is_refused_when_it_changes() {
+    let dir = tempfile::tempdir().unwrap();
+    let robot = dir.path().join("robot");
+    std::fs::create_dir(&robot).unwrap();
+    let task = common::cart_task(&robot, "cart", &["qpos", "qvel"]);
+    let task_s = task.to_str().unwrap();
+    let o = fql(&["info", task_s]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info = stdout(&o);
+    for line in ["task CartRunner-v0", "obs_dim 4", "action_dim 2", "control_rate_hz 50", "max_episode_steps 200", "observation qpos:2 qvel:2",
+                 "joints slider hinge", "actuators push twist", "action_bounds [-1, 1] [-1, 1]"] {
+        assert!(info.lines().any(|l| l == line), "{line:?} in {info}");
+    }
+    let run = dir.path().join("run");
+    let o = fql(&["train", "--env", task_s, "--steps", "300", "--out", run.to_str().unwrap(), "--set", "common.learning_starts=200",
+                  "--set", "common.eval_every=300", "--set", "common.eval_episodes=2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let run_json: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run_json["task"], "CartRunner-v0");
+    assert_eq!(run_json["task_record"]["text"].as_str(), Some(std::fs::read_to_string(&task).unwrap().as_str()));
+    let o = fql(&["info", run.to_str().unwrap()]);
+    let info = stdout(&o);
+    assert!(o.status.success() && info.contains("task CartRunner-v0\n") && info.contains(&format!("task_file {task_s}\n")) && info.contains("model_sha256 "), "{info}");
+    let logged: serde_json::Value = serde_json::from_str(std::fs::read_to_string(run.join("evaluations.jsonl")).unwrap().lines().last().unwrap()).unwrap();
+
+    // The task file moved away: the checkpoint still knows its task (the model stays where it was).
+    let moved = dir.path().join("cart-moved.toml");
+    std::fs::rename(&task, &moved).unwrap();
+    let o = fql(&["eval", "--checkpoint", run.to_str().unwrap(), "--episodes", "2", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("fql on CartRunner-v0: mean return"), "{}", stdout(&o));
+    let mean: f64 = stdout(&o).lines().find(|l| l.contains("mean return")).unwrap().split("mean return ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+    assert!((mean - logged["mean"].as_f64().unwrap()).abs() < 1e-3, "eval {mean}, logged {logged}");
+    std::fs::rename(&moved, &task).unwrap();
+
+    let refused = |args: &[&str], needles: &[&str]| {
+        let o = fql(args);
+        let e = stderr(&o);
+        assert!(!o.status.success() && needles.iter().all(|n| e.contains(n)), "{args:?}: {e}");
+        assert_eq!(e.lines().count(), 1, "{e}");
+    };
+    // Another observation layout, in a file of its own beside the same model.
+    let fewer = common::cart_task(&robot, "fewer", &["qpos"]);
+    refused(&["eval", "--checkpoint", run.to_str().unwrap(), "--env", fewer.to_str().unwrap()],
+            &["does not fit", "observation[1].part \"qvel\" -> (none)", "fewer.toml"]);
+    // Resuming with a changed reward weight in the run's own task file.
+    let text = std::fs::read_to_string(&task).unwrap();
+    std::fs::write(&task, text.replace("weight = 0.01", "weight = 0.02")).unwrap();
+    refused(&["train", "--resume", run.to_str().unwrap(), "--env", task_s, "--steps", "400"], &["--env", "reward[2].weight 0.01 -> 0.02", "keeps what it was made with"]);
+    std::fs::write(&task, &text).unwrap();
+    // The model file edited under the unchanged task file: the compiled model's hash says so.
+    std::fs::write(robot.join("cart.xml"), common::CART_XML.replace("mass=\"0.1\"", "mass=\"0.2\"")).unwrap();
+    refused(&["eval", "--checkpoint", run.to_str().unwrap()], &["CartRunner-v0", "now compiles to", "cart.toml"]);
+    refused(&["train", "--resume", run.to_str().unwrap(), "--steps", "400"], &["now compiles to"]);
+    std::fs::write(robot.join("cart.xml"), common::CART_XML).unwrap();
+    // Put back as it was, the run resumes.
+    let o = fql(&["train", "--resume", run.to_str().unwrap(), "--env", task_s, "--steps", "400"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    // A grid names the task file relative to itself; its runs take the task's name.
+    let grid = robot.join("g.toml");
+    std::fs::write(&grid, format!("tasks = [\"cart.toml\"]\nalgos = [\"td3\"]\nseeds = [0]\nsteps = 300\nout = {:?}\nset = [\"td3.learning_starts=200\", \"common.eval_every=300\", \"common.eval_episodes=1\"]\n",
+                                  dir.path().join("grid").to_str().unwrap())).unwrap();
+    let o = common::fql().current_dir(dir.path()).args(["bench", "learn", grid.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let grid_run = dir.path().join("grid/CartRunner-v0-td3-s0");
+    assert!(grid_run.join("checkpoint/LATEST").is_file(), "{}", stderr(&o));
+    let table = std::fs::read_to_string(dir.path().join("grid/report.md")).unwrap();
+    assert!(table.lines().any(|l| l.starts_with("| CartRunner-v0 | td3")), "{table}");
+}

@@ -16,7 +16,7 @@ def generate_launch_description():
     params_file = LaunchConfiguration("params_file")
     use_sim_time = LaunchConfiguration("use_sim_time")
     return LaunchDescription([
-        DeclareLaunchArgument("task", default_value="Hopper-v4", description="the Gymnasium v4 task"),
+        DeclareLaunchArgument("task", default_value="Hopper-v4", description="a shipped task (Hopper-v4, ...) or a task file (an absolute PATH.toml, docs/tasks.md)"),
         DeclareLaunchArgument("namespace", default_value="", description="the namespace of both nodes and their topics"),
         DeclareLaunchArgument("steps", default_value="50000", description="environment steps the run trains for"),
         DeclareLaunchArgument("out", default_value="runs/ros-train", description="the run directory to create (one that already holds a run is refused)"),

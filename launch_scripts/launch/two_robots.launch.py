@@ -27,7 +27,7 @@ def generate_launch_description():
         nodes.append(Node(package="fql", executable="fql_agent", name="fql_agent", namespace=namespace, output="screen",
                           parameters=[serve_params, {"env": task, "checkpoint": LaunchConfiguration(f"checkpoint{i}"), "use_sim_time": use_sim_time}]))
     return LaunchDescription([
-        DeclareLaunchArgument("task", default_value="Hopper-v4", description="the Gymnasium v4 task both robots run"),
+        DeclareLaunchArgument("task", default_value="Hopper-v4", description="the task both robots run: a shipped one (Hopper-v4, ...) or a task file (an absolute PATH.toml)"),
         DeclareLaunchArgument("checkpoint1", description="the policy /robot1 is served"),
         DeclareLaunchArgument("checkpoint2", description="the policy /robot2 is served"),
         DeclareLaunchArgument("use_sim_time", default_value="false", description="stamp from /robot1's simulator's /clock instead of the wall clock"),

@@ -121,9 +121,9 @@ enum Command {
         json: bool,
     },
     /// What a run or checkpoint directory holds, one `key value` line each (task, algo, env_steps,
-    /// train_steps, generation, and a task file's task_file and model_sha256; for a run also seed, steps and
-    /// threads), for scripts such as launch_scripts/serve.sh. Given a task (a shipped name or a task file):
-    /// what the task is, its sizes, rate, joints and actuators.
+    /// train_steps, env (what --env takes for it), a task file's task_file and model_sha256, generation; for a
+    /// run also seed, steps and threads), for scripts such as launch_scripts/serve.sh. Given a task (a shipped
+    /// name or a task file): what the task is, its sizes, rate, floating base, joints and actuators.
     Info {
         /// A run directory, its checkpoint/, or one step-N/ in it; or a task.
         path: PathBuf,
@@ -696,11 +696,16 @@ fn info(path: &std::path::Path) -> Result<()> {
     let generation = fql::train::checkpoint::resolve(path)?;
     let m = fql::train::checkpoint::manifest(&generation)?;
     println!("task {}\nalgo {}\nenv_steps {}\ntrain_steps {}", m.task, m.algo, m.env_steps, m.counters.get("train_steps").copied().unwrap_or(0));
-    if let Some(r) = &m.task_record {
-        if let Some(file) = &r.file {
-            println!("task_file {}", file.display());
+    // `env`: what `--env` takes for this task (a task file's path, or the shipped task's name).
+    match &m.task_record {
+        Some(r) => {
+            println!("env {r}");
+            if let Some(file) = &r.file {
+                println!("task_file {}", file.display());
+            }
+            println!("model_sha256 {}", r.model_sha256);
         }
-        println!("model_sha256 {}", r.model_sha256);
+        None => println!("env {}", m.task),
     }
     println!("generation {}", generation.display());
     // A run directory, or a checkpoint directory inside one, says what the run is.
@@ -721,6 +726,7 @@ fn task_info(choice: &TaskChoice) -> Result<()> {
         println!("task_file {}", file.display());
     }
     println!("model_sha256 {}", record.model_sha256);
+    println!("floating_base {}", task.base_body().is_some());
     println!("obs_dim {}\naction_dim {}\ncontrol_rate_hz {}\ndt {}\nmax_episode_steps {}", spec.obs_dim, spec.action_dim, spec.control_rate_hz, spec.dt, spec.max_episode_steps);
     let parts: Vec<String> = task.observation_layout().iter().map(|(part, n)| format!("{part}:{n}")).collect();
     println!("observation {}", parts.join(" "));

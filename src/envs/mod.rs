@@ -21,7 +21,7 @@ use crate::mujoco::MjError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EnvError {
-    #[error("unknown task {0:?}; known tasks: Hopper-v4, HalfCheetah-v4, Walker2d-v4, Ant-v4, Humanoid-v4")]
+    #[error("unknown task {0:?}; known tasks: Hopper-v4, HalfCheetah-v4, Walker2d-v4, Ant-v4, Humanoid-v4, or a task file (PATH.toml)")]
     UnknownTask(String),
     #[error(transparent)]
     ModelFile(#[from] models::ModelFileError),

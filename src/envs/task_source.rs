@@ -148,6 +148,8 @@ fn key_differences(a: &str, b: &str) -> Vec<String> {
     fn leaves(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
         match v {
             toml::Value::Table(t) => t.iter().for_each(|(k, v)| leaves(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out)),
+            // Element by element (`reward[2].weight`), so that a change names the one value that changed.
+            toml::Value::Array(a) if a.iter().all(toml::Value::is_table) => a.iter().enumerate().for_each(|(i, v)| leaves(&format!("{prefix}[{i}]"), v, out)),
             other => {
                 out.insert(prefix.to_string(), other.to_string());
             }
@@ -209,7 +211,7 @@ mod tests {
         let other = tempfile::tempdir().unwrap();
         let fewer = TaskChoice::File(write_task(other.path(), "Arm", "[[observation]]\npart = \"qpos\"\n", "0.05")).record().unwrap();
         let d = trained.check_same(&fewer).unwrap_err();
-        assert!(d.contains("observation") && !d.contains("model compiled"), "{d}");
+        assert!(d.contains("observation[1].part \"qvel\" -> (none)") && !d.contains("model compiled"), "{d}");
         // The task file unchanged, its model file edited: the model's hash names it, and reopening refuses.
         let path = write_task(dir.path(), "Arm", QPOS_QVEL, "0.08");
         let changed = TaskChoice::File(path).record().unwrap();

@@ -104,8 +104,8 @@ pub fn learner_label(r: &RunData) -> String {
         }
         out
     };
-    let (Ok(task), Ok(text)) = (r.info.task.parse::<crate::envs::TaskId>(), std::fs::read_to_string(r.dir.join(crate::train::run_dir::CONFIG_FILE))) else { return algo };
-    let (ours, shipped) = (flat(&text), flat(crate::agent::config::default_text(task)));
+    let (Ok(defaults), Ok(text)) = (crate::agent::config::Config::for_task_named(&r.info.task, &[]), std::fs::read_to_string(r.dir.join(crate::train::run_dir::CONFIG_FILE))) else { return algo };
+    let (ours, shipped) = (flat(&text), flat(&defaults.to_toml()));
     let own = [format!("{algo}."), "common.".to_string()];
     let changed: Vec<String> = ours
         .iter()

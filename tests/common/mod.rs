@@ -256,3 +256,61 @@ pub fn small_run(out: &Path, seed: u64) {
 
 /// The settings of [`small_run`], for other commands that must match it.
 pub const SMALL_RUN_SETTINGS: [&str; 6] = ["--set", "common.learning_starts=200", "--set", "common.eval_every=300", "--set", "common.eval_episodes=1"];
+
+/// A robot of the test's own: a cart on a rail (slide joint `slider`, motor `push`) carrying a pole on a
+/// hinge (`hinge`, motor `twist`), rewarded for running along x while the pole stays up. Writes
+/// `DIR/cart.xml` and `DIR/NAME.toml` (whose `[[observation]]` parts are `observation`) and returns the
+/// task file.
+pub fn cart_task(dir: &Path, name: &str, observation: &[&str]) -> PathBuf {
+    std::fs::write(dir.join("cart.xml"), CART_XML).unwrap();
+    let parts: String = observation.iter().map(|p| format!("[[observation]]\npart = \"{p}\"\n")).collect();
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, format!("name = \"CartRunner-v0\"\nmax_episode_steps = 200\n\n[model]\nfile = \"cart.xml\"\nframe_skip = 2\n\n{parts}\n{CART_REWARD}")).unwrap();
+    path
+}
+
+pub const CART_XML: &str = r#"<mujoco model="cart_runner">
+  <option timestep="0.01"/>
+  <worldbody>
+    <geom name="floor" type="plane" size="20 1 0.1"/>
+    <body name="cart" pos="0 0 0.1">
+      <joint name="slider" type="slide" axis="1 0 0" damping="0.1"/>
+      <geom name="cart" type="box" size="0.1 0.05 0.05" mass="1"/>
+      <body name="pole">
+        <joint name="hinge" type="hinge" axis="0 1 0" damping="0.01"/>
+        <geom name="pole" type="capsule" fromto="0 0 0 0 0 0.5" size="0.02" mass="0.1"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="push" joint="slider" gear="10" ctrlrange="-1 1" ctrllimited="true"/>
+    <motor name="twist" joint="hinge" gear="1" ctrlrange="-1 1" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"#;
+
+const CART_REWARD: &str = r#"[[reward]]
+term = "forward_velocity"
+weight = 1.0
+position = "root_joint"
+
+[[reward]]
+term = "healthy"
+weight = 1.0
+
+[[reward]]
+term = "control_cost"
+weight = 0.01
+
+[health]
+terminate_when_unhealthy = true
+
+[[health.range]]
+of = "qpos"
+joint = "hinge"
+above = -0.5
+below = 0.5
+
+[reset]
+noise = 0.01
+"#;
