@@ -246,8 +246,7 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     // The simulator's counts, as the sentence a person reads at the end: most of ~4 s at 125 Hz driven by
     // the served policy.
     let line = out.lines().find(|l| l.starts_with("fql_sim: ")).unwrap_or_else(|| panic!("{out}"));
-    let number_before = |what: &str| -> u64 { line.split(what).next().unwrap().split_whitespace().last().unwrap().parse().unwrap() };
-    let (steps, timeouts) = (number_before(" steps in "), number_before(" steps with the zero action"));
+    let (steps, timeouts) = (number_before(line, " steps in "), number_before(line, " steps with the zero action"));
     assert!(steps > 250 && timeouts * 2 < steps, "{line}");
     assert!(out.lines().any(|l| l.starts_with("fql_agent: ") && l.contains(" observations (0 refused")), "{out}");
     let recorded = fql::telemetry::recording::read(&recording).unwrap();
@@ -726,27 +725,43 @@ fn the_serve_script_runs_a_floating_base_on_standard_topics() {
     let ns = Netns::new("serve-std");
     // The script's options in either order: --record-sim before --standard-topics.
     let recording = dir.path().join("ant.mcap");
-    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg("--record-sim").arg(&recording).arg("--standard-topics"));
+    let served = serve_for_five_seconds(&ns, &[run.as_os_str(), "--record-sim".as_ref(), recording.as_os_str(), "--standard-topics".as_ref()]);
+    let (agent, sim) = (served.agent.as_str(), served.sim.as_str());
+    // Ant runs at 20 Hz: about 5 s of states and commands, none refused.
+    let (states, odometry, commands) = (number_before(agent, " joint states"), number_before(agent, " odometry"), number_before(agent, " commands"));
+    assert!(states > 60 && odometry > 60 && commands > 60, "{agent}");
+    assert!(agent.contains("odometry messages received, 0 of them refused"), "{agent}");
+    let (steps, timeouts) = (number_before(sim, " steps in "), number_before(sim, " steps with the zero action"));
+    assert!(steps > 60 && timeouts * 3 < steps, "{sim}");
+    assert!(recording.metadata().is_ok_and(|m| m.len() > 0), "the simulator recorded nothing");
+    assert!(sim.contains("0 refused"), "{sim}");
+}
+
+/// The closing lines of `serve.sh ARGS` run for five seconds and stopped by a signal (which must end it
+/// cleanly, logging no error).
+struct Served {
+    agent: String,
+    sim: String,
+}
+
+fn serve_for_five_seconds(ns: &Netns, args: &[&std::ffi::OsStr]) -> Served {
+    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).args(args));
     std::thread::sleep(Duration::from_secs(5));
     assert!(launched.is_running());
     let pid = launched.0.as_ref().unwrap().id() as i32;
     unsafe { libc::kill(pid, libc::SIGTERM) };
     let o = launched.wait(30);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let out = String::from_utf8_lossy(&o.stdout);
-    let agent = out.lines().find(|l| l.starts_with("fql_agent: ")).unwrap_or_else(|| panic!("{out}"));
-    let number_before = |line: &str, what: &str| -> u64 { line.split(what).next().unwrap().split_whitespace().last().unwrap().parse().unwrap() };
-    // Ant runs at 20 Hz: about 5 s of states and commands, none refused.
-    let (states, odometry, commands) = (number_before(agent, " joint states"), number_before(agent, " odometry"), number_before(agent, " commands"));
-    assert!(states > 60 && odometry > 60 && commands > 60, "{agent}");
-    assert!(agent.contains("odometry messages received, 0 of them refused"), "{agent}");
-    let sim = out.lines().find(|l| l.starts_with("fql_sim: ")).unwrap_or_else(|| panic!("{out}"));
-    let (steps, timeouts) = (number_before(sim, " steps in "), number_before(sim, " steps with the zero action"));
-    assert!(steps > 60 && timeouts * 3 < steps, "{sim}");
-    assert!(recording.metadata().is_ok_and(|m| m.len() > 0), "the simulator recorded nothing");
-    assert!(sim.contains("0 refused"), "{sim}");
     let log = String::from_utf8_lossy(&o.stderr);
     assert!(!log.contains(" ERROR "), "{log}");
+    let out = String::from_utf8_lossy(&o.stdout);
+    let line = |node: &str| out.lines().find(|l| l.starts_with(node)).unwrap_or_else(|| panic!("{out}")).to_string();
+    Served { agent: line("fql_agent: "), sim: line("fql_sim: ") }
+}
+
+/// The number just before `what` in a closing line.
+fn number_before(line: &str, what: &str) -> u64 {
+    line.split(what).next().unwrap().split_whitespace().last().unwrap().parse().unwrap()
 }
 
 /// What cannot work on a robot's state topics is refused at start-up with the reason, before DDS starts.
@@ -793,23 +808,12 @@ fn a_task_file_robot_is_trained_and_served_on_its_own_joint_states() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("observation[0].part \"qpos\" -> \"qvel\"") && e.contains("fewer.toml"), "{e}");
 
-    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg(&task).arg("--standard-topics"));
-    std::thread::sleep(Duration::from_secs(5));
-    assert!(launched.is_running());
-    let pid = launched.0.as_ref().unwrap().id() as i32;
-    unsafe { libc::kill(pid, libc::SIGTERM) };
-    let o = launched.wait(30);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let out = String::from_utf8_lossy(&o.stdout);
-    let agent = out.lines().find(|l| l.starts_with("fql_agent: ")).unwrap_or_else(|| panic!("{out}"));
-    let number_before = |line: &str, what: &str| -> u64 { line.split(what).next().unwrap().split_whitespace().last().unwrap().parse().unwrap() };
+    let served = serve_for_five_seconds(&ns, &[run.as_os_str(), task.as_os_str(), "--standard-topics".as_ref()]);
+    let (agent, sim) = (served.agent.as_str(), served.sim.as_str());
     // The cart runs at 50 Hz: a few seconds of states and commands, none refused, no odometry (its root is a joint).
     let (states, commands) = (number_before(agent, " joint states"), number_before(agent, " commands"));
     assert!(states > 60 && commands > 60, "{agent}");
     assert!(agent.contains("joint states and 0 odometry messages received, 0 of them refused"), "{agent}");
-    let sim = out.lines().find(|l| l.starts_with("fql_sim: ")).unwrap_or_else(|| panic!("{out}"));
     let (steps, timeouts) = (number_before(sim, " steps in "), number_before(sim, " steps with the zero action"));
     assert!(steps > 60 && timeouts * 3 < steps, "{sim}");
-    let log = String::from_utf8_lossy(&o.stderr);
-    assert!(!log.contains(" ERROR "), "{log}");
 }
