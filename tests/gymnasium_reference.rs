@@ -88,13 +88,28 @@ fn task_files_of_tasks_not_shipped_match_gymnasium() {
          [[reward]]\nterm = \"control_cost\"\nweight = 1e-4\n\
          [reset]\nnoise = 0.1\n"
     );
-    for (name, text) in [("InvertedPendulum-v4", &pendulum), ("Swimmer-v4", &swimmer)] {
+    // A target drawn per episode, hinge angles as cosines and sines, a fingertip's offset, a distance paid
+    // before the step moves.
+    let reacher = format!(
+        "name = \"Reacher-v4\"\nmax_episode_steps = 50\n[model]\nfile = \"{assets}/reacher.xml\"\nframe_skip = 2\n\
+         [[observation]]\npart = \"qpos\"\njoints = [\"joint0\", \"joint1\"]\nfunction = \"cos\"\n\
+         [[observation]]\npart = \"qpos\"\njoints = [\"joint0\", \"joint1\"]\nfunction = \"sin\"\n\
+         [[observation]]\npart = \"qpos\"\nskip = 2\n\
+         [[observation]]\npart = \"qvel\"\njoints = [\"joint0\", \"joint1\"]\n\
+         [[observation]]\npart = \"offset\"\nfrom = \"fingertip\"\nto = \"target\"\n\
+         [[reward]]\nterm = \"distance\"\nweight = 1.0\nfrom = \"fingertip\"\nto = \"target\"\nat = \"start\"\n\
+         [[reward]]\nterm = \"control_cost\"\nweight = 1.0\n\
+         [reset]\nnoise = 0.1\nvelocity_noise = 0.005\n\
+         [[reset.target]]\njoints = [\"target_x\", \"target_y\"]\nlow = -0.2\nhigh = 0.2\nradius = 0.2\n"
+    );
+    let tasks = ["InvertedPendulum-v4", "Swimmer-v4", "Reacher-v4"];
+    for (name, text) in tasks.iter().zip([&pendulum, &swimmer, &reacher]) {
         std::fs::write(dir.path().join(format!("{name}.toml")), text).unwrap();
     }
     let script = common::repo().join("tests/reference/gym_reference.py");
-    common::run_ok(std::process::Command::new(python).arg(&script).arg(dir.path()).args(["20261223", "1000", "InvertedPendulum-v4", "Swimmer-v4"]));
+    common::run_ok(std::process::Command::new(python).arg(&script).arg(dir.path()).args(["20261223", "1000"]).args(tasks));
     let mut lengths = std::collections::BTreeMap::new();
-    for task in ["InvertedPendulum-v4", "Swimmer-v4"] {
+    for task in tasks {
         for k in 0..2 {
             let name = format!("{task}-{k}");
             let case = dir.path().join(format!("{name}.case.json"));
@@ -106,7 +121,8 @@ fn task_files_of_tasks_not_shipped_match_gymnasium() {
             lengths.entry(task).or_insert_with(Vec::new).push(gym.len());
         }
     }
-    // The swimmer never ends; the pendulum falls past 0.2 rad and ends where Gymnasium ends it.
+    // The swimmer and the reacher never end; the pendulum falls past 0.2 rad and ends where Gymnasium ends it.
     assert_eq!(lengths["Swimmer-v4"], [1000, 1000]);
+    assert_eq!(lengths["Reacher-v4"], [1000, 1000]);
     assert!(lengths["InvertedPendulum-v4"].iter().any(|&n| n < 1000), "{lengths:?}");
 }

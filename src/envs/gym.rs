@@ -14,7 +14,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::task_file::{TaskFileError, HealthRange, ObsPart, Position, RewardTerm, StateVector, TaskDef, VelocityNoise};
+use super::observation::{Part, Point};
+use super::task_file::{HealthRange, Position, RewardTerm, StateVector, StepPoint, TaskDef, TaskFileError, VelocityNoise};
 use super::task_source::{model_sha256, TaskRecord};
 use super::{check_vector, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
 use crate::mujoco::{ffi, Data, Model, ObjKind};
@@ -66,13 +67,6 @@ impl std::fmt::Display for TaskId {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.pad(self.gym_id())
     }
-}
-
-/// Reset noise as Gymnasium draws it: `qpos0 + U(±s)` and `0 + U(±s)`, or `qpos0 + U(±s)` and `s·N(0, 1)`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum ResetNoise {
-    Uniform(f64),
-    UniformPosNormalVel(f64),
 }
 
 /// Gymnasium's constructor arguments that change the task's semantics.
@@ -151,19 +145,37 @@ impl Bounds {
     }
 }
 
-/// The reward's terms, resolved: weights, where progress is measured, the contact cost if on.
+/// A distance cost, resolved: `weight` × |from − to|, measured at `at`.
 #[derive(Debug, Clone, Copy)]
+struct Distance {
+    weight: f64,
+    from: Point,
+    to: Point,
+    at: StepPoint,
+}
+
+impl Distance {
+    fn measure(&self, d: &Data) -> f64 {
+        let (a, b) = (self.from.position(d), self.to.position(d));
+        self.weight * ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    }
+}
+
+/// The reward's terms, resolved: weights, where progress is measured, the distance costs, the contact cost
+/// if on.
+#[derive(Debug, Clone)]
 struct Reward {
     forward: Option<(f64, Progress)>,
     healthy: Option<f64>,
     control: Option<f64>,
+    distances: Vec<Distance>,
     /// `(clip, weight)`.
     contact: Option<(f64, f64)>,
 }
 
 impl Reward {
     fn resolve(def: &TaskDef, contact: Option<(f64, f64)>, model: &Model) -> Result<Reward, EnvError> {
-        let mut reward = Reward { forward: None, healthy: None, control: None, contact };
+        let mut reward = Reward { forward: None, healthy: None, control: None, distances: Vec::new(), contact };
         for term in &def.reward {
             match term {
                 RewardTerm::ForwardVelocity { weight, position, body } => {
@@ -179,9 +191,59 @@ impl Reward {
                 // Two terms of a kind add their weights: the same as one term of the summed weight.
                 RewardTerm::Healthy { weight } => reward.healthy = Some(reward.healthy.unwrap_or(0.0) + weight),
                 RewardTerm::ControlCost { weight } => reward.control = Some(reward.control.unwrap_or(0.0) + weight),
+                RewardTerm::Distance { weight, from, to, kind, at } => reward.distances.push(Distance {
+                    weight: *weight,
+                    from: Point::resolve(*kind, from, model)?,
+                    to: Point::resolve(*kind, to, model)?,
+                    at: *at,
+                }),
             }
         }
         Ok(reward)
+    }
+}
+
+/// A target placed anew each episode, resolved: its joints' `qpos` and `qvel` entries, the box it is drawn
+/// from and the circle it must fall in.
+#[derive(Debug, Clone)]
+struct Target {
+    entries: Vec<(usize, usize)>,
+    low: f64,
+    high: f64,
+    radius: Option<f64>,
+}
+
+impl Target {
+    fn resolve(t: &super::task_file::ResetTarget, model: &Model) -> Result<Target, EnvError> {
+        let entries = t
+            .joints
+            .iter()
+            .map(|j| {
+                let id = model.id(ObjKind::Joint, j)?;
+                Ok((model.jnt_qposadr()[id] as usize, model.jnt_dofadr()[id] as usize))
+            })
+            .collect::<Result<Vec<_>, EnvError>>()?;
+        Ok(Target { entries, low: t.low, high: t.high, radius: t.radius })
+    }
+
+    /// Draws the target's position into `qpos` (redrawing, as Reacher-v4 does, until it is inside the circle).
+    fn place(&self, qpos: &mut [f64], mut uniform: impl FnMut(f64, f64) -> f64) {
+        loop {
+            let draw: Vec<f64> = self.entries.iter().map(|_| uniform(self.low, self.high)).collect();
+            if self.radius.is_none_or(|r| draw.iter().map(|x| x * x).sum::<f64>().sqrt() < r) {
+                for (&(q, _), x) in self.entries.iter().zip(draw) {
+                    qpos[q] = x;
+                }
+                return;
+            }
+        }
+    }
+
+    /// The target starts at rest.
+    fn stop(&self, qvel: &mut [f64]) {
+        for &(_, v) in &self.entries {
+            qvel[v] = 0.0;
+        }
     }
 }
 
@@ -196,9 +258,10 @@ pub struct GymTask {
     data: Data,
     init_qpos: Vec<f64>,
     init_qvel: Vec<f64>,
-    observation: Vec<ObsPart>,
+    observation: Vec<Part>,
     reward: Reward,
     health: Vec<Bounds>,
+    targets: Vec<Target>,
     /// Whether observation or reward read `cfrc_ext`, which only `mj_rnePostConstraint` fills.
     needs_contact_forces: bool,
     x_before: [f64; 2],
@@ -263,13 +326,15 @@ impl GymTask {
             (None, true) => return Err(EnvError::Unsupported(format!("use_contact_forces is an Ant-v4 option (a task file's [contact_forces]), not one of {}", def.name))),
             (None, false) => None,
         };
-        let mut observation = def.observation.clone();
+        let clip = contact.map(|(clip, _)| clip);
+        let mut observation = def.observation.iter().map(|p| Part::resolve(p, &model, clip)).collect::<Result<Vec<_>, _>>()?;
         if contact.is_some() {
-            observation.push(ObsPart::CfrcExt);
+            observation.push(Part::CfrcExt { clip });
         }
         let reward = Reward::resolve(&def, contact, &model)?;
         let health = def.health.ranges.iter().map(|r| Bounds::resolve(r, &model)).collect::<Result<Vec<_>, _>>()?;
-        let needs_contact_forces = observation.contains(&ObsPart::CfrcExt);
+        let targets = def.reset.targets.iter().map(|t| Target::resolve(t, &model)).collect::<Result<Vec<_>, _>>()?;
+        let needs_contact_forces = observation.iter().any(|p| matches!(p, Part::CfrcExt { .. }));
         let data = Data::new(&model)?;
         let dt = model.timestep() * def.model.frame_skip as f64;
         let (action_low, action_high) = model.actuator_ctrlrange().into_iter().unzip();
@@ -302,6 +367,7 @@ impl GymTask {
             observation,
             reward,
             health,
+            targets,
             needs_contact_forces,
             x_before: [0.0; 2],
             obs: Vec::new(),
@@ -333,7 +399,7 @@ impl GymTask {
     }
 
     /// The observation's parts, in order (the contact forces last where they are on).
-    pub fn observation_parts(&self) -> &[ObsPart] {
+    pub(crate) fn observation_parts(&self) -> &[Part] {
         &self.observation
     }
 
@@ -345,13 +411,6 @@ impl GymTask {
     /// Runs MuJoCo alone for `frames` steps with the current controls (for benchmarks).
     pub fn step_physics(&mut self, frames: usize) -> Result<(), EnvError> {
         Ok(self.data.step(frames)?)
-    }
-
-    pub fn reset_noise(&self) -> ResetNoise {
-        match self.def.reset.velocity {
-            VelocityNoise::Uniform => ResetNoise::Uniform(self.def.reset.noise),
-            VelocityNoise::Normal => ResetNoise::UniformPosNormalVel(self.def.reset.noise),
-        }
     }
 
     fn position(&self) -> [f64; 2] {
@@ -390,7 +449,7 @@ impl GymTask {
     fn observe(&mut self) {
         self.obs.clear();
         for part in &self.observation {
-            observe_part(part, &self.data, self.reward.contact, &mut self.obs);
+            part.observe(&self.data, &mut self.obs);
         }
     }
 
@@ -399,7 +458,7 @@ impl GymTask {
         let mut scratch = Vec::new();
         self.observation.iter().map(|part| {
             scratch.clear();
-            observe_part(part, &self.data, self.reward.contact, &mut scratch);
+            part.observe(&self.data, &mut scratch);
             (part.name(), scratch.len())
         }).collect()
     }
@@ -434,16 +493,22 @@ impl GymTask {
 
     fn draw_reset_state(&self, seed: u64) -> (Vec<f64>, Vec<f64>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let s = self.def.reset.noise;
+        let (s, sv) = (self.def.reset.noise, self.def.reset.velocity_scale());
         let normal_vel = self.def.reset.velocity == VelocityNoise::Normal;
         // NumPy's uniform(low, high) is low + (high - low) * U[0, 1).
-        let uniform = |rng: &mut ChaCha8Rng| -s + (s - -s) * rng.random::<f64>();
-        let qpos = self.init_qpos.iter().map(|q| q + uniform(&mut rng)).collect();
-        let qvel = self
+        let uniform = |rng: &mut ChaCha8Rng, low: f64, high: f64| low + (high - low) * rng.random::<f64>();
+        let mut qpos: Vec<f64> = self.init_qpos.iter().map(|q| q + uniform(&mut rng, -s, s)).collect();
+        for t in &self.targets {
+            t.place(&mut qpos, |low, high| uniform(&mut rng, low, high));
+        }
+        let mut qvel: Vec<f64> = self
             .init_qvel
             .iter()
-            .map(|v| if normal_vel { v + s * rng.sample::<f64, _>(StandardNormal) } else { v + uniform(&mut rng) })
+            .map(|v| if normal_vel { v + sv * rng.sample::<f64, _>(StandardNormal) } else { v + uniform(&mut rng, -sv, sv) })
             .collect();
+        for t in &self.targets {
+            t.stop(&mut qvel);
+        }
         (qpos, qvel)
     }
 }
@@ -462,6 +527,7 @@ impl Task for GymTask {
         check_vector("action", action, self.spec.action_dim)?;
         // Gymnasium does not clip: MuJoCo clamps ctrl to ctrlrange inside mj_step, and the cost is paid on
         // the action as given.
+        let at_start: Vec<f64> = self.reward.distances.iter().filter(|c| c.at == StepPoint::Start).map(|c| c.measure(&self.data)).collect();
         self.data.ctrl_mut().copy_from_slice(action);
         self.data.step(self.def.model.frame_skip)?;
         if self.needs_contact_forces {
@@ -471,15 +537,18 @@ impl Task for GymTask {
         let velocity = (x_after[0] - self.x_before[0]) / self.spec.dt;
         self.x_before = x_after;
 
-        // Gymnasium's order: (forward + healthy) - (control + contact), each term weight × its measure.
-        let r = self.reward;
+        // Gymnasium's order: (forward + healthy) - (distances + control + contact), each term weight × its
+        // measure.
+        let r = &self.reward;
         let is_healthy = self.is_healthy();
         let forward = r.forward.map(|(w, _)| w * velocity);
         let healthy = r.healthy.map(|w| self.healthy_reward(w, is_healthy));
+        let mut start = at_start.into_iter();
+        let distance = r.distances.iter().map(|c| if c.at == StepPoint::Start { start.next().unwrap_or_default() } else { c.measure(&self.data) }).fold(None, |acc, d| sum(acc, Some(d)));
         let control = r.control.map(|w| w * action.iter().map(|a| a * a).sum::<f64>());
         let contact = r.contact.map(|(clip, w)| w * self.data.cfrc_ext().iter().map(|f| f.clamp(-clip, clip).powi(2)).sum::<f64>());
         let rewards = sum(forward, healthy);
-        let costs = sum(control, contact);
+        let costs = sum(sum(distance, control), contact);
         let reward = match costs {
             Some(c) => rewards.unwrap_or(0.0) - c,
             None => rewards.unwrap_or(0.0),
@@ -595,53 +664,6 @@ fn sum(a: Option<f64>, b: Option<f64>) -> Option<f64> {
     }
 }
 
-/// Appends one part of the observation; `contact` clips the external contact forces.
-fn observe_part(part: &ObsPart, d: &Data, contact: Option<(f64, f64)>, obs: &mut Vec<f64>) {
-    match part {
-        ObsPart::Qpos { .. } | ObsPart::Qvel { .. } => kinematic_part(part, d.qpos(), d.qvel(), obs),
-        ObsPart::Cinert => obs.extend_from_slice(d.cinert()),
-        ObsPart::Cvel => obs.extend_from_slice(d.cvel()),
-        ObsPart::QfrcActuator => obs.extend_from_slice(d.qfrc_actuator()),
-        ObsPart::CfrcExt => match contact {
-            Some((clip, _)) => obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-clip, clip))),
-            None => obs.extend_from_slice(d.cfrc_ext()),
-        },
-    }
-}
-
-/// One observation part that reads only `qpos` and `qvel`, in Gymnasium v4's order and clipping.
-fn kinematic_part(part: &ObsPart, qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
-    match part {
-        ObsPart::Qpos { skip } => obs.extend_from_slice(&qpos[*skip..]),
-        ObsPart::Qvel { clip: Some(c) } => obs.extend(qvel.iter().map(|v| v.clamp(-c, *c))),
-        ObsPart::Qvel { clip: None } => obs.extend_from_slice(qvel),
-        _ => {}
-    }
-}
-
-/// The observation of `qpos` and `qvel` for parts that read nothing else (checked by the caller: see
-/// [`unobservable`]). The state topics' observer builds observations through these same lines.
-pub(crate) fn kinematic_observation(parts: &[ObsPart], qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
-    for part in parts {
-        kinematic_part(part, qpos, qvel, obs);
-    }
-}
-
-/// What of an observation no joint state or odometry carries, if anything.
-pub(crate) fn unobservable(parts: &[ObsPart]) -> Option<String> {
-    let what: Vec<&str> = parts
-        .iter()
-        .filter_map(|p| match p {
-            ObsPart::Qpos { .. } | ObsPart::Qvel { .. } => None,
-            ObsPart::Cinert => Some("the bodies' inertias"),
-            ObsPart::Cvel => Some("the bodies' velocities"),
-            ObsPart::QfrcActuator => Some("actuator forces"),
-            ObsPart::CfrcExt => Some("external contact forces"),
-        })
-        .collect();
-    (!what.is_empty()).then(|| what.join(", "))
-}
-
 /// The shape of geom `g` (none for meshes and height fields, which are not drawn).
 fn geom_shape(m: &Model, g: usize) -> Option<GeomShape> {
     let s = &m.geom_size()[3 * g..3 * g + 3];
@@ -742,10 +764,7 @@ mod tests {
         for id in TaskId::ALL {
             let mut t = task(id);
             let (dq, dv) = reset_offsets(&mut t, 400);
-            let (uniform_scale, normal_vel) = match t.reset_noise() {
-                ResetNoise::Uniform(s) => (s, false),
-                ResetNoise::UniformPosNormalVel(s) => (s, true),
-            };
+            let (uniform_scale, normal_vel) = (t.def().reset.noise, t.def().reset.velocity == VelocityNoise::Normal);
             let check_uniform = |x: &[f64], what: &str| {
                 let worst = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
                 assert!(worst <= uniform_scale + 1e-12, "{id} {what} outside ±{uniform_scale}: {worst}");
@@ -828,5 +847,59 @@ mod tests {
         let l = lenient.step(&[0.0; 3]).unwrap();
         assert!(!l.terminated);
         assert!((s.reward - l.reward - 1.0).abs() < 1e-12, "unhealthy and lenient: no healthy reward");
+    }
+
+    fn reach3() -> GymTask {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/robots/reach3/reach3.toml");
+        GymTask::from_file(&path, TaskOptions::default()).unwrap()
+    }
+
+    #[test]
+    fn targets_are_drawn_inside_their_ball_at_rest_and_reproducibly() {
+        let mut t = reach3();
+        let m = t.data().model().clone();
+        let joints: Vec<usize> = ["target_x", "target_y", "target_z"].iter().map(|j| m.id(ObjKind::Joint, j).unwrap()).collect();
+        let (q, v): (Vec<usize>, Vec<usize>) = joints.iter().map(|&j| (m.jnt_qposadr()[j] as usize, m.jnt_dofadr()[j] as usize)).unzip();
+        let mut seen = Vec::new();
+        for seed in 0..200 {
+            t.reset(seed).unwrap();
+            let target: Vec<f64> = q.iter().map(|&i| t.qpos()[i]).collect();
+            assert!(target.iter().map(|x| x * x).sum::<f64>().sqrt() < 0.3, "seed {seed}: {target:?}");
+            assert!(v.iter().all(|&i| t.qvel()[i] == 0.0), "the target starts at rest");
+            // The arm's own velocities carry their (smaller) noise.
+            assert!(t.qvel()[..3].iter().all(|x| x.abs() <= 0.01) && t.qvel()[..3].iter().any(|&x| x != 0.0));
+            seen.push(target);
+        }
+        // Spread over the ball, not stuck at the centre or a face: every axis takes both signs beyond 0.15.
+        for axis in 0..3 {
+            assert!(seen.iter().any(|p| p[axis] > 0.15) && seen.iter().any(|p| p[axis] < -0.15), "axis {axis}");
+        }
+        t.reset(7).unwrap();
+        let again = t.qpos().to_vec();
+        t.reset(8).unwrap();
+        t.reset(7).unwrap();
+        assert_eq!(t.qpos(), again.as_slice());
+    }
+
+    #[test]
+    fn the_distance_cost_and_offset_read_the_named_sites() {
+        let mut t = reach3();
+        let obs = t.reset(3).unwrap();
+        let site = |t: &GymTask, name: &str| {
+            let i = t.data().model().id(ObjKind::Site, name).unwrap();
+            t.data().site_xpos()[3 * i..3 * i + 3].to_vec()
+        };
+        let offset = |t: &GymTask| -> Vec<f64> { site(t, "fingertip").iter().zip(site(t, "target")).map(|(a, b)| a - b).collect() };
+        // Observation: cos and sin of the yaw, shoulder and elbow, three velocities, the offset last.
+        assert_eq!(obs.len(), 10);
+        assert_eq!(obs[0], t.qpos()[0].cos());
+        assert_eq!(obs[1], t.qpos()[0].sin());
+        assert_eq!(obs[7..], offset(&t)[..]);
+        let action = [0.5, -0.3, 0.2];
+        let s = t.step(&action).unwrap();
+        let d = offset(&t).iter().map(|x| x * x).sum::<f64>().sqrt();
+        let control = 0.05 * action.iter().map(|a| a * a).sum::<f64>();
+        assert!((s.reward - -(d + control)).abs() < 1e-12, "{} vs {}", s.reward, -(d + control));
+        assert!(!s.terminated);
     }
 }

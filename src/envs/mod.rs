@@ -3,6 +3,7 @@
 pub mod frames;
 pub mod gym;
 pub mod models;
+pub mod observation;
 pub mod point;
 pub mod replay;
 pub mod seeds;

@@ -4,8 +4,8 @@
 //! `qvel` are put back together and passed through the task's own observation code.
 
 use super::frames::{rotate, BaseState, StateError};
-use super::gym::{kinematic_observation, unobservable, GymTask};
-use super::task_file::ObsPart;
+use super::gym::GymTask;
+use super::observation::{kinematic_observation, unobservable, Part};
 use super::Task;
 
 /// One joint state's positions and velocities, in the task's joint order.
@@ -20,7 +20,7 @@ pub struct Joints {
 pub struct StateObserver {
     task: String,
     /// The observation's parts, each of which reads only positions and velocities.
-    parts: Vec<ObsPart>,
+    parts: Vec<Part>,
     /// The hinge and slide joints, in `qpos` order.
     joints: Vec<String>,
     floating_base: bool,

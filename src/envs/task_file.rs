@@ -60,14 +60,30 @@ pub struct ModelDef {
 pub enum ObsPart {
     /// `qpos`, without its first `skip` entries (a free or planar root's x (and y): Gymnasium's
     /// `exclude_current_positions_from_observation`).
+    /// Or only the positions of the hinge and slide joints named in `joints`, in that order; `function`
+    /// takes each one's cosine or sine (an unlimited hinge's angle as a point on the circle).
     Qpos {
         #[serde(default)]
         skip: usize,
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        joints: Vec<String>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        function: Option<Angle>,
     },
-    /// `qvel`, each entry clipped to ±`clip` if given.
+    /// `qvel` (or only the velocities of the joints named in `joints`), each entry clipped to ±`clip` if given.
     Qvel {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         clip: Option<f64>,
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        joints: Vec<String>,
+    },
+    /// The world-frame position of `from` minus that of `to` (m, 3 entries): two bodies' frames, or two sites
+    /// with `kind = "site"` (a fingertip relative to its target).
+    Offset {
+        from: String,
+        to: String,
+        #[serde(default)]
+        kind: PointKind,
     },
     /// Each body's com-based inertia (`cinert`, 10 per body).
     Cinert,
@@ -85,12 +101,50 @@ impl ObsPart {
         match self {
             ObsPart::Qpos { .. } => "qpos",
             ObsPart::Qvel { .. } => "qvel",
+            ObsPart::Offset { .. } => "offset",
             ObsPart::Cinert => "cinert",
             ObsPart::Cvel => "cvel",
             ObsPart::QfrcActuator => "qfrc_actuator",
             ObsPart::CfrcExt => "cfrc_ext",
         }
     }
+}
+
+/// A function of an angle (rad).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Angle {
+    Cos,
+    Sin,
+}
+
+/// What names a point of the model: a body (its frame's origin) or a site.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PointKind {
+    #[default]
+    Body,
+    Site,
+}
+
+impl PointKind {
+    pub fn obj(self) -> ObjKind {
+        match self {
+            PointKind::Body => ObjKind::Body,
+            PointKind::Site => ObjKind::Site,
+        }
+    }
+}
+
+/// When in a step a term is measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StepPoint {
+    /// On the state the step arrives at.
+    #[default]
+    End,
+    /// On the state the step starts from (Gymnasium v4's Reacher and Pusher pay the distance before moving).
+    Start,
 }
 
 /// Where a body's forward progress is measured.
@@ -121,6 +175,17 @@ pub enum RewardTerm {
     Healthy { weight: f64 },
     /// A cost: `weight` × the sum of the squared actions, as given (before MuJoCo clamps them).
     ControlCost { weight: f64 },
+    /// A cost: `weight` × the distance (m) from `from` to `to` (bodies, or sites with `kind = "site"`),
+    /// measured at the step's `at` (`end`, or `start` as Gymnasium v4's Reacher does).
+    Distance {
+        weight: f64,
+        from: String,
+        to: String,
+        #[serde(default)]
+        kind: PointKind,
+        #[serde(default)]
+        at: StepPoint,
+    },
 }
 
 /// What makes a state healthy: every listed range holds (and, with `finite`, every position and velocity is a
@@ -186,6 +251,32 @@ pub struct ResetDef {
     /// The velocities' noise: `uniform` in ±noise (as the positions'), or `normal`, noise × N(0, 1).
     #[serde(default = "uniform")]
     pub velocity: VelocityNoise,
+    /// The velocities' scale, if not `noise` (Reacher-v4: positions ±0.1, velocities ±0.005).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub velocity_noise: Option<f64>,
+    /// Targets placed anew each episode, after the noise is drawn.
+    #[serde(default, rename = "target", skip_serializing_if = "Vec::is_empty")]
+    pub targets: Vec<ResetTarget>,
+}
+
+impl ResetDef {
+    /// The velocities' noise scale.
+    pub fn velocity_scale(&self) -> f64 {
+        self.velocity_noise.unwrap_or(self.noise)
+    }
+}
+
+/// A target that moves on slide (or hinge) joints of its own: each episode its joints' positions are drawn
+/// from U(`low`, `high`) (redrawn while the point is `radius` or farther from the origin, if given) and their
+/// velocities set to zero.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResetTarget {
+    pub joints: Vec<String>,
+    pub low: f64,
+    pub high: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radius: Option<f64>,
 }
 
 fn uniform() -> VelocityNoise {
@@ -275,8 +366,15 @@ impl TaskDef {
             return Err("observation lists no parts".into());
         }
         for p in &self.observation {
-            if let ObsPart::Qvel { clip: Some(c) } = p {
-                positive("observation qvel clip", *c)?;
+            match p {
+                ObsPart::Qvel { clip: Some(c), .. } => positive("observation qvel clip", *c)?,
+                ObsPart::Qpos { skip, joints, .. } if *skip > 0 && !joints.is_empty() => {
+                    return Err("observation qpos: give skip or joints, not both".into());
+                }
+                ObsPart::Qpos { joints, function: Some(_), .. } if joints.is_empty() => {
+                    return Err("observation qpos: function needs joints = [...] (hinge angles to take it of)".into());
+                }
+                _ => {}
             }
         }
         for t in &self.reward {
@@ -291,6 +389,7 @@ impl TaskDef {
                 }
                 RewardTerm::Healthy { weight } => finite("reward healthy weight", *weight)?,
                 RewardTerm::ControlCost { weight } => finite("reward control_cost weight", *weight)?,
+                RewardTerm::Distance { weight, .. } => finite("reward distance weight", *weight)?,
             }
         }
         for (i, r) in self.health.ranges.iter().enumerate() {
@@ -312,6 +411,25 @@ impl TaskDef {
         }
         if !(self.reset.noise.is_finite() && self.reset.noise >= 0.0) {
             return Err(format!("reset.noise must be a number ≥ 0, not {}", self.reset.noise));
+        }
+        if let Some(v) = self.reset.velocity_noise.filter(|v| !(v.is_finite() && *v >= 0.0)) {
+            return Err(format!("reset.velocity_noise must be a number ≥ 0, not {v}"));
+        }
+        for (i, t) in self.reset.targets.iter().enumerate() {
+            if t.joints.is_empty() {
+                return Err(format!("reset.target[{i}] names no joints"));
+            }
+            if !(t.low.is_finite() && t.high.is_finite() && t.low < t.high) {
+                return Err(format!("reset.target[{i}]: low and high must be finite with low < high, not {} and {}", t.low, t.high));
+            }
+            if let Some(r) = t.radius {
+                positive(&format!("reset.target[{i}].radius"), r)?;
+                // The box's nearest point to the origin must lie inside the circle, or no draw is ever kept.
+                let nearest = if t.low <= 0.0 && 0.0 <= t.high { 0.0 } else { t.low.abs().min(t.high.abs()) };
+                if nearest * (t.joints.len() as f64).sqrt() >= r {
+                    return Err(format!("reset.target[{i}]: no point of [{}, {}] per joint lies within radius {r}", t.low, t.high));
+                }
+            }
         }
         if let Some(c) = &self.contact_forces {
             positive("contact_forces.clip", c.clip)?;
@@ -350,11 +468,45 @@ impl TaskDef {
                 }
             }
         }
+        let scalar_joint = |what: &str, j: &str| -> Result<usize, String> {
+            let id = model.id(ObjKind::Joint, j).map_err(|_| format!("{what}: the model has no joint {j:?} (its joints: {})", model.names(ObjKind::Joint).join(", ")))?;
+            if model.joint_is_scalar(id) { Ok(id) } else { Err(format!("{what}: joint {j:?} is not a hinge or slide joint")) }
+        };
+        let point = |what: &str, kind: PointKind, name: &str| -> Result<(), String> {
+            let obj = kind.obj();
+            model.id(obj, name).map(drop).map_err(|_| {
+                let label = if kind == PointKind::Site { "site" } else { "body" };
+                let have = model.names(obj);
+                let have = if have.iter().all(String::is_empty) { "none".to_string() } else { have.join(", ") };
+                format!("{what}: the model has no {label} {name:?} (its {label}s: {have})")
+            })
+        };
         for p in &self.observation {
-            if let ObsPart::Qpos { skip } = p {
-                if *skip > model.nq() {
+            match p {
+                ObsPart::Qpos { skip, .. } if *skip > model.nq() => {
                     return Err(format!("observation qpos skip = {skip}, but the model has {} positions", model.nq()));
                 }
+                ObsPart::Qpos { joints, .. } | ObsPart::Qvel { joints, .. } => {
+                    for j in joints {
+                        scalar_joint(&format!("observation {}", p.name()), j)?;
+                    }
+                }
+                ObsPart::Offset { from, to, kind } => {
+                    point("observation offset from", *kind, from)?;
+                    point("observation offset to", *kind, to)?;
+                }
+                _ => {}
+            }
+        }
+        for t in &self.reward {
+            if let RewardTerm::Distance { from, to, kind, .. } = t {
+                point("reward distance from", *kind, from)?;
+                point("reward distance to", *kind, to)?;
+            }
+        }
+        for (i, t) in self.reset.targets.iter().enumerate() {
+            for j in &t.joints {
+                scalar_joint(&format!("reset.target[{i}]"), j)?;
             }
         }
         for (i, r) in self.health.ranges.iter().enumerate() {
@@ -425,6 +577,17 @@ mod tests {
         assert!(e.contains("reset.noise"), "{e}");
         let e = refused(&hopper_text().replace("term = \"healthy\"", "term = \"alive\""));
         assert!(e.contains("alive"), "{e}");
+        let e = refused(&hopper_text().replace("part = \"qpos\"\nskip = 1", "part = \"qpos\"\nskip = 1\njoints = [\"thigh_joint\"]"));
+        assert!(e.contains("skip or joints, not both"), "{e}");
+        let e = refused(&hopper_text().replace("part = \"qpos\"\nskip = 1", "part = \"qpos\"\nskip = 1\nfunction = \"cos\""));
+        assert!(e.contains("function needs joints"), "{e}");
+        let target = |t: &str| refused(&format!("{}\n[[reset.target]]\n{t}\n", hopper_text()));
+        assert!(target("joints = []\nlow = 0.0\nhigh = 1.0").contains("reset.target[0] names no joints"));
+        assert!(target("joints = [\"x\"]\nlow = 1.0\nhigh = 1.0").contains("low < high"));
+        let e = target("joints = [\"x\", \"y\"]\nlow = 0.5\nhigh = 1.0\nradius = 0.6");
+        assert!(e.contains("no point of [0.5, 1] per joint lies within radius 0.6"), "{e}");
+        let e = refused(&hopper_text().replace("noise = 5e-3", "noise = 5e-3\nvelocity_noise = -1.0"));
+        assert!(e.contains("reset.velocity_noise"), "{e}");
     }
 
     fn model(text: &str) -> (tempfile::NamedTempFile, std::sync::Arc<Model>) {
@@ -454,6 +617,14 @@ mod tests {
         assert!(e.contains("index 1 is past the 1 entries"), "{e}");
         let e = TaskDef::parse(&ARM_TASK.replace("part = \"qpos\"", "part = \"qpos\"\nskip = 2"), "arm.toml").unwrap().check(&arm).unwrap_err();
         assert!(e.contains("skip = 2"), "{e}");
+        let e = check("[[observation]]\npart = \"offset\"\nfrom = \"tip\"\nto = \"upper\"\n").unwrap_err();
+        assert!(e.contains("observation offset from: the model has no body \"tip\"") && e.contains("upper"), "{e}");
+        let e = check("[[reward]]\nterm = \"distance\"\nweight = 1.0\nkind = \"site\"\nfrom = \"tip\"\nto = \"goal\"\n").unwrap_err();
+        assert!(e.contains("no site \"tip\" (its sites: none)"), "{e}");
+        let e = check("[[observation]]\npart = \"qvel\"\njoints = [\"wrist\"]\n").unwrap_err();
+        assert!(e.contains("observation qvel: the model has no joint \"wrist\""), "{e}");
+        let e = TaskDef::parse(&format!("{ARM_TASK}[[reset.target]]\njoints = [\"goal_x\"]\nlow = -1.0\nhigh = 1.0\n"), "arm.toml").unwrap().check(&arm).unwrap_err();
+        assert!(e.contains("reset.target[0]: the model has no joint \"goal_x\""), "{e}");
         let (_g, inert) = model(r#"<mujoco><worldbody><body><joint type="hinge"/><geom size="0.1"/></body></worldbody></mujoco>"#);
         let e = TaskDef::parse(ARM_TASK, "inert.toml").unwrap().check(&inert).unwrap_err();
         assert!(e.contains("no actuators"), "{e}");

@@ -85,6 +85,7 @@ pub enum ObjKind {
     Joint,
     Geom,
     Actuator,
+    Site,
 }
 
 impl ObjKind {
@@ -94,6 +95,7 @@ impl ObjKind {
             ObjKind::Joint => ffi::mjOBJ_JOINT,
             ObjKind::Geom => ffi::mjOBJ_GEOM,
             ObjKind::Actuator => ffi::mjOBJ_ACTUATOR,
+            ObjKind::Site => ffi::mjOBJ_SITE,
         }) as c_int
     }
     fn label(self) -> &'static str {
@@ -102,6 +104,7 @@ impl ObjKind {
             ObjKind::Joint => "joint",
             ObjKind::Geom => "geom",
             ObjKind::Actuator => "actuator",
+            ObjKind::Site => "site",
         }
     }
 }
@@ -171,6 +174,7 @@ impl Model {
     pub fn nbody(&self) -> usize { self.raw().nbody as usize }
     pub fn njnt(&self) -> usize { self.raw().njnt as usize }
     pub fn ngeom(&self) -> usize { self.raw().ngeom as usize }
+    pub fn nsite(&self) -> usize { self.raw().nsite as usize }
     pub fn timestep(&self) -> f64 { self.raw().opt.timestep }
 
     /// Default joint positions (`qpos0`), the state `mj_resetData` starts from.
@@ -215,6 +219,7 @@ impl Model {
             ObjKind::Joint => self.njnt(),
             ObjKind::Geom => self.ngeom(),
             ObjKind::Actuator => self.nu(),
+            ObjKind::Site => self.nsite(),
         };
         (0..n).map(|i| self.name(kind, i)).collect()
     }
@@ -365,6 +370,8 @@ impl Data {
         xquat, xquat_mut, xquat, |m: &ffi::mjModel| 4 * n(m.nbody);
         /// Body centres of mass, `nbody x 3`.
         xipos, xipos_mut, xipos, |m: &ffi::mjModel| 3 * n(m.nbody);
+        /// Site positions, `nsite x 3`.
+        site_xpos, site_xpos_mut, site_xpos, |m: &ffi::mjModel| 3 * n(m.nsite);
         /// Geom positions, `ngeom x 3`.
         geom_xpos, geom_xpos_mut, geom_xpos, |m: &ffi::mjModel| 3 * n(m.ngeom);
         /// Geom orientations as row-major rotation matrices, `ngeom x 9`.

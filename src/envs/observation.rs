@@ -1,0 +1,139 @@
+//! A task file's observation parts, resolved on their model: which entries of `qpos` and `qvel` each reads,
+//! which bodies or sites. Resolving once at start-up keeps a step's observation a copy of numbers (no name
+//! look-ups), and the state topics' observer rebuilds observations through these same lines.
+
+use super::task_file::{Angle, ObsPart, PointKind};
+use super::EnvError;
+use crate::mujoco::{Data, Model, ObjKind};
+
+/// A point of the model whose world position is read: a body's frame or a site.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Point {
+    Body(usize),
+    Site(usize),
+}
+
+impl Point {
+    pub(crate) fn resolve(kind: PointKind, name: &str, model: &Model) -> Result<Point, EnvError> {
+        let id = model.id(kind.obj(), name)?;
+        Ok(match kind {
+            PointKind::Body => Point::Body(id),
+            PointKind::Site => Point::Site(id),
+        })
+    }
+
+    pub(crate) fn position(self, d: &Data) -> [f64; 3] {
+        let (all, i) = match self {
+            Point::Body(b) => (d.xpos(), b),
+            Point::Site(s) => (d.site_xpos(), s),
+        };
+        [all[3 * i], all[3 * i + 1], all[3 * i + 2]]
+    }
+}
+
+/// One part of the observation, resolved.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) enum Part {
+    Qpos { entries: Vec<usize>, angle: Option<Angle> },
+    Qvel { entries: Vec<usize>, clip: Option<f64> },
+    Offset { from: Point, to: Point },
+    Cinert,
+    Cvel,
+    QfrcActuator,
+    /// Clipped to ±`clip` where the contact forces are on (their cost reads the same clip).
+    CfrcExt { clip: Option<f64> },
+}
+
+/// The `qpos` (or `qvel`) entries of the named scalar joints, or every entry from `skip` on.
+fn entries(joints: &[String], skip: usize, len: usize, model: &Model, velocity: bool) -> Result<Vec<usize>, EnvError> {
+    if joints.is_empty() {
+        return Ok((skip..len).collect());
+    }
+    joints
+        .iter()
+        .map(|j| {
+            let id = model.id(ObjKind::Joint, j)?;
+            Ok((if velocity { model.jnt_dofadr()[id] } else { model.jnt_qposadr()[id] }) as usize)
+        })
+        .collect()
+}
+
+impl Part {
+    /// `part` on `model` (its names checked by `TaskDef::check` before).
+    pub(crate) fn resolve(part: &ObsPart, model: &Model, contact_clip: Option<f64>) -> Result<Part, EnvError> {
+        Ok(match part {
+            ObsPart::Qpos { skip, joints, function } => Part::Qpos { entries: entries(joints, *skip, model.nq(), model, false)?, angle: *function },
+            ObsPart::Qvel { clip, joints } => Part::Qvel { entries: entries(joints, 0, model.nv(), model, true)?, clip: *clip },
+            ObsPart::Offset { from, to, kind } => Part::Offset { from: Point::resolve(*kind, from, model)?, to: Point::resolve(*kind, to, model)? },
+            ObsPart::Cinert => Part::Cinert,
+            ObsPart::Cvel => Part::Cvel,
+            ObsPart::QfrcActuator => Part::QfrcActuator,
+            ObsPart::CfrcExt => Part::CfrcExt { clip: contact_clip },
+        })
+    }
+
+    /// The part's name as a task file writes it.
+    pub(crate) fn name(&self) -> &'static str {
+        match self {
+            Part::Qpos { .. } => "qpos",
+            Part::Qvel { .. } => "qvel",
+            Part::Offset { .. } => "offset",
+            Part::Cinert => "cinert",
+            Part::Cvel => "cvel",
+            Part::QfrcActuator => "qfrc_actuator",
+            Part::CfrcExt { .. } => "cfrc_ext",
+        }
+    }
+
+    /// Appends this part of the observation of the simulation `d`.
+    pub(crate) fn observe(&self, d: &Data, obs: &mut Vec<f64>) {
+        match self {
+            Part::Qpos { .. } | Part::Qvel { .. } => self.kinematic(d.qpos(), d.qvel(), obs),
+            Part::Offset { from, to } => {
+                let (a, b) = (from.position(d), to.position(d));
+                obs.extend([a[0] - b[0], a[1] - b[1], a[2] - b[2]]);
+            }
+            Part::Cinert => obs.extend_from_slice(d.cinert()),
+            Part::Cvel => obs.extend_from_slice(d.cvel()),
+            Part::QfrcActuator => obs.extend_from_slice(d.qfrc_actuator()),
+            Part::CfrcExt { clip: Some(c) } => obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-c, *c))),
+            Part::CfrcExt { clip: None } => obs.extend_from_slice(d.cfrc_ext()),
+        }
+    }
+
+    /// A part that reads only `qpos` and `qvel`, in Gymnasium v4's order and clipping (nothing for others).
+    fn kinematic(&self, qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
+        match self {
+            Part::Qpos { entries, angle: None } => obs.extend(entries.iter().map(|&i| qpos[i])),
+            Part::Qpos { entries, angle: Some(Angle::Cos) } => obs.extend(entries.iter().map(|&i| qpos[i].cos())),
+            Part::Qpos { entries, angle: Some(Angle::Sin) } => obs.extend(entries.iter().map(|&i| qpos[i].sin())),
+            Part::Qvel { entries, clip: Some(c) } => obs.extend(entries.iter().map(|&i| qvel[i].clamp(-c, *c))),
+            Part::Qvel { entries, clip: None } => obs.extend(entries.iter().map(|&i| qvel[i])),
+            _ => {}
+        }
+    }
+}
+
+/// The observation of `qpos` and `qvel` for parts that read nothing else (checked by the caller: see
+/// [`unobservable`]).
+pub(crate) fn kinematic_observation(parts: &[Part], qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
+    for part in parts {
+        part.kinematic(qpos, qvel, obs);
+    }
+}
+
+/// What of an observation no joint state or odometry carries, if anything.
+pub(crate) fn unobservable(parts: &[Part]) -> Option<String> {
+    let what: Vec<&str> = parts
+        .iter()
+        .filter_map(|p| match p {
+            Part::Qpos { .. } | Part::Qvel { .. } => None,
+            Part::Offset { .. } => Some("the offset between two points of the model (a target no topic carries)"),
+            Part::Cinert => Some("the bodies' inertias"),
+            Part::Cvel => Some("the bodies' velocities"),
+            Part::QfrcActuator => Some("actuator forces"),
+            Part::CfrcExt { .. } => Some("external contact forces"),
+        })
+        .collect();
+    (!what.is_empty()).then(|| what.join(", "))
+}
