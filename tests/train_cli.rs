@@ -728,3 +728,48 @@ fn a_task_file_of_ones_own_trains_evaluates_and_is_refused_when_it_changes() {
     let table = std::fs::read_to_string(dir.path().join("grid/report.md")).unwrap();
     assert!(table.lines().any(|l| l.starts_with("| CartRunner-v0 | td3")), "{table}");
 }
+
+#[test]
+fn a_urdf_robot_becomes_a_task_with_the_motors_its_task_file_gives() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(common::repo().join("tests/models/two_link.urdf"), dir.path().join("arm.urdf")).unwrap();
+    let task = dir.path().join("arm.toml");
+    let motors = "[[model.actuator]]\njoint = \"shoulder\"\ngear = 10.0\n[[model.actuator]]\njoint = \"elbow\"\ngear = 4.0\nctrl_range = [-0.5, 0.5]\n";
+    let text = |model: &str| {
+        format!(
+            "name = \"TwoLink-v0\"\nmax_episode_steps = 100\n[model]\nfile = \"arm.urdf\"\nframe_skip = 5\ntimestep = 0.004\n{model}\
+             [[observation]]\npart = \"qpos\"\njoints = [\"elbow\"]\nfunction = \"cos\"\n[[observation]]\npart = \"qpos\"\njoints = [\"elbow\"]\nfunction = \"sin\"\n\
+             [[observation]]\npart = \"qpos\"\njoints = [\"shoulder\"]\n[[observation]]\npart = \"qvel\"\n\
+             [[reward]]\nterm = \"distance\"\nweight = 1.0\nfrom = \"lower\"\nto = \"world\"\n[[reward]]\nterm = \"control_cost\"\nweight = 0.1\n\
+             [reset]\nnoise = 0.1\n"
+        )
+    };
+    std::fs::write(&task, text(motors)).unwrap();
+    let task_s = task.to_str().unwrap();
+    let o = fql(&["info", task_s]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info = stdout(&o);
+    for line in ["task TwoLink-v0", "obs_dim 5", "action_dim 2", "control_rate_hz 50", "floating_base false", "observation qpos:1 qpos:1 qpos:1 qvel:2",
+                 "joints shoulder elbow", "actuators shoulder elbow", "action_bounds [-1, 1] [-0.5, 0.5]"] {
+        assert!(info.lines().any(|l| l == line), "{line:?} in {info}");
+    }
+    let run = dir.path().join("run");
+    let o = fql(&["train", "--env", task_s, "--algo", "td3", "--steps", "300", "--out", run.to_str().unwrap(), "--set", "td3.learning_starts=200",
+                  "--set", "common.eval_every=300", "--set", "common.eval_episodes=2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = fql(&["eval", "--checkpoint", run.to_str().unwrap(), "--episodes", "1"]);
+    assert!(o.status.success() && stdout(&o).contains("td3 on TwoLink-v0: mean return"), "{}{}", stdout(&o), stderr(&o));
+
+    let refused = |body: &str, needles: &[&str]| {
+        std::fs::write(&task, body).unwrap();
+        let o = fql(&["info", task_s]);
+        let e = stderr(&o);
+        assert!(!o.status.success() && needles.iter().all(|n| e.contains(n)), "{body}: {e}");
+    };
+    refused(&text(""), &["arm.toml", "no actuators", "[[model.actuator]]"]);
+    refused(&text(&motors.replace("\"elbow\"\ngear", "\"wrist\"\ngear")), &["arm.toml", "no joint \"wrist\"", "shoulder, elbow"]);
+    refused(&text(&motors.replace("gear = 4.0", "gear = 0.0")), &["model.actuator[1].gear"]);
+    refused(&text(motors).replace("arm.urdf", "arm.xml"), &["for URDF models", "arm.xml"]);
+    std::fs::write(dir.path().join("arm.urdf"), "<robot name=\"broken\"><link name=\"a\"/><joint name=\"j\" type=\"revolute\"><parent link=\"a\"/><child link=\"b\"/></joint></robot>").unwrap();
+    refused(&text(motors), &["arm.toml", "model arm.urdf"]);
+}

@@ -301,7 +301,8 @@ impl GymTask {
         let def = TaskDef::parse(text, &shown)?;
         let path = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
         let model_path = def.model_path(path.parent())?;
-        let model = Model::load_xml(&model_path).map_err(|e| {
+        let model = if def.model.is_urdf() { super::urdf::load(&def.model, &model_path) } else { Model::load_xml(&model_path).map_err(EnvError::from) };
+        let model = model.map_err(|e| {
             // MuJoCo's own message, on one line (it puts the element and line number on a second).
             let mujoco = e.to_string().lines().map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join(", ");
             EnvError::Unsupported(format!("task file {shown}: model {}: {mujoco}", def.model.file))

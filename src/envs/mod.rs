@@ -10,6 +10,7 @@ pub mod seeds;
 pub mod state;
 pub mod task_file;
 pub mod task_source;
+pub mod urdf;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -49,9 +49,40 @@ fn default_max_episode_steps() -> usize {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelDef {
-    /// An MJCF file relative to the task file, or `gymnasium:NAME` for a pinned Gymnasium model file.
+    /// An MJCF or URDF file relative to the task file, or `gymnasium:NAME` for a pinned Gymnasium model file.
     pub file: String,
     pub frame_skip: usize,
+    /// A URDF's simulation time step (s); MuJoCo's default 0.002 s if not given. An MJCF sets its own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timestep: Option<f64>,
+    /// A URDF robot that stands on the ground needs a ground: a plane at z = 0.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub floor: bool,
+    /// A URDF's actuators (a URDF has none): a motor on each named joint.
+    #[serde(default, rename = "actuator", skip_serializing_if = "Vec::is_empty")]
+    pub actuators: Vec<ActuatorDef>,
+}
+
+impl ModelDef {
+    /// Whether the model file is a URDF (by its extension).
+    pub fn is_urdf(&self) -> bool {
+        Path::new(&self.file).extension().is_some_and(|e| e.eq_ignore_ascii_case("urdf"))
+    }
+}
+
+/// A motor on a hinge or slide joint: force (N) or torque (N·m) = `gear` × the action, the action limited
+/// to `ctrl_range`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorDef {
+    pub joint: String,
+    pub gear: f64,
+    #[serde(default = "unit_range")]
+    pub ctrl_range: [f64; 2],
+}
+
+fn unit_range() -> [f64; 2] {
+    [-1.0, 1.0]
 }
 
 /// One part of the observation.
@@ -359,6 +390,25 @@ impl TaskDef {
         if self.model.frame_skip == 0 {
             return Err("model.frame_skip must be at least 1".into());
         }
+        let m = &self.model;
+        if !m.is_urdf() && (m.timestep.is_some() || m.floor || !m.actuators.is_empty()) {
+            return Err(format!("model.timestep, model.floor and [[model.actuator]] are for URDF models, which cannot say them; {} is not one: set them in the MJCF itself", m.file));
+        }
+        if let Some(t) = m.timestep {
+            positive("model.timestep", t)?;
+        }
+        for (i, a) in m.actuators.iter().enumerate() {
+            if !(a.gear.is_finite() && a.gear != 0.0) {
+                return Err(format!("model.actuator[{i}].gear must be a finite number other than 0, not {}", a.gear));
+            }
+            let [low, high] = a.ctrl_range;
+            if !(low.is_finite() && high.is_finite() && low < high) {
+                return Err(format!("model.actuator[{i}].ctrl_range must be finite with low < high, not [{low}, {high}]"));
+            }
+            if m.actuators[..i].iter().any(|b| b.joint == a.joint) {
+                return Err(format!("model.actuator[{i}]: joint {:?} has an actuator already", a.joint));
+            }
+        }
         if self.max_episode_steps == 0 {
             return Err("max_episode_steps must be at least 1".into());
         }
@@ -456,7 +506,8 @@ impl TaskDef {
     /// What needs the model: the names the file gives exist, the sizes fit.
     pub fn check(&self, model: &Model) -> Result<(), String> {
         if model.nu() == 0 {
-            return Err(format!("model {} has no actuators: there is nothing to control", self.model.file));
+            let hint = if self.model.is_urdf() { " (a URDF has none: list the actuated joints as [[model.actuator]] in the task file)" } else { "" };
+            return Err(format!("model {} has no actuators: there is nothing to control{hint}", self.model.file));
         }
         for t in &self.reward {
             if let RewardTerm::ForwardVelocity { body: Some(b), .. } = t {

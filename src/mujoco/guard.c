@@ -61,3 +61,15 @@ int fql_make_data(const mjModel* m, mjData** out) { GUARDED(*out = mj_makeData(m
 int fql_load_xml(const char* filename, char* error, int error_sz, mjModel** out) {
   GUARDED(*out = mj_loadXML(filename, NULL, error, error_sz))
 }
+
+// Loads `filename` (MJCF or URDF) and writes it back as MJCF to `mjcf`. mj_saveLastXML writes the model
+// loaded last by any thread, so the Rust caller holds one lock across both calls.
+int fql_load_and_save_xml(const char* filename, const char* mjcf, char* error, int error_sz, int* saved) {
+  GUARDED(
+    mjModel* m = mj_loadXML(filename, NULL, error, error_sz);
+    *saved = 0;
+    if (m) {
+      *saved = mj_saveLastXML(mjcf, m, error, error_sz);
+      mj_deleteModel(m);
+    })
+}

@@ -25,7 +25,11 @@ extern "C" {
     fn fql_reset_data(m: *const ffi::mjModel, d: *mut ffi::mjData) -> c_int;
     fn fql_make_data(m: *const ffi::mjModel, out: *mut *mut ffi::mjData) -> c_int;
     fn fql_load_xml(filename: *const c_char, error: *mut c_char, error_sz: c_int, out: *mut *mut ffi::mjModel) -> c_int;
+    fn fql_load_and_save_xml(filename: *const c_char, mjcf: *const c_char, error: *mut c_char, error_sz: c_int, saved: *mut c_int) -> c_int;
 }
+
+/// Held across a load and `mj_saveLastXML`, which writes whatever model was loaded last.
+static LAST_XML: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// The MuJoCo version (as `mj_version()` reports it) these bindings were generated for.
 pub const EXPECTED_VERSION: i32 = ffi::mjVERSION_HEADER as i32;
@@ -134,9 +138,10 @@ unsafe fn view_mut<'a, T>(ptr: *mut T, len: usize) -> &'a mut [T] {
 }
 
 impl Model {
-    /// Loads and compiles an MJCF file.
+    /// Loads and compiles an MJCF (or URDF) file.
     pub fn load_xml(path: &Path) -> Result<Arc<Model>, MjError> {
         init()?;
+        let _last = LAST_XML.lock().unwrap_or_else(|p| p.into_inner());
         let shown = path.display().to_string();
         let cpath = CString::new(path.as_os_str().as_encoded_bytes())
             .map_err(|_| MjError::Load { path: shown.clone(), message: "path contains a NUL byte".into() })?;
@@ -151,6 +156,28 @@ impl Model {
                 Err(MjError::Load { path: shown, message })
             }
         }
+    }
+
+    /// A URDF (or MJCF) file as MuJoCo 2.2.2 reads it, written back as MJCF text (`mj_saveLastXML`): the
+    /// form a URDF takes to have actuators, a floor or a time step added.
+    pub fn to_mjcf(path: &Path) -> Result<String, MjError> {
+        init()?;
+        let shown = path.display().to_string();
+        let load = |message: String| MjError::Load { path: shown.clone(), message };
+        let cpath = CString::new(path.as_os_str().as_encoded_bytes()).map_err(|_| load("path contains a NUL byte".into()))?;
+        let out = tempfile::Builder::new().suffix(".xml").tempfile().map_err(|e| load(format!("no temporary file for its MJCF: {e}")))?;
+        let cout = CString::new(out.path().as_os_str().as_encoded_bytes()).map_err(|_| load("temporary path contains a NUL byte".into()))?;
+        let mut error = vec![0 as c_char; 1024];
+        let mut saved: c_int = 0;
+        {
+            let _last = LAST_XML.lock().unwrap_or_else(|p| p.into_inner());
+            check(unsafe { fql_load_and_save_xml(cpath.as_ptr(), cout.as_ptr(), error.as_mut_ptr(), error.len() as c_int, &mut saved) })
+                .map_err(|e| load(e.to_string()))?;
+        }
+        if saved == 0 {
+            return Err(load(unsafe { CStr::from_ptr(error.as_ptr()) }.to_string_lossy().into_owned()));
+        }
+        std::fs::read_to_string(out.path()).map_err(|e| load(format!("cannot read its MJCF back: {e}")))
     }
 
     /// The compiled model in MuJoCo's binary MJB format: the same bytes for the same model compiled by the
