@@ -116,6 +116,44 @@ mod tests {
         assert!(e.contains("no joint \"wrist\"") && e.contains("shoulder, elbow"), "{e}");
     }
 
+    /// A binary STL of a tetrahedron (the one mesh format MuJoCo 2.2.2 reads besides OBJ and MSH).
+    fn tetrahedron_stl() -> Vec<u8> {
+        let v = [[0.0f32, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]];
+        let faces = [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]];
+        let mut stl = vec![0u8; 80];
+        stl.extend((faces.len() as u32).to_le_bytes());
+        for f in faces {
+            stl.extend([0u8; 12]);
+            for i in f {
+                for x in v[i] {
+                    stl.extend(x.to_le_bytes());
+                }
+            }
+            stl.extend([0u8; 2]);
+        }
+        stl
+    }
+
+    #[test]
+    fn meshes_are_found_where_mujocos_urdf_reader_finds_them() {
+        // A description package: the URDF in urdf/, its meshes in meshes/, MuJoCo told so by the URDF's own
+        // <mujoco> element (the ROS package:// prefix is stripped, as MuJoCo strips paths).
+        let pkg = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(pkg.path().join("urdf")).unwrap();
+        std::fs::create_dir_all(pkg.path().join("meshes")).unwrap();
+        std::fs::write(pkg.path().join("meshes/tet.stl"), tetrahedron_stl()).unwrap();
+        let urdf = ARM_URDF.replace("<robot name=\"two_link\">", "<robot name=\"two_link\">\n  <mujoco><compiler meshdir=\"../meshes/\"/></mujoco>").replace(
+            "<collision><origin xyz=\"0 0 0.1\"/><geometry><cylinder radius=\"0.015\" length=\"0.2\"/></geometry></collision>",
+            "<collision><geometry><mesh filename=\"package://arm_description/meshes/tet.stl\"/></geometry></collision>",
+        );
+        let path = pkg.path().join("urdf/arm.urdf");
+        std::fs::write(&path, urdf).unwrap();
+        let bare = Model::load_xml(&path).unwrap();
+        let m = load(&def(&[("shoulder", 1.0)]), &path).unwrap();
+        assert_eq!((m.ngeom(), m.nu()), (bare.ngeom() + 1, 1), "the mesh geom is there, and the floor");
+        assert_eq!(m.body_mass(), bare.body_mass());
+    }
+
     #[test]
     fn the_mesh_folder_becomes_absolute() {
         let d = def(&[]);
