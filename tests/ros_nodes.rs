@@ -233,22 +233,15 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     // The run directory itself, as `fql_agent --checkpoint` takes it; the task is the checkpoint's own. The
     // simulator records what it publishes and takes (docs/served_video.sh renders such a recording).
     let recording = dir.path().join("served.mcap");
-    let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).arg(&run).arg("--record-sim").arg(&recording));
-    std::thread::sleep(Duration::from_secs(4));
-    assert!(launched.is_running());
-    let pid = launched.0.as_ref().unwrap().id() as i32;
-    unsafe { libc::kill(pid, libc::SIGTERM) };
-    let o = launched.wait(30);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let served = serve_for(&ns, &[run.as_os_str(), "--record-sim".as_ref(), recording.as_os_str()], 4);
     let left = std::process::Command::new("pgrep").arg("-f").arg(run.to_str().unwrap()).output().unwrap();
     assert!(left.stdout.is_empty(), "nodes left running: {}", String::from_utf8_lossy(&left.stdout));
-    let out = String::from_utf8_lossy(&o.stdout);
     // The simulator's counts, as the sentence a person reads at the end: most of ~4 s at 125 Hz driven by
     // the served policy.
-    let line = out.lines().find(|l| l.starts_with("fql_sim: ")).unwrap_or_else(|| panic!("{out}"));
+    let line = served.sim.as_str();
     let (steps, timeouts) = (number_before(line, " steps in "), number_before(line, " steps with the zero action"));
     assert!(steps > 250 && timeouts * 2 < steps, "{line}");
-    assert!(out.lines().any(|l| l.starts_with("fql_agent: ") && l.contains(" observations (0 refused")), "{out}");
+    assert!(served.agent.contains(" observations (0 refused"), "{}", served.agent);
     let recorded = fql::telemetry::recording::read(&recording).unwrap();
     let rows = recorded.streams.values().flatten();
     let (observations, actions) = rows.fold((0u64, 0u64), |(o, a), r| match r {
@@ -258,8 +251,7 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     assert!(recorded.cut_short.is_none() && observations + 1 >= steps && actions * 2 > steps, "{observations} observations, {actions} actions of {line}");
     // A normal start and stop warns of nothing: the simulator waits its action timeout before it says that
     // no action came.
-    let log = String::from_utf8_lossy(&o.stderr);
-    assert!(!log.contains(" WARN ") && !log.contains(" ERROR "), "{log}");
+    assert!(!served.log.contains(" WARN "), "{}", served.log);
 }
 
 /// A launch script whose node dies stops the other and exits non-zero: a corrupt checkpoint kills the
@@ -614,7 +606,8 @@ fn a_following_server_switches_to_a_new_checkpoint_without_losing_a_request() {
     let first_action = runtime.block_on(client.async_call_service(GetActionRequest { observation: observation.clone() })).unwrap().action;
     // Train the run on by 200 steps while the server answers.
     let mut trainer = Child::spawn(common::fql().args(["train", "--resume"]).arg(&run).args(["--steps", "500"]));
-    let deadline = Instant::now() + Duration::from_secs(120);
+    // 200 FQL updates: under a minute alone on a 2017 core, several on a loaded one (the loop ends at the switch).
+    let deadline = Instant::now() + Duration::from_secs(300);
     let mut last_action = first_action.clone();
     while *steps.last().unwrap() < 500 {
         assert!(Instant::now() < deadline, "never switched: steps {:?}", steps.last());
@@ -725,7 +718,7 @@ fn the_serve_script_runs_a_floating_base_on_standard_topics() {
     let ns = Netns::new("serve-std");
     // The script's options in either order: --record-sim before --standard-topics.
     let recording = dir.path().join("ant.mcap");
-    let served = serve_for_five_seconds(&ns, &[run.as_os_str(), "--record-sim".as_ref(), recording.as_os_str(), "--standard-topics".as_ref()]);
+    let served = serve_for(&ns, &[run.as_os_str(), "--record-sim".as_ref(), recording.as_os_str(), "--standard-topics".as_ref()], 5);
     let (agent, sim) = (served.agent.as_str(), served.sim.as_str());
     // Ant runs at 20 Hz: about 5 s of states and commands, none refused.
     let (states, odometry, commands) = (number_before(agent, " joint states"), number_before(agent, " odometry"), number_before(agent, " commands"));
@@ -739,14 +732,17 @@ fn the_serve_script_runs_a_floating_base_on_standard_topics() {
 
 /// The closing lines of `serve.sh ARGS` run for five seconds and stopped by a signal (which must end it
 /// cleanly, logging no error).
+/// The closing lines of a served run's two nodes, and the launch's log.
 struct Served {
     agent: String,
     sim: String,
+    log: String,
 }
 
-fn serve_for_five_seconds(ns: &Netns, args: &[&std::ffi::OsStr]) -> Served {
+/// `serve.sh ARGS` for `seconds`, then a SIGTERM: it must stop cleanly, with no error logged.
+fn serve_for(ns: &Netns, args: &[&std::ffi::OsStr], seconds: u64) -> Served {
     let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).args(args));
-    std::thread::sleep(Duration::from_secs(5));
+    std::thread::sleep(Duration::from_secs(seconds));
     assert!(launched.is_running());
     let pid = launched.0.as_ref().unwrap().id() as i32;
     unsafe { libc::kill(pid, libc::SIGTERM) };
@@ -756,7 +752,7 @@ fn serve_for_five_seconds(ns: &Netns, args: &[&std::ffi::OsStr]) -> Served {
     assert!(!log.contains(" ERROR "), "{log}");
     let out = String::from_utf8_lossy(&o.stdout);
     let line = |node: &str| out.lines().find(|l| l.starts_with(node)).unwrap_or_else(|| panic!("{out}")).to_string();
-    Served { agent: line("fql_agent: "), sim: line("fql_sim: ") }
+    Served { agent: line("fql_agent: "), sim: line("fql_sim: "), log: log.into_owned() }
 }
 
 /// The number just before `what` in a closing line.
@@ -808,7 +804,7 @@ fn a_task_file_robot_is_trained_and_served_on_its_own_joint_states() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("observation[0].part \"qpos\" -> \"qvel\"") && e.contains("fewer.toml"), "{e}");
 
-    let served = serve_for_five_seconds(&ns, &[run.as_os_str(), task.as_os_str(), "--standard-topics".as_ref()]);
+    let served = serve_for(&ns, &[run.as_os_str(), task.as_os_str(), "--standard-topics".as_ref()], 5);
     let (agent, sim) = (served.agent.as_str(), served.sim.as_str());
     // The cart runs at 50 Hz: a few seconds of states and commands, none refused, no odometry (its root is a joint).
     let (states, commands) = (number_before(agent, " joint states"), number_before(agent, " commands"));

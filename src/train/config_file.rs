@@ -44,11 +44,7 @@ pub fn check_given_again(dir: &Path, given: &GivenAgain<'_>) -> anyhow::Result<(
     let info = super::run_dir::RunInfo::load(dir)?;
     let refuse = |what: String| anyhow::anyhow!("{what}: {} keeps what it was made with (start a new run for another: --move-aside, or another --out)", dir.display());
     if let Some(t) = &given.task {
-        let own = info.task_record()?;
-        if own.name != t.name {
-            return Err(refuse(format!("--env {t}: the run is on {}", own.name)));
-        }
-        if let Err(d) = own.check_same(t) {
+        if let Err(d) = info.task_record()?.check_same(t) {
             return Err(refuse(format!("--env {t}: {d}")));
         }
     }
@@ -166,7 +162,7 @@ mod tests {
         let e = again(GivenAgain { algo: Some(Algo::Sac), ..Default::default() }).unwrap_err().to_string();
         assert!(e.contains("--algo sac: the run is a td3 run"), "{e}");
         let e = again(GivenAgain { task: Some(TaskChoice::Shipped(TaskId::Walker2d).record().unwrap()), ..Default::default() }).unwrap_err().to_string();
-        assert!(e.contains("--env Walker2d-v4: the run is on Hopper-v4"), "{e}");
+        assert!(e.contains("--env Walker2d-v4: it was trained on Hopper-v4, not Walker2d-v4"), "{e}");
         let e = again(GivenAgain { precision: Some(crate::nn::matmul::PrecisionSetting::F32), ..Default::default() }).unwrap_err().to_string();
         assert!(e.contains("common.precision \"auto\" -> \"f32\"") && !e.contains("learning_starts"), "{e}");
         // The shipped config without the run's override is another config.
