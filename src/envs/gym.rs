@@ -156,8 +156,8 @@ struct Distance {
 
 impl Distance {
     fn measure(&self, d: &Data) -> f64 {
-        let (a, b) = (self.from.position(d), self.to.position(d));
-        self.weight * ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+        let o = self.from.offset_to(self.to, d);
+        self.weight * (o[0].powi(2) + o[1].powi(2) + o[2].powi(2)).sqrt()
     }
 }
 

@@ -29,6 +29,12 @@ impl Point {
         };
         [all[3 * i], all[3 * i + 1], all[3 * i + 2]]
     }
+
+    /// The world-frame position of `self` minus that of `to`.
+    pub(crate) fn offset_to(self, to: Point, d: &Data) -> [f64; 3] {
+        let (a, b) = (self.position(d), to.position(d));
+        [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+    }
 }
 
 /// One part of the observation, resolved.
@@ -89,10 +95,7 @@ impl Part {
     pub(crate) fn observe(&self, d: &Data, obs: &mut Vec<f64>) {
         match self {
             Part::Qpos { .. } | Part::Qvel { .. } => self.kinematic(d.qpos(), d.qvel(), obs),
-            Part::Offset { from, to } => {
-                let (a, b) = (from.position(d), to.position(d));
-                obs.extend([a[0] - b[0], a[1] - b[1], a[2] - b[2]]);
-            }
+            Part::Offset { from, to } => obs.extend(from.offset_to(*to, d)),
             Part::Cinert => obs.extend_from_slice(d.cinert()),
             Part::Cvel => obs.extend_from_slice(d.cvel()),
             Part::QfrcActuator => obs.extend_from_slice(d.qfrc_actuator()),

@@ -1,7 +1,7 @@
 //! A URDF made a model a task can drive. MuJoCo 2.2.2 compiles URDF itself, but a URDF has no actuators,
 //! no ground and no time step; the task file says them (`[[model.actuator]]`, `floor`, `timestep`). The URDF
-//! is compiled once as it is, written back as MJCF (`mj_saveLastXML`), given those elements, and compiled
-//! again: the model a run trains on is exactly MuJoCo's own reading of the URDF plus what the file adds.
+//! is compiled once as it is (its joints checked against the motors), written back as MJCF
+//! (`mj_saveLastXML`), given those elements, and compiled again: the model a run trains on is exactly MuJoCo's own reading of the URDF plus what the file adds.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -17,7 +17,7 @@ fn attr(value: &str) -> String {
 
 /// Loads the URDF at `path` with what `def` adds to it.
 pub fn load(def: &ModelDef, path: &Path) -> Result<Arc<Model>, EnvError> {
-    let bare = Model::load_xml(path)?;
+    let (bare, mjcf) = Model::load_with_mjcf(path)?;
     for a in &def.actuators {
         let j = bare.id(ObjKind::Joint, &a.joint).map_err(|_| {
             EnvError::Unsupported(format!("model.actuator: the URDF has no joint {:?} (its joints: {}; fixed joints are merged away)", a.joint, bare.names(ObjKind::Joint).join(", ")))
@@ -26,7 +26,7 @@ pub fn load(def: &ModelDef, path: &Path) -> Result<Arc<Model>, EnvError> {
             return Err(EnvError::Unsupported(format!("model.actuator: joint {:?} is not a revolute, continuous or prismatic joint", a.joint)));
         }
     }
-    let mjcf = with_additions(&Model::to_mjcf(path)?, def, path.parent().unwrap_or(Path::new(".")));
+    let mjcf = with_additions(&mjcf, def, path.parent().unwrap_or(Path::new(".")));
     let mut file = tempfile::Builder::new().prefix("fql-urdf-").suffix(".xml").tempfile().map_err(|e| EnvError::Unsupported(format!("no temporary file for {}'s MJCF: {e}", path.display())))?;
     std::io::Write::write_all(&mut file, mjcf.as_bytes()).map_err(|e| EnvError::Unsupported(format!("cannot write {}'s MJCF: {e}", path.display())))?;
     Model::load_xml(file.path()).map_err(|e| EnvError::Unsupported(format!("{} with the task file's additions: {e}", path.display())))

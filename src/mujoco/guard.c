@@ -64,12 +64,12 @@ int fql_load_xml(const char* filename, char* error, int error_sz, mjModel** out)
 
 // Loads `filename` (MJCF or URDF) and writes it back as MJCF to `mjcf`. mj_saveLastXML writes the model
 // loaded last by any thread, so the Rust caller holds one lock across both calls.
-int fql_load_and_save_xml(const char* filename, const char* mjcf, char* error, int error_sz, int* saved) {
+// The model is handed back in `out` (null if it did not load; the caller deletes it).
+int fql_load_and_save_xml(const char* filename, const char* mjcf, char* error, int error_sz, int* saved, mjModel** out) {
   GUARDED(
-    mjModel* m = mj_loadXML(filename, NULL, error, error_sz);
+    *out = mj_loadXML(filename, NULL, error, error_sz);
     *saved = 0;
-    if (m) {
-      *saved = mj_saveLastXML(mjcf, m, error, error_sz);
-      mj_deleteModel(m);
+    if (*out) {
+      *saved = mj_saveLastXML(mjcf, *out, error, error_sz);
     })
 }

@@ -25,7 +25,7 @@ extern "C" {
     fn fql_reset_data(m: *const ffi::mjModel, d: *mut ffi::mjData) -> c_int;
     fn fql_make_data(m: *const ffi::mjModel, out: *mut *mut ffi::mjData) -> c_int;
     fn fql_load_xml(filename: *const c_char, error: *mut c_char, error_sz: c_int, out: *mut *mut ffi::mjModel) -> c_int;
-    fn fql_load_and_save_xml(filename: *const c_char, mjcf: *const c_char, error: *mut c_char, error_sz: c_int, saved: *mut c_int) -> c_int;
+    fn fql_load_and_save_xml(filename: *const c_char, mjcf: *const c_char, error: *mut c_char, error_sz: c_int, saved: *mut c_int, out: *mut *mut ffi::mjModel) -> c_int;
 }
 
 /// Held across a load and `mj_saveLastXML`, which writes whatever model was loaded last.
@@ -158,9 +158,9 @@ impl Model {
         }
     }
 
-    /// A URDF (or MJCF) file as MuJoCo 2.2.2 reads it, written back as MJCF text (`mj_saveLastXML`): the
-    /// form a URDF takes to have actuators, a floor or a time step added.
-    pub fn to_mjcf(path: &Path) -> Result<String, MjError> {
+    /// A URDF (or MJCF) file as MuJoCo 2.2.2 reads it: the compiled model, and that model written back as
+    /// MJCF text (`mj_saveLastXML`), the form a URDF takes to have actuators, a floor or a time step added.
+    pub fn load_with_mjcf(path: &Path) -> Result<(Arc<Model>, String), MjError> {
         init()?;
         let shown = path.display().to_string();
         let load = |message: String| MjError::Load { path: shown.clone(), message };
@@ -169,15 +169,21 @@ impl Model {
         let cout = CString::new(out.path().as_os_str().as_encoded_bytes()).map_err(|_| load("temporary path contains a NUL byte".into()))?;
         let mut error = vec![0 as c_char; 1024];
         let mut saved: c_int = 0;
-        {
+        let mut raw: *mut ffi::mjModel = std::ptr::null_mut();
+        let rc = {
             let _last = LAST_XML.lock().unwrap_or_else(|p| p.into_inner());
-            check(unsafe { fql_load_and_save_xml(cpath.as_ptr(), cout.as_ptr(), error.as_mut_ptr(), error.len() as c_int, &mut saved) })
-                .map_err(|e| load(e.to_string()))?;
-        }
+            check(unsafe { fql_load_and_save_xml(cpath.as_ptr(), cout.as_ptr(), error.as_mut_ptr(), error.len() as c_int, &mut saved, &mut raw) })
+        };
+        // Owned from here on, so that every way out below deletes it.
+        let model = NonNull::new(raw).map(|ptr| Arc::new(Model { ptr }));
+        rc.map_err(|e| load(e.to_string()))?;
+        let message = || unsafe { CStr::from_ptr(error.as_ptr()) }.to_string_lossy().into_owned();
+        let model = model.ok_or_else(|| load(message()))?;
         if saved == 0 {
-            return Err(load(unsafe { CStr::from_ptr(error.as_ptr()) }.to_string_lossy().into_owned()));
+            return Err(load(message()));
         }
-        std::fs::read_to_string(out.path()).map_err(|e| load(format!("cannot read its MJCF back: {e}")))
+        let text = std::fs::read_to_string(out.path()).map_err(|e| load(format!("cannot read its MJCF back: {e}")))?;
+        Ok((model, text))
     }
 
     /// The compiled model in MuJoCo's binary MJB format: the same bytes for the same model compiled by the
