@@ -68,7 +68,9 @@ if [ $standard = 1 ]; then
   commands=/forward_effort_controller/commands
   agent_args+=(--joint-states /joint_states --command-topic "$commands")
   # A floating base's pose and velocity are not joints: they come on /odom.
-  if "$bin/fql" info "$task" | grep -qx 'floating_base true'; then agent_args+=(--odometry /odom); fi
+  # Read whole before grepping: `info | grep -q` under pipefail fails whenever grep, done early, cuts the pipe.
+  task_info="$("$bin/fql" info "$task")"
+  if grep -qx 'floating_base true' <<< "$task_info"; then agent_args+=(--odometry /odom); fi
   sim_args+=(--command-topic "$commands")
 fi
 [ -z "$record" ] || sim_args+=(--record "$record")

@@ -27,7 +27,7 @@ packages=(libmujoco-dev libdnnl-dev libclang-dev pkg-config libfontconfig1-dev l
 [ $want_test = 1 ] && packages+=(slurm-wlm)
 missing=()
 for p in "${packages[@]}"; do
-  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  [[ "$(dpkg-query -W -f='${Status}' "$p" 2>/dev/null)" == *"install ok installed"* ]] || missing+=("$p")
 done
 if [ ${#missing[@]} -gt 0 ]; then
   say "installing ${missing[*]}"

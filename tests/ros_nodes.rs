@@ -730,8 +730,6 @@ fn the_serve_script_runs_a_floating_base_on_standard_topics() {
     assert!(sim.contains("0 refused"), "{sim}");
 }
 
-/// The closing lines of `serve.sh ARGS` run for five seconds and stopped by a signal (which must end it
-/// cleanly, logging no error).
 /// The closing lines of a served run's two nodes, and the launch's log.
 struct Served {
     agent: String,
@@ -743,7 +741,10 @@ struct Served {
 fn serve_for(ns: &Netns, args: &[&std::ffi::OsStr], seconds: u64) -> Served {
     let mut launched = Child::spawn(ns.command(common::repo().join("launch_scripts/serve.sh")).args(args));
     std::thread::sleep(Duration::from_secs(seconds));
-    assert!(launched.is_running());
+    if !launched.is_running() {
+        let o = launched.wait(5);
+        panic!("serve.sh ended by itself ({}):\n{}\n{}", o.status, String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    }
     let pid = launched.0.as_ref().unwrap().id() as i32;
     unsafe { libc::kill(pid, libc::SIGTERM) };
     let o = launched.wait(30);
