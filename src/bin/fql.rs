@@ -94,6 +94,11 @@ enum Command {
         /// gradient steps on it without stepping the simulator (evaluation still uses it).
         #[arg(long, value_name = "PATH.mcap|BAG_DIR")]
         offline: Option<PathBuf>,
+        /// Train under perturbations (domain randomisation): every training episode perturbed as FILE says
+        /// (docs/perturbations.md), drawn from its seed; evaluation runs on the task as it is. With --resume:
+        /// the run's own (another is refused).
+        #[arg(long, value_name = "FILE.toml", conflicts_with = "offline")]
+        perturb: Option<PathBuf>,
     },
     /// Evaluate a checkpoint: episodes without exploration noise from the fixed evaluation seeds (algorithm §7).
     /// With --random instead, a uniformly random policy on the same seeds: the baseline a run must beat.
@@ -119,6 +124,10 @@ enum Command {
         /// Print the episodes as one JSON line (returns in full precision) after the table.
         #[arg(long)]
         json: bool,
+        /// Evaluate under perturbations: every episode perturbed as FILE says (docs/perturbations.md), drawn
+        /// from its seed, so the same file gives the same perturbations to every policy.
+        #[arg(long, value_name = "FILE.toml")]
+        perturb: Option<PathBuf>,
     },
     /// What a run or checkpoint directory holds, one `key value` line each (task, algo, env_steps,
     /// train_steps, env (what --env takes for it), a task file's task_file and model_sha256, generation; for a
@@ -388,14 +397,19 @@ fn main() {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Replay { env, case, out } => replay_case(env.parse()?, &case, &out),
-        Command::Train { resume: Some(dir), env, steps, seed, threads, checkpoint_every, rerun, record, offline, algo, config, overrides, from_generation, .. } => {
+        Command::Train { resume: Some(dir), env, steps, seed, threads, checkpoint_every, rerun, record, offline, algo, config, overrides, from_generation, perturb, .. } => {
+            if let Some(file) = &perturb {
+                let given = read_perturbations(file)?;
+                let own = RunInfo::load(&dir)?.perturb.unwrap_or_default();
+                anyhow::ensure!(given == own, "--perturb {}: the run in {} was trained under {}, not {}", file.display(), dir.display(), own.summary(), given.summary());
+            }
             let task = env.as_deref().map(|e| e.parse::<TaskChoice>()?.record()).transpose()?;
             let given = fql::train::config_file::GivenAgain { task, algo, file: config.as_deref(), overrides: &overrides, precision: None };
             fql::train::config_file::check_given_again(&dir, &given)?;
             let changes = Resume { steps, threads, checkpoint_every, seed, offline, from_generation };
             resume(&dir, &changes, outputs(rerun.as_ref(), record.as_deref(), None)?)
         }
-        Command::Train { env, seed, steps, out, move_aside, algo, config, overrides, threads, checkpoint_every, rerun, record, offline, .. } => {
+        Command::Train { env, seed, steps, out, move_aside, algo, config, overrides, threads, checkpoint_every, rerun, record, offline, perturb, .. } => {
             let (env, out) = (env.expect("clap requires --env"), out.expect("clap requires --out"));
             let choice: TaskChoice = env.parse()?;
             anyhow::ensure!(threads != Some(0) && checkpoint_every != Some(0) && steps != Some(0), "--steps, --threads and --checkpoint-every take a positive number");
@@ -405,14 +419,15 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 fql::train::run_dir::refuse_existing(&out)?;
             }
-            let task = choice.open(TaskOptions::default())?;
+            let perturb = perturb.as_deref().map(read_perturbations).transpose()?;
+            let task = choice.open(TaskOptions { perturb: perturb.clone(), ..TaskOptions::default() })?;
             let outputs = outputs(rerun.as_ref(), record.as_deref(), Some(task.spec()))?;
             let algo = algo.unwrap_or(fql::agent::Algo::Fql);
-            let info = RunInfo { checkpoint_every, offline, ..RunInfo::on_task(algo, task.record(), seed.unwrap_or(0), steps.unwrap_or(100_000), threads.unwrap_or(1)) };
+            let info = RunInfo { checkpoint_every, offline, perturb, ..RunInfo::on_task(algo, task.record(), seed.unwrap_or(0), steps.unwrap_or(100_000), threads.unwrap_or(1)) };
             train(&info, task, &out, config, &overrides, outputs)
         }
-        Command::Eval { checkpoint: Some(checkpoint), env, episodes, json, .. } => eval(&checkpoint, env.as_deref(), episodes, json),
-        Command::Eval { checkpoint: None, env, episodes, json, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes, json),
+        Command::Eval { checkpoint: Some(checkpoint), env, episodes, json, perturb, .. } => eval(&checkpoint, env.as_deref(), episodes, json, eval_perturbations(perturb.as_deref())?),
+        Command::Eval { checkpoint: None, env, episodes, json, perturb, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes, json, eval_perturbations(perturb.as_deref())?),
         Command::Info { path } => info(&path),
         Command::Bag { what: BagCommand::Reindex { dir } } => reindex(&dir),
         Command::Report { runs, out, evaluations, mechanism, mechanism_every } => {
@@ -634,7 +649,7 @@ fn train(info: &RunInfo, mut task: GymTask, out: &std::path::Path, config: Optio
 fn resume(dir: &std::path::Path, changes: &Resume, outputs: fql::train::drive::Outputs) -> Result<()> {
     let info = RunInfo::load(dir)?;
     let record = info.task_record()?;
-    let mut task = record.open(TaskOptions::default())?;
+    let mut task = record.open(info.training_task_options())?;
     let mut eval_task = record.open(TaskOptions::default())?;
     let mut progress = fql::train::progress::Reporter::new(Some(changes.steps.unwrap_or(info.steps))).with_file(dir.join(fql::train::progress::PROGRESS_FILE));
     let summary = fql::train::drive::resumed(dir, &mut task, &mut eval_task, changes, outputs, &mut |p| progress.update(p))?;
@@ -661,11 +676,26 @@ fn print_summary(mut progress: fql::train::progress::Reporter, summary: &fql::tr
 /// A normalised action component this close to ±1 is at the bound.
 const AT_BOUND: f32 = 0.999;
 
-fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, json: bool) -> Result<()> {
+/// A perturbation file read, with what a user needs to find a mistake in it.
+fn read_perturbations(file: &std::path::Path) -> Result<fql::envs::perturb::Perturbations> {
+    fql::envs::perturb::Perturbations::read(file).map_err(anyhow::Error::msg)
+}
+
+/// The task options of an evaluation under `--perturb FILE`, said first, so that a table is never read
+/// without the settings it ran under.
+fn eval_perturbations(file: Option<&std::path::Path>) -> Result<TaskOptions> {
+    let perturb = file.map(read_perturbations).transpose()?;
+    if let (Some(p), Some(file)) = (&perturb, file) {
+        println!("perturbed as {}: {}", file.display(), p.summary());
+    }
+    Ok(TaskOptions { perturb, ..TaskOptions::default() })
+}
+
+fn eval(checkpoint: &std::path::Path, env: Option<&str>, episodes: usize, json: bool, options: TaskOptions) -> Result<()> {
     let loaded = fql::train::checkpoint::load_verified(checkpoint)?;
     let mut task = match env {
-        Some(env) => env.parse::<TaskChoice>()?.open(TaskOptions::default())?,
-        None => loaded.manifest.task_record()?.open(TaskOptions::default())?,
+        Some(env) => env.parse::<TaskChoice>()?.open(options)?,
+        None => loaded.manifest.task_record()?.open(options)?,
     };
     loaded.check_task(task.record())?;
     let id = task.spec().name.clone();
@@ -749,8 +779,8 @@ fn print_episodes(played: &[fql::envs::Episode], json: bool) -> f64 {
     played.iter().map(|e| e.ret).sum::<f64>() / played.len() as f64
 }
 
-fn eval_random(env: &str, episodes: usize, json: bool) -> Result<()> {
-    let mut task = env.parse::<TaskChoice>()?.open(TaskOptions::default())?;
+fn eval_random(env: &str, episodes: usize, json: bool, options: TaskOptions) -> Result<()> {
+    let mut task = env.parse::<TaskChoice>()?.open(options)?;
     let id = task.spec().name.clone();
     let mut policy = RandomPolicy::new(&task, 0);
     let played = fql::train::evaluate::evaluate_policy(&mut task, episodes, |_| Ok(policy.act()))?;

@@ -56,6 +56,10 @@ struct Cli {
     /// none in the root namespace).
     #[arg(long, value_name = "PREFIX")]
     frame_prefix: Option<String>,
+    /// Perturb every episode as FILE says (pushes, scaled masses, friction and gains, a noisy or biased
+    /// observation, late actions; docs/perturbations.md), drawn from each episode's seed.
+    #[arg(long, value_name = "FILE.toml")]
+    perturb: Option<std::path::PathBuf>,
     /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
     #[arg(long)]
     json: bool,
@@ -88,6 +92,7 @@ fn run(cli: Cli, names: NodeNames, use_sim_time: bool) -> Result<()> {
         publish_clock: cli.publish_clock,
         publish_tf: cli.publish_tf,
         frame_prefix: cli.frame_prefix,
+        perturb: cli.perturb,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::sim::run(opts, fql::nodes::shutdown_signal()))?;

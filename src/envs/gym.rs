@@ -15,6 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::observation::{Part, Point};
+use super::perturb::{Perturbations, Perturber};
 use super::task_file::{HealthRange, Position, RewardTerm, StateVector, StepPoint, TaskDef, TaskFileError, VelocityNoise};
 use super::task_source::{model_sha256, TaskRecord};
 use super::{check_vector, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
@@ -78,11 +79,13 @@ pub struct TaskOptions {
     pub use_contact_forces: bool,
     /// Instead of the task file's `max_episode_steps`.
     pub max_episode_steps: Option<usize>,
+    /// Instead of the task file's `[perturb]` (none: the file's, if it has any).
+    pub perturb: Option<Perturbations>,
 }
 
 impl Default for TaskOptions {
     fn default() -> Self {
-        TaskOptions { terminate_when_unhealthy: true, use_contact_forces: false, max_episode_steps: None }
+        TaskOptions { terminate_when_unhealthy: true, use_contact_forces: false, max_episode_steps: None, perturb: None }
     }
 }
 
@@ -267,6 +270,8 @@ pub struct GymTask {
     x_before: [f64; 2],
     obs: Vec<f64>,
     elapsed_steps: usize,
+    /// Pushes, scaled parameters, a late action, a noisy observation (none: the task as it is).
+    perturber: Option<Perturber>,
 }
 
 /// Each actuator's name, or, for an unnamed one (Gymnasium's models name none), the joint it drives: the
@@ -336,6 +341,14 @@ impl GymTask {
         let health = def.health.ranges.iter().map(|r| Bounds::resolve(r, &model)).collect::<Result<Vec<_>, _>>()?;
         let targets = def.reset.targets.iter().map(|t| Target::resolve(t, &model)).collect::<Result<Vec<_>, _>>()?;
         let needs_contact_forces = observation.iter().any(|p| matches!(p, Part::CfrcExt { .. }));
+        let perturb = options.perturb.clone().or_else(|| def.perturb.clone()).filter(|p| !p.is_none());
+        let perturber = perturb.map(|p| Perturber::new(p, &model)).transpose().map_err(|e| EnvError::Unsupported(format!("task {}: {e}", def.name)))?;
+        let record = TaskRecord { name: def.name.clone(), file: None, text: None, model_sha256: model_sha256(&model) };
+        // Scaled masses, friction or gains change the model: the task simulates on a copy no one else holds.
+        let model = match &perturber {
+            Some(p) if p.settings().changes_model() => Arc::new(model.private_copy()?),
+            _ => model,
+        };
         let data = Data::new(&model)?;
         let dt = model.timestep() * def.model.frame_skip as f64;
         let (action_low, action_high) = model.actuator_ctrlrange().into_iter().unzip();
@@ -344,21 +357,23 @@ impl GymTask {
             .map(|j| model.name(ObjKind::Joint, j))
             .collect();
         let (file, text) = file.unzip();
-        let record = TaskRecord { name: def.name.clone(), file, text, model_sha256: model_sha256(&model) };
+        let record = TaskRecord { file, text, ..record };
+        let (nu, actuators) = (model.nu(), actuator_names(&model));
+        drop(model);
         let mut task = GymTask {
             id,
             record,
             spec: TaskSpec {
                 name: def.name.clone(),
                 obs_dim: 0,
-                action_dim: model.nu(),
+                action_dim: nu,
                 action_low,
                 action_high,
                 control_rate_hz: 1.0 / dt,
                 dt,
                 max_episode_steps: options.max_episode_steps.unwrap_or(def.max_episode_steps),
                 joint_names,
-                actuator_names: actuator_names(&model),
+                actuator_names: actuators,
             },
             def,
             options,
@@ -373,6 +388,7 @@ impl GymTask {
             x_before: [0.0; 2],
             obs: Vec::new(),
             elapsed_steps: 0,
+            perturber,
         };
         let (qpos, qvel) = (task.init_qpos.clone(), task.init_qvel.clone());
         task.set_state(&qpos, &qvel)?;
@@ -402,6 +418,11 @@ impl GymTask {
     /// The observation's parts, in order (the contact forces last where they are on).
     pub(crate) fn observation_parts(&self) -> &[Part] {
         &self.observation
+    }
+
+    /// What this episode's perturbations drew (none: the task is not perturbed).
+    pub fn perturbation(&self) -> Option<&super::perturb::EpisodeDraw> {
+        self.perturber.as_ref().map(|p| p.episode())
     }
 
     /// The simulation, read-only (body poses for telemetry, joint states for ROS).
@@ -514,14 +535,29 @@ impl GymTask {
     }
 }
 
+/// The task's own model where its perturbations change the model's parameters.
+fn own_model<'a>(data: &'a mut Data, p: &Perturber) -> Result<Option<&'a mut Model>, EnvError> {
+    if !p.settings().changes_model() {
+        return Ok(None);
+    }
+    data.model_mut().map(Some).ok_or_else(|| EnvError::Unsupported("a perturbed task's model is shared; it must be its own copy".into()))
+}
+
 impl Task for GymTask {
     fn spec(&self) -> &TaskSpec {
         &self.spec
     }
 
     fn reset(&mut self, seed: u64) -> Result<Vec<f64>, EnvError> {
+        if let Some(p) = &mut self.perturber {
+            p.begin_episode(seed, self.spec.obs_dim, own_model(&mut self.data, p)?);
+        }
         let (qpos, qvel) = self.draw_reset_state(seed);
-        self.set_state(&qpos, &qvel)
+        let obs = self.set_state(&qpos, &qvel)?;
+        Ok(match &mut self.perturber {
+            Some(p) => p.observe(&obs),
+            None => obs,
+        })
     }
 
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
@@ -529,6 +565,9 @@ impl Task for GymTask {
         // Gymnasium does not clip: MuJoCo clamps ctrl to ctrlrange inside mj_step, and the cost is paid on
         // the action as given.
         let at_start: Vec<f64> = self.reward.distances.iter().filter(|c| c.at == StepPoint::Start).map(|c| c.measure(&self.data)).collect();
+        // A late action: the actuators get (and the control cost is paid on) the one given earlier.
+        let delayed = self.perturber.as_mut().map(|p| p.before_step(action, &mut self.data));
+        let action = delayed.as_deref().unwrap_or(action);
         self.data.ctrl_mut().copy_from_slice(action);
         self.data.step(self.def.model.frame_skip)?;
         if self.needs_contact_forces {
@@ -557,7 +596,10 @@ impl Task for GymTask {
         self.observe();
         self.elapsed_steps += 1;
         Ok(Step {
-            obs: self.obs.clone(),
+            obs: match &mut self.perturber {
+                Some(p) => p.observe(&self.obs),
+                None => self.obs.clone(),
+            },
             reward,
             terminated: self.terminated(is_healthy),
             truncated: self.elapsed_steps >= self.spec.max_episode_steps,
@@ -586,9 +628,10 @@ impl Task for GymTask {
             act: d.act().to_vec(),
             time: d.time(),
             qacc_warmstart: d.qacc_warmstart().to_vec(),
-            obs: self.obs.clone(),
+            obs: self.perturber.as_ref().filter(|p| !p.seen().is_empty()).map_or_else(|| self.obs.clone(), |p| p.seen().to_vec()),
             x_before: self.x_before,
             elapsed_steps: self.elapsed_steps,
+            perturbation: self.perturber.as_ref().map(|p| p.episode().clone()),
         }
     }
 
@@ -608,6 +651,15 @@ impl Task for GymTask {
         self.obs.clone_from(&s.obs);
         self.x_before = s.x_before;
         self.elapsed_steps = s.elapsed_steps;
+        match (&mut self.perturber, &s.perturbation) {
+            (Some(p), Some(episode)) => {
+                let model = own_model(&mut self.data, p)?;
+                p.restore(episode, &s.obs, model);
+            }
+            (None, None) => {}
+            (Some(_), None) => return Err(EnvError::Unsupported("the saved state is of an unperturbed task, this task is perturbed".into())),
+            (None, Some(_)) => return Err(EnvError::Unsupported("the saved state is of a perturbed task, this task is not".into())),
+        }
         Ok(())
     }
 

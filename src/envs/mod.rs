@@ -4,6 +4,7 @@ pub mod frames;
 pub mod gym;
 pub mod models;
 pub mod observation;
+pub mod perturb;
 pub mod point;
 pub mod replay;
 pub mod seeds;
@@ -86,6 +87,9 @@ pub struct TaskState {
     /// step, as in Gymnasium, which reads it from the last `mj_step`).
     pub x_before: [f64; 2],
     pub elapsed_steps: usize,
+    /// A perturbed task's episode: what it drew and where its pushes and late actions are.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub perturbation: Option<perturb::EpisodeDraw>,
 }
 
 /// Scalar joint readings in the order of [`TaskSpec::joint_names`].

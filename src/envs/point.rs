@@ -83,6 +83,7 @@ impl Task for PointReach {
             obs: self.pos.to_vec(),
             x_before: [self.pos[0], 0.0],
             elapsed_steps: self.elapsed,
+            perturbation: None,
         }
     }
 

@@ -76,6 +76,7 @@ where
         use_contact_forces: case.use_contact_forces,
         // Replay is physics, not episodes: the time limit does not cut a case short.
         max_episode_steps: Some(usize::MAX),
+        perturb: None,
     };
     let mut task = task.open(options).map_err(ReplayError::from)?;
     case.validate(&task)?;

@@ -39,6 +39,10 @@ pub struct TaskDef {
     /// `use_contact_forces`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub contact_forces: Option<ContactForces>,
+    /// Pushes, scaled parameters, a late action, a noisy observation (docs/perturbations.md), in every
+    /// episode of the task unless a perturbation file is given instead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub perturb: Option<super::perturb::Perturbations>,
 }
 
 fn default_max_episode_steps() -> usize {

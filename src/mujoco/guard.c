@@ -58,6 +58,8 @@ int fql_reset_data(const mjModel* m, mjData* d) { GUARDED(mj_resetData(m, d)) }
 
 int fql_make_data(const mjModel* m, mjData** out) { GUARDED(*out = mj_makeData(m)) }
 
+int fql_copy_model(const mjModel* m, mjModel** out) { GUARDED(*out = mj_copyModel(NULL, m)) }
+
 int fql_load_xml(const char* filename, char* error, int error_sz, mjModel** out) {
   GUARDED(*out = mj_loadXML(filename, NULL, error, error_sz))
 }

@@ -24,6 +24,7 @@ extern "C" {
     fn fql_rne_post_constraint(m: *const ffi::mjModel, d: *mut ffi::mjData) -> c_int;
     fn fql_reset_data(m: *const ffi::mjModel, d: *mut ffi::mjData) -> c_int;
     fn fql_make_data(m: *const ffi::mjModel, out: *mut *mut ffi::mjData) -> c_int;
+    fn fql_copy_model(m: *const ffi::mjModel, out: *mut *mut ffi::mjModel) -> c_int;
     fn fql_load_xml(filename: *const c_char, error: *mut c_char, error_sz: c_int, out: *mut *mut ffi::mjModel) -> c_int;
     fn fql_load_and_save_xml(filename: *const c_char, mjcf: *const c_char, error: *mut c_char, error_sz: c_int, saved: *mut c_int, out: *mut *mut ffi::mjModel) -> c_int;
 }
@@ -113,12 +114,14 @@ impl ObjKind {
     }
 }
 
-/// A compiled MuJoCo model (`mjModel`). Read-only once loaded, so it is shared between simulations.
+/// A compiled MuJoCo model (`mjModel`). Read-only while shared between simulations; only a model held
+/// alone (`&mut Model`, e.g. through `Arc::get_mut`) has its physical parameters changed.
 pub struct Model {
     ptr: NonNull<ffi::mjModel>,
 }
 
-// SAFETY: nothing mutates an mjModel after loading; MuJoCo reads it from any thread.
+// SAFETY: an mjModel is mutated only through `&mut Model`, so never while another thread reads it; MuJoCo
+// reads it from any thread.
 unsafe impl Send for Model {}
 unsafe impl Sync for Model {}
 
@@ -135,6 +138,14 @@ unsafe fn view<'a, T>(ptr: *const T, len: usize) -> &'a [T] {
 
 unsafe fn view_mut<'a, T>(ptr: *mut T, len: usize) -> &'a mut [T] {
     if len == 0 || ptr.is_null() { &mut [] } else { std::slice::from_raw_parts_mut(ptr, len) }
+}
+
+/// The physical parameters of a model held alone, as mutable slices in MuJoCo's layout.
+pub struct PhysicalParams<'a> {
+    pub body_mass: &'a mut [f64],
+    pub body_inertia: &'a mut [f64],
+    pub geom_friction: &'a mut [f64],
+    pub actuator_gear: &'a mut [f64],
 }
 
 impl Model {
@@ -199,6 +210,33 @@ impl Model {
     pub(crate) fn raw(&self) -> &ffi::mjModel {
         unsafe { self.ptr.as_ref() }
     }
+
+    /// A copy of its own (`mj_copyModel`), whose parameters can be changed without touching this one's.
+    pub fn private_copy(&self) -> Result<Model, MjError> {
+        let mut raw: *mut ffi::mjModel = std::ptr::null_mut();
+        check(unsafe { fql_copy_model(self.ptr.as_ptr(), &mut raw) })?;
+        NonNull::new(raw).map(|ptr| Model { ptr }).ok_or_else(|| MjError::Fatal("mj_copyModel returned no model".into()))
+    }
+
+    /// Each body's mass (kg), its diagonal inertia (`nbody x 3`), each geom's friction (sliding,
+    /// torsional, rolling; `ngeom x 3`) and each actuator's gear (`nu x 6`), for changing them.
+    pub fn physical_params_mut(&mut self) -> PhysicalParams<'_> {
+        let (nbody, ngeom, nu) = (self.nbody(), self.ngeom(), self.nu());
+        let m = unsafe { self.ptr.as_mut() };
+        unsafe {
+            PhysicalParams {
+                body_mass: view_mut(m.body_mass, nbody),
+                body_inertia: view_mut(m.body_inertia, 3 * nbody),
+                geom_friction: view_mut(m.geom_friction, 3 * ngeom),
+                actuator_gear: view_mut(m.actuator_gear, 6 * nu),
+            }
+        }
+    }
+
+    /// The parameters [`Model::physical_params_mut`] changes, read-only.
+    pub fn body_inertia(&self) -> &[f64] { unsafe { view(self.raw().body_inertia, 3 * self.nbody()) } }
+    pub fn geom_friction(&self) -> &[f64] { unsafe { view(self.raw().geom_friction, 3 * self.ngeom()) } }
+    pub fn actuator_gear(&self) -> &[f64] { unsafe { view(self.raw().actuator_gear, 6 * self.nu()) } }
 
     pub fn nq(&self) -> usize { self.raw().nq as usize }
     pub fn nv(&self) -> usize { self.raw().nv as usize }
@@ -317,6 +355,11 @@ impl Data {
         &self.model
     }
 
+    /// The model, to change its parameters, if this simulation alone holds it.
+    pub fn model_mut(&mut self) -> Option<&mut Model> {
+        Arc::get_mut(&mut self.model)
+    }
+
     fn raw(&self) -> &ffi::mjData {
         unsafe { self.ptr.as_ref() }
     }
@@ -397,6 +440,9 @@ impl Data {
         cvel, cvel_mut, cvel, |m: &ffi::mjModel| 6 * n(m.nbody);
         /// Per-body external contact force, `nbody x 6`, valid after [`Data::rne_post_constraint`].
         cfrc_ext, cfrc_ext_mut, cfrc_ext, |m: &ffi::mjModel| 6 * n(m.nbody);
+        /// Per-body force and torque applied from outside (world frame, at the body's centre of mass),
+        /// `nbody x 6`: a push.
+        xfrc_applied, xfrc_applied_mut, xfrc_applied, |m: &ffi::mjModel| 6 * n(m.nbody);
         /// Body frame positions, `nbody x 3`.
         xpos, xpos_mut, xpos, |m: &ffi::mjModel| 3 * n(m.nbody);
         /// Body frame orientations (w, x, y, z), `nbody x 4`.

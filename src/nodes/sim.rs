@@ -353,6 +353,8 @@ pub struct SimOptions {
     pub publish_tf: bool,
     /// Put before every frame name (none: the namespace's, `robot1/` for `/robot1`).
     pub frame_prefix: Option<String>,
+    /// A perturbation file: every episode perturbed as it says.
+    pub perturb: Option<std::path::PathBuf>,
 }
 
 /// The simulator node's DDS endpoints and the names they are on.
@@ -493,6 +495,7 @@ fn sim_parameters(opts: &SimOptions, rate: f64) -> std::sync::Arc<super::paramet
         Declared::fixed("publish_clock", P::Boolean(opts.publish_clock), "publish simulated time on /clock (false: another simulator in the graph does)"),
         Declared::fixed("publish_tf", P::Boolean(opts.publish_tf), "publish every body's pose in its parent's frame on /tf"),
         Declared::fixed("frame_prefix", P::String(opts.frame_prefix()), "put before every frame name on /tf and /odom (default: the namespace's, robot1/ for /robot1)"),
+        Declared::fixed("perturb", super::parameters::path_value(&opts.perturb), "the perturbation file every episode is perturbed by (empty: none)"),
     ])
 }
 
@@ -516,7 +519,11 @@ impl SimOptions {
 /// Runs the simulator node until `stop` resolves (or `max_steps`), then returns what happened.
 pub async fn run(opts: SimOptions, stop: impl std::future::Future<Output = ()>) -> Result<SimStats> {
     let topics = Topics::resolved(&opts.names)?;
-    let task = opts.task.open(TaskOptions::default())?;
+    let perturb = opts.perturb.as_deref().map(crate::envs::perturb::Perturbations::read).transpose().map_err(anyhow::Error::msg)?;
+    if let Some(p) = &perturb {
+        tracing::info!("perturbing every episode: {}", p.summary());
+    }
+    let task = opts.task.open(TaskOptions { perturb, ..TaskOptions::default() })?;
     let rate = opts.checked_rate(task.spec().control_rate_hz)?;
     let session = rand::random::<u64>();
     let recorder = super::NodeRecorder::open(opts.record.as_deref(), task.spec(), "fql_sim")?;

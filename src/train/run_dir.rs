@@ -51,6 +51,10 @@ pub struct RunInfo {
     /// each resume by another build or on another machine. Empty in runs made before it was recorded.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub made_by: Vec<MadeBy>,
+    /// The perturbations its training episodes ran under (`fql train --perturb`; domain randomisation).
+    /// Evaluation runs on the task as it is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub perturb: Option<crate::envs::perturb::Perturbations>,
 }
 
 impl RunInfo {
@@ -68,6 +72,7 @@ impl RunInfo {
             offline: None,
             precision: None,
             made_by: vec![MadeBy::here(0)],
+            perturb: None,
         }
     }
 
@@ -82,6 +87,11 @@ impl RunInfo {
             Some(r) => Ok(r.clone()),
             None => Ok(crate::envs::TaskChoice::Shipped(self.task.parse()?).record()?),
         }
+    }
+
+    /// The options its training task is opened with.
+    pub fn training_task_options(&self) -> crate::envs::TaskOptions {
+        crate::envs::TaskOptions { perturb: self.perturb.clone(), ..Default::default() }
     }
 
     /// The `run.json` of the run directory `dir`.
