@@ -773,3 +773,48 @@ fn a_urdf_robot_becomes_a_task_with_the_motors_its_task_file_gives() {
     std::fs::write(dir.path().join("arm.urdf"), "<robot name=\"broken\"><link name=\"a\"/><joint name=\"j\" type=\"revolute\"><parent link=\"a\"/><child link=\"b\"/></joint></robot>").unwrap();
     refused(&text(motors), &["arm.toml", "model arm.urdf"]);
 }
+
+/// Training under perturbations (domain randomisation): the run records them, a run stopped mid-episode
+/// resumes to the networks and episodes of one never stopped (the pushes, late actions and noisy
+/// observations go on where they were), another perturbation file on resume is refused, and `fql eval
+/// --perturb` says what it ran under.
+#[test]
+fn a_run_trained_under_perturbations_records_them_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let perturb = dir.path().join("shaken.toml");
+    std::fs::write(&perturb, "mass_scale = [0.8, 1.2]\nobs_noise = 0.01\naction_delay = [0, 1]\n[push]\nforce = [-40.0, 40.0]\ndirection = [1, 0, 0]\nevery = [10, 20]\nsteps = 2\n").unwrap();
+    let (whole, split) = (dir.path().join("whole"), dir.path().join("split"));
+    let train = |out: &Path, steps: &str| {
+        fql(&["train", "--env", "Hopper-v4", "--seed", "2", "--steps", steps, "--out", out.to_str().unwrap(), "--perturb", perturb.to_str().unwrap(),
+              "--set", "common.learning_starts=100", "--set", "common.eval_every=100", "--set", "common.eval_episodes=1",
+              "--set", "fql.hidden=32", "--set", "fql.cvae_hidden=32"])
+    };
+    let o = train(&whole, "300");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = train(&split, "170");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(split.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["perturb"]["push"]["every"], serde_json::json!([10, 20]), "{info}");
+    // Another perturbation file on resume is refused by name; the run's own is accepted.
+    let other = dir.path().join("calm.toml");
+    std::fs::write(&other, "obs_noise = 0.5\n").unwrap();
+    let o = fql(&["train", "--resume", split.to_str().unwrap(), "--perturb", other.to_str().unwrap()]);
+    assert!(!o.status.success() && stderr(&o).contains("was trained under") && stderr(&o).contains("\"obs_noise\":0.5"), "{}", stderr(&o));
+    let o = fql(&["train", "--resume", split.to_str().unwrap(), "--steps", "300", "--perturb", perturb.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap_or_else(|e| panic!("{}/{f}: {e}", d.display()));
+    assert!(read(&whole, "checkpoint/step-0000000300/model.safetensors") == read(&split, "checkpoint/step-0000000300/model.safetensors"),
+            "a perturbed run resumed at 170 ended with other networks");
+    assert_eq!(read(&whole, "episodes.jsonl"), read(&split, "episodes.jsonl"));
+    // Evaluation runs on the task as it is (the logged return is fql eval's), and under --perturb says so.
+    let plain = fql(&["eval", "--checkpoint", whole.to_str().unwrap(), "--episodes", "2"]);
+    let shaken = fql(&["eval", "--checkpoint", whole.to_str().unwrap(), "--episodes", "2", "--perturb", other.to_str().unwrap()]);
+    assert!(plain.status.success() && shaken.status.success(), "{}{}", stderr(&plain), stderr(&shaken));
+    assert!(!stdout(&plain).contains("perturbed") && stdout(&shaken).starts_with(&format!("perturbed as {}: {{\"obs_noise\":0.5}}", other.display())), "{}", stdout(&shaken));
+    let mean = |o: &Output| stdout(o).lines().find(|l| l.contains("mean return")).unwrap().to_string();
+    assert_ne!(mean(&plain), mean(&shaken));
+    // A bad perturbation file stops the command before anything runs.
+    std::fs::write(&other, "mass_scale = -1\n").unwrap();
+    let o = fql(&["eval", "--checkpoint", whole.to_str().unwrap(), "--perturb", other.to_str().unwrap()]);
+    assert!(!o.status.success() && stderr(&o).contains("mass_scale must lie in"), "{}", stderr(&o));
+}

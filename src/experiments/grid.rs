@@ -29,6 +29,10 @@ pub struct Grid {
     /// `section.key=value` overrides given to every run.
     #[serde(default)]
     pub set: Vec<String>,
+    /// A perturbation file (relative to the grid file) every run trains under: domain randomisation
+    /// (`fql train --perturb`).
+    #[serde(default)]
+    pub perturb: Option<PathBuf>,
     /// The grid file's folder, against which a task file named relatively is found.
     #[serde(skip)]
     pub base: PathBuf,
@@ -64,7 +68,16 @@ impl Grid {
         let out = runs_root().join(grid.out.clone().unwrap_or_else(|| PathBuf::from(stem)));
         grid.runs(&out)?;
         grid.check_overrides().with_context(|| format!("grid {}", path.display()))?;
+        grid.perturbations().with_context(|| format!("grid {}", path.display()))?;
         Ok((grid, out))
+    }
+
+    /// The perturbation file, found against the grid file's folder, and what it says.
+    pub fn perturbations(&self) -> Result<Option<(PathBuf, crate::envs::perturb::Perturbations)>> {
+        let Some(file) = &self.perturb else { return Ok(None) };
+        let file = self.base.join(file);
+        let p = crate::envs::perturb::Perturbations::read(&file).map_err(anyhow::Error::msg)?;
+        Ok(Some((file, p)))
     }
 
     /// The grid's overrides a run of `algo` is given: those it reads (a grid of several learners sets each
@@ -100,6 +113,11 @@ impl Grid {
         let name = r.dir.display();
         if (info.algo, info.task.as_str(), info.seed) != (r.algo, r.task_name.as_str(), r.seed) {
             bail!("{name} holds a {} run of {} with seed {}, not the grid's {} run of {} with seed {}", info.algo, info.task, info.seed, r.algo, r.task_name, r.seed);
+        }
+        let ours = self.perturbations()?.map(|(_, p)| p);
+        if info.perturb != ours {
+            let shown = |p: &Option<crate::envs::perturb::Perturbations>| p.as_ref().map_or("none".into(), |p| p.summary());
+            bail!("{name} holds a run trained under perturbations {}, not the grid's {}", shown(&info.perturb), shown(&ours));
         }
         let path = r.dir.join(crate::train::run_dir::CONFIG_FILE);
         let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
@@ -486,6 +504,9 @@ pub(crate) fn start(exe: &Path, grid: &Grid, r: &GridRun, threads: Option<usize>
         for s in grid.overrides_for(r.algo) {
             cmd.args(["--set", &s]);
         }
+        if let Some((file, _)) = grid.perturbations()? {
+            cmd.arg("--perturb").arg(file);
+        }
     }
     cmd.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null());
     cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))
@@ -517,7 +538,7 @@ steps = 1000"#).unwrap();
     fn each_run_gets_the_overrides_its_learner_reads_and_nothing_is_dropped_silently() {
         let grid = |algos: &[&str], set: &[&str]| Grid {
             tasks: vec!["Hopper-v4".into()], algos: algos.iter().map(|a| a.to_string()).collect(), seeds: vec![0], steps: 10, out: None,
-            set: set.iter().map(|s| s.to_string()).collect(), base: PathBuf::new(),
+            set: set.iter().map(|s| s.to_string()).collect(), perturb: None, base: PathBuf::new(),
         };
         let g = grid(&["fql", "td3"], &["common.eval_every=5000", "common.learning_starts=5000", "td3.learning_starts=5000", "fql.beta=1"]);
         g.check_overrides().unwrap();
@@ -533,7 +554,7 @@ steps = 1000"#).unwrap();
     #[test]
     fn a_run_directory_holding_another_run_is_refused() {
         let dir = tempfile::tempdir().unwrap();
-        let g = Grid { tasks: vec!["Hopper-v4".into()], algos: vec!["fql".into()], seeds: vec![0], steps: 10, out: None, set: vec!["fql.beta=1".into()], base: PathBuf::new() };
+        let g = Grid { tasks: vec!["Hopper-v4".into()], algos: vec!["fql".into()], seeds: vec![0], steps: 10, out: None, set: vec!["fql.beta=1".into()], perturb: None, base: PathBuf::new() };
         let r = &g.runs(dir.path()).unwrap()[0];
         g.check_run(r).unwrap();
         std::fs::create_dir_all(&r.dir).unwrap();
