@@ -638,3 +638,44 @@ mod tests {
         assert!(e.contains("no body \"wing\""), "{e}");
     }
 }
+
+#[cfg(test)]
+mod task_file_tests {
+    use crate::envs::{GymTask, TaskOptions};
+
+    /// A task file's `[perturb]` perturbs every episode of the task; a perturbation file given instead
+    /// replaces it (an empty one: the task as it is).
+    #[test]
+    fn a_task_files_perturb_table_applies_unless_replaced() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/tasks/hopper-v4.toml");
+        let text = std::fs::read_to_string(&path).unwrap() + "\n[perturb]\nmass_scale = 2.0\n";
+        let t = GymTask::from_text(&text, &path, TaskOptions::default()).unwrap();
+        assert_eq!(t.def().perturb.as_ref().and_then(|p| p.mass_scale), Some(super::Draw::Fixed(2.0)));
+        let mut t = t;
+        crate::envs::Task::reset(&mut t, 0).unwrap();
+        assert_eq!(t.perturbation().unwrap().mass_scale, 2.0);
+        let none = TaskOptions { perturb: Some(super::Perturbations::default()), ..TaskOptions::default() };
+        assert!(GymTask::from_text(&text, &path, none).unwrap().perturbation().is_none());
+        let bad = std::fs::read_to_string(&path).unwrap() + "\n[perturb]\nmass_scale = 0\n";
+        let e = GymTask::from_text(&bad, &path, TaskOptions::default()).err().unwrap().to_string();
+        assert!(e.contains("hopper-v4.toml") && e.contains("mass_scale must lie in"), "{e}");
+    }
+}
+
+#[cfg(test)]
+mod shipped_files {
+    /// Every perturbation file shipped in config/perturb/ reads, and perturbs Hopper-v4.
+    #[test]
+    fn the_shipped_perturbation_files_read_and_resolve() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/perturb");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = super::Perturbations::read(&e.unwrap().path()).unwrap();
+            assert!(!p.is_none());
+            let opts = crate::envs::TaskOptions { perturb: Some(p), ..Default::default() };
+            crate::envs::GymTask::new(crate::envs::TaskId::Hopper, opts).unwrap();
+            n += 1;
+        }
+        assert!(n >= 2);
+    }
+}
