@@ -786,6 +786,16 @@ fn robot_topic_options_that_cannot_work_are_refused() {
     refused(&["--mode", "serve", "--checkpoint", ck, "--joint-states", "/js", "--odometry", "/odom"], "takes no --odometry");
     refused(&["--mode", "serve", "--env", "Ant-v4", "--checkpoint", ck, "--joint-states", "/js"], "needs --odometry");
     refused(&["--mode", "serve", "--env", "Humanoid-v4", "--checkpoint", ck, "--joint-states", "/js"], "no standard state topic carries");
+    // The simulator's perturbation file, as a flag or a parameter, is checked before DDS starts.
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[push]\nbody = \"wing\"\nat = [3]\n").unwrap();
+    let flag = ["--perturb".to_string(), bad.display().to_string()];
+    let param = ["--ros-args".to_string(), "-p".to_string(), format!("perturb:={}", bad.display())];
+    for args in [&flag[..], &param[..]] {
+        let o = ns.command(bin("fql_sim")).args(["--env", "Hopper-v4"]).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("push.body: the model has no body \"wing\""), "{args:?}: {err}");
+    }
 }
 
 /// A robot of one's own end to end on standard messages: a task file (a model the test writes) trained by
