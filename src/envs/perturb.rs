@@ -16,67 +16,61 @@ use crate::mujoco::{Data, Model, ObjKind};
 /// A setting's value: fixed, or `[low, high]` drawn uniformly each episode.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
-pub enum Draw {
-    Fixed(f64),
-    Range([f64; 2]),
+pub enum Value<T> {
+    Fixed(T),
+    Range([T; 2]),
 }
 
-impl Draw {
-    fn bounds(self) -> (f64, f64) {
+/// A real-valued setting (a scale, a force, an offset).
+pub type Draw = Value<f64>;
+/// A whole number of control steps (both ends of a range included).
+pub type Steps = Value<u32>;
+
+impl<T: Copy + PartialOrd + std::fmt::Display> Value<T> {
+    fn bounds(self) -> (T, T) {
         match self {
-            Draw::Fixed(v) => (v, v),
-            Draw::Range([l, h]) => (l, h),
+            Value::Fixed(v) => (v, v),
+            Value::Range([l, h]) => (l, h),
         }
     }
 
-    fn draw(self, rng: &mut ChaCha8Rng) -> f64 {
+    /// Within `[min, max]` and ordered; `what` says what the values are.
+    fn check_within(self, key: &str, min: T, max: T, what: &str) -> Result<(), String> {
         let (l, h) = self.bounds();
-        if l == h { l } else { l + (h - l) * rng.random::<f64>() }
-    }
-
-    fn check(self, key: &str, min: f64, max: f64) -> Result<(), String> {
-        let (l, h) = self.bounds();
-        if !(l.is_finite() && h.is_finite() && min <= l && l <= h && h <= max) {
-            return Err(format!("{key} must lie in [{min}, {max}] (a number, or [low, high] with low ≤ high), not {}", self.shown()));
+        // Written so that a NaN fails every comparison and is refused.
+        if !(min <= l && l <= h && h <= max) {
+            return Err(format!("{key} must lie in [{min}, {max}] ({what}, or [low, high] with low ≤ high), not {}", self.shown()));
         }
         Ok(())
     }
 
     fn shown(self) -> String {
         match self {
-            Draw::Fixed(v) => format!("{v}"),
-            Draw::Range([l, h]) => format!("[{l}, {h}]"),
+            Value::Fixed(v) => format!("{v}"),
+            Value::Range([l, h]) => format!("[{l}, {h}]"),
         }
     }
 }
 
-/// A whole number of control steps: fixed, or `[low, high]` (both included) drawn each episode.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(untagged)]
-pub enum Steps {
-    Fixed(u32),
-    Range([u32; 2]),
+impl Draw {
+    fn draw(self, rng: &mut ChaCha8Rng) -> f64 {
+        let (l, h) = self.bounds();
+        if l == h { l } else { l + (h - l) * rng.random::<f64>() }
+    }
+
+    fn check(self, key: &str, min: f64, max: f64) -> Result<(), String> {
+        self.check_within(key, min, max, "a number")
+    }
 }
 
 impl Steps {
-    fn bounds(self) -> (u32, u32) {
-        match self {
-            Steps::Fixed(v) => (v, v),
-            Steps::Range([l, h]) => (l, h),
-        }
-    }
-
     fn draw(self, rng: &mut ChaCha8Rng) -> u32 {
         let (l, h) = self.bounds();
         if l == h { l } else { rng.random_range(l..=h) }
     }
 
     fn check(self, key: &str, min: u32, max: u32) -> Result<(), String> {
-        let (l, h) = self.bounds();
-        if !(min <= l && l <= h && h <= max) {
-            return Err(format!("{key} must be whole control steps in [{min}, {max}] (a number, or [low, high] with low ≤ high), not {self:?}"));
-        }
-        Ok(())
+        self.check_within(key, min, max, "whole control steps")
     }
 }
 
@@ -112,7 +106,7 @@ pub struct Push {
 }
 
 fn zero() -> Draw {
-    Draw::Fixed(0.0)
+    Value::Fixed(0.0)
 }
 fn one() -> u32 {
     1
@@ -196,11 +190,11 @@ impl Perturbations {
         if let Some(s) = self.gain_scale {
             s.check("gain_scale", 0.0, MAX_SCALE)?;
         }
-        if let Some(n) = self.obs_noise {
-            Draw::Fixed(n).check("obs_noise", 0.0, f64::MAX)?;
+        if let Some(n) = self.obs_noise.filter(|n| !(n.is_finite() && *n >= 0.0)) {
+            return Err(format!("obs_noise must be a finite standard deviation ≥ 0 (observation units), not {n}"));
         }
-        if let Some(b) = self.obs_bias {
-            b.check("obs_bias", -f64::MAX, f64::MAX)?;
+        if let Some(b) = self.obs_bias.filter(|b| !matches!(b.bounds(), (l, h) if l.is_finite() && h.is_finite() && l <= h)) {
+            return Err(format!("obs_bias must be a finite offset (observation units), or [low, high] with low ≤ high, not {}", b.shown()));
         }
         if let Some(d) = self.action_delay {
             d.check("action_delay", 0, MAX_STEPS)?;
@@ -650,7 +644,7 @@ mod task_file_tests {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/tasks/hopper-v4.toml");
         let text = std::fs::read_to_string(&path).unwrap() + "\n[perturb]\nmass_scale = 2.0\n";
         let t = GymTask::from_text(&text, &path, TaskOptions::default()).unwrap();
-        assert_eq!(t.def().perturb.as_ref().and_then(|p| p.mass_scale), Some(super::Draw::Fixed(2.0)));
+        assert_eq!(t.def().perturb.as_ref().and_then(|p| p.mass_scale), Some(super::Value::Fixed(2.0)));
         let mut t = t;
         crate::envs::Task::reset(&mut t, 0).unwrap();
         assert_eq!(t.perturbation().unwrap().mass_scale, 2.0);
