@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Serves a trained policy: fql_sim in real time and fql_agent serving CHECKPOINT (no noise, no learning).
-#   launch_scripts/serve.sh CHECKPOINT [TASK] [--standard-topics] [--record-sim FILE] [fql_agent options...]
+#   launch_scripts/serve.sh CHECKPOINT [TASK] [--standard-topics] [--record-sim FILE] [--perturb FILE] [fql_agent options...]
 #   e.g. serve.sh runs/ros-Hopper-v4-s0 (the options, TASK among them, may come in any order after CHECKPOINT)
 # CHECKPOINT is a run directory, its checkpoint/, or one step-N/ in it; the task is the checkpoint's own (a
 # TASK given, a shipped name or a task file, must be it: the agent names any difference).
@@ -9,6 +9,7 @@
 # std_msgs/msg/Float64MultiArray on /forward_effort_controller/commands at the task's control rate.
 # --record-sim FILE: the simulator records what it publishes and takes (/joint_states, observations with their
 # rewards, actions) as MCAP (FILE.mcap) or a rosbag2 bag (a directory); docs/served_video.sh renders it.
+# --perturb FILE: the simulator perturbs every episode as FILE says (pushes, masses, ...; docs/perturbations.md).
 # Watch it with `ros2 topic echo /fql/action` or `/joint_states`. Loopback-only unless
 # ROS_AUTOMATIC_DISCOVERY_RANGE is already set. Ctrl-C stops both nodes cleanly; if either node dies, the
 # other is stopped and the script exits non-zero.
@@ -16,11 +17,12 @@ set -euo pipefail
 caller="$PWD"
 cd "$(dirname "$0")/.."
 . launch_scripts/common.sh
-usage="usage: $0 CHECKPOINT [TASK] [--standard-topics] [--record-sim FILE] [fql_agent options...]"
+usage="usage: $0 CHECKPOINT [TASK] [--standard-topics] [--record-sim FILE] [--perturb FILE] [fql_agent options...]"
 checkpoint=""
 given_task=""
 standard=0
 record=""
+perturb=""
 agent_args=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -29,6 +31,11 @@ while [ $# -gt 0 ]; do
     --record-sim)
       [ $# -ge 2 ] || { echo "serve.sh: --record-sim needs a FILE; $usage" >&2; exit 2; }
       record="$2"
+      shift ;;
+    --perturb=*) perturb="${1#*=}" ;;
+    --perturb)
+      [ $# -ge 2 ] || { echo "serve.sh: --perturb needs a FILE; $usage" >&2; exit 2; }
+      perturb="$2"
       shift ;;
     --env=*) given_task="${1#*=}" ;;
     --env)
@@ -53,6 +60,10 @@ while [ $# -gt 0 ]; do
   shift
 done
 [ -n "$checkpoint" ] || { echo "serve.sh: no checkpoint given; $usage" >&2; exit 2; }
+# Paths are named from where the script was called.
+[[ "$checkpoint" = /* ]] || checkpoint="$caller/$checkpoint"
+[ -z "$record" ] || [[ "$record" = /* ]] || record="$caller/$record"
+[ -z "$perturb" ] || [[ "$perturb" = /* ]] || perturb="$caller/$perturb"
 ensure_built
 own="$("$bin/fql" info "$checkpoint")" || { echo "serve.sh: cannot tell the task of $checkpoint" >&2; exit 1; }
 name="$(awk '$1 == "task" { print $2 }' <<< "$own")"
@@ -74,6 +85,7 @@ if [ $standard = 1 ]; then
   sim_args+=(--command-topic "$commands")
 fi
 [ -z "$record" ] || sim_args+=(--record "$record")
+[ -z "$perturb" ] || sim_args+=(--perturb "$perturb")
 
 "$bin/fql_agent" --env "$task" --mode serve --checkpoint "$checkpoint" "${agent_args[@]}" &
 agent=$!

@@ -233,7 +233,11 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
     // The run directory itself, as `fql_agent --checkpoint` takes it; the task is the checkpoint's own. The
     // simulator records what it publishes and takes (docs/served_video.sh renders such a recording).
     let recording = dir.path().join("served.mcap");
-    let served = serve_for(&ns, &[run.as_os_str(), "--record-sim".as_ref(), recording.as_os_str()], 4);
+    // And perturbs its episodes (a push on the torso every 50 to 100 steps).
+    let perturb = dir.path().join("pushes.toml");
+    std::fs::write(&perturb, "[push]\nforce = [-20.0, 20.0]\ndirection = [1, 0, 0]\nevery = [50, 100]\n").unwrap();
+    let served = serve_for(&ns, &[run.as_os_str(), "--record-sim".as_ref(), recording.as_os_str(), "--perturb".as_ref(), perturb.as_os_str()], 4);
+    assert!(served.log.contains("perturbing every episode: {\"push\":{\"force\":[-20.0,20.0]"), "{}", served.log);
     let left = std::process::Command::new("pgrep").arg("-f").arg(run.to_str().unwrap()).output().unwrap();
     assert!(left.stdout.is_empty(), "nodes left running: {}", String::from_utf8_lossy(&left.stdout));
     // The simulator's counts, as the sentence a person reads at the end: most of ~4 s at 125 Hz driven by
