@@ -284,6 +284,7 @@ pub struct Perturber {
 #[derive(Debug, Clone)]
 struct Nominal {
     body_mass: Vec<f64>,
+    body_subtreemass: Vec<f64>,
     body_inertia: Vec<f64>,
     geom_friction: Vec<f64>,
     actuator_gear: Vec<f64>,
@@ -305,6 +306,7 @@ impl Perturber {
         };
         let nominal = Nominal {
             body_mass: model.body_mass().to_vec(),
+            body_subtreemass: model.body_subtreemass().to_vec(),
             body_inertia: model.body_inertia().to_vec(),
             geom_friction: model.geom_friction().to_vec(),
             actuator_gear: model.actuator_gear().to_vec(),
@@ -352,6 +354,10 @@ impl Perturber {
         let (e, n) = (&self.episode, &self.nominal);
         let p = model.physical_params_mut();
         for (v, &v0) in p.body_mass.iter_mut().zip(&n.body_mass) {
+            *v = v0 * e.mass_scale;
+        }
+        // Every mass scales alike, so each subtree's does too (mj_comPos divides by it).
+        for (v, &v0) in p.body_subtreemass.iter_mut().zip(&n.body_subtreemass) {
             *v = v0 * e.mass_scale;
         }
         for (v, &v0) in p.body_inertia.iter_mut().zip(&n.body_inertia) {
@@ -476,7 +482,7 @@ mod tests {
             for (a, b) in m.body_mass().iter().zip(m0.body_mass()) {
                 assert_eq!(*a, b * e.mass_scale);
             }
-            for (a, b) in m.body_inertia().iter().zip(m0.body_inertia()) {
+            for (a, b) in m.body_inertia().iter().zip(m0.body_inertia()).chain(m.body_subtreemass().iter().zip(m0.body_subtreemass())) {
                 assert_eq!(*a, b * e.mass_scale);
             }
             for (a, b) in m.geom_friction().iter().zip(m0.geom_friction()) {

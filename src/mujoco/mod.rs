@@ -143,6 +143,7 @@ unsafe fn view_mut<'a, T>(ptr: *mut T, len: usize) -> &'a mut [T] {
 /// The physical parameters of a model held alone, as mutable slices in MuJoCo's layout.
 pub struct PhysicalParams<'a> {
     pub body_mass: &'a mut [f64],
+    pub body_subtreemass: &'a mut [f64],
     pub body_inertia: &'a mut [f64],
     pub geom_friction: &'a mut [f64],
     pub actuator_gear: &'a mut [f64],
@@ -218,14 +219,16 @@ impl Model {
         NonNull::new(raw).map(|ptr| Model { ptr }).ok_or_else(|| MjError::Fatal("mj_copyModel returned no model".into()))
     }
 
-    /// Each body's mass (kg), its diagonal inertia (`nbody x 3`), each geom's friction (sliding,
-    /// torsional, rolling; `ngeom x 3`) and each actuator's gear (`nu x 6`), for changing them.
+    /// Each body's mass (kg), its subtree's mass (which `mj_comPos` divides by), its diagonal inertia
+    /// (`nbody x 3`), each geom's friction (sliding, torsional, rolling; `ngeom x 3`) and each actuator's
+    /// gear (`nu x 6`), for changing them.
     pub fn physical_params_mut(&mut self) -> PhysicalParams<'_> {
         let (nbody, ngeom, nu) = (self.nbody(), self.ngeom(), self.nu());
         let m = unsafe { self.ptr.as_mut() };
         unsafe {
             PhysicalParams {
                 body_mass: view_mut(m.body_mass, nbody),
+                body_subtreemass: view_mut(m.body_subtreemass, nbody),
                 body_inertia: view_mut(m.body_inertia, 3 * nbody),
                 geom_friction: view_mut(m.geom_friction, 3 * ngeom),
                 actuator_gear: view_mut(m.actuator_gear, 6 * nu),
@@ -234,6 +237,7 @@ impl Model {
     }
 
     /// The parameters [`Model::physical_params_mut`] changes, read-only.
+    pub fn body_subtreemass(&self) -> &[f64] { unsafe { view(self.raw().body_subtreemass, self.nbody()) } }
     pub fn body_inertia(&self) -> &[f64] { unsafe { view(self.raw().body_inertia, 3 * self.nbody()) } }
     pub fn geom_friction(&self) -> &[f64] { unsafe { view(self.raw().geom_friction, 3 * self.ngeom()) } }
     pub fn actuator_gear(&self) -> &[f64] { unsafe { view(self.raw().actuator_gear, 6 * self.nu()) } }
