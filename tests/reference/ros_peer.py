@@ -34,8 +34,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPo
 from sensor_msgs.msg import JointState
 from fql_msgs.msg import Action, Observation
 
+# A deep queue: at 3 × 125 messages/s a loaded machine's Python falls behind, and a shallow one would drop
+# observations here (counting their actions as answering nothing) that the nodes did publish.
 QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-                 history=HistoryPolicy.KEEP_LAST, depth=10)
+                 history=HistoryPolicy.KEEP_LAST, depth=1000)
 
 
 def stamp(header):
