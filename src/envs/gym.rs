@@ -617,6 +617,10 @@ impl Task for GymTask {
         self.x_before = self.position();
         self.elapsed_steps = 0;
         self.observe();
+        // A state set directly is observed as it is; reset perturbs the observation afterwards.
+        if let Some(p) = &mut self.perturber {
+            p.set_seen(&self.obs);
+        }
         Ok(self.obs.clone())
     }
 
@@ -628,10 +632,10 @@ impl Task for GymTask {
             act: d.act().to_vec(),
             time: d.time(),
             qacc_warmstart: d.qacc_warmstart().to_vec(),
-            obs: self.perturber.as_ref().filter(|p| !p.seen().is_empty()).map_or_else(|| self.obs.clone(), |p| p.seen().to_vec()),
+            obs: self.perturber.as_ref().map_or_else(|| self.obs.clone(), |p| p.seen().to_vec()),
             x_before: self.x_before,
             elapsed_steps: self.elapsed_steps,
-            perturbation: self.perturber.as_ref().map(|p| p.episode().clone()),
+            perturbation: self.perturber.as_ref().map(|p| p.saved()),
         }
     }
 

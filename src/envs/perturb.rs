@@ -243,7 +243,7 @@ pub struct EpisodeDraw {
     pub wrench: [f64; 6],
     pub push_left: u32,
     pub pushes: u32,
-    /// The episode stream's seed and position (ChaCha8's word position).
+    /// The episode stream's seed and position (ChaCha8's word position, taken when the state is saved).
     pub stream_seed: u64,
     pub stream_pos: u64,
 }
@@ -410,7 +410,6 @@ impl Perturber {
             }
         }
         e.step += 1;
-        self.episode.stream_pos = self.rng.get_word_pos() as u64;
         applied
     }
 
@@ -425,9 +424,19 @@ impl Perturber {
                 *o += sd * self.rng.sample::<f64, _>(StandardNormal);
             }
         }
-        self.episode.stream_pos = self.rng.get_word_pos() as u64;
         self.seen.clone_from(&seen);
         seen
+    }
+
+    /// The observation handed out where no perturbation was drawn (a state set directly).
+    pub fn set_seen(&mut self, obs: &[f64]) {
+        self.seen.clear();
+        self.seen.extend_from_slice(obs);
+    }
+
+    /// The episode as a saved state keeps it: its draws and where the stream stands now.
+    pub fn saved(&self) -> EpisodeDraw {
+        EpisodeDraw { stream_pos: self.rng.get_word_pos() as u64, ..self.episode.clone() }
     }
 
     /// The observation last handed out (what a saved state records as its observation, so that a resumed
@@ -447,10 +456,6 @@ impl Perturber {
         }
     }
 
-    /// The body pushed, if pushes are on.
-    pub fn push_body(&self) -> Option<usize> {
-        self.push_body
-    }
 }
 
 fn unit(v: [f64; 3]) -> [f64; 3] {
@@ -610,6 +615,9 @@ mod tests {
         assert_eq!(other.save_state(), saved);
         let again: Vec<_> = (15..40).map(|i| other.step(&act(i)).unwrap()).collect();
         assert_eq!(ahead, again);
+        // A state set directly is saved with the observation it was handed out with, not the last noisy one.
+        let set = other.set_state(&saved.qpos, &saved.qvel).unwrap();
+        assert_eq!(other.save_state().obs, set);
         // A saved state of the task as it is does not fit a perturbed one, nor the other way round.
         let calm = GymTask::new(TaskId::Walker2d, TaskOptions::default()).unwrap();
         assert!(other.restore_state(&calm.save_state()).is_err());
