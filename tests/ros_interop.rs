@@ -67,18 +67,21 @@ fn rclpy_sees_a_served_policy_act_on_the_realtime_simulator() {
     let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--env", "Hopper-v4", "--mode", "realtime"]));
     let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--mode", "serve", "--checkpoint", run.join("checkpoint").to_str().unwrap()]));
     std::thread::sleep(Duration::from_secs(1));
-    let seen = peer(&ns, &["echo", "4"]);
+    let seen = peer(&ns, &["echo", "4", "wait"]);
     assert!(agent.is_running() && sim.is_running());
     agent.interrupt(10);
     sim.interrupt(10);
 
-    // 125 steps/s for 4 s: the peer sees the stream, and the actions answer the observations it saw.
+    // 125 steps/s for 4 s once every stream has started: the peer sees them, and the actions answer the
+    // observations it saw.
     let n = |k: &str| seen[k].as_u64().unwrap_or_else(|| panic!("{k}: {seen}"));
     assert!(n("observations") > 200 && n("actions") > 200 && n("joint_states") > 200, "{seen}");
     assert_eq!(seen["observation_sizes"], serde_json::json!([11]), "{seen}");
     assert_eq!(seen["action_sizes"], serde_json::json!([3]), "{seen}");
     assert!(seen["action_max_abs"].as_f64().unwrap() <= 1.0, "{seen}");
-    assert!(n("actions_answering_a_seen_observation") * 10 >= n("actions") * 9, "{seen}");
+    // Of the actions answering observations within the span the peer saw (its two subscriptions match their
+    // publishers at different moments of discovery), nearly all answer one it saw.
+    assert!(n("actions_within_the_seen_span") > 200 && n("actions_answering_a_seen_observation") * 10 >= n("actions_within_the_seen_span") * 9, "{seen}");
     assert_eq!(seen["q_finite"], true);
     assert_eq!(seen["joint_names"], serde_json::json!(["rootx", "rootz", "rooty", "thigh_joint", "leg_joint", "foot_joint"]));
     assert_eq!(seen["joint_sizes"], serde_json::json!([6, 6, 6]));
@@ -244,6 +247,10 @@ fn a_robot_stack_uses_the_served_policy_as_it_is() {
     assert_eq!((d["checkpoint"]["read_only"].as_bool(), d["actuator_names"]["read_only"].as_bool()), (Some(false), Some(true)), "{d}");
     assert_eq!(report["get_action_same_as_topic"], serde_json::json!([true, true, true, true, true]), "{report}");
     assert_eq!(report["model_step"], 300, "{report}");
+    // Each action's unsure scores, as rclpy decodes fql_msgs/msg/Unsure: stamped as the action, quantiles in [0, 1].
+    let unsure = report["unsure"].as_u64().unwrap();
+    assert!(unsure > 100 && report["unsure_stamped_as_actions"].as_u64().unwrap() + 2 >= unsure, "{report}");
+    assert_eq!((&report["unsure_quantiles_in_range"], &report["unsure_model_steps"]), (&serde_json::json!(true), &serde_json::json!([300])), "{report}");
     let short = &report["short_request"];
     assert!(short[0] == false && short[1].as_str().unwrap().contains("2 values"), "{report}");
     assert!(report["nan_request"][0] == false, "{report}");
@@ -261,10 +268,12 @@ fn a_robot_stack_uses_the_served_policy_as_it_is() {
         assert!(r["level"] == 0 || (r["level"] == 2 && r["message"].as_str().unwrap().contains("action timeout")), "{report}");
     }
     assert_eq!(sim_reports.last().unwrap()["level"], 0, "{report}");
-    // The agent is OK or, on this loaded 2-core machine, warns that its p99 passed the 8 ms control period.
+    // The agent is OK or, on this loaded 2-core machine, warns that its p99 passed the 8 ms control period;
+    // a 300-step policy falling about in real time also meets states past what its buffer held (unsure).
     for s in diagnostics["/fql_agent"].as_array().unwrap() {
         let (level, message) = (s["level"].as_u64().unwrap(), s["message"].as_str().unwrap());
-        assert!(level == 0 || (level == 1 && (message.contains("latency p99") || message.contains("get_action requests refused"))), "{report}");
+        let expected = ["latency p99", "get_action requests refused", "unsure actions"];
+        assert!(level == 0 || (level == 1 && expected.iter().any(|e| message.contains(e))), "{report}");
     }
     let agent_status = diagnostics["/fql_agent"].as_array().unwrap().last().unwrap();
     assert_eq!(agent_status["values"]["model_step"], "300", "{report}");
@@ -372,12 +381,15 @@ fn commands_come_at_the_control_rate_and_stop_with_one_safe_command() {
     assert!(out.status.success());
     let rate = seen["rate_hz"].as_f64().unwrap();
     assert!((0.5 * 125.0..=1.1 * 125.0).contains(&rate), "measured {rate} Hz: {seen}");
-    // The newest state is acted on until it is 0.1 s old (about 12 more commands), then one zero command.
+    // The newest state is acted on until it is 0.1 s old (about 12 more commands), then one zero command. The
+    // bound allows 0.2 s: the peer stamps a command when its callback runs, so on a loaded 2-core machine
+    // commands sent before the stop are counted after it (a CI measured 16 then the zero); a node that never
+    // stopped would send 125 in the peer's one second, one with a 0.5 s timeout 62.
     let after: Vec<&serde_json::Value> = seen["after_stop"].as_array().unwrap().iter().collect();
     let zero = serde_json::json!([0.0, 0.0, 0.0]);
     assert_eq!(after.last(), Some(&&zero), "{seen}");
     assert_eq!(after.iter().filter(|c| ***c == zero).count(), 1, "{seen}");
-    assert!(after.len() <= 16, "{seen}");
+    assert!(after.len() <= 26, "{seen}");
     let stats = common::stats_json(&out);
     assert_eq!(stats["robot"]["stale_stops"], 1, "{stats}");
     let log = String::from_utf8_lossy(&out.stderr);
