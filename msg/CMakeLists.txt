@@ -9,7 +9,9 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Action.msg"
   "msg/Observation.msg"
   "msg/TrainingStatus.msg"
+  "msg/Unsure.msg"
   "srv/GetAction.srv"
+  "srv/GetActionUnsure.srv"
   DEPENDENCIES std_msgs
 )
 

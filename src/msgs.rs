@@ -372,6 +372,24 @@ pub struct DiagnosticArray {
     pub status: Vec<DiagnosticStatus>,
 }
 
+/// `fql_msgs/msg/Unsure`: one served action's unsure scores and what was done about them.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Unsure {
+    pub header: Header,
+    pub action_surprise: f64,
+    pub critic_gap: f64,
+    pub state_distance: f64,
+    pub action_surprise_quantile: f64,
+    pub critic_gap_quantile: f64,
+    pub state_distance_quantile: f64,
+    pub quantile: f64,
+    pub threshold: f64,
+    pub unsure: bool,
+    pub consecutive: u32,
+    pub fallback: bool,
+    pub model_step: u64,
+}
+
 /// `fql_msgs/srv/GetAction`'s request.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct GetActionRequest {
@@ -391,8 +409,23 @@ pub struct GetActionResponse {
 impl ros2_client::Message for GetActionRequest {}
 impl ros2_client::Message for GetActionResponse {}
 
+/// `fql_msgs/srv/GetActionUnsure`'s response (its request is [`GetActionRequest`]'s layout).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GetActionUnsureResponse {
+    pub success: bool,
+    pub message: String,
+    pub action: Vec<f64>,
+    pub q: f64,
+    pub model_step: u64,
+    pub unsure: Unsure,
+}
+
+impl ros2_client::Message for GetActionUnsureResponse {}
+
 /// The `.srv` text of `fql_msgs/srv/GetAction`.
 pub const GET_ACTION_SRV: &str = include_str!("../msg/srv/GetAction.srv");
+/// The `.srv` text of `fql_msgs/srv/GetActionUnsure`.
+pub const GET_ACTION_UNSURE_SRV: &str = include_str!("../msg/srv/GetActionUnsure.srv");
 
 /// A ROS 2 message type: its package, name and `.msg` definition.
 pub trait RosType {
@@ -435,6 +468,7 @@ macro_rules! ros_type {
 ros_type!(Observation, "fql_msgs", "Observation", include_str!("../msg/msg/Observation.msg"));
 ros_type!(Action, "fql_msgs", "Action", include_str!("../msg/msg/Action.msg"));
 ros_type!(TrainingStatus, "fql_msgs", "TrainingStatus", include_str!("../msg/msg/TrainingStatus.msg"));
+ros_type!(Unsure, "fql_msgs", "Unsure", include_str!("../msg/msg/Unsure.msg"));
 ros_type!(JointState, "sensor_msgs", "JointState", "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n");
 
 const MULTI_ARRAY_LAYOUT: (&str, &str) = ("std_msgs/MultiArrayLayout", "MultiArrayDimension[] dim\nuint32 data_offset\n");
@@ -639,6 +673,18 @@ mod tests {
              "float64[] loss_values", "uint64 evaluation_step", "float64[] evaluation_returns", "float64 steps_per_second",
              "uint64 dropped_transitions"]
         );
+        assert_eq!(
+            msg_fields("Unsure"),
+            ["std_msgs/Header header", "float64 action_surprise", "float64 critic_gap", "float64 state_distance", "float64 action_surprise_quantile",
+             "float64 critic_gap_quantile", "float64 state_distance_quantile", "float64 quantile", "float64 threshold", "bool unsure",
+             "uint32 consecutive", "bool fallback", "uint64 model_step"]
+        );
+        let u = Unsure { quantile: 0.5, unsure: true, consecutive: 7, fallback: true, model_step: 9, ..Default::default() };
+        let bytes = cdr_encoding::to_vec::<_, LittleEndian>(&u).unwrap();
+        // header 16, 8 float64s 64, bool, pad 3, u32, bool, pad 7, u64.
+        assert_eq!(bytes.len(), 16 + 64 + 1 + 3 + 4 + 1 + 7 + 8);
+        assert_eq!(bytes[84..88], 7u32.to_le_bytes());
+        assert_eq!(cdr_encoding::from_bytes::<Unsure, LittleEndian>(&bytes).unwrap().0, u);
         let o = Observation { observation: vec![1.0, 2.0], reward: 0.5, terminated: true, episode: 3, step: 4, session: 5, ..Default::default() };
         let bytes = cdr_encoding::to_vec::<_, LittleEndian>(&o).unwrap();
         // header (4 + 4 + 4 + "\0" + pad 3) = 16, len 4 + pad 4, 2 f64 = 16, reward 8, 2 bools, pad 6, u64, u32,

@@ -73,6 +73,8 @@ fn cdr_messages_of_every_topic() {
     fuzz("Action", &[cdr(&act)], |b| drop(cdr_encoding::from_bytes::<Action, LittleEndian>(b)));
     fuzz("TrainingStatus", &[cdr(&status)], |b| drop(cdr_encoding::from_bytes::<TrainingStatus, LittleEndian>(b)));
     fuzz("JointState", &[cdr(&joints)], |b| drop(cdr_encoding::from_bytes::<JointState, LittleEndian>(b)));
+    let unsure = fql::msgs::Unsure { quantile: 0.5, consecutive: 3, fallback: true, model_step: 9, ..Default::default() };
+    fuzz("Unsure", &[cdr(&unsure)], |b| drop(cdr_encoding::from_bytes::<fql::msgs::Unsure, LittleEndian>(b)));
 }
 
 #[test]
@@ -100,14 +102,14 @@ fn checkpoint_files() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_fql"))
-        .args(["train", "--env", "Hopper-v4", "--steps", "120", "--out", run.to_str().unwrap()])
+        .args(["train", "--env", "Hopper-v4", "--steps", "250", "--out", run.to_str().unwrap()])
         .args(["--set", "common.learning_starts=100", "--set", "common.eval_every=1000", "--set", "fql.hidden=16", "--set", "fql.cvae_hidden=16"])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let gen = run.join("checkpoint/step-0000000120");
+    let gen = run.join("checkpoint/step-0000000250");
     let spec = fql::envs::GymTask::new(fql::envs::TaskId::Hopper, Default::default()).unwrap().spec().clone();
-    for file in ["manifest.json", "model.safetensors", "replay_buffer.bin", "trainer.json", "../LATEST"] {
+    for file in ["manifest.json", "model.safetensors", "replay_buffer.bin", "trainer.json", "unsure.safetensors", "../LATEST"] {
         let path = gen.join(file);
         let original = std::fs::read(&path).unwrap();
         fuzz(file, std::slice::from_ref(&original), |b| {
@@ -117,6 +119,10 @@ fn checkpoint_files() {
                 if let Ok(Some(buffer)) = loaded.extra("replay_buffer.bin") {
                     drop(fql::agent::replay_buffer::ReplayBuffer::from_bytes(&buffer, spec.obs_dim, spec.action_dim, 1_000_000));
                 }
+            }
+            // The calibration's decoder on its own, past the checksum that guards it in a checkpoint.
+            if file == "unsure.safetensors" {
+                drop(fql::agent::unsure::Calibration::from_bytes(b, spec.obs_dim));
             }
         });
         std::fs::write(&path, &original).unwrap();

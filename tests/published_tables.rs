@@ -1,4 +1,4 @@
-//! Every results table the README publishes is rebuilt by `fql report` from the repository's own small logs
+//! Every results table the README (and docs/tasks.md) publishes is rebuilt by `fql report` from the repository's own small logs
 //! (`benches/results/`): each table follows a `<!-- rebuilt by: fql report RUN_DIR... -->` line naming its
 //! runs, and every row under it must be a row `fql report` prints for them, while every row of the report's
 //! Step / Seed / Final table must be under it (none left out). So a number in the README that no committed
@@ -87,6 +87,8 @@ fn check(doc: &Path) -> usize {
 fn every_table_the_readme_publishes_rebuilds_from_the_committed_logs() {
     let readme = common::repo().join("README.md");
     assert!(check(&readme) >= 5, "the README's five task tables each carry their command");
+    // Our own robots' tables (docs/tasks.md) too.
+    assert!(check(&common::repo().join("docs/tasks.md")) >= 1, "docs/tasks.md's Reach3-v0 table carries its command");
 }
 
 #[test]

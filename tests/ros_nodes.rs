@@ -252,7 +252,13 @@ fn the_serve_launch_script_serves_a_checkpoint_until_a_signal() {
         fql::telemetry::recording::Recorded1::Observation(_) => (o + 1, a),
         fql::telemetry::recording::Recorded1::Action(_) => (o, a + 1),
     });
-    assert!(recorded.cut_short.is_none() && observations + 1 >= steps && actions * 2 > steps, "{observations} observations, {actions} actions of {line}");
+    // Every action the agent sent is in the recording, however many reached the simulator in time (on a
+    // loaded machine the realtime simulator steps several times on one held action): each observation the
+    // agent took was answered but an episode's last, and a few may still have been in flight at the signal.
+    let taken = number_before(&served.agent, " observations (");
+    let answered = taken.saturating_sub(number_before(line, " episodes"));
+    assert!(recorded.cut_short.is_none() && observations + 1 >= steps, "{observations} observations of {line}");
+    assert!(actions <= taken && actions + 5 >= answered && actions > 0, "{actions} actions recorded, {}; {line}", served.agent);
     // A normal start and stop warns of nothing: the simulator waits its action timeout before it says that
     // no action came.
     assert!(!served.log.contains(" WARN "), "{}", served.log);
@@ -293,11 +299,11 @@ fn a_restarted_training_agent_resumes_from_its_checkpoint_and_the_waiting_simula
             .args(["--json", "--env", "Hopper-v4", "--seed", "2", "--steps", "250", "--checkpoint-every", "100", "--out", out.to_str().unwrap()])
             .args(TRAIN_ARGS),
     )
-    .wait(120);
+    .wait(300);
     assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
     assert_eq!(std::fs::read_to_string(out.join("checkpoint/LATEST")).unwrap().trim(), "step-0000000250");
     // A new agent process picks the run up; the simulator has been waiting in lockstep all along.
-    let second = Child::spawn(ns.command(bin("fql_agent")).args(["--json", "--env", "Hopper-v4", "--resume", out.to_str().unwrap(), "--steps", "450"])).wait(120);
+    let second = Child::spawn(ns.command(bin("fql_agent")).args(["--json", "--env", "Hopper-v4", "--resume", out.to_str().unwrap(), "--steps", "450"])).wait(300);
     assert!(second.status.success(), "{}", String::from_utf8_lossy(&second.stderr));
     let text = String::from_utf8_lossy(&second.stdout);
     let agent_stats = stats_json(&second);
@@ -810,7 +816,8 @@ fn robot_topic_options_that_cannot_work_are_refused() {
 #[test]
 fn a_task_file_robot_is_trained_and_served_on_its_own_joint_states() {
     let dir = tempfile::tempdir().unwrap();
-    let task = common::cart_task(dir.path(), "cart", &["qpos", "qvel"]);
+    // With a part of the model's kinematics, which the agent computes from the joint states.
+    let task = common::cart_task(dir.path(), "cart", &["qpos", "qvel", "tip_offset"]);
     let run = dir.path().join("cart-run");
     common::run_ok(common::fql().args(["train", "--env"]).arg(&task).args(["--steps", "300", "--out"]).arg(&run).args(TRAIN_ARGS));
     let ns = Netns::new("own-robot");
@@ -827,4 +834,108 @@ fn a_task_file_robot_is_trained_and_served_on_its_own_joint_states() {
     assert!(agent.contains("joint states and 0 odometry messages received, 0 of them refused"), "{agent}");
     let (steps, timeouts) = (number_before(sim, " steps in "), number_before(sim, " steps with the zero action"));
     assert!(steps > 60 && timeouts * 3 < steps, "{sim}");
+}
+
+/// A served policy out of its depth, over DDS: each action's unsure scores go out on `/fql/unsure` stamped
+/// as the observation it answers; states far outside the checkpoint's buffer are past the threshold at
+/// once, and with `--when-unsure hold --unsure-after 2` the second of them in a row and every one after is
+/// answered with the last action sent, without Q, until a state inside comes and the policy acts again;
+/// `/diagnostics` warns meanwhile.
+#[test]
+fn a_served_policy_says_when_it_is_unsure_and_holds_after_a_run_of_unsure_states() {
+    use fql::envs::{GymTask, Task, TaskId, TaskOptions};
+    use fql::msgs::{DiagnosticArray, DiagnosticStatus, Header, Time, Unsure};
+    if !enter_netns("a_served_policy_says_when_it_is_unsure_and_holds_after_a_run_of_unsure_states") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let mut agent = Child::spawn(std::process::Command::new(bin("fql_agent")).args(["--json", "--env", "Hopper-v4", "--mode", "serve", "--checkpoint"]).arg(&run)
+        .args(["--when-unsure", "hold", "--unsure-after", "2", "--unsure-score", "state_distance"]));
+    let context = dds::context().unwrap();
+    let mut node = dds::node(&context, "", "robot_stack", ros2_client::NodeOptions::new()).unwrap();
+    let obs_pub = dds::publisher::<Observation>(&mut node, "/fql/observation").unwrap();
+    let actions = dds::subscription::<Action>(&mut node, "/fql/action").unwrap();
+    let unsure = dds::subscription::<Unsure>(&mut node, "/fql/unsure").unwrap();
+    let diagnostics = dds::subscription::<DiagnosticArray>(&mut node, "/diagnostics").unwrap();
+    // States the run visited (its episodes start from these resets) and states no run of Hopper ever sees.
+    let inside = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap().reset(0).unwrap();
+    let far: Vec<f64> = inside.iter().map(|x| x * 30.0 + 40.0).collect();
+    let mut step = 0u32;
+    // One observation answered: its action and its scores, each stamped as the observation.
+    let mut ask = |observation: &[f64], secs: u64| -> Option<(Action, Unsure)> {
+        step += 1;
+        let stamp = Time { sec: 1000 + step as i32, nanosec: 0 };
+        let o = Observation { header: Header::at(stamp), observation: observation.to_vec(), session: 5, step, ..Default::default() };
+        obs_pub.publish(o).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        let (mut a, mut u) = (None, None);
+        while Instant::now() < deadline && (a.is_none() || u.is_none()) {
+            if let Ok(Some((m, _))) = actions.take() {
+                a = a.or((m.header.stamp == stamp).then_some(m));
+            }
+            if let Ok(Some((m, _))) = unsure.take() {
+                u = u.or((m.header.stamp == stamp).then_some(m));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        a.zip(u)
+    };
+    // Until the endpoints have met, observations may go unanswered.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let (policy, sure) = loop {
+        assert!(Instant::now() < deadline, "no answer with its scores on /fql/unsure");
+        if let Some(answer) = ask(&inside, 1) {
+            break answer;
+        }
+    };
+    assert!(!sure.unsure && !sure.fallback && sure.state_distance_quantile < 0.999, "{sure:?}");
+    assert!(sure.action_surprise.is_finite() && sure.critic_gap.is_finite() && sure.model_step == 300, "FQL has all three: {sure:?}");
+    assert!(policy.q.is_finite());
+    let (a1, u1) = ask(&far, 10).unwrap();
+    assert!(u1.unsure && !u1.fallback && u1.consecutive == 1 && u1.state_distance_quantile == 1.0, "{u1:?}");
+    assert!(a1.q.is_finite() && a1.action != policy.action);
+    for n in 2..=3 {
+        let (a, u) = ask(&far, 10).unwrap();
+        assert!(u.unsure && u.fallback && u.consecutive == n, "{u:?}");
+        assert_eq!(a.action, a1.action, "hold: the last action sent, again");
+        assert!(a.q.is_nan());
+    }
+    let warned = wait_for(&diagnostics, 10, |d| d.status.iter().any(|s| s.hardware_id == "/fql_agent" && s.level == DiagnosticStatus::WARN));
+    let status = warned.status.iter().find(|s| s.hardware_id == "/fql_agent").unwrap();
+    assert!(status.message.contains("unsure actions") && status.message.contains("replaced by the safe action (hold)"), "{status:?}");
+    let (back, u) = ask(&inside, 10).unwrap();
+    assert!(!u.unsure && !u.fallback && u.consecutive == 0, "{u:?}");
+    assert_eq!(back.action, policy.action, "the policy acts again");
+    // Asked synchronously, with the scores: the policy's own action, judged, outside the served stream's run.
+    use fql::msgs::{GetActionRequest, GetActionUnsureResponse};
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let client = dds::client::<GetActionRequest, GetActionUnsureResponse>(&mut node, "/fql/get_action_unsure", "fql_msgs", "GetActionUnsure").unwrap();
+    let _spinner = runtime.spawn(node.spinner().unwrap().spin());
+    let call = |observation: &[f64]| {
+        let request = GetActionRequest { observation: observation.to_vec() };
+        runtime.block_on(async { tokio::time::timeout(Duration::from_secs(5), client.async_call_service(request)).await })
+    };
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let far_answer = loop {
+        assert!(Instant::now() < deadline, "get_action_unsure never answered");
+        if let Ok(Ok(r)) = call(&far) {
+            break r;
+        }
+    };
+    assert!(far_answer.success && far_answer.unsure.unsure && !far_answer.unsure.fallback && far_answer.unsure.consecutive == 0, "{far_answer:?}");
+    assert_eq!((far_answer.action.clone(), far_answer.unsure.state_distance_quantile, far_answer.model_step), (a1.action.clone(), 1.0, 300));
+    let near_answer = call(&inside).unwrap().unwrap();
+    assert!(near_answer.success && !near_answer.unsure.unsure && near_answer.action == policy.action, "{near_answer:?}");
+    let short = call(&[1.0]).unwrap().unwrap();
+    assert!(!short.success && short.message.contains("1 value"), "{short:?}");
+    drop((obs_pub, actions, unsure, diagnostics));
+    let out = agent.interrupt(10);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stats = stats_json(&out);
+    assert_eq!((stats["unsure_actions"].as_u64(), stats["unsure_fallbacks"].as_u64()), (Some(3), Some(2)), "{stats}");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("unsure scores on /fql/unsure: action_surprise, critic_gap, state_distance"), "{log}");
+    assert!(log.contains("sending the safe action (hold)") && log.contains("sure again"), "{log}");
 }

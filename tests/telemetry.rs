@@ -436,7 +436,8 @@ fn both_nodes_record_rosbag2_bags_that_an_independent_reader_decodes() {
         (&sim_bag, &[("/fql/observation", "fql_msgs/msg/Observation"), ("/joint_states", "sensor_msgs/msg/JointState"), ("/fql/action", "fql_msgs/msg/Action"),
                      ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"), ("/clock", "rosgraph_msgs/msg/Clock"), ("/tf", "tf2_msgs/msg/TFMessage")][..]),
         (&agent_bag, &[("/fql/observation", "fql_msgs/msg/Observation"), ("/fql/action", "fql_msgs/msg/Action"), ("/fql/status", "fql_msgs/msg/TrainingStatus"),
-                       ("/effort_controller/commands", "std_msgs/msg/Float64MultiArray"), ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")][..]),
+                       ("/effort_controller/commands", "std_msgs/msg/Float64MultiArray"), ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
+                       ("/fql/unsure", "fql_msgs/msg/Unsure")][..]),
     ] {
         assert!(bag.join("metadata.yaml").is_file());
         let r = reader(&["bag", bag.to_str().unwrap()]);

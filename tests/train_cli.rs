@@ -818,3 +818,52 @@ fn a_run_trained_under_perturbations_records_them_and_resumes_exactly() {
     let o = fql(&["eval", "--checkpoint", whole.to_str().unwrap(), "--perturb", other.to_str().unwrap()]);
     assert!(!o.status.success() && stderr(&o).contains("mass_scale must lie in"), "{}", stderr(&o));
 }
+
+/// `fql bench unsure` plays a checkpoint's evaluation episodes without perturbation and under each given
+/// file, scoring every action, and prints per setting the returns, falls, mean quantiles and each score's
+/// ROC AUC beside the observation's norm; a checkpoint without a calibration is refused.
+#[test]
+fn the_unsure_study_scores_a_checkpoint_under_growing_perturbations() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    common::small_run(&run, 0);
+    let strong = dir.path().join("strong_pushes.toml");
+    std::fs::write(&strong, "[push]\nforce = 300.0\ndirection = [1, 0, 0]\nevery = 5\nsteps = 3\n").unwrap();
+    let pushes = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/perturb/pushes.toml");
+    let o = fql(&["bench", "unsure", "--checkpoint", run.to_str().unwrap(), "--perturb", pushes.to_str().unwrap(), "--perturb", strong.to_str().unwrap(),
+                  "--episodes", "3", "--horizon", "5", "--json", "--plot", dir.path().join("study.png").to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("plot: ") && std::fs::read(dir.path().join("study.png")).unwrap().starts_with(b"\x89PNG"), "{out}");
+    for row in ["setting pushes: ", "setting strong_pushes: ", "\nnone ", "\npushes ", "\nstrong_pushes ", "\nall levels "] {
+        assert!(out.contains(row), "{row:?} in {out}");
+    }
+    let json: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let study = &json["study"];
+    assert_eq!(study["levels"].as_array().unwrap().len(), 3);
+    assert_eq!(study["horizon"], 5);
+    for level in study["levels"].as_array().unwrap() {
+        assert_eq!(level["returns"].as_array().unwrap().len(), 3, "{level}");
+        for q in level["mean_quantiles"].as_array().unwrap() {
+            let q = q.as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&q), "{level}");
+        }
+    }
+    // Every AUC is a probability, or null where one label is missing.
+    for a in study["auc"].as_array().unwrap() {
+        assert!(a.is_null() || (0.0..=1.0).contains(&a.as_f64().unwrap()), "{study}");
+    }
+    assert!(study["steps"].as_u64().unwrap() >= 9);
+    // Without a calibration (a checkpoint whose buffer is gone) the study is refused, saying why.
+    let generation = std::fs::read_to_string(run.join("checkpoint/LATEST")).unwrap();
+    let g = run.join("checkpoint").join(generation.trim());
+    let manifest_path = g.join("manifest.json");
+    let mut manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(&manifest_path).unwrap()).unwrap();
+    let files = manifest["files"].as_object_mut().unwrap();
+    files.remove("unsure.safetensors");
+    files.remove("replay_buffer.bin");
+    std::fs::write(&manifest_path, serde_json::to_vec(&manifest).unwrap()).unwrap();
+    let o = fql(&["bench", "unsure", "--checkpoint", g.to_str().unwrap(), "--episodes", "1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no unsure calibration"), "{}", stderr(&o));
+}

@@ -253,6 +253,26 @@ impl ContrastiveVae {
         })
     }
 
+    /// For each `(s, a)` row, `‖f(s, μ_z, μ_s̄) − a‖² + β·(KL_s̄ + KL_z)`: step 2's target terms at the
+    /// encoders' means, a deterministic negative ELBO of the action given the state. No gradient.
+    pub fn neg_elbo(&self, s: &[f32], a: &[f32], beta: f32) -> Result<Vec<f32>> {
+        let (obs, act) = self.dims();
+        let (n, l) = (a.len() / act, self.latent);
+        let x = rows_with_state(s, obs, 1, &[(a, act)]);
+        let (salient, irrelevant) = (self.salient.encode(x.clone(), n, vec![0.0; n * l])?, self.irrelevant.encode(x, n, vec![0.0; n * l])?);
+        let rest: Vec<f32> = (0..n).flat_map(|r| irrelevant.mean()[r * l..(r + 1) * l].iter().chain(&salient.mean()[r * l..(r + 1) * l]).copied().collect::<Vec<_>>()).collect();
+        let recon = self.decoder.on_state_rows(s, obs, 1, &rest, 2 * l)?;
+        let kl = |e: &Encoded, r: usize| -> f32 {
+            (r * l..(r + 1) * l).map(|j| 0.5 * (e.mean()[j].powi(2) + (2.0 * e.log_std[j]).exp() - 1.0) - e.log_std[j]).sum()
+        };
+        Ok((0..n)
+            .map(|r| {
+                let squared: f32 = (0..act).map(|j| (recon[r * act + j] - a[r * act + j]).powi(2)).sum();
+                squared + beta * (kl(&salient, r) + kl(&irrelevant, r))
+            })
+            .collect())
+    }
+
     /// The backward of the loss terms added to `f`, into every cVAE parameter's gradient.
     pub fn backward(&self, f: CvaeForward) -> Result<Grads> {
         let mut grads = Grads::new();

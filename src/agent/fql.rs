@@ -82,7 +82,7 @@ pub struct Fql {
     opt_cvae: Adam,
     opt_discriminator: Adam,
     batch: Batch,
-    /// The acting candidates' spread since the last training step (reported with its losses).
+    /// The exploring acts' candidate spread since the last training step (reported with its losses).
     acting: SpreadSum,
     /// When set, each part of acting and training adds its wall time here.
     pub profile: Option<PartTimes>,
@@ -189,7 +189,11 @@ impl Fql {
         let (candidates, q) = self.candidates(obs)?;
         let best = argmax(&q);
         let d = self.act_dim;
-        self.acting.add(&candidates, d, &q, best);
+        // Only training's own acting is reported: evaluations, serving and the unsure calibration act too, and
+        // a checkpoint's calibration must not change what the next training step logs.
+        if explore {
+            self.acting.add(&candidates, d, &q, best);
+        }
         let mut action = candidates[best * d..(best + 1) * d].to_vec();
         if explore {
             let sigma = self.common.exploration_noise as f32;
@@ -380,6 +384,15 @@ impl Learner for Fql {
 
     fn background(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>> {
         self.critic_chosen_background(obs, actions).map(Some)
+    }
+
+    fn critic_gap(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        self.critic.gap(obs, self.obs_dim, actions, self.act_dim).map(Some)
+    }
+
+    fn action_surprise(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        let beta = self.cfg.beta_at(self.p.train_steps) as f32;
+        self.cvae.neg_elbo(obs, actions, beta).map(Some)
     }
 
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {

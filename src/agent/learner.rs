@@ -30,6 +30,16 @@ pub trait Learner: Send {
     fn background(&mut self, _obs: &[f32], _actions: &[f32]) -> Result<Option<Vec<f32>>> {
         Ok(None)
     }
+    /// `|Q1 − Q2|` of each `(state, action)` row (none for a learner with one critic): how far apart the
+    /// twin critics are where the policy acts, one of the unsure scores (`unsure.rs`).
+    fn critic_gap(&mut self, _obs: &[f32], _actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        Ok(None)
+    }
+    /// The negative ELBO of each `(state, action)` row under the learner's generative model of the buffer's
+    /// actions (none for a learner without one): FQL's cVAE.
+    fn action_surprise(&mut self, _obs: &[f32], _actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        Ok(None)
+    }
     /// One gradient step from a batch of the buffer.
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses>;
     /// What the learner checkpoints: its parameters, counters and generator, and its optimisers by name.

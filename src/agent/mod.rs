@@ -2,7 +2,7 @@
 //! [`cvae`], the orthonormal background [`orthonormal`], [`action_scale`]) and the baselines ([`td3`] for TD3
 //! and DDPG, [`sac`]), the losses they share with their backwards ([`losses`]), the typed config
 //! ([`config`]), the replay buffer, what every learner checkpoints ([`params`]), and the served policy that
-//! turns environment steps into transitions ([`online_agent`]). The arithmetic is [`crate::nn`]'s. The
+//! turns environment steps into transitions ([`online_agent`]) with its unsure scores ([`unsure`]). The arithmetic is [`crate::nn`]'s. The
 //! trainer and the ROS agent node both drive a [`Learner`].
 
 pub mod action_scale;
@@ -18,6 +18,7 @@ pub mod profile;
 pub mod replay_buffer;
 pub mod sac;
 pub mod td3;
+pub mod unsure;
 
 pub use learner::{ActOutput, Algo, Learner, Losses};
 pub use params::RngState;

@@ -30,6 +30,8 @@ pub struct OnlineAgent {
     pub env_steps: u64,
     /// Draws the uniform warm-up actions.
     rng: ChaCha8Rng,
+    /// What a served model's unsure scores are measured against (none: not calibrated, e.g. while training).
+    pub calibration: Option<super::unsure::Calibration>,
 }
 
 pub fn to_f32(v: &[f64]) -> Vec<f32> {
@@ -45,6 +47,7 @@ impl OnlineAgent {
             common,
             env_steps: 0,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0xA11CE),
+            calibration: None,
         }
     }
 
@@ -76,6 +79,15 @@ impl OnlineAgent {
         let decision = self.act(obs, false);
         self.learner.restore_rng(&training);
         decision
+    }
+
+    /// The unsure scores of a decision the policy made for `obs` (none without a calibration, or for a
+    /// warm-up action).
+    pub fn assess(&mut self, obs: &[f64], decision: &Decision) -> candle_core::Result<Option<super::unsure::Assessment>> {
+        match (&self.calibration, decision.q) {
+            (Some(c), Some(_)) => c.assess(self.learner.as_mut(), obs, &decision.action).map(Some),
+            _ => Ok(None),
+        }
     }
 
     /// Stores one transition and, once past warm-up, trains one step on the buffer.

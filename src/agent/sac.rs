@@ -199,6 +199,10 @@ impl Learner for Sac {
         self.on_state_action(&self.critic.q1, obs, actions)
     }
 
+    fn critic_gap(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        self.critic.gap(obs, self.obs_dim, actions, self.act_dim).map(Some)
+    }
+
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         with_threads_awake(|| self.gradient_step(buffer))
     }

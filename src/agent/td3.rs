@@ -152,6 +152,11 @@ impl Learner for Td3 {
         self.on_state_action(&self.critics[0], obs, actions)
     }
 
+    fn critic_gap(&mut self, obs: &[f32], actions: &[f32]) -> Result<Option<Vec<f32>>> {
+        let [q1, q2] = &self.critics[..] else { return Ok(None) };
+        crate::nn::nets::critic_gap([q1, q2], obs, self.obs_dim, actions, self.act_dim).map(Some)
+    }
+
     fn train_step(&mut self, buffer: &ReplayBuffer) -> Result<Losses> {
         with_threads_awake(|| self.gradient_step(buffer))
     }

@@ -252,6 +252,29 @@ enum Bench {
         #[arg(long, allow_negative_numbers = true, default_value_t = 50)]
         held_out: usize,
     },
+    /// How well the unsure scores (docs/unsure.md) predict trouble: a checkpoint's evaluation episodes without
+    /// perturbation and under each --perturb file, every action scored; per setting the return, the falls, the
+    /// mean quantiles and each score's ROC AUC (beside the observation's norm) for a fall or a return drop
+    /// within --horizon steps.
+    Unsure {
+        /// A run directory, its checkpoint/, or one step-N/ in it (with its calibration or replay buffer).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// A perturbation file (docs/perturbations.md), one setting each; repeatable, in growing order.
+        #[arg(long, value_name = "FILE.toml")]
+        perturb: Vec<PathBuf>,
+        #[arg(long, allow_negative_numbers = true, default_value_t = 10)]
+        episodes: usize,
+        /// Steps ahead a fall or a return drop counts as trouble for the step being scored.
+        #[arg(long, allow_negative_numbers = true, default_value_t = 20)]
+        horizon: usize,
+        /// Also print the study as one JSON line (the last line of the output).
+        #[arg(long)]
+        json: bool,
+        /// Also draw the study as a PNG: the return, the scores' mean quantiles and their AUCs per setting.
+        #[arg(long, value_name = "FILE.png")]
+        plot: Option<PathBuf>,
+    },
     /// Size, save time and load time of a checkpoint whose replay buffer is full.
     Checkpoint {
         #[arg(long, default_value = "Hopper-v4")]
@@ -448,6 +471,7 @@ fn bench(what: Bench) -> Result<()> {
         Bench::Sims { env, sims, steps } => bench_sims(env.parse()?, &sims, steps),
         Bench::Discriminator { checkpoint, lr, batches, held_out } => bench_discriminator(&checkpoint, &lr, batches, held_out),
         Bench::Checkpoint { env, transitions } => bench_checkpoint(&env, transitions),
+        Bench::Unsure { checkpoint, perturb, episodes, horizon, json, plot } => bench_unsure(&checkpoint, &perturb, episodes, horizon, json, plot.as_deref()),
         Bench::Ros { env, round_trips, warmup, train } => bench_ros(env.parse()?, round_trips, warmup, train),
         Bench::Learn { grid, jobs, runs, status, slurm, dry_run, wait, export, mixed_builds, threads, partition, time, account, qos, mem, sbatch_args, signal_before, poll, slurm_task } => {
             let slurm = slurm.then_some(fql::experiments::slurm::SlurmOptions { jobs, threads, partition, time, account, qos, mem, extra: sbatch_args, signal_before_s: signal_before });
@@ -455,6 +479,32 @@ fn bench(what: Bench) -> Result<()> {
         }
         Bench::OfflineRead { env, transitions } => bench_offline_read(&env, transitions),
     }
+}
+
+fn bench_unsure(checkpoint: &std::path::Path, files: &[PathBuf], episodes: usize, horizon: usize, json: bool, plot: Option<&std::path::Path>) -> Result<()> {
+    let loaded = fql::train::checkpoint::load_verified(checkpoint)?;
+    let record = loaded.manifest.task_record()?;
+    let task = record.open(TaskOptions::default())?;
+    let (mut agent, _, algo) = loaded.agent(task.spec(), None)?;
+    agent.calibration = loaded.calibration(&mut agent)?;
+    let settings: Vec<(String, fql::envs::perturb::Perturbations)> =
+        files.iter().map(|f| Ok((f.file_stem().map_or("?".into(), |s| s.to_string_lossy().into_owned()), read_perturbations(f)?))).collect::<Result<_>>()?;
+    println!("fql bench unsure: {algo} on {} ({}, {} environment steps), {episodes} episodes per setting, on {}", task.spec().name, loaded.path.display(), agent.env_steps, fql::provenance::cpu_model());
+    for (file, (name, p)) in files.iter().zip(&settings) {
+        println!("setting {name}: {} ({})", p.summary(), file.display());
+    }
+    let study = fql::experiments::unsure_study::study(&mut agent, &record, &settings, episodes, horizon)?;
+    print!("{}", study.table());
+    if let Some(path) = plot {
+        let title = format!("{algo} on {}, {} environment steps ({}): {episodes} evaluation episodes per setting", task.spec().name, agent.env_steps, checkpoint.display());
+        study.plot(&title, path)?;
+        println!("plot: {}", path.display());
+    }
+    // The JSON line last, for scripts.
+    if json {
+        println!("{}", serde_json::json!({ "predictors": fql::experiments::unsure_study::PREDICTORS, "study": study }));
+    }
+    Ok(())
 }
 
 fn replay_case(id: fql::envs::TaskChoice, case: &std::path::Path, out: &std::path::Path) -> Result<()> {
@@ -931,18 +981,21 @@ fn bench_ros(id: TaskId, round_trips: usize, warmup: u64, train: u64) -> Result<
     let Some(exe) = in_private_netns()? else { return Ok(()) };
     let b = run(&exe, id, round_trips, warmup, train)?;
     let (rtt, act) = (&b.round_trips_ms, &b.act_ms);
-    println!("fql bench ros, {id}, inside a private network namespace (lo only)");
+    println!("fql bench ros, {id}, inside a private network namespace (lo only), on {} ({} CPUs)", fql::provenance::cpu_model(), std::thread::available_parallelism().map_or(0, |n| n.get()));
     println!("serve: observation -> action over DDS, {} round trips: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
              rtt.len(), percentile(rtt, 0.5), percentile(rtt, 0.99), rtt.last().copied().unwrap_or(f64::NAN));
     println!("       of which acting (128 candidates, in-process): p50 {:.3} ms, p99 {:.3} ms", percentile(act, 0.5), percentile(act, 0.99));
+    let (off, assess) = (&b.round_trips_off_ms, &b.assess_ms);
+    println!("       of which the unsure scores (in-process): p50 {:.3} ms, p99 {:.3} ms; the same round trips with --when-unsure off: p50 {:.3} ms, p99 {:.3} ms (with/without p50 {:.3})",
+             percentile(assess, 0.5), percentile(assess, 0.99), percentile(off, 0.5), percentile(off, 0.99), percentile(rtt, 0.5) / percentile(off, 0.5));
     let st = &b.state_round_trips_ms;
     println!("robot: joint state -> Float64MultiArray command over DDS (--joint-states, one command per state), {} round trips: p50 {:.3} ms, p99 {:.3} ms",
              st.len(), percentile(st, 0.5), percentile(st, 0.99));
     let (dds, local) = (b.train_steps as f64 / b.dds_seconds, b.train_steps as f64 / b.in_process_seconds);
     println!("lockstep training, {} steps ({warmup} warm-up + {train} training), wall time from start to final checkpoint:", b.train_steps);
     println!("       over DDS (fql_sim + fql_agent) {:.1} s = {dds:.1} steps/s; in-process (fql train) {:.1} s = {local:.1} steps/s", b.dds_seconds, b.in_process_seconds);
-    println!("serve_p50_ms={:.3} serve_p99_ms={:.3} state_p50_ms={:.3} state_p99_ms={:.3} lockstep_ratio={:.3}",
-             percentile(rtt, 0.5), percentile(rtt, 0.99), percentile(st, 0.5), percentile(st, 0.99), dds / local);
+    println!("serve_p50_ms={:.3} serve_p99_ms={:.3} serve_unsure_off_p50_ms={:.3} unsure_p50_ms={:.3} state_p50_ms={:.3} state_p99_ms={:.3} lockstep_ratio={:.3}",
+             percentile(rtt, 0.5), percentile(rtt, 0.99), percentile(off, 0.5), percentile(assess, 0.5), percentile(st, 0.5), percentile(st, 0.99), dds / local);
     Ok(())
 }
 

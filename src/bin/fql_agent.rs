@@ -118,6 +118,24 @@ struct Cli {
     /// actuator; the default) or hold (the last command again).
     #[arg(long, value_enum)]
     safe_command: Option<SafeCommand>,
+    /// serve: what a run of unsure actions brings (each action's scores go out on /fql/unsure unless off,
+    /// docs/unsure.md): warn (say so on /fql/unsure, /diagnostics and the log; the default), hold (send the
+    /// last action again instead) or zero (send zero on every actuator instead), after --unsure-after unsure
+    /// actions in a row, until one is sure again; off computes no scores. hold and zero refuse a checkpoint
+    /// without a calibration.
+    #[arg(long, value_enum)]
+    when_unsure: Option<fql::agent::unsure::WhenUnsure>,
+    /// serve: an action is unsure when the watched score is at or past this quantile of what the checkpoint's
+    /// held-out buffer states scored (default 0.999).
+    #[arg(long, value_name = "Q", allow_negative_numbers = true)]
+    unsure_quantile: Option<f64>,
+    /// serve: unsure actions in a row before --when-unsure hold|zero takes over (default 3).
+    #[arg(long, value_name = "N", allow_negative_numbers = true)]
+    unsure_after: Option<u32>,
+    /// serve: the one score watched: action-surprise (FQL's cVAE), critic-gap (twin critics) or
+    /// state-distance (default: the highest quantile of the scores the model has).
+    #[arg(long, value_enum)]
+    unsure_score: Option<fql::agent::unsure::Score>,
     /// At the end, print the counts as one JSON line (for scripts) instead of a sentence.
     #[arg(long)]
     json: bool,
@@ -176,6 +194,10 @@ fn run(cli: Cli, names: NodeNames, use_sim_time: bool) -> Result<()> {
         state_timeout: cli.state_timeout,
         lifecycle: cli.lifecycle,
         safe_command: cli.safe_command,
+        when_unsure: cli.when_unsure,
+        unsure_quantile: cli.unsure_quantile,
+        unsure_after: cli.unsure_after,
+        unsure_score: cli.unsure_score,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stats = runtime.block_on(fql::nodes::agent::run(opts, fql::nodes::shutdown_signal()))?;

@@ -26,6 +26,9 @@ pub enum StateError {
     NotUnit(f64),
     #[error("{0} has a floating base: its observation needs odometry too")]
     NoBase(String),
+    /// MuJoCo could not compute the kinematics of the state (its own message).
+    #[error("the state's kinematics: {0}")]
+    Simulation(String),
 }
 
 impl StateError {
@@ -41,6 +44,7 @@ impl StateError {
             StateError::BaseNonFinite { .. } => "odometry not finite",
             StateError::NotUnit(_) => "not a unit quaternion",
             StateError::NoBase(_) => "no base",
+            StateError::Simulation(_) => "kinematics",
         }
     }
 }

@@ -114,11 +114,8 @@ impl Bounds {
         let (from, to) = match (r.index, &r.joint, r.skip) {
             (Some(i), _, _) => (i, Some(i + 1)),
             (_, Some(j), _) => {
-                let id = model.id(ObjKind::Joint, j)?;
-                let adr = match r.of {
-                    StateVector::Qvel => model.jnt_dofadr()[id],
-                    StateVector::Qpos | StateVector::State => model.jnt_qposadr()[id],
-                } as usize;
+                let (q, v) = model.joint_address_of(j)?;
+                let adr = if r.of == StateVector::Qvel { v } else { q };
                 (adr, Some(adr + 1))
             }
             (_, _, Some(k)) => (k, None),
@@ -221,11 +218,8 @@ impl Target {
         let entries = t
             .joints
             .iter()
-            .map(|j| {
-                let id = model.id(ObjKind::Joint, j)?;
-                Ok((model.jnt_qposadr()[id] as usize, model.jnt_dofadr()[id] as usize))
-            })
-            .collect::<Result<Vec<_>, EnvError>>()?;
+            .map(|j| model.joint_address_of(j))
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(Target { entries, low: t.low, high: t.high, radius: t.radius })
     }
 
@@ -682,7 +676,7 @@ impl Task for GymTask {
         let (qpos, qvel, force) = (self.data.qpos(), self.data.qvel(), self.data.qfrc_actuator());
         let mut r = JointReadings::default();
         for j in (0..m.njnt()).filter(|&j| m.joint_is_scalar(j)) {
-            let (q, v) = (m.jnt_qposadr()[j] as usize, m.jnt_dofadr()[j] as usize);
+            let (q, v) = m.joint_address(j);
             r.position.push(qpos[q]);
             r.velocity.push(qvel[v]);
             r.effort.push(force[v]);
@@ -916,7 +910,7 @@ mod tests {
         let mut t = reach3();
         let m = t.data().model().clone();
         let joints: Vec<usize> = ["target_x", "target_y", "target_z"].iter().map(|j| m.id(ObjKind::Joint, j).unwrap()).collect();
-        let (q, v): (Vec<usize>, Vec<usize>) = joints.iter().map(|&j| (m.jnt_qposadr()[j] as usize, m.jnt_dofadr()[j] as usize)).unzip();
+        let (q, v): (Vec<usize>, Vec<usize>) = joints.iter().map(|&j| m.joint_address(j)).unzip();
         let mut seen = Vec::new();
         for seed in 0..200 {
             t.reset(seed).unwrap();

@@ -4,7 +4,7 @@
 
 use super::task_file::{Angle, ObsPart, PointKind};
 use super::EnvError;
-use crate::mujoco::{Data, Model, ObjKind};
+use crate::mujoco::{Data, Model};
 
 /// A point of the model whose world position is read: a body's frame or a site.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,8 +58,8 @@ fn entries(joints: &[String], skip: usize, len: usize, model: &Model, velocity: 
     joints
         .iter()
         .map(|j| {
-            let id = model.id(ObjKind::Joint, j)?;
-            Ok((if velocity { model.jnt_dofadr()[id] } else { model.jnt_qposadr()[id] }) as usize)
+            let (q, v) = model.joint_address_of(j)?;
+            Ok(if velocity { v } else { q })
         })
         .collect()
 }
@@ -117,23 +117,33 @@ impl Part {
     }
 }
 
-/// The observation of `qpos` and `qvel` for parts that read nothing else (checked by the caller: see
-/// [`unobservable`]).
-pub(crate) fn kinematic_observation(parts: &[Part], qpos: &[f64], qvel: &[f64], obs: &mut Vec<f64>) {
+/// The observation of `qpos` and `qvel`. Parts that read the model's kinematics (a point's offset, the
+/// bodies' inertias and velocities) read them from `state`, a simulation already put in that position and
+/// velocity (`None` where no part needs one: see [`needs_kinematics`]); those no state determines are
+/// refused before (see [`unobservable`]).
+pub(crate) fn observation_of_state(parts: &[Part], qpos: &[f64], qvel: &[f64], state: Option<&Data>, obs: &mut Vec<f64>) {
     for part in parts {
-        part.kinematic(qpos, qvel, obs);
+        match (part, state) {
+            (Part::Qpos { .. } | Part::Qvel { .. }, _) => part.kinematic(qpos, qvel, obs),
+            (_, Some(d)) => part.observe(d, obs),
+            (_, None) => {}
+        }
     }
 }
 
-/// What of an observation no joint state or odometry carries, if anything.
+/// Whether a part reads the model's kinematics at the state (positions of points, inertias, velocities of
+/// bodies), which `mj_forward` computes from `qpos` and `qvel` alone.
+pub(crate) fn needs_kinematics(parts: &[Part]) -> bool {
+    parts.iter().any(|p| matches!(p, Part::Offset { .. } | Part::Cinert | Part::Cvel))
+}
+
+/// What of an observation no joint state or odometry determines, if anything: the forces depend on the
+/// commands and contacts of the step before, which no state topic carries.
 pub(crate) fn unobservable(parts: &[Part]) -> Option<String> {
     let what: Vec<&str> = parts
         .iter()
         .filter_map(|p| match p {
-            Part::Qpos { .. } | Part::Qvel { .. } => None,
-            Part::Offset { .. } => Some("the offset between two points of the model (a target no topic carries)"),
-            Part::Cinert => Some("the bodies' inertias"),
-            Part::Cvel => Some("the bodies' velocities"),
+            Part::Qpos { .. } | Part::Qvel { .. } | Part::Offset { .. } | Part::Cinert | Part::Cvel => None,
             Part::QfrcActuator => Some("actuator forces"),
             Part::CfrcExt { .. } => Some("external contact forces"),
         })

@@ -672,18 +672,28 @@ mod task_file_tests {
 
 #[cfg(test)]
 mod shipped_files {
-    /// Every perturbation file shipped in config/perturb/ reads, and perturbs Hopper-v4.
+    /// Every perturbation file shipped in config/perturb/ and its folders reads, and perturbs Hopper-v4
+    /// and HalfCheetah-v4.
     #[test]
     fn the_shipped_perturbation_files_read_and_resolve() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/perturb");
+        let mut dirs = vec![std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/perturb")];
         let mut n = 0;
-        for e in std::fs::read_dir(&dir).unwrap() {
-            let p = super::Perturbations::read(&e.unwrap().path()).unwrap();
-            assert!(!p.is_none());
-            let opts = crate::envs::TaskOptions { perturb: Some(p), ..Default::default() };
-            crate::envs::GymTask::new(crate::envs::TaskId::Hopper, opts).unwrap();
-            n += 1;
+        while let Some(dir) = dirs.pop() {
+            for e in std::fs::read_dir(&dir).unwrap() {
+                let path = e.unwrap().path();
+                if path.is_dir() {
+                    dirs.push(path);
+                    continue;
+                }
+                let p = super::Perturbations::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                assert!(!p.is_none(), "{}", path.display());
+                for task in [crate::envs::TaskId::Hopper, crate::envs::TaskId::HalfCheetah] {
+                    let opts = crate::envs::TaskOptions { perturb: Some(p.clone()), ..Default::default() };
+                    crate::envs::GymTask::new(task, opts).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                }
+                n += 1;
+            }
         }
-        assert!(n >= 2);
+        assert!(n >= 12, "{n}");
     }
 }

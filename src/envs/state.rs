@@ -1,12 +1,19 @@
 //! Observations rebuilt from a robot's own state, as a robot stack publishes it: the joints' positions and
 //! velocities by name (`sensor_msgs/JointState`) and, for a floating base, its pose and body-frame twist
 //! (`nav_msgs/Odometry`). The observation is the one the task computes from the same MuJoCo state: `qpos` and
-//! `qvel` are put back together and passed through the task's own observation code.
+//! `qvel` are put back together and passed through the task's own observation code. Parts read from the
+//! model's kinematics (a fingertip's offset to a target, the bodies' inertias and velocities) come from a
+//! simulation of the task's own model put in that state: exactly what the task observes after setting it,
+//! and, against a stepping simulation, the same parts one MuJoCo time step later (MuJoCo, like Gymnasium,
+//! reads a step's kinematics before integrating it; the joint states are after).
+
+use std::sync::Mutex;
 
 use super::frames::{rotate, BaseState, StateError};
 use super::gym::GymTask;
-use super::observation::{kinematic_observation, unobservable, Part};
+use super::observation::{needs_kinematics, observation_of_state, unobservable, Part};
 use super::Task;
+use crate::mujoco::Data;
 
 /// One joint state's positions and velocities, in the task's joint order.
 #[derive(Debug, Clone, PartialEq)]
@@ -16,25 +23,37 @@ pub struct Joints {
 }
 
 /// Builds a task's observation from its joints (and base), or says why it cannot.
-#[derive(Debug, Clone)]
 pub struct StateObserver {
     task: String,
-    /// The observation's parts, each of which reads only positions and velocities.
+    /// The observation's parts, each determined by the positions and velocities.
     parts: Vec<Part>,
     /// The hinge and slide joints, in `qpos` order.
     joints: Vec<String>,
     floating_base: bool,
+    /// A simulation of the task's model, for parts read from its kinematics (none otherwise).
+    kinematics: Option<Mutex<Data>>,
+}
+
+impl std::fmt::Debug for StateObserver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StateObserver").field("task", &self.task).field("joints", &self.joints).field("kinematics", &self.kinematics.is_some()).finish()
+    }
 }
 
 impl StateObserver {
-    /// The observer of `task`'s observation; one with parts no state topic carries (Humanoid-v4's inertias,
-    /// Ant-v4's contact forces) is refused, naming them.
+    /// The observer of `task`'s observation; one with parts no state determines (Humanoid-v4's actuator
+    /// forces, Ant-v4's contact forces) is refused, naming them.
     pub fn new(task: &GymTask) -> Result<StateObserver, StateError> {
         let name = task.spec().name.clone();
-        if let Some(what) = unobservable(task.observation_parts()) {
+        let parts = task.observation_parts();
+        if let Some(what) = unobservable(parts) {
             return Err(StateError::Unobservable { task: name, what });
         }
-        Ok(StateObserver { task: name, parts: task.observation_parts().to_vec(), joints: task.spec().joint_names.clone(), floating_base: task.base_body().is_some() })
+        let kinematics = match needs_kinematics(parts) {
+            true => Some(Mutex::new(Data::new(task.data().model()).map_err(|e| StateError::Simulation(e.to_string()))?)),
+            false => None,
+        };
+        Ok(StateObserver { task: name, parts: parts.to_vec(), joints: task.spec().joint_names.clone(), floating_base: task.base_body().is_some(), kinematics })
     }
 
     /// Whether the observation needs a base state (a free joint's pose and twist).
@@ -82,7 +101,16 @@ impl StateObserver {
         qpos.extend_from_slice(&joints.position);
         qvel.extend_from_slice(&joints.velocity);
         let mut obs = Vec::new();
-        kinematic_observation(&self.parts, &qpos, &qvel, &mut obs);
+        match &self.kinematics {
+            None => observation_of_state(&self.parts, &qpos, &qvel, None, &mut obs),
+            Some(sim) => {
+                let mut d = sim.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                d.qpos_mut().copy_from_slice(&qpos);
+                d.qvel_mut().copy_from_slice(&qvel);
+                d.forward().map_err(|e| StateError::Simulation(e.to_string()))?;
+                observation_of_state(&self.parts, &qpos, &qvel, Some(&d), &mut obs);
+            }
+        }
         Ok(obs)
     }
 }
@@ -132,6 +160,36 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Reach3-v0 observes its fingertip's offset to the target: rebuilt from its joint states (the target's
+    /// slide joints among them) it is exactly what the task observes after being set to that state, and
+    /// within one MuJoCo time step's motion of what the stepping task observed.
+    #[test]
+    fn a_points_offset_is_rebuilt_from_the_models_kinematics() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/robots/reach3/reach3.toml");
+        let mut t = GymTask::from_file(&path, TaskOptions::default()).unwrap();
+        let mut twin = GymTask::from_file(&path, TaskOptions::default()).unwrap();
+        let observer = StateObserver::new(&t).unwrap();
+        let names = t.spec().joint_names.clone();
+        assert!(names.iter().any(|n| n == "target_x"), "{names:?}");
+        let mut policy = RandomPolicy::new(&t, 3);
+        let (mut obs, mut largest) = (t.reset(5).unwrap(), 0.0f64);
+        for step in 0..150 {
+            let r = t.joint_readings();
+            let rebuilt = observer.observe(&observer.joints(&names, &r.position, &r.velocity).unwrap(), None).unwrap();
+            assert_eq!(rebuilt, twin.set_state(t.qpos(), t.qvel()).unwrap(), "step {step}");
+            // The joints' own parts are the same numbers; the offset (the last three) moved by at most the
+            // fingertip's speed over a time step (a reach of 0.5 m at a few rad/s: centimetres).
+            let n = obs.len();
+            assert_eq!(rebuilt[..n - 3], obs[..n - 3], "step {step}");
+            for k in n - 3..n {
+                largest = largest.max((rebuilt[k] - obs[k]).abs());
+            }
+            let s = t.step(&policy.act()).unwrap();
+            obs = if s.truncated { t.reset(6 + step).unwrap() } else { s.obs };
+        }
+        assert!(largest > 0.0 && largest < 0.05, "{largest}");
     }
 
     #[test]

@@ -676,10 +676,10 @@ pub fn plot(summaries: &[Summary], dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(written)
 }
 
-type Area<'a> = plotters::drawing::DrawingArea<plotters::prelude::BitMapBackend<'a>, plotters::coord::Shift>;
+pub(crate) type Area<'a> = plotters::drawing::DrawingArea<plotters::prelude::BitMapBackend<'a>, plotters::coord::Shift>;
 
 /// A white PNG of `size` at `path`, drawn by `draw`; its errors name the file.
-fn draw_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&Area<'_>) -> Result<(), Box<dyn std::error::Error>>) -> Result<()> {
+pub(crate) fn draw_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&Area<'_>) -> Result<(), Box<dyn std::error::Error>>) -> Result<()> {
     use plotters::prelude::*;
     let root = BitMapBackend::new(path, size).into_drawing_area();
     let drawn = root.fill(&WHITE).map_err(|e| e.into()).and_then(|()| draw(&root)).and_then(|()| root.present().map_err(|e| e.into()));

@@ -299,6 +299,16 @@ impl Model {
         (0..n).map(|i| self.name(kind, i)).collect()
     }
 
+    /// Joint `j`'s first entries in `qpos` and in `qvel` (one each for a hinge or slide joint).
+    pub fn joint_address(&self, j: usize) -> (usize, usize) {
+        (self.jnt_qposadr()[j] as usize, self.jnt_dofadr()[j] as usize)
+    }
+
+    /// The named joint's first entries in `qpos` and in `qvel`.
+    pub fn joint_address_of(&self, name: &str) -> Result<(usize, usize), MjError> {
+        Ok(self.joint_address(self.id(ObjKind::Joint, name)?))
+    }
+
     pub fn id(&self, kind: ObjKind, name: &str) -> Result<usize, MjError> {
         let unknown = || MjError::UnknownName { kind: kind.label(), name: name.to_string() };
         let c = CString::new(name).map_err(|_| unknown())?;

@@ -342,6 +342,19 @@ impl TwinCritic {
         })
     }
 
+    /// `|Q1 − Q2|` of each row, state `i` of `states` paired with row `i` of `actions`. No gradient.
+    pub fn gap(&self, states: &[f32], obs_dim: usize, actions: &[f32], act_dim: usize) -> Result<Vec<f32>> {
+        critic_gap([&self.q1, &self.q2], states, obs_dim, actions, act_dim)
+    }
+}
+
+/// `|q1 − q2|` of two critics at each row, state `i` of `states` paired with row `i` of `actions`. No gradient.
+pub fn critic_gap([q1, q2]: [&Mlp; 2], states: &[f32], obs_dim: usize, actions: &[f32], act_dim: usize) -> Result<Vec<f32>> {
+    let (a, b) = (q1.on_state_rows(states, obs_dim, 1, actions, act_dim)?, q2.on_state_rows(states, obs_dim, 1, actions, act_dim)?);
+    Ok(a.iter().zip(&b).map(|(a, b)| (a - b).abs()).collect())
+}
+
+impl TwinCritic {
     pub fn vars(&self) -> Vec<Var> {
         let mut v = self.q1.vars();
         v.extend(self.q2.vars());

@@ -27,6 +27,10 @@ pub struct RosBench {
     pub round_trips_ms: Vec<f64>,
     /// The agent's acting alone (128 candidates), milliseconds, sorted.
     pub act_ms: Vec<f64>,
+    /// Its three unsure scores for each action alone, in-process, milliseconds, sorted.
+    pub assess_ms: Vec<f64>,
+    /// Observation → action over DDS with no unsure scores (`--when-unsure off`), milliseconds, sorted.
+    pub round_trips_off_ms: Vec<f64>,
     /// A robot's joint state (and odometry) published → its command received, over DDS (`--joint-states`,
     /// one command per state), milliseconds, sorted.
     pub state_round_trips_ms: Vec<f64>,
@@ -90,23 +94,31 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
     let spec = GymTask::new(task, TaskOptions::default())?.spec().clone();
     let config = Config::for_task(task);
 
-    // (a) A checkpoint to serve (fresh weights act exactly as fast as trained ones), and its acting time.
-    let (ckpt_path, act_ms) = {
+    // (a) A checkpoint to serve (fresh weights act exactly as fast as trained ones) with a buffer of random
+    // steps as large as a trained run's calibration uses, and its acting and scoring times.
+    let (ckpt_path, act_ms, assess_ms) = {
         let mut eval_env = GymTask::new(task, TaskOptions::default())?;
         let info = RunInfo::new(Algo::Fql, &task.to_string(), 0, 0, 1);
         let mut run = Training::create(&info, &config, &spec, &mut eval_env, &dir.join("serve"))?;
         let mut env = GymTask::new(task, TaskOptions::default())?;
+        fill_with_random_steps(&mut run.trainer.agent, &mut env, 2 * crate::agent::unsure::REFERENCE_STATES)?;
         let obs = env.reset(1)?;
-        let mut act_ms = Vec::new();
+        let agent = &mut run.trainer.agent;
+        agent.calibration = crate::agent::unsure::Calibration::build(agent)?;
+        let (mut act_ms, mut assess_ms) = (Vec::new(), Vec::new());
         for i in 0..round_trips.min(1000) + 20 {
             let t = Instant::now();
-            run.trainer.agent.act(&obs, false)?;
+            let d = agent.act(&obs, false)?;
+            let acted = t.elapsed();
+            agent.assess(&obs, &d)?.context("the bench's model is calibrated")?;
             if i >= 20 {
-                act_ms.push(t.elapsed().as_secs_f64() * 1e3);
+                act_ms.push(acted.as_secs_f64() * 1e3);
+                assess_ms.push((t.elapsed() - acted).as_secs_f64() * 1e3);
             }
         }
         act_ms.sort_by(f64::total_cmp);
-        (run.checkpoint(None)?, act_ms)
+        assess_ms.sort_by(f64::total_cmp);
+        (run.checkpoint(None)?, act_ms, assess_ms)
     };
     // A serving fql_agent of this checkpoint, with `extra` options.
     let serve = |extra: &[&str]| {
@@ -118,11 +130,18 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
             .spawn()
             .context("cannot start fql_agent")
     };
-    let mut agent = serve(&[])?;
-    let rtt = round_trip_times(task, round_trips);
-    interrupt(&mut agent);
-    let mut round_trips_ms = rtt?;
+    // With the unsure scores (the default) and without, one after the other, halves interleaved.
+    let (mut round_trips_ms, mut round_trips_off_ms) = (Vec::new(), Vec::new());
+    for _ in 0..2 {
+        for (extra, into) in [(&[][..], &mut round_trips_ms), (&["--when-unsure", "off"][..], &mut round_trips_off_ms)] {
+            let mut agent = serve(extra)?;
+            let rtt = round_trip_times(task, round_trips.div_ceil(2));
+            interrupt(&mut agent);
+            into.extend(rtt?);
+        }
+    }
     round_trips_ms.sort_by(f64::total_cmp);
+    round_trips_off_ms.sort_by(f64::total_cmp);
     // (a') The same on a robot's own topics: joint states in, Float64MultiArray commands out.
     let mut robot = vec!["--joint-states", "/bench/joint_states", "--control-rate", "0", "--state-timeout", "60", "--command-topic", "/bench/commands"];
     if GymTask::new(task, TaskOptions::default())?.base_body().is_some() {
@@ -162,7 +181,33 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
         bail!("fql train failed");
     }
     let _ = std::fs::remove_dir_all(&dir);
-    Ok(RosBench { task, round_trips_ms, act_ms, state_round_trips_ms, train_steps: total, dds_seconds, in_process_seconds })
+    Ok(RosBench { task, round_trips_ms, act_ms, assess_ms, round_trips_off_ms, state_round_trips_ms, train_steps: total, dds_seconds, in_process_seconds })
+}
+
+/// Puts `n` transitions of uniformly random actions in `env` into the agent's buffer (no training).
+fn fill_with_random_steps(agent: &mut crate::agent::online_agent::OnlineAgent, env: &mut GymTask, n: usize) -> Result<()> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut obs = env.reset(2)?;
+    for episode in 3.. {
+        if agent.buffer.len() >= n {
+            break;
+        }
+        loop {
+            let action: Vec<f32> = (0..agent.scale.dim()).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
+            let step = env.step(&agent.scale.to_env(&action))?;
+            let to = |v: &[f64]| crate::agent::online_agent::to_f32(v);
+            agent.buffer.push(&crate::agent::replay_buffer::Transition {
+                obs: to(&obs), action, reward: step.reward as f32, next_obs: to(&step.obs), terminated: step.terminated, truncated: step.truncated,
+            });
+            obs = step.obs;
+            if step.terminated || step.truncated || agent.buffer.len() >= n {
+                obs = env.reset(episode)?;
+                break;
+            }
+        }
+    }
+    Ok(())
 }
 
 fn tempfile_dir() -> Result<PathBuf> {

@@ -83,6 +83,8 @@ pub mod default_names {
     pub const JOINT_STATES: &str = "joint_states";
     pub const ODOMETRY: &str = "odom";
     pub const GET_ACTION: &str = "fql/get_action";
+    pub const UNSURE: &str = "fql/unsure";
+    pub const GET_ACTION_UNSURE: &str = "fql/get_action_unsure";
 }
 
 /// The topic names of one simulator/agent pair, resolved.
@@ -94,6 +96,8 @@ pub struct Topics {
     pub joint_states: String,
     pub odometry: String,
     pub get_action: String,
+    pub unsure: String,
+    pub get_action_unsure: String,
 }
 
 impl Topics {
@@ -124,6 +128,8 @@ impl Topics {
             joint_states: resolve(JOINT_STATES)?,
             odometry: resolve(ODOMETRY)?,
             get_action: resolve(GET_ACTION)?,
+            unsure: resolve(UNSURE)?,
+            get_action_unsure: resolve(GET_ACTION_UNSURE)?,
         })
     }
 }

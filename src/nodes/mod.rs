@@ -65,12 +65,21 @@ pub(crate) async fn stop_task(task: tokio::task::JoinHandle<()>) {
     let _ = task.await;
 }
 
-/// Resolves on SIGINT (Ctrl-C) or SIGTERM, so that a node stops cleanly and says goodbye on DDS.
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM, so that a node stops cleanly and says goodbye on DDS. The signals
+/// are watched by a task of their own, which runs while the node's loop is busy (a training checkpoint's
+/// unsure calibration takes FQL seconds), and recorded at once (`train::interrupt::note`), so that such work
+/// ends early.
 pub async fn shutdown_signal() {
     use tokio::signal::unix::{signal, SignalKind};
+    // Installed here, so that a handler that cannot be installed fails the node, not the watcher alone.
     let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: stopping"),
-        _ = term.recv() => tracing::info!("SIGTERM: stopping"),
-    }
+    let watcher = tokio::spawn(async move {
+        let (signal, name) = tokio::select! {
+            _ = tokio::signal::ctrl_c() => (libc::SIGINT, "SIGINT"),
+            _ = term.recv() => (libc::SIGTERM, "SIGTERM"),
+        };
+        crate::train::interrupt::note(signal);
+        tracing::info!("{name}: stopping");
+    });
+    let _ = watcher.await;
 }

@@ -31,6 +31,8 @@ pub struct ModelRules {
     /// The algorithm being served (none: whichever the first model holds).
     pub algo: Option<Algo>,
     pub precision: Option<PrecisionSetting>,
+    /// `--when-unsure hold|zero`: a model without an unsure calibration is refused (it could not fall back).
+    pub needs_calibration: bool,
 }
 
 impl ModelRules {
@@ -42,7 +44,11 @@ impl ModelRules {
         if let Some(task) = &self.task {
             loaded.check_task(task)?;
         }
-        let (agent, _, algo) = loaded.agent(&self.spec, self.precision)?;
+        let (mut agent, _, algo) = loaded.agent(&self.spec, self.precision)?;
+        agent.calibration = loaded.calibration(&mut agent)?;
+        anyhow::ensure!(agent.calibration.is_some() || !self.needs_calibration,
+            "{} has no unsure calibration (no replay buffer of at least {} transitions to calibrate on): --when-unsure hold|zero needs one",
+            generation.display(), crate::agent::unsure::MIN_TRANSITIONS);
         if let Some(serving) = self.algo {
             anyhow::ensure!(algo == serving, "{} holds a {algo} model; this node serves {serving}", generation.display());
         }
@@ -102,7 +108,7 @@ mod tests {
         saved(&fql, Algo::Fql);
         saved(&td3, Algo::Td3);
         let spec = PointReach::new(20).spec().clone();
-        let serving_fql = ModelRules { spec: spec.clone(), task: None, algo: Some(Algo::Fql), precision: None };
+        let serving_fql = ModelRules { spec: spec.clone(), task: None, algo: Some(Algo::Fql), precision: None, needs_calibration: false };
         let model = serving_fql.load(&fql).unwrap();
         assert_eq!(model.algo, Algo::Fql);
         assert!(model.generation.starts_with(&fql));
@@ -111,6 +117,10 @@ mod tests {
         // Whichever algorithm the first model holds when none is fixed yet.
         let any = ModelRules { algo: None, ..serving_fql.clone() };
         assert_eq!(any.load(&td3).unwrap().algo, Algo::Td3);
+        // A model without a buffer has no unsure calibration: served, unless falling back needs one.
+        assert!(any.load(&td3).unwrap().agent.calibration.is_none());
+        let e = format!("{:#}", ModelRules { needs_calibration: true, ..any.clone() }.load(&td3).err().unwrap());
+        assert!(e.contains("no unsure calibration") && e.contains("--when-unsure"), "{e}");
         let mut other_task = spec.clone();
         other_task.name = "Hopper-v4".into();
         let e = format!("{:#}", ModelRules { spec: other_task, ..serving_fql.clone() }.load(&fql).err().unwrap());

@@ -20,6 +20,7 @@ use crate::atomic_file::write_atomically;
 use crate::envs::{TaskSpec, TaskState};
 
 use crate::agent::online_agent::OnlineAgent;
+use crate::agent::unsure::Calibration;
 use super::run_dir::Evaluation;
 
 pub const FORMAT: u32 = 1;
@@ -395,6 +396,29 @@ impl Loaded {
         ReplayBuffer::from_bytes(&bytes, obs_dim, action_dim, capacity).map_err(corrupt)
     }
 
+    /// The calibration of a served model's unsure scores: the one saved with it, else (a checkpoint made
+    /// before unsure scores) one built now from its replay buffer; none without either, or with a buffer too
+    /// small to calibrate on.
+    pub fn calibration(&self, agent: &mut OnlineAgent) -> Result<Option<Calibration>, CheckpointError> {
+        let corrupt = |reason: String| CheckpointError::Corrupt { path: self.path.clone(), reason: format!("{UNSURE_FILE}: {reason}") };
+        if let Some(bytes) = self.extra(UNSURE_FILE)? {
+            return Calibration::from_bytes(&bytes, self.manifest.obs_dim).map(Some).map_err(|e| corrupt(e.to_string()));
+        }
+        if !self.manifest.files.contains_key(BUFFER_FILE) {
+            return Ok(None);
+        }
+        let buffer = self.buffer(self.manifest.obs_dim, self.manifest.action_dim, agent.common.buffer_size.max(1))?;
+        // A checkpoint saved before the scores existed, or at a stopping signal: the start-up waits for this
+        // (seconds for FQL, whose every held-out action is a search over cVAE candidates), so it is said.
+        tracing::info!("{} has no {UNSURE_FILE}: calibrating the unsure scores on its replay buffer ({} transitions)", self.path.display(), buffer.len());
+        let started = std::time::Instant::now();
+        let serving = std::mem::replace(&mut agent.buffer, buffer);
+        let built = Calibration::build(agent);
+        agent.buffer = serving;
+        tracing::info!("calibrated in {:.1} s", started.elapsed().as_secs_f64());
+        built.map_err(|e| corrupt(format!("calibrating on the replay buffer: {e}")))
+    }
+
     /// Where the trainer stood when a training checkpoint was saved.
     pub fn trainer_state(&self) -> Result<TrainerState, CheckpointError> {
         let corrupt = |reason: String| CheckpointError::Corrupt { path: self.path.clone(), reason: format!("{TRAINER_FILE}: {reason}") };
@@ -405,6 +429,8 @@ impl Loaded {
 
 /// A training checkpoint's replay buffer, beside the learner.
 pub const BUFFER_FILE: &str = "replay_buffer.bin";
+/// The unsure scores' calibration (`agent/unsure.rs`), beside the learner.
+pub const UNSURE_FILE: &str = "unsure.safetensors";
 const TRAINER_FILE: &str = "trainer.json";
 
 /// Where the trainer stands, beside the learner in a checkpoint, so that `--resume` continues exactly.
@@ -418,9 +444,17 @@ pub struct TrainerState {
     pub task: Option<TaskState>,
 }
 
-/// A training checkpoint: the learner, its replay buffer and where the trainer stands.
+/// A training checkpoint: the learner, its replay buffer, where the trainer stands, and the calibration of
+/// its unsure scores on that buffer (none while the buffer is too small). Once a stopping signal has come
+/// (before or during the calibration, which costs FQL seconds: every held-out state's candidates through the
+/// cVAE, actor and critic, more than `ros2 launch` waits between SIGINT and SIGTERM) the checkpoint is
+/// written without it; whoever serves such a checkpoint calibrates on its buffer when loading it
+/// ([`Loaded::calibration`]).
 pub fn save_training(dir: &Path, algo: Algo, config: &Config, task: Option<&crate::envs::TaskRecord>, agent: &mut OnlineAgent, state: &TrainerState) -> anyhow::Result<PathBuf> {
-    let extras = [(BUFFER_FILE, agent.buffer.to_bytes()), (TRAINER_FILE, serde_json::to_vec(state)?)];
+    let mut extras = vec![(BUFFER_FILE, agent.buffer.to_bytes()), (TRAINER_FILE, serde_json::to_vec(state)?)];
+    if let Some(c) = Calibration::build_unless(agent, &|| super::interrupt::requested().is_some())? {
+        extras.push((UNSURE_FILE, c.to_bytes()));
+    }
     Ok(save(dir, algo, config, task, agent, &extras)?)
 }
 

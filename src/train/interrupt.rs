@@ -10,8 +10,7 @@ use std::sync::atomic::{AtomicI32, Ordering};
 static RECEIVED: AtomicI32 = AtomicI32::new(0);
 
 extern "C" fn on_signal(signal: libc::c_int) {
-    let first = RECEIVED.compare_exchange(0, signal, Ordering::SeqCst, Ordering::SeqCst).is_ok();
-    if !first && signal == libc::SIGINT {
+    if !note(signal) && signal == libc::SIGINT {
         // Only async-signal-safe calls here.
         unsafe { libc::_exit(128 + signal) };
     }
@@ -23,6 +22,14 @@ pub fn install() {
         libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
         libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
     }
+}
+
+/// Records `signal` as the one that asked to stop, in a process whose signals tokio receives (the nodes,
+/// [`crate::nodes::shutdown_signal`]): work under way that its loop cannot interrupt, a checkpoint's unsure
+/// calibration, sees it in [`requested`] and ends early. True if it is the first; async-signal-safe (one
+/// atomic), so [`install`]'s handler records through it too.
+pub fn note(signal: i32) -> bool {
+    RECEIVED.compare_exchange(0, signal, Ordering::SeqCst, Ordering::SeqCst).is_ok()
 }
 
 /// The signal that asked the run to stop, if one did.

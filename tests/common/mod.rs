@@ -263,7 +263,12 @@ pub const SMALL_RUN_SETTINGS: [&str; 6] = ["--set", "common.learning_starts=200"
 /// task file.
 pub fn cart_task(dir: &Path, name: &str, observation: &[&str]) -> PathBuf {
     std::fs::write(dir.join("cart.xml"), CART_XML).unwrap();
-    let parts: String = observation.iter().map(|p| format!("[[observation]]\npart = \"{p}\"\n")).collect();
+    // `tip_offset`: the pole's tip as seen from the track's origin, a part of the model's kinematics.
+    let part = |p: &str| match p {
+        "tip_offset" => "part = \"offset\"\nkind = \"site\"\nfrom = \"tip\"\nto = \"origin\"".to_string(),
+        _ => format!("part = \"{p}\""),
+    };
+    let parts: String = observation.iter().map(|p| format!("[[observation]]\n{}\n", part(p))).collect();
     let path = dir.join(format!("{name}.toml"));
     std::fs::write(&path, format!("name = \"CartRunner-v0\"\nmax_episode_steps = 200\n\n[model]\nfile = \"cart.xml\"\nframe_skip = 2\n\n{parts}\n{CART_REWARD}")).unwrap();
     path
@@ -273,12 +278,14 @@ pub const CART_XML: &str = r#"<mujoco model="cart_runner">
   <option timestep="0.01"/>
   <worldbody>
     <geom name="floor" type="plane" size="20 1 0.1"/>
+    <site name="origin" pos="0 0 0"/>
     <body name="cart" pos="0 0 0.1">
       <joint name="slider" type="slide" axis="1 0 0" damping="0.1"/>
       <geom name="cart" type="box" size="0.1 0.05 0.05" mass="1"/>
       <body name="pole">
         <joint name="hinge" type="hinge" axis="0 1 0" damping="0.01"/>
         <geom name="pole" type="capsule" fromto="0 0 0 0 0 0.5" size="0.02" mass="0.1"/>
+        <site name="tip" pos="0 0 0.5"/>
       </body>
     </body>
   </worldbody>

@@ -44,12 +44,20 @@ def stamp(header):
     return [header.stamp.sec, header.stamp.nanosec]
 
 
-def echo(seconds):
+def echo(seconds, wait=False):
     node = Node("fql_echo")
     seen = {"observation": [], "action": [], "joint_states": []}
     node.create_subscription(Observation, "/fql/observation", lambda m: seen["observation"].append(m), QOS)
     node.create_subscription(Action, "/fql/action", lambda m: seen["action"].append(m), QOS)
     node.create_subscription(JointState, "/joint_states", lambda m: seen["joint_states"].append(m), QOS)
+    # With `wait`, as a user's `ros2 topic echo` does, wait for every stream to start (the agent loads its
+    # checkpoint, and discovery takes its time on a loaded machine), then watch for `seconds`.
+    if wait:
+        start_by = time.time() + 60
+        while not all(seen.values()) and time.time() < start_by:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        for kind in seen.values():
+            kind.clear()
     end = time.time() + seconds
     while time.time() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
@@ -63,6 +71,9 @@ def echo(seconds):
         "action_sizes": sorted({len(a.action) for a in actions}),
         "action_max_abs": max((abs(x) for a in actions for x in a.action), default=None),
         "actions_answering_a_seen_observation": sum(tuple(stamp(a.header)) in obs_stamps for a in actions),
+        # Actions answering observations stamped within the span the peer saw: one answering an observation
+        # published before its observation subscription had matched the simulator cannot be matched.
+        "actions_within_the_seen_span": sum(min(obs_stamps) <= tuple(stamp(a.header)) <= max(obs_stamps) for a in actions) if obs_stamps else 0,
         "q_finite": all(a.q == a.q and abs(a.q) != float("inf") for a in actions),
         "joint_states": len(joints),
         "joint_names": list(joints[-1].name) if joints else [],
@@ -155,8 +166,10 @@ def use(seconds, command_topic):
     from std_msgs.msg import Float64MultiArray
     from diagnostic_msgs.msg import DiagnosticArray
     from rcl_interfaces.srv import GetParameters
+    from fql_msgs.msg import Unsure
     node = Node("fql_policy_user")
-    seen = {"observation": [], "action": [], "command": [], "diagnostics": []}
+    seen = {"observation": [], "action": [], "command": [], "diagnostics": [], "unsure": []}
+    node.create_subscription(Unsure, "/fql/unsure", lambda m: seen["unsure"].append(m), QOS)
     node.create_subscription(Observation, "/fql/observation", lambda m: seen["observation"].append(m), QOS)
     node.create_subscription(Action, "/fql/action", lambda m: seen["action"].append(m), QOS)
     node.create_subscription(Float64MultiArray, command_topic, lambda m: seen["command"].append(m), QOS)
@@ -189,7 +202,13 @@ def use(seconds, command_topic):
         by_node.setdefault(s.hardware_id, []).append({"name": s.name, "level": int.from_bytes(s.level, "little") if isinstance(s.level, bytes) else int(s.level),
                                                       "message": s.message, "keys": [kv.key for kv in s.values],
                                                       "values": {kv.key: kv.value for kv in s.values}})
+    action_stamps = {tuple(stamp(a.header)) for a in seen["action"]}
+    quantiles = [q for u in seen["unsure"] for q in (u.action_surprise_quantile, u.critic_gap_quantile, u.state_distance_quantile)]
     print(json.dumps({
+        "unsure": len(seen["unsure"]),
+        "unsure_stamped_as_actions": sum(tuple(stamp(u.header)) in action_stamps for u in seen["unsure"]),
+        "unsure_quantiles_in_range": all(0.0 <= q <= 1.0 for q in quantiles),
+        "unsure_model_steps": sorted({u.model_step for u in seen["unsure"]}),
         "commands": len(seen["command"]),
         "command_sizes": sorted({len(c.data) for c in seen["command"]}),
         "commands_that_are_actions": sum(tuple(c.data) in actions for c in seen["command"]),
@@ -467,7 +486,7 @@ def time_and_frames(seconds, namespace):
 
 if __name__ == "__main__":
     rclpy.init()
-    modes = {"echo": lambda a: echo(float(a[0])), "drive": lambda a: drive(int(a[0])), "use": lambda a: use(float(a[0]), a[1]),
+    modes = {"echo": lambda a: echo(float(a[0]), a[1:] == ["wait"]), "drive": lambda a: drive(int(a[0])), "use": lambda a: use(float(a[0]), a[1]),
              "set-checkpoint": lambda a: set_checkpoint(a[0]), "robot": lambda a: robot(a[0], a[1], a[2], a[3]),
              "rate": lambda a: rate(float(a[0]), a[1], a[2]), "lifecycle": lambda a: lifecycle(a[0], a[1], a[2]),
              "graph": lambda a: graph(float(a[0]), a[1], a[2], a[3:]),

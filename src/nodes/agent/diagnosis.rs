@@ -20,6 +20,8 @@ pub(super) struct Diagnosis {
     pub(super) model_error: Option<String>,
     pub(super) states_refused: diagnostics::Delta,
     pub(super) stale_stops: diagnostics::Delta,
+    pub(super) unsure: diagnostics::Delta,
+    pub(super) fallbacks: diagnostics::Delta,
 }
 
 impl Diagnosis {
@@ -35,6 +37,8 @@ impl Diagnosis {
             model_error: None,
             states_refused: Default::default(),
             stale_stops: Default::default(),
+            unsure: Default::default(),
+            fallbacks: Default::default(),
         }
     }
 
@@ -64,6 +68,7 @@ impl Diagnosis {
                 r.value(key, v);
             }
         }
+        self.report_unsure(core, &mut r);
         if let Some(state) = lifecycle {
             r.value("lifecycle_state", state.label());
         }
@@ -77,5 +82,25 @@ impl Diagnosis {
             r.value(key, v);
         }
         r.array()
+    }
+
+    /// The served actions' unsure scores: WARN while some are past the threshold, the newest quantiles.
+    fn report_unsure(&mut self, core: &AgentCore<'_>, r: &mut Report) {
+        let Some(c) = core.calibration() else { return };
+        let s = &core.stats;
+        let (unsure, fallbacks) = (self.unsure.since_last(s.unsure_actions), self.fallbacks.since_last(s.unsure_fallbacks));
+        let rule = core.unsure_rule();
+        r.warn_if(unsure > 0, || format!("{unsure} unsure actions (quantile >= {} of what training saw)", rule.quantile));
+        r.warn_if(fallbacks > 0, || format!("{fallbacks} actions replaced by the safe action ({}) while unsure", format!("{:?}", rule.when).to_lowercase()));
+        r.value("unsure_scores", c.scores().iter().map(|s| s.name()).collect::<Vec<_>>().join(","));
+        r.value("unsure_actions", s.unsure_actions);
+        r.value("unsure_fallbacks", s.unsure_fallbacks);
+        if let Some((a, v)) = &core.last_assessment {
+            for score in crate::agent::unsure::Score::ALL {
+                let q = a.quantiles[score.index()];
+                r.value(&format!("{}_quantile", score.name()), if q.is_nan() { "n/a".to_string() } else { format!("{q:.4}") });
+            }
+            r.value("unsure_consecutive", v.consecutive);
+        }
     }
 }

@@ -15,7 +15,7 @@ use super::protocol::{AgentCore, AgentStats};
 use super::robot_loop::{RobotLoop, RobotOut};
 use super::{parameters, Loaded};
 use crate::envs::{Task, TaskSpec};
-use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, GetActionResponse, JointState, Observation, Odometry, TrainingStatus};
+use crate::msgs::{Action, DiagnosticArray, Float64MultiArray, GetActionRequest, GetActionResponse, GetActionUnsureResponse, JointState, Observation, Odometry, TrainingStatus, Unsure};
 use crate::nodes::clock::NodeClock;
 use crate::nodes::dds::{self, Topics};
 use crate::nodes::lifecycle::{Lifecycle, LifecycleServices, Outcome, Request, State as LifecycleState, Transition};
@@ -27,6 +27,8 @@ use crate::train::progress::{Reporter, PROGRESS_FILE};
 
 /// A message from DDS, decoded or not.
 type Received<T> = Option<ros2_client::ReadResult<(T, ros2_client::MessageInfo)>>;
+/// A service request from DDS with the id its answer goes to, decoded or not.
+type ServiceRequest<T> = Option<ros2_client::ReadResult<(ros2_client::RmwRequestId, T)>>;
 
 /// The node's DDS endpoints and the names they are on; nothing in here changes while the node runs.
 struct Ports {
@@ -41,6 +43,9 @@ struct Ports {
     command: Option<ros2_client::Publisher<Float64MultiArray>>,
     command_topic: String,
     server: Option<ros2_client::Server<GetActionRequest, GetActionResponse>>,
+    /// Serving: each action's unsure scores, and the service answering with them.
+    unsure: Option<ros2_client::Publisher<Unsure>>,
+    unsure_server: Option<ros2_client::Server<GetActionRequest, GetActionUnsureResponse>>,
     joint_states: Option<ros2_client::Subscription<JointState>>,
     joint_states_topic: String,
     odometry: Option<ros2_client::Subscription<Odometry>>,
@@ -75,6 +80,8 @@ impl Ports {
             command: command_topic.as_deref().map(|t| dds::publisher::<Float64MultiArray>(node, t)).transpose()?,
             command_topic: command_topic.unwrap_or_default(),
             server: if serving { Some(dds::server::<GetActionRequest, GetActionResponse>(node, &topics.get_action, "fql_msgs", "GetAction")?) } else { None },
+            unsure: if serving { Some(dds::publisher::<Unsure>(node, &topics.unsure)?) } else { None },
+            unsure_server: if serving { Some(dds::server::<GetActionRequest, GetActionUnsureResponse>(node, &topics.get_action_unsure, "fql_msgs", "GetActionUnsure")?) } else { None },
             topics,
             sims,
             obs_subs,
@@ -126,8 +133,15 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let mut eval_env = opts.task.open(Default::default())?;
     let spec = eval_env.spec().clone();
     let robot = RobotLoop::from_options(&opts, &eval_env, &spec)?;
-    let mut rules = ModelRules { spec: spec.clone(), task: Some(eval_env.record().clone()), algo: if opts.serving() { opts.algo } else { None }, precision: opts.precision };
-    let (core, follow) = if opts.serving() { opts.start_serving(&spec, &mut rules)? } else { (opts.start_training(&spec, &mut eval_env)?, None) };
+    let mut rules = ModelRules {
+        spec: spec.clone(),
+        task: Some(eval_env.record().clone()),
+        algo: if opts.serving() { opts.algo } else { None },
+        precision: opts.precision,
+        needs_calibration: opts.serving() && matches!(opts.unsure_rule().when, crate::agent::unsure::WhenUnsure::Hold | crate::agent::unsure::WhenUnsure::Zero),
+    };
+    let (mut core, follow) = if opts.serving() { opts.start_serving(&spec, &mut rules)? } else { (opts.start_training(&spec, &mut eval_env)?, None) };
+    core.set_unsure_rule(opts.unsure_rule());
     let recorder = NodeRecorder::open(opts.record.as_deref(), &spec, "fql_agent")?;
     let context = dds::context()?;
     let (loaded_tx, mut loaded_rx) = tokio::sync::mpsc::unbounded_channel::<Loaded>();
@@ -146,6 +160,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
     let mut observations = futures::stream::select_all(ports.obs_subs.iter().enumerate().map(|(i, sub)| sub.async_stream().map(move |m| (i, m)).boxed()))
         .chain(futures::stream::pending());
     let mut requests = ports.server.as_ref().map_or_else(|| futures::stream::pending().boxed(), |s| s.receive_request_stream().boxed());
+    let mut unsure_requests = ports.unsure_server.as_ref().map_or_else(|| futures::stream::pending().boxed(), |s| s.receive_request_stream().boxed());
     let mut joint_states = ports.joint_states.as_ref().map_or_else(|| futures::stream::pending().boxed(), |s| s.async_stream().boxed());
     let mut odometry = ports.odometry.as_ref().map_or_else(|| futures::stream::pending().boxed(), |s| s.async_stream().boxed());
     let mut lifecycle_requests = ports.lifecycle.as_ref().map_or_else(|| futures::stream::pending().boxed(), |l| l.requests().boxed());
@@ -165,6 +180,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
                 None => break Ok(()),
             },
             request = requests.next() => agent.on_request(&ports, request),
+            request = unsure_requests.next() => agent.on_unsure_request(&ports, request),
             loaded = loaded_rx.recv() => agent.on_loaded(loaded),
             _ = follow_every.tick(), if agent.follow.is_some() => agent.on_follow_tick(),
             msg = joint_states.next() => agent.on_joint_state(&ports, msg),
@@ -178,7 +194,7 @@ pub async fn run(opts: AgentOptions, stop: impl std::future::Future<Output = ()>
             break Err(e);
         }
     };
-    drop((observations, requests, joint_states, odometry, lifecycle_requests));
+    drop((observations, requests, unsure_requests, joint_states, odometry, lifecycle_requests));
     // A loop that failed still checkpoints on the way out; its own error is the one reported.
     let finished = agent.finish();
     // The endpoints go before the node they belong to (dropped after it, each would log an error that it
@@ -245,13 +261,38 @@ impl<'e> Agent<'e> {
             tracing::info!("commands as std_msgs/msg/Float64MultiArray on {t}, actuators {:?}", spec.actuator_names);
         }
         if opts.serving() {
-            tracing::info!("get_action service on {}", ports.topics.get_action);
+            tracing::info!("get_action service on {}, with the unsure scores on {}", ports.topics.get_action, ports.topics.get_action_unsure);
+            self.describe_unsure(&ports.topics.unsure);
         }
         if let (Some(t), Some(r)) = (&opts.joint_states, &self.robot) {
             tracing::info!("observations from {t}{}; {}", opts.odometry.as_ref().map(|o| format!(" and {o}")).unwrap_or_default(), r.describe());
         }
         if opts.lifecycle == LifecycleMode::Managed {
             tracing::info!("unconfigured: configure loads {}, activate starts commanding", opts.checkpoint.as_ref().map_or(String::new(), |p| p.display().to_string()));
+        }
+    }
+
+    /// What the unsure topic carries for the model served, in words for the start-up log.
+    fn describe_unsure(&self, topic: &str) {
+        let rule = self.core.unsure_rule();
+        let watched = rule.score.map_or("the highest of its scores".to_string(), |s| s.name().to_string());
+        let acting = match rule.when {
+            crate::agent::unsure::WhenUnsure::Off => {
+                tracing::info!("no unsure scores (--when-unsure off)");
+                return;
+            }
+            crate::agent::unsure::WhenUnsure::Warn => "says so only (--when-unsure warn)".to_string(),
+            w => format!("after {} in a row sends the safe action ({}) instead", rule.after, format!("{w:?}").to_lowercase()),
+        };
+        match self.core.calibration() {
+            Some(c) => {
+                let (held, reference) = c.sizes();
+                let names: Vec<&str> = c.scores().iter().map(|s| s.name()).collect();
+                tracing::info!("unsure scores on {topic}: {} against {held} held-out buffer states ({reference} kept for the state distance); an action is unsure at quantile >= {} of {watched}, and the node {acting}",
+                    names.join(", "), rule.quantile);
+            }
+            None if self.core.loaded() => tracing::info!("no unsure scores on {topic}: the checkpoint holds no replay buffer of at least {} transitions to calibrate on", crate::agent::unsure::MIN_TRANSITIONS),
+            None => {}
         }
     }
 
@@ -283,6 +324,7 @@ impl<'e> Agent<'e> {
             self.commander.command(&answer.action);
             ports.outputs(stream, &self.clock).publish(answer, Some(received), &mut self.recorder, &mut self.diagnosis.latencies);
         }
+        self.send_unsure(ports);
         if let Some(run) = self.core.training() {
             self.progress.update(&run.trainer.progress);
         }
@@ -294,27 +336,41 @@ impl<'e> Agent<'e> {
     }
 
     /// A `get_action` request: answered by the served policy while active, refused otherwise.
-    fn on_request(&mut self, ports: &Ports, request: Option<ros2_client::ReadResult<(ros2_client::RmwRequestId, GetActionRequest)>>) -> Result<()> {
-        match (request, &ports.server) {
+    fn on_request(&mut self, ports: &Ports, request: ServiceRequest<GetActionRequest>) -> Result<()> {
+        self.answer_request(ports.server.as_ref(), "get_action", request, |c, r| c.get_action(r), |c, why| c.refuse_request(why));
+        Ok(())
+    }
+
+    /// A `get_action_unsure` request: as `get_action`, with the action's unsure scores.
+    fn on_unsure_request(&mut self, ports: &Ports, request: ServiceRequest<GetActionRequest>) -> Result<()> {
+        self.answer_request(ports.unsure_server.as_ref(), "get_action_unsure", request, |c, r| c.get_action_unsure(r), |c, why| c.refuse_request_unsure(why));
+        Ok(())
+    }
+
+    /// Answers a request of the service `name` with `answer` while active, with `refuse` otherwise.
+    fn answer_request<Resp: ros2_client::Message + Send + 'static>(&mut self, server: Option<&ros2_client::Server<GetActionRequest, Resp>>, name: &str,
+                                                         request: ServiceRequest<GetActionRequest>,
+                                                         answer: impl FnOnce(&mut AgentCore<'e>, &GetActionRequest) -> Resp + Send,
+                                                         refuse: impl FnOnce(&mut AgentCore<'e>, String) -> Resp) {
+        match (request, server) {
             (Some(Ok((id, request))), Some(server)) => {
                 let core = &mut self.core;
                 let response = if self.active {
-                    tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| core.get_action(&request)))
+                    tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| answer(core, &request)))
                 } else {
-                    core.refuse_request(format!("the node is {}: it acts only when active", self.lifecycle.state().label()))
+                    refuse(core, format!("the node is {}: it acts only when active", self.lifecycle.state().label()))
                 };
                 if let Err(e) = server.send_response(id, response) {
-                    tracing::warn!("get_action response not sent: {e:?}");
+                    tracing::warn!("{name} response not sent: {e:?}");
                 }
             }
             (Some(Err(e)), _) => {
                 // An undecodable request has no id to answer to; it is counted and logged once.
                 self.core.stats.requests_refused += 1;
-                warn_once(&mut self.core.warned, "request", format_args!("an undecodable get_action request: {e:?}"));
+                warn_once(&mut self.core.warned, "request", format_args!("an undecodable {name} request: {e:?}"));
             }
             _ => {}
         }
-        Ok(())
     }
 
     /// A model loaded beside the serving one (a `checkpoint` set, `--follow`): swapped in, or why not.
@@ -380,8 +436,19 @@ impl<'e> Agent<'e> {
             if let Some(o) = tokio::task::block_in_place(|| crate::nn::matmul::on_compute_threads(|| r.act(core, commander, now)))? {
                 ports.outputs(0, &self.clock).send(&o, &mut self.recorder, &mut self.diagnosis.latencies);
             }
+            self.send_unsure(ports);
         }
         Ok(())
+    }
+
+    /// The newest action's unsure scores, after the action itself.
+    fn send_unsure(&mut self, ports: &Ports) {
+        if let (Some(u), Some(p)) = (self.core.take_unsure(), &ports.unsure) {
+            self.recorder.write(&ports.topics.unsure, &u, u.header.stamp);
+            if let Err(e) = p.publish(u) {
+                tracing::warn!("unsure scores not sent: {e:?}");
+            }
+        }
     }
 
     /// A floating base's odometry: taken as the newest base state, or refused (said once per kind).
@@ -413,6 +480,7 @@ impl<'e> Agent<'e> {
         if let Some(o) = o {
             ports.outputs(0, &self.clock).send(&o, &mut self.recorder, &mut self.diagnosis.latencies);
         }
+        self.send_unsure(ports);
         Ok(())
     }
 

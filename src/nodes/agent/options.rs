@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 
 use super::protocol::AgentCore;
+use crate::agent::unsure::{Score, UnsureRule, WhenUnsure};
 use crate::agent::Algo;
 use crate::envs::{GymTask, TaskRecord, TaskSpec};
 use crate::nn::matmul::PrecisionSetting;
@@ -86,6 +87,14 @@ pub struct AgentOptions {
     pub lifecycle: LifecycleMode,
     /// Serve: what deactivation and a stale state send on the command topic (none: zero).
     pub safe_command: Option<SafeCommand>,
+    /// Serve: what a run of unsure actions brings (none: warn, saying so only).
+    pub when_unsure: Option<WhenUnsure>,
+    /// Serve: the quantile at or past which an action is unsure (none: 0.999).
+    pub unsure_quantile: Option<f64>,
+    /// Serve: unsure actions in a row before `when_unsure` falls back (none: 3).
+    pub unsure_after: Option<u32>,
+    /// Serve: the one score watched (none: the highest quantile of the model's scores).
+    pub unsure_score: Option<Score>,
 }
 
 /// Whether the node waits to be driven through ROS 2's lifecycle.
@@ -100,6 +109,16 @@ pub enum LifecycleMode {
 impl AgentOptions {
     pub fn serving(&self) -> bool {
         self.mode == AgentMode::Serve
+    }
+
+    /// When a served action is unsure and what a run of them brings.
+    pub fn unsure_rule(&self) -> UnsureRule {
+        UnsureRule {
+            when: self.when_unsure.unwrap_or(WhenUnsure::Warn),
+            quantile: self.unsure_quantile.unwrap_or(UnsureRule::DEFAULT_QUANTILE),
+            after: self.unsure_after.unwrap_or(UnsureRule::DEFAULT_AFTER),
+            score: self.unsure_score,
+        }
     }
 
     /// The run directory a training agent writes: the one it resumes, else `out`.
@@ -127,6 +146,9 @@ impl AgentOptions {
         anyhow::ensure!(serving || !robot_mode, "--joint-states feeds a serving agent a robot's state: use it with --mode serve");
         anyhow::ensure!(serving || self.lifecycle == LifecycleMode::Auto, "--lifecycle managed is for a serving agent (--mode serve); a training one runs as started");
         anyhow::ensure!(serving || self.safe_command.is_none(), "--safe-command is what a serving agent sends when it stops commanding: use it with --mode serve");
+        let unsure_given = self.when_unsure.is_some() || self.unsure_quantile.is_some() || self.unsure_after.is_some() || self.unsure_score.is_some();
+        anyhow::ensure!(serving || !unsure_given, "--when-unsure, --unsure-quantile, --unsure-after and --unsure-score judge a served policy: use them with --mode serve");
+        self.unsure_rule().check().map_err(anyhow::Error::msg)?;
         anyhow::ensure!(robot_mode || (self.odometry.is_none() && self.control_rate.is_none() && self.state_timeout.is_none()),
             "--odometry, --control-rate and --state-timeout go with --joint-states (acting on a robot's own state topics)");
         Ok(())

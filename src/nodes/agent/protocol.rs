@@ -10,8 +10,9 @@ use std::collections::HashSet;
 use anyhow::Result;
 
 use crate::agent::online_agent::{Decision, OnlineAgent};
+use crate::agent::unsure::{Assessment, UnsureGuard, UnsureRule, Verdict, WhenUnsure};
 use crate::envs::{check_vector, Step, TaskSpec};
-use crate::msgs::{Action, GetActionRequest, GetActionResponse, Header, Observation, Time, TrainingStatus};
+use crate::msgs::{Action, GetActionRequest, GetActionResponse, GetActionUnsureResponse, Header, Observation, Time, TrainingStatus, Unsure};
 use crate::nodes::warn_once;
 use crate::train::training::Training;
 
@@ -31,6 +32,9 @@ pub struct AgentStats {
     pub requests_refused: u64,
     /// Models switched to while serving (`ros2 param set ... checkpoint`, `--follow`).
     pub model_switches: u64,
+    /// Served actions past the unsure threshold, and those replaced by the safe action for it.
+    pub unsure_actions: u64,
+    pub unsure_fallbacks: u64,
     /// Serving on a robot's state topics: the states and commands.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub robot: Option<crate::nodes::robot::RobotStats>,
@@ -46,11 +50,34 @@ impl std::fmt::Display for AgentStats {
         if self.model_switches > 0 {
             write!(f, ", {} model switches", self.model_switches)?;
         }
+        if self.unsure_actions > 0 {
+            write!(f, ", {} unsure actions ({} replaced by the safe action)", self.unsure_actions, self.unsure_fallbacks)?;
+        }
         if let Some(r) = &self.robot {
             write!(f, "; robot: {} joint states and {} odometry messages received, {} of them refused; {} commands, {} stale stops, {} safe commands",
                 r.joint_states, r.odometry, r.states_refused, r.commands, r.stale_stops, r.safe_commands)?;
         }
         Ok(())
+    }
+}
+
+/// One action's `fql_msgs/msg/Unsure`.
+fn unsure_message(a: &Assessment, v: &Verdict, threshold: f64, header: Header, model_step: u64) -> Unsure {
+    let [s, q] = [a.scores, a.quantiles];
+    Unsure {
+        header,
+        action_surprise: s[0],
+        critic_gap: s[1],
+        state_distance: s[2],
+        action_surprise_quantile: q[0],
+        critic_gap_quantile: q[1],
+        state_distance_quantile: q[2],
+        quantile: v.quantile,
+        threshold,
+        unsure: v.unsure,
+        consecutive: v.consecutive,
+        fallback: v.fallback,
+        model_step,
     }
 }
 
@@ -81,6 +108,14 @@ pub struct AgentCore<'e> {
     joined: HashSet<usize>,
     pub stats: AgentStats,
     pub(super) warned: HashSet<&'static str>,
+    /// When a served action is unsure and what is done about it, with each stream's run of unsure actions.
+    unsure_rule: UnsureRule,
+    guards: std::collections::HashMap<usize, UnsureGuard>,
+    /// The last action sent to each stream (what `--when-unsure hold` sends again).
+    last_sent: std::collections::HashMap<usize, Vec<f64>>,
+    /// The newest action's scores, for the unsure topic (taken when published) and for diagnostics.
+    unsure_out: Option<Unsure>,
+    pub(super) last_assessment: Option<(Assessment, Verdict)>,
 }
 
 impl<'e> AgentCore<'e> {
@@ -101,12 +136,70 @@ impl<'e> AgentCore<'e> {
     pub fn load(&mut self, agent: OnlineAgent) {
         self.learning = Learning::Serve(agent);
         self.pending.clear();
+        self.guards.clear();
     }
 
     /// Serving: drops the model (cleanup, shutdown).
     pub fn unload(&mut self) {
         self.learning = Learning::Unloaded;
         self.pending.clear();
+        self.guards.clear();
+    }
+
+    /// When a served action counts as unsure and what is done about a run of them (default: say so only).
+    pub fn set_unsure_rule(&mut self, rule: UnsureRule) {
+        self.unsure_rule = rule;
+        self.guards.clear();
+    }
+
+    pub fn unsure_rule(&self) -> &UnsureRule {
+        &self.unsure_rule
+    }
+
+    /// The served model's unsure calibration, if it has one.
+    pub fn calibration(&self) -> Option<&crate::agent::unsure::Calibration> {
+        match &self.learning {
+            Learning::Serve(a) => a.calibration.as_ref(),
+            Learning::Train(_) | Learning::Unloaded => None,
+        }
+    }
+
+    /// The unsure scores of the newest action, once (none while training or without a calibration).
+    pub fn take_unsure(&mut self) -> Option<Unsure> {
+        self.unsure_out.take()
+    }
+
+    /// Serving: scores `decision` for `obs` and applies the unsure rule: past the threshold for the rule's
+    /// run of actions, the safe action (zero, or the last one sent again) goes out instead, carrying no Q.
+    fn judged(&mut self, stream: usize, obs: &[f64], mut decision: Decision, header: &Header) -> Result<Decision> {
+        let Learning::Serve(agent) = &mut self.learning else { return Ok(decision) };
+        if self.unsure_rule.when == WhenUnsure::Off {
+            return Ok(decision);
+        }
+        let model_step = agent.env_steps;
+        let Some(a) = agent.assess(obs, &decision)? else { return Ok(decision) };
+        let rule = self.unsure_rule;
+        let v = self.guards.entry(stream).or_insert_with(|| UnsureGuard::new(rule)).judge(&a);
+        self.stats.unsure_actions += v.unsure as u64;
+        if v.changed && v.fallback {
+            tracing::warn!("unsure for {} actions in a row (quantile {:.4} >= {}): sending the safe action ({}) instead of the policy's",
+                v.consecutive, v.quantile, rule.quantile, format!("{:?}", rule.when).to_lowercase());
+        } else if v.changed {
+            tracing::info!("sure again (quantile {:.4} < {}): acting on the policy", v.quantile, rule.quantile);
+        }
+        if v.fallback {
+            self.stats.unsure_fallbacks += 1;
+            let zero = vec![0.0; decision.env_action.len()];
+            decision.env_action = match rule.when {
+                WhenUnsure::Hold => self.last_sent.get(&stream).cloned().unwrap_or(zero),
+                WhenUnsure::Zero | WhenUnsure::Warn | WhenUnsure::Off => zero,
+            };
+            decision.q = None;
+        }
+        self.last_sent.insert(stream, decision.env_action.clone());
+        self.unsure_out = Some(unsure_message(&a, &v, rule.quantile, header.clone(), model_step));
+        self.last_assessment = Some((a, v));
+        Ok(decision)
     }
 
     pub fn loaded(&self) -> bool {
@@ -114,7 +207,19 @@ impl<'e> AgentCore<'e> {
     }
 
     fn with(learning: Learning<'e>, spec: TaskSpec) -> AgentCore<'e> {
-        AgentCore { learning, spec, pending: Default::default(), joined: HashSet::new(), stats: AgentStats::default(), warned: HashSet::new() }
+        AgentCore {
+            learning,
+            spec,
+            pending: Default::default(),
+            joined: HashSet::new(),
+            stats: AgentStats::default(),
+            warned: HashSet::new(),
+            unsure_rule: UnsureRule { when: WhenUnsure::Warn, quantile: UnsureRule::DEFAULT_QUANTILE, after: UnsureRule::DEFAULT_AFTER, score: None },
+            guards: Default::default(),
+            last_sent: Default::default(),
+            unsure_out: None,
+            last_assessment: None,
+        }
     }
 
     pub fn training(&self) -> Option<&Training<'e>> {
@@ -146,6 +251,7 @@ impl<'e> AgentCore<'e> {
             Learning::Serve(a) => {
                 *a = agent;
                 self.stats.model_switches += 1;
+                self.guards.clear();
                 Ok(())
             }
             Learning::Train(_) => anyhow::bail!("a training agent learns its own model; only a serving one switches"),
@@ -156,10 +262,36 @@ impl<'e> AgentCore<'e> {
     /// `/fql/get_action`: the serving policy's action for one observation, the same the topic path gives for
     /// it; a malformed request gets `success = false` and the reason.
     pub fn get_action(&mut self, request: &GetActionRequest) -> GetActionResponse {
+        self.answer(request, false).0
+    }
+
+    /// `/fql/get_action_unsure`: [`AgentCore::get_action`]'s answer with the action's unsure scores, judged
+    /// against the rule's threshold but outside any stream's run (the served stream's count is untouched).
+    pub fn get_action_unsure(&mut self, request: &GetActionRequest) -> GetActionUnsureResponse {
+        let (r, unsure) = self.answer(request, true);
+        self.with_unsure(r, unsure)
+    }
+
+    /// A `get_action_unsure` request the node does not answer with a policy now, and why.
+    pub fn refuse_request_unsure(&mut self, message: String) -> GetActionUnsureResponse {
+        let r = self.refuse_request(message);
+        self.with_unsure(r, None)
+    }
+
+    /// `get_action`'s answer with an action's scores (all NaN when there are none).
+    fn with_unsure(&self, r: GetActionResponse, unsure: Option<Unsure>) -> GetActionUnsureResponse {
+        let nan = Unsure { action_surprise: f64::NAN, critic_gap: f64::NAN, state_distance: f64::NAN, action_surprise_quantile: f64::NAN,
+                           critic_gap_quantile: f64::NAN, state_distance_quantile: f64::NAN, quantile: f64::NAN, threshold: self.unsure_rule.quantile,
+                           model_step: r.model_step, ..Default::default() };
+        GetActionUnsureResponse { success: r.success, message: r.message, action: r.action, q: r.q, model_step: r.model_step, unsure: unsure.unwrap_or(nan) }
+    }
+
+    /// A request's answer and, when `scored` and the model is calibrated, its action's scores.
+    fn answer(&mut self, request: &GetActionRequest, scored: bool) -> (GetActionResponse, Option<Unsure>) {
         let model_step = self.model_step();
         let refuse = |stats: &mut AgentStats, message: String| {
             stats.requests_refused += 1;
-            GetActionResponse { success: false, message, action: Vec::new(), q: f64::NAN, model_step }
+            (GetActionResponse { success: false, message, action: Vec::new(), q: f64::NAN, model_step }, None)
         };
         let agent = match &mut self.learning {
             Learning::Serve(a) => a,
@@ -169,10 +301,21 @@ impl<'e> AgentCore<'e> {
         if let Err(e) = check_vector("observation", &request.observation, self.spec.obs_dim) {
             return refuse(&mut self.stats, e.to_string());
         }
-        match agent.policy(&request.observation) {
-            Ok(d) => {
+        let scored = scored && self.unsure_rule.when != WhenUnsure::Off;
+        let answered = agent.policy(&request.observation).and_then(|d| {
+            let assessment = if scored { agent.assess(&request.observation, &d)? } else { None };
+            Ok((assessment, d))
+        });
+        match answered {
+            Ok((assessment, d)) => {
                 self.stats.requests += 1;
-                GetActionResponse { success: true, message: String::new(), action: d.env_action, q: d.q.map_or(f64::NAN, f64::from), model_step }
+                let rule = self.unsure_rule;
+                let unsure = assessment.map(|a| {
+                    let quantile = a.quantile(rule.score);
+                    let v = Verdict { quantile, unsure: quantile >= rule.quantile, consecutive: 0, fallback: false, changed: false };
+                    unsure_message(&a, &v, rule.quantile, Header::at(Time::now()), model_step)
+                });
+                (GetActionResponse { success: true, message: String::new(), action: d.env_action, q: d.q.map_or(f64::NAN, f64::from), model_step }, unsure)
             }
             Err(e) => refuse(&mut self.stats, format!("the policy failed: {e}")),
         }
@@ -243,7 +386,10 @@ impl<'e> AgentCore<'e> {
         }
         let decision = match &mut self.learning {
             Learning::Train(r) => r.trainer.agent.act(&msg.observation, true)?,
-            Learning::Serve(a) => a.policy(&msg.observation)?,
+            Learning::Serve(a) => {
+                let d = a.policy(&msg.observation)?;
+                self.judged(stream, &msg.observation, d, &msg.header)?
+            }
             Learning::Unloaded => return Ok(None),
         };
         let answer = Action {
@@ -257,11 +403,13 @@ impl<'e> AgentCore<'e> {
     }
 
     /// The served policy's decision for an observation rebuilt from a robot's state (none without a model).
-    pub fn act_on_state(&mut self, observation: &[f64]) -> Result<Option<Decision>> {
-        match &mut self.learning {
-            Learning::Serve(a) => Ok(Some(a.policy(observation)?)),
-            Learning::Train(_) | Learning::Unloaded => Ok(None),
-        }
+    /// The unsure rule applies as on the observation topic; `stamp` is the state's.
+    pub fn act_on_state(&mut self, observation: &[f64], stamp: Time) -> Result<Option<Decision>> {
+        let decision = match &mut self.learning {
+            Learning::Serve(a) => a.policy(observation)?,
+            Learning::Train(_) | Learning::Unloaded => return Ok(None),
+        };
+        self.judged(0, observation, decision, &Header::at(stamp)).map(Some)
     }
 
     /// A `get_action` request the node does not answer with a policy now, and why.
@@ -402,5 +550,67 @@ mod tests {
         assert_eq!(x.action, b.on_observation(&o2).unwrap().unwrap().action);
         assert!(x.q.is_finite());
         assert!(a.training().is_none());
+    }
+
+    #[test]
+    fn a_served_model_scores_each_action_and_falls_back_after_a_run_of_unsure_ones() {
+        use crate::agent::unsure::{UnsureRule, WhenUnsure};
+        let dir = tempfile::tempdir().unwrap();
+        let mut eval_env = GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap();
+        let run = Training::create(&info(), &run_config(), &spec(), &mut eval_env, dir.path()).unwrap();
+        let mut sim = SimCore::new(GymTask::new(TaskId::Hopper, TaskOptions::default()).unwrap(), 3, 1).unwrap();
+        let mut seen = Vec::new();
+        let mut agent = AgentCore::trains(run, spec());
+        let mut obs = vec![sim.current().clone()];
+        while agent.training().unwrap().trainer.agent.buffer.len() < 300 {
+            let mut answer = None;
+            for o in &obs {
+                seen.push(o.clone());
+                answer = agent.on_observation(o).unwrap().or(answer);
+            }
+            obs = sim.answer(&answer.unwrap()).unwrap();
+        }
+        let ckpt = agent.training_mut().unwrap().checkpoint(None).unwrap();
+        assert!(ckpt.join(crate::train::checkpoint::UNSURE_FILE).is_file(), "a training checkpoint carries its calibration");
+        drop(agent);
+        let rules = crate::nodes::model::ModelRules { spec: spec(), task: None, algo: None, precision: None, needs_calibration: true };
+        let model = rules.load(&ckpt).unwrap();
+        let mut served = AgentCore::serves(model.agent, spec());
+        served.set_unsure_rule(UnsureRule { when: WhenUnsure::Hold, quantile: 0.999, after: 2, score: Some(crate::agent::unsure::Score::StateDistance) });
+        let live: Vec<Observation> = seen.iter().filter(|o| !o.terminated && !o.truncated).cloned().collect();
+        let ask = |core: &mut AgentCore, o: &Observation, step: u32| {
+            let mut o = o.clone();
+            (o.session, o.episode, o.step) = (77, 0, step);
+            let a = core.on_observation(&o).unwrap().unwrap();
+            (a, core.take_unsure().unwrap())
+        };
+        // States the buffer holds: sure, the policy's own actions.
+        for (i, o) in live.iter().take(20).enumerate() {
+            let (a, u) = ask(&mut served, o, i as u32);
+            assert!(!u.fallback && u.state_distance_quantile < 1.0, "{u:?}");
+            assert!(a.q.is_finite() && u.header.stamp == o.header.stamp);
+        }
+        let last_policy = ask(&mut served, &live[20], 20).0.action;
+        // Far outside it: unsure at once, the safe action (the last one sent again) after two in a row.
+        let mut far = live[21].clone();
+        far.observation.iter_mut().for_each(|x| *x = *x * 30.0 + 40.0);
+        let (a1, u1) = ask(&mut served, &far, 21);
+        assert!(u1.unsure && !u1.fallback && u1.state_distance_quantile == 1.0 && u1.consecutive == 1, "{u1:?}");
+        assert!(a1.q.is_finite());
+        let (a2, u2) = ask(&mut served, &far, 22);
+        assert!(u2.unsure && u2.fallback && u2.consecutive == 2, "{u2:?}");
+        assert_eq!(a2.action, a1.action, "hold sends the last action sent again");
+        assert!(a2.q.is_nan(), "a safe action carries no Q");
+        let (a3, _) = ask(&mut served, &far, 23);
+        assert_eq!(a3.action, a1.action);
+        // Back inside: the policy acts again at once.
+        let (back, u4) = ask(&mut served, &live[20], 24);
+        assert!(!u4.unsure && !u4.fallback && u4.consecutive == 0);
+        assert_eq!(back.action, last_policy);
+        assert_eq!((served.stats.unsure_actions, served.stats.unsure_fallbacks), (3, 2));
+        // Zero sends zero on every actuator.
+        served.set_unsure_rule(UnsureRule { when: WhenUnsure::Zero, quantile: 0.999, after: 1, score: None });
+        let (z, uz) = ask(&mut served, &far, 25);
+        assert!(uz.fallback && z.action.iter().all(|&x| x == 0.0), "{z:?}");
     }
 }

@@ -85,7 +85,7 @@ impl RobotLoop {
     pub(super) fn act(&mut self, core: &mut AgentCore<'_>, commander: &mut Commander, now: Instant) -> Result<Option<RobotOut>> {
         match self.input.newest(now, self.timeout()) {
             Newest::Fresh { observation, received, stamp } => {
-                let Some(d) = core.act_on_state(&observation)? else { return Ok(None) };
+                let Some(d) = core.act_on_state(&observation, stamp)? else { return Ok(None) };
                 if self.stale {
                     tracing::info!("the state is fresh again: commanding");
                     self.stale = false;
