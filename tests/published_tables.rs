@@ -1,4 +1,4 @@
-//! Every results table the README (and docs/tasks.md) publishes is rebuilt by `fql report` from the repository's own small logs
+//! Every results table the README (and docs/tasks.md, docs/unsure.md) publishes is rebuilt by `fql report` from the repository's own small logs
 //! (`benches/results/`): each table follows a `<!-- rebuilt by: fql report RUN_DIR... -->` line naming its
 //! runs, and every row under it must be a row `fql report` prints for them, while every row of the report's
 //! Step / Seed / Final table must be under it (none left out). So a number in the README that no committed
@@ -63,9 +63,15 @@ fn check(doc: &Path) -> usize {
     let mut tables = 0;
     for (at, line) in lines.iter().enumerate() {
         let Some(args) = line.trim().strip_prefix(MARKER).and_then(|r| r.strip_suffix("-->")) else { continue };
-        let runs: Vec<PathBuf> = args.split_whitespace().flat_map(expand).collect();
+        // A flag (`--unsure`) is passed on as it is; every other word is a run (or a study output) to expand.
+        let runs: Vec<PathBuf> = args.split_whitespace().flat_map(|a| if a.starts_with("--") { vec![PathBuf::from(a)] } else { expand(a) }).collect();
         let out_dir = tempfile::tempdir().unwrap();
-        let o = common::fql().arg("report").args(&runs).arg("--out").arg(out_dir.path()).output().unwrap();
+        let mut command = common::fql();
+        command.arg("report").args(&runs);
+        if !args.contains("--unsure") {
+            command.arg("--out").arg(out_dir.path());
+        }
+        let o = command.output().unwrap();
         assert!(o.status.success(), "fql report {args}: {}", String::from_utf8_lossy(&o.stderr));
         let report = String::from_utf8_lossy(&o.stdout);
         let printed: Vec<&str> = report.lines().map(str::trim_end).collect();
@@ -74,7 +80,8 @@ fn check(doc: &Path) -> usize {
         for row in &rows {
             assert!(printed.contains(&row.as_str()), "{}:{}: `fql report {args}` does not print\n{row}\nbut:\n{report}", doc.display(), at + 1);
         }
-        // The Step / Seed / Final table is the report's first: none of its rows may be left out.
+        // The report's first table (Step / Seed / Final; with --unsure, the scores against the norm): none of
+        // its rows may be left out.
         for row in printed.iter().take_while(|l| l.starts_with('|')) {
             assert!(rows.iter().any(|r| r == row), "{}:{}: the table leaves out\n{row}", doc.display(), at + 1);
         }
@@ -89,6 +96,8 @@ fn every_table_the_readme_publishes_rebuilds_from_the_committed_logs() {
     assert!(check(&readme) >= 5, "the README's five task tables each carry their command");
     // Our own robots' tables (docs/tasks.md) too.
     assert!(check(&common::repo().join("docs/tasks.md")) >= 1, "docs/tasks.md's Reach3-v0 table carries its command");
+    // The unsure scores' study (docs/unsure.md): Hopper-v4, HalfCheetah-v4, and randomised against plain.
+    assert!(check(&common::repo().join("docs/unsure.md")) >= 3, "docs/unsure.md's three tables carry their command");
 }
 
 #[test]

@@ -129,10 +129,14 @@ fn clock_and_frames_as_rviz_and_sim_time_nodes_take_them() {
     common::small_run(&run, 0);
     let ns = Netns::new("frames");
     let findings = dir.path().join("frames.json");
-    let mut seen = peer_in_background(&ns, &["time-and-frames", "12", "/r1"], &findings);
+    let mut seen = peer_in_background(&ns, &["time-and-frames", "20", "/r1"], &findings);
     std::thread::sleep(Duration::from_secs(3));
     let ros = ["--ros-args", "-r", "__ns:=/r1", "-p", "use_sim_time:=true"];
     let mut sim = Child::spawn(ns.command(bin("fql_sim")).args(["--json", "--env", "Hopper-v4", "--mode", "lockstep", "--max-steps", "300"]).args(ros));
+    // The agent comes once the peer has had time to discover the simulator (which meanwhile sends its first
+    // state again and again): on a fast machine the 300 lockstep steps are over in well under a second, and
+    // a peer that matched after them saw nothing (an AVX-512 EPYC's CI did).
+    std::thread::sleep(Duration::from_secs(3));
     let mut agent = Child::spawn(ns.command(bin("fql_agent")).args(["--env", "Hopper-v4", "--mode", "serve", "--checkpoint", run.join("checkpoint").to_str().unwrap()]).args(ros));
     let stats = common::stats_json(&sim.wait(60));
     assert_eq!(stats["steps"], 300, "{stats}");

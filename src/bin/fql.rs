@@ -140,9 +140,15 @@ enum Command {
     /// The paper's Step / Seed / Final (algorithm §7) per task and algorithm over run directories, as a table,
     /// and one learning-curve PNG per task (mean ± std over seeds).
     Report {
-        /// Run directories written by `fql train` (other files, such as earlier plots, are skipped).
+        /// Run directories written by `fql train` (other files, such as earlier plots, are skipped); with
+        /// --unsure, outputs of `fql bench unsure --json`.
         #[arg(required = true)]
         runs: Vec<PathBuf>,
+        /// The unsure scores' tables (docs/unsure.md) from outputs of `fql bench unsure --json`, grouped by
+        /// name without the seed (`-sN`): each score against the observation norm, each group against the
+        /// groups above it on the same task, and every checkpoint's rows.
+        #[arg(long, conflicts_with_all = ["evaluations", "mechanism"])]
+        unsure: bool,
         /// Where the PNGs go (default: the directory holding the first run).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -453,7 +459,12 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval { checkpoint: None, env, episodes, json, perturb, .. } => eval_random(&env.expect("clap requires --env with --random"), episodes, json, eval_perturbations(perturb.as_deref())?),
         Command::Info { path } => info(&path),
         Command::Bag { what: BagCommand::Reindex { dir } } => reindex(&dir),
-        Command::Report { runs, out, evaluations, mechanism, mechanism_every } => {
+        Command::Report { runs, unsure: true, .. } => {
+            let outputs: Vec<_> = runs.iter().map(|p| fql::experiments::unsure_report::load(p)).collect::<Result<_>>()?;
+            print!("{}", fql::experiments::unsure_report::tables(&outputs)?);
+            Ok(())
+        }
+        Command::Report { runs, out, evaluations, mechanism, mechanism_every, unsure: false } => {
             report(&runs, out, evaluations, mechanism.then_some(mechanism_every.unwrap_or(0))).map(drop)
         }
         Command::View { run, rerun } => view(&run, &rerun),
@@ -489,7 +500,7 @@ fn bench_unsure(checkpoint: &std::path::Path, files: &[PathBuf], episodes: usize
     agent.calibration = loaded.calibration(&mut agent)?;
     let settings: Vec<(String, fql::envs::perturb::Perturbations)> =
         files.iter().map(|f| Ok((f.file_stem().map_or("?".into(), |s| s.to_string_lossy().into_owned()), read_perturbations(f)?))).collect::<Result<_>>()?;
-    println!("fql bench unsure: {algo} on {} ({}, {} environment steps), {episodes} episodes per setting, on {}", task.spec().name, loaded.path.display(), agent.env_steps, fql::provenance::cpu_model());
+    println!("{}", fql::experiments::unsure_study::header(&algo.to_string(), &task.spec().name, &loaded.path, agent.env_steps, episodes, &fql::provenance::cpu_model()));
     for (file, (name, p)) in files.iter().zip(&settings) {
         println!("setting {name}: {} ({})", p.summary(), file.display());
     }
@@ -502,7 +513,8 @@ fn bench_unsure(checkpoint: &std::path::Path, files: &[PathBuf], episodes: usize
     }
     // The JSON line last, for scripts.
     if json {
-        println!("{}", serde_json::json!({ "predictors": fql::experiments::unsure_study::PREDICTORS, "study": study }));
+        let made_by = fql::provenance::MadeBy::here(0).to_string();
+        println!("{}", serde_json::json!({ "predictors": fql::experiments::unsure_study::PREDICTORS, "made_by": made_by, "study": study }));
     }
     Ok(())
 }

@@ -240,6 +240,16 @@ pub fn verdict(a: &[f64], b: &[f64]) -> &'static str {
     }
 }
 
+/// Two table cells for `a` against `b`: "difference, t = T (df), p = P" (the difference with `decimals`
+/// places) and the [`verdict`].
+pub fn welch_cells(a: &[f64], b: &[f64], decimals: usize) -> String {
+    let (t, df, p) = welch(a, b);
+    let diff = MeanStd::of(a).mean - MeanStd::of(b).mean;
+    let p = if p < 0.001 { "p < 0.001".to_string() } else { format!("p = {p:.3}") };
+    let df = if df.is_finite() { format!(" ({df:.1})") } else { String::new() };
+    format!("{diff:+.decimals$}, t = {t:.2}{df}, {p} | {}", verdict(a, b))
+}
+
 /// ln Γ(x) for x > 0 (Lanczos, g = 7, 9 terms: about 15 significant digits).
 fn ln_gamma(x: f64) -> f64 {
     const C: [f64; 9] = [0.999_999_999_999_809_9, 676.520_368_121_885_1, -1_259.139_216_722_402_8, 771.323_428_777_653_1,
@@ -301,13 +311,7 @@ pub fn comparison_table(summaries: &[Summary]) -> String {
         if s.is_empty() {
             s.push_str("| task | algorithm | against | Final: difference, Welch t (df), p | Final | run's mean: difference, Welch t (df), p | run's mean |\n|---|---|---|---|---|---|---|\n");
         }
-        let cell = |a: &[f64], b: &[f64]| {
-            let (t, df, p) = welch(a, b);
-            let diff = MeanStd::of(a).mean - MeanStd::of(b).mean;
-            let p = if p < 0.001 { "p < 0.001".to_string() } else { format!("p = {p:.3}") };
-            let df = if df.is_finite() { format!(" ({df:.1})") } else { String::new() };
-            format!("{diff:+.1}, t = {t:.2}{df}, {p} | {}", verdict(a, b))
-        };
+        let cell = |a: &[f64], b: &[f64]| welch_cells(a, b, 1);
         for (j, m) in group.iter().enumerate().skip(1) {
             for first in &group[..j] {
                 s.push_str(&format!("| {task} | {} | {} | {} | {} |\n", m.algo, first.algo, cell(&m.finals, &first.finals), cell(&m.run_means, &first.run_means)));

@@ -26,32 +26,73 @@ struct StepRecord {
 /// them).
 pub const PREDICTORS: [&str; 4] = ["action_surprise", "critic_gap", "state_distance", "obs_norm"];
 
-/// One perturbation setting's episodes.
-#[derive(Debug, Clone, serde::Serialize)]
+/// One perturbation setting's episodes. (In JSON a NaN is `null`, both ways.)
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Level {
     pub name: String,
     pub returns: Vec<f64>,
     /// Episodes that ended in a termination (a fall).
     pub falls: usize,
     /// The mean quantile of each score over all steps (NaN where the learner lacks it).
+    #[serde(deserialize_with = "nan_for_null")]
     pub mean_quantiles: [f64; 3],
     /// Each predictor's ROC AUC over this level's steps (NaN if the level has steps of one label only).
+    #[serde(deserialize_with = "nan_for_null")]
     pub auc: [f64; 4],
     pub steps: usize,
     /// Steps with trouble ahead.
     pub positives: usize,
 }
 
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Study {
     pub horizon: usize,
     /// The return-drop threshold: the 10th percentile of `horizon`-step reward sums without perturbation.
+    #[serde(deserialize_with = "nan_for_null")]
     pub drop_below: f64,
     pub levels: Vec<Level>,
     /// Each predictor's ROC AUC over every level's steps together.
+    #[serde(deserialize_with = "nan_for_null")]
     pub auc: [f64; 4],
     pub steps: usize,
     pub positives: usize,
+}
+
+/// serde_json writes a NaN (or an infinity) as `null`: read back, it is NaN again.
+fn nan_for_null<'de, D: serde::Deserializer<'de>, T: NanForNull>(d: D) -> std::result::Result<T, D::Error> {
+    T::read(d)
+}
+
+trait NanForNull: Sized {
+    fn read<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error>;
+}
+
+impl NanForNull for f64 {
+    fn read<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+}
+
+impl<const N: usize> NanForNull for [f64; N] {
+    fn read<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let v = <Vec<Option<f64>> as serde::Deserialize>::deserialize(d)?;
+        let n = v.len();
+        v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect::<Vec<_>>().try_into()
+            .map_err(|_| <D::Error as serde::de::Error>::invalid_length(n, &format!("{N} values").as_str()))
+    }
+}
+
+/// The first line `fql bench unsure` prints, which [`parse_header`] reads back for `fql report --unsure`.
+pub fn header(algo: &str, task: &str, checkpoint: &Path, env_steps: u64, episodes: usize, cpu: &str) -> String {
+    format!("fql bench unsure: {algo} on {task} ({}, {env_steps} environment steps), {episodes} episodes per setting, on {cpu}", checkpoint.display())
+}
+
+/// The learner, the task and the CPU of a [`header`] line.
+pub fn parse_header(line: &str) -> Option<(String, String, String)> {
+    let (algo, rest) = line.strip_prefix("fql bench unsure: ")?.split_once(" on ")?;
+    let (task, _) = rest.split_once(" (")?;
+    let (_, cpu) = rest.rsplit_once(" episodes per setting, on ")?;
+    Some((algo.to_string(), task.to_string(), cpu.to_string()))
 }
 
 /// Plays `episodes` evaluation episodes of `agent` on `task` without perturbation and then under each of
@@ -304,6 +345,31 @@ mod tests {
         assert_eq!((size(16), size(20)), (1200, 1080));
         let bad = dir.path().join("missing/study.png");
         assert!(study.plot("x", &bad).unwrap_err().to_string().contains("missing/study.png"));
+    }
+
+    /// A study written as `--json` writes it reads back the same, its NaNs (nulls) included; the header
+    /// line gives back its learner, task and CPU.
+    #[test]
+    fn a_study_round_trips_through_its_json_line_and_header() {
+        let study = Study {
+            horizon: 20,
+            drop_below: f64::NEG_INFINITY,
+            levels: vec![Level { name: "none".into(), returns: vec![1.5, 2.5], falls: 1, mean_quantiles: [f64::NAN, 0.25, 0.5], auc: [f64::NAN, 0.5, 0.75, f64::NAN], steps: 10, positives: 2 }],
+            auc: [f64::NAN, 0.5, 0.75, 0.25],
+            steps: 10,
+            positives: 2,
+        };
+        let back: Study = serde_json::from_str(&serde_json::to_string(&study).unwrap()).unwrap();
+        let bits = |xs: &[f64]| xs.iter().map(|x| if x.is_nan() { u64::MAX } else { x.to_bits() }).collect::<Vec<_>>();
+        assert_eq!(bits(&back.auc), bits(&study.auc));
+        assert_eq!(bits(&back.levels[0].auc), bits(&study.levels[0].auc));
+        assert_eq!(bits(&back.levels[0].mean_quantiles), bits(&study.levels[0].mean_quantiles));
+        assert!(back.drop_below.is_nan() && back.levels[0].returns == [1.5, 2.5]);
+        let short = r#"{"horizon":1,"drop_below":0,"levels":[],"auc":[0.5,0.5],"steps":0,"positives":0}"#;
+        assert!(serde_json::from_str::<Study>(short).unwrap_err().to_string().contains("4 values"));
+        let line = header("fql", "Hopper-v4", Path::new("/runs/a (copy)/checkpoint"), 100, 10, "AMD EPYC (x)");
+        assert_eq!(parse_header(&line), Some(("fql".to_string(), "Hopper-v4".to_string(), "AMD EPYC (x)".to_string())));
+        assert_eq!(parse_header("fql report"), None);
     }
 
     #[test]
