@@ -336,8 +336,15 @@ pub fn made_by(runs: &[RunData]) -> String {
             unrecorded += 1;
             continue;
         }
-        let precision = r.info.precision.as_ref().map_or("precision not recorded".to_string(), |p| p.precision.to_string());
-        for m in &r.info.made_by {
+        let last = r.info.made_by.len() - 1;
+        for (i, m) in r.info.made_by.iter().enumerate() {
+            // The kernels are the last maker's (run.json keeps one precision); builds before the CPU string
+            // named them (`AMD EPYC (no amx_bf16)` for an AVX2 Zen and an AVX-512 one alike) get them here.
+            let precision = match &r.info.precision {
+                None => "precision not recorded".to_string(),
+                Some(p) if i == last && !p.isa.is_empty() && !m.cpu.contains(&p.isa) => format!("{} ({})", p.precision, p.isa),
+                Some(p) => p.precision.to_string(),
+            };
             let name = crate::train::run_dir::run_name(&r.dir);
             let steps = if m.from_step == 0 { name } else { format!("{name} from step {}", m.from_step) };
             makers.entry(format!("{m}, {precision}")).or_default().push(steps);
@@ -1011,6 +1018,23 @@ mod tests {
         assert!(mixed.contains("build def on Some CPU (amx_bf16), precision not recorded: Hopper-v4-fql-s1 from step 5000"), "{mixed}");
         set(&b, vec![]);
         assert!(made_by(&load()).contains("not recorded: 1 runs"));
+        // A CPU string that does not name the kernels gets them from the run's precision, so that two
+        // machines of one name that ran different kernels are told apart.
+        let with_isa = |dir: &Path, isa: &str| {
+            let precision = crate::nn::matmul::Resolved { precision: crate::nn::matmul::Precision::F32, isa: isa.into(), fallback: None };
+            let info = RunInfo { made_by: vec![maker("abc", 0)], precision: Some(precision), ..RunInfo::load(dir).unwrap() };
+            info.save(dir).unwrap();
+        };
+        with_isa(&a, "gemm f32 avx2+fma");
+        with_isa(&b, "gemm f32 avx512f");
+        let two = made_by(&load());
+        assert!(two.contains("build abc on Some CPU (amx_bf16), f32 (gemm f32 avx2+fma): Hopper-v4-fql-s0\n"), "{two}");
+        assert!(two.contains("build abc on Some CPU (amx_bf16), f32 (gemm f32 avx512f): Hopper-v4-fql-s1\n"), "{two}");
+        with_isa(&a, "gemm f32 avx512f");
+        let named = MadeBy { cpu: "Some CPU (gemm f32 avx512f; amx_bf16)".into(), ..maker("abc", 0) };
+        set(&a, vec![named.clone()]);
+        set(&b, vec![named]);
+        assert!(made_by(&load()).ends_with(", f32: all 2 runs.\n"), "the kernels are said once: {}", made_by(&load()));
     }
 
     #[test]
