@@ -115,7 +115,8 @@ impl Reporter {
         }
         let rate = (p.step - first_step) as f64 / now.duration_since(first_at).as_secs_f64().max(1e-9);
         let rate = if p.step > first_step { rate } else { p.steps_per_s };
-        if p.evaluated {
+        let evaluated = self.fresh_evaluation(p);
+        if evaluated {
             let line = format!("step {}: evaluation mean return {:.2} ({:.1} steps/s)", p.step, p.last_eval.unwrap_or(f64::NAN), rate);
             match &self.bar {
                 Some(bar) => bar.suspend(|| eprintln!("{line}")),
@@ -124,7 +125,7 @@ impl Reporter {
         }
         match &self.bar {
             Some(bar) => {
-                if p.step.is_multiple_of(100) || Some(p.step) == self.total || p.evaluated {
+                if p.step.is_multiple_of(100) || Some(p.step) == self.total || evaluated {
                     bar.set_position(p.step);
                     bar.set_message(format!("{:.0} steps/s | episode return {} | eval {}", rate, fmt(p.last_return), fmt(p.last_eval)));
                     bar.set_prefix(self.eta_text(p, now));
@@ -137,8 +138,15 @@ impl Reporter {
                 }
             }
         }
-        self.write_file(p, rate, p.evaluated);
+        self.write_file(p, rate, evaluated);
         self.last = Some(Progress { steps_per_s: rate, ..p.clone() });
+    }
+
+    /// Whether `p` carries an evaluation not yet reported. A ROS agent reports on every observation, and
+    /// while it evaluates, the lockstep simulator repeats its unanswered observation without a step being
+    /// taken: the same evaluation must not be logged once per repeat.
+    fn fresh_evaluation(&self, p: &Progress) -> bool {
+        p.evaluated && !self.last.as_ref().is_some_and(|l| l.evaluated && l.step == p.step)
     }
 
     /// The time left: the steps left at the rate since training began. During warm-up there is no such
@@ -220,6 +228,19 @@ mod tests {
         let open = Reporter::with_terminal(None, false);
         assert!(!open.line(&p(2_500), 50.0).contains("ETA"));
         assert_eq!(clock(Duration::from_secs(3 * 3600 + 61)), "3:01:01");
+    }
+
+    #[test]
+    fn an_evaluation_is_reported_once_however_often_its_step_is() {
+        let mut r = Reporter::with_terminal(Some(10_000), false);
+        let p = |step, evaluated| Progress { step, total: 10_000, steps_per_s: 0.0, last_return: None, last_eval: Some(1.5), evaluated, learning_starts: 1_000 };
+        assert!(r.fresh_evaluation(&p(5_000, true)));
+        r.update(&p(5_000, true));
+        assert!(!r.fresh_evaluation(&p(5_000, true)), "a repeated observation at the evaluated step");
+        r.update(&p(5_000, true));
+        r.update(&p(5_001, false));
+        assert!(!r.fresh_evaluation(&p(5_001, false)));
+        assert!(r.fresh_evaluation(&p(10_000, true)), "the next evaluation");
     }
 
     /// Warm-up steps (random actions) run many times faster than training ones: their rate gives no ETA.
