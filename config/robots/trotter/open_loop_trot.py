@@ -16,16 +16,16 @@ import subprocess
 import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-FREQ, HIP, KNEE, STEPS, DT = 3.0, 0.3, 0.6, 500, 0.02
+FREQ, HIP, KNEE, SECONDS = 3.0, 0.3, 0.6, 10.0
 # Legs in the actuators' order (FL, FR, HL, HR); the front knees bend to negative angles, the hind ones to positive.
 PHASE = [0.0, math.pi, math.pi, 0.0]
 KNEE_SIGN = [-1.0, -1.0, 1.0, 1.0]
 
 
-def trot():
+def trot(dt):
     actions = []
-    for t in range(STEPS):
-        w = 2 * math.pi * FREQ * t * DT
+    for t in range(round(SECONDS / dt)):
+        w = 2 * math.pi * FREQ * t * dt
         a = []
         for p, k in zip(PHASE, KNEE_SIGN):
             a += [HIP * math.sin(w + p), max(-1.0, min(1.0, k * KNEE * math.sin(w + p - math.pi / 2)))]
@@ -38,7 +38,10 @@ def main():
     ap.add_argument("task", nargs="?", default=os.path.join(HERE, "trotter-v1.toml"))
     ap.add_argument("--fql", default="fql", help="the fql binary (default: fql on PATH)")
     args = ap.parse_args()
-    case = {"qpos": [0, 0, 0.36, 1, 0, 0, 0] + [0] * 8, "qvel": [0] * 14, "actions": trot(),
+    # The control step is the task's own (`fql info` prints it), not a second copy of its frame_skip here.
+    info = subprocess.run([args.fql, "info", args.task], check=True, capture_output=True, text=True).stdout
+    dt = float(next(line.split()[1] for line in info.splitlines() if line.startswith("dt ")))
+    case = {"qpos": [0, 0, 0.36, 1, 0, 0, 0] + [0] * 8, "qvel": [0] * 14, "actions": trot(dt),
             "terminate_when_unhealthy": False}
     with tempfile.TemporaryDirectory() as tmp:
         case_path, out_path = os.path.join(tmp, "case.json"), os.path.join(tmp, "out.jsonl")
@@ -48,8 +51,8 @@ def main():
         with open(out_path) as f:
             steps = [json.loads(line) for line in f]
     x, y = steps[-1]["qpos"][0], steps[-1]["qpos"][1]
-    low = min(s["qpos"][2] for s in steps[50:])
-    print(f"{len(steps)} steps ({len(steps) * DT:.0f} s): {x:.2f} m forward ({x / (len(steps) * DT):.2f} m/s), "
+    low = min(s["qpos"][2] for s in steps[round(1.0 / dt):])
+    print(f"{len(steps)} steps ({len(steps) * dt:.0f} s): {x:.2f} m forward ({x / (len(steps) * dt):.2f} m/s), "
           f"body never below {low:.3f} m after the first second, {y:+.2f} m sideways")
 
 
