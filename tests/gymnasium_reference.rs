@@ -102,8 +102,23 @@ fn task_files_of_tasks_not_shipped_match_gymnasium() {
          [reset]\nnoise = 0.1\nvelocity_noise = 0.005\n\
          [[reset.target]]\njoints = [\"target_x\", \"target_y\"]\nlow = -0.2\nhigh = 0.2\nradius = 0.2\n"
     );
-    let tasks = ["InvertedPendulum-v4", "Swimmer-v4", "Reacher-v4"];
-    for (name, text) in tasks.iter().zip([&pendulum, &swimmer, &reacher]) {
+    // Sines and cosines of two hinges, the constraint forces, a point held near a place, weighted joint
+    // velocities, and the end of an episode by a site's height.
+    let double = format!(
+        "name = \"InvertedDoublePendulum-v4\"\n[model]\nfile = \"{assets}/inverted_double_pendulum.xml\"\nframe_skip = 5\n\
+         [[observation]]\npart = \"qpos\"\njoints = [\"slider\"]\n\
+         [[observation]]\npart = \"qpos\"\njoints = [\"hinge\", \"hinge2\"]\nfunction = \"sin\"\n\
+         [[observation]]\npart = \"qpos\"\njoints = [\"hinge\", \"hinge2\"]\nfunction = \"cos\"\n\
+         [[observation]]\npart = \"qvel\"\nclip = 10.0\n\
+         [[observation]]\npart = \"qfrc_constraint\"\nclip = 10.0\n\
+         [[reward]]\nterm = \"healthy\"\nweight = 10.0\n\
+         [[reward]]\nterm = \"position_cost\"\nfrom = \"tip\"\nkind = \"site\"\nweights = [0.01, 0.0, 1.0]\ncenter = [0.0, 0.0, 2.0]\n\
+         [[reward]]\nterm = \"velocity_cost\"\njoints = [\"hinge\", \"hinge2\"]\nweights = [1e-3, 5e-3]\n\
+         [[health.range]]\nof = \"site\"\nname = \"tip\"\naxis = \"z\"\nabove = 1.0\n\
+         [reset]\nnoise = 0.1\nvelocity = \"normal\"\n"
+    );
+    let tasks = ["InvertedPendulum-v4", "Swimmer-v4", "Reacher-v4", "InvertedDoublePendulum-v4"];
+    for (name, text) in tasks.iter().zip([&pendulum, &swimmer, &reacher, &double]) {
         std::fs::write(dir.path().join(format!("{name}.toml")), text).unwrap();
     }
     let script = common::repo().join("tests/reference/gym_reference.py");
@@ -125,4 +140,76 @@ fn task_files_of_tasks_not_shipped_match_gymnasium() {
     assert_eq!(lengths["Swimmer-v4"], [1000, 1000]);
     assert_eq!(lengths["Reacher-v4"], [1000, 1000]);
     assert!(lengths["InvertedPendulum-v4"].iter().any(|&n| n < 1000), "{lengths:?}");
+    assert!(lengths["InvertedDoublePendulum-v4"].iter().all(|&n| n < 1000), "the random actions topple it: {lengths:?}");
+}
+
+/// The Gymnasium v5 task files in `config/tasks/v5/` (every v5 MuJoCo task but HumanoidStandup, whose reward
+/// pays the rate of a height), and two of them with other arguments than the
+/// defaults, written from the files by changing only the keys the arguments name, replayed step for step
+/// against `gymnasium.make(id, **arguments)`: v5's arguments are task-file keys.
+#[test]
+fn gymnasium_v5_task_files_match_gymnasium_with_their_arguments() {
+    let dir = tempfile::tempdir().unwrap();
+    let v5 = common::repo().join("config/tasks/v5");
+    let files = ["hopper", "walker2d", "half_cheetah", "ant", "humanoid", "swimmer", "inverted_pendulum", "inverted_double_pendulum", "reacher", "pusher"];
+    let mut tasks: Vec<(String, String, std::path::PathBuf)> = Vec::new();
+    for f in files {
+        let path = v5.join(format!("{f}-v5.toml"));
+        let name = fql::envs::task_file::TaskDef::load(&path).unwrap().name;
+        tasks.push((name.clone(), name, path));
+    }
+    // Other arguments: the same file with the keys they name changed.
+    let variants = [
+        (
+            "hopper",
+            r#"Hopper-v5-args=Hopper-v5:{"forward_reward_weight": 2.0, "ctrl_cost_weight": 0.01, "healthy_reward": 0.5, "healthy_angle_range": [-0.3, 0.3]}"#,
+            vec![
+                ("weight = 1.0                    # forward_reward_weight", "weight = 2.0"),
+                ("weight = 1e-3                   # ctrl_cost_weight", "weight = 0.01"),
+                ("weight = 1.0                    # healthy_reward", "weight = 0.5"),
+                ("above = -0.2\nbelow = 0.2", "above = -0.3\nbelow = 0.3"),
+            ],
+        ),
+        (
+            "ant",
+            r#"Ant-v5-args=Ant-v5:{"contact_cost_weight": 0.001, "contact_force_range": [-0.5, 2.0], "ctrl_cost_weight": 0.2}"#,
+            vec![
+                ("weight = 5e-4                   # contact_cost_weight", "weight = 0.001"),
+                ("clip = [-1.0, 1.0]", "clip = [-0.5, 2.0]"),
+                ("weight = 0.5\n", "weight = 0.2\n"),
+            ],
+        ),
+    ];
+    for (file, arg, edits) in &variants {
+        let mut text = std::fs::read_to_string(v5.join(format!("{file}-v5.toml"))).unwrap();
+        for (from, to) in edits {
+            assert!(text.contains(from), "{file}: {from:?}");
+            text = text.replace(from, to);
+        }
+        let label = arg.split_once('=').unwrap().0.to_string();
+        let path = dir.path().join(format!("{label}.toml"));
+        std::fs::write(&path, text).unwrap();
+        tasks.push((label, arg.to_string(), path));
+    }
+    let python = common::reference_python();
+    let script = common::repo().join("tests/reference/gym_reference.py");
+    common::run_ok(std::process::Command::new(python).arg(&script).arg(dir.path()).args(["20261224", "1000"]).args(tasks.iter().map(|t| &t.1)));
+    let mut compared = std::collections::BTreeMap::new();
+    for (label, _, path) in &tasks {
+        for k in 0..2 {
+            let name = format!("{label}-{k}");
+            let case = dir.path().join(format!("{name}.case.json"));
+            let out = dir.path().join(format!("{name}.fql.jsonl"));
+            common::run_ok(common::fql().args(["replay", "--env"]).arg(path).arg("--case").arg(&case).arg("--out").arg(&out));
+            let gym = read_lines(&dir.path().join(format!("{name}.expected.jsonl")));
+            let worst = compare(&name, &read_lines(&out), &gym);
+            eprintln!("{name}: {} steps, largest difference {worst:e}", gym.len());
+            compared.entry(label.clone()).or_insert_with(Vec::new).push(gym.len());
+        }
+    }
+    assert_eq!(compared.len(), files.len() + variants.len());
+    // The tasks that never end ran all 1000 steps; the others ended where Gymnasium ended them.
+    for never_ends in ["HalfCheetah-v5", "Swimmer-v5", "Reacher-v5", "Pusher-v5"] {
+        assert_eq!(compared[never_ends], [1000, 1000], "{never_ends}");
+    }
 }

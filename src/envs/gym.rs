@@ -16,7 +16,7 @@ use rand_distr::StandardNormal;
 
 use super::observation::{Part, Point};
 use super::perturb::{Perturbations, Perturber};
-use super::task_file::{HealthRange, Position, RewardTerm, StateVector, StepPoint, TaskDef, TaskFileError, VelocityNoise};
+use super::task_file::{HealthRange, PointKind, Position, RewardTerm, StateVector, StepPoint, TaskDef, TaskFileError, VelocityNoise};
 use super::task_source::{model_sha256, TaskRecord};
 use super::{check_vector, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
 use crate::mujoco::{ffi, Data, Model, ObjKind};
@@ -103,6 +103,8 @@ struct Bounds {
     of: StateVector,
     from: usize,
     to: Option<usize>,
+    /// For a body's or site's coordinate: the point and the axis.
+    point: Option<(Point, usize)>,
     above: Option<f64>,
     below: Option<f64>,
     min: Option<f64>,
@@ -111,6 +113,12 @@ struct Bounds {
 
 impl Bounds {
     fn resolve(r: &HealthRange, model: &Model) -> Result<Bounds, EnvError> {
+        if matches!(r.of, StateVector::Body | StateVector::Site) {
+            let kind = if r.of == StateVector::Body { PointKind::Body } else { PointKind::Site };
+            let point = Point::resolve(kind, r.name.as_deref().unwrap_or_default(), model)?;
+            let axis = super::task_file::axis_indices(r.axis.as_deref().unwrap_or_default()).map_err(EnvError::Unsupported)?[0];
+            return Ok(Bounds { of: r.of, from: 0, to: None, point: Some((point, axis)), above: r.above, below: r.below, min: r.min, max: r.max });
+        }
         let (from, to) = match (r.index, &r.joint, r.skip) {
             (Some(i), _, _) => (i, Some(i + 1)),
             (_, Some(j), _) => {
@@ -121,10 +129,11 @@ impl Bounds {
             (_, _, Some(k)) => (k, None),
             _ => unreachable!("a range names one of index, joint, skip (checked when parsed)"),
         };
-        Ok(Bounds { of: r.of, from, to, above: r.above, below: r.below, min: r.min, max: r.max })
+        Ok(Bounds { of: r.of, from, to, point: None, above: r.above, below: r.below, min: r.min, max: r.max })
     }
 
-    fn holds(&self, qpos: &[f64], qvel: &[f64]) -> bool {
+    fn holds(&self, d: &Data) -> bool {
+        let (qpos, qvel) = (d.qpos(), d.qvel());
         let ok = |v: f64| {
             self.above.is_none_or(|a| a < v) && self.below.is_none_or(|b| v < b) && self.min.is_none_or(|m| m <= v) && self.max.is_none_or(|m| v <= m)
         };
@@ -132,6 +141,7 @@ impl Bounds {
             StateVector::Qpos => self.entries_hold(qpos.iter(), ok),
             StateVector::Qvel => self.entries_hold(qvel.iter(), ok),
             StateVector::State => self.entries_hold(qpos.iter().chain(qvel), ok),
+            StateVector::Body | StateVector::Site => self.point.is_none_or(|(p, axis)| ok(p.position(d)[axis])),
         }
     }
 
@@ -166,16 +176,40 @@ impl Distance {
 #[derive(Debug, Clone)]
 struct Reward {
     forward: Option<(f64, Progress)>,
-    healthy: Option<f64>,
+    /// The weight, and whether the unhealthy step that ends an episode is paid too (Gymnasium v4).
+    healthy: Option<(f64, bool)>,
     control: Option<f64>,
     distances: Vec<Distance>,
-    /// `(clip, weight)`.
-    contact: Option<(f64, f64)>,
+    /// A point's weighted squared offsets from a place: (point, weights, center).
+    positions: Vec<(Point, [f64; 3], [f64; 3])>,
+    /// Weighted squared joint velocities: (`qvel` entry, weight) pairs.
+    velocities: Vec<Vec<(usize, f64)>>,
+    contact: Option<ContactCost>,
+}
+
+/// The contact cost, resolved: `weight` × Σ clamp(cfrc_ext, clip)², capped at `max`.
+#[derive(Debug, Clone, Copy)]
+struct ContactCost {
+    weight: f64,
+    clip: Option<(f64, f64)>,
+    max: Option<f64>,
+}
+
+impl ContactCost {
+    fn measure(&self, d: &Data) -> f64 {
+        let forces = d.cfrc_ext().iter();
+        let squares: f64 = match self.clip {
+            Some((low, high)) => forces.map(|f| f.clamp(low, high).powi(2)).sum(),
+            None => forces.map(|f| f.powi(2)).sum(),
+        };
+        let cost = self.weight * squares;
+        self.max.map_or(cost, |m| cost.min(m))
+    }
 }
 
 impl Reward {
-    fn resolve(def: &TaskDef, contact: Option<(f64, f64)>, model: &Model) -> Result<Reward, EnvError> {
-        let mut reward = Reward { forward: None, healthy: None, control: None, distances: Vec::new(), contact };
+    fn resolve(def: &TaskDef, mut contact: Option<ContactCost>, model: &Model) -> Result<Reward, EnvError> {
+        let mut reward = Reward { forward: None, healthy: None, control: None, distances: Vec::new(), positions: Vec::new(), velocities: Vec::new(), contact: None };
         for term in &def.reward {
             match term {
                 RewardTerm::ForwardVelocity { weight, position, body } => {
@@ -189,7 +223,8 @@ impl Reward {
                     }
                 }
                 // Two terms of a kind add their weights: the same as one term of the summed weight.
-                RewardTerm::Healthy { weight } => reward.healthy = Some(reward.healthy.unwrap_or(0.0) + weight),
+                // (`TaskDef::check` refuses healthy terms that disagree on the ending step.)
+                RewardTerm::Healthy { weight, ending_step } => reward.healthy = Some((reward.healthy.map_or(0.0, |(w, _)| w) + weight, *ending_step)),
                 RewardTerm::ControlCost { weight } => reward.control = Some(reward.control.unwrap_or(0.0) + weight),
                 RewardTerm::Distance { weight, from, to, kind, at } => reward.distances.push(Distance {
                     weight: *weight,
@@ -197,8 +232,15 @@ impl Reward {
                     to: Point::resolve(*kind, to, model)?,
                     at: *at,
                 }),
+                RewardTerm::PositionCost { from, kind, weights, center } => reward.positions.push((Point::resolve(*kind, from, model)?, *weights, *center)),
+                RewardTerm::VelocityCost { joints, weights } => reward.velocities.push(
+                    joints.iter().zip(weights).map(|(j, w)| Ok((model.joint_address_of(j)?.1, *w))).collect::<Result<Vec<_>, EnvError>>()?,
+                ),
+                // One contact cost at most (checked when parsed).
+                RewardTerm::ContactCost { weight, clip, max } => contact = Some(ContactCost { weight: *weight, clip: clip.map(|[l, h]| (l, h)), max: *max }),
             }
         }
+        reward.contact = contact;
         Ok(reward)
     }
 }
@@ -208,9 +250,10 @@ impl Reward {
 #[derive(Debug, Clone)]
 struct Target {
     entries: Vec<(usize, usize)>,
-    low: f64,
-    high: f64,
+    low: Vec<f64>,
+    high: Vec<f64>,
     radius: Option<f64>,
+    outside: Option<f64>,
 }
 
 impl Target {
@@ -220,14 +263,18 @@ impl Target {
             .iter()
             .map(|j| model.joint_address_of(j))
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Target { entries, low: t.low, high: t.high, radius: t.radius })
+        let n = entries.len();
+        let bounds = |b: &super::task_file::Bound| b.per_joint(n).ok_or_else(|| EnvError::Unsupported(format!("reset target {:?}: one bound per joint", t.joints)));
+        Ok(Target { entries, low: bounds(&t.low)?, high: bounds(&t.high)?, radius: t.radius, outside: t.outside })
     }
 
-    /// Draws the target's position into `qpos` (redrawing, as Reacher-v4 does, until it is inside the circle).
+    /// Draws the target's position into `qpos` (redrawing, as Reacher-v4 does, until it is inside the circle,
+    /// and as Pusher does, until it is outside the inner one).
     fn place(&self, qpos: &mut [f64], mut uniform: impl FnMut(f64, f64) -> f64) {
         loop {
-            let draw: Vec<f64> = self.entries.iter().map(|_| uniform(self.low, self.high)).collect();
-            if self.radius.is_none_or(|r| draw.iter().map(|x| x * x).sum::<f64>().sqrt() < r) {
+            let draw: Vec<f64> = self.low.iter().zip(&self.high).map(|(l, h)| uniform(*l, *h)).collect();
+            let norm = draw.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if self.radius.is_none_or(|r| norm < r) && self.outside.is_none_or(|o| norm > o) {
                 for (&(q, _), x) in self.entries.iter().zip(draw) {
                     qpos[q] = x;
                 }
@@ -329,12 +376,13 @@ impl GymTask {
         let clip = contact.map(|(clip, _)| clip);
         let mut observation = def.observation.iter().map(|p| Part::resolve(p, &model, clip)).collect::<Result<Vec<_>, _>>()?;
         if contact.is_some() {
-            observation.push(Part::CfrcExt { clip });
+            observation.push(Part::CfrcExt { skip: 0, clip: clip.map(|c| (-c, c)) });
         }
-        let reward = Reward::resolve(&def, contact, &model)?;
+        let contact_cost = contact.map(|(clip, weight)| ContactCost { weight, clip: Some((-clip, clip)), max: None });
+        let reward = Reward::resolve(&def, contact_cost, &model)?;
         let health = def.health.ranges.iter().map(|r| Bounds::resolve(r, &model)).collect::<Result<Vec<_>, _>>()?;
         let targets = def.reset.targets.iter().map(|t| Target::resolve(t, &model)).collect::<Result<Vec<_>, _>>()?;
-        let needs_contact_forces = observation.iter().any(|p| matches!(p, Part::CfrcExt { .. }));
+        let needs_contact_forces = observation.iter().any(|p| matches!(p, Part::CfrcExt { .. })) || reward.contact.is_some();
         let perturb = options.perturb.clone().or_else(|| def.perturb.clone()).filter(|p| !p.is_none());
         let perturber = perturb.map(|p| Perturber::new(p, &model)).transpose().map_err(|e| EnvError::Unsupported(format!("task {}: {e}", def.name)))?;
         let record = TaskRecord { name: def.name.clone(), file: None, text: None, model_sha256: model_sha256(&model) };
@@ -449,13 +497,13 @@ impl GymTask {
 
     fn is_healthy(&self) -> bool {
         let (qpos, qvel) = (self.data.qpos(), self.data.qvel());
-        (!self.def.health.finite || qpos.iter().chain(qvel).all(|v| v.is_finite())) && self.health.iter().all(|b| b.holds(qpos, qvel))
+        (!self.def.health.finite || qpos.iter().chain(qvel).all(|v| v.is_finite())) && self.health.iter().all(|b| b.holds(&self.data))
     }
 
     /// Gymnasium v4 pays the healthy reward when healthy *or* when unhealthy states terminate (so the
-    /// terminating step is paid too).
-    fn healthy_reward(&self, weight: f64, healthy: bool) -> f64 {
-        if self.def.health.terminate_when_unhealthy || healthy { weight } else { 0.0 }
+    /// terminating step is paid too); v5 (`ending_step = false`) only when healthy.
+    fn healthy_reward(&self, weight: f64, ending_step: bool, healthy: bool) -> f64 {
+        if healthy || ending_step && self.def.health.terminate_when_unhealthy { weight } else { 0.0 }
     }
 
     fn terminated(&self, healthy: bool) -> bool {
@@ -576,11 +624,17 @@ impl Task for GymTask {
         let r = &self.reward;
         let is_healthy = self.is_healthy();
         let forward = r.forward.map(|(w, _)| w * velocity);
-        let healthy = r.healthy.map(|w| self.healthy_reward(w, is_healthy));
+        let healthy = r.healthy.map(|(w, ending)| self.healthy_reward(w, ending, is_healthy));
         let mut start = at_start.into_iter();
         let distance = r.distances.iter().map(|c| if c.at == StepPoint::Start { start.next().unwrap_or_default() } else { c.measure(&self.data) }).fold(None, |acc, d| sum(acc, Some(d)));
+        let distance = r.positions.iter().fold(distance, |acc, (p, w, c)| {
+            let x = p.position(&self.data);
+            sum(acc, Some((0..3).map(|i| w[i] * (x[i] - c[i]).powi(2)).sum()))
+        });
+        let qvel = self.data.qvel();
+        let distance = r.velocities.iter().fold(distance, |acc, terms| sum(acc, Some(terms.iter().map(|&(v, w)| w * qvel[v].powi(2)).sum())));
         let control = r.control.map(|w| w * action.iter().map(|a| a * a).sum::<f64>());
-        let contact = r.contact.map(|(clip, w)| w * self.data.cfrc_ext().iter().map(|f| f.clamp(-clip, clip).powi(2)).sum::<f64>());
+        let contact = r.contact.map(|c| c.measure(&self.data));
         let rewards = sum(forward, healthy);
         let costs = sum(sum(distance, control), contact);
         let reward = match costs {
@@ -930,6 +984,45 @@ mod tests {
         t.reset(8).unwrap();
         t.reset(7).unwrap();
         assert_eq!(t.qpos(), again.as_slice());
+    }
+
+    #[test]
+    fn pushers_object_is_drawn_per_axis_outside_the_goal_circle_and_the_goal_stays_put() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/tasks/v5/pusher-v5.toml");
+        let mut t = GymTask::from_file(&path, TaskOptions::default()).unwrap();
+        let m = t.data().model().clone();
+        let address = |j: &str| m.joint_address(m.id(ObjKind::Joint, j).unwrap());
+        let [(oy, ovy), (ox, ovx), (gy, gvy), (gx, gvx)] = ["obj_slidey", "obj_slidex", "goal_slidey", "goal_slidex"].map(address);
+        let arm0 = t.init_qpos[..7].to_vec();
+        let (mut low_y, mut high_y) = (f64::INFINITY, f64::NEG_INFINITY);
+        for seed in 0..300 {
+            t.reset(seed).unwrap();
+            let (y, x) = (t.qpos()[oy], t.qpos()[ox]);
+            assert!((-0.3..0.0).contains(&y) && (-0.2..0.2).contains(&x), "seed {seed}: ({y}, {x})");
+            assert!((y * y + x * x).sqrt() > 0.17, "seed {seed}: the object within 0.17 of the goal");
+            (low_y, high_y) = (low_y.min(y), high_y.max(y));
+            assert_eq!((t.qpos()[gy], t.qpos()[gx]), (0.0, 0.0), "the goal is placed at its zero");
+            assert!([ovy, ovx, gvy, gvx].iter().all(|&i| t.qvel()[i] == 0.0), "object and goal start at rest");
+            assert_eq!(t.qpos()[..7], arm0[..], "no position noise: the arm starts at its initial pose");
+            assert!(t.qvel()[..7].iter().all(|v| v.abs() <= 0.005) && t.qvel()[..7].iter().any(|&v| v != 0.0));
+        }
+        assert!(low_y < -0.28 && high_y > -0.02, "the first axis spans [-0.3, 0]: {low_y}..{high_y}");
+    }
+
+    #[test]
+    fn gymnasium_v5_pays_the_healthy_reward_on_healthy_steps_only() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/tasks");
+        let fall = |file: &str| {
+            let mut t = GymTask::from_file(&dir.join(file), TaskOptions::default()).unwrap();
+            let mut qpos = t.init_qpos.clone();
+            qpos[1] = 0.5; // below the healthy height: the first step ends the episode
+            t.set_state(&qpos, &vec![0.0; t.init_qvel.len()]).unwrap();
+            let s = t.step(&[0.0, 0.0, 0.0]).unwrap();
+            assert!(s.terminated, "{file}");
+            s.reward
+        };
+        let (v4, v5) = (fall("hopper-v4.toml"), fall("v5/hopper-v5.toml"));
+        assert!((v4 - v5 - 1.0).abs() < 1e-12, "v4 pays the ending step's 1.0, v5 does not: {v4} vs {v5}");
     }
 
     #[test]

@@ -79,7 +79,8 @@ mod tests {
         for f in ["hopper.xml", "half_cheetah.xml", "walker2d.xml", "ant.xml", "humanoid.xml"] {
             assert_eq!(expected_sha256(f).map(str::len), Some(64), "{f}");
         }
-        assert!(expected_sha256("pusher.xml").is_none());
+        assert_eq!(expected_sha256("walker2d_v5.xml").map(str::len), Some(64), "v5's own models are pinned too");
+        assert!(expected_sha256("point.xml").is_none());
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! which bodies or sites. Resolving once at start-up keeps a step's observation a copy of numbers (no name
 //! look-ups), and the state topics' observer rebuilds observations through these same lines.
 
-use super::task_file::{Angle, ObsPart, PointKind};
+use super::task_file::{axis_indices, Angle, ObsPart, PointKind};
 use super::EnvError;
 use crate::mujoco::{Data, Model};
 
@@ -42,12 +42,17 @@ impl Point {
 pub(crate) enum Part {
     Qpos { entries: Vec<usize>, angle: Option<Angle> },
     Qvel { entries: Vec<usize>, clip: Option<f64> },
-    Offset { from: Point, to: Point },
-    Cinert,
-    Cvel,
-    QfrcActuator,
-    /// Clipped to ±`clip` where the contact forces are on (their cost reads the same clip).
-    CfrcExt { clip: Option<f64> },
+    /// The world axes kept, in order.
+    Offset { from: Point, to: Point, axes: Vec<usize> },
+    /// The parts read per body start at body `skip` (10 or 6 entries per body), `qfrc_actuator` at entry `skip`.
+    Cinert { skip: usize },
+    Cvel { skip: usize },
+    QfrcActuator { skip: usize },
+    /// Clipped to `clip` = (min, max) if given (where `[contact_forces]` is on: ±its clip, which its cost
+    /// reads too).
+    CfrcExt { skip: usize, clip: Option<(f64, f64)> },
+    /// The first `take` entries (all if none), each clipped to ±`clip` if given.
+    QfrcConstraint { clip: Option<f64>, take: Option<usize> },
 }
 
 /// The `qpos` (or `qvel`) entries of the named scalar joints, or every entry from `skip` on.
@@ -70,11 +75,19 @@ impl Part {
         Ok(match part {
             ObsPart::Qpos { skip, joints, function } => Part::Qpos { entries: entries(joints, *skip, model.nq(), model, false)?, angle: *function },
             ObsPart::Qvel { clip, joints } => Part::Qvel { entries: entries(joints, 0, model.nv(), model, true)?, clip: *clip },
-            ObsPart::Offset { from, to, kind } => Part::Offset { from: Point::resolve(*kind, from, model)?, to: Point::resolve(*kind, to, model)? },
-            ObsPart::Cinert => Part::Cinert,
-            ObsPart::Cvel => Part::Cvel,
-            ObsPart::QfrcActuator => Part::QfrcActuator,
-            ObsPart::CfrcExt => Part::CfrcExt { clip: contact_clip },
+            ObsPart::Offset { from, to, kind, axes } => Part::Offset {
+                from: Point::resolve(*kind, from, model)?,
+                to: Point::resolve(*kind, to, model)?,
+                axes: match axes {
+                    Some(a) => axis_indices(a).map_err(EnvError::Unsupported)?,
+                    None => vec![0, 1, 2],
+                },
+            },
+            ObsPart::Cinert { skip } => Part::Cinert { skip: *skip },
+            ObsPart::Cvel { skip } => Part::Cvel { skip: *skip },
+            ObsPart::QfrcActuator { skip } => Part::QfrcActuator { skip: *skip },
+            ObsPart::QfrcConstraint { clip, take } => Part::QfrcConstraint { clip: *clip, take: *take },
+            ObsPart::CfrcExt { skip, clip } => Part::CfrcExt { skip: *skip, clip: clip.map(|[l, h]| (l, h)).or(contact_clip.map(|c| (-c, c))) },
         })
     }
 
@@ -84,10 +97,11 @@ impl Part {
             Part::Qpos { .. } => "qpos",
             Part::Qvel { .. } => "qvel",
             Part::Offset { .. } => "offset",
-            Part::Cinert => "cinert",
-            Part::Cvel => "cvel",
-            Part::QfrcActuator => "qfrc_actuator",
+            Part::Cinert { .. } => "cinert",
+            Part::Cvel { .. } => "cvel",
+            Part::QfrcActuator { .. } => "qfrc_actuator",
             Part::CfrcExt { .. } => "cfrc_ext",
+            Part::QfrcConstraint { .. } => "qfrc_constraint",
         }
     }
 
@@ -95,12 +109,23 @@ impl Part {
     pub(crate) fn observe(&self, d: &Data, obs: &mut Vec<f64>) {
         match self {
             Part::Qpos { .. } | Part::Qvel { .. } => self.kinematic(d.qpos(), d.qvel(), obs),
-            Part::Offset { from, to } => obs.extend(from.offset_to(*to, d)),
-            Part::Cinert => obs.extend_from_slice(d.cinert()),
-            Part::Cvel => obs.extend_from_slice(d.cvel()),
-            Part::QfrcActuator => obs.extend_from_slice(d.qfrc_actuator()),
-            Part::CfrcExt { clip: Some(c) } => obs.extend(d.cfrc_ext().iter().map(|f| f.clamp(-c, *c))),
-            Part::CfrcExt { clip: None } => obs.extend_from_slice(d.cfrc_ext()),
+            Part::Offset { from, to, axes } => {
+                let o = from.offset_to(*to, d);
+                obs.extend(axes.iter().map(|&i| o[i]));
+            }
+            Part::Cinert { skip } => obs.extend_from_slice(&d.cinert()[10 * skip..]),
+            Part::Cvel { skip } => obs.extend_from_slice(&d.cvel()[6 * skip..]),
+            Part::QfrcActuator { skip } => obs.extend_from_slice(&d.qfrc_actuator()[*skip..]),
+            Part::CfrcExt { skip, clip: Some((low, high)) } => obs.extend(d.cfrc_ext()[6 * skip..].iter().map(|f| f.clamp(*low, *high))),
+            Part::CfrcExt { skip, clip: None } => obs.extend_from_slice(&d.cfrc_ext()[6 * skip..]),
+            Part::QfrcConstraint { clip, take } => {
+                let all = d.qfrc_constraint();
+                let forces = &all[..take.unwrap_or(all.len())];
+                match clip {
+                    Some(c) => obs.extend(forces.iter().map(|f| f.clamp(-c, *c))),
+                    None => obs.extend_from_slice(forces),
+                }
+            }
         }
     }
 
@@ -134,7 +159,7 @@ pub(crate) fn observation_of_state(parts: &[Part], qpos: &[f64], qvel: &[f64], s
 /// Whether a part reads the model's kinematics at the state (positions of points, inertias, velocities of
 /// bodies), which `mj_forward` computes from `qpos` and `qvel` alone.
 pub(crate) fn needs_kinematics(parts: &[Part]) -> bool {
-    parts.iter().any(|p| matches!(p, Part::Offset { .. } | Part::Cinert | Part::Cvel))
+    parts.iter().any(|p| matches!(p, Part::Offset { .. } | Part::Cinert { .. } | Part::Cvel { .. }))
 }
 
 /// What of an observation no joint state or odometry determines, if anything: the forces depend on the
@@ -143,9 +168,10 @@ pub(crate) fn unobservable(parts: &[Part]) -> Option<String> {
     let what: Vec<&str> = parts
         .iter()
         .filter_map(|p| match p {
-            Part::Qpos { .. } | Part::Qvel { .. } | Part::Offset { .. } | Part::Cinert | Part::Cvel => None,
-            Part::QfrcActuator => Some("actuator forces"),
+            Part::Qpos { .. } | Part::Qvel { .. } | Part::Offset { .. } | Part::Cinert { .. } | Part::Cvel { .. } => None,
+            Part::QfrcActuator { .. } => Some("actuator forces"),
             Part::CfrcExt { .. } => Some("external contact forces"),
+            Part::QfrcConstraint { .. } => Some("constraint forces"),
         })
         .collect();
     (!what.is_empty()).then(|| what.join(", "))

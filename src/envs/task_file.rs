@@ -112,22 +112,83 @@ pub enum ObsPart {
         #[serde(default, skip_serializing_if = "Vec::is_empty")]
         joints: Vec<String>,
     },
-    /// The world-frame position of `from` minus that of `to` (m, 3 entries): two bodies' frames, or two sites
-    /// with `kind = "site"` (a fingertip relative to its target).
+    /// The world-frame position of `from` minus that of `to` (m): two bodies' frames, or two sites with
+    /// `kind = "site"` (a fingertip relative to its target); only the world axes in `axes` (`"xy"`: Reacher-v5),
+    /// all three if not given.
     Offset {
         from: String,
         to: String,
         #[serde(default)]
         kind: PointKind,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        axes: Option<String>,
     },
-    /// Each body's com-based inertia (`cinert`, 10 per body).
-    Cinert,
-    /// Each body's com-based velocity (`cvel`, 6 per body).
-    Cvel,
-    /// The actuators' force on each degree of freedom (`qfrc_actuator`).
-    QfrcActuator,
-    /// Each body's external contact force (`cfrc_ext`, 6 per body).
-    CfrcExt,
+    /// Each body's com-based inertia (`cinert`, 10 per body), without the first `skip` bodies (the world: 1,
+    /// as Gymnasium v5 leaves it out).
+    Cinert {
+        #[serde(default, skip_serializing_if = "is_zero")]
+        skip: usize,
+    },
+    /// Each body's com-based velocity (`cvel`, 6 per body), without the first `skip` bodies.
+    Cvel {
+        #[serde(default, skip_serializing_if = "is_zero")]
+        skip: usize,
+    },
+    /// The actuators' force on each degree of freedom (`qfrc_actuator`), without the first `skip` entries (a
+    /// free root's 6, as Humanoid-v5 leaves them out).
+    QfrcActuator {
+        #[serde(default, skip_serializing_if = "is_zero")]
+        skip: usize,
+    },
+    /// Each body's external contact force (`cfrc_ext`, 6 per body), without the first `skip` bodies, each
+    /// entry clipped to `clip = [min, max]` if given (Ant-v5's `contact_force_range`).
+    CfrcExt {
+        #[serde(default, skip_serializing_if = "is_zero")]
+        skip: usize,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        clip: Option<[f64; 2]>,
+    },
+    /// The constraint forces on each degree of freedom (`qfrc_constraint`: contacts, joint limits), each
+    /// clipped to ±`clip` if given, only the first `take` entries if given (InvertedDoublePendulum-v5: 1).
+    QfrcConstraint {
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        clip: Option<f64>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        take: Option<usize>,
+    },
+}
+
+fn is_origin(c: &[f64; 3]) -> bool {
+    *c == [0.0; 3]
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
+}
+
+/// The entries of a world-frame vector that `axes` (`"xy"`, `"z"`, ...) names, in its order.
+pub fn axis_indices(axes: &str) -> Result<Vec<usize>, String> {
+    let mut out = Vec::new();
+    for c in axes.chars() {
+        let i = match c {
+            'x' => 0,
+            'y' => 1,
+            'z' => 2,
+            _ => return Err(format!("axes = {axes:?}: each letter must be x, y or z")),
+        };
+        if out.contains(&i) {
+            return Err(format!("axes = {axes:?} names {c} twice"));
+        }
+        out.push(i);
+    }
+    if out.is_empty() {
+        return Err("axes = \"\" names no axis".into());
+    }
+    Ok(out)
 }
 
 impl ObsPart {
@@ -137,10 +198,11 @@ impl ObsPart {
             ObsPart::Qpos { .. } => "qpos",
             ObsPart::Qvel { .. } => "qvel",
             ObsPart::Offset { .. } => "offset",
-            ObsPart::Cinert => "cinert",
-            ObsPart::Cvel => "cvel",
-            ObsPart::QfrcActuator => "qfrc_actuator",
-            ObsPart::CfrcExt => "cfrc_ext",
+            ObsPart::Cinert { .. } => "cinert",
+            ObsPart::Cvel { .. } => "cvel",
+            ObsPart::QfrcActuator { .. } => "qfrc_actuator",
+            ObsPart::CfrcExt { .. } => "cfrc_ext",
+            ObsPart::QfrcConstraint { .. } => "qfrc_constraint",
         }
     }
 }
@@ -205,9 +267,14 @@ pub enum RewardTerm {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         body: Option<String>,
     },
-    /// `weight` for each step the state is healthy, or while unhealthy states end the episode (so the
-    /// ending step is paid too, as in Gymnasium v4).
-    Healthy { weight: f64 },
+    /// `weight` for each step the state is healthy, and, with `ending_step` (the default, as in Gymnasium v4),
+    /// also for the unhealthy step that ends the episode; `ending_step = false` pays healthy steps only
+    /// (Gymnasium v5).
+    Healthy {
+        weight: f64,
+        #[serde(default = "yes", skip_serializing_if = "is_true")]
+        ending_step: bool,
+    },
     /// A cost: `weight` × the sum of the squared actions, as given (before MuJoCo clamps them).
     ControlCost { weight: f64 },
     /// A cost: `weight` × the distance (m) from `from` to `to` (bodies, or sites with `kind = "site"`),
@@ -220,6 +287,28 @@ pub enum RewardTerm {
         kind: PointKind,
         #[serde(default)]
         at: StepPoint,
+    },
+    /// A cost: Σ over the world axes of `weights[i]` × (the position of `from` − `center`)ᵢ² (m²): a point held
+    /// near a place (InvertedDoublePendulum's tip: 0.01 x² + (z − 2)²).
+    PositionCost {
+        from: String,
+        #[serde(default)]
+        kind: PointKind,
+        weights: [f64; 3],
+        #[serde(default, skip_serializing_if = "is_origin")]
+        center: [f64; 3],
+    },
+    /// A cost: Σ `weights[j]` × the velocity of joint `joints[j]` squared ((rad/s)² or (m/s)²).
+    VelocityCost { joints: Vec<String>, weights: Vec<f64> },
+    /// A cost: `weight` × the sum over bodies of their squared external contact forces (`cfrc_ext`), each
+    /// entry clipped to `clip = [min, max]` first if given (Ant-v5), the cost then capped at `max` if given
+    /// (Humanoid-v5's `contact_cost_range`).
+    ContactCost {
+        weight: f64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        clip: Option<[f64; 2]>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        max: Option<f64>,
     },
 }
 
@@ -254,10 +343,15 @@ pub enum StateVector {
     Qvel,
     /// `qpos` then `qvel` (Gymnasium's `state_vector()`).
     State,
+    /// One world coordinate (`axis`) of the body `name`'s frame.
+    Body,
+    /// One world coordinate (`axis`) of the site `name`.
+    Site,
 }
 
-/// Bounds on one entry of a state vector (`index`, or the position of the joint named `joint`), or on every
-/// entry from `skip` on. `above`/`below` are strict, `min`/`max` inclusive.
+/// Bounds on one entry of a state vector (`index`, or the position of the joint named `joint`), on every
+/// entry from `skip` on, or on one world coordinate (`axis`) of a body or site (`name`). `above`/`below` are
+/// strict, `min`/`max` inclusive.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HealthRange {
@@ -268,6 +362,10 @@ pub struct HealthRange {
     pub joint: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skip: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub above: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -302,16 +400,37 @@ impl ResetDef {
 }
 
 /// A target that moves on slide (or hinge) joints of its own: each episode its joints' positions are drawn
-/// from U(`low`, `high`) (redrawn while the point is `radius` or farther from the origin, if given) and their
-/// velocities set to zero.
+/// from U(`low`, `high`) (one bound for every joint, or one per joint; `low = high` places it there), redrawn
+/// while the point is `radius` or farther from the joints' zero (Reacher), or `outside` or nearer (Pusher's
+/// object), and their velocities set to zero.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ResetTarget {
     pub joints: Vec<String>,
-    pub low: f64,
-    pub high: f64,
+    pub low: Bound,
+    pub high: Bound,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub radius: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outside: Option<f64>,
+}
+
+/// A bound for every joint of a target, or one per joint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Bound {
+    All(f64),
+    PerJoint(Vec<f64>),
+}
+
+impl Bound {
+    /// The bound of each of `n` joints (`None`: a list of another length).
+    pub fn per_joint(&self, n: usize) -> Option<Vec<f64>> {
+        match self {
+            Bound::All(b) => Some(vec![*b; n]),
+            Bound::PerJoint(v) => (v.len() == n).then(|| v.clone()),
+        }
+    }
 }
 
 fn uniform() -> VelocityNoise {
@@ -386,6 +505,9 @@ impl TaskDef {
 
     /// What can be checked without the model.
     fn check_values(&self) -> Result<(), String> {
+        let clip_range = |what: &str, [low, high]: [f64; 2]| {
+            if low < high { Ok(()) } else { Err(format!("{what} must be [min, max] with min < max, not [{low}, {high}]")) }
+        };
         let positive = |what: &str, v: f64| if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("{what} must be a positive number, not {v}")) };
         let finite = |what: &str, v: f64| if v.is_finite() { Ok(()) } else { Err(format!("{what} must be a finite number, not {v}")) };
         if self.name.trim().is_empty() {
@@ -428,6 +550,16 @@ impl TaskDef {
                 ObsPart::Qpos { joints, function: Some(_), .. } if joints.is_empty() => {
                     return Err("observation qpos: function needs joints = [...] (hinge angles to take it of)".into());
                 }
+                ObsPart::Offset { axes: Some(a), .. } => axis_indices(a).map(drop).map_err(|e| format!("observation offset: {e}"))?,
+                ObsPart::CfrcExt { clip: Some(c), .. } => clip_range("observation cfrc_ext clip", *c)?,
+                ObsPart::QfrcConstraint { clip, take } => {
+                    if let Some(c) = clip {
+                        positive("observation qfrc_constraint clip", *c)?;
+                    }
+                    if *take == Some(0) {
+                        return Err("observation qfrc_constraint take = 0 takes nothing".into());
+                    }
+                }
                 _ => {}
             }
         }
@@ -441,14 +573,56 @@ impl TaskDef {
                         _ => {}
                     }
                 }
-                RewardTerm::Healthy { weight } => finite("reward healthy weight", *weight)?,
+                RewardTerm::Healthy { weight, .. } => finite("reward healthy weight", *weight)?,
                 RewardTerm::ControlCost { weight } => finite("reward control_cost weight", *weight)?,
                 RewardTerm::Distance { weight, .. } => finite("reward distance weight", *weight)?,
+                RewardTerm::PositionCost { weights, center, .. } => {
+                    if !weights.iter().chain(center).all(|v| v.is_finite()) {
+                        return Err(format!("reward position_cost: weights and center must be finite, not {weights:?} and {center:?}"));
+                    }
+                }
+                RewardTerm::VelocityCost { joints, weights } => {
+                    if joints.is_empty() || joints.len() != weights.len() {
+                        return Err(format!("reward velocity_cost needs one weight per joint: {} joints, {} weights", joints.len(), weights.len()));
+                    }
+                    if !weights.iter().all(|w| w.is_finite()) {
+                        return Err(format!("reward velocity_cost weights must be finite, not {weights:?}"));
+                    }
+                }
+                RewardTerm::ContactCost { weight, clip, max } => {
+                    finite("reward contact_cost weight", *weight)?;
+                    if let Some(c) = clip {
+                        clip_range("reward contact_cost clip", *c)?;
+                    }
+                    if let Some(m) = max.filter(|m| m.is_nan() || *m < 0.0) {
+                        return Err(format!("reward contact_cost max must be a number ≥ 0, not {m}"));
+                    }
+                }
             }
+        }
+        let paid: Vec<bool> = self.reward.iter().filter_map(|t| if let RewardTerm::Healthy { ending_step, .. } = t { Some(*ending_step) } else { None }).collect();
+        if paid.windows(2).any(|w| w[0] != w[1]) {
+            return Err("reward healthy: the terms disagree on ending_step (one rule pays or skips the ending step)".into());
+        }
+        let contact_costs = self.reward.iter().filter(|t| matches!(t, RewardTerm::ContactCost { .. })).count();
+        if contact_costs > 1 || contact_costs == 1 && self.contact_forces.is_some() {
+            return Err("one contact cost per task: a reward contact_cost term or [contact_forces], not both or two".into());
         }
         for (i, r) in self.health.ranges.iter().enumerate() {
             let which = [r.index.is_some(), r.joint.is_some(), r.skip.is_some()].iter().filter(|b| **b).count();
-            if which != 1 {
+            if matches!(r.of, StateVector::Body | StateVector::Site) {
+                let (Some(_), Some(axis)) = (&r.name, &r.axis) else {
+                    return Err(format!("health.range[{i}] of a body or site needs name = \"NAME\" and axis = \"x\", \"y\" or \"z\""));
+                };
+                if which != 0 {
+                    return Err(format!("health.range[{i}] of a body or site takes name and axis, not index, joint or skip"));
+                }
+                if !matches!(axis.as_str(), "x" | "y" | "z") {
+                    return Err(format!("health.range[{i}].axis must be \"x\", \"y\" or \"z\", not {axis:?}"));
+                }
+            } else if r.name.is_some() || r.axis.is_some() {
+                return Err(format!("health.range[{i}]: name and axis are for of = \"body\" or \"site\""));
+            } else if which != 1 {
                 return Err(format!("health.range[{i}] needs exactly one of index, joint and skip"));
             }
             if r.above.is_some() && r.min.is_some() || r.below.is_some() && r.max.is_some() {
@@ -473,15 +647,34 @@ impl TaskDef {
             if t.joints.is_empty() {
                 return Err(format!("reset.target[{i}] names no joints"));
             }
-            if !(t.low.is_finite() && t.high.is_finite() && t.low < t.high) {
-                return Err(format!("reset.target[{i}]: low and high must be finite with low < high, not {} and {}", t.low, t.high));
+            let n = t.joints.len();
+            let (Some(low), Some(high)) = (t.low.per_joint(n), t.high.per_joint(n)) else {
+                return Err(format!("reset.target[{i}]: low and high are one number or one per joint ({n} here)"));
+            };
+            let shown = |b: &[f64]| if b.windows(2).all(|w| w[0] == w[1]) { format!("{}", b[0]) } else { format!("{b:?}") };
+            let (low_s, high_s) = (shown(&low), shown(&high));
+            if !low.iter().zip(&high).all(|(l, h)| l.is_finite() && h.is_finite() && l <= h) {
+                return Err(format!("reset.target[{i}]: low and high must be finite with low ≤ high, not {low_s} and {high_s}"));
             }
+            // The box's nearest point to the joints' zero must lie inside the circle (its farthest outside the
+            // `outside` circle), or no draw is ever kept.
+            let nearest = low.iter().zip(&high).map(|(l, h)| if *l <= 0.0 && 0.0 <= *h { 0.0 } else { l.abs().min(h.abs()) }.powi(2)).sum::<f64>().sqrt();
+            let farthest = low.iter().zip(&high).map(|(l, h)| l.abs().max(h.abs()).powi(2)).sum::<f64>().sqrt();
             if let Some(r) = t.radius {
                 positive(&format!("reset.target[{i}].radius"), r)?;
-                // The box's nearest point to the origin must lie inside the circle, or no draw is ever kept.
-                let nearest = if t.low <= 0.0 && 0.0 <= t.high { 0.0 } else { t.low.abs().min(t.high.abs()) };
-                if nearest * (t.joints.len() as f64).sqrt() >= r {
-                    return Err(format!("reset.target[{i}]: no point of [{}, {}] per joint lies within radius {r}", t.low, t.high));
+                if nearest >= r {
+                    return Err(format!("reset.target[{i}]: no point of [{low_s}, {high_s}] per joint lies within radius {r}"));
+                }
+            }
+            if let Some(r) = t.outside {
+                positive(&format!("reset.target[{i}].outside"), r)?;
+                if farthest <= r {
+                    return Err(format!("reset.target[{i}]: no point of [{low_s}, {high_s}] per joint lies outside {r}"));
+                }
+            }
+            if let (Some(r), Some(o)) = (t.radius, t.outside) {
+                if o >= r {
+                    return Err(format!("reset.target[{i}]: outside {o} leaves nothing within radius {r}"));
                 }
             }
         }
@@ -546,7 +739,16 @@ impl TaskDef {
                         scalar_joint(&format!("observation {}", p.name()), j)?;
                     }
                 }
-                ObsPart::Offset { from, to, kind } => {
+                ObsPart::Cinert { skip } | ObsPart::Cvel { skip } | ObsPart::CfrcExt { skip, .. } if *skip > model.nbody() => {
+                    return Err(format!("observation {} skip = {skip}, but the model has {} bodies", p.name(), model.nbody()));
+                }
+                ObsPart::QfrcConstraint { take: Some(t), .. } if *t > model.nv() => {
+                    return Err(format!("observation qfrc_constraint take = {t}, but the model has {} degrees of freedom", model.nv()));
+                }
+                ObsPart::QfrcActuator { skip } if *skip > model.nv() => {
+                    return Err(format!("observation qfrc_actuator skip = {skip}, but the model has {} degrees of freedom", model.nv()));
+                }
+                ObsPart::Offset { from, to, kind, .. } => {
                     point("observation offset from", *kind, from)?;
                     point("observation offset to", *kind, to)?;
                 }
@@ -554,9 +756,18 @@ impl TaskDef {
             }
         }
         for t in &self.reward {
-            if let RewardTerm::Distance { from, to, kind, .. } = t {
-                point("reward distance from", *kind, from)?;
-                point("reward distance to", *kind, to)?;
+            match t {
+                RewardTerm::Distance { from, to, kind, .. } => {
+                    point("reward distance from", *kind, from)?;
+                    point("reward distance to", *kind, to)?;
+                }
+                RewardTerm::PositionCost { from, kind, .. } => point("reward position_cost from", *kind, from)?,
+                RewardTerm::VelocityCost { joints, .. } => {
+                    for j in joints {
+                        scalar_joint("reward velocity_cost", j)?;
+                    }
+                }
+                _ => {}
             }
         }
         for (i, t) in self.reset.targets.iter().enumerate() {
@@ -569,6 +780,11 @@ impl TaskDef {
                 StateVector::Qpos => model.nq(),
                 StateVector::Qvel => model.nv(),
                 StateVector::State => model.nq() + model.nv(),
+                StateVector::Body | StateVector::Site => {
+                    let kind = if r.of == StateVector::Body { PointKind::Body } else { PointKind::Site };
+                    point(&format!("health.range[{i}]"), kind, r.name.as_deref().unwrap_or_default())?;
+                    continue;
+                }
             };
             if let Some(j) = &r.joint {
                 let id = model.id(ObjKind::Joint, j).map_err(|_| format!("health.range[{i}]: the model has no joint {j:?} (its joints: {})", model.names(ObjKind::Joint).join(", ")))?;
@@ -638,11 +854,48 @@ mod tests {
         assert!(e.contains("function needs joints"), "{e}");
         let target = |t: &str| refused(&format!("{}\n[[reset.target]]\n{t}\n", hopper_text()));
         assert!(target("joints = []\nlow = 0.0\nhigh = 1.0").contains("reset.target[0] names no joints"));
-        assert!(target("joints = [\"x\"]\nlow = 1.0\nhigh = 1.0").contains("low < high"));
+        assert!(target("joints = [\"x\"]\nlow = 1.0\nhigh = 0.5").contains("low ≤ high"));
+        assert!(target("joints = [\"x\", \"y\"]\nlow = [0.0]\nhigh = 1.0").contains("one per joint (2 here)"));
+        let e = target("joints = [\"x\", \"y\"]\nlow = [-0.3, -0.2]\nhigh = [0.0, 0.2]\noutside = 0.4");
+        assert!(e.contains("no point of [[-0.3, -0.2], [0.0, 0.2]] per joint lies outside 0.4"), "{e}");
+        assert!(target("joints = [\"x\"]\nlow = -1.0\nhigh = 1.0\nradius = 0.5\noutside = 0.5").contains("leaves nothing"));
         let e = target("joints = [\"x\", \"y\"]\nlow = 0.5\nhigh = 1.0\nradius = 0.6");
         assert!(e.contains("no point of [0.5, 1] per joint lies within radius 0.6"), "{e}");
         let e = refused(&hopper_text().replace("noise = 5e-3", "noise = 5e-3\nvelocity_noise = -1.0"));
         assert!(e.contains("reset.velocity_noise"), "{e}");
+        let more = |extra: &str| refused(&format!("{}\n{extra}\n", hopper_text()));
+        let offset = |axes: &str| more(&format!("[[observation]]\npart = \"offset\"\nfrom = \"torso\"\nto = \"world\"\naxes = \"{axes}\""));
+        assert!(offset("xw").contains("each letter must be x, y or z"), "{}", offset("xw"));
+        assert!(offset("xyx").contains("names x twice"));
+        assert!(offset("").contains("names no axis"));
+        let e = more("[[observation]]\npart = \"cfrc_ext\"\nclip = [1.0, -1.0]");
+        assert!(e.contains("observation cfrc_ext clip must be [min, max] with min < max"), "{e}");
+        let contact = "[[reward]]\nterm = \"contact_cost\"\nweight = 5e-4\n";
+        assert!(more(&format!("{contact}{contact}")).contains("one contact cost per task"));
+        let ant = TaskDef::shipped_text("Ant-v4").unwrap();
+        let e = refused(&ant.replace("[contact_forces]", &format!("{contact}[contact_forces]")));
+        assert!(e.contains("one contact cost per task"), "{e}");
+        assert!(more(&format!("{contact}max = -1.0")).contains("contact_cost max must be a number ≥ 0"));
+        assert!(more(&format!("{contact}clip = [0.0, 0.0]")).contains("contact_cost clip must be [min, max]"));
+        let e = more("[[reward]]\nterm = \"velocity_cost\"\njoints = [\"a\", \"b\"]\nweights = [1.0]");
+        assert!(e.contains("one weight per joint: 2 joints, 1 weights"), "{e}");
+        let e = more("[[health.range]]\nof = \"site\"\nname = \"tip\"\nabove = 1.0");
+        assert!(e.contains("health.range[3] of a body or site needs name"), "{e}");
+        let e = more("[[health.range]]\nof = \"site\"\nname = \"tip\"\naxis = \"w\"\nabove = 1.0");
+        assert!(e.contains("axis must be"), "{e}");
+        let e = more("[[health.range]]\nof = \"body\"\nname = \"torso\"\naxis = \"z\"\nindex = 1\nabove = 1.0");
+        assert!(e.contains("takes name and axis, not index"), "{e}");
+        let e = more("[[health.range]]\nof = \"qpos\"\nindex = 1\naxis = \"z\"\nabove = 1.0");
+        assert!(e.contains("name and axis are for of = \"body\" or \"site\""), "{e}");
+        assert!(more("[[observation]]\npart = \"qfrc_constraint\"\ntake = 0").contains("take = 0 takes nothing"));
+        let e = more("[[reward]]\nterm = \"healthy\"\nweight = 1.0\nending_step = false");
+        assert!(e.contains("disagree on ending_step"), "{e}");
+        // v5's keys parse, and a file without them reads as it always did.
+        let v5 = TaskDef::parse(&format!("{}\n{contact}clip = [-1.0, 1.0]\nmax = 10.0\n", hopper_text().replace("weight = 1.0\n\n[[reward]]\nterm = \"control_cost\"", "weight = 1.0\nending_step = false\n\n[[reward]]\nterm = \"control_cost\"")), "v5.toml").unwrap();
+        assert!(v5.reward.iter().any(|t| matches!(t, RewardTerm::Healthy { ending_step: false, .. })), "{:?}", v5.reward);
+        assert!(v5.reward.contains(&RewardTerm::ContactCost { weight: 5e-4, clip: Some([-1.0, 1.0]), max: Some(10.0) }));
+        let v4 = TaskDef::shipped("Hopper-v4").unwrap();
+        assert!(!toml::to_string(&v4).unwrap().contains("ending_step"), "defaults are not written out");
     }
 
     fn model(text: &str) -> (tempfile::NamedTempFile, std::sync::Arc<Model>) {
@@ -680,6 +933,19 @@ mod tests {
         assert!(e.contains("observation qvel: the model has no joint \"wrist\""), "{e}");
         let e = TaskDef::parse(&format!("{ARM_TASK}[[reset.target]]\njoints = [\"goal_x\"]\nlow = -1.0\nhigh = 1.0\n"), "arm.toml").unwrap().check(&arm).unwrap_err();
         assert!(e.contains("reset.target[0]: the model has no joint \"goal_x\""), "{e}");
+        let e = check("[[observation]]\npart = \"cvel\"\nskip = 3\n").unwrap_err();
+        assert!(e.contains("observation cvel skip = 3, but the model has 2 bodies"), "{e}");
+        let e = check("[[observation]]\npart = \"qfrc_actuator\"\nskip = 2\n").unwrap_err();
+        assert!(e.contains("qfrc_actuator skip = 2, but the model has 1 degrees of freedom"), "{e}");
+        assert_eq!(check("[[observation]]\npart = \"offset\"\nfrom = \"upper\"\nto = \"world\"\naxes = \"xy\"\n"), Ok(()));
+        let e = check("[[health.range]]\nof = \"site\"\nname = \"tip\"\naxis = \"z\"\nabove = 1.0\n").unwrap_err();
+        assert!(e.contains("health.range[0]: the model has no site \"tip\""), "{e}");
+        let e = check("[[reward]]\nterm = \"velocity_cost\"\njoints = [\"elbow\"]\nweights = [1.0]\n").unwrap_err();
+        assert!(e.contains("reward velocity_cost: the model has no joint \"elbow\""), "{e}");
+        let e = check("[[reward]]\nterm = \"position_cost\"\nfrom = \"hand\"\nweights = [1.0, 1.0, 1.0]\n").unwrap_err();
+        assert!(e.contains("reward position_cost from: the model has no body \"hand\""), "{e}");
+        let e = check("[[observation]]\npart = \"qfrc_constraint\"\ntake = 2\n").unwrap_err();
+        assert!(e.contains("take = 2, but the model has 1 degrees of freedom"), "{e}");
         let (_g, inert) = model(r#"<mujoco><worldbody><body><joint type="hinge"/><geom size="0.1"/></body></worldbody></mujoco>"#);
         let e = TaskDef::parse(ARM_TASK, "inert.toml").unwrap().check(&inert).unwrap_err();
         assert!(e.contains("no actuators"), "{e}");

@@ -448,6 +448,8 @@ impl Data {
         /// The solver's warm-start acceleration: part of the state needed to re-simulate exactly.
         qacc_warmstart, qacc_warmstart_mut, qacc_warmstart, |m: &ffi::mjModel| n(m.nv);
         qfrc_actuator, qfrc_actuator_mut, qfrc_actuator, |m: &ffi::mjModel| n(m.nv);
+        /// The constraint forces (contacts, joint limits, equality constraints) on each degree of freedom.
+        qfrc_constraint, qfrc_constraint_mut, qfrc_constraint, |m: &ffi::mjModel| n(m.nv);
         /// Per-body com-based inertia, `nbody x 10`.
         cinert, cinert_mut, cinert, |m: &ffi::mjModel| 10 * n(m.nbody);
         /// Per-body com-based velocity, `nbody x 6`.

@@ -1,6 +1,7 @@
 """Writes replay cases and Gymnasium's own trajectories for them, for tests/gymnasium_reference.rs.
 
 Usage: python gym_reference.py OUT_DIR SEED STEPS [TASK ...]   (default: the five the project ships)
+A TASK is a Gymnasium id, or LABEL=ID:JSON for that id made with those keyword arguments (files named by LABEL).
 For each task it writes OUT_DIR/<task>-<k>.case.json (the `fql replay` input) and OUT_DIR/<task>-<k>.expected.jsonl
 (what Gymnasium gives, one line per step, in `fql replay`'s output format).
 
@@ -19,11 +20,22 @@ import numpy as np
 
 TASKS = ["Hopper-v4", "HalfCheetah-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4"]
 # The tasks whose constructor takes terminate_when_unhealthy (the others always or never terminate).
-HEALTH_OPTION = {"Hopper-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4"}
+HEALTH_OPTION = {"Hopper-v4", "Walker2d-v4", "Ant-v4", "Humanoid-v4", "Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5"}
 
 
-def run_case(task, qpos, qvel, actions, terminate_when_unhealthy, use_contact_forces=False):
-    kwargs = {"terminate_when_unhealthy": terminate_when_unhealthy} if task in HEALTH_OPTION else {}
+def parse_task(arg):
+    """(label, Gymnasium id, keyword arguments) of a TASK argument."""
+    if "=" not in arg:
+        return arg, arg, {}
+    label, rest = arg.split("=", 1)
+    gym_id, _, kwargs = rest.partition(":")
+    return label, gym_id, json.loads(kwargs) if kwargs else {}
+
+
+def run_case(task, qpos, qvel, actions, terminate_when_unhealthy, use_contact_forces=False, extra=None):
+    kwargs = dict(extra or {})
+    if task in HEALTH_OPTION:
+        kwargs["terminate_when_unhealthy"] = terminate_when_unhealthy
     if use_contact_forces:
         kwargs["use_contact_forces"] = True
     env = gym.make(task, **kwargs)
@@ -52,8 +64,9 @@ def main():
     tasks = sys.argv[4:] or TASKS
     os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(seed)
-    for t, task in enumerate(tasks):
-        env = gym.make(task)
+    for t, arg in enumerate(tasks):
+        label, task, extra = parse_task(arg)
+        env = gym.make(task, **extra)
         env.reset(seed=seed + t)
         u = env.unwrapped
         low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
@@ -65,19 +78,23 @@ def main():
             env.reset(seed=seed + 100 * t + k)
             qpos = u.data.qpos.copy() + rng.uniform(-0.05, 0.05, u.model.nq)
             qvel = u.data.qvel.copy() + rng.normal(0.0, 0.5, u.model.nv)
+            if "DoublePendulum" in task:
+                # Its poles fall within a few steps: start the cart at its rail's end (range ±1, margin 0.01)
+                # so that the rail's limit pushes back (the constraint force its observation carries).
+                qpos[0] = 0.985 if k == 0 else -0.985
             actions = rng.uniform(low, high, size=(steps, low.shape[0]))
             wild = rng.random(steps) < 0.1
             actions[wild] *= 1.5
             case = {"qpos": qpos.tolist(), "qvel": qvel.tolist(), "actions": actions.tolist(),
                     "terminate_when_unhealthy": terminate}
-            name = f"{task}-{k}"
+            name = f"{label}-{k}"
             if contact:
                 case["use_contact_forces"] = True
-                name = f"{task}-contact-{k}"
+                name = f"{label}-contact-{k}"
             with open(os.path.join(out, name + ".case.json"), "w") as f:
                 json.dump(case, f)
             with open(os.path.join(out, name + ".expected.jsonl"), "w") as f:
-                for line in run_case(task, qpos, qvel, actions, terminate, contact):
+                for line in run_case(task, qpos, qvel, actions, terminate, contact, extra):
                     f.write(json.dumps(line) + "\n")
         env.close()
 
