@@ -65,8 +65,8 @@ fn replay_matches_gymnasium_on_all_five_tasks() {
     assert_eq!(full_length.len(), 5, "every task compared over 1000 steps: {full_length:?}");
 }
 
-/// Task files this test writes for v4 tasks the project does not ship, on the Gymnasium wheel's own model
-/// files, replayed step for step against Gymnasium: the schema is general, not the five in disguise.
+/// Task files this test writes for the six v4 tasks the project does not ship by name, on the Gymnasium
+/// wheel's own model files, replayed step for step against Gymnasium: the schema is general, not the five in disguise.
 #[test]
 fn task_files_of_tasks_not_shipped_match_gymnasium() {
     let dir = tempfile::tempdir().unwrap();
@@ -117,8 +117,25 @@ fn task_files_of_tasks_not_shipped_match_gymnasium() {
          [[health.range]]\nof = \"site\"\nname = \"tip\"\naxis = \"z\"\nabove = 1.0\n\
          [reset]\nnoise = 0.1\nvelocity = \"normal\"\n"
     );
-    let tasks = ["InvertedPendulum-v4", "Swimmer-v4", "Reacher-v4", "InvertedDoublePendulum-v4"];
-    for (name, text) in tasks.iter().zip([&pendulum, &swimmer, &reacher, &double]) {
+    // A position paid as a reward (the torso's height over the time step), an impact cost capped at 10.
+    let standup = format!(
+        "name = \"HumanoidStandup-v4\"\n[model]\nfile = \"{assets}/humanoidstandup.xml\"\nframe_skip = 5\n\
+         [[observation]]\npart = \"qpos\"\nskip = 2\n[[observation]]\npart = \"qvel\"\n[[observation]]\npart = \"cinert\"\n\
+         [[observation]]\npart = \"cvel\"\n[[observation]]\npart = \"qfrc_actuator\"\n[[observation]]\npart = \"cfrc_ext\"\n\
+         [[reward]]\nterm = \"coordinate\"\nindex = 2\nweight = 333.3333333333333\n\
+         [[reward]]\nterm = \"healthy\"\nweight = 1.0\n[[reward]]\nterm = \"control_cost\"\nweight = 0.1\n\
+         [[reward]]\nterm = \"contact_cost\"\nweight = 0.5e-6\nmax = 10.0\n\
+         [reset]\nnoise = 1e-2\n"
+    );
+    // Pusher-v4: Pusher-v5's file on v4's model, its distances paid before the step.
+    let v5_pusher = std::fs::read_to_string(common::repo().join("config/tasks/v5/pusher-v5.toml")).unwrap();
+    let pusher = v5_pusher
+        .replace("name = \"Pusher-v5\"", "name = \"Pusher-v4\"")
+        .replace("gymnasium:pusher_v5.xml", "gymnasium:pusher.xml")
+        .replace("term = \"distance\"", "term = \"distance\"\nat = \"start\"");
+    assert_eq!(pusher.matches("at = \"start\"").count(), 2);
+    let tasks = ["InvertedPendulum-v4", "Swimmer-v4", "Reacher-v4", "InvertedDoublePendulum-v4", "HumanoidStandup-v4", "Pusher-v4"];
+    for (name, text) in tasks.iter().zip([&pendulum, &swimmer, &reacher, &double, &standup, &pusher]) {
         std::fs::write(dir.path().join(format!("{name}.toml")), text).unwrap();
     }
     let script = common::repo().join("tests/reference/gym_reference.py");
@@ -139,19 +156,20 @@ fn task_files_of_tasks_not_shipped_match_gymnasium() {
     // The swimmer and the reacher never end; the pendulum falls past 0.2 rad and ends where Gymnasium ends it.
     assert_eq!(lengths["Swimmer-v4"], [1000, 1000]);
     assert_eq!(lengths["Reacher-v4"], [1000, 1000]);
+    assert_eq!(lengths["HumanoidStandup-v4"], [1000, 1000]);
+    assert_eq!(lengths["Pusher-v4"], [1000, 1000]);
     assert!(lengths["InvertedPendulum-v4"].iter().any(|&n| n < 1000), "{lengths:?}");
     assert!(lengths["InvertedDoublePendulum-v4"].iter().all(|&n| n < 1000), "the random actions topple it: {lengths:?}");
 }
 
-/// The Gymnasium v5 task files in `config/tasks/v5/` (every v5 MuJoCo task but HumanoidStandup, whose reward
-/// pays the rate of a height), and two of them with other arguments than the
+/// The Gymnasium v5 task files in `config/tasks/v5/` (all eleven of its MuJoCo tasks), and two of them with other arguments than the
 /// defaults, written from the files by changing only the keys the arguments name, replayed step for step
 /// against `gymnasium.make(id, **arguments)`: v5's arguments are task-file keys.
 #[test]
 fn gymnasium_v5_task_files_match_gymnasium_with_their_arguments() {
     let dir = tempfile::tempdir().unwrap();
     let v5 = common::repo().join("config/tasks/v5");
-    let files = ["hopper", "walker2d", "half_cheetah", "ant", "humanoid", "swimmer", "inverted_pendulum", "inverted_double_pendulum", "reacher", "pusher"];
+    let files = ["hopper", "walker2d", "half_cheetah", "ant", "humanoid", "swimmer", "inverted_pendulum", "inverted_double_pendulum", "reacher", "pusher", "humanoid_standup"];
     let mut tasks: Vec<(String, String, std::path::PathBuf)> = Vec::new();
     for f in files {
         let path = v5.join(format!("{f}-v5.toml"));
@@ -195,6 +213,7 @@ fn gymnasium_v5_task_files_match_gymnasium_with_their_arguments() {
     let script = common::repo().join("tests/reference/gym_reference.py");
     common::run_ok(std::process::Command::new(python).arg(&script).arg(dir.path()).args(["20261224", "1000"]).args(tasks.iter().map(|t| &t.1)));
     let mut compared = std::collections::BTreeMap::new();
+    let mut pushed_back = false;
     for (label, _, path) in &tasks {
         for k in 0..2 {
             let name = format!("{label}-{k}");
@@ -205,11 +224,16 @@ fn gymnasium_v5_task_files_match_gymnasium_with_their_arguments() {
             let worst = compare(&name, &read_lines(&out), &gym);
             eprintln!("{name}: {} steps, largest difference {worst:e}", gym.len());
             compared.entry(label.clone()).or_insert_with(Vec::new).push(gym.len());
+            if label == "InvertedDoublePendulum-v5" {
+                // The cart starts at its rail's end: the rail's constraint force (the last entry) is compared too.
+                pushed_back |= gym.iter().any(|s| s.obs.last().is_some_and(|f| *f != 0.0));
+            }
         }
     }
     assert_eq!(compared.len(), files.len() + variants.len());
+    assert!(pushed_back, "a constraint force other than zero was observed");
     // The tasks that never end ran all 1000 steps; the others ended where Gymnasium ended them.
-    for never_ends in ["HalfCheetah-v5", "Swimmer-v5", "Reacher-v5", "Pusher-v5"] {
+    for never_ends in ["HalfCheetah-v5", "Swimmer-v5", "Reacher-v5", "Pusher-v5", "HumanoidStandup-v5"] {
         assert_eq!(compared[never_ends], [1000, 1000], "{never_ends}");
     }
 }

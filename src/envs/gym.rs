@@ -180,6 +180,8 @@ struct Reward {
     healthy: Option<(f64, bool)>,
     control: Option<f64>,
     distances: Vec<Distance>,
+    /// Weighted `qpos` entries: (entry, weight).
+    coordinates: Vec<(usize, f64)>,
     /// A point's weighted squared offsets from a place: (point, weights, center).
     positions: Vec<(Point, [f64; 3], [f64; 3])>,
     /// Weighted squared joint velocities: (`qvel` entry, weight) pairs.
@@ -209,7 +211,7 @@ impl ContactCost {
 
 impl Reward {
     fn resolve(def: &TaskDef, mut contact: Option<ContactCost>, model: &Model) -> Result<Reward, EnvError> {
-        let mut reward = Reward { forward: None, healthy: None, control: None, distances: Vec::new(), positions: Vec::new(), velocities: Vec::new(), contact: None };
+        let mut reward = Reward { forward: None, healthy: None, control: None, distances: Vec::new(), coordinates: Vec::new(), positions: Vec::new(), velocities: Vec::new(), contact: None };
         for term in &def.reward {
             match term {
                 RewardTerm::ForwardVelocity { weight, position, body } => {
@@ -232,6 +234,14 @@ impl Reward {
                     to: Point::resolve(*kind, to, model)?,
                     at: *at,
                 }),
+                RewardTerm::Coordinate { weight, index, joint } => {
+                    let entry = match (index, joint) {
+                        (Some(i), _) => *i,
+                        (_, Some(j)) => model.joint_address_of(j)?.0,
+                        _ => unreachable!("a coordinate names an index or a joint (checked when parsed)"),
+                    };
+                    reward.coordinates.push((entry, *weight));
+                }
                 RewardTerm::PositionCost { from, kind, weights, center } => reward.positions.push((Point::resolve(*kind, from, model)?, *weights, *center)),
                 RewardTerm::VelocityCost { joints, weights } => reward.velocities.push(
                     joints.iter().zip(weights).map(|(j, w)| Ok((model.joint_address_of(j)?.1, *w))).collect::<Result<Vec<_>, EnvError>>()?,
@@ -619,8 +629,8 @@ impl Task for GymTask {
         let velocity = (x_after[0] - self.x_before[0]) / self.spec.dt;
         self.x_before = x_after;
 
-        // Gymnasium's order: (forward + healthy) - (distances + control + contact), each term weight × its
-        // measure.
+        // Gymnasium's order: (forward + coordinates + healthy) - (distances + position and velocity costs +
+        // control + contact), each term weight × its measure.
         let r = &self.reward;
         let is_healthy = self.is_healthy();
         let forward = r.forward.map(|(w, _)| w * velocity);
@@ -635,7 +645,8 @@ impl Task for GymTask {
         let distance = r.velocities.iter().fold(distance, |acc, terms| sum(acc, Some(terms.iter().map(|&(v, w)| w * qvel[v].powi(2)).sum())));
         let control = r.control.map(|w| w * action.iter().map(|a| a * a).sum::<f64>());
         let contact = r.contact.map(|c| c.measure(&self.data));
-        let rewards = sum(forward, healthy);
+        let coordinates = r.coordinates.iter().fold(None, |acc, &(q, w)| sum(acc, Some(w * self.data.qpos()[q])));
+        let rewards = sum(sum(forward, coordinates), healthy);
         let costs = sum(sum(distance, control), contact);
         let reward = match costs {
             Some(c) => rewards.unwrap_or(0.0) - c,

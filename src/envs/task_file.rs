@@ -267,6 +267,15 @@ pub enum RewardTerm {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         body: Option<String>,
     },
+    /// `weight` × one entry of `qpos` (`index`, or the hinge or slide joint `joint`'s) on the state the step
+    /// ends in: HumanoidStandup pays its torso's height, `qpos[2]`, divided by the time step.
+    Coordinate {
+        weight: f64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        index: Option<usize>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        joint: Option<String>,
+    },
     /// `weight` for each step the state is healthy, and, with `ending_step` (the default, as in Gymnasium v4),
     /// also for the unhealthy step that ends the episode; `ending_step = false` pays healthy steps only
     /// (Gymnasium v5).
@@ -576,6 +585,12 @@ impl TaskDef {
                 RewardTerm::Healthy { weight, .. } => finite("reward healthy weight", *weight)?,
                 RewardTerm::ControlCost { weight } => finite("reward control_cost weight", *weight)?,
                 RewardTerm::Distance { weight, .. } => finite("reward distance weight", *weight)?,
+                RewardTerm::Coordinate { weight, index, joint } => {
+                    finite("reward coordinate weight", *weight)?;
+                    if index.is_some() == joint.is_some() {
+                        return Err("reward coordinate needs exactly one of index and joint".into());
+                    }
+                }
                 RewardTerm::PositionCost { weights, center, .. } => {
                     if !weights.iter().chain(center).all(|v| v.is_finite()) {
                         return Err(format!("reward position_cost: weights and center must be finite, not {weights:?} and {center:?}"));
@@ -762,6 +777,10 @@ impl TaskDef {
                     point("reward distance to", *kind, to)?;
                 }
                 RewardTerm::PositionCost { from, kind, .. } => point("reward position_cost from", *kind, from)?,
+                RewardTerm::Coordinate { index: Some(i), .. } if *i >= model.nq() => {
+                    return Err(format!("reward coordinate: index {i} is past the model's {} positions", model.nq()));
+                }
+                RewardTerm::Coordinate { joint: Some(j), .. } => drop(scalar_joint("reward coordinate", j)?),
                 RewardTerm::VelocityCost { joints, .. } => {
                     for j in joints {
                         scalar_joint("reward velocity_cost", j)?;
@@ -888,6 +907,8 @@ mod tests {
         let e = more("[[health.range]]\nof = \"qpos\"\nindex = 1\naxis = \"z\"\nabove = 1.0");
         assert!(e.contains("name and axis are for of = \"body\" or \"site\""), "{e}");
         assert!(more("[[observation]]\npart = \"qfrc_constraint\"\ntake = 0").contains("take = 0 takes nothing"));
+        assert!(more("[[reward]]\nterm = \"coordinate\"\nweight = 1.0").contains("coordinate needs exactly one of index and joint"));
+        assert!(more("[[reward]]\nterm = \"coordinate\"\nweight = 1.0\nindex = 2\njoint = \"rootz\"").contains("exactly one of index and joint"));
         let e = more("[[reward]]\nterm = \"healthy\"\nweight = 1.0\nending_step = false");
         assert!(e.contains("disagree on ending_step"), "{e}");
         // v5's keys parse, and a file without them reads as it always did.
@@ -944,6 +965,9 @@ mod tests {
         assert!(e.contains("reward velocity_cost: the model has no joint \"elbow\""), "{e}");
         let e = check("[[reward]]\nterm = \"position_cost\"\nfrom = \"hand\"\nweights = [1.0, 1.0, 1.0]\n").unwrap_err();
         assert!(e.contains("reward position_cost from: the model has no body \"hand\""), "{e}");
+        let e = check("[[reward]]\nterm = \"coordinate\"\nweight = 1.0\nindex = 1\n").unwrap_err();
+        assert!(e.contains("reward coordinate: index 1 is past the model's 1 positions"), "{e}");
+        assert_eq!(check("[[reward]]\nterm = \"coordinate\"\nweight = 1.0\njoint = \"shoulder\"\n"), Ok(()));
         let e = check("[[observation]]\npart = \"qfrc_constraint\"\ntake = 2\n").unwrap_err();
         assert!(e.contains("take = 2, but the model has 1 degrees of freedom"), "{e}");
         let (_g, inert) = model(r#"<mujoco><worldbody><body><joint type="hinge"/><geom size="0.1"/></body></worldbody></mujoco>"#);
