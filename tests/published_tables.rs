@@ -95,7 +95,7 @@ fn every_table_the_readme_publishes_rebuilds_from_the_committed_logs() {
     let readme = common::repo().join("README.md");
     assert!(check(&readme) >= 5, "the README's five task tables each carry their command");
     // Our own robots' tables (docs/tasks.md) too.
-    assert!(check(&common::repo().join("docs/tasks.md")) >= 1, "docs/tasks.md's Reach3-v0 table carries its command");
+    assert!(check(&common::repo().join("docs/tasks.md")) >= 3, "docs/tasks.md's Reach3-v0, Trotter-v0 and Trotter-v1 tables carry their commands");
     // The unsure scores' study (docs/unsure.md): Hopper-v4, HalfCheetah-v4, and randomised against plain.
     assert!(check(&common::repo().join("docs/unsure.md")) >= 3, "docs/unsure.md's three tables carry their command");
 }
