@@ -16,7 +16,7 @@ use rand_distr::StandardNormal;
 
 use super::observation::{Part, Point};
 use super::perturb::{Perturbations, Perturber};
-use super::task_file::{HealthRange, PointKind, Position, RewardTerm, StateVector, StepPoint, TaskDef, TaskFileError, VelocityNoise};
+use super::task_file::{HealthRange, Position, RewardTerm, StateVector, StepPoint, TaskDef, TaskFileError, VelocityNoise};
 use super::task_source::{model_sha256, TaskRecord};
 use super::{check_vector, EnvError, Geom, JointReadings, GeomPose, GeomShape, Step, Task, TaskSpec, TaskState};
 use crate::mujoco::{ffi, Data, Model, ObjKind};
@@ -113,8 +113,7 @@ struct Bounds {
 
 impl Bounds {
     fn resolve(r: &HealthRange, model: &Model) -> Result<Bounds, EnvError> {
-        if matches!(r.of, StateVector::Body | StateVector::Site) {
-            let kind = if r.of == StateVector::Body { PointKind::Body } else { PointKind::Site };
+        if let Some(kind) = r.of.point_kind() {
             let point = Point::resolve(kind, r.name.as_deref().unwrap_or_default(), model)?;
             let axis = super::task_file::axis_indices(r.axis.as_deref().unwrap_or_default()).map_err(EnvError::Unsupported)?[0];
             return Ok(Bounds { of: r.of, from: 0, to: None, point: Some((point, axis)), above: r.above, below: r.below, min: r.min, max: r.max });
@@ -182,11 +181,35 @@ struct Reward {
     distances: Vec<Distance>,
     /// Weighted `qpos` entries: (entry, weight).
     coordinates: Vec<(usize, f64)>,
-    /// A point's weighted squared offsets from a place: (point, weights, center).
-    positions: Vec<(Point, [f64; 3], [f64; 3])>,
-    /// Weighted squared joint velocities: (`qvel` entry, weight) pairs.
-    velocities: Vec<Vec<(usize, f64)>>,
+    positions: Vec<PositionCost>,
+    velocities: Vec<VelocityCost>,
     contact: Option<ContactCost>,
+}
+
+/// A position cost, resolved: Σᵢ `weights[i]` × (the point's position − `center`)ᵢ².
+#[derive(Debug, Clone, Copy)]
+struct PositionCost {
+    point: Point,
+    weights: [f64; 3],
+    center: [f64; 3],
+}
+
+impl PositionCost {
+    fn measure(&self, d: &Data) -> f64 {
+        let x = self.point.position(d);
+        (0..3).map(|i| self.weights[i] * (x[i] - self.center[i]).powi(2)).sum()
+    }
+}
+
+/// A velocity cost, resolved: Σ weight × `qvel[entry]`² over its (entry, weight) pairs.
+#[derive(Debug, Clone)]
+struct VelocityCost(Vec<(usize, f64)>);
+
+impl VelocityCost {
+    fn measure(&self, d: &Data) -> f64 {
+        let qvel = d.qvel();
+        self.0.iter().map(|&(v, w)| w * qvel[v].powi(2)).sum()
+    }
 }
 
 /// The contact cost, resolved: `weight` × Σ clamp(cfrc_ext, clip)², capped at `max`.
@@ -242,10 +265,12 @@ impl Reward {
                     };
                     reward.coordinates.push((entry, *weight));
                 }
-                RewardTerm::PositionCost { from, kind, weights, center } => reward.positions.push((Point::resolve(*kind, from, model)?, *weights, *center)),
-                RewardTerm::VelocityCost { joints, weights } => reward.velocities.push(
+                RewardTerm::PositionCost { from, kind, weights, center } => {
+                    reward.positions.push(PositionCost { point: Point::resolve(*kind, from, model)?, weights: *weights, center: *center })
+                }
+                RewardTerm::VelocityCost { joints, weights } => reward.velocities.push(VelocityCost(
                     joints.iter().zip(weights).map(|(j, w)| Ok((model.joint_address_of(j)?.1, *w))).collect::<Result<Vec<_>, EnvError>>()?,
-                ),
+                )),
                 // One contact cost at most (checked when parsed).
                 RewardTerm::ContactCost { weight, clip, max } => contact = Some(ContactCost { weight: *weight, clip: clip.map(|[l, h]| (l, h)), max: *max }),
             }
@@ -637,12 +662,8 @@ impl Task for GymTask {
         let healthy = r.healthy.map(|(w, ending)| self.healthy_reward(w, ending, is_healthy));
         let mut start = at_start.into_iter();
         let distance = r.distances.iter().map(|c| if c.at == StepPoint::Start { start.next().unwrap_or_default() } else { c.measure(&self.data) }).fold(None, |acc, d| sum(acc, Some(d)));
-        let distance = r.positions.iter().fold(distance, |acc, (p, w, c)| {
-            let x = p.position(&self.data);
-            sum(acc, Some((0..3).map(|i| w[i] * (x[i] - c[i]).powi(2)).sum()))
-        });
-        let qvel = self.data.qvel();
-        let distance = r.velocities.iter().fold(distance, |acc, terms| sum(acc, Some(terms.iter().map(|&(v, w)| w * qvel[v].powi(2)).sum())));
+        let positions = r.positions.iter().map(|c| c.measure(&self.data)).chain(r.velocities.iter().map(|c| c.measure(&self.data)));
+        let distance = positions.fold(distance, |acc, c| sum(acc, Some(c)));
         let control = r.control.map(|w| w * action.iter().map(|a| a * a).sum::<f64>());
         let contact = r.contact.map(|c| c.measure(&self.data));
         let coordinates = r.coordinates.iter().fold(None, |acc, &(q, w)| sum(acc, Some(w * self.data.qpos()[q])));

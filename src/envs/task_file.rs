@@ -358,6 +358,17 @@ pub enum StateVector {
     Site,
 }
 
+impl StateVector {
+    /// The kind of point whose coordinate a `body` or `site` range bounds (none for the state vectors).
+    pub fn point_kind(self) -> Option<PointKind> {
+        match self {
+            StateVector::Body => Some(PointKind::Body),
+            StateVector::Site => Some(PointKind::Site),
+            StateVector::Qpos | StateVector::Qvel | StateVector::State => None,
+        }
+    }
+}
+
 /// Bounds on one entry of a state vector (`index`, or the position of the joint named `joint`), on every
 /// entry from `skip` on, or on one world coordinate (`axis`) of a body or site (`name`). `above`/`below` are
 /// strict, `min`/`max` inclusive.
@@ -625,7 +636,7 @@ impl TaskDef {
         }
         for (i, r) in self.health.ranges.iter().enumerate() {
             let which = [r.index.is_some(), r.joint.is_some(), r.skip.is_some()].iter().filter(|b| **b).count();
-            if matches!(r.of, StateVector::Body | StateVector::Site) {
+            if r.of.point_kind().is_some() {
                 let (Some(_), Some(axis)) = (&r.name, &r.axis) else {
                     return Err(format!("health.range[{i}] of a body or site needs name = \"NAME\" and axis = \"x\", \"y\" or \"z\""));
                 };
@@ -795,15 +806,15 @@ impl TaskDef {
             }
         }
         for (i, r) in self.health.ranges.iter().enumerate() {
+            if let Some(kind) = r.of.point_kind() {
+                point(&format!("health.range[{i}]"), kind, r.name.as_deref().unwrap_or_default())?;
+                continue;
+            }
             let len = match r.of {
                 StateVector::Qpos => model.nq(),
                 StateVector::Qvel => model.nv(),
                 StateVector::State => model.nq() + model.nv(),
-                StateVector::Body | StateVector::Site => {
-                    let kind = if r.of == StateVector::Body { PointKind::Body } else { PointKind::Site };
-                    point(&format!("health.range[{i}]"), kind, r.name.as_deref().unwrap_or_default())?;
-                    continue;
-                }
+                StateVector::Body | StateVector::Site => unreachable!("a point's range is checked above"),
             };
             if let Some(j) = &r.joint {
                 let id = model.id(ObjKind::Joint, j).map_err(|_| format!("health.range[{i}]: the model has no joint {j:?} (its joints: {})", model.names(ObjKind::Joint).join(", ")))?;
