@@ -79,7 +79,7 @@ pub fn assert_matches_reference(got: &[f32], want: &candle_core::Tensor, toleran
     assert!(worst <= tolerance * scale, "{what}: off by {worst} (scale {scale})");
 }
 
-/// The precisions products can run in here: f32, and bf16 where the CPU has AMX (told when it is not tested).
+/// The precisions products can run in here: f32, and bf16 where oneDNN has a bf16 product (told when it is not tested).
 pub fn precisions_here() -> Vec<crate::nn::matmul::Precision> {
     use crate::nn::matmul::{resolve, Precision, PrecisionSetting};
     let mut precisions = vec![Precision::F32];

@@ -394,8 +394,10 @@ fn a_grid_run_stopped_by_a_signal_is_reported_stopped_and_resumes() {
     assert!(stderr(&again).contains(&format!("resuming at step {step}")), "{}", stderr(&again));
 }
 
-/// The precision a run asks for, on this machine and with AMX or oneDNN taken away: `bf16` without them is
-/// refused with the reason, `auto` falls back to f32 and records why in run.json, and `f32` never needs them.
+/// The precision a run asks for, on this machine and with oneDNN's bf16 kernels or the library taken away:
+/// `bf16` without them is refused with the reason, `auto` falls back to f32 and records why in run.json, and
+/// `f32` never needs them. On plain AVX-512 (oneDNN capped there: its bf16 product is emulated, slower than
+/// f32) `bf16` runs as asked with a warning and `auto` keeps f32, naming the measurement.
 #[test]
 fn precision_is_resolved_recorded_and_refused_with_reasons() {
     let dir = tempfile::tempdir().unwrap();
@@ -412,20 +414,24 @@ fn precision_is_resolved_recorded_and_refused_with_reasons() {
         let info: Option<serde_json::Value> = std::fs::read(out.join("run.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
         (o, info)
     };
-    let amx = std::fs::read_to_string("/proc/cpuinfo").unwrap().split_whitespace().any(|f| f == "amx_bf16");
+    let flags = std::fs::read_to_string("/proc/cpuinfo").unwrap();
+    let has = |flag: &str| flags.split_whitespace().any(|f| f == flag);
     let (o, info) = run("auto", "auto", &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let p = &info.unwrap()["precision"];
-    if amx {
-        assert_eq!(p["precision"], "bf16", "{p}");
-        assert!(p["isa"].as_str().unwrap().contains("amx"), "{p}");
+    let bf16_here = p["precision"] == "bf16";
+    if has("amx_bf16") {
+        assert!(bf16_here && p["isa"].as_str().unwrap().contains("amx"), "{p}");
+    } else if bf16_here {
+        println!("no AMX on this CPU, bf16 measured faster: {p}");
+        assert!(stderr(&o).contains("precision auto: bf16") && stderr(&o).contains("× gemm's f32"), "the measurement is logged: {}", stderr(&o));
     } else {
-        println!("no AMX on this CPU: auto must fall back to f32 ({p})");
-        assert_eq!(p["precision"], "f32", "{p}");
+        println!("no AMX on this CPU, and no faster bf16: auto falls back to f32 ({p})");
+        assert!(p["fallback"].is_string(), "{p}");
     }
-    // Without AMX (oneDNN told to stop below it), and without the library at all.
+    // Without any bf16 kernel (oneDNN told to stop below AVX-512), and without the library at all.
     for (name, env, reason) in [
-        ("no-amx", [("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_BF16")], "no usable AMX-BF16"),
+        ("no-kernel", [("ONEDNN_MAX_CPU_ISA", "AVX2")], "no bf16 matrix product"),
         ("no-lib", [("FQL_DNNL_LIBRARY", "/nonexistent/libdnnl.so.2")], "could not be loaded"),
     ] {
         let (o, _) = run(&format!("{name}-bf16"), "bf16", &env);
@@ -441,13 +447,25 @@ fn precision_is_resolved_recorded_and_refused_with_reasons() {
         assert!(o.status.success(), "{}", stderr(&o));
         assert!(info.unwrap()["precision"].get("fallback").is_none());
     }
+    if has("avx512f") {
+        let emulated = [("ONEDNN_MAX_CPU_ISA", "AVX512_CORE")];
+        let (o, info) = run("emulated-auto", "auto", &emulated);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let p = &info.unwrap()["precision"];
+        assert_eq!(p["precision"], "f32", "{p}");
+        assert!(p["fallback"].as_str().unwrap().contains("short of the"), "{p}");
+        let (o, info) = run("emulated-bf16", "bf16", &emulated);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(info.unwrap()["precision"]["precision"], "bf16");
+        assert!(stderr(&o).contains("precision bf16 as asked, although"), "{}", stderr(&o));
+    }
     // A checkpoint made in bf16 still evaluates where bf16 cannot run (in f32, said in the log).
-    if amx {
+    if bf16_here {
         let (o, _) = run("made-in-bf16", "bf16", &[]);
         assert!(o.status.success(), "{}", stderr(&o));
         let ckpt = dir.path().join("made-in-bf16/checkpoint");
         let e = common::fql().args(["eval", "--checkpoint", ckpt.to_str().unwrap(), "--env", "Hopper-v4", "--episodes", "1"])
-            .env("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_BF16").output().unwrap();
+            .env("ONEDNN_MAX_CPU_ISA", "AVX2").output().unwrap();
         assert!(e.status.success() && stdout(&e).contains("mean return"), "{}", stderr(&e));
         assert!(stderr(&e).contains("made in bf16, loaded in f32"), "{}", stderr(&e));
     }

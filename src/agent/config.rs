@@ -78,7 +78,8 @@ pub struct CommonConfig {
     pub learning_starts: usize,
     pub eval_every: usize,
     pub eval_episodes: usize,
-    /// The matrix products' precision: `auto` (bf16 where the CPU has AMX), `f32` or `bf16`.
+    /// The matrix products' precision: `auto` (bf16 where the CPU has AMX or bf16 is measured
+    /// faster than f32 here), `f32` or `bf16`.
     #[serde(default)]
     pub precision: crate::nn::matmul::PrecisionSetting,
 }

@@ -44,7 +44,7 @@ pub struct LearnerParams {
 
 impl LearnerParams {
     /// Empty parameters, and the seeded generator that initialises them (apart from the one that trains);
-    /// the precision setting is resolved on this machine (`bf16` without AMX is refused).
+    /// the precision setting is resolved on this machine (`bf16` is refused where oneDNN has no bf16 product).
     pub fn new(seed: u64, precision: PrecisionSetting) -> Result<(LearnerParams, ChaCha8Rng)> {
         let precision = matmul::resolve(precision).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let p = LearnerParams { map: VarMap::new(), device: Device::Cpu, rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_F0C1), train_steps: 0, precision };

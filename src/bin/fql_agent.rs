@@ -44,7 +44,7 @@ struct Cli {
     /// Override one config value, e.g. --set fql.beta=2.0 (repeatable).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     overrides: Vec<String>,
-    /// The matrix products' precision: auto (bf16 where the CPU has AMX), f32 or bf16 (train: as
+    /// The matrix products' precision: auto (bf16 where the CPU has AMX or bf16 is measured faster), f32 or bf16 (train: as
     /// `--set common.precision`; serve: instead of the checkpoint's setting).
     #[arg(long, value_enum)]
     precision: Option<fql::nn::matmul::PrecisionSetting>,

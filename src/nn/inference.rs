@@ -177,7 +177,7 @@ mod tests {
 
     /// Rows sharing states give what the same rows written out in full give: short rests (one pass) and
     /// long ones (a product), a state part short or long, with and without bias, `k` that splits a state
-    /// across two blocks, in f32 and (where the CPU has AMX) bf16.
+    /// across two blocks, in f32 and (where oneDNN has a bf16 product) bf16.
     #[test]
     fn rows_sharing_states_give_the_full_rows_values() {
         let precisions = crate::test_support::precisions_here();

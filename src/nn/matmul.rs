@@ -1,9 +1,11 @@
 //! Every matrix product of the networks, in the precision the learner was built with.
 //!
 //! [`Precision::F32`] runs gemm's f32 kernels. [`Precision::Bf16`] rounds both inputs to bf16 and has oneDNN
-//! multiply them on AMX, accumulating in f32 into an f32 destination; it is only ever chosen where the CPU has
-//! AMX, and products with a short inner dimension stay in f32 even then, because they gain nothing (below).
-//! Everything outside the products (weights, gradients' sums, Adam, losses, what is stored) is f32 in both.
+//! multiply them (on AMX, or on AVX512-BF16), accumulating in f32 into an f32 destination; `auto` chooses it
+//! where the CPU has AMX, or where oneDNN's other bf16 kernel is measured faster than f32 on this very
+//! machine ([`resolve`]), and products with a short inner dimension stay in f32 even then, because they gain
+//! nothing (below). Everything outside the products (weights, gradients' sums, Adam, losses, what is stored)
+//! is f32 in both.
 
 use std::mem::MaybeUninit;
 
@@ -17,7 +19,7 @@ use crate::nn::onednn;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum PrecisionSetting {
-    /// bf16 products where the CPU has AMX, f32 elsewhere.
+    /// bf16 products where the CPU has AMX or bf16 is measured faster here, f32 elsewhere.
     #[default]
     Auto,
     F32,
@@ -114,20 +116,108 @@ pub(crate) fn on_baseline<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// Resolves a setting: `bf16` without AMX is refused with the reason, `auto` falls back to f32 and says why
-/// (logged once per process).
+/// Resolves a setting. `bf16` runs wherever oneDNN has a bf16 product (refused with the reason elsewhere;
+/// warned once where it is measured no faster than f32). `auto` takes bf16 on AMX, and on oneDNN's other bf16
+/// kernels only where [`measure_bf16_gain`] finds them at least [`BF16_MIN_GAIN`] times as fast as f32 here;
+/// otherwise f32, saying why. The choice is logged once per process.
 pub fn resolve(setting: PrecisionSetting) -> std::result::Result<Resolved, PrecisionError> {
     let f32 = |fallback| Resolved { precision: Precision::F32, isa: f32_isa().to_string(), fallback };
-    match (setting, onednn::amx()) {
+    let bf16 = |dnnl: &onednn::OneDnn| Resolved { precision: Precision::Bf16, isa: dnnl.description.clone(), fallback: None };
+    static SAID: std::sync::Once = std::sync::Once::new();
+    match (setting, onednn::bf16()) {
         (PrecisionSetting::F32, _) => Ok(f32(None)),
-        (_, Ok(dnnl)) => Ok(Resolved { precision: Precision::Bf16, isa: dnnl.description.clone(), fallback: None }),
+        (_, Ok(dnnl)) if dnnl.amx => Ok(bf16(dnnl)),
+        (PrecisionSetting::Bf16, Ok(dnnl)) => {
+            if let Some(gain) = bf16_gain().filter(|g| g.ratio() < BF16_MIN_GAIN) {
+                SAID.call_once(|| tracing::warn!("precision bf16 as asked, although {} ran {gain}", dnnl.description));
+            }
+            Ok(bf16(dnnl))
+        }
+        (PrecisionSetting::Auto, Ok(dnnl)) => match bf16_gain() {
+            Some(gain) if gain.ratio() >= BF16_MIN_GAIN => {
+                SAID.call_once(|| tracing::info!("precision auto: bf16 on {} (no AMX), because it ran {gain}", dnnl.description));
+                Ok(bf16(dnnl))
+            }
+            gain => {
+                let why = match gain {
+                    Some(gain) => format!("this CPU has no AMX and {} ran {gain}, short of the {BF16_MIN_GAIN}× auto asks", dnnl.description),
+                    None => format!("this CPU has no AMX and {}'s bf16 product failed when measured", dnnl.description),
+                };
+                SAID.call_once(|| tracing::info!("precision auto: f32, because {why}"));
+                Ok(f32(Some(why)))
+            }
+        },
         (PrecisionSetting::Bf16, Err(why)) => Err(PrecisionError(why)),
         (PrecisionSetting::Auto, Err(why)) => {
-            static SAID: std::sync::Once = std::sync::Once::new();
             SAID.call_once(|| tracing::info!("precision auto: f32, because {why}"));
             Ok(f32(Some(why.to_string())))
         }
     }
+}
+
+/// How much faster than f32 a bf16 kernel other than AMX's must run, rounding included, for `auto` to take it.
+/// Measured on the learners' shapes: an AMD Zen 5's AVX512-BF16 kernels about 2×, a Xeon's capped below AMX
+/// 0.4–0.6×, oneDNN's emulation on plain AVX-512 about 0.6× (docs/precision.md). The margin keeps a noisy
+/// measurement from flipping between processes where the two are close, and a gain too small to be worth
+/// rounding every product's inputs from being taken at all.
+pub const BF16_MIN_GAIN: f64 = 1.25;
+
+/// One side-by-side measurement of a bf16 product against gemm's f32 on this machine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bf16Gain {
+    pub f32_gflops: f64,
+    pub bf16_gflops: f64,
+}
+
+impl Bf16Gain {
+    pub fn ratio(&self) -> f64 {
+        self.bf16_gflops / self.f32_gflops
+    }
+}
+
+impl std::fmt::Display for Bf16Gain {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (m, k, n) = GAIN_SHAPE;
+        write!(f, "a {m}×{k}×{n} product, rounding included, at {:.2}× gemm's f32 here ({:.0} against {:.0} GFLOP/s, best of {GAIN_ROUNDS})",
+               self.ratio(), self.bf16_gflops, self.f32_gflops)
+    }
+}
+
+/// The measured shape: a batch through the cVAE's or the critics' hidden layers.
+const GAIN_SHAPE: (usize, usize, usize) = (512, 512, 512);
+const GAIN_ROUNDS: usize = 7;
+
+/// This process's measurement, made once (about 20 ms) on the calling thread; `None` when the bf16 product
+/// failed.
+fn bf16_gain() -> Option<Bf16Gain> {
+    static GAIN: std::sync::OnceLock<Option<Bf16Gain>> = std::sync::OnceLock::new();
+    *GAIN.get_or_init(|| measure_bf16_gain().ok())
+}
+
+/// Times [`GAIN_SHAPE`] in f32 and in bf16 (both inputs rounded in each round, as a product of fresh values
+/// pays), interleaved, and keeps each one's best round: the best is what the kernel does when nothing else
+/// takes the core, which is what two kernels can be compared by on a shared machine.
+pub fn measure_bf16_gain() -> Result<Bf16Gain> {
+    let (m, k, n) = GAIN_SHAPE;
+    let a: Vec<f32> = (0..m * k).map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 500.0).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| ((i * 104_729 % 1000) as f32 - 500.0) / 500.0).collect();
+    let mut dst = vec![0.0f32; m * n];
+    let (mut f32_best, mut bf16_best) = (f64::INFINITY, f64::INFINITY);
+    for round in 0..=GAIN_ROUNDS {
+        for bf16 in [false, true] {
+            let start = std::time::Instant::now();
+            let (ao, bo) = (Operand::new(&a, bf16), Operand::new(&b, bf16));
+            Product { a: &ao, a_rs: k, a_cs: 1, b: &bo, b_rs: n, b_cs: 1 }.serial(&mut dst, false, m, n, k)?;
+            let seconds = start.elapsed().as_secs_f64();
+            // Round 0 only warms up: the primitive's creation and the first touch of the buffers.
+            if round > 0 {
+                let best = if bf16 { &mut bf16_best } else { &mut f32_best };
+                *best = best.min(seconds);
+            }
+        }
+    }
+    let flops = 2.0 * (m * k * n) as f64;
+    Ok(Bf16Gain { f32_gflops: flops / f32_best / 1e9, bf16_gflops: flops / bf16_best / 1e9 })
 }
 
 /// Inner dimensions below which a bf16 product stays f32. On an AMX Xeon a first layer over a state and an
@@ -285,7 +375,7 @@ impl Product<'_, '_> {
     #[allow(clippy::too_many_arguments)]
     unsafe fn run(&self, dst: *mut f32, ldd: usize, accumulate: bool, m: usize, n: usize, k: usize, a_off: usize, b_off: usize) -> Result<()> {
         if self.a.is_bf16() && self.b.is_bf16() {
-            let dnnl = onednn::amx().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            let dnnl = onednn::bf16().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             return dnnl
                 .matmul(dst, ldd, accumulate, m, n, k, self.a.bf16_ptr().add(a_off), self.a_rs, self.a_cs, self.b.bf16_ptr().add(b_off), self.b_rs, self.b_cs)
                 .map_err(|e| candle_core::Error::Msg(e.to_string()));
@@ -367,14 +457,33 @@ impl Product<'_, '_> {
         written_whole(dst, m, n, k, |d| self.parallel_at(d, false, m, n, k))
     }
 
+    /// Whether blocks of this product (of rows, or else of columns) sum each element as the whole product
+    /// does. gemm's f32 and oneDNN's AMX kernels do; oneDNN's AVX512-BF16 kernels block the inner dimension
+    /// by the block's shape where `a` is read transposed or the output is cut into columns, so those blocks
+    /// sum in another order (measured, halves against the whole: 256 × 4096 × 256 by columns 31 % of the
+    /// values differ, Aᵀ·B by rows 36 %; 4096 × 512 × 256 Aᵀ·B 0.07 %), while blocks of rows of a row-major
+    /// `a` stay exact. Those products run on one thread, keeping a run's values independent of its thread
+    /// count.
+    fn splits_exactly(&self, by_rows: bool) -> bool {
+        !(self.a.is_bf16() && self.b.is_bf16()) || onednn::bf16().is_ok_and(|d| d.amx) || (by_rows && self.a_cs == 1)
+    }
+
     fn parallel_at(&self, dst: Dst, accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
-        let threads = threads().max(1);
+        self.parallel_with(threads(), dst, accumulate, m, n, k)
+    }
+
+    /// [`Product::parallel_at`] in `threads` blocks (on the pool it is called from).
+    fn parallel_with(&self, threads: usize, dst: Dst, accumulate: bool, m: usize, n: usize, k: usize) -> Result<()> {
+        let threads = threads.max(1);
         const MIN_SPLIT: usize = 64;
         if threads == 1 || m * n * k < PARALLEL_WORK || (m < 2 * MIN_SPLIT && n < 2 * MIN_SPLIT) || k == 0 {
             return self.serial_at(0, 0, dst, accumulate, m, n, k);
         }
-        self.check(dst, m, n, k, 0, 0)?;
         let by_rows = m >= 2 * MIN_SPLIT;
+        if !self.splits_exactly(by_rows) {
+            return self.serial_at(0, 0, dst, accumulate, m, n, k);
+        }
+        self.check(dst, m, n, k, 0, 0)?;
         let len = if by_rows { m } else { n };
         let chunk = len.div_ceil(threads);
         use rayon::prelude::*;
@@ -607,7 +716,7 @@ mod tests {
         (0..n).map(|_| rng.random_range(-2.0f32..2.0)).collect()
     }
 
-    /// bf16 products here, or `None` (said in the output) where the CPU has no AMX.
+    /// bf16 products here, or `None` (said in the output) where oneDNN has no bf16 product.
     fn bf16_here() -> Option<Resolved> {
         match resolve(PrecisionSetting::Bf16) {
             Ok(r) => Some(r),
@@ -714,18 +823,68 @@ mod tests {
     }
 
     #[test]
-    fn f32_is_always_available_and_bf16_is_refused_without_amx() {
+    fn f32_is_always_available_and_auto_takes_bf16_only_on_amx_or_where_it_is_measured_faster() {
         let f = resolve(PrecisionSetting::F32).unwrap();
         assert_eq!((f.precision, f.fallback), (Precision::F32, None));
         let auto = resolve(PrecisionSetting::Auto).unwrap();
         match bf16_here() {
+            Some(b) if b.isa.contains("amx") => assert_eq!(auto, b),
             Some(b) => {
-                assert_eq!(auto, b);
-                assert!(b.isa.contains("amx"), "{}", b.isa);
+                let gain = bf16_gain().expect("bf16 ran, so it was measured");
+                println!("bf16 on {} without AMX: {gain}", b.isa);
+                if gain.ratio() >= BF16_MIN_GAIN {
+                    assert_eq!(auto, b);
+                } else {
+                    assert_eq!(auto.precision, Precision::F32);
+                    assert!(auto.fallback.as_deref().unwrap().contains("short of the"), "{auto:?}");
+                }
             }
             None => {
                 assert_eq!(auto.precision, Precision::F32);
                 assert!(auto.fallback.is_some());
+            }
+        }
+    }
+
+    /// The measurement times both precisions and reports finite, positive rates; where there is no bf16
+    /// product it fails rather than inventing a figure.
+    #[test]
+    fn the_bf16_gain_is_measured_side_by_side() {
+        match measure_bf16_gain() {
+            Ok(g) => {
+                assert!(g.f32_gflops.is_finite() && g.f32_gflops > 0.0 && g.bf16_gflops.is_finite() && g.bf16_gflops > 0.0, "{g:?}");
+                assert!(g.to_string().contains("× gemm's f32"), "{g}");
+            }
+            Err(e) => {
+                assert!(bf16_here().is_none(), "bf16 runs here, yet its measurement failed: {e}");
+            }
+        }
+    }
+
+    /// A product split over threads, by rows or (with few rows) by columns, gives the serial product's values
+    /// bit for bit in every precision here: a run's values do not depend on its thread count.
+    #[test]
+    fn a_product_split_over_threads_gives_the_serial_values() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        for p in [Precision::F32].into_iter().chain(bf16_here().map(|r| r.precision)) {
+            // Few rows (split by columns) and many (split by rows), each over the work a split needs, in the
+            // three layouts of a layer's forward, weight gradient (Aᵀ·B) and input gradient (A·Bᵀ).
+            for &(m, k, n, ta, tb) in &[(64, 4096, 256, false, false), (100, 2048, 512, false, false), (512, 512, 256, false, false),
+                                        (256, 4096, 256, true, false), (4096, 512, 256, true, false), (256, 4096, 256, false, true)] {
+                assert!(m * n * k >= PARALLEL_WORK);
+                let (a, b) = (random(&mut rng, m * k), random(&mut rng, k * n));
+                let (ao, bo) = (Operand::new(&a, p.bf16_for(n, k)), Operand::new(&b, p.bf16_for(n, k)));
+                let (a_rs, a_cs) = if ta { (1, m) } else { (k, 1) };
+                let (b_rs, b_cs) = if tb { (1, k) } else { (n, 1) };
+                let product = Product { a: &ao, a_rs, a_cs, b: &bo, b_rs, b_cs };
+                let mut serial = vec![0.0; m * n];
+                product.serial(&mut serial, false, m, n, k).unwrap();
+                let mut split = vec![0.0; m * n];
+                // Two blocks on a pool of two, whatever the process's compute thread count.
+                pool.install(|| product.parallel_with(2, Dst::of(&mut split), false, m, n, k)).unwrap();
+                let differ = serial.iter().zip(&split).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+                assert_eq!(differ, 0, "{p} {m}x{k}x{n} ta={ta} tb={tb}: {differ} of {} values differ", m * n);
             }
         }
     }

@@ -1,7 +1,7 @@
 //! The arithmetic, below every learner: layers and MLPs built on candle `Var`s ([`nets`]), their forward and
 //! backward on slices ([`kernels`]), traced forwards and hand-written backwards with the gradients they write
 //! ([`backprop`], [`grads`]), graph-free inference in cache-sized blocks ([`inference`]), and every matrix
-//! product, f32 or bf16, through one seam ([`matmul`], with oneDNN for bf16 on AMX in [`onednn`]). It knows
+//! product, f32 or bf16, through one seam ([`matmul`], with oneDNN's bf16 kernels in [`onednn`]). It knows
 //! nothing of the learners or their losses.
 
 pub mod backprop;

@@ -299,8 +299,8 @@ mod tests {
         total / 10.0
     }
 
-    /// FQL learns in each precision; run.json says which ran. Where the CPU has no AMX, bf16 is refused
-    /// with the reason and `auto` runs f32 (said in the test's output).
+    /// FQL learns in each precision; run.json says which ran. Where oneDNN has no bf16 product, bf16 is
+    /// refused with the reason and `auto` runs f32 (said in the test's output).
     #[test]
     fn fql_learns_to_reach_in_f32_and_bf16() {
         use crate::nn::matmul::{resolve, Precision, PrecisionSetting};
@@ -312,7 +312,7 @@ mod tests {
             config.common.precision = setting;
             let summary = match (run_with(Algo::Fql, 3, 3000, dir.path(), &config), &bf16) {
                 (Err(e), Err(_)) if setting == PrecisionSetting::Bf16 => {
-                    println!("no AMX here: bf16 refused ({e:#}); auto falls back to f32");
+                    println!("no bf16 product here: bf16 refused ({e:#}); auto falls back to f32");
                     assert!(format!("{e:#}").contains("bf16 is not available"), "{e:#}");
                     assert_eq!(resolve(PrecisionSetting::Auto).unwrap().precision, Precision::F32);
                     continue;

@@ -1,8 +1,12 @@
 //! oneDNN's matrix multiply with bf16 inputs and f32 accumulation, loaded at run time.
 //!
 //! On a CPU with AMX-BF16 (Intel Sapphire Rapids and later) oneDNN's brgemm kernels multiply bf16 matrices
-//! into f32 five to seven times faster than the best f32 kernels. The library is `dlopen`ed on first use, so
-//! a machine without `libdnnl.so.2`, or whose CPU lacks AMX, runs in f32 and is told why ([`Unavailable`]).
+//! into f32 three to four times faster than the best f32 kernels; on an AMD Zen 5 its AVX512-BF16 kernels
+//! run about twice as fast as f32, while on a Xeon capped below AMX the same kernels run slower than f32.
+//! Which of them pays is therefore measured, not assumed (`matmul::resolve`); this module says which kernel
+//! oneDNN picks ([`OneDnn::amx`]). The library is `dlopen`ed on first use, so a machine without
+//! `libdnnl.so.2`, or whose CPU has no bf16 product at all (below AVX-512), runs in f32 and is told why
+//! ([`Unavailable`]).
 //!
 //! Threading: each calling thread runs its products on itself (OpenMP limited to one thread there); the caller
 //! splits work over its own rayon pool, so `--threads` is the only thread count and nothing is oversubscribed.
@@ -27,8 +31,8 @@ const LIBRARY: &str = "libdnnl.so.2";
 pub enum Unavailable {
     #[error("oneDNN library {library} could not be loaded ({reason}); install Debian's libdnnl2 (launch_scripts/setup.sh does)")]
     NoLibrary { library: String, reason: String },
-    #[error("this CPU has no usable AMX-BF16 (oneDNN's best ISA here is {isa}{hint}); bf16 products would be slower than f32")]
-    NoAmx { isa: String, hint: String },
+    #[error("oneDNN has no bf16 matrix product on this CPU (its best ISA here is {isa}{hint}; bf16 wants AVX-512)")]
+    NoKernel { isa: String, hint: String },
     #[error("oneDNN failed at {what}: status {status}")]
     Failed { what: String, status: i32 },
 }
@@ -44,13 +48,15 @@ pub struct MatmulError {
     pub k: usize,
 }
 
-/// The loaded library and its CPU engine, with AMX confirmed by the kernel oneDNN picks for a bf16 product.
+/// The loaded library and its CPU engine, with the kernel oneDNN picks for a bf16 product.
 pub struct OneDnn {
     lib: ffi::DnnlLibrary,
     omp_set_num_threads: Option<unsafe extern "C" fn(i32)>,
     engine: ffi::dnnl_engine_t,
     /// oneDNN's version and the implementation it chose for bf16 products, e.g. `2.6.3 brg:avx512_core_amx`.
     pub description: String,
+    /// Whether that implementation runs on AMX's tiles (otherwise on AVX-512 registers, or emulated).
+    pub amx: bool,
 }
 
 // SAFETY: oneDNN's CPU engine may be used from any thread; everything per-thread (streams, primitives, memory
@@ -60,8 +66,9 @@ unsafe impl Sync for OneDnn {}
 
 static LOADED: OnceLock<Result<OneDnn, Unavailable>> = OnceLock::new();
 
-/// oneDNN with AMX, or why not; the first call loads and checks, later ones return the same answer.
-pub fn amx() -> Result<&'static OneDnn, Unavailable> {
+/// oneDNN with a bf16 product kernel, or why not; the first call loads and checks, later ones return the
+/// same answer.
+pub fn bf16() -> Result<&'static OneDnn, Unavailable> {
     LOADED.get_or_init(|| OneDnn::load(&std::env::var("FQL_DNNL_LIBRARY").unwrap_or_else(|_| LIBRARY.into()))).as_ref().map_err(Clone::clone)
 }
 
@@ -90,7 +97,7 @@ impl OneDnn {
         }
         let version = unsafe { &*lib.dnnl_version() };
         let isa = unsafe { lib.dnnl_get_effective_cpu_isa() };
-        let mut dnnl = OneDnn { lib, omp_set_num_threads, engine, description: String::new() };
+        let mut dnnl = OneDnn { lib, omp_set_num_threads, engine, description: String::new(), amx: false };
         // What decides is the kernel oneDNN would run, which honours ONEDNN_MAX_CPU_ISA and the kernel's
         // AMX permission (arch_prctl), not the CPUID flags alone.
         let hint = || match std::env::var("ONEDNN_MAX_CPU_ISA").or_else(|_| std::env::var("DNNL_MAX_CPU_ISA")) {
@@ -100,16 +107,14 @@ impl OneDnn {
         let implementation = match Primitive::new(&dnnl, Key { m: 32, n: 32, k: 32, a_rs: 32, a_cs: 1, b_rs: 32, b_cs: 1, ldd: 32, accumulate: false }) {
             Ok(p) => p.implementation.clone(),
             // Below AVX-512 (an AVX2 CPU, or one capped lower) oneDNN has no bf16 product at all: that is this
-            // CPU lacking AMX, not oneDNN failing.
+            // CPU, not oneDNN failing.
             Err(_) if isa != ffi::dnnl_cpu_isa_avx512_core_amx => {
-                return Err(Unavailable::NoAmx { isa: format!("{} (no bf16 product kernel)", isa_name(isa)), hint: hint() });
+                return Err(Unavailable::NoKernel { isa: isa_name(isa).into(), hint: hint() });
             }
             Err(e) => return Err(Unavailable::Failed { what: "a test bf16 product".into(), status: e.status }),
         };
         dnnl.description = format!("oneDNN {}.{}.{} {implementation}", version.major, version.minor, version.patch);
-        if isa != ffi::dnnl_cpu_isa_avx512_core_amx || !implementation.contains("amx") {
-            return Err(Unavailable::NoAmx { isa: format!("{} ({implementation})", isa_name(isa)), hint: hint() });
-        }
+        dnnl.amx = isa == ffi::dnnl_cpu_isa_avx512_core_amx && implementation.contains("amx");
         Ok(dnnl)
     }
 
