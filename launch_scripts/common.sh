@@ -2,7 +2,8 @@
 
 # Loopback only unless the caller chose otherwise.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-bin=./target/release
+# Where cargo puts the build: CARGO_TARGET_DIR when the caller set one (relative to the checkout, as cargo reads it here).
+bin="${CARGO_TARGET_DIR:-./target}/release"
 ensure_built() { [ -x "$bin/fql" ] && [ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins; }
 
 # fql_agent's options that take no value; every other --option takes one (--opt VALUE or --opt=VALUE). The
