@@ -7,9 +7,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 minutes="${1:-30}"
 task="${2:-Hopper-v4}"
-# Where cargo puts the build: CARGO_TARGET_DIR when the caller set one (relative to the checkout, as cargo reads it here).
-bin="${CARGO_TARGET_DIR:-./target}/release"
-[ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins
+# $bin and ensure_built, as train.sh and serve.sh have them.
+. launch_scripts/common.sh
+ensure_built
 ns="fql-soak-$$"
 out="$(mktemp -d)"
 ip netns add "$ns"

@@ -128,10 +128,7 @@ pub fn matmul_gflops(m: usize, k: usize, n: usize, transposed: bool, reps: usize
         let t = Instant::now();
         product.parallel(&mut c, false, m, n, k)?;
         best = best.min(t.elapsed().as_secs_f64());
-        let t = Instant::now();
-        let (ao, bo) = (Operand::new(&a, bf16), Operand::new(&b, bf16));
-        Product { a: &ao, a_rs, a_cs, b: &bo, b_rs: n, b_cs: 1 }.parallel(&mut c, false, m, n, k)?;
-        best_with = best_with.min(t.elapsed().as_secs_f64());
+        best_with = best_with.min(crate::nn::matmul::time_product(&a, &b, &mut c, (m, k, n), transposed, bf16, true)?);
     }
     let flop = 2.0 * (m * k * n) as f64;
     Ok((flop / best / 1e9, flop / best_with / 1e9))

@@ -205,10 +205,7 @@ pub fn measure_bf16_gain() -> Result<Bf16Gain> {
     let (mut f32_best, mut bf16_best) = (f64::INFINITY, f64::INFINITY);
     for round in 0..=GAIN_ROUNDS {
         for bf16 in [false, true] {
-            let start = std::time::Instant::now();
-            let (ao, bo) = (Operand::new(&a, bf16), Operand::new(&b, bf16));
-            Product { a: &ao, a_rs: k, a_cs: 1, b: &bo, b_rs: n, b_cs: 1 }.serial(&mut dst, false, m, n, k)?;
-            let seconds = start.elapsed().as_secs_f64();
+            let seconds = time_product(&a, &b, &mut dst, GAIN_SHAPE, false, bf16, false)?;
             // Round 0 only warms up: the primitive's creation and the first touch of the buffers.
             if round > 0 {
                 let best = if bf16 { &mut bf16_best } else { &mut f32_best };
@@ -218,6 +215,22 @@ pub fn measure_bf16_gain() -> Result<Bf16Gain> {
     }
     let flops = 2.0 * (m * k * n) as f64;
     Ok(Bf16Gain { f32_gflops: flops / f32_best / 1e9, bf16_gflops: flops / bf16_best / 1e9 })
+}
+
+/// Seconds one `(m×k)·(k×n)` product takes through the learners' path, in bf16 with the rounding of both
+/// inputs counted (as a product of fresh values pays it) or in f32; `transposed`: `a` is read as `aᵀ` of a
+/// `k×m` matrix, as in a weight gradient; `parallel`: split over the compute threads, else on this one.
+pub fn time_product(a: &[f32], b: &[f32], dst: &mut [f32], (m, k, n): (usize, usize, usize), transposed: bool, bf16: bool, parallel: bool) -> Result<f64> {
+    let (a_rs, a_cs) = if transposed { (1, m) } else { (k, 1) };
+    let start = std::time::Instant::now();
+    let (ao, bo) = (Operand::new(a, bf16), Operand::new(b, bf16));
+    let product = Product { a: &ao, a_rs, a_cs, b: &bo, b_rs: n, b_cs: 1 };
+    if parallel {
+        product.parallel(dst, false, m, n, k)?;
+    } else {
+        product.serial(dst, false, m, n, k)?;
+    }
+    Ok(start.elapsed().as_secs_f64())
 }
 
 /// Inner dimensions below which a bf16 product stays f32. On an AMX Xeon a first layer over a state and an
