@@ -4,7 +4,33 @@
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 # Where cargo puts the build: CARGO_TARGET_DIR when the caller set one (relative to the checkout, as cargo reads it here).
 bin="${CARGO_TARGET_DIR:-./target}/release"
-ensure_built() { [ -x "$bin/fql" ] && [ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ] || cargo build --release --bins; }
+# A binary is stale when a file it was built from (cargo's dep-info beside it lists them: sources, the
+# config and msg files it embeds, the git HEAD it records) or Cargo.toml/Cargo.lock is newer than it, as make
+# judges; a `git pull` then rebuilds before anything runs. Cargo is asked only then, not every time: under
+# `cargo test` the environment is not a shell's (CARGO_MANIFEST_DIR is set, and ring's build script watches
+# it), so a script started by a test that asked cargo would rebuild what the test had just built.
+stale_input() {
+  [ -x "$1" ] && [ -f "$1.d" ] || { echo "$1"; return; }
+  local f
+  while IFS= read -r f; do
+    [ -z "$f" ] || { [ -e "$f" ] && [ ! "$f" -nt "$1" ]; } || { echo "$f"; return; }
+  done < <(sed -e 's/^[^:]*: *//' -e 's/\([^\\]\) /\1\n/g' -e 's/\\ / /g' "$1.d"; printf '%s\n' Cargo.toml Cargo.lock)
+}
+ensure_built() {
+  local b changed=""
+  for b in fql fql_sim fql_agent; do
+    [ -n "$changed" ] || changed="$(stale_input "$bin/$b")"
+  done
+  [ -n "$changed" ] || return 0
+  if command -v cargo >/dev/null; then
+    cargo build --release --bins
+  elif [ -x "$bin/fql" ] && [ -x "$bin/fql_sim" ] && [ -x "$bin/fql_agent" ]; then
+    echo "$0: $changed is newer than the binaries in $bin, and cargo is not installed to rebuild them: running them as they are" >&2
+  else
+    echo "$0: cargo is not installed and $bin holds no built fql, fql_sim and fql_agent (launch_scripts/setup.sh installs cargo)" >&2
+    exit 1
+  fi
+}
 
 # fql_agent's options that take no value; every other --option takes one (--opt VALUE or --opt=VALUE). The
 # scripts read their own options and the task from anywhere on the line, and pass the rest on in order.

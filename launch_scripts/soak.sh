@@ -7,6 +7,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 minutes="${1:-30}"
 task="${2:-Hopper-v4}"
+case "$minutes" in
+  '' | *[!0-9]* | 0) echo "soak: MINUTES must be a whole number of at least 1, not '$minutes'" >&2; exit 2 ;;
+esac
 # $bin and ensure_built, as train.sh and serve.sh have them.
 . launch_scripts/common.sh
 ensure_built

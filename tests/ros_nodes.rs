@@ -364,6 +364,72 @@ fn a_resumed_run_keeps_its_budget_and_the_same_command_resumes_it() {
     assert!(!o.status.success() && err.contains("no task given"), "{err}");
 }
 
+#[test]
+fn the_launch_scripts_build_what_changed_and_refuse_a_soak_of_no_minutes() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let (with_cargo, without, release) = (dir.path().join("with"), dir.path().join("without"), dir.path().join("target/release"));
+    for d in [&with_cargo, &without, &release] {
+        std::fs::create_dir_all(d).unwrap();
+    }
+    let executable = |path: &Path, text: &str| {
+        std::fs::write(path, text).unwrap();
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o755)).unwrap();
+    };
+    // The PATHs hold only the tools the function uses (sed), and a stand-in cargo that notes its calls.
+    let sed = ["/usr/bin/sed", "/bin/sed"].into_iter().find(|p| Path::new(p).exists()).unwrap();
+    for d in [&with_cargo, &without] {
+        std::os::unix::fs::symlink(sed, d.join("sed")).unwrap();
+    }
+    let calls = dir.path().join("calls");
+    let called = || std::fs::read_to_string(&calls).unwrap_or_default().lines().count();
+    executable(&with_cargo.join("cargo"), &format!("#!/bin/sh\necho \"$@\" >> {}\n", calls.display()));
+    let ensure_built = |path: &Path| {
+        std::process::Command::new("/bin/bash").current_dir(common::repo()).env("PATH", path).env("CARGO_TARGET_DIR", dir.path().join("target"))
+            .args(["-c", ". launch_scripts/common.sh && ensure_built"]).output().unwrap()
+    };
+    // Nothing built: cargo builds.
+    assert!(ensure_built(&with_cargo).status.success());
+    assert_eq!(std::fs::read_to_string(&calls).unwrap(), "build --release --bins\n");
+    // Built after every file cargo's dep-info names (one with a space in its path): cargo is not asked.
+    let (source, spaced) = (dir.path().join("source.rs"), dir.path().join("a source.rs"));
+    std::fs::write(&source, "").unwrap();
+    std::fs::write(&spaced, "").unwrap();
+    let a_second_ago = std::time::SystemTime::now() - Duration::from_secs(1);
+    for f in [&source, &spaced] {
+        std::fs::File::options().write(true).open(f).unwrap().set_modified(a_second_ago).unwrap();
+    }
+    for name in ["fql", "fql_sim", "fql_agent"] {
+        let binary = release.join(name);
+        executable(&binary, "");
+        std::fs::write(release.join(format!("{name}.d")), format!("{}: {} {}\n", binary.display(), source.display(), spaced.display().to_string().replace(' ', "\\ "))).unwrap();
+    }
+    assert!(ensure_built(&with_cargo).status.success());
+    assert_eq!(called(), 1);
+    // A source edited since (as a `git pull` does): cargo rebuilds, for either file.
+    for f in [&spaced, &source] {
+        std::fs::write(f, "// edited").unwrap();
+        std::fs::File::options().write(true).open(f).unwrap().set_modified(std::time::SystemTime::now() + Duration::from_secs(1)).unwrap();
+        assert!(ensure_built(&with_cargo).status.success());
+        std::fs::File::options().write(true).open(f).unwrap().set_modified(a_second_ago).unwrap();
+    }
+    assert_eq!(called(), 3);
+    // Without cargo, stale binaries run with a warning naming the newer file; missing ones are a clear error.
+    std::fs::File::options().write(true).open(&source).unwrap().set_modified(std::time::SystemTime::now() + Duration::from_secs(1)).unwrap();
+    let o = ensure_built(&without);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && err.contains("source.rs is newer than the binaries") && err.contains("running them as they are"), "{err}");
+    std::fs::remove_file(release.join("fql_sim")).unwrap();
+    let o = ensure_built(&without);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("cargo is not installed"), "{o:?}");
+
+    for minutes in ["0", "-3", "ten"] {
+        let o = std::process::Command::new(common::repo().join("launch_scripts/soak.sh")).arg(minutes).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.code() == Some(2) && err.contains("MINUTES must be a whole number of at least 1"), "{minutes}: {err}");
+    }
+}
+
 /// A small Hopper-v4 run in `dir` served (in this namespace) on `/robot/joint_states`, one command per state.
 fn serving_on_robot_topics(dir: &Path, extra: &[&str]) -> Child {
     let run = dir.join("run");
