@@ -475,6 +475,18 @@ pub struct ContactForces {
     pub cost_weight: f64,
 }
 
+fn clip_range(what: &str, [low, high]: [f64; 2]) -> Result<(), String> {
+    if low < high { Ok(()) } else { Err(format!("{what} must be [min, max] with min < max, not [{low}, {high}]")) }
+}
+
+fn positive(what: &str, v: f64) -> Result<(), String> {
+    if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("{what} must be a positive number, not {v}")) }
+}
+
+fn finite(what: &str, v: f64) -> Result<(), String> {
+    if v.is_finite() { Ok(()) } else { Err(format!("{what} must be a finite number, not {v}")) }
+}
+
 /// A TOML error as one line: where it is, then what (toml's own rendering quotes the file over several lines).
 fn one_line(text: &str, e: &toml::de::Error) -> String {
     let message = e.message().trim().replace('\n', " ");
@@ -523,13 +535,19 @@ impl TaskDef {
         SHIPPED.iter().find(|(n, _)| *n == name).map(|(_, text)| *text)
     }
 
-    /// What can be checked without the model.
+    /// What can be checked without the model, section by section in the file's order (the first fault found
+    /// is the one reported).
     fn check_values(&self) -> Result<(), String> {
-        let clip_range = |what: &str, [low, high]: [f64; 2]| {
-            if low < high { Ok(()) } else { Err(format!("{what} must be [min, max] with min < max, not [{low}, {high}]")) }
-        };
-        let positive = |what: &str, v: f64| if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("{what} must be a positive number, not {v}")) };
-        let finite = |what: &str, v: f64| if v.is_finite() { Ok(()) } else { Err(format!("{what} must be a finite number, not {v}")) };
+        self.check_model()?;
+        self.check_observation()?;
+        self.check_reward()?;
+        self.check_health()?;
+        self.check_reset()?;
+        self.check_contact_forces()
+    }
+
+    /// Without the model: the model: its name, frame skip and a URDF's own settings.
+    fn check_model(&self) -> Result<(), String> {
         if self.name.trim().is_empty() {
             return Err("name must not be empty".into());
         }
@@ -555,6 +573,11 @@ impl TaskDef {
                 return Err(format!("model.actuator[{i}]: joint {:?} has an actuator already", a.joint));
             }
         }
+        Ok(())
+    }
+
+    /// Without the model: the episode's length and the observation's parts.
+    fn check_observation(&self) -> Result<(), String> {
         if self.max_episode_steps == 0 {
             return Err("max_episode_steps must be at least 1".into());
         }
@@ -583,6 +606,11 @@ impl TaskDef {
                 _ => {}
             }
         }
+        Ok(())
+    }
+
+    /// Without the model: the reward's terms, and the one contact cost.
+    fn check_reward(&self) -> Result<(), String> {
         for t in &self.reward {
             match t {
                 RewardTerm::ForwardVelocity { weight, position, body } => {
@@ -634,6 +662,11 @@ impl TaskDef {
         if contact_costs > 1 || contact_costs == 1 && self.contact_forces.is_some() {
             return Err("one contact cost per task: a reward contact_cost term or [contact_forces], not both or two".into());
         }
+        Ok(())
+    }
+
+    /// Without the model: the health ranges.
+    fn check_health(&self) -> Result<(), String> {
         for (i, r) in self.health.ranges.iter().enumerate() {
             let which = [r.index.is_some(), r.joint.is_some(), r.skip.is_some()].iter().filter(|b| **b).count();
             if r.of.point_kind().is_some() {
@@ -663,6 +696,11 @@ impl TaskDef {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// Without the model: the reset's noise and targets.
+    fn check_reset(&self) -> Result<(), String> {
         if !(self.reset.noise.is_finite() && self.reset.noise >= 0.0) {
             return Err(format!("reset.noise must be a number ≥ 0, not {}", self.reset.noise));
         }
@@ -704,6 +742,11 @@ impl TaskDef {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// Without the model: `[contact_forces]`.
+    fn check_contact_forces(&self) -> Result<(), String> {
         if let Some(c) = &self.contact_forces {
             positive("contact_forces.clip", c.clip)?;
             finite("contact_forces.cost_weight", c.cost_weight)?;

@@ -91,40 +91,11 @@ fn interrupt(child: &mut std::process::Child) {
 /// Measures both figures; `exe` is the running `fql`, beside which `fql_sim` and `fql_agent` live.
 pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64) -> Result<RosBench> {
     let dir = tempfile_dir()?;
-    let spec = GymTask::new(task, TaskOptions::default())?.spec().clone();
-    let config = Config::for_task(task);
-
-    // (a) A checkpoint to serve (fresh weights act exactly as fast as trained ones) with a buffer of random
-    // steps as large as a trained run's calibration uses, and its acting and scoring times.
-    let (ckpt_path, act_ms, assess_ms) = {
-        let mut eval_env = GymTask::new(task, TaskOptions::default())?;
-        let info = RunInfo::new(Algo::Fql, &task.to_string(), 0, 0, 1);
-        let mut run = Training::create(&info, &config, &spec, &mut eval_env, &dir.join("serve"))?;
-        let mut env = GymTask::new(task, TaskOptions::default())?;
-        fill_with_random_steps(&mut run.trainer.agent, &mut env, 2 * crate::agent::unsure::REFERENCE_STATES)?;
-        let obs = env.reset(1)?;
-        let agent = &mut run.trainer.agent;
-        agent.calibration = crate::agent::unsure::Calibration::build(agent)?;
-        let (mut act_ms, mut assess_ms) = (Vec::new(), Vec::new());
-        for i in 0..round_trips.min(1000) + 20 {
-            let t = Instant::now();
-            let d = agent.act(&obs, false)?;
-            let acted = t.elapsed();
-            agent.assess(&obs, &d)?.context("the bench's model is calibrated")?;
-            if i >= 20 {
-                act_ms.push(acted.as_secs_f64() * 1e3);
-                assess_ms.push((t.elapsed() - acted).as_secs_f64() * 1e3);
-            }
-        }
-        act_ms.sort_by(f64::total_cmp);
-        assess_ms.sort_by(f64::total_cmp);
-        (run.checkpoint(None)?, act_ms, assess_ms)
-    };
-    // A serving fql_agent of this checkpoint, with `extra` options.
+    let (checkpoint, act_ms, assess_ms) = served_checkpoint(task, &dir.join("serve"), round_trips)?;
     let serve = |extra: &[&str]| {
         Command::new(sibling(exe, "fql_agent"))
             .args(["--env", &task.to_string(), "--mode", "serve", "--checkpoint"])
-            .arg(&ckpt_path)
+            .arg(&checkpoint)
             .args(extra)
             .stdout(std::process::Stdio::null())
             .spawn()
@@ -140,8 +111,6 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
             into.extend(rtt?);
         }
     }
-    round_trips_ms.sort_by(f64::total_cmp);
-    round_trips_off_ms.sort_by(f64::total_cmp);
     // (a') The same on a robot's own topics: joint states in, Float64MultiArray commands out.
     let mut robot = vec!["--joint-states", "/bench/joint_states", "--control-rate", "0", "--state-timeout", "60", "--command-topic", "/bench/commands"];
     if GymTask::new(task, TaskOptions::default())?.base_body().is_some() {
@@ -150,11 +119,59 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
     let mut agent = serve(&robot)?;
     let state_rtt = state_round_trip_times(task, round_trips);
     interrupt(&mut agent);
-    let mut state_round_trips_ms = state_rtt?;
-    state_round_trips_ms.sort_by(f64::total_cmp);
+    let state_round_trips_ms = sorted(state_rtt?);
 
-    // (b) Lockstep over DDS, then in-process, same seed and config; timed from start to the final checkpoint.
-    let total = warmup + train;
+    let train_steps = warmup + train;
+    let (dds_seconds, in_process_seconds) = lockstep_against_in_process(exe, task, &dir, warmup, train_steps)?;
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(RosBench {
+        task,
+        round_trips_ms: sorted(round_trips_ms),
+        act_ms,
+        assess_ms,
+        round_trips_off_ms: sorted(round_trips_off_ms),
+        state_round_trips_ms,
+        train_steps,
+        dds_seconds,
+        in_process_seconds,
+    })
+}
+
+fn sorted(mut v: Vec<f64>) -> Vec<f64> {
+    v.sort_by(f64::total_cmp);
+    v
+}
+
+/// (a) A checkpoint to serve, written in `dir` (fresh weights act exactly as fast as trained ones), with a
+/// buffer of random steps as large as a trained run's calibration uses; and its acting and scoring times
+/// in-process, milliseconds, sorted.
+fn served_checkpoint(task: TaskId, dir: &Path, round_trips: usize) -> Result<(PathBuf, Vec<f64>, Vec<f64>)> {
+    let spec = GymTask::new(task, TaskOptions::default())?.spec().clone();
+    let mut eval_env = GymTask::new(task, TaskOptions::default())?;
+    let info = RunInfo::new(Algo::Fql, &task.to_string(), 0, 0, 1);
+    let mut run = Training::create(&info, &Config::for_task(task), &spec, &mut eval_env, dir)?;
+    let mut env = GymTask::new(task, TaskOptions::default())?;
+    fill_with_random_steps(&mut run.trainer.agent, &mut env, 2 * crate::agent::unsure::REFERENCE_STATES)?;
+    let obs = env.reset(1)?;
+    let agent = &mut run.trainer.agent;
+    agent.calibration = crate::agent::unsure::Calibration::build(agent)?;
+    let (mut act_ms, mut assess_ms) = (Vec::new(), Vec::new());
+    for i in 0..round_trips.min(1000) + 20 {
+        let t = Instant::now();
+        let d = agent.act(&obs, false)?;
+        let acted = t.elapsed();
+        agent.assess(&obs, &d)?.context("the bench's model is calibrated")?;
+        if i >= 20 {
+            act_ms.push(acted.as_secs_f64() * 1e3);
+            assess_ms.push((t.elapsed() - acted).as_secs_f64() * 1e3);
+        }
+    }
+    Ok((run.checkpoint(None)?, sorted(act_ms), sorted(assess_ms)))
+}
+
+/// (b) `total` lockstep steps over DDS, then in-process, same seed and config, in runs under `dir`; each timed
+/// from its start to its final checkpoint, seconds.
+fn lockstep_against_in_process(exe: &Path, task: TaskId, dir: &Path, warmup: u64, total: u64) -> Result<(f64, f64)> {
     let sets = ["--set".to_string(), format!("common.learning_starts={warmup}"), "--set".into(), format!("common.eval_every={}", total + 1)];
     let t = Instant::now();
     let mut sim = Command::new(sibling(exe, "fql_sim")).args(["--env", &task.to_string(), "--seed", "0"]).stdout(std::process::Stdio::null()).spawn()?;
@@ -180,8 +197,7 @@ pub fn run(exe: &Path, task: TaskId, round_trips: usize, warmup: u64, train: u64
     if !inproc.success() {
         bail!("fql train failed");
     }
-    let _ = std::fs::remove_dir_all(&dir);
-    Ok(RosBench { task, round_trips_ms, act_ms, assess_ms, round_trips_off_ms, state_round_trips_ms, train_steps: total, dds_seconds, in_process_seconds })
+    Ok((dds_seconds, in_process_seconds))
 }
 
 /// Puts `n` transitions of uniformly random actions in `env` into the agent's buffer (no training).
