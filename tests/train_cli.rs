@@ -885,3 +885,20 @@ fn the_unsure_study_scores_a_checkpoint_under_growing_perturbations() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("no unsure calibration"), "{}", stderr(&o));
 }
+
+/// `fql bench peer` runs the authors' PyTorch FQL beside ours; CI has no torch, so this checks what a user
+/// meets when the peer cannot run: a folder that is not theirs, and a Python that cannot run it, each named.
+#[test]
+fn the_peer_benchmark_says_why_the_authors_code_cannot_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = fql(&["bench", "peer", "--peer", dir.path().to_str().unwrap()]);
+    assert!(!o.status.success() && stderr(&o).contains("holds no fql.py: --peer is the authors' fql/ folder"), "{}", stderr(&o));
+    // A stand-in that fails on import, reached only if this Python has torch.
+    std::fs::write(dir.path().join("fql.py"), "raise SystemExit('stand-in fql.py')\n").unwrap();
+    let python = common::reference_python();
+    let o = fql(&["bench", "peer", "--peer", dir.path().to_str().unwrap(), "--python", python.to_str().unwrap(), "--rounds", "1", "--steps", "1"]);
+    let e = stderr(&o);
+    assert!(!o.status.success() && e.contains("the authors' FQL failed: ") && (e.contains("No module named 'torch'") || e.contains("stand-in fql.py")), "{e}");
+    let o = fql(&["bench", "peer", "--peer", dir.path().to_str().unwrap(), "--python", "/nonexistent/python"]);
+    assert!(!o.status.success() && stderr(&o).contains("cannot run /nonexistent/python"), "{}", stderr(&o));
+}

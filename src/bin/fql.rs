@@ -381,6 +381,25 @@ enum Bench {
         #[arg(long, value_enum, default_value = "auto")]
         precision: PrecisionSetting,
     },
+    /// FQL's act + train step against the authors' PyTorch FQL at a task's sizes, side by side in one run:
+    /// f32 against torch's f32, and bf16 (where this CPU has a bf16 kernel) against their training step under
+    /// torch.autocast(bf16). Rounds taken in turn, theirs then ours, each the median of --steps steps.
+    Peer {
+        /// The authors' `fql/` folder (fql.py, cvae.py, utils.py; github.com/hwya0327/fql at 68c9cf5).
+        #[arg(long)]
+        peer: PathBuf,
+        /// Python interpreter with torch, numpy and scipy.
+        #[arg(long, default_value = "python3")]
+        python: PathBuf,
+        #[arg(long, default_value = "Hopper-v4")]
+        env: String,
+        #[arg(long, allow_negative_numbers = true, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, allow_negative_numbers = true, default_value_t = 20)]
+        steps: usize,
+        #[arg(long, allow_negative_numbers = true, default_value_t = 3)]
+        rounds: usize,
+    },
     /// GFLOP/s of the learners' matrix products per shape, in f32 and bf16 side by side (bf16 with and
     /// without rounding the inputs), and the inner dimension from which bf16 pays.
     Matmul {
@@ -402,7 +421,7 @@ fn main() {
         Command::Train { resume: Some(dir), threads, .. } => Some(threads.unwrap_or_else(|| RunInfo::load(dir).map_or(1, |i| i.threads))),
         Command::Train { threads, .. } => *threads,
         Command::Eval { threads, .. } => Some(*threads),
-        Command::Bench { what: Bench::TrainStep { threads, .. } | Bench::Matmul { threads, .. } } => Some(*threads),
+        Command::Bench { what: Bench::TrainStep { threads, .. } | Bench::Matmul { threads, .. } | Bench::Peer { threads, .. } } => Some(*threads),
         // Everything else computes on one thread, as `fql_agent` does by default (`fql bench ros` times its
         // acting beside the served agent's).
         _ => None,
@@ -479,6 +498,7 @@ fn bench(what: Bench) -> Result<()> {
         Bench::TrainStep { env, threads, steps, algo, precision } if algo == "fql" => bench_train_step(env.parse()?, threads, steps, precision),
         Bench::TrainStep { env, threads, steps, algo, precision } => bench_learners(env.parse()?, threads, steps, &algo, precision),
         Bench::Matmul { threads, reps } => bench_matmul(threads, reps),
+        Bench::Peer { peer, python, env, threads, steps, rounds } => bench_peer(&peer, &python, env.parse()?, threads, steps, rounds),
         Bench::Sims { env, sims, steps } => bench_sims(env.parse()?, &sims, steps),
         Bench::Discriminator { checkpoint, lr, batches, held_out } => bench_discriminator(&checkpoint, &lr, batches, held_out),
         Bench::Checkpoint { env, transitions } => bench_checkpoint(&env, transitions),
@@ -560,6 +580,36 @@ fn bench_learners(id: TaskId, threads: usize, steps: usize, algo: &str, precisio
     let ms = fql::experiments::bench::learner_step_ms(id, &algos, steps, precision)?;
     for (a, m) in algos.iter().zip(&ms) {
         println!("{a:<5} {m:>9.2} ms/step  {:>6.3}x the first", m / ms[0]);
+    }
+    Ok(())
+}
+
+fn bench_peer(peer: &std::path::Path, python: &std::path::Path, id: TaskId, threads: usize, steps: usize, rounds: usize) -> Result<()> {
+    anyhow::ensure!(steps > 0 && rounds > 0, "--steps and --rounds must be at least 1");
+    anyhow::ensure!(peer.join("fql.py").is_file(), "{} holds no fql.py: --peer is the authors' fql/ folder", peer.display());
+    // Their bf16 is their training step under autocast; ours needs a bf16 kernel on this CPU.
+    let mut precisions = vec![PrecisionSetting::F32];
+    match resolve(PrecisionSetting::Bf16) {
+        Ok(_) => precisions.push(PrecisionSetting::Bf16),
+        Err(e) => println!("bf16 not compared: {e}"),
+    }
+    let commit = std::process::Command::new("git").arg("-C").arg(peer).args(["rev-parse", "--short", "HEAD"]).output().ok()
+        .filter(|o| o.status.success()).map(|o| format!(" at {}", String::from_utf8_lossy(&o.stdout).trim())).unwrap_or_default();
+    let rows = fql::experiments::bench::peer_comparison(python, peer, id, steps, threads, rounds, &precisions)?;
+    println!("fql bench peer: FQL act + train step, {id}, {threads} thread(s) each, median of {steps} steps per round, {rounds} round(s) taken in turn (the authors', then ours)");
+    println!("CPU {}; the authors' FQL: {}{commit}, torch {}", fql::experiments::bench::cpu_model(), peer.display(), rows[0].torch);
+    println!("{:<56} {:>9} {:>10}   {}", "ours against theirs", "ours ms", "theirs ms", "theirs / ours (median of rounds, range)");
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        (v[(n - 1) / 2] + v[n / 2]) / 2.0
+    };
+    for row in &rows {
+        let ratios: Vec<f64> = row.rounds.iter().map(|(o, t)| t / o).collect();
+        let (low, high) = ratios.iter().fold((f64::INFINITY, 0.0f64), |(l, h), r| (l.min(*r), h.max(*r)));
+        let label = format!("{} ({}) / {}", row.ours.precision, row.ours.isa, if row.peer_bf16 { "autocast bf16" } else { "f32" });
+        let (ours, theirs) = (median(row.rounds.iter().map(|r| r.0).collect()), median(row.rounds.iter().map(|r| r.1).collect()));
+        println!("{label:<56} {ours:>9.2} {theirs:>10.2}   {:.2}x ({low:.2}-{high:.2})", median(ratios));
     }
     Ok(())
 }

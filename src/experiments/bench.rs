@@ -12,6 +12,7 @@ use crate::nn::matmul::{Precision, PrecisionSetting, Resolved};
 use crate::envs::{GymTask, RandomPolicy, Task, TaskId, TaskOptions};
 
 const GYM_SPEED_PY: &str = include_str!("../../benches/gym_speed.py");
+const PEER_FQL_STEP_PY: &str = include_str!("../../benches/peer_fql_step.py");
 
 pub use crate::provenance::cpu_model;
 
@@ -177,6 +178,63 @@ pub fn learner_step_ms(id: TaskId, algos: &[crate::agent::Algo], steps: usize, p
             t[t.len() / 2]
         })
         .collect())
+}
+
+/// Median milliseconds of one environment step's learning work (select_action with exploration noise +
+/// policy.train) of the authors' PyTorch FQL at `id`'s sizes, in a child Python process
+/// (`benches/peer_fql_step.py`); `peer` is their `fql/` folder. Returns the median and torch's version.
+pub fn peer_step_ms(python: &Path, peer: &Path, id: TaskId, steps: usize, threads: usize, bf16: bool) -> Result<(f64, String)> {
+    let task = GymTask::new(id, TaskOptions::default())?;
+    let sizes = [task.spec().obs_dim, task.spec().action_dim, steps, threads].map(|v| v.to_string());
+    let out = Command::new(python)
+        .args(["-c", PEER_FQL_STEP_PY])
+        .arg(peer)
+        .args(sizes)
+        .arg(if bf16 { "bf16" } else { "f32" })
+        .output()
+        .with_context(|| format!("cannot run {} (a Python with torch and scipy: --python)", python.display()))?;
+    if !out.status.success() {
+        bail!("the authors' FQL failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("the authors' FQL printed no JSON")?;
+    let mut ms: Vec<f64> = v["ms"].as_array().context("the authors' FQL printed no times")?.iter().filter_map(|t| t.as_f64()).collect();
+    if ms.is_empty() {
+        bail!("the authors' FQL printed no times");
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok((ms[ms.len() / 2], v["torch"].as_str().unwrap_or("?").to_string()))
+}
+
+/// One precision of `fql bench peer`: per round, our median step and the authors', milliseconds.
+pub struct PeerComparison {
+    pub ours: Resolved,
+    pub peer_bf16: bool,
+    pub rounds: Vec<(f64, f64)>,
+    pub torch: String,
+}
+
+/// Our FQL step against the authors' in each of `precisions` (theirs, then ours, `rounds` times over), so that
+/// a busy moment of this shared machine falls on both alike. Our threads are the compute pool's; theirs
+/// `threads` through torch.set_num_threads.
+pub fn peer_comparison(python: &Path, peer: &Path, id: TaskId, steps: usize, threads: usize, rounds: usize, precisions: &[PrecisionSetting]) -> Result<Vec<PeerComparison>> {
+    let mut rows: Vec<PeerComparison> = precisions
+        .iter()
+        .map(|&p| {
+            let ours = crate::nn::matmul::resolve(p)?;
+            let peer_bf16 = ours.precision == Precision::Bf16;
+            Ok(PeerComparison { ours, peer_bf16, rounds: Vec::new(), torch: String::new() })
+        })
+        .collect::<Result<_>>()?;
+    for _ in 0..rounds {
+        for (row, &p) in rows.iter_mut().zip(precisions) {
+            // Theirs first: a peer that cannot run is told before ours has taken its time.
+            let (theirs, torch) = peer_step_ms(python, peer, id, steps, threads, row.peer_bf16)?;
+            let ours = learner_step_ms(id, &[crate::agent::Algo::Fql], steps, p)?[0];
+            row.rounds.push((ours, theirs));
+            row.torch = torch;
+        }
+    }
+    Ok(rows)
 }
 
 /// What the learner-step benchmarks share: the task's shipped config in `precision`, its sizes, a buffer of
